@@ -293,3 +293,31 @@ class PlanResult:
     info: dict[str, Any] = field(default_factory=dict)
     emergency_brake: bool = False
     reason: str = ""
+
+
+@dataclass(frozen=True)
+class SimLog:
+    """A recorded closed-loop run: frames 0..n at DT, frame 0 is the initial state (scene.start_frame).
+
+    ego_states (n + 1, STATE_DIM) simulated rear-axle states; agents: what the ego observed at each frame
+    (log replay in NR, IDM agents in R) as an AgentsHistory over the n + 1 frames; plans: the planner's
+    trajectory (T + 1, 3) at each of the n ticks; lights: light states per frame.
+    """
+
+    scene: Scene
+    mode: str  # "nr" | "r"
+    planner: str
+    ego_states: np.ndarray
+    agents: AgentsHistory
+    plans: tuple[np.ndarray, ...]
+    lights: tuple[dict[str, LightState], ...]
+    tick_wall_s: np.ndarray  # (n,) planner wall time per tick [s]
+
+    @property
+    def num_ticks(self) -> int:
+        return len(self.plans)
+
+    @property
+    def expert_frames(self) -> slice:
+        """Frames of the scene's logged tracks covered by this run."""
+        return slice(self.scene.start_frame, self.scene.start_frame + len(self.ego_states))

@@ -1,0 +1,145 @@
+"""nuPlan's LQR trajectory tracker (``tracker/lqr.py``), batched over B reference trajectories.
+
+Reference: rear-axle poses (B, M, 3) at DT. Each reference is fitted once:
+
+  velocity fit   min_z || dt * [cos h; sin h] (A z) - [dx; dy] ||^2 + 1e-4 ||D a||^2,
+                 z = [v0, a_0 .. a_{M-3}],  v_k = v0 + dt * sum_{j<k} a_j
+  curvature fit  min_w || dt * v (A w) - dh ||^2 + 1e-2 ||kdot||^2 + 1e-10 k0^2,
+                 w = [k0, kdot_0 .. kdot_{M-3}]
+
+Then at time index i the commands are
+
+  longitudinal   accel = -Q B (v0 - v_ref) / (B Q B + R),  B = N dt,  v_ref = v(t_i + N dt)
+  lateral        x = [e_lat, e_heading, delta];  x_{k+1} = A_k x_k + B_k u + g_k over N steps,
+                 u = -(B^T Q B + R)^-1 B^T Q (A x0 + g)
+
+with the stopping controller accel = -0.5 (v0 - v_ref), u = 0 when v_ref and v0 are <= 0.2 m/s.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from functools import lru_cache
+
+import numpy as np
+
+from .datatypes import DT, StateIndex
+from .geometry import wrap_angle
+
+
+@dataclass(frozen=True)
+class LQRConfig:
+    q_longitudinal: float = 10.0
+    r_longitudinal: float = 1.0
+    q_lateral: tuple[float, float, float] = (1.0, 10.0, 0.0)  # lateral error, heading error, steering
+    r_lateral: float = 1.0
+    horizon: int = 10  # [steps] N, 1 s at 0.1 s
+    jerk_penalty: float = 1e-4
+    curvature_rate_penalty: float = 1e-2
+    initial_curvature_penalty: float = 1e-10
+    stopping_gain: float = 0.5
+    stopping_velocity: float = 0.2  # [m/s]
+    wheelbase: float = 3.089  # [m]
+    dt: float = DT  # [s]
+
+
+@dataclass(frozen=True)
+class ReferenceProfiles:
+    """Fitted profiles of B references: poses (B, M, 3), velocity (B, M), curvature (B, M)."""
+
+    poses: np.ndarray
+    velocity: np.ndarray
+    curvature: np.ndarray
+
+
+@lru_cache(maxsize=16)
+def _integrator(m: int, dt: float) -> np.ndarray:
+    """(m, m) matrix mapping [x0, xdot_0 .. xdot_{m-2}] to the integrated profile x_0 .. x_{m-1}."""
+    a = np.zeros((m, m))
+    a[:, 0] = 1.0
+    for k in range(1, m):
+        a[k, 1 : k + 1] = dt
+    return a
+
+
+@lru_cache(maxsize=16)
+def _velocity_normal_inverse(m: int, dt: float, jerk_penalty: float) -> np.ndarray:
+    # cos^2 + sin^2 = 1 makes the normal matrix independent of the headings: invert it once.
+    a = _integrator(m, dt)
+    d = np.zeros((m - 2, m))
+    for k in range(m - 2):
+        d[k, k + 1], d[k, k + 2] = -1.0, 1.0
+    return np.linalg.inv(dt**2 * a.T @ a + jerk_penalty * d.T @ d)
+
+
+def fit_profiles(poses: np.ndarray, cfg: LQRConfig = LQRConfig()) -> ReferenceProfiles:
+    """Fit velocity and curvature profiles to reference poses (B, M, 3) (M >= 3)."""
+    poses = np.asarray(poses, float)
+    b, m1, _ = poses.shape
+    m = m1 - 1  # number of displacements
+    if m < 2:
+        raise ValueError(f"a reference needs at least 3 poses, got {m1}")
+    dt = cfg.dt
+    dxy = np.diff(poses[..., :2], axis=1)  # (B, m, 2)
+    heading = poses[:, :-1, 2]
+    rhs = dt * (np.cos(heading) * dxy[..., 0] + np.sin(heading) * dxy[..., 1])  # (B, m)
+    a = _integrator(m, dt)
+    z = np.einsum("ij,bj->bi", _velocity_normal_inverse(m, dt, cfg.jerk_penalty), rhs @ a)  # (B, m)
+    v = z @ a.T  # (B, m) speed during each displacement
+
+    dh = wrap_angle(np.diff(poses[..., 2], axis=1))  # (B, m)
+    av = dt * v[:, :, None] * a[None]  # (B, m, m)
+    pen = np.diag(np.r_[cfg.initial_curvature_penalty, np.full(m - 1, cfg.curvature_rate_penalty)])
+    normal = np.einsum("bki,bkj->bij", av, av) + pen
+    w = np.linalg.solve(normal, np.einsum("bki,bk->bi", av, dh)[..., None])[..., 0]  # (B, m)
+    kappa = w @ a.T  # (B, m)
+    # profiles at every pose: hold the last value for the final pose
+    return ReferenceProfiles(poses=poses, velocity=np.concatenate([v, v[:, -1:]], 1), curvature=np.concatenate([kappa, kappa[:, -1:]], 1))
+
+
+def commands(state: np.ndarray, ref: ReferenceProfiles, index, cfg: LQRConfig = LQRConfig()) -> tuple[np.ndarray, np.ndarray]:
+    """Acceleration (B,) and steering-rate (B,) commands for states (B, STATE_DIM) at reference index (B,) or int."""
+    state = np.atleast_2d(state)
+    b, m = ref.velocity.shape
+    rows = np.arange(b)
+    i = np.broadcast_to(np.asarray(index), (b,))
+    n, dt = cfg.horizon, cfg.dt
+    v0 = state[:, StateIndex.VX]
+    v_ref = ref.velocity[rows, np.minimum(i + n, m - 1)]
+
+    accel = -cfg.q_longitudinal * n * dt * (v0 - v_ref) / ((n * dt) ** 2 * cfg.q_longitudinal + cfg.r_longitudinal)
+
+    # lateral: errors against the reference pose at the current index
+    pose = ref.poses[rows, np.minimum(i, m - 1)]
+    dx, dy = state[:, StateIndex.X] - pose[:, 0], state[:, StateIndex.Y] - pose[:, 1]
+    x0 = np.stack(
+        [
+            -dx * np.sin(pose[:, 2]) + dy * np.cos(pose[:, 2]),
+            wrap_angle(state[:, StateIndex.HEADING] - pose[:, 2]),
+            state[:, StateIndex.STEERING],
+        ],
+        -1,
+    )  # (B, 3)
+    kappa = ref.curvature[rows[:, None], np.minimum(i[:, None] + np.arange(n)[None], m - 1)]  # (B, N)
+    big_a = np.broadcast_to(np.eye(3), (b, 3, 3)).copy()
+    big_b = np.zeros((b, 3))
+    g = np.zeros((b, 3))
+    for k in range(n):
+        vk = v0 + k * dt * accel
+        ak = np.broadcast_to(np.eye(3), (b, 3, 3)).copy()
+        ak[:, 0, 1] = vk * dt
+        ak[:, 1, 2] = vk * dt / cfg.wheelbase
+        big_a = ak @ big_a
+        big_b = np.einsum("bij,bj->bi", ak, big_b)
+        big_b[:, 2] += dt
+        g = np.einsum("bij,bj->bi", ak, g)
+        g[:, 1] -= vk * kappa[:, k] * dt
+    err = np.einsum("bij,bj->bi", big_a, x0) + g
+    err[:, 1:] = wrap_angle(err[:, 1:])
+    q = np.asarray(cfg.q_lateral)
+    steer_rate = -(big_b * q * err).sum(-1) / ((big_b * q * big_b).sum(-1) + cfg.r_lateral)
+
+    stopping = (v_ref <= cfg.stopping_velocity) & (v0 <= cfg.stopping_velocity)
+    accel = np.where(stopping, -cfg.stopping_gain * (v0 - v_ref), accel)
+    steer_rate = np.where(stopping, 0.0, steer_rate)
+    return accel, steer_rate
