@@ -71,9 +71,12 @@ def polyline_headings(polyline: np.ndarray) -> np.ndarray:
     return np.concatenate([h, h[-1:]]) if len(h) else np.zeros(len(polyline))
 
 
-def interpolate_polyline(polyline: np.ndarray, s) -> np.ndarray:
-    """Poses (..., 3) [x, y, heading] at arc lengths s (...), clipped to the polyline."""
-    cum = arc_length(polyline)
+def interpolate_polyline(polyline: np.ndarray, s, cum: np.ndarray | None = None) -> np.ndarray:
+    """Poses (..., 3) [x, y, heading] at arc lengths s (...), clipped to the polyline.
+
+    cum: the polyline's ``arc_length`` if already known.
+    """
+    cum = arc_length(polyline) if cum is None else cum
     s = np.clip(np.asarray(s, float), 0.0, cum[-1])
     x = np.interp(s, cum, polyline[:, 0])
     y = np.interp(s, cum, polyline[:, 1])
@@ -124,3 +127,32 @@ def offset_polyline(polyline: np.ndarray, offset: float) -> np.ndarray:
     h = polyline_headings(polyline)
     normal = np.stack([-np.sin(h), np.cos(h)], -1)
     return polyline + offset * normal
+
+
+def project_to_dense_polyline(points: np.ndarray, polyline: np.ndarray, tree=None) -> tuple[np.ndarray, np.ndarray]:
+    """``project_to_polyline`` for densely sampled polylines (~1 m): nearest vertex by KD-tree, then
+    only its two adjacent segments are considered. O(M log P) instead of O(M P)."""
+    from scipy.spatial import cKDTree
+
+    points = np.atleast_2d(np.asarray(points, float))
+    tree = cKDTree(polyline) if tree is None else tree
+    _, k = tree.query(points)
+    n = len(polyline)
+    seg = np.stack([np.clip(k - 1, 0, n - 2), np.clip(k, 0, n - 2)], 1)  # (M, 2) candidate segments
+    a, b = polyline[seg], polyline[seg + 1]  # (M, 2, 2)
+    ab = b - a
+    seg_len2 = np.maximum((ab**2).sum(-1), 1e-12)
+    ap = points[:, None] - a
+    u = (ap * ab).sum(-1) / seg_len2
+    lo = np.where(seg == 0, -np.inf, 0.0)
+    hi = np.where(seg == n - 2, np.inf, 1.0)
+    uc = np.clip(u, lo, hi)
+    dist2 = ((ap - uc[..., None] * ab) ** 2).sum(-1)
+    j = np.argmin(dist2, 1)
+    rows = np.arange(len(points))
+    sj, uj = seg[rows, j], uc[rows, j]
+    cum = arc_length(polyline)
+    seg_len = np.sqrt(seg_len2[rows, j])
+    s = cum[sj] + uj * seg_len
+    cross = ab[rows, j, 0] * ap[rows, j, 1] - ab[rows, j, 1] * ap[rows, j, 0]
+    return s, cross / seg_len

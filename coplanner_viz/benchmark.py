@@ -1,0 +1,287 @@
+"""Closed-loop benchmark: planners x modes x scenarios, in parallel worker processes (or on Ray).
+
+Writes to the output folder: ``episodes/<planner>__<mode>__<scenario>.json`` per run, ``results.csv``,
+``table.md`` (CLS and sub-metrics per planner and mode, like the paper's Table I) and ``plot.png``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import json
+import os
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+from .errors import UserError
+
+SPLITS = ("val", "test-hard", "curated")
+TABLE_METRICS = (
+    ("no_ego_at_fault_collisions", "Collisions"),
+    ("time_to_collision_within_bound", "TTC"),
+    ("drivable_area_compliance", "Drivable"),
+    ("ego_is_comfortable", "Comfort"),
+    ("ego_progress_along_expert_route", "Progress"),
+)
+
+
+@dataclass(frozen=True)
+class Job:
+    item: str  # a scenario path, or "family:seed" for a procedural scene
+    planner: str
+    mode: str
+    knobs: tuple  # sorted (key, value) pairs
+    label: str  # planner column name (planner + knob variant)
+
+
+def add_benchmark_args(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--split", default="val", help="val | test-hard | curated | a folder of scenario .json files")
+    p.add_argument("--limit", type=int, help="use only the first N scenarios of the split")
+    p.add_argument("--planners", default="expert,idm,pdm-closed", help="comma-separated planner names")
+    p.add_argument("--modes", default="nr,r", help="comma-separated modes: nr, r")
+    p.add_argument("--ticks", type=int, help="ticks per episode (default: the whole log)")
+    p.add_argument("--workers", type=int, default=os.cpu_count() or 1, help="parallel worker processes")
+    p.add_argument("--backend", default="pool", help="pool (multiprocessing, default) or ray (needs `pip install ray`)")
+    p.add_argument("--out", default=None, help="output folder (default runs/benchmark-<split>-<time>)")
+    p.add_argument("--variant", action="append", default=[],
+                   help="extra planner variant LABEL=PLANNER:key=value,... (e.g. 'direct=coplanner:strategy=direct'); repeatable")
+    p.set_defaults(func=cmd_benchmark)
+
+
+def split_items(split: str, limit: int | None) -> list[str]:
+    if split in ("val", "test-hard"):
+        from core.families import split_items as family_split
+
+        items = [f"{family}:{seed}" for family, seed in family_split(split)]
+    elif split == "curated":
+        items = sorted(str(p) for p in Path(__file__).resolve().parents[1].joinpath("scenarios").glob("*.json"))
+    else:
+        folder = Path(split)
+        if not folder.is_dir():
+            raise UserError(f"--split: {split!r} is neither val, test-hard, curated nor a folder")
+        items = sorted(str(p) for p in folder.glob("*.json"))
+        if not items:
+            raise UserError(f"--split: no .json scenarios in {folder}")
+    return items[:limit] if limit else items
+
+
+def load_item(item: str):
+    from core.scenario import load_scene
+
+    if item.endswith(".json"):
+        return load_scene(item)
+    from core.families import generate_scene
+
+    family, seed = item.rsplit(":", 1)
+    return generate_scene(family, int(seed))
+
+
+def _parse_variant(text: str, base_knobs: dict) -> tuple[str, str, dict]:
+    if "=" not in text.split(":")[0]:
+        raise UserError(f"--variant: expected LABEL=PLANNER[:key=value,...], got {text!r}")
+    label, rest = text.split("=", 1)
+    planner, _, kv = rest.partition(":")
+    knobs = dict(base_knobs)
+    for pair in filter(None, kv.split(",")):
+        k, _, v = pair.partition("=")
+        knobs[k] = _coerce(v)
+    return label, planner, knobs
+
+
+def _coerce(v: str):
+    for kind in (int, float):
+        try:
+            return kind(v)
+        except ValueError:
+            pass
+    return {"true": True, "false": False}.get(v.lower(), v)
+
+
+def run_job(job: Job) -> dict:
+    """Worker entry point: one episode, never raises (errors are recorded)."""
+    import numpy as np
+
+    from core.metrics import compute_metrics
+    from core.planners import make_planner
+    from core.simulator import SimConfig, simulate
+
+    t0 = time.perf_counter()
+    try:
+        scene = load_item(job.item)
+        planner = make_planner(job.planner, **dict(job.knobs))
+        log = simulate(scene, planner, SimConfig(mode=job.mode, ticks=None))
+        res = compute_metrics(log)
+        extra = {}
+        consistency = getattr(planner, "consistency", None)
+        if callable(consistency):
+            extra = consistency(log)
+        return {
+            "scenario": scene.name,
+            "item": job.item,
+            "planner": job.label,
+            "mode": job.mode,
+            "score": float(res.score),
+            "metrics": {k: float(v) for k, v in res.metrics.items()},
+            "ticks": log.num_ticks,
+            "wall_s": time.perf_counter() - t0,
+            "planner_ms_median": float(np.median(log.tick_wall_s) * 1e3),
+            **extra,
+        }
+    except Exception as err:  # recorded, so one broken scene does not lose the whole benchmark
+        return {"item": job.item, "planner": job.label, "mode": job.mode, "error": f"{type(err).__name__}: {err}",
+                "wall_s": time.perf_counter() - t0}
+
+
+def _run_pool(jobs: list[Job], workers: int):
+    from multiprocessing import get_context
+
+    from tqdm import tqdm
+
+    os.environ.setdefault("OMP_NUM_THREADS", "1")
+    if workers <= 1:
+        for job in tqdm(jobs, desc="episodes", unit="ep"):
+            yield run_job(job)
+        return
+    with get_context("spawn").Pool(workers, initializer=_worker_init) as pool:
+        yield from tqdm(pool.imap_unordered(run_job, jobs), total=len(jobs), desc="episodes", unit="ep")
+
+
+def _worker_init() -> None:
+    import torch
+
+    torch.set_num_threads(1)  # one process per core
+
+
+def _run_ray(jobs: list[Job]):
+    try:
+        import ray
+    except ImportError:
+        raise UserError("--backend ray: ray is not installed (pip install ray)") from None
+    from tqdm import tqdm
+
+    ray.init(address=os.environ.get("RAY_ADDRESS"), ignore_reinit_error=True, include_dashboard=False)
+    remote = ray.remote(num_cpus=1)(run_job)
+    pending = [remote.remote(j) for j in jobs]
+    with tqdm(total=len(jobs), desc="episodes (ray)", unit="ep") as bar:
+        while pending:
+            done, pending = ray.wait(pending, num_returns=1)
+            bar.update(1)
+            yield ray.get(done[0])
+
+
+def cmd_benchmark(args: argparse.Namespace) -> int:
+    from .cli_sim import knobs_from_args
+
+    from core.planners import PLANNER_NAMES
+
+    planners = [p.strip() for p in args.planners.split(",") if p.strip()]
+    for p in planners:
+        if p not in PLANNER_NAMES:
+            raise UserError(f"--planners: unknown planner {p!r} (allowed: {', '.join(PLANNER_NAMES)})")
+    modes = [m.strip() for m in args.modes.split(",") if m.strip()]
+    for m in modes:
+        if m not in ("nr", "r"):
+            raise UserError(f"--modes: unknown mode {m!r} (allowed: nr, r)")
+    if args.backend not in ("pool", "ray"):
+        raise UserError(f"--backend: unknown value {args.backend!r} (allowed: pool, ray)")
+    base = knobs_from_args(args)
+    columns = [(p, p, base) for p in planners] + [_parse_variant(v, base) for v in args.variant]
+    items = split_items(args.split, args.limit)
+    out = Path(args.out or f"runs/benchmark-{Path(args.split).name}-{time.strftime('%Y%m%d-%H%M%S')}")
+    (out / "episodes").mkdir(parents=True, exist_ok=True)
+    jobs = [
+        Job(item, planner, mode, tuple(sorted(knobs.items())), label)
+        for label, planner, knobs in columns
+        for mode in modes
+        for item in items
+    ]
+    print(f"benchmark: {len(items)} scenarios x {len(columns)} planners x {len(modes)} modes = {len(jobs)} episodes "
+          f"-> {out}")
+    t0 = time.perf_counter()
+    results = []
+    stream = _run_ray(jobs) if args.backend == "ray" else _run_pool(jobs, args.workers)
+    for res in stream:
+        results.append(res)
+        name = f"{res['planner']}__{res['mode']}__{Path(res['item']).stem.replace(':', '-')}.json"
+        (out / "episodes" / name).write_text(json.dumps(res, indent=1))
+    wall = time.perf_counter() - t0
+    write_reports(results, out, [c[0] for c in columns], modes, meta={"split": args.split, "wall_s": wall})
+    errors = [r for r in results if "error" in r]
+    print((out / "table.md").read_text())
+    print(f"wrote {out}/results.csv, table.md, plot.png; {len(errors)} failed episodes; wall {wall / 60:.1f} min")
+    for r in errors[:5]:
+        print(f"  failed: {r['planner']} {r['mode']} {r['item']}: {r['error']}")
+    return 1 if errors else 0
+
+
+def write_reports(results: list[dict], out: Path, labels: list[str], modes: list[str], meta: dict) -> None:
+    import numpy as np
+
+    ok = [r for r in results if "error" not in r]
+    metric_names = sorted({k for r in ok for k in r["metrics"]})
+    with open(out / "results.csv", "w", newline="") as f:
+        w = csv.writer(f)
+        extra = sorted({k for r in ok for k in r if k.startswith("consistency_")})
+        w.writerow(["planner", "mode", "scenario", "item", "score", *metric_names, *extra, "planner_ms_median", "wall_s"])
+        for r in sorted(ok, key=lambda r: (r["planner"], r["mode"], r["item"])):
+            w.writerow([r["planner"], r["mode"], r["scenario"], r["item"], f"{r['score']:.4f}",
+                        *[f"{r['metrics'].get(m, float('nan')):.4f}" for m in metric_names],
+                        *[f"{r.get(k, float('nan')):.4f}" for k in extra],
+                        f"{r['planner_ms_median']:.2f}", f"{r['wall_s']:.2f}"])
+    lines = [f"Split `{meta['split']}`, {len({r['item'] for r in results})} scenarios, "
+             f"{time.strftime('%Y-%m-%d')}; scores x100 (mean over scenarios).", ""]
+    head = "| planner | mode | CLS | " + " | ".join(n for _, n in TABLE_METRICS) + " | ms/tick | n |"
+    lines += [head, "|" + "---|" * (head.count("|") - 1)]
+    summary = {}
+    for label in labels:
+        for mode in modes:
+            rs = [r for r in ok if r["planner"] == label and r["mode"] == mode]
+            if not rs:
+                continue
+            cls = 100 * np.mean([r["score"] for r in rs])
+            summary[(label, mode)] = cls
+            subs = [100 * np.mean([r["metrics"].get(m, np.nan) for r in rs]) for m, _ in TABLE_METRICS]
+            ms = np.median([r["planner_ms_median"] for r in rs])
+            lines.append(f"| {label} | {mode.upper()} | {cls:.2f} | " + " | ".join(f"{s:.2f}" for s in subs)
+                         + f" | {ms:.1f} | {len(rs)} |")
+    cons = [r for r in ok if "consistency_shift_m" in r]
+    if cons:
+        lines += ["", "Temporal consistency (mean over episodes): executed short-term segment shift between ticks, "
+                  "and chosen-group switch rate.", "", "| planner | mode | shift [m] | switch rate |", "|---|---|---|---|"]
+        for label in labels:
+            for mode in modes:
+                rs = [r for r in cons if r["planner"] == label and r["mode"] == mode]
+                if rs:
+                    lines.append(f"| {label} | {mode.upper()} | {np.mean([r['consistency_shift_m'] for r in rs]):.3f} | "
+                                 f"{np.mean([r['consistency_switch_rate'] for r in rs]):.3f} |")
+    (out / "table.md").write_text("\n".join(lines) + "\n")
+    (out / "summary.json").write_text(json.dumps({f"{k[0]}|{k[1]}": v for k, v in summary.items()} | meta, indent=1))
+    _plot(summary, labels, modes, out / "plot.png")
+
+
+def _plot(summary: dict, labels: list[str], modes: list[str], path: Path) -> None:
+    try:
+        import matplotlib
+
+        matplotlib.use("Agg")
+        import matplotlib.pyplot as plt
+    except ImportError:
+        return
+    import numpy as np
+
+    fig, ax = plt.subplots(figsize=(max(6, 1.2 * len(labels)), 4))
+    width = 0.8 / max(len(modes), 1)
+    x = np.arange(len(labels))
+    for i, mode in enumerate(modes):
+        vals = [summary.get((label, mode), np.nan) for label in labels]
+        bars = ax.bar(x + i * width, vals, width, label=mode.upper())
+        ax.bar_label(bars, fmt="%.1f", fontsize=7)
+    ax.set_xticks(x + width * (len(modes) - 1) / 2, labels, rotation=20, ha="right")
+    ax.set_ylabel("closed-loop score (x100)")
+    ax.set_ylim(0, 100)
+    ax.legend()
+    ax.set_title("CLS per planner and mode")
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)

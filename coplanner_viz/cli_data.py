@@ -1,0 +1,57 @@
+"""Commands ``import`` (real logs -> scenario JSON), ``train`` and ``evaluate-model`` (the generator)."""
+
+from __future__ import annotations
+
+import argparse
+import time
+
+from .errors import UserError
+
+
+def add_parser(sub) -> None:
+    p = sub.add_parser("import", help="convert a real driving log into a scenario .json")
+    p.add_argument("source", help="av2 (Argoverse 2 sensor log or motion-forecasting folder) | scenarionet (.pkl)")
+    p.add_argument("path", help="input folder or file")
+    p.add_argument("-o", "--output", required=True, help="output scenario .json (written atomically)")
+    p.set_defaults(func=cmd_import)
+
+    # train / evaluate-model keep their options next to their code (core.train, core.evaluate); they are
+    # parsed there so that `--help` here does not import torch.
+    for name, module, text in (
+        ("train", "core.train", "generate procedural training data and train G_shared and G_full"),
+        ("evaluate-model", "core.evaluate", "model report: minADE/minFDE, collisions, off-road, mode coverage"),
+    ):
+        q = sub.add_parser(name, help=text, add_help=False)
+        q.add_argument("rest", nargs=argparse.REMAINDER)
+        q.set_defaults(func=_delegate(name, module))
+
+
+def _delegate(name: str, module_name: str):
+    def run(args: argparse.Namespace) -> int:
+        import importlib
+
+        module = importlib.import_module(module_name)
+        parser = argparse.ArgumentParser(prog=f"python -m coplanner_viz {name}")
+        adder = getattr(module, "add_train_args" if name == "train" else "add_evaluate_args")
+        runner = getattr(module, "run_train" if name == "train" else "run_evaluate")
+        adder(parser)
+        return int(runner(parser.parse_args(args.rest)) or 0)
+
+    return run
+
+
+def cmd_import(args: argparse.Namespace) -> int:
+    from core.importers import import_av2, import_scenarionet
+    from core.scenario import save_scene
+
+    importers = {"av2": import_av2, "scenarionet": import_scenarionet}
+    if args.source not in importers:
+        raise UserError(f"import: unknown source {args.source!r} (allowed: av2, scenarionet)")
+    if not args.output.endswith(".json"):
+        raise UserError(f"--output: {args.output!r} must end in .json")
+    t0 = time.perf_counter()
+    scene = importers[args.source](args.path)
+    save_scene(scene, args.output)
+    print(f"imported {scene.name}: {scene.num_frames} frames, {len(scene.agents)} agents, {len(scene.map.lanes)} lanes "
+          f"-> {args.output} ({time.perf_counter() - t0:.2f} s)")
+    return 0

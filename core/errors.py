@@ -1,0 +1,7 @@
+"""Error types shared across core."""
+
+from __future__ import annotations
+
+
+class ConfigError(ValueError):
+    """A knob outside its valid range; str(err) names the knob and the range."""

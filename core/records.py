@@ -1,0 +1,61 @@
+"""What one CoPlanner tick exposes to observers (the visual debugger logs these as they are).
+
+All poses are world-frame [x, y, heading]. Generated agents: index 0 is the ego (rear axle), the
+others are box centres of ``agent_ids[1:]``. Shapes use the legend of ``core.datatypes``.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+
+@dataclass(frozen=True)
+class DenoiseStep:
+    """One reverse-diffusion step of one sampling stage.
+
+    stage: "shared" (G_shared, K anchors) | "full" (G_full, K x N branches) | "regular".
+    x_t, x0: world poses (B, A, T', 3) of the state after the step and of the model's x0 estimate.
+    """
+
+    stage: str
+    step: int
+    num_steps: int
+    h: float  # diffusion time in [0, 1]
+    sigma: float  # noise level of x_t
+    x_t: np.ndarray
+    x0: np.ndarray
+
+
+@dataclass(frozen=True)
+class TickRecord:
+    """Every intermediate of one CoPlanner tick (paper Sec. IV, steps A-C and the two-stage score).
+
+    anchors        (K, A, tb + 1, 3) shared segments, frame 0 = now
+    prefilter      scorer result over [0, t_b] for the K ego anchors (one row per anchor)
+    kept           (K,) bool, prefilter total > 0
+    branches       (K, N, A, T + 1, 3) long-term completions (equal to the anchor up to t_b under pivot/direct)
+    candidates     (K, N, T + 1, STATE_DIM) ego branches tracked through LQR + bicycle
+    scores         per kept group k: scorer result of shape (N candidates, N futures) or None
+    aggregate      (K, N) aggregated score of each candidate over its group's futures (NaN for dropped groups)
+    chosen         (k, n) indices of the output plan, or None under emergency brake
+    """
+
+    config: dict[str, Any]
+    agent_ids: tuple[str, ...]
+    anchors: np.ndarray
+    prefilter: Any
+    kept: np.ndarray
+    branches: np.ndarray
+    candidates: np.ndarray
+    scores: tuple[Any, ...]
+    aggregate: np.ndarray
+    chosen: tuple[int, int] | None
+    plan: np.ndarray  # (T + 1, 3) the output trajectory
+    emergency_brake: bool
+    reason: str
+    denoise: tuple[DenoiseStep, ...] = ()
+    timings_ms: dict[str, float] = field(default_factory=dict)
+    refined: Any = None  # refine stage result when enabled

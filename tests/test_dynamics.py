@@ -1,0 +1,103 @@
+"""LQR tracker and kinematic bicycle: hand-computed steps and convergence on references."""
+
+import numpy as np
+import pytest
+
+from core import bicycle, lqr
+from core.datatypes import STATE_DIM, StateIndex
+from core.tracking import simulate_plans
+
+
+def _state(x=0.0, y=0.0, heading=0.0, v=0.0, accel=0.0, steering=0.0):
+    s = np.zeros(STATE_DIM)
+    s[[StateIndex.X, StateIndex.Y, StateIndex.HEADING, StateIndex.VX, StateIndex.AX, StateIndex.STEERING]] = [
+        x,
+        y,
+        heading,
+        v,
+        accel,
+        steering,
+    ]
+    return s
+
+
+def test_bicycle_step_matches_hand_computation():
+    s = _state(v=10.0, steering=0.1)
+    out = bicycle.propagate(s[None], np.array([3.0]), np.array([0.3]))[0]
+    # accel lag gain dt/(dt+0.2) = 1/3, steering lag gain dt/(dt+0.05) = 2/3
+    assert out[StateIndex.AX] == pytest.approx(1.0)
+    assert out[StateIndex.X] == pytest.approx(1.0)  # old speed, old heading
+    assert out[StateIndex.Y] == pytest.approx(0.0)
+    assert out[StateIndex.HEADING] == pytest.approx(0.1 * 10.0 * np.tan(0.1) / 3.089)
+    assert out[StateIndex.VX] == pytest.approx(10.1)
+    steer_rate = (2 / 3) * 0.1 * 0.3 / 0.1
+    assert out[StateIndex.STEERING_RATE] == pytest.approx(steer_rate)
+    assert out[StateIndex.STEERING] == pytest.approx(0.1 + 0.1 * steer_rate)
+    assert out[StateIndex.YAW_RATE] == pytest.approx(10.1 * np.tan(out[StateIndex.STEERING]) / 3.089)
+
+
+def test_bicycle_integrates_a_circle():
+    # constant speed and steering -> a circle of radius L / tan(delta)
+    delta = 0.1
+    s = _state(v=5.0, steering=delta)
+    xy = []
+    for _ in range(2000):
+        s = bicycle.propagate(s[None], np.array([0.0]), np.array([0.0]))[0]
+        xy.append(s[:2])
+    xy = np.array(xy)
+    radius = 3.089 / np.tan(delta)
+    center = np.array([0.0, radius])
+    r = np.linalg.norm(xy - center, axis=1)
+    assert np.abs(r - radius).max() < 0.05 * radius  # explicit Euler drifts outwards slowly
+
+
+def test_bicycle_clips_steering():
+    s = _state(v=1.0, steering=1.0)
+    out = bicycle.propagate(s[None], np.array([0.0]), np.array([10.0]))[0]
+    assert out[StateIndex.STEERING] == pytest.approx(np.pi / 3)
+
+
+def test_longitudinal_gain_is_ten_elevenths():
+    t = np.arange(81) * 0.1
+    plan = np.stack([10.0 * t, 0 * t, 0 * t], -1)[None]
+    ref = lqr.fit_profiles(plan)
+    assert np.allclose(ref.velocity, 10.0, atol=1e-3)
+    assert np.allclose(ref.curvature, 0.0, atol=1e-6)
+    accel, steer = lqr.commands(_state(v=8.0)[None], ref, 0)
+    assert accel[0] == pytest.approx(10.0 / 11.0 * 2.0, rel=1e-3)
+    assert steer[0] == pytest.approx(0.0, abs=1e-9)
+
+
+def test_stopping_controller():
+    plan = np.zeros((1, 81, 3))
+    ref = lqr.fit_profiles(plan)
+    accel, steer = lqr.commands(_state(v=0.1)[None], ref, 0)
+    assert accel[0] == pytest.approx(-0.5 * 0.1, abs=1e-6)
+    assert steer[0] == 0.0
+
+
+def test_lqr_converges_on_straight_reference():
+    t = np.arange(151) * 0.1
+    plan = np.stack([10.0 * t, 0 * t, 0 * t], -1)[None]
+    states = simulate_plans(_state(y=0.5, v=10.0), plan)
+    assert abs(states[0, -1, StateIndex.Y]) < 0.05
+    assert abs(states[0, -1, StateIndex.VX] - 10.0) < 0.05
+    assert abs(states[0, -1, StateIndex.HEADING]) < 0.01
+
+
+def test_lqr_converges_on_curved_reference():
+    radius, v = 50.0, 10.0
+    t = np.arange(151) * 0.1
+    ang = v * t / radius
+    plan = np.stack([radius * np.sin(ang), radius * (1 - np.cos(ang)), ang], -1)[None]
+    states = simulate_plans(_state(v=v), plan)
+    r = np.hypot(states[0, :, 0], states[0, :, 1] - radius)
+    assert np.abs(r[-50:] - radius).max() < 0.3  # settled on the circle
+    assert np.abs(states[0, -1, :2] - plan[0, -1, :2]).max() < 1.0
+
+
+def test_simulate_plans_rejects_nan():
+    plan = np.zeros((1, 10, 3))
+    plan[0, 3, 0] = np.nan
+    with pytest.raises(ValueError, match="NaN"):
+        simulate_plans(_state(), plan)
