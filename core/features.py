@@ -1,0 +1,426 @@
+"""Observation -> ego-centric model tensors (padded, masked), and model units <-> world poses.
+
+Frame: origin at the ego rear axle at t=0, x along the ego heading. Context slot 0 is the ego;
+slots 1.. are the nearest other agents (within ``radius``), so the first ``A`` context slots are
+exactly the generated agents (index 0 = ego). Shapes use the legend of ``core.datatypes``.
+
+Model units of a generated trajectory ``x (..., A, T, D)``, D = 4, for agent j at future frame k
+(time tau = (k + 1) * DT): the pose in the agent's OWN frame at t=0 (ego: rear axle; agents: box
+centre), minus its constant-velocity extrapolation, divided by a scale growing with time::
+
+    x[..., 0] = (x_local - v_lon * tau) / s(tau)      s(tau) = traj_scale_base + traj_scale_rate * tau
+    x[..., 1] = (y_local - v_lat * tau) / s(tau)
+    x[..., 2] = cos(dpsi) - 1,  x[..., 3] = sin(dpsi)
+
+so zero in model units means "keep going at the current velocity", and the transform is a fixed
+per-element affine map given the current state (conditioning is unaffected by it).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, fields
+
+import numpy as np
+import torch
+
+from .datatypes import DT, FUTURE_FRAMES, HISTORY_FRAMES, AgentType, LightState, MapData, Observation, Scene, StateIndex
+from .geometry import project_to_polyline, to_local, wrap_angle
+from .observation import ego_states_from_log, observation_from_log
+
+AGENT_TYPES = tuple(AgentType)
+LIGHT_SLOTS = (None, LightState.GREEN, LightState.YELLOW, LightState.RED, LightState.UNKNOWN)
+AGENT_FRAME_DIM = 7  # x, y, cos, sin, vx, vy, valid
+AGENT_ATTR_DIM = 3 + len(AGENT_TYPES)  # length, width, is_ego, type one-hot
+LANE_POINT_DIM = 6  # x, y, cos, sin, left width, right width
+LANE_ATTR_DIM = 4 + len(LIGHT_SLOTS)  # speed limit, has limit, on route, connector, light one-hot
+ROUTE_POINT_DIM = 4  # x, y, cos, sin
+
+
+@dataclass(frozen=True)
+class FeatureConfig:
+    num_context_agents: int = 32  # other agents kept as context (nearest first)
+    num_generated_agents: int = 10  # other agents generated jointly with the ego
+    radius: float = 100.0  # [m] agents, lanes and route kept within this distance of the ego
+    history_frames: int = HISTORY_FRAMES  # H
+    future_frames: int = FUTURE_FRAMES  # T
+    num_lanes: int = 48  # L lane segments (nearest first)
+    lane_points: int = 10  # P points per lane segment
+    lane_segment_length: float = 25.0  # [m] lanes are cut into segments of at most this length
+    num_route: int = 4  # route tokens
+    route_points: int = 10  # points per route token
+    route_behind: float = 20.0  # [m] route kept behind the ego
+    pos_scale: float = 50.0  # [m] context positions are divided by this
+    vel_scale: float = 10.0  # [m/s]
+    size_scale: float = 5.0  # [m] agent sizes and lane widths
+    speed_limit_scale: float = 20.0  # [m/s]
+    traj_scale_base: float = 0.5  # [m] s(tau) at tau = 0
+    traj_scale_rate: float = 2.0  # [m/s] growth of s(tau)
+    state_dim: int = 4  # D
+
+    @property
+    def num_agents(self) -> int:
+        """A: generated agents including the ego."""
+        return self.num_generated_agents + 1
+
+
+@dataclass(frozen=True)
+class Features:
+    """Model inputs with a batch dim B (float32 tensors unless noted).
+
+    agents (B, 1 + Nc, H, 7), agents_attr (B, 1 + Nc, 7), agents_mask (B, 1 + Nc) bool;
+    lanes (B, L, P, 6), lanes_attr (B, L, 9), lanes_mask (B, L) bool;
+    route (B, R, P, 4), route_mask (B, R) bool;
+    gen_current (B, A, 5) [x, y, heading, v_lon, v_lat] of each generated agent at t=0 (ego frame,
+    m, rad, m/s in the agent's own frame); gen_mask (B, A) bool (padding slots False);
+    gen_sizes (B, A, 2) [length, width] m; gen_types (B, A) long (index into AgentType, ego = vehicle);
+    origin (B, 3) world pose [x, y, heading] of the ego rear axle; gen_ids: per batch row, A ids
+    ("ego" first, "" for padding).
+    """
+
+    agents: torch.Tensor
+    agents_attr: torch.Tensor
+    agents_mask: torch.Tensor
+    lanes: torch.Tensor
+    lanes_attr: torch.Tensor
+    lanes_mask: torch.Tensor
+    route: torch.Tensor
+    route_mask: torch.Tensor
+    gen_current: torch.Tensor
+    gen_mask: torch.Tensor
+    gen_sizes: torch.Tensor
+    gen_types: torch.Tensor
+    origin: torch.Tensor
+    gen_ids: tuple[tuple[str, ...], ...] = ()
+
+    @property
+    def batch_size(self) -> int:
+        return self.agents.shape[0]
+
+    def tensors(self) -> dict[str, torch.Tensor]:
+        return {f.name: getattr(self, f.name) for f in fields(self) if f.name != "gen_ids"}
+
+    def to(self, device) -> Features:
+        return Features(**{k: v.to(device) for k, v in self.tensors().items()}, gen_ids=self.gen_ids)
+
+
+def collate(items: list[Features]) -> Features:
+    """Concatenate along the batch dim."""
+    keys = items[0].tensors().keys()
+    out = {k: torch.cat([getattr(f, k) for f in items]) for k in keys}
+    return Features(**out, gen_ids=tuple(i for f in items for i in f.gen_ids))
+
+
+# ----------------------------------------------------------------------------- lanes (cached per map)
+
+
+@dataclass(frozen=True)
+class _LaneTable:
+    """World-frame lane segments of one map: points (S, P, 6), attrs (S, 4), lane ids (S,)."""
+
+    points: np.ndarray
+    attrs: np.ndarray
+    lane_ids: tuple[str, ...]
+
+
+_LANE_CACHE: dict[tuple[int, int, float], tuple[MapData, _LaneTable]] = {}
+
+
+def _lane_table(map_data: MapData, cfg: FeatureConfig) -> _LaneTable:
+    key = (id(map_data), cfg.lane_points, cfg.lane_segment_length)
+    hit = _LANE_CACHE.get(key)
+    if hit is not None and hit[0] is map_data:
+        return hit[1]
+    pts, attrs, ids = [], [], []
+    for lane in map_data.lanes.values():
+        cl = np.asarray(lane.centerline, float)
+        if len(cl) < 2:
+            continue
+        cum = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(cl, axis=0), axis=-1))])
+        total = max(cum[-1], 1e-3)
+        n_seg = max(int(np.ceil(total / cfg.lane_segment_length)), 1)
+        s = np.linspace(0.0, total, n_seg * (cfg.lane_points - 1) + 1)
+        xy = np.stack([np.interp(s, cum, cl[:, 0]), np.interp(s, cum, cl[:, 1])], -1)
+        d = np.gradient(xy, axis=0)
+        head = np.arctan2(d[:, 1], d[:, 0])
+        _, dl = project_to_polyline(xy, np.asarray(lane.left_boundary, float))
+        _, dr = project_to_polyline(xy, np.asarray(lane.right_boundary, float))
+        per_point = np.stack([xy[:, 0], xy[:, 1], head, np.abs(dl), np.abs(dr)], -1)  # (n, 5)
+        limit = lane.speed_limit
+        attr = [limit or 0.0, float(limit is not None), 0.0, float(lane.is_connector)]
+        for k in range(n_seg):
+            seg = per_point[k * (cfg.lane_points - 1) : (k + 1) * (cfg.lane_points - 1) + 1]
+            pts.append(seg)
+            attrs.append(attr)
+            ids.append(lane.id)
+    table = _LaneTable(
+        points=np.asarray(pts, float).reshape(-1, cfg.lane_points, 5),
+        attrs=np.asarray(attrs, float).reshape(-1, 4),
+        lane_ids=tuple(ids),
+    )
+    if len(_LANE_CACHE) > 64:
+        _LANE_CACHE.clear()
+    _LANE_CACHE[key] = (map_data, table)
+    return table
+
+
+def _route_polyline(obs: Observation) -> np.ndarray | None:
+    parts = [np.asarray(obs.map.lanes[r].centerline, float) for r in obs.route if r in obs.map.lanes]
+    if not parts:
+        return None
+    line = np.concatenate(parts)
+    keep = np.concatenate([[True], np.linalg.norm(np.diff(line, axis=0), axis=-1) > 1e-3])
+    line = line[keep]
+    return line if len(line) >= 2 else None
+
+
+# ----------------------------------------------------------------------------- features
+
+
+def _ego_frame(obs: Observation) -> tuple[np.ndarray, float]:
+    st = obs.ego_state
+    return np.array([st[StateIndex.X], st[StateIndex.Y]]), float(st[StateIndex.HEADING])
+
+
+def build_features(obs: Observation, cfg: FeatureConfig = FeatureConfig()) -> Features:
+    """Ego-centric features at the observation's current frame (batch of 1)."""
+    oxy, oh = _ego_frame(obs)
+    c, s = np.cos(oh), np.sin(oh)
+    H, nc, A = cfg.history_frames, cfg.num_context_agents, cfg.num_agents
+
+    # 1. agents: ego history (rear axle) + nearest others (box centres)
+    eh = obs.ego_history[-H:]
+    ego_vw = np.stack(
+        [
+            np.cos(eh[:, StateIndex.HEADING]) * eh[:, StateIndex.VX]
+            - np.sin(eh[:, StateIndex.HEADING]) * eh[:, StateIndex.VY],
+            np.sin(eh[:, StateIndex.HEADING]) * eh[:, StateIndex.VX]
+            + np.cos(eh[:, StateIndex.HEADING]) * eh[:, StateIndex.VY],
+        ],
+        -1,
+    )  # (H, 2) world
+    ag = obs.agents
+    now_xy = ag.xy[-1] if ag.num_agents else np.zeros((0, 2))
+    dist = np.linalg.norm(now_xy - oxy, axis=-1) if ag.num_agents else np.zeros(0)
+    cand = np.nonzero(ag.valid[-1] & (dist <= cfg.radius))[0] if ag.num_agents else np.zeros(0, int)
+    order = cand[np.argsort(dist[cand], kind="stable")][:nc]
+
+    n = 1 + len(order)
+    xy = np.zeros((n, H, 2))
+    head = np.zeros((n, H))
+    vel = np.zeros((n, H, 2))
+    valid = np.zeros((n, H), bool)
+    xy[0], head[0], vel[0], valid[0] = eh[:, :2], eh[:, StateIndex.HEADING], ego_vw, True
+    if len(order):
+        xy[1:] = ag.xy[-H:, order].transpose(1, 0, 2)
+        head[1:] = ag.heading[-H:, order].T
+        vel[1:] = ag.velocity[-H:, order].transpose(1, 0, 2)
+        valid[1:] = ag.valid[-H:, order].T
+    lxy = to_local(xy, oxy, oh)  # (n, H, 2)
+    lh = head - oh
+    lv = np.stack([c * vel[..., 0] + s * vel[..., 1], -s * vel[..., 0] + c * vel[..., 1]], -1)
+    frames = np.concatenate(
+        [lxy / cfg.pos_scale, np.cos(lh)[..., None], np.sin(lh)[..., None], lv / cfg.vel_scale, valid[..., None]], -1
+    )
+    frames[~valid] = 0.0
+    agents = np.zeros((1 + nc, H, AGENT_FRAME_DIM), np.float32)
+    agents[:n] = frames
+    attr = np.zeros((1 + nc, AGENT_ATTR_DIM), np.float32)
+    types = [AgentType.VEHICLE] + [ag.types[i] for i in order]
+    sizes = np.concatenate([[[obs.ego_spec.length, obs.ego_spec.width]], ag.sizes[order].reshape(-1, 2)])
+    attr[:n, 0:2] = sizes / cfg.size_scale
+    attr[0, 2] = 1.0
+    attr[np.arange(n), 3 + np.array([AGENT_TYPES.index(t) for t in types])] = 1.0
+    agents_mask = np.zeros(1 + nc, bool)
+    agents_mask[:n] = True
+
+    # generated agents: the first A context slots
+    na = min(n, A)
+    v_own = np.stack(
+        [
+            np.cos(head[:, -1]) * vel[:, -1, 0] + np.sin(head[:, -1]) * vel[:, -1, 1],
+            -np.sin(head[:, -1]) * vel[:, -1, 0] + np.cos(head[:, -1]) * vel[:, -1, 1],
+        ],
+        -1,
+    )  # (n, 2) velocity in each agent's own frame
+    gen_current = np.zeros((A, 5), np.float32)
+    gen_current[:na, 0:2] = lxy[:na, -1]
+    gen_current[:na, 2] = wrap_angle(lh[:na, -1])
+    gen_current[:na, 3:5] = v_own[:na]
+    gen_current[0, :3] = 0.0
+    gen_mask = np.zeros(A, bool)
+    gen_mask[:na] = True
+    gen_sizes = np.zeros((A, 2), np.float32)
+    gen_sizes[:na] = sizes[:na]
+    gen_types = np.zeros(A, np.int64)
+    gen_types[:na] = [AGENT_TYPES.index(t) for t in types[:na]]
+    gen_ids = ("ego",) + tuple(ag.ids[i] for i in order[: na - 1]) + ("",) * (A - na)
+
+    # 2. lanes: nearest segments within the radius
+    table = _lane_table(obs.map, cfg)
+    lanes = np.zeros((cfg.num_lanes, cfg.lane_points, LANE_POINT_DIM), np.float32)
+    lanes_attr = np.zeros((cfg.num_lanes, LANE_ATTR_DIM), np.float32)
+    lanes_mask = np.zeros(cfg.num_lanes, bool)
+    if len(table.points):
+        pxy = to_local(table.points[..., :2], oxy, oh)  # (S, P, 2)
+        dmin = np.linalg.norm(pxy, axis=-1).min(-1)
+        sel = np.nonzero(dmin <= cfg.radius)[0]
+        sel = sel[np.argsort(dmin[sel], kind="stable")][: cfg.num_lanes]
+        k = len(sel)
+        ph = table.points[sel, :, 2] - oh
+        lanes[:k] = np.concatenate(
+            [
+                pxy[sel] / cfg.pos_scale,
+                np.cos(ph)[..., None],
+                np.sin(ph)[..., None],
+                table.points[sel, :, 3:5] / cfg.size_scale,
+            ],
+            -1,
+        )
+        route = set(obs.route)
+        ids = [table.lane_ids[i] for i in sel]
+        lanes_attr[:k, 0] = table.attrs[sel, 0] / cfg.speed_limit_scale
+        lanes_attr[:k, 1] = table.attrs[sel, 1]
+        lanes_attr[:k, 2] = [float(i in route) for i in ids]
+        lanes_attr[:k, 3] = table.attrs[sel, 3]
+        slot = [
+            LIGHT_SLOTS.index(obs.traffic_lights.get(i)) if obs.traffic_lights.get(i) in LIGHT_SLOTS else 0 for i in ids
+        ]
+        lanes_attr[np.arange(k), 4 + np.array(slot, int)] = 1.0
+        lanes_mask[:k] = True
+
+    # 3. route: the route polyline from route_behind behind the ego to the radius ahead
+    route_t = np.zeros((cfg.num_route, cfg.route_points, ROUTE_POINT_DIM), np.float32)
+    route_mask = np.zeros(cfg.num_route, bool)
+    line = _route_polyline(obs)
+    if line is not None:
+        s_all, _ = project_to_polyline(oxy[None], line)
+        cum = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(line, axis=0), axis=-1))])
+        lo = float(np.clip(s_all[0] - cfg.route_behind, 0.0, cum[-1]))
+        hi = float(np.clip(s_all[0] + cfg.radius, 0.0, cum[-1]))
+        if hi - lo > 1.0:
+            m = cfg.num_route * cfg.route_points
+            ss = np.linspace(lo, hi, m)
+            rxy = np.stack([np.interp(ss, cum, line[:, 0]), np.interp(ss, cum, line[:, 1])], -1)
+            d = np.gradient(rxy, axis=0)
+            rh = np.arctan2(d[:, 1], d[:, 0]) - oh
+            rl = to_local(rxy, oxy, oh)
+            route_t[:] = np.concatenate([rl / cfg.pos_scale, np.cos(rh)[:, None], np.sin(rh)[:, None]], -1).reshape(
+                cfg.num_route, cfg.route_points, ROUTE_POINT_DIM
+            )
+            route_mask[:] = True
+
+    t = torch.from_numpy
+    return Features(
+        agents=t(agents)[None],
+        agents_attr=t(attr)[None],
+        agents_mask=t(agents_mask)[None],
+        lanes=t(lanes)[None],
+        lanes_attr=t(lanes_attr)[None],
+        lanes_mask=t(lanes_mask)[None],
+        route=t(route_t)[None],
+        route_mask=t(route_mask)[None],
+        gen_current=t(gen_current)[None],
+        gen_mask=t(gen_mask)[None],
+        gen_sizes=t(gen_sizes)[None],
+        gen_types=t(gen_types)[None],
+        origin=torch.tensor([[oxy[0], oxy[1], oh]], dtype=torch.float64),
+        gen_ids=(gen_ids,),
+    )
+
+
+# ----------------------------------------------------------------------------- model units <-> world
+
+
+def _np(x) -> np.ndarray:
+    return x.detach().cpu().numpy() if isinstance(x, torch.Tensor) else np.asarray(x)
+
+
+def _traj_scale(num_frames: int, cfg: FeatureConfig) -> tuple[np.ndarray, np.ndarray]:
+    tau = (np.arange(num_frames) + 1) * DT  # (T,) [s]
+    return tau, cfg.traj_scale_base + cfg.traj_scale_rate * tau
+
+
+def to_world(x, feats: Features, cfg: FeatureConfig = FeatureConfig()) -> np.ndarray:
+    """Model units (..., A, T, D) -> world poses (..., A, T, 3) [x, y, heading].
+
+    feats has batch 1 (broadcast over any leading dims) or B matching x's dim -4.
+    Ego rows are rear-axle poses, agent rows box centres. T may be shorter than the horizon.
+    """
+    x = _np(x).astype(np.float64)
+    T = x.shape[-2]
+    tau, sc = _traj_scale(T, cfg)
+    cur = _np(feats.gen_current).astype(np.float64)[..., None, :]  # (B, A, 1, 5)
+    org = _np(feats.origin).astype(np.float64)[:, None, None, :]  # (B, 1, 1, 3)
+    if cur.shape[0] == 1:
+        cur, org = cur[0], org[0]
+    lx = x[..., 0] * sc + cur[..., 3] * tau  # (..., A, T) own frame
+    ly = x[..., 1] * sc + cur[..., 4] * tau
+    dpsi = np.arctan2(x[..., 3], x[..., 2] + 1.0)
+    ch, sh = np.cos(cur[..., 2]), np.sin(cur[..., 2])
+    ex = cur[..., 0] + ch * lx - sh * ly  # ego frame
+    ey = cur[..., 1] + sh * lx + ch * ly
+    co, so = np.cos(org[..., 2]), np.sin(org[..., 2])
+    wx = org[..., 0] + co * ex - so * ey
+    wy = org[..., 1] + so * ex + co * ey
+    return np.stack([wx, wy, wrap_angle(cur[..., 2] + dpsi + org[..., 2])], -1)
+
+
+def from_world(poses, feats: Features, cfg: FeatureConfig = FeatureConfig()) -> np.ndarray:
+    """Inverse of ``to_world``: world poses (..., A, T, 3) -> model units (..., A, T, D), float32."""
+    p = _np(poses).astype(np.float64)
+    T = p.shape[-2]
+    tau, sc = _traj_scale(T, cfg)
+    cur = _np(feats.gen_current).astype(np.float64)[..., None, :]
+    org = _np(feats.origin).astype(np.float64)[:, None, None, :]
+    if cur.shape[0] == 1:
+        cur, org = cur[0], org[0]
+    co, so = np.cos(org[..., 2]), np.sin(org[..., 2])
+    dx, dy = p[..., 0] - org[..., 0], p[..., 1] - org[..., 1]
+    ex, ey = co * dx + so * dy, -so * dx + co * dy
+    ch, sh = np.cos(cur[..., 2]), np.sin(cur[..., 2])
+    rx, ry = ex - cur[..., 0], ey - cur[..., 1]
+    lx, ly = ch * rx + sh * ry, -sh * rx + ch * ry
+    dpsi = p[..., 2] - org[..., 2] - cur[..., 2]
+    out = np.stack([(lx - cur[..., 3] * tau) / sc, (ly - cur[..., 4] * tau) / sc, np.cos(dpsi) - 1.0, np.sin(dpsi)], -1)
+    return out.astype(np.float32)
+
+
+# ----------------------------------------------------------------------------- training clips
+
+
+@dataclass(frozen=True)
+class TrainingClip:
+    """features (batch 1), target (A, T, D) model units, valid (A, T) bool (loss mask)."""
+
+    features: Features
+    target: torch.Tensor
+    valid: torch.Tensor
+
+
+def build_training_clip(
+    scene: Scene, frame: int, cfg: FeatureConfig = FeatureConfig(), ego_states: np.ndarray | None = None
+) -> TrainingClip:
+    """Features at ``frame`` plus the logged joint future over the next T frames."""
+    if ego_states is None:
+        ego_states = ego_states_from_log(scene)
+    obs = observation_from_log(scene, frame, ego_states)
+    feats = build_features(obs, cfg)
+    A, T = cfg.num_agents, cfg.future_frames
+    fut = np.arange(frame + 1, frame + 1 + T)
+    inside = fut < scene.num_frames
+    fi = np.clip(fut, 0, scene.num_frames - 1)
+    poses = np.zeros((A, T, 3))
+    valid = np.zeros((A, T), bool)
+    poses[0, :, :2] = ego_states[fi, :2]
+    poses[0, :, 2] = ego_states[fi, StateIndex.HEADING]
+    valid[0] = inside
+    for j, aid in enumerate(feats.gen_ids[0][1:], start=1):
+        if not aid:
+            continue
+        tr = scene.agents[scene.agent_index[aid]].track
+        poses[j, :, :2] = tr.xy[fi]
+        poses[j, :, 2] = tr.heading[fi]
+        valid[j] = tr.valid[fi] & inside
+    target = from_world(poses, feats, cfg)
+    target[~valid] = 0.0
+    return TrainingClip(features=feats, target=torch.from_numpy(target), valid=torch.from_numpy(valid))

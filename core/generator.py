@@ -1,0 +1,254 @@
+"""Inference facade over G_shared and G_full: load, encode once, sample anchors and branches.
+
+One CoPlanner round::
+
+    gen = Generator.load()                      # shipped checkpoint in core/checkpoints/
+    ctx = gen.encode(build_features(obs))       # context encoders + cross-attention K/V, once
+    anchors = gen.sample_shared(ctx, 3, tb)     # (K, A, tb, D)   model units
+    futures = gen.sample_full(ctx, anchors, 3, tb)  # (K, N, A, T, D), known frames == anchors
+    poses = gen.to_world(futures, ctx.feats)    # (K, N, A, T, 3) [x, y, heading] world
+
+All K * N samples of a stage are batched into one forward per denoising step.
+"""
+
+from __future__ import annotations
+
+import json
+from collections.abc import Callable
+from dataclasses import asdict, dataclass, fields
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from .diffusion import VPSchedule
+from .features import FeatureConfig, Features, build_features, to_world
+from .model import MODEL_CONFIGS, EncodedContext, ModelConfig, TrajectoryDiT
+from .sampler import SAMPLERS, STRATEGIES, KnownFrames, SamplerConfig, time_grid
+
+CHECKPOINT_DIR = Path(__file__).resolve().parent / "checkpoints"
+MODEL_NAMES = ("G_shared", "G_full")
+
+
+class NonFiniteOutputError(RuntimeError):
+    """The generator produced NaN or infinite values (the planner emergency-brakes on this)."""
+
+
+class CheckpointError(RuntimeError):
+    """A checkpoint file is missing, corrupt or does not match the model code; the message names the file."""
+
+
+@dataclass(frozen=True)
+class Context:
+    """Everything reused across denoising steps and samples of one planning tick."""
+
+    feats: Features
+    shared: EncodedContext
+    full: EncodedContext
+
+
+def _model_config_from_dict(d: dict) -> ModelConfig:
+    d = dict(d)
+    feats = FeatureConfig(**d.pop("features", {}))
+    names = {f.name for f in fields(ModelConfig)}
+    return ModelConfig(**{k: v for k, v in d.items() if k in names}, features=feats)
+
+
+def load_model(file: Path, name: str) -> TrajectoryDiT:
+    """Build ``name`` from the config stored in ``file`` and load its weights (safetensors only)."""
+    from safetensors import SafetensorError, safe_open
+
+    if not file.is_file():
+        raise CheckpointError(f"{file}: checkpoint file not found")
+    try:
+        with safe_open(str(file), "pt") as f:
+            meta = f.metadata() or {}
+            state = {k: f.get_tensor(k) for k in f.keys()}
+    except (SafetensorError, OSError, ValueError, RuntimeError) as err:
+        raise CheckpointError(f"{file}: corrupt or not a safetensors file ({err})") from None
+    try:
+        cfg = _model_config_from_dict(json.loads(meta["config"])) if "config" in meta else MODEL_CONFIGS[name]
+    except (KeyError, TypeError, ValueError) as err:
+        raise CheckpointError(f"{file}: unreadable model config in metadata ({err})") from None
+    if cfg.features != FeatureConfig():
+        raise CheckpointError(
+            f"{file}: trained with feature config {asdict(cfg.features)}, code has {asdict(FeatureConfig())}"
+        )
+    model = TrajectoryDiT(cfg)
+    expected = model.state_dict()
+    missing = sorted(set(expected) - set(state))
+    extra = sorted(set(state) - set(expected))
+    bad = [k for k in expected if k in state and state[k].shape != expected[k].shape]
+    if missing or extra or bad:
+        detail = "; ".join(
+            s
+            for s in (
+                f"missing {missing[:3]}" if missing else "",
+                f"unexpected {extra[:3]}" if extra else "",
+                f"shape mismatch {[(k, tuple(state[k].shape), tuple(expected[k].shape)) for k in bad[:3]]}"
+                if bad
+                else "",
+            )
+            if s
+        )
+        raise CheckpointError(f"{file}: does not match model {name} ({detail})")
+    model.load_state_dict(state)
+    return model.eval().requires_grad_(False)
+
+
+class Generator:
+    """G_shared (short-term joint segment, 6 s, cut to t_b) and G_full (8 s, pivot-conditioned)."""
+
+    def __init__(
+        self,
+        shared: TrajectoryDiT,
+        full: TrajectoryDiT,
+        schedule: VPSchedule = VPSchedule(),
+        sampler: str = "dpmpp_2m",
+        sampler_config: SamplerConfig = SamplerConfig(),
+        info: dict | None = None,
+    ):
+        if sampler not in SAMPLERS:
+            raise ValueError(f"unknown sampler {sampler!r} (allowed: {', '.join(SAMPLERS)})")
+        self.shared, self.full = shared.eval(), full.eval()
+        self.schedule, self.sampler, self.sampler_config = schedule, sampler, sampler_config
+        self.info = info or {}
+
+    # ------------------------------------------------------------------ loading
+
+    @classmethod
+    def load(cls, path: str | Path | None = None, sampler: str = "dpmpp_2m") -> Generator:
+        """Load from a checkpoint folder (G_shared.safetensors, G_full.safetensors, config.json)."""
+        folder = Path(path) if path is not None else CHECKPOINT_DIR
+        if folder.is_file():
+            folder = folder.parent
+        info: dict = {}
+        cfg_file = folder / "config.json"
+        if cfg_file.is_file():
+            try:
+                info = json.loads(cfg_file.read_text())
+            except ValueError as err:
+                raise CheckpointError(f"{cfg_file}: malformed JSON ({err})") from None
+        schedule = VPSchedule(**info["schedule"]) if "schedule" in info else VPSchedule()
+        models = {n: load_model(folder / f"{n}.safetensors", n) for n in MODEL_NAMES}
+        if models["G_full"].cfg.conditional is False or models["G_shared"].cfg.conditional:
+            raise CheckpointError(f"{folder}: G_full must be conditional and G_shared unconditional")
+        return cls(models["G_shared"], models["G_full"], schedule, sampler, info=info)
+
+    # ------------------------------------------------------------------ shapes
+
+    @property
+    def feature_config(self) -> FeatureConfig:
+        return self.full.cfg.features
+
+    @property
+    def num_agents(self) -> int:
+        """A (ego + generated agents)."""
+        return self.feature_config.num_agents
+
+    @property
+    def horizon(self) -> int:
+        """T frames of G_full (80)."""
+        return self.full.cfg.horizon
+
+    @property
+    def max_tb_frames(self) -> int:
+        """Longest pivot G_shared was trained for (60 frames = 6 s)."""
+        return self.shared.cfg.horizon
+
+    def num_params(self) -> dict[str, int]:
+        return {"G_shared": self.shared.num_params(), "G_full": self.full.num_params()}
+
+    # ------------------------------------------------------------------ inference
+
+    def build_features(self, obs) -> Features:
+        return build_features(obs, self.feature_config)
+
+    def to_world(self, x, feats: Features) -> np.ndarray:
+        """Model units (..., A, T, D) -> world poses (..., A, T, 3); ego rows rear axle, agents box centres."""
+        return to_world(x, feats, self.feature_config)
+
+    @torch.inference_mode()
+    def encode(self, feats: Features) -> Context:
+        """Run both context encoders once (batch 1), caching the cross-attention keys/values."""
+        if feats.batch_size != 1:
+            raise ValueError(f"encode expects features of one scene (batch 1), got batch {feats.batch_size}")
+        return Context(feats=feats, shared=self.shared.encode(feats), full=self.full.encode(feats))
+
+    def _times(self, steps: int) -> torch.Tensor:
+        c = self.sampler_config
+        return time_grid(self.schedule, steps, c.t_max, c.t_last, c.skip)
+
+    def _run(self, model, enc, agent_mask, x, known, steps, generator, callback, stage, extra=None):
+        def denoise(xt, h):
+            if model.cfg.conditional:
+                km, kv = extra
+                return model.denoise(xt, h, enc, agent_mask, self.schedule, km, kv)  # (B, A, T, D)
+            return model.denoise(xt, h, enc, agent_mask, self.schedule)  # (B, A, T, D)
+
+        cb = None if callback is None else (lambda ev: callback(dict(ev, stage=stage)))
+        out = SAMPLERS[self.sampler](denoise, x, self._times(steps), self.schedule, known, generator, cb)
+        if not torch.isfinite(out).all():
+            raise NonFiniteOutputError(f"{stage}: the generator produced non-finite values")
+        return out
+
+    @torch.inference_mode()
+    def sample_shared(
+        self,
+        ctx: Context,
+        num: int,
+        tb_frames: int,
+        steps: int = 10,
+        generator: torch.Generator | None = None,
+        callback: Callable[[dict], None] | None = None,
+    ) -> torch.Tensor:
+        """K = num joint short-term segments (num, A, tb_frames, D), model units (G_shared, cut to t_b)."""
+        if not 1 <= tb_frames <= self.max_tb_frames:
+            raise ValueError(f"tb_frames must be in [1, {self.max_tb_frames}], got {tb_frames}")
+        A, T, D = self.num_agents, self.shared.cfg.horizon, self.feature_config.state_dim
+        x = torch.randn((num, A, T, D), generator=generator)  # (K, A, T, D)
+        out = self._run(self.shared, ctx.shared, ctx.feats.gen_mask, x, None, steps, generator, callback, "shared")
+        return out[:, :, :tb_frames].clone()  # (K, A, tb, D)
+
+    @torch.inference_mode()
+    def sample_full(
+        self,
+        ctx: Context,
+        anchors: torch.Tensor | None,
+        num_per_anchor: int,
+        tb_frames: int,
+        steps: int = 10,
+        strategy: str = "pivot",
+        generator: torch.Generator | None = None,
+        callback: Callable[[dict], None] | None = None,
+    ) -> torch.Tensor:
+        """Full-horizon joint futures (K, N, A, T, D), model units.
+
+        anchors (K, A, tb_frames, D) for "pivot" (Algorithm 1) and "direct"; "regular" ignores anchors
+        and returns (1, N, A, T, D) independent unconditional samples.
+        """
+        if strategy not in STRATEGIES:
+            raise ValueError(f"unknown strategy {strategy!r} (allowed: {', '.join(STRATEGIES)})")
+        A, T, D = self.num_agents, self.horizon, self.feature_config.state_dim
+        N = num_per_anchor
+        if strategy == "regular" or anchors is None:
+            if strategy != "regular":
+                raise ValueError(f"strategy {strategy!r} needs anchors (K, A, tb_frames, D)")
+            K, known_mask, values, hook = 1, torch.zeros(N, T), torch.zeros(N, A, T, D), None
+        else:
+            K, tb = anchors.shape[0], anchors.shape[2]
+            if anchors.shape[1:] != (A, tb_frames, D):
+                raise ValueError(f"anchors must be (K, {A}, {tb_frames}, {D}), got {tuple(anchors.shape)}")
+            if not 1 <= tb <= T:
+                raise ValueError(f"tb_frames must be in [1, {T}], got {tb}")
+            values = torch.zeros(K, A, T, D)
+            values[:, :, :tb] = anchors
+            values = values.repeat_interleave(N, dim=0)  # (K*N, A, T, D)
+            mask = torch.arange(T) < tb  # (T,)
+            known_mask = mask.float().expand(K * N, T)  # (K*N, T)
+            hook = KnownFrames(mask, values, strategy)
+        x = torch.randn((K * N, A, T, D), generator=generator)  # (K*N, A, T, D)
+        out = self._run(
+            self.full, ctx.full, ctx.feats.gen_mask, x, hook, steps, generator, callback, "full", (known_mask, values)
+        )
+        return out.view(K, N, A, T, D)  # (K, N, A, T, D)

@@ -1,0 +1,265 @@
+"""Context encoder + DiT denoiser over agent trajectory tokens (G_shared and G_full are two instances).
+
+One token per generated agent (its whole future flattened -> linear embedding, plus the agent's
+encoded history token), self-attention across agents, gated cross-attention to the context tokens
+(agent histories, lane segments, route), adaLN-Zero on a sinusoidal diffusion-time embedding and a
+zero-initialised output layer (DiT, Peebles & Xie). ``G_full`` additionally reads a known-frames
+mask and the clean known values (pivot conditioning, paper Sec. III-C).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import torch
+import torch.nn as nn
+import torch.nn.functional as F
+
+from .diffusion import VPSchedule
+from .features import (
+    AGENT_ATTR_DIM,
+    AGENT_FRAME_DIM,
+    LANE_ATTR_DIM,
+    LANE_POINT_DIM,
+    ROUTE_POINT_DIM,
+    FeatureConfig,
+    Features,
+)
+
+
+@dataclass(frozen=True)
+class ModelConfig:
+    horizon: int = 80  # T frames generated (G_shared: 60 = 6 s, the longest pivot)
+    conditional: bool = True  # reads known-frames mask + clean values (G_full)
+    d_model: int = 128
+    heads: int = 4
+    encoder_layers: int = 1
+    dit_blocks: int = 3
+    mlp_ratio: float = 2.0
+    features: FeatureConfig = FeatureConfig()
+
+
+MODEL_CONFIGS = {
+    "G_shared": ModelConfig(horizon=60, conditional=False),
+    "G_full": ModelConfig(horizon=80, conditional=True),
+}
+
+
+def modulate(x: torch.Tensor, shift: torch.Tensor, scale: torch.Tensor) -> torch.Tensor:
+    return x * (1 + scale.unsqueeze(1)) + shift.unsqueeze(1)
+
+
+class Mlp(nn.Module):
+    def __init__(self, d_in: int, d_hidden: int, d_out: int):
+        super().__init__()
+        self.fc1, self.fc2 = nn.Linear(d_in, d_hidden), nn.Linear(d_hidden, d_out)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return self.fc2(F.gelu(self.fc1(x), approximate="tanh"))
+
+
+class TimestepEmbedder(nn.Module):
+    """Sinusoidal embedding of the diffusion time h in [0, 1] (scaled to [0, 1000]) -> MLP."""
+
+    def __init__(self, d: int, freq_dim: int = 128):
+        super().__init__()
+        self.freq_dim = freq_dim
+        self.mlp = nn.Sequential(nn.Linear(freq_dim, d), nn.SiLU(), nn.Linear(d, d))
+
+    def forward(self, h: torch.Tensor) -> torch.Tensor:
+        half = self.freq_dim // 2
+        freqs = torch.exp(-math.log(10000.0) * torch.arange(half, device=h.device, dtype=torch.float32) / half)
+        args = 1000.0 * h.float()[:, None] * freqs[None]  # (B, half)
+        return self.mlp(torch.cat([torch.cos(args), torch.sin(args)], -1))  # (B, d)
+
+
+class Attention(nn.Module):
+    """Multi-head attention; keys/values may be precomputed (``kv``) for cross-attention caching."""
+
+    def __init__(self, d: int, heads: int):
+        super().__init__()
+        self.heads = heads
+        self.q, self.kv, self.out = nn.Linear(d, d), nn.Linear(d, 2 * d), nn.Linear(d, d)
+
+    def project_kv(self, ctx: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        B, N, C = ctx.shape
+        kv = self.kv(ctx).view(B, N, 2, self.heads, C // self.heads).permute(2, 0, 3, 1, 4)  # (2, B, h, N, c)
+        return kv[0], kv[1]
+
+    def forward(self, x: torch.Tensor, kv: tuple[torch.Tensor, torch.Tensor], mask: torch.Tensor) -> torch.Tensor:
+        """x (B, Q, C); kv (Bc, h, N, c) with Bc = B or 1 (shared context); mask (Bc, N) bool."""
+        B, Q, C = x.shape
+        k, v = kv
+        Bc = k.shape[0]
+        q = self.q(x).view(B, Q, self.heads, C // self.heads).transpose(1, 2)  # (B, h, Q, c)
+        if Bc == 1 and B > 1:  # one context for all samples: fold the samples into the queries
+            q = q.transpose(0, 1).reshape(1, self.heads, B * Q, C // self.heads)  # (1, h, B*Q, c)
+        y = F.scaled_dot_product_attention(q, k, v, attn_mask=mask[:, None, None, :])  # (Bc, h, Q', c)
+        if Bc == 1 and B > 1:
+            y = y.reshape(self.heads, B, Q, C // self.heads).transpose(0, 1)  # (B, h, Q, c)
+        return self.out(y.transpose(1, 2).reshape(B, Q, C))  # (B, Q, C)
+
+
+class EncoderLayer(nn.Module):
+    def __init__(self, d: int, heads: int, mlp_ratio: float):
+        super().__init__()
+        self.norm1, self.norm2 = nn.LayerNorm(d), nn.LayerNorm(d)
+        self.attn = Attention(d, heads)
+        self.mlp = Mlp(d, int(d * mlp_ratio), d)
+
+    def forward(self, x: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
+        h = self.norm1(x)  # (B, N, C)
+        x = x + self.attn(h, self.attn.project_kv(h), mask)  # (B, N, C)
+        return x + self.mlp(self.norm2(x))  # (B, N, C)
+
+
+@dataclass(frozen=True)
+class EncodedContext:
+    """Encoder output reused by every denoising step: tokens (Bc, N, C), mask (Bc, N),
+    agent_tokens (Bc, A, C) (the generated agents' history tokens, projected),
+    kv: per DiT block the cross-attention keys and values (Bc, heads, N, c)."""
+
+    tokens: torch.Tensor
+    mask: torch.Tensor
+    agent_tokens: torch.Tensor
+    kv: tuple[tuple[torch.Tensor, torch.Tensor], ...]
+
+
+class ContextEncoder(nn.Module):
+    """Agents-history, lane and route tokens -> a few transformer layers -> context tokens."""
+
+    def __init__(self, cfg: ModelConfig):
+        super().__init__()
+        f, d = cfg.features, cfg.d_model
+        self.agent_in = Mlp(f.history_frames * AGENT_FRAME_DIM + AGENT_ATTR_DIM, d, d)
+        self.lane_in = Mlp(f.lane_points * LANE_POINT_DIM + LANE_ATTR_DIM, d, d)
+        self.route_in = Mlp(f.route_points * ROUTE_POINT_DIM, d, d)
+        self.kind = nn.Parameter(torch.zeros(3, d))
+        self.layers = nn.ModuleList([EncoderLayer(d, cfg.heads, cfg.mlp_ratio) for _ in range(cfg.encoder_layers)])
+        self.norm = nn.LayerNorm(d)
+
+    def forward(self, feats: Features) -> tuple[torch.Tensor, torch.Tensor]:
+        B = feats.batch_size
+        a = torch.cat([feats.agents.flatten(2), feats.agents_attr], -1)  # (B, Na, H*7 + 7)
+        la = torch.cat([feats.lanes.flatten(2), feats.lanes_attr], -1)  # (B, L, P*6 + 9)
+        ro = feats.route.flatten(2)  # (B, R, P*4)
+        x = torch.cat(
+            [self.agent_in(a) + self.kind[0], self.lane_in(la) + self.kind[1], self.route_in(ro) + self.kind[2]], 1
+        )  # (B, N, C)
+        mask = torch.cat([feats.agents_mask, feats.lanes_mask, feats.route_mask], 1)  # (B, N)
+        mask = mask.clone()
+        mask[:, 0] = True  # the ego token always exists (no row attends to nothing)
+        for layer in self.layers:
+            x = layer(x, mask)  # (B, N, C)
+        return self.norm(x), mask.view(B, -1)  # (B, N, C), (B, N)
+
+
+class DiTBlock(nn.Module):
+    """adaLN-Zero block: self-attention across agents, gated cross-attention to context, MLP."""
+
+    def __init__(self, d: int, heads: int, mlp_ratio: float):
+        super().__init__()
+        self.norm1 = nn.LayerNorm(d, elementwise_affine=False, eps=1e-6)
+        self.norm2 = nn.LayerNorm(d, elementwise_affine=False, eps=1e-6)
+        self.norm3 = nn.LayerNorm(d, elementwise_affine=False, eps=1e-6)
+        self.attn, self.cross = Attention(d, heads), Attention(d, heads)
+        self.mlp = Mlp(d, int(d * mlp_ratio), d)
+        self.ada = nn.Sequential(nn.SiLU(), nn.Linear(d, 9 * d))
+
+    def forward(self, x, c, agent_mask, kv, ctx_mask):
+        """x (B, A, C), c (B, C), agent_mask (B or 1, A), kv cached context (Bc, h, N, c)."""
+        s1, b1, g1, s2, b2, g2, s3, b3, g3 = self.ada(c).chunk(9, dim=-1)  # 9 x (B, C)
+        h = modulate(self.norm1(x), s1, b1)  # (B, A, C)
+        x = x + g1.unsqueeze(1) * self.attn(h, self.attn.project_kv(h), agent_mask)  # (B, A, C)
+        x = x + g2.unsqueeze(1) * self.cross(modulate(self.norm2(x), s2, b2), kv, ctx_mask)  # (B, A, C)
+        return x + g3.unsqueeze(1) * self.mlp(modulate(self.norm3(x), s3, b3))  # (B, A, C)
+
+
+class FinalLayer(nn.Module):
+    def __init__(self, d: int, out: int):
+        super().__init__()
+        self.norm = nn.LayerNorm(d, elementwise_affine=False, eps=1e-6)
+        self.ada = nn.Sequential(nn.SiLU(), nn.Linear(d, 2 * d))
+        self.linear = nn.Linear(d, out)
+
+    def forward(self, x: torch.Tensor, c: torch.Tensor) -> torch.Tensor:
+        shift, scale = self.ada(c).chunk(2, dim=-1)  # (B, C) each
+        return self.linear(modulate(self.norm(x), shift, scale))  # (B, A, out)
+
+
+class TrajectoryDiT(nn.Module):
+    """Joint multi-agent trajectory generator: ``encode`` once, then ``denoise`` per step."""
+
+    def __init__(self, cfg: ModelConfig):
+        super().__init__()
+        self.cfg = cfg
+        d, T, D = cfg.d_model, cfg.horizon, cfg.features.state_dim
+        self.encoder = ContextEncoder(cfg)
+        d_in = T * D + (T * D + T if cfg.conditional else 0)
+        self.x_in = nn.Linear(d_in, d)
+        self.agent_proj = nn.Linear(d, d)
+        self.t_embed = TimestepEmbedder(d)
+        self.blocks = nn.ModuleList([DiTBlock(d, cfg.heads, cfg.mlp_ratio) for _ in range(cfg.dit_blocks)])
+        self.final = FinalLayer(d, T * D)
+        self.initialize_weights()
+
+    def initialize_weights(self):
+        def basic(m):
+            if isinstance(m, nn.Linear):
+                nn.init.xavier_uniform_(m.weight)
+                nn.init.zeros_(m.bias)
+
+        self.apply(basic)
+        nn.init.normal_(self.t_embed.mlp[0].weight, std=0.02)
+        nn.init.normal_(self.t_embed.mlp[2].weight, std=0.02)
+        # adaLN-Zero: every block starts as the identity (gates = 0), and the output layer is zero,
+        # so the untrained denoiser is exactly its parameterisation's skip path (c_skip * x_h).
+        for blk in self.blocks:
+            nn.init.zeros_(blk.ada[-1].weight)
+            nn.init.zeros_(blk.ada[-1].bias)
+        nn.init.zeros_(self.final.ada[-1].weight)
+        nn.init.zeros_(self.final.ada[-1].bias)
+        nn.init.zeros_(self.final.linear.weight)
+        nn.init.zeros_(self.final.linear.bias)
+
+    def num_params(self) -> int:
+        return sum(p.numel() for p in self.parameters())
+
+    def encode(self, feats: Features) -> EncodedContext:
+        tokens, mask = self.encoder(feats)  # (Bc, N, C), (Bc, N)
+        A = feats.gen_mask.shape[1]
+        agent_tokens = self.agent_proj(tokens[:, :A])  # (Bc, A, C)
+        kv = tuple(blk.cross.project_kv(tokens) for blk in self.blocks)
+        return EncodedContext(tokens=tokens, mask=mask, agent_tokens=agent_tokens, kv=kv)
+
+    def forward(self, x, h, ctx: EncodedContext, agent_mask, known_mask=None, known_values=None):
+        """Raw network output F (B, A, T, D).
+
+        x (B, A, T, D) noisy state (model units), h (B,) diffusion time, agent_mask (B or 1, A) bool,
+        known_mask (B, T) float {0, 1}, known_values (B, A, T, D) clean known frames (G_full only).
+        """
+        B, A, T, D = x.shape
+        inp = x.flatten(2)  # (B, A, T*D)
+        if self.cfg.conditional:
+            if known_mask is None:
+                known_mask = x.new_zeros(B, T)
+                known_values = torch.zeros_like(x)
+            kv_in = (known_values * known_mask[:, None, :, None]).flatten(2)  # (B, A, T*D)
+            m_in = known_mask[:, None, :].expand(B, A, T)  # (B, A, T)
+            inp = torch.cat([inp, kv_in, m_in], -1)  # (B, A, 2*T*D + T)
+        tok = self.x_in(inp) + ctx.agent_tokens  # (B, A, C)
+        c = self.t_embed(h)  # (B, C)
+        for blk, kv in zip(self.blocks, ctx.kv):
+            tok = blk(tok, c, agent_mask, kv, ctx.mask)  # (B, A, C)
+        return self.final(tok, c).view(B, A, T, D)  # (B, A, T, D)
+
+    def denoise(self, x, h, ctx, agent_mask, schedule: VPSchedule, known_mask=None, known_values=None):
+        """x0 estimate (B, A, T, D) = c_skip(h) x + c_out(h) F(x, h)."""
+        c_skip, c_out, c_noise = schedule.precondition(h)  # (B,) each
+        out = self(x, c_noise, ctx, agent_mask, known_mask, known_values)  # (B, A, T, D)
+        return c_skip.view(-1, 1, 1, 1) * x + c_out.view(-1, 1, 1, 1) * out  # (B, A, T, D)
+
+
+def build_model(name: str) -> TrajectoryDiT:
+    return TrajectoryDiT(MODEL_CONFIGS[name])

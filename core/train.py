@@ -1,0 +1,508 @@
+"""Dataset generation from the procedural families + the training loop of G_shared and G_full.
+
+Clips: for each (family, seed) scene, ``clips_per_scene`` frames: always the start frame (where the
+planner starts and the model report measures mode coverage), then frames drawn mostly BEFORE the
+first decision frame (where multimodality lives), some anywhere up to the last frame with a full
+8 s future, and a few later ones with a partly valid future (masked out of the loss). The dataset
+is cached as safetensors under ``data_cache/``.
+
+Training: both models in one loop on the same batches, AdamW, linear warmup + cosine decay driven by
+progress = max(step / steps, elapsed / budget) (the CPU is shared, so wall time is the real budget),
+EMA weights, resumable safetensors checkpoints (model + EMA + optimiser + step), CPU by default,
+CUDA when present, DDP under torchrun (WORLD_SIZE set). G_full: random pivot t_b in [1 s, 6 s],
+short-term conditioning dropout 0.5 (mask zero, all frames noised), and the known frames of x_h
+kept noised to the current level (pivot inputs) or clean (direct assignment) with probability 0.5 each.
+"""
+
+from __future__ import annotations
+
+import argparse
+import hashlib
+import json
+import math
+import os
+import subprocess
+import sys
+import time
+import zlib
+from dataclasses import asdict, dataclass
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from .diffusion import VPSchedule, add_noise, sample_times, x0_loss
+from .features import FeatureConfig, Features, build_training_clip
+from .model import MODEL_CONFIGS, TrajectoryDiT
+from .observation import ego_states_from_log
+
+REPO = Path(__file__).resolve().parent.parent
+CACHE_DIR = REPO / "data_cache"
+RUNS_DIR = REPO / "runs"
+FEATURE_KEYS = (
+    "agents", "agents_attr", "agents_mask", "lanes", "lanes_attr", "lanes_mask", "route", "route_mask",
+    "gen_current", "gen_mask", "gen_sizes", "gen_types",
+)  # fmt: skip
+HALF_KEYS = ("agents", "lanes", "route")  # stored as float16 (context only; targets stay float32)
+
+
+@dataclass(frozen=True)
+class DataSpec:
+    split: str = "train"
+    num_scenes: int = 12000
+    clips_per_scene: int = 3
+    before_decision: float = 0.6  # share of extra clips drawn before the first decision frame
+    late: float = 0.1  # share of extra clips after frame F - 81 (future partly valid)
+    history_back: int = 10  # [frames] earliest clip frame = start_frame - history_back
+    seed: int = 0
+
+    def key(self) -> str:
+        blob = json.dumps(asdict(self), sort_keys=True) + json.dumps(asdict(FeatureConfig()), sort_keys=True)
+        return f"{self.split}-{self.num_scenes}x{self.clips_per_scene}-{hashlib.sha1(blob.encode()).hexdigest()[:8]}"
+
+
+@dataclass(frozen=True)
+class TrainConfig:
+    steps: int = 20000  # optimiser steps per model (upper bound; the time budget usually ends first)
+    budget_min: float = 80.0  # [min] wall-time budget of the schedule
+    batch: int = 128
+    lr: float = 1e-3
+    weight_decay: float = 0.01
+    warmup: int = 300  # [steps]
+    lr_floor: float = 0.05  # final lr as a fraction of lr
+    ema: float = 0.999
+    grad_clip: float = 1.0
+    p_drop_cond: float = 0.5  # G_full short-term conditioning dropout
+    p_noisy_known: float = 0.5  # known frames of x_h re-noised (pivot) instead of clean (direct)
+    tb_min: int = 10  # [frames] 1 s
+    tb_max: int = 60  # [frames] 6 s
+    ckpt_every_min: float = 4.0  # [min]
+    log_every: int = 50  # [steps]
+    seed: int = 0
+
+
+# ----------------------------------------------------------------------------- data
+
+
+def _families():
+    try:
+        from . import families
+
+        return families
+    except ImportError:
+        return None
+
+
+def clip_frames(scene, n: int, spec: DataSpec, rng: np.random.Generator) -> list[int]:
+    """n clip frames for one scene: the start frame, then mostly before the first decision."""
+    F = scene.num_frames
+    lo = max(scene.start_frame - spec.history_back, 0)
+    hi = F - 1 - 80
+    decs = [d.get("decision_frame") for d in scene.metadata.get("decisions", []) if d.get("decision_frame") is not None]
+    dec = int(min(decs)) if decs else hi
+    frames = [min(scene.start_frame, hi)]
+    for _ in range(n - 1):
+        u = rng.random()
+        if u < spec.before_decision:
+            frames.append(int(rng.integers(lo, max(min(dec, hi), lo) + 1)))
+        elif u < spec.before_decision + spec.late:
+            frames.append(int(rng.integers(hi, max(F - 41, hi) + 1)))
+        else:
+            frames.append(int(rng.integers(lo, hi + 1)))
+    return frames
+
+
+def _scene_clips(args) -> dict[str, np.ndarray]:
+    family, seed, spec = args
+    torch.set_num_threads(1)
+    fam = _families()
+    scene = fam.generate_scene(family, seed)
+    rng = np.random.default_rng([spec.seed, seed, zlib.crc32(family.encode())])
+    es = ego_states_from_log(scene)
+    out: dict[str, list] = {k: [] for k in FEATURE_KEYS + ("target", "valid")}
+    for f in clip_frames(scene, spec.clips_per_scene, spec, rng):
+        clip = build_training_clip(scene, f, ego_states=es)
+        for k in FEATURE_KEYS:
+            out[k].append(getattr(clip.features, k)[0].numpy())
+        out["target"].append(clip.target.numpy())
+        out["valid"].append(clip.valid.numpy())
+    return {k: np.stack(v) for k, v in out.items()}
+
+
+def generate_clips(spec: DataSpec, workers: int = 2, progress: bool = True) -> dict[str, np.ndarray]:
+    """All clips of a DataSpec as arrays (N, ...); scene generation + features, ``workers`` processes."""
+    from tqdm import tqdm
+
+    fam = _families()
+    if fam is None:
+        raise RuntimeError("core.families is not available yet: cannot generate training clips")
+    items = [(f, s, spec) for f, s in fam.split_items(spec.split, spec.num_scenes)]
+    parts = []
+    bar = tqdm(total=len(items), desc=f"clips {spec.split}", unit="scene", disable=not progress)
+    if workers > 1:
+        import multiprocessing as mp
+
+        with mp.get_context("fork").Pool(workers) as pool:
+            for part in pool.imap(_scene_clips, items, chunksize=16):
+                parts.append(part)
+                bar.update()
+    else:
+        for it in items:
+            parts.append(_scene_clips(it))
+            bar.update()
+    bar.close()
+    data = {k: np.concatenate([p[k] for p in parts]) for k in parts[0]}
+    for k in HALF_KEYS:
+        data[k] = data[k].astype(np.float16)
+    return data
+
+
+def load_or_generate(spec: DataSpec, workers: int = 2) -> dict[str, np.ndarray]:
+    from safetensors.numpy import load_file, save_file
+
+    path = CACHE_DIR / f"{spec.key()}.safetensors"
+    if path.exists():
+        return load_file(str(path))
+    data = generate_clips(spec, workers)
+    CACHE_DIR.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_suffix(".tmp")
+    save_file({k: np.ascontiguousarray(v) for k, v in data.items()}, str(tmp))
+    os.replace(tmp, path)
+    return data
+
+
+def batch_from_arrays(
+    data: dict[str, np.ndarray], idx: np.ndarray, device="cpu"
+) -> tuple[Features, torch.Tensor, torch.Tensor]:
+    """Features (B, ...), target (B, A, T, D), valid (B, A, T) for clip indices idx."""
+    t = {}
+    for k in FEATURE_KEYS:
+        v = torch.from_numpy(np.ascontiguousarray(data[k][idx]))
+        t[k] = v.float() if v.dtype == torch.float16 else v
+    B = len(idx)
+    feats = Features(**t, origin=torch.zeros(B, 3, dtype=torch.float64), gen_ids=()).to(device)
+    target = torch.from_numpy(data["target"][idx]).to(device)
+    valid = torch.from_numpy(data["valid"][idx]).to(device)
+    return feats, target, valid
+
+
+# ----------------------------------------------------------------------------- losses
+
+
+def shared_loss(model: TrajectoryDiT, schedule: VPSchedule, feats, target, valid, gen: torch.Generator):
+    """G_shared: x0 loss on the first ``horizon`` frames (6 s)."""
+    T = model.cfg.horizon
+    x0, w = target[:, :, :T], valid[:, :, :T].float()  # (B, A, T, D), (B, A, T)
+    h = sample_times(schedule, x0.shape[0], gen).to(x0)  # (B,)
+    noise = torch.randn(x0.shape, generator=gen).to(x0)
+    x_t = add_noise(schedule, x0, h, noise)  # (B, A, T, D)
+    ctx = model.encode(feats)
+    x0_hat = model.denoise(x_t, h, ctx, feats.gen_mask, schedule)  # (B, A, T, D)
+    return x0_loss(x0_hat, x0, w)
+
+
+def full_loss(model: TrajectoryDiT, schedule: VPSchedule, feats, target, valid, gen: torch.Generator, cfg: TrainConfig):
+    """G_full: random pivot mask (or dropped), noise after t_b only when conditioned, x0 loss on [0, T]."""
+    x0, w = target, valid.float()  # (B, A, T, D), (B, A, T)
+    B, A, T, D = x0.shape
+    tb = torch.randint(cfg.tb_min, cfg.tb_max + 1, (B,), generator=gen)  # (B,)
+    keep = torch.rand(B, generator=gen) >= cfg.p_drop_cond  # (B,)
+    known = (torch.arange(T)[None] < tb[:, None]) & keep[:, None]  # (B, T)
+    known = known.to(x0.device)
+    h = sample_times(schedule, B, gen).to(x0)  # (B,)
+    noise = torch.randn(x0.shape, generator=gen).to(x0)
+    x_t = add_noise(schedule, x0, h, noise)  # (B, A, T, D)
+    clean = (torch.rand(B, generator=gen) >= cfg.p_noisy_known).to(x0.device)  # (B,)
+    x_t = torch.where((known & clean[:, None])[:, None, :, None], x0, x_t)  # (B, A, T, D)
+    ctx = model.encode(feats)
+    x0_hat = model.denoise(x_t, h, ctx, feats.gen_mask, schedule, known.float(), x0)  # (B, A, T, D)
+    return x0_loss(x0_hat, x0, w)
+
+
+# ----------------------------------------------------------------------------- checkpoints
+
+
+def _git_commit() -> str:
+    try:
+        return subprocess.run(
+            ["git", "rev-parse", "HEAD"], cwd=REPO, capture_output=True, text=True, timeout=5
+        ).stdout.strip()
+    except Exception:  # noqa: BLE001
+        return "unknown"
+
+
+def save_train_state(path: Path, models, emas, opts, step: int, elapsed: float, meta: dict):
+    from safetensors.torch import save_file
+
+    tensors = {}
+    for name in models:
+        for k, v in models[name].state_dict().items():
+            tensors[f"{name}.model.{k}"] = v.detach().cpu().contiguous()
+        for k, v in emas[name].state_dict().items():
+            tensors[f"{name}.ema.{k}"] = v.detach().cpu().contiguous()
+        st = opts[name].state_dict()
+        for pid, s in st["state"].items():
+            for k, v in s.items():
+                tensors[f"{name}.opt.{pid}.{k}"] = (
+                    torch.as_tensor(v).detach().cpu().contiguous().reshape(-1)
+                    if k == "step"
+                    else v.detach().cpu().contiguous()
+                )
+    info = dict(meta, step=step, elapsed_s=elapsed)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_suffix(".tmp")
+    save_file(tensors, str(tmp), metadata={"info": json.dumps(info)})
+    os.replace(tmp, path)
+
+
+def load_train_state(path: Path, models, emas, opts) -> tuple[int, float]:
+    from safetensors import safe_open
+
+    with safe_open(str(path), "pt") as f:
+        info = json.loads(f.metadata()["info"])
+        keys = set(f.keys())
+        for name in models:
+            for which, mod in (("model", models[name]), ("ema", emas[name])):
+                sd = {k: f.get_tensor(f"{name}.{which}.{k}") for k in mod.state_dict()}
+                mod.load_state_dict(sd)
+            st = opts[name].state_dict()
+            for pid in range(len(st["param_groups"][0]["params"])):
+                prefix = f"{name}.opt.{pid}."
+                sub = {k[len(prefix) :]: f.get_tensor(k) for k in keys if k.startswith(prefix)}
+                if sub:
+                    sub["step"] = sub["step"].reshape(())
+                    st["state"][pid] = sub
+            opts[name].load_state_dict(st)
+    return int(info["step"]), float(info["elapsed_s"])
+
+
+def export_checkpoint(out_dir: Path, emas: dict, meta: dict):
+    """Shipped files: <name>.safetensors (EMA weights) per model + config.json."""
+    from safetensors.torch import save_file
+
+    out_dir.mkdir(parents=True, exist_ok=True)
+    for name, ema in emas.items():
+        sd = {k: v.detach().cpu().contiguous() for k, v in ema.state_dict().items()}
+        tmp = out_dir / f"{name}.safetensors.tmp"
+        save_file(sd, str(tmp), metadata={"model": name, "config": json.dumps(asdict(MODEL_CONFIGS[name]))})
+        os.replace(tmp, out_dir / f"{name}.safetensors")
+    cfg = dict(meta, models={n: asdict(MODEL_CONFIGS[n]) for n in emas}, schedule=asdict(VPSchedule()))
+    (out_dir / "config.json").write_text(json.dumps(cfg, indent=2))
+
+
+# ----------------------------------------------------------------------------- loop
+
+
+def lr_factor(progress: float, step: int, cfg: TrainConfig) -> float:
+    if step < cfg.warmup:
+        return (step + 1) / cfg.warmup
+    p = min(max(progress, 0.0), 1.0)
+    return cfg.lr_floor + (1 - cfg.lr_floor) * 0.5 * (1 + math.cos(math.pi * p))
+
+
+@torch.no_grad()
+def ema_update(ema: torch.nn.Module, model: torch.nn.Module, decay: float):
+    for pe, pm in zip(ema.parameters(), model.parameters()):
+        pe.lerp_(pm.detach(), 1.0 - decay)
+
+
+@torch.no_grad()
+def evaluate_loss(models, schedule, data, cfg: TrainConfig, device, n: int = 512) -> dict[str, float]:
+    gen = torch.Generator().manual_seed(1234)
+    idx = np.arange(min(n, len(data["target"])))
+    out = {}
+    for name, m in models.items():
+        m.eval()
+        losses = []
+        for s in range(0, len(idx), 128):
+            feats, tgt, val = batch_from_arrays(data, idx[s : s + 128], device)
+            if name == "G_shared":
+                losses.append(float(shared_loss(m, schedule, feats, tgt, val, gen)))
+            else:
+                losses.append(float(full_loss(m, schedule, feats, tgt, val, gen, cfg)))
+        out[name] = float(np.mean(losses))
+        m.train()
+    return out
+
+
+def train(
+    data: dict[str, np.ndarray],
+    val: dict[str, np.ndarray] | None,
+    cfg: TrainConfig,
+    run_dir: Path,
+    export_dir: Path | None,
+    meta: dict,
+    resume: bool = True,
+    progress: bool = True,
+    model_names: tuple[str, ...] = ("G_shared", "G_full"),
+) -> dict:
+    """Train the models on clip arrays; returns a summary dict. Checkpoints land in run_dir."""
+    import copy
+
+    from tqdm import tqdm
+
+    ddp = int(os.environ.get("WORLD_SIZE", "1")) > 1
+    rank = int(os.environ.get("RANK", "0"))
+    if ddp:
+        import torch.distributed as dist
+
+        dist.init_process_group("nccl" if torch.cuda.is_available() else "gloo")
+    device = torch.device(f"cuda:{int(os.environ.get('LOCAL_RANK', '0'))}" if torch.cuda.is_available() else "cpu")
+    torch.manual_seed(cfg.seed)
+    schedule = VPSchedule()
+    models = {n: TrajectoryDiT(MODEL_CONFIGS[n]).to(device) for n in model_names}
+    emas = {n: copy.deepcopy(m).eval().requires_grad_(False) for n, m in models.items()}
+    opts = {
+        n: torch.optim.AdamW(m.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay, betas=(0.9, 0.99))
+        for n, m in models.items()
+    }
+    state_path = run_dir / "train_state.safetensors"
+    step, elapsed0 = 0, 0.0
+    if resume and state_path.exists():
+        step, elapsed0 = load_train_state(state_path, models, emas, opts)
+        print(f"resumed from {state_path} at step {step} ({elapsed0 / 60:.1f} min)", flush=True)
+    wrapped = models
+    if ddp:
+        from torch.nn.parallel import DistributedDataParallel as DDP
+
+        wrapped = {n: DDP(m, device_ids=[device.index] if device.type == "cuda" else None) for n, m in models.items()}
+    world = int(os.environ.get("WORLD_SIZE", "1"))
+    N = len(data["target"])
+    rng = np.random.default_rng([cfg.seed, rank, step])
+    gen = torch.Generator().manual_seed(cfg.seed * 1000 + rank * 17 + step)
+    t0 = time.time()
+    last_ckpt = time.time()
+    log_path = run_dir / "log.jsonl"
+    run_dir.mkdir(parents=True, exist_ok=True)
+    ema_loss = {n: None for n in models}
+    bar = tqdm(total=cfg.steps, initial=step, desc="train", disable=not progress or rank != 0, mininterval=5.0)
+
+    def checkpoint(final: bool = False):
+        if rank != 0:
+            return
+        el = elapsed0 + time.time() - t0
+        info = dict(meta, train_time_min=round(el / 60, 2), steps=step)
+        save_train_state(state_path, models, emas, opts, step, el, info)
+        if export_dir is not None:
+            export_checkpoint(export_dir, emas, dict(info, final=final, last_loss=ema_loss))
+
+    while step < cfg.steps:
+        elapsed = elapsed0 + time.time() - t0
+        progress_frac = max(step / cfg.steps, elapsed / (cfg.budget_min * 60))
+        if progress_frac >= 1.0:
+            break
+        fac = lr_factor(progress_frac, step, cfg)
+        idx = rng.integers(0, N, cfg.batch // world)
+        feats, tgt, val_mask = batch_from_arrays(data, idx, device)
+        losses = {}
+        for n, m in wrapped.items():
+            for g in opts[n].param_groups:
+                g["lr"] = cfg.lr * fac
+            if n == "G_shared":
+                loss = shared_loss(m.module if ddp else m, schedule, feats, tgt, val_mask, gen)
+            else:
+                loss = full_loss(m.module if ddp else m, schedule, feats, tgt, val_mask, gen, cfg)
+            if not torch.isfinite(loss):
+                raise FloatingPointError(f"non-finite {n} loss at step {step}")
+            opts[n].zero_grad(set_to_none=True)
+            loss.backward()
+            torch.nn.utils.clip_grad_norm_(models[n].parameters(), cfg.grad_clip)
+            opts[n].step()
+            ema_update(emas[n], models[n], cfg.ema if step > cfg.warmup else 0.9)
+            losses[n] = float(loss)
+            ema_loss[n] = losses[n] if ema_loss[n] is None else 0.98 * ema_loss[n] + 0.02 * losses[n]
+        step += 1
+        bar.update()
+        if step % cfg.log_every == 0 and rank == 0:
+            rec = {"step": step, "min": round((elapsed0 + time.time() - t0) / 60, 2), "lr": cfg.lr * fac}
+            rec.update({f"loss_{n}": round(v, 5) for n, v in ema_loss.items()})
+            bar.set_postfix({n: f"{v:.4f}" for n, v in ema_loss.items()})
+            if val is not None and step % (cfg.log_every * 10) == 0:
+                rec.update(
+                    {f"val_{n}": round(v, 5) for n, v in evaluate_loss(emas, schedule, val, cfg, device).items()}
+                )
+            with open(log_path, "a") as fh:
+                fh.write(json.dumps(rec) + "\n")
+        if time.time() - last_ckpt > cfg.ckpt_every_min * 60:
+            checkpoint()
+            last_ckpt = time.time()
+    bar.close()
+    checkpoint(final=True)
+    summary = {"steps": step, "train_time_min": round((elapsed0 + time.time() - t0) / 60, 2), "loss": ema_loss}
+    if val is not None and rank == 0:
+        summary["val"] = evaluate_loss(emas, schedule, val, cfg, device)
+    if ddp:
+        import torch.distributed as dist
+
+        dist.destroy_process_group()
+    return summary
+
+
+# ----------------------------------------------------------------------------- CLI
+
+
+def add_train_args(parser: argparse.ArgumentParser) -> argparse.ArgumentParser:
+    d, t = DataSpec(), TrainConfig()
+    parser.add_argument("--scenes", type=int, default=d.num_scenes, help="training scenes (train split)")
+    parser.add_argument("--clips-per-scene", type=int, default=d.clips_per_scene)
+    parser.add_argument("--val-scenes", type=int, default=300)
+    parser.add_argument("--steps", type=int, default=t.steps, help="max optimiser steps per model")
+    parser.add_argument("--minutes", type=float, default=t.budget_min, help="wall-time budget of the lr schedule")
+    parser.add_argument("--batch", type=int, default=t.batch)
+    parser.add_argument("--lr", type=float, default=t.lr)
+    parser.add_argument("--seed", type=int, default=t.seed)
+    parser.add_argument("--workers", type=int, default=2, help="processes for clip generation")
+    parser.add_argument("--threads", type=int, default=0, help="torch threads (0 = torch default)")
+    parser.add_argument("--run-dir", type=Path, default=RUNS_DIR / "generator")
+    parser.add_argument(
+        "--export", type=Path, default=REPO / "core" / "checkpoints", help="where the EMA weights are shipped"
+    )
+    parser.add_argument("--no-resume", action="store_true")
+    parser.add_argument("--ckpt-every-min", type=float, default=t.ckpt_every_min)
+    return parser
+
+
+def run_train(args: argparse.Namespace) -> dict:
+    if args.threads:
+        torch.set_num_threads(args.threads)
+    spec = DataSpec(num_scenes=args.scenes, clips_per_scene=args.clips_per_scene, seed=args.seed)
+    t0 = time.time()
+    data = load_or_generate(spec, args.workers)
+    val = load_or_generate(
+        DataSpec(split="val", num_scenes=args.val_scenes, clips_per_scene=2, seed=args.seed), args.workers
+    )
+    data_min = (time.time() - t0) / 60
+    print(f"data: {len(data['target'])} train clips, {len(val['target'])} val clips ({data_min:.1f} min)", flush=True)
+    cfg = TrainConfig(
+        steps=args.steps,
+        budget_min=args.minutes,
+        batch=args.batch,
+        lr=args.lr,
+        seed=args.seed,
+        ckpt_every_min=args.ckpt_every_min,
+    )
+    meta = {
+        "argv": sys.argv,
+        "seed": args.seed,
+        "data": asdict(spec),
+        "data_key": spec.key(),
+        "num_clips": int(len(data["target"])),
+        "data_gen_min": round(data_min, 2),
+        "train": asdict(cfg),
+        "features": asdict(FeatureConfig()),
+        "git_commit": _git_commit(),
+        "torch": torch.__version__,
+    }
+    summary = train(
+        data, val, cfg, Path(args.run_dir), Path(args.export) if args.export else None, meta, resume=not args.no_resume
+    )
+    print(json.dumps(summary, indent=2), flush=True)
+    return summary
+
+
+def main(argv: list[str] | None = None) -> dict:
+    return run_train(add_train_args(argparse.ArgumentParser(description="train G_shared and G_full")).parse_args(argv))
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,123 @@
+"""Features: world-frame invariance, model-unit round trip, training clips (tiny hand-made scene)."""
+
+from __future__ import annotations
+
+import numpy as np
+import torch
+
+from core.datatypes import Agent, AgentType, Lane, LightState, MapData, Scene, Track
+from core.features import FeatureConfig, build_features, build_training_clip, from_world, to_world
+from core.observation import observation_from_log
+
+
+def _lane(lid: str, y: float, x0: float = -100.0, x1: float = 200.0, **kw) -> Lane:
+    x = np.linspace(x0, x1, 31)
+    c = np.stack([x, np.full_like(x, y)], -1)
+    return Lane(lid, c, c + [0.0, 1.75], c - [0.0, 1.75], speed_limit=15.0, **kw)
+
+
+def _track(x0: float, y0: float, v: float, frames: int, stop_at: int | None = None) -> Track:
+    speed = np.full(frames, v)
+    if stop_at is not None:
+        speed[stop_at:] = np.maximum(v - 2.0 * 0.1 * np.arange(1, frames - stop_at + 1), 0.0)
+    x = x0 + np.concatenate([[0.0], np.cumsum(speed[:-1] * 0.1)])
+    xy = np.stack([x, np.full(frames, y0)], -1)
+    vel = np.stack([speed, np.zeros(frames)], -1)
+    return Track(xy, np.zeros(frames), vel, np.ones(frames, bool))
+
+
+def tiny_scene(seed: int = 0, frames: int = 171) -> Scene:
+    """Two parallel lanes, the ego and four agents; agent a1 brakes or not (seeded)."""
+    rng = np.random.default_rng(seed)
+    brake = bool(rng.random() < 0.5)
+    lanes = {"l0": _lane("l0", 0.0), "l1": _lane("l1", 3.5)}
+    ego = Agent("ego", AgentType.VEHICLE, 5.176, 2.297, _track(0.0, 0.0, 8.0, frames))
+    agents = (
+        Agent(
+            "a1",
+            AgentType.VEHICLE,
+            4.5,
+            2.0,
+            _track(25.0 + rng.uniform(-3, 3), 0.0, 8.0, frames, 60 if brake else None),
+        ),
+        Agent("a2", AgentType.VEHICLE, 4.5, 2.0, _track(-15.0, 3.5, 9.0, frames)),
+        Agent("a3", AgentType.PEDESTRIAN, 0.6, 0.6, _track(30.0, 7.0, 1.2, frames)),
+        Agent("a4", AgentType.STATIC, 4.0, 2.0, _track(60.0, 7.5, 0.0, frames)),
+    )
+    return Scene(
+        name=f"tiny-{seed}",
+        dt=0.1,
+        start_frame=20,
+        map=MapData(lanes=lanes),
+        route=("l0",),
+        ego=ego,
+        agents=agents,
+        traffic_lights={"l1": (LightState.GREEN,) * frames},
+        metadata={"decisions": [{"agent_id": "a1", "kind": "brake", "outcome": "brake" if brake else "keep"}]},
+    )
+
+
+def _transform_scene(scene: Scene, angle: float, shift: np.ndarray) -> Scene:
+    c, s = np.cos(angle), np.sin(angle)
+    R = np.array([[c, -s], [s, c]])
+
+    def pts(p):
+        return np.asarray(p) @ R.T + shift
+
+    def track(t: Track) -> Track:
+        return Track(pts(t.xy), t.heading + angle, t.velocity @ R.T, t.valid)
+
+    lanes = {
+        k: Lane(k, pts(v.centerline), pts(v.left_boundary), pts(v.right_boundary), speed_limit=v.speed_limit)
+        for k, v in scene.map.lanes.items()
+    }
+    agent = lambda a: Agent(a.id, a.type, a.length, a.width, track(a.track))  # noqa: E731
+    return Scene(
+        name=scene.name,
+        dt=scene.dt,
+        start_frame=scene.start_frame,
+        map=MapData(lanes=lanes),
+        route=scene.route,
+        ego=agent(scene.ego),
+        agents=tuple(agent(a) for a in scene.agents),
+        traffic_lights=scene.traffic_lights,
+    )
+
+
+def test_features_invariant_to_world_translation_and_rotation():
+    scene = tiny_scene(1)
+    moved = _transform_scene(scene, 0.9, np.array([1234.5, -987.0]))
+    a = build_features(observation_from_log(scene, 40))
+    b = build_features(observation_from_log(moved, 40))
+    for k, v in a.tensors().items():
+        if k != "origin":
+            assert torch.allclose(v.float(), getattr(b, k).float(), atol=1e-4), k
+    ca, cb = build_training_clip(scene, 40), build_training_clip(moved, 40)
+    assert torch.allclose(ca.target, cb.target, atol=1e-4)
+
+
+def test_features_shapes_masks_and_order():
+    cfg = FeatureConfig()
+    f = build_features(observation_from_log(tiny_scene(0), 30), cfg)
+    assert f.agents.shape == (1, 1 + cfg.num_context_agents, cfg.history_frames, 7)
+    assert f.agents_mask[0, :5].all() and not f.agents_mask[0, 5:].any()
+    assert f.gen_ids[0][0] == "ego" and set(f.gen_ids[0][1:5]) == {"a1", "a2", "a3", "a4"}
+    d = f.gen_current[0, 1:5, :2].norm(dim=-1)
+    assert (d[1:] >= d[:-1]).all()  # nearest first
+    assert f.gen_mask[0].sum() == 5
+    assert f.lanes_mask[0].sum() > 0 and f.route_mask[0].all()
+    assert f.lanes_attr[0, f.lanes_mask[0], 2].sum() > 0  # some lane segments are on the route
+
+
+def test_model_units_round_trip_and_logged_future():
+    scene = tiny_scene(2)
+    clip = build_training_clip(scene, 50)
+    world = to_world(clip.target, clip.features)  # (A, T, 3)
+    back = from_world(world, clip.features)
+    assert np.allclose(back[clip.valid.numpy()], clip.target.numpy()[clip.valid.numpy()], atol=1e-4)
+    j = clip.features.gen_ids[0].index("a1")
+    assert np.allclose(world[j, :, :2], scene.agents[0].track.xy[51:131], atol=1e-3)  # box centre of a1
+    # zero model units = constant velocity in the agent's own frame
+    zero = to_world(np.zeros((11, 80, 4)), clip.features)
+    k = clip.features.gen_ids[0].index("a2")
+    assert np.allclose(zero[k, -1, 0] - zero[k, 0, 0], 9.0 * 7.9, atol=1e-3)

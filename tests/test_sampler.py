@@ -1,0 +1,111 @@
+"""Samplers: DPM-Solver++ against diffusers, the pivot condition, determinism."""
+
+from __future__ import annotations
+
+import pytest
+import torch
+
+from core.diffusion import VPSchedule
+from core.sampler import KnownFrames, sample_ancestral, sample_dpmpp_2m, time_grid
+
+SCHEDULE = VPSchedule()
+
+
+def _toy_denoiser():
+    """A fixed smooth nonlinear x0 predictor of (x, h)."""
+    g = torch.Generator().manual_seed(0)
+    w = torch.randn(4, 4, generator=g, dtype=torch.float64) * 0.3
+    target = torch.randn(1, 3, 12, 4, generator=g, dtype=torch.float64)
+
+    def denoise(x, h):
+        hh = h.view(-1, 1, 1, 1)
+        return torch.tanh(x @ w) * hh + (1 - hh) * target + 0.1 * torch.sin(x)
+
+    return denoise
+
+
+def test_dpmpp_matches_diffusers():
+    diffusers = pytest.importorskip("diffusers")
+    n = 1000
+    ac = SCHEDULE.discrete_alphas_cumprod(n)
+    betas = 1.0 - ac / torch.cat([torch.ones(1, dtype=torch.float64), ac[:-1]])
+    sched = diffusers.DPMSolverMultistepScheduler(
+        num_train_timesteps=n,
+        trained_betas=betas.numpy(),
+        algorithm_type="dpmsolver++",
+        prediction_type="sample",
+        solver_order=2,
+    )
+    steps = 10
+    sched.set_timesteps(steps)
+    times = (sched.timesteps.to(torch.float64) + 1.0) / n  # discrete index i <-> h = (i + 1) / n
+    denoise = _toy_denoiser()
+    x_init = torch.randn(2, 3, 12, 4, generator=torch.Generator().manual_seed(1), dtype=torch.float64)
+
+    ours = sample_dpmpp_2m(denoise, x_init.clone(), times, SCHEDULE)
+    x = x_init.clone() * sched.init_noise_sigma
+    for t in sched.timesteps:
+        h = torch.full((2,), (float(t) + 1.0) / n, dtype=torch.float64)
+        x = sched.step(denoise(x, h), t, x).prev_sample
+    assert torch.allclose(ours, x.to(torch.float64), atol=1e-4, rtol=1e-4), (ours - x).abs().max()
+
+
+def _anchor_setup(B=3, T=12):
+    g = torch.Generator().manual_seed(5)
+    anchor = torch.randn(B, 3, T, 4, generator=g, dtype=torch.float64)
+    mask = torch.zeros(T, dtype=torch.bool)
+    mask[:5] = True
+    return anchor, mask
+
+
+def test_pivot_hook_renoises_anchor_to_the_level():
+    anchor, mask = _anchor_setup()
+    hook = KnownFrames(mask, anchor, "pivot")
+    x = torch.zeros_like(anchor)
+    out = hook(x, 0.6, 0.8, torch.Generator().manual_seed(3))
+    eps = torch.randn(x.shape, generator=torch.Generator().manual_seed(3), dtype=x.dtype)
+    assert torch.equal(out[:, :, :5], (0.6 * anchor + 0.8 * eps)[:, :, :5])
+    assert torch.equal(out[:, :, 5:], x[:, :, 5:])
+    assert torch.equal(KnownFrames(mask, anchor, "direct")(x, 0.6, 0.8)[:, :, :5], anchor[:, :, :5])
+    assert torch.equal(hook(x, 1.0, 0.0)[:, :, :5], anchor[:, :, :5])
+
+
+@pytest.mark.parametrize("sampler", [sample_dpmpp_2m, sample_ancestral])
+def test_pivot_sampler_state_is_renoised_anchor_and_output_is_exact(sampler):
+    anchor, mask = _anchor_setup(B=64)
+    denoise = _toy_denoiser()
+    events = []
+    x = torch.randn(anchor.shape, generator=torch.Generator().manual_seed(0), dtype=torch.float64)
+    times = time_grid(SCHEDULE, 8)
+    out = sampler(
+        denoise, x, times, SCHEDULE, KnownFrames(mask, anchor, "pivot"), torch.Generator().manual_seed(2), events.append
+    )
+    assert [e["step"] for e in events] == list(range(8)) and all(e["num_steps"] == 8 for e in events)
+    for e in events[:-1]:
+        assert e["sigma"] > 0 and e["x_t"].shape == anchor.shape and e["x0"].shape == anchor.shape
+        eps = (e["x_t"][:, :, :5] - e["alpha"] * anchor[:, :, :5]) / e["sigma"]  # must be fresh N(0, 1) noise
+        assert abs(eps.mean()) < 0.1 and abs(eps.std() - 1.0) < 0.1
+    assert events[-1]["sigma"] == 0.0 and events[-1]["h"] == 0.0
+    assert torch.equal(out[:, :, :5], anchor[:, :, :5])
+    assert torch.equal(events[-1]["x_t"], out)
+
+
+@pytest.mark.parametrize("sampler", [sample_dpmpp_2m, sample_ancestral])
+def test_sampling_is_deterministic_for_a_fixed_seed(sampler):
+    anchor, mask = _anchor_setup()
+    denoise = _toy_denoiser()
+    times = time_grid(SCHEDULE, 6)
+
+    def run(seed):
+        g = torch.Generator().manual_seed(seed)
+        x = torch.randn(anchor.shape, generator=g, dtype=torch.float64)
+        return sampler(denoise, x, times, SCHEDULE, KnownFrames(mask, anchor, "pivot"), g)
+
+    assert torch.equal(run(7), run(7))
+    assert not torch.equal(run(7), run(8))
+
+
+def test_time_grid_is_decreasing_and_in_range():
+    for skip in ("logsnr", "time"):
+        t = time_grid(SCHEDULE, 10, skip=skip)
+        assert len(t) == 10 and (t[1:] < t[:-1]).all() and abs(float(t[0]) - 1.0) < 1e-6 and float(t[-1]) > 0
