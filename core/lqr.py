@@ -119,27 +119,46 @@ def commands(state: np.ndarray, ref: ReferenceProfiles, index, cfg: LQRConfig = 
             state[:, StateIndex.STEERING],
         ],
         -1,
-    )  # (B, 3)
+    )  # (B, 3) lateral error, heading error, steering
     kappa = ref.curvature[rows[:, None], np.minimum(i[:, None] + np.arange(n)[None], m - 1)]  # (B, N)
-    big_a = np.broadcast_to(np.eye(3), (b, 3, 3)).copy()
-    big_b = np.zeros((b, 3))
-    g = np.zeros((b, 3))
-    for k in range(n):
-        vk = v0 + k * dt * accel
-        ak = np.broadcast_to(np.eye(3), (b, 3, 3)).copy()
-        ak[:, 0, 1] = vk * dt
-        ak[:, 1, 2] = vk * dt / cfg.wheelbase
-        big_a = ak @ big_a
-        big_b = np.einsum("bij,bj->bi", ak, big_b)
-        big_b[:, 2] += dt
-        g = np.einsum("bij,bj->bi", ak, g)
-        g[:, 1] -= vk * kappa[:, k] * dt
-    err = np.einsum("bij,bj->bi", big_a, x0) + g
-    err[:, 1:] = wrap_angle(err[:, 1:])
-    q = np.asarray(cfg.q_lateral)
-    steer_rate = -(big_b * q * err).sum(-1) / ((big_b * q * big_b).sum(-1) + cfg.r_lateral)
+    big_a, big_b, g = lateral_model(v0, accel, kappa, cfg)
+    # A is unipotent upper triangular: A x0 written out
+    e_lat = x0[:, 0] + big_a[:, 0, 1] * x0[:, 1] + big_a[:, 0, 2] * x0[:, 2] + g[:, 0]
+    e_head = wrap_angle(x0[:, 1] + big_a[:, 1, 2] * x0[:, 2] + g[:, 1])
+    e_steer = wrap_angle(x0[:, 2])
+    q0, q1, q2 = cfg.q_lateral
+    num = big_b[:, 0] * q0 * e_lat + big_b[:, 1] * q1 * e_head + big_b[:, 2] * q2 * e_steer
+    den = q0 * big_b[:, 0] ** 2 + q1 * big_b[:, 1] ** 2 + q2 * big_b[:, 2] ** 2 + cfg.r_lateral
+    steer_rate = -num / den
 
     stopping = (v_ref <= cfg.stopping_velocity) & (v0 <= cfg.stopping_velocity)
     accel = np.where(stopping, -cfg.stopping_gain * (v0 - v_ref), accel)
     steer_rate = np.where(stopping, 0.0, steer_rate)
     return accel, steer_rate
+
+
+def lateral_model(v0: np.ndarray, accel: np.ndarray, kappa: np.ndarray, cfg: LQRConfig = LQRConfig()):
+    """Compose the N-step lateral error dynamics into x_N = A x0 + B u + g, in closed form.
+
+    Per step k (v_k = v0 + k dt accel):  delta += dt u;  psi += (v_k dt / L) delta - v_k kappa_k dt;
+    e += v_k dt psi. The matrices are unipotent upper triangular, so the product reduces to sums:
+    returns A (B, 3, 3), B (B, 3), g (B, 3).
+    """
+    n, dt = kappa.shape[1], cfg.dt
+    k = np.arange(n)
+    v = v0[:, None] + k[None] * dt * accel[:, None]  # (B, N)
+    a = v * dt  # e <- psi gain
+    b = v * dt / cfg.wheelbase  # psi <- delta gain
+    gk = -v * kappa * dt  # psi offset
+    zero = np.zeros((len(v0), 1))
+    s_b = np.concatenate([zero, np.cumsum(b, 1)], 1)  # (B, N + 1) sum_{j<k} b_j
+    s_jb = np.concatenate([zero, np.cumsum(b * k * dt, 1)], 1)  # sum_{j<k} b_j j dt
+    s_g = np.concatenate([zero, np.cumsum(gk, 1)], 1)  # sum_{j<k} g_j
+    big_a = np.zeros((len(v0), 3, 3))
+    big_a[:, 0, 0] = big_a[:, 1, 1] = big_a[:, 2, 2] = 1.0
+    big_a[:, 0, 1] = a.sum(1)
+    big_a[:, 0, 2] = (a * s_b[:, :n]).sum(1)
+    big_a[:, 1, 2] = s_b[:, n]
+    big_b = np.stack([(a * s_jb[:, :n]).sum(1), s_jb[:, n], np.full(len(v0), n * dt)], -1)
+    g = np.stack([(a * s_g[:, :n]).sum(1), s_g[:, n], np.zeros(len(v0))], -1)
+    return big_a, big_b, g

@@ -101,3 +101,23 @@ def test_simulate_plans_rejects_nan():
     plan[0, 3, 0] = np.nan
     with pytest.raises(ValueError, match="NaN"):
         simulate_plans(_state(), plan)
+
+
+def test_closed_form_lateral_model_matches_step_composition():
+    rng = np.random.default_rng(0)
+    b, n, dt, wheelbase = 5, 10, 0.1, 3.089
+    v0, accel, kappa = rng.uniform(0, 15, b), rng.uniform(-3, 2, b), rng.uniform(-0.05, 0.05, (b, n))
+    big_a = np.broadcast_to(np.eye(3), (b, 3, 3)).copy()
+    big_b, g = np.zeros((b, 3)), np.zeros((b, 3))
+    for k in range(n):  # the textbook composition of nuPlan's per-step matrices
+        vk = v0 + k * dt * accel
+        ak = np.broadcast_to(np.eye(3), (b, 3, 3)).copy()
+        ak[:, 0, 1] = vk * dt
+        ak[:, 1, 2] = vk * dt / wheelbase
+        big_a = ak @ big_a
+        big_b = np.einsum("bij,bj->bi", ak, big_b)
+        big_b[:, 2] += dt
+        g = np.einsum("bij,bj->bi", ak, g)
+        g[:, 1] -= vk * kappa[:, k] * dt
+    a2, b2, g2 = lqr.lateral_model(v0, accel, kappa)
+    assert np.allclose(a2, big_a) and np.allclose(b2, big_b) and np.allclose(g2, g)
