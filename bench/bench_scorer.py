@@ -22,8 +22,8 @@ from core.tracking import simulate_plans  # noqa: E402
 from tests.roads import centerline, ego_state, observation, straight_lane  # noqa: E402
 
 
-def scene(num_agents: int = 32, frames: int = 81, seed: int = 0):
-    """A 4-lane road (2 each way), ego at 10 m/s in lane 0, agents all around it with wiggly explicit futures."""
+def road_observation(num_agents: int = 32, seed: int = 0):
+    """A 4-lane road (2 each way), ego at 10 m/s in lane r0, agents all around it within 50 m."""
     rng = np.random.default_rng(seed)
     lanes = {
         "r0": straight_lane("r0", 0.0, -100.0, 400.0, roadblock="rb"),
@@ -31,18 +31,21 @@ def scene(num_agents: int = 32, frames: int = 81, seed: int = 0):
         "o0": straight_lane("o0", 7.0, 400.0, -100.0, roadblock="ob"),
         "o1": straight_lane("o1", 10.5, 400.0, -100.0, roadblock="ob"),
     }
-    m = MapData(lanes=lanes)
     agents = []
     for i in range(num_agents):
         lane = rng.integers(0, 4)
-        y = 3.5 * lane
-        heading = 0.0 if lane < 2 else np.pi
         x = rng.uniform(-40.0, 45.0)
         if lane == 0 and -12 < x < 14:
             x += 28.0
-        agents.append((f"a{i}", AgentType.VEHICLE, x, y, heading, rng.uniform(0.0, 12.0)))
-    ego = ego_state(v=10.0)
-    obs = observation(m, ego, agents, route=("r0", "r1"))
+        agents.append((f"a{i}", AgentType.VEHICLE, x, 3.5 * lane, 0.0 if lane < 2 else np.pi, rng.uniform(0.0, 12.0)))
+    return observation(MapData(lanes=lanes), ego_state(v=10.0), agents, route=("r0", "r1"))
+
+
+def scene(num_agents: int = 32, frames: int = 81, seed: int = 0):
+    """Observation, explicit-future forecast and 27 tracked candidates (3 offsets x 9 speed profiles)."""
+    rng = np.random.default_rng(seed + 1)
+    obs = road_observation(num_agents, seed)
+    ego = obs.ego_state
     cv = Forecast.constant_velocity(obs, frames)
     wiggle = rng.normal(0.0, 0.3, (cv.num_agents, 1, 2)) * np.linspace(0, 1, frames)[None, :, None] ** 2
     poses = cv.poses.copy()

@@ -1,0 +1,135 @@
+"""PDM-Closed and refine on a straight two-lane road (lanes r0 at y = 0, r1 at y = 3.5, limit 15 m/s)."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from core.datatypes import AgentType, LightState, MapData, StateIndex
+from core.forecast import Forecast
+from core.geometry import box_corners
+from core.pdm_closed import PDMClosedPlanner, emergency_brake_poses, refine, route_centerline
+from core.scorer import ScoringContext
+from core.tracking import simulate_plans
+from tests.roads import centerline, ego_state, observation, straight_lane, two_lane_road
+
+
+def closed_loop(map, state, agents, ticks, route=("r0", "r1"), lights=None):
+    """Run PDM-Closed for ``ticks`` ticks against static-or-CV agents; returns ego states (ticks + 1, D)."""
+    planner = PDMClosedPlanner()
+    states = [state]
+    for k in range(ticks):
+        moved = [(i, t, x + v * np.cos(h) * 0.1 * k, y + v * np.sin(h) * 0.1 * k, h, v) for i, t, x, y, h, v in agents]
+        res = planner.plan(observation(map, states[-1], moved, route=route, lights=lights))
+        assert res.trajectory.shape == (81, 3) and np.isfinite(res.trajectory).all()
+        states.append(simulate_plans(states[-1], res.trajectory[None], steps=1)[0, 1])
+    return np.array(states)
+
+
+def test_stops_behind_a_stopped_car_instead_of_colliding():
+    states = closed_loop(two_lane_road(), ego_state(v=10.0), [("car", AgentType.VEHICLE, 60.0, 0.0, 0.0, 0.0)], 100)
+    front = states[:, StateIndex.X] + 4.049
+    assert front.max() < 60.0 - 2.25  # never touches the car's rear bumper
+    assert front[-1] > 60.0 - 2.25 - 4.0  # and stops close behind it
+    assert states[-1, StateIndex.VX] < 0.5
+    np.testing.assert_allclose(states[:, StateIndex.Y], 0.0, atol=0.05)  # stays in its lane
+
+
+def test_follows_the_road_at_the_speed_limit_when_free():
+    states = closed_loop(two_lane_road(speed_limit=12.0), ego_state(v=11.0), [], 50)
+    assert abs(states[-1, StateIndex.VX] - 12.0) < 0.5
+    assert states[:, StateIndex.VX].max() < 12.6
+    np.testing.assert_allclose(states[:, StateIndex.Y], 0.0, atol=0.05)
+
+
+def test_emergency_brake_fires_when_a_collision_is_imminent_at_low_speed():
+    car_x = 4.049 + 2.25 + 2.0  # stopped car 2 m ahead of the front bumper
+    obs = observation(two_lane_road(), ego_state(v=4.0), [("car", AgentType.VEHICLE, car_x, 0.0, 0.0, 0.0)])
+    res = PDMClosedPlanner().plan(obs)
+    assert res.emergency_brake and "car" in res.reason
+    np.testing.assert_allclose(res.trajectory, emergency_brake_poses(obs.ego_state))
+    assert res.trajectory[1, 0] < 0.0  # 1.1 (v + clip(-10 v)) < 0: poses behind the ego brake hard
+    # the same geometry above 5 m/s is no emergency-brake case
+    fast = observation(two_lane_road(), ego_state(v=8.0), [("car", AgentType.VEHICLE, car_x + 4, 0.0, 0.0, 0.0)])
+    assert not PDMClosedPlanner().plan(fast).emergency_brake
+
+
+def test_chosen_proposal_has_the_maximal_score():
+    agents = [("slow", AgentType.VEHICLE, 35.0, 0.0, 0.0, 3.0), ("nb", AgentType.VEHICLE, 10.0, 3.5, 0.0, 9.0)]
+    res = PDMClosedPlanner().plan(observation(two_lane_road(), ego_state(v=10.0), agents))
+    scores, best = res.info["scores"], res.info["chosen"]
+    assert res.info["proposals"].shape == (15, 41, 3) and scores.total.shape == (15,)
+    assert scores.total[best] == scores.total.max()
+    assert best == int(np.flatnonzero(scores.total == scores.total.max())[0])  # ties to the lowest index
+    np.testing.assert_allclose(res.trajectory[:41], res.info["proposals"][best])
+
+
+def test_stops_at_a_red_light_on_the_route():
+    lanes = {
+        "a": straight_lane("a", 0.0, -50.0, 40.0, successors=("c",), roadblock="ra"),
+        "c": straight_lane("c", 0.0, 40.0, 60.0, type="connector", predecessors=("a",), successors=("b",)),
+        "b": straight_lane("b", 0.0, 60.0, 300.0, predecessors=("c",), roadblock="rb"),
+    }
+    m = MapData(lanes=lanes)
+    states = closed_loop(m, ego_state(v=8.0), [], 90, route=("a", "c", "b"), lights={"c": LightState.RED})
+    assert states[:, StateIndex.X].max() + 4.049 < 40.0 + 0.5  # front bumper stays before the connector
+    assert states[-1, StateIndex.VX] < 0.5
+
+
+def test_route_centerline_chains_successors_from_the_lane_under_the_ego():
+    lanes = {
+        "a": straight_lane("a", 0.0, -50.0, 40.0, successors=("c",)),
+        "c": straight_lane("c", 0.0, 40.0, 60.0, type="connector", successors=("b",)),
+        "b": straight_lane("b", 0.0, 60.0, 300.0),
+        "n": straight_lane("n", 3.5, -50.0, 300.0),
+    }
+    line, chain = route_centerline(MapData(lanes=lanes), ("a", "c", "b"), ego_state(x=10.0), None)
+    assert chain == ("a", "c", "b")
+    np.testing.assert_allclose(line[[0, -1]], [[-50.0, 0.0], [300.0, 0.0]])
+
+
+def _plan_at(v: float, frames: int = 81) -> np.ndarray:
+    t = np.arange(frames) * 0.1
+    return np.stack([v * t, np.zeros(frames), np.zeros(frames)], -1)
+
+
+def test_refine_replaces_a_plan_that_drives_into_a_stopped_car():
+    obs = observation(two_lane_road(), ego_state(v=10.0), [("car", AgentType.VEHICLE, 45.0, 0.0, 0.0, 0.0)])
+    ctx = ScoringContext.from_observation(obs, centerline())
+    futures = [Forecast.constant_velocity(obs, 81)] * 2
+    out = refine(obs, _plan_at(10.0), futures, ctx, window=80)
+    assert out.candidates.shape == (16, 81, 3) and out.scores.total.shape == (16, 2)
+    assert out.scores.no_collision[0, 0] == 0.0  # the original hits the car
+    assert out.improved and out.aggregate[out.chosen] > out.aggregate[0]
+    assert out.scores.no_collision[out.chosen].min() == 1.0
+    np.testing.assert_allclose(out.plan, out.candidates[out.chosen])
+
+
+def test_refine_keeps_a_plan_that_is_already_best():
+    # a free road, the plan at the speed limit: no variant makes more progress
+    obs = observation(two_lane_road(), ego_state(v=15.0), [])
+    ctx = ScoringContext.from_observation(obs, centerline())
+    out = refine(obs, _plan_at(15.0), [Forecast.constant_velocity(obs, 81)], ctx, window=40,
+                 aggregator=lambda s: s.min(-1))  # fmt: skip
+    assert out.chosen == 0 and not out.improved
+
+
+def test_refine_rejects_bad_plans():
+    obs = observation(two_lane_road(), ego_state(v=10.0), [])
+    ctx = ScoringContext.from_observation(obs, centerline())
+    fc = [Forecast.constant_velocity(obs, 81)]
+    with pytest.raises(ValueError, match="NaN"):
+        refine(obs, np.full((81, 3), np.nan), fc, ctx)
+    with pytest.raises(ValueError, match="rear-axle poses"):
+        refine(obs, np.zeros((81, 2)), fc, ctx)
+    with pytest.raises(ValueError, match="forecast"):
+        refine(obs, _plan_at(10.0), [], ctx)
+
+
+def test_touching_agents_are_ignored_from_then_on():
+    # a car already overlapping the ego's rear: PDM adds it to the persistent collided list
+    obs = observation(two_lane_road(), ego_state(v=5.0), [("glued", AgentType.VEHICLE, -2.0, 0.0, 0.0, 5.0)])
+    planner = PDMClosedPlanner()
+    res = planner.plan(obs)
+    assert "glued" in res.info["collided_ids"] and not res.emergency_brake
+    assert box_corners(np.zeros(2), 0.0, 1.0, 1.0).shape == (4, 2)
