@@ -11,7 +11,7 @@ consistency"); ``discrete_alphas_cumprod`` returns it for the diffusers referenc
 
 Denoiser parameterisation (x0 prediction with a skip, EDM-style for VP):
 
-    x0_hat = c_skip(h) * x_h + c_out(h) * F(x_h, h, C),
+    x0_hat = c_skip(h) * x_h + c_out(h) * F(c_in(h) * x_h, h, C),   c_in = 1 / sqrt(alpha^2 sd^2 + sigma^2)
     c_skip = alpha sd^2 / (alpha^2 sd^2 + sigma^2),  c_out = sigma sd / sqrt(alpha^2 sd^2 + sigma^2)
 
 so a zero network output F = 0 is the linear MMSE denoiser of N(0, sd^2) data; the loss is the
@@ -32,6 +32,7 @@ class VPSchedule:
     beta_1: float = 20.0  # beta at h = 1
     t_min: float = 1e-3  # smallest training time (sigma ~ 0.01)
     sigma_data: float = 0.5  # assumed data std in model units (preconditioning only)
+    skip: bool = False  # x0_hat = c_skip x_h + c_out F (EDM) if True, else x0_hat = F (the paper's x0 head)
 
     def log_alpha(self, h: torch.Tensor) -> torch.Tensor:
         return -0.25 * h**2 * (self.beta_1 - self.beta_0) - 0.5 * h * self.beta_0
@@ -57,11 +58,15 @@ class VPSchedule:
         h = torch.arange(1, num_train_steps + 1, dtype=torch.float64) / num_train_steps
         return torch.exp(2.0 * self.log_alpha(h))
 
-    def precondition(self, h: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-        """(c_skip, c_out, c_noise) for diffusion times h (B,); c_noise is the time fed to the net."""
+    def precondition(self, h: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
+        """(c_in, c_skip, c_out, c_noise) for diffusion times h (B,).
+
+        c_in scales x_h to unit variance for the network, c_noise is the time fed to the net."""
         a, s, sd = self.alpha(h), self.sigma(h), self.sigma_data
         den = a**2 * sd**2 + s**2
-        return a * sd**2 / den, s * sd / torch.sqrt(den), h
+        if not self.skip:
+            return 1.0 / torch.sqrt(den), torch.zeros_like(h), torch.ones_like(h), h
+        return 1.0 / torch.sqrt(den), a * sd**2 / den, s * sd / torch.sqrt(den), h
 
 
 def add_noise(schedule: VPSchedule, x0: torch.Tensor, h: torch.Tensor, noise: torch.Tensor) -> torch.Tensor:

@@ -10,7 +10,7 @@ centre), minus its constant-velocity extrapolation, divided by a scale growing w
 
     x[..., 0] = (x_local - v_lon * tau) / s(tau)      s(tau) = traj_scale_base + traj_scale_rate * tau
     x[..., 1] = (y_local - v_lat * tau) / s(tau)
-    x[..., 2] = cos(dpsi) - 1,  x[..., 3] = sin(dpsi)
+    x[..., 2] = k (cos(dpsi) - 1),  x[..., 3] = k sin(dpsi)          k = heading_scale
 
 so zero in model units means "keep going at the current velocity", and the transform is a fixed
 per-element affine map given the current state (conditioning is unaffected by it).
@@ -54,7 +54,8 @@ class FeatureConfig:
     size_scale: float = 5.0  # [m] agent sizes and lane widths
     speed_limit_scale: float = 20.0  # [m/s]
     traj_scale_base: float = 0.5  # [m] s(tau) at tau = 0
-    traj_scale_rate: float = 2.0  # [m/s] growth of s(tau)
+    traj_scale_rate: float = 1.0  # [m/s] growth of s(tau)
+    heading_scale: float = 4.0  # heading channels are multiplied by this (balances the x0 loss)
     state_dim: int = 4  # D
 
     @property
@@ -355,7 +356,8 @@ def to_world(x, feats: Features, cfg: FeatureConfig = FeatureConfig()) -> np.nda
         cur, org = cur[0], org[0]
     lx = x[..., 0] * sc + cur[..., 3] * tau  # (..., A, T) own frame
     ly = x[..., 1] * sc + cur[..., 4] * tau
-    dpsi = np.arctan2(x[..., 3], x[..., 2] + 1.0)
+    k = cfg.heading_scale
+    dpsi = np.arctan2(x[..., 3] / k, x[..., 2] / k + 1.0)
     ch, sh = np.cos(cur[..., 2]), np.sin(cur[..., 2])
     ex = cur[..., 0] + ch * lx - sh * ly  # ego frame
     ey = cur[..., 1] + sh * lx + ch * ly

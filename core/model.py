@@ -255,9 +255,9 @@ class TrajectoryDiT(nn.Module):
         return self.final(tok, c).view(B, A, T, D)  # (B, A, T, D)
 
     def denoise(self, x, h, ctx, agent_mask, schedule: VPSchedule, known_mask=None, known_values=None):
-        """x0 estimate (B, A, T, D) = c_skip(h) x + c_out(h) F(x, h)."""
-        c_skip, c_out, c_noise = schedule.precondition(h)  # (B,) each
-        out = self(x, c_noise, ctx, agent_mask, known_mask, known_values)  # (B, A, T, D)
+        """x0 estimate (B, A, T, D) = c_skip(h) x + c_out(h) F(c_in(h) x, h)."""
+        c_in, c_skip, c_out, c_noise = schedule.precondition(h)  # (B,) each
+        out = self(c_in.view(-1, 1, 1, 1) * x, c_noise, ctx, agent_mask, known_mask, known_values)  # (B, A, T, D)
         return c_skip.view(-1, 1, 1, 1) * x + c_out.view(-1, 1, 1, 1) * out  # (B, A, T, D)
 
 

@@ -1,0 +1,133 @@
+"""Model: adaLN-Zero identity, masks respected, generator facade (shapes, determinism, non-finite)."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import pytest
+import torch
+
+from core.diffusion import VPSchedule
+from core.features import build_features, collate
+from core.generator import Generator, NonFiniteOutputError
+from core.model import MODEL_CONFIGS, ModelConfig, TrajectoryDiT
+from core.observation import observation_from_log
+from core.train import export_checkpoint
+from tests.test_features import tiny_scene
+
+SCHEDULE = VPSchedule()
+SMALL = ModelConfig(horizon=80, conditional=True, d_model=32, heads=2, dit_blocks=1)
+
+
+def _feats(seed=0, frame=30):
+    return build_features(observation_from_log(tiny_scene(seed), frame))
+
+
+def _perturb(model: TrajectoryDiT, scale: float = 0.05, seed: int = 0) -> TrajectoryDiT:
+    g = torch.Generator().manual_seed(seed)
+    with torch.no_grad():
+        for p in model.parameters():
+            p.add_(torch.randn(p.shape, generator=g) * scale)
+    return model
+
+
+@pytest.mark.parametrize("name", ["G_shared", "G_full"])
+def test_zero_initialised_dit_is_the_identity_of_its_parameterisation(name):
+    model = TrajectoryDiT(MODEL_CONFIGS[name]).eval()
+    f = _feats()
+    T = model.cfg.horizon
+    x = torch.randn(4, 11, T, 4)
+    h = torch.tensor([0.05, 0.3, 0.7, 1.0])
+    known = (torch.arange(T) < 40).float().expand(4, T) if model.cfg.conditional else None
+    vals = torch.randn(4, 11, T, 4) if model.cfg.conditional else None
+    with torch.no_grad():
+        out = model.denoise(x, h, model.encode(f), f.gen_mask, SCHEDULE, known, vals)
+    c_skip = SCHEDULE.precondition(h)[1].view(-1, 1, 1, 1)
+    assert torch.allclose(out, c_skip * x, atol=1e-6)
+    assert model.num_params() < 2_000_000
+
+
+def test_padded_context_and_padded_agents_are_ignored():
+    model = _perturb(TrajectoryDiT(SMALL)).eval()
+    f = _feats()
+    n_ctx = int(f.agents_mask.sum())
+    junk = f.agents.clone()
+    junk[:, n_ctx:] = 7.0  # padded context agents
+    lanes = f.lanes.clone()
+    lanes[:, ~f.lanes_mask[0]] = -3.0
+    g = build_features(observation_from_log(tiny_scene(0), 30))
+    g = type(g)(**dict(g.tensors(), agents=junk, lanes=lanes), gen_ids=g.gen_ids)
+    x = torch.randn(2, 11, 80, 4)
+    h = torch.tensor([0.2, 0.8])
+    with torch.no_grad():
+        a = model.denoise(x, h, model.encode(f), f.gen_mask, SCHEDULE)
+        b = model.denoise(x, h, model.encode(g), g.gen_mask, SCHEDULE)
+        x2 = x.clone()
+        x2[:, 5:] = 100.0  # padded generated agents (the tiny scene has ego + 4)
+        c = model.denoise(x2, h, model.encode(f), f.gen_mask, SCHEDULE)
+    assert torch.allclose(a[:, :5], b[:, :5], atol=1e-5)  # real agents unaffected by padding content
+    assert torch.allclose(a[:, :5], c[:, :5], atol=1e-5)
+
+
+def test_shared_context_batch_matches_per_sample_context():
+    model = _perturb(TrajectoryDiT(SMALL)).eval()
+    f = _feats()
+    x = torch.randn(3, 11, 80, 4)
+    h = torch.tensor([0.1, 0.5, 0.9])
+    with torch.no_grad():
+        one = model.denoise(x, h, model.encode(f), f.gen_mask, SCHEDULE)
+        fb = collate([f, f, f])
+        many = model.denoise(x, h, model.encode(fb), fb.gen_mask, SCHEDULE)
+    assert torch.allclose(one, many, atol=1e-5)
+
+
+@pytest.fixture(scope="module")
+def generator(tmp_path_factory) -> tuple[Generator, Path]:
+    torch.manual_seed(0)
+    models = {n: _perturb(TrajectoryDiT(MODEL_CONFIGS[n]), 0.02, i) for i, n in enumerate(("G_shared", "G_full"))}
+    path = tmp_path_factory.mktemp("ckpt")
+    export_checkpoint(path, models, {"seed": 0})
+    return Generator.load(path), path
+
+
+def test_generator_round_shapes_and_known_frames(generator):
+    gen, _ = generator
+    f = _feats()
+    ctx = gen.encode(f)
+    events = []
+    anchors = gen.sample_shared(ctx, 3, 40, steps=4, generator=torch.Generator().manual_seed(0), callback=events.append)
+    assert anchors.shape == (3, 11, 40, 4) and len(events) == 4 and events[0]["stage"] == "shared"
+    for strategy in ("pivot", "direct"):
+        fut = gen.sample_full(
+            ctx, anchors, 2, 40, steps=4, strategy=strategy, generator=torch.Generator().manual_seed(1)
+        )
+        assert fut.shape == (3, 2, 11, 80, 4)
+        assert torch.equal(fut[:, :, :, :40], anchors[:, None].expand(3, 2, 11, 40, 4))
+    reg = gen.sample_full(ctx, None, 5, 40, steps=4, strategy="regular")
+    assert reg.shape == (1, 5, 11, 80, 4)
+    world = gen.to_world(fut, f)
+    assert world.shape == (3, 2, 11, 80, 3)
+
+
+def test_generator_sampling_is_deterministic_for_a_fixed_seed(generator):
+    gen, _ = generator
+    ctx = gen.encode(_feats())
+
+    def run(seed):
+        g = torch.Generator().manual_seed(seed)
+        a = gen.sample_shared(ctx, 2, 30, steps=3, generator=g)
+        return gen.sample_full(ctx, a, 2, 30, steps=3, generator=g)
+
+    assert torch.equal(run(3), run(3))
+    assert not torch.equal(run(3), run(4))
+
+
+def test_non_finite_output_raises(generator):
+    _, path = generator
+    gen = Generator.load(path)
+    with torch.no_grad():
+        gen.full.final.linear.bias.fill_(float("nan"))
+    ctx = gen.encode(_feats())
+    anchors = gen.sample_shared(ctx, 1, 20, steps=2)
+    with pytest.raises(NonFiniteOutputError):
+        gen.sample_full(ctx, anchors, 2, 20, steps=2)
