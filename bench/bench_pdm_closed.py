@@ -24,8 +24,16 @@ def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("--repeats", type=int, default=30)
     ap.add_argument("--agents", type=int, default=20)
+    ap.add_argument("--family", default=None, help="use generate_scene(family, 0) at its start frame instead")
     args = ap.parse_args()
-    obs = road_observation(args.agents, seed=0)
+    if args.family:
+        from core.families import generate_scene
+        from core.observation import observation_from_log
+
+        scene = generate_scene(args.family, 0)
+        obs = observation_from_log(scene, scene.start_frame)
+    else:
+        obs = road_observation(args.agents, seed=0)
     planner = PDMClosedPlanner()
     planner.reset(None)
     first = planner.plan(obs)  # iteration 0 builds the centerline and paths

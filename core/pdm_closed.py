@@ -25,10 +25,13 @@ from __future__ import annotations
 
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
+from functools import cached_property
 
 import numpy as np
 import shapely
+from scipy.spatial import cKDTree
 
+from .collision import boxes_intersect
 from .datatypes import DT, FUTURE_FRAMES, EgoSpec, MapData, Observation, PlanResult, Scene, StateIndex
 from .forecast import Forecast, ForecastConfig
 from .geometry import arc_length, box_corners, project_to_polyline, resample_polyline
@@ -140,9 +143,28 @@ class Path:
         s = np.clip(s, 1e-5, self.length)
         return np.stack([np.interp(s, self.s, self.poses[:, k]) for k in range(3)], -1)
 
+    @cached_property
+    def _tree(self):
+        return cKDTree(self.poses[:, :2])
+
     def project(self, xy: np.ndarray) -> np.ndarray:
-        """(M,) arc length of the nearest path point to points (M, 2), in [0, length]."""
-        return shapely.line_locate_point(self.line, shapely.points(np.asarray(xy, float).reshape(-1, 2)))
+        """(M,) arc length of the nearest path point to points (M, 2), in [0, length].
+
+        Nearest vertex by KD-tree, then the better of its two adjacent segments (the path is densely
+        resampled, so this equals shapely's ``project`` up to points near sharp kinks)."""
+        xy = np.asarray(xy, float).reshape(-1, 2)
+        i = self._tree.query(xy)[1]
+        pts = self.poses[:, :2]
+        best_s, best_d = self.s[i].copy(), np.full(len(xy), np.inf)
+        for lo in (i - 1, i):
+            lo = np.clip(lo, 0, len(pts) - 2)
+            a, ab = pts[lo], pts[lo + 1] - pts[lo]
+            u = np.clip(((xy - a) * ab).sum(-1) / np.maximum((ab**2).sum(-1), 1e-12), 0.0, 1.0)
+            d = np.hypot(*(a + u[:, None] * ab - xy).T)
+            better = d < best_d
+            best_d = np.where(better, d, best_d)
+            best_s = np.where(better, self.s[lo] + u * (self.s[lo + 1] - self.s[lo]), best_s)
+        return best_s
 
     def offset(self, lateral: float, spacing: float) -> Path:
         """Parallel copy shifted along the left normal of each pose (heading unchanged, spec §1.1 step 4)."""
@@ -168,7 +190,7 @@ def extend_straight(xy: np.ndarray, heading: float, length: float) -> np.ndarray
 
 
 def _rect_distance(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """(K,) distance between convex quadrilaterals a, b (K, 4, 2) that do not overlap (vertex-edge minimum)."""
+    """(K,) distance between rectangles a, b (K, 4, 2): 0 if they overlap, else the vertex-to-edge minimum."""
 
     def vert_edge(p, q):  # vertices p (K, 4, 2) to edges of q
         e0, e1 = q, np.roll(q, -1, axis=1)  # (K, 4, 2)
@@ -178,7 +200,9 @@ def _rect_distance(a: np.ndarray, b: np.ndarray) -> np.ndarray:
         foot = e0[:, None] + u[..., None] * ab[:, None]
         return np.linalg.norm(p[:, :, None] - foot, axis=-1).min((1, 2))
 
-    return np.minimum(vert_edge(a, b), vert_edge(b, a))
+    k = len(a)
+    d = vert_edge(np.concatenate([a, b]), np.concatenate([b, a]))  # both directions in one pass
+    return np.where(boxes_intersect(a, b), 0.0, np.minimum(d[:k], d[k:]))
 
 
 def idm_unroll(

@@ -3,7 +3,7 @@
 Pure functions. Candidates are simulated rear-axle states (C, F, STATE_DIM) at DT from now (the
 output of ``tracking.simulate_plans``); a window ``w`` scores frames [0, w] only (PDM_tb: w = t_b / DT,
 PDM_T: w = 80). Everything (collisions, TTC, area masks, DDC, progress end point, comfort) is
-restricted to the window. Multiplicative metrics NC x DAC x DDC, weighted EP (5), TTC (5), C (2),
+evaluated on the window's ego frames only. Multiplicative metrics NC x DAC x DDC, weighted EP (5), TTC (5), C (2),
 progress normalised jointly over the candidate set (spec §2.4): scores are only comparable within
 one call.
 
@@ -11,7 +11,10 @@ one call.
     res = score_candidates(states, Forecast.constant_velocity(obs, 81), ctx, window=40)   # (C,)
     res = score_against_futures(states, [f1, f2, ...], ctx, window=80)                   # (C, E)
 
-Deviations (documented choices): TTC offsets whose frame t + d falls past the window are skipped;
+Window and TTC: the ego is scored on frames [0, w] only; TTC's constant-velocity look-ahead from frame t
+compares with the forecast at t + d (d <= 0.9 s) and, like PDM (4 s proposals, 8 s forecast), uses forecast
+frames past w when the forecast has them (``ScorerConfig.ttc_past_window``; offsets past the forecast are
+skipped). Other documented choices: TTC extrapolates along the heading with the signed speed vx;
 the comfort accel/jerk window is min(n, 41) made odd (41 = PDM's n at 4 s); ignore lists are per
 candidate and seeded with ``collided_ids``; progress projections are clipped to the centerline.
 """
@@ -75,6 +78,7 @@ class ScorerConfig:
     static_penalty: float = 0.5  # NC for an at-fault hit of a static object
     ttc_offsets: tuple[int, ...] = (0, 3, 6, 9)  # [frames] CV ego extrapolation offsets (spec §2.3)
     ttc_min_speed: float = 5e-3  # [m/s] no TTC check below this ego speed
+    ttc_past_window: bool = True  # TTC at the window's last frames may look into forecast frames past it
     comfort: ComfortConfig = PDM_COMFORT
 
 
@@ -332,9 +336,12 @@ def _collisions(ego: _Ego, fc: Forecast, collided: set, cfg: ScorerConfig) -> di
         return out
     ids = np.array(fc.ids, dtype=object)[keep]
     is_agent = fc.is_agent[keep]
-    poses = fc.poses[keep, :n]  # (A, n, 3)
-    valid = fc.valid_mask[keep, :n]
-    speeds = fc.speeds[keep, :n]
+    # TTC looks up to max(offsets) frames past the window's last ego frame when the forecast has them
+    # (PDM scores 4 s proposals against 8 s of forecast, spec §2.3); NC uses frames [0, n) only.
+    nf = min(fc.num_frames, n + max(cfg.ttc_offsets)) if cfg.ttc_past_window else n
+    poses = fc.poses[keep, :nf]  # (A, nf, 3)
+    valid = fc.valid_mask[keep, :nf]
+    speeds = fc.speeds[keep, :nf]
     sizes = fc.sizes[keep]
     num_a = len(ids)
     a_x, a_y, a_h = poses[..., 0], poses[..., 1], poses[..., 2]  # (A, n)
@@ -346,13 +353,14 @@ def _collisions(ego: _Ego, fc: Forecast, collided: set, cfg: ScorerConfig) -> di
     types = np.array([x.value for x in COLLISION_TYPES], dtype=object)
 
     def hits_at(shift_x, shift_y, d):
-        """Colliding (c, a, t) of the ego at t shifted by (shift_x, shift_y) (C, n - d) vs the forecast at t + d."""
-        steps = n - d
+        """Colliding (c, a, t) of the ego at t shifted by (shift_x, shift_y) (C, steps) vs the forecast at t + d."""
+        steps = shift_x.shape[1]
         ex, ey = e_x[:, :steps] + shift_x, e_y[:, :steps] + shift_y  # (C, n - d)
         # coarse stage: agents near the circle around all candidates at each step
         mx, my = 0.5 * (ex.max(0) + ex.min(0)), 0.5 * (ey.max(0) + ey.min(0))  # (n - d,)
         spread = np.sqrt(((ex - mx) ** 2 + (ey - my) ** 2).max(0)) + ego.radius
-        near = close_pairs(mx, my, spread, a_x[:, d:], a_y[:, d:], a_radius) & valid[:, d:]  # (A, n - d)
+        near = close_pairs(mx, my, spread, a_x[:, d : d + steps], a_y[:, d : d + steps], a_radius)
+        near &= valid[:, d : d + steps]  # (A, steps)
         a, t = np.nonzero(near)
         close = close_pairs(ex[:, t], ey[:, t], ego.radius, a_x[a, t + d], a_y[a, t + d], a_radius[a, 0])  # (C, K)
         c, k = np.nonzero(close)
@@ -393,10 +401,11 @@ def _collisions(ego: _Ego, fc: Forecast, collided: set, cfg: ScorerConfig) -> di
     cos_h, sin_h = np.cos(ego.heading), np.sin(ego.heading)
     hits = []
     for j, d in enumerate(cfg.ttc_offsets):
-        if d >= n:
+        steps = min(n, nf - d)
+        if steps <= 0:
             continue
-        dist = (ego.speed * d * DT)[:, : n - d]
-        sx, sy = dist * cos_h[:, : n - d], dist * sin_h[:, : n - d]
+        dist = (ego.speed * d * DT)[:, :steps]
+        sx, sy = dist * cos_h[:, :steps], dist * sin_h[:, :steps]
         c, a, t = hits_at(sx, sy, d)
         ok = moving[c, t]  # no TTC check for a standing ego
         c, a, t = c[ok], a[ok], t[ok]

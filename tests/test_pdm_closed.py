@@ -132,4 +132,17 @@ def test_touching_agents_are_ignored_from_then_on():
     planner = PDMClosedPlanner()
     res = planner.plan(obs)
     assert "glued" in res.info["collided_ids"] and not res.emergency_brake
-    assert box_corners(np.zeros(2), 0.0, 1.0, 1.0).shape == (4, 2)
+
+
+def test_rect_distance_matches_shapely():
+    import shapely
+
+    from core.pdm_closed import _rect_distance
+
+    rng = np.random.default_rng(1)
+    n = 500
+    a = box_corners(rng.uniform(-8, 8, (n, 2)), rng.uniform(-3, 3, n), rng.uniform(1, 6, n), rng.uniform(1, 3, n))
+    b = box_corners(rng.uniform(-8, 8, (n, 2)), rng.uniform(-3, 3, n), rng.uniform(1, 6, n), rng.uniform(1, 3, n))
+    ref = shapely.distance(shapely.polygons(a), shapely.polygons(b))
+    assert (ref == 0).any() and (ref > 0).any()
+    np.testing.assert_allclose(_rect_distance(a, b), ref, atol=1e-9)

@@ -11,7 +11,7 @@ from core.comfort import comfort_checks
 from core.datatypes import DT, AgentType, StateIndex
 from core.forecast import Forecast, ForecastConfig
 from core.geometry import box_corners
-from core.scorer import NAMES, ScoringContext, score_against_futures, score_candidates, window_frames
+from core.scorer import NAMES, ScorerConfig, ScoringContext, score_against_futures, score_candidates, window_frames
 from tests.roads import centerline, ego_state, observation, straight_states, two_lane_road
 
 F = 41  # 4 s candidates
@@ -134,6 +134,16 @@ def test_window_ignores_a_collision_after_it():
     short = score_candidates(states, fc, ctx, window=window_frames(1.0))
     assert short.no_collision[0] == 1.0 and short.ttc[0] == 1.0 and short.multiple_lanes.shape == (1, 11)
     np.testing.assert_allclose(short.progress_raw, [10.0])
+
+
+def test_ttc_at_the_window_end_looks_into_the_forecast_past_it():
+    # at 5 m/s the front bumper is at 23.55 m at 3.9 s; 0.9 s of CV look-ahead (frame 48) reaches the car's rear
+    obs, ctx, fc = setup([("car", AgentType.VEHICLE, 30.0, 0.0, 0.0, 0.0)], frames=81)
+    states = const(5.0, frames=81)[None]
+    res = score_candidates(states, fc, ctx, window=40)
+    assert res.no_collision[0] == 1.0 and res.ttc[0] == 0.0 and res.ttc_step[0] == 39
+    strict = score_candidates(states, fc, ctx, window=40, cfg=ScorerConfig(ttc_past_window=False))
+    assert strict.ttc[0] == 1.0
 
 
 def test_explicit_future_changes_the_result():
