@@ -1,0 +1,476 @@
+"""The debugger's commands: ``run`` (closed loop + Rerun + viser panel), ``open`` (a saved .rrd), ``inspect``.
+
+    python -m coplanner_viz scenarios/merge.json               # = run: viewer (native or web) + panel
+    python -m coplanner_viz run scenarios/merge.json --headless --ticks 20 --save runs/merge.rrd
+    python -m coplanner_viz open runs/merge.rrd [--screenshot out.png]
+    python -m coplanner_viz inspect scenarios/merge.json [--headless]
+
+Servers bind to 127.0.0.1 unless --host says otherwise. Without DISPLAY / WAYLAND_DISPLAY the web
+viewer is served (its URL is printed); with one the native viewer opens. Ctrl-C ends serving;
+the recording is flushed and finalised in a ``finally``, so an interrupted run stays readable.
+"""
+
+from __future__ import annotations
+
+import argparse
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import rerun as rr
+
+from .errors import UserError
+
+DEFAULT_VIEWER_PORT = 9876
+DEFAULT_WEB_PORT = 9090
+DEFAULT_PANEL_PORT = 8080
+RUNS_DIR = Path("runs")
+
+
+# ------------------------------------------------------------------ argument parsing
+def _positive_int(name: str):
+    def parse(text: str) -> int:
+        try:
+            v = int(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"{name} must be an integer, got {text!r}") from None
+        if v < 1:
+            raise argparse.ArgumentTypeError(f"{name} must be >= 1, got {v}")
+        return v
+
+    return parse
+
+
+def _port(text: str) -> int:
+    try:
+        v = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"port must be an integer, got {text!r}") from None
+    if not 0 <= v <= 65535:
+        raise argparse.ArgumentTypeError(f"port must be in 0..65535, got {v}")
+    return v
+
+
+def _tb(text: str) -> float:
+    try:
+        v = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"tb must be a number of seconds, got {text!r}") from None
+    if not 1.0 <= v <= 6.0:
+        raise argparse.ArgumentTypeError(f"tb must be in [1, 6] s, got {v}")
+    return v
+
+
+def _add_server_options(p: argparse.ArgumentParser, panel: bool = True) -> None:
+    g = p.add_argument_group("servers (all bind to --host, 127.0.0.1 by default)")
+    g.add_argument(
+        "--host", default="127.0.0.1", help="address the viewer and panel bind to; 0.0.0.0 exposes them to the network"
+    )
+    g.add_argument("--viewer-port", type=_port, default=DEFAULT_VIEWER_PORT, help="gRPC port of the Rerun viewer")
+    g.add_argument(
+        "--web-port", type=_port, default=DEFAULT_WEB_PORT, help="HTTP port of the Rerun web viewer (headless machines)"
+    )
+    g.add_argument("--web", action="store_true", help="serve the web viewer even when a display is available")
+    if panel:
+        g.add_argument("--panel-port", type=_port, default=DEFAULT_PANEL_PORT, help="HTTP port of the viser panel")
+        g.add_argument("--no-panel", action="store_true", help="do not start the viser panel")
+
+
+def add_parser(subparsers) -> None:
+    from core.planners import PLANNER_NAMES
+
+    fmt = argparse.ArgumentDefaultsHelpFormatter
+    run = subparsers.add_parser(
+        "run",
+        help="run a planner closed-loop on a scenario and show it (Rerun + viser panel)",
+        description="Run a planner closed-loop on a scenario. Logs every tick (and every denoising step) to Rerun, "
+        "opens the viewer (native with a display, web otherwise; URL printed) and the viser panel, and keeps serving "
+        "until Ctrl-C. --headless only writes the recording and exits.",
+        formatter_class=fmt,
+    )
+    run.add_argument("scenario", help="scenario JSON file (e.g. scenarios/merge.json)")
+    g = run.add_argument_group("planner")
+    g.add_argument("--planner", default="coplanner", choices=PLANNER_NAMES, help="planner to run")
+    g.add_argument("--mode", default="nr", choices=("nr", "r"), help="agents: nr = log replay, r = reactive IDM")
+    g.add_argument(
+        "-K", "--K", dest="K", type=_positive_int("K"), default=3, help="anchors (shared short-term segments)"
+    )
+    g.add_argument("-N", "--N", dest="N", type=_positive_int("N"), default=3, help="branches per anchor")
+    g.add_argument("--tb", type=_tb, default=4.0, help="branching time t_b [s]")
+    g.add_argument(
+        "--steps", type=_positive_int("steps"), default=None, help="diffusion solver steps (default: the planner's)"
+    )
+    g.add_argument(
+        "--strategy", default="pivot", choices=("pivot", "direct", "regular"), help="branch sampling strategy"
+    )
+    g.add_argument("--aggregator", default="mean", choices=("mean", "min", "cvar"), help="aggregation over futures")
+    g.add_argument("--seed", type=int, default=0, help="sampling seed")
+    g.add_argument(
+        "--ticks", type=_positive_int("ticks"), default=None, help="closed-loop ticks (default: the whole log, <= 150)"
+    )
+    g.add_argument(
+        "--checkpoint", default=None, help="generator checkpoint folder (default: the shipped core/checkpoints)"
+    )
+    g = run.add_argument_group("recording")
+    g.add_argument(
+        "--save", type=Path, default=None, help="write the recording to this .rrd (panel re-runs: PATH.runN.rrd)"
+    )
+    g.add_argument(
+        "--headless", action="store_true", help="only write the recording (default runs/<scenario>.rrd) and exit"
+    )
+    g.add_argument("--no-denoise", action="store_true", help="do not log the denoising steps (smaller, faster)")
+    g.add_argument(
+        "--denoise-stride",
+        type=_positive_int("denoise-stride"),
+        default=1,
+        help="keep every n-th frame of a denoising state",
+    )
+    _add_server_options(run)
+    run.set_defaults(func=cmd_run)
+
+    op = subparsers.add_parser(
+        "open",
+        help="open a saved .rrd recording in the Rerun viewer",
+        description="Open a saved recording: the native viewer with a display, the web viewer (URL printed) without. "
+        "--screenshot renders it headless to a PNG and exits.",
+        formatter_class=fmt,
+    )
+    op.add_argument("path", type=Path, help="a .rrd file written by 'run'")
+    op.add_argument(
+        "--screenshot", type=Path, default=None, help="render headless to this PNG and exit (needs a Vulkan driver)"
+    )
+    op.add_argument("--window-size", default="1600x900", help="window size for --screenshot")
+    _add_server_options(op, panel=False)
+    op.set_defaults(func=cmd_open)
+
+    ins = subparsers.add_parser(
+        "inspect",
+        help="show a scenario without planning (map, logged tracks, metadata, warnings)",
+        description="Log a scenario without planning: map, every logged track over the 'frame' timeline, metadata "
+        "(family, recorded agent decisions) and validation warnings. The panel lists the scenarios of the file's "
+        "folder; switching loads the chosen one.",
+        formatter_class=fmt,
+    )
+    ins.add_argument("scenario", help="scenario JSON file")
+    ins.add_argument("--save", type=Path, default=None, help="write the recording to this .rrd")
+    ins.add_argument(
+        "--headless",
+        action="store_true",
+        help="only write the recording (default runs/<scenario>.inspect.rrd) and exit",
+    )
+    _add_server_options(ins)
+    ins.set_defaults(func=cmd_inspect)
+
+
+# ------------------------------------------------------------------ shared pieces
+def load(path: str | Path):
+    """Load a scenario; a missing or invalid file raises ScenarioError (one line, exit 2)."""
+    from core.scenario import ScenarioError, load_scene
+
+    p = Path(path)
+    if not p.is_file():
+        raise ScenarioError(f"{path}: no such scenario file")
+    return load_scene(p)
+
+
+def knobs_from_args(args):
+    from .panel import Knobs
+
+    return Knobs(
+        planner=args.planner,
+        mode=args.mode,
+        K=args.K,
+        N=args.N,
+        tb=args.tb,
+        steps=args.steps,
+        strategy=args.strategy,
+        aggregator=args.aggregator,
+        seed=args.seed,
+        ticks=args.ticks,
+        record_denoising=not args.no_denoise,
+        checkpoint=args.checkpoint,
+    )
+
+
+def focus_points(scene, ticks: int | None = None) -> np.ndarray:
+    """World points (M, 2) the bird's-eye view frames: the ego's logged path over the run."""
+    n = min(ticks or scene.num_ticks, scene.num_ticks)
+    return scene.ego.track.xy[scene.start_frame : scene.start_frame + n + 1]
+
+
+def run_path(save: Path, index: int) -> Path:
+    """The file of a session's index-th run: PATH for the first, PATH.runN.rrd after it."""
+    return save if index == 0 else save.with_name(f"{save.stem}.run{index}{save.suffix or '.rrd'}")
+
+
+def recording_factory(grpc_url: str | None, save: Path | None, ticks: int | None = None):
+    """factory(name, index, scene) -> RecordingStream streaming to the viewer and/or a file."""
+    from .blueprint import debugger_blueprint
+    from .logging import make_recording
+
+    def make(name: str, index: int, scene) -> rr.RecordingStream:
+        rec = make_recording(name)
+        sinks = []
+        if grpc_url:
+            sinks.append(rr.GrpcSink(grpc_url))
+        if save is not None:
+            sinks.append(rr.FileSink(str(run_path(save, index))))
+        if not sinks:
+            raise ValueError("recording_factory: needs a viewer URL or a file")
+        rec.set_sinks(*sinks, default_blueprint=debugger_blueprint(focus_points(scene, ticks)))
+        return rec
+
+    return make
+
+
+def _make_planner(name: str, **kw):
+    """core.planners.make_planner whose reset() (where CoPlanner loads its checkpoint) reports user errors."""
+    from core.planners import make_planner
+
+    try:
+        planner = make_planner(name, **kw)
+    except (ImportError, FileNotFoundError) as err:  # e.g. a planner module not in this build
+        raise UserError(f"planner {name!r} is not available: {err}") from None
+    reset = planner.reset
+
+    def checked_reset(scene):
+        try:
+            reset(scene)
+        except RuntimeError as err:
+            if type(err).__name__ == "CheckpointError":  # core.generator: missing / corrupt checkpoint
+                raise UserError(f"planner {name!r}: {err}") from None
+            raise
+
+    planner.reset = checked_reset
+    return planner
+
+
+def _prepare_save(path: Path) -> Path:
+    if path.suffix != ".rrd":
+        raise UserError(f"--save {path}: the recording file must end in .rrd")
+    try:
+        path.parent.mkdir(parents=True, exist_ok=True)
+    except OSError as err:
+        raise UserError(f"--save {path}: cannot create its folder: {err.strerror}") from None
+    return path
+
+
+def run_headless(scene, knobs, path: Path, denoise: bool = True, stride: int = 1, observers=()) -> tuple[int, float]:
+    """Closed loop straight into a file; returns (ticks, seconds). The file is finalised even on Ctrl-C."""
+    from .panel import Session
+
+    session = Session(
+        scene,
+        knobs,
+        recording_factory(None, path, knobs.ticks),
+        make_planner=_make_planner,
+        denoise=denoise,
+        denoise_stride=stride,
+    )
+    session.sim.observers.extend(observers)
+    t0 = time.perf_counter()
+    try:
+        session.run_to_end()
+    finally:
+        session.close()  # flush + footer: an interrupted run still reads back
+    return session.sim.tick, time.perf_counter() - t0
+
+
+# ------------------------------------------------------------------ commands
+def cmd_run(args) -> int:
+    scene = load(args.scenario)
+    knobs = knobs_from_args(args)
+    denoise = not args.no_denoise
+    if args.headless:
+        path = _prepare_save(args.save or RUNS_DIR / f"{Path(args.scenario).stem}.rrd")
+        ticks = 0
+        try:
+            ticks, secs = run_headless(scene, knobs, path, denoise, args.denoise_stride)
+        except KeyboardInterrupt:
+            print(f"interrupted; partial recording: {path}", file=sys.stderr)
+            return 130
+        print(f"{ticks} ticks in {secs:.1f} s; recording: {path}")
+        return 0
+    return _serve_run(args, scene, knobs, denoise)
+
+
+def _serve_run(args, scene, knobs, denoise: bool) -> int:
+    from core.scenario import load_scene
+
+    from .panel import Panel, Session
+    from .viewer import check_port_free, has_display, start_viewer
+
+    save = _prepare_save(args.save) if args.save else None
+    if not args.no_panel:
+        check_port_free(args.host, args.panel_port, "--panel-port")  # before starting anything
+    viewer = start_viewer(args.host, args.viewer_port, args.web_port, web=args.web or not has_display())
+    server = panel = session = None
+    try:
+        session = Session(
+            scene,
+            knobs,
+            recording_factory(viewer.grpc_url, save, knobs.ticks),
+            make_planner=_make_planner,
+            denoise=denoise,
+            denoise_stride=args.denoise_stride,
+        )
+        print(f"Rerun {'web ' if viewer.web else ''}viewer: {viewer.url}", flush=True)
+        if not args.no_panel:
+            server = _viser_server(args.host, args.panel_port)
+            folder = Path(args.scenario).parent
+            panel = Panel(
+                server,
+                session,
+                scenarios=sorted(folder.glob("*.json")),
+                load_scene=load_scene,
+                current=Path(args.scenario),
+            )
+            print(f"viser panel: http://{_shown(args.host)}:{server.get_port()}", flush=True)
+            panel.submit(panel._act, "run")
+        else:
+            session.run_to_end()
+        if save is not None:
+            print(f"recording: {save}", flush=True)
+        print("serving; press Ctrl-C to quit", flush=True)
+        while viewer.proc.poll() is None:
+            time.sleep(0.3)
+        return 0
+    except KeyboardInterrupt:
+        return 0
+    finally:
+        if panel is not None:
+            panel.close()
+        if session is not None:
+            session.close()
+        if server is not None:
+            server.stop()
+        viewer.stop()
+
+
+def _shown(host: str) -> str:
+    return "127.0.0.1" if host in ("0.0.0.0", "::") else host
+
+
+def _viser_server(host: str, port: int):
+    import viser
+
+    from .viewer import check_port_free
+
+    check_port_free(host, port, "--panel-port")  # viser would silently move to the next port
+    return viser.ViserServer(host=host, port=port, verbose=False)
+
+
+def check_rrd(path: Path) -> None:
+    """Raise UserError unless path is a readable Rerun recording."""
+    if not path.is_file():
+        raise UserError(f"{path}: no such recording")
+    try:
+        with open(path, "rb") as f:
+            head = f.read(4)
+    except OSError as err:
+        raise UserError(f"{path}: cannot read: {err.strerror}") from None
+    if head != b"RRF2":
+        raise UserError(f"{path}: not a Rerun recording (.rrd)")
+    try:
+        next(iter(rr.chunk.RrdReader(str(path)).stream().to_chunks()), None)
+    except Exception as err:
+        raise UserError(
+            f"{path}: unreadable recording: {str(err).splitlines()[0] if str(err) else type(err).__name__}"
+        ) from None
+
+
+def cmd_open(args) -> int:
+    from .viewer import free_port, has_display, start_viewer, viewer_binary
+
+    check_rrd(args.path)
+    if args.screenshot is not None:
+        args.screenshot.parent.mkdir(parents=True, exist_ok=True)
+        cmd = [viewer_binary(), str(args.path), "--headless", "--screenshot-to", str(args.screenshot)]
+        cmd += ["--window-size", args.window_size, "--bind", args.host, "--port", str(free_port(args.host))]
+        res = subprocess.run(cmd, capture_output=True, text=True)
+        if res.returncode != 0 or not args.screenshot.exists():
+            last = (res.stderr.strip().splitlines() or ["no output"])[-1]
+            raise UserError(
+                f"screenshot failed (exit {res.returncode}; a Vulkan driver such as mesa-vulkan-drivers is needed): {last}"
+            )
+        print(f"screenshot: {args.screenshot}")
+        return 0
+    viewer = start_viewer(
+        args.host, args.viewer_port, args.web_port, web=args.web or not has_display(), files=(str(args.path),)
+    )
+    try:
+        print(f"Rerun {'web ' if viewer.web else ''}viewer: {viewer.url}", flush=True)
+        print("serving; press Ctrl-C to quit", flush=True)
+        while viewer.proc.poll() is None:
+            time.sleep(0.3)
+    except KeyboardInterrupt:
+        pass
+    finally:
+        viewer.stop()
+    return 0
+
+
+def inspect_recording(scene, grpc_url: str | None, save: Path | None) -> rr.RecordingStream:
+    """Log one scenario for inspection into a new recording (viewer and/or file); returns it, finalised if file-only."""
+    from .blueprint import inspector_blueprint
+    from .logging import log_inspection, make_recording, scene_warnings
+
+    rec = make_recording(f"{scene.name} · inspect")
+    sinks = ([rr.GrpcSink(grpc_url)] if grpc_url else []) + ([rr.FileSink(str(save))] if save else [])
+    rec.set_sinks(*sinks, default_blueprint=inspector_blueprint(scene.ego.track.xy))
+    log_inspection(rec, scene, scene_warnings(scene))
+    rec.flush()
+    return rec
+
+
+def cmd_inspect(args) -> int:
+    from .viewer import has_display, start_viewer
+
+    scene = load(args.scenario)
+    if args.headless:
+        path = _prepare_save(args.save or RUNS_DIR / f"{Path(args.scenario).stem}.inspect.rrd")
+        inspect_recording(scene, None, path).disconnect()
+        print(f"recording: {path}")
+        return 0
+    from .panel import Panel
+
+    save = _prepare_save(args.save) if args.save else None
+    if not args.no_panel:
+        from .viewer import check_port_free
+
+        check_port_free(args.host, args.panel_port, "--panel-port")
+    viewer = start_viewer(args.host, args.viewer_port, args.web_port, web=args.web or not has_display())
+    server = panel = None
+    recs = [inspect_recording(scene, viewer.grpc_url, save)]
+    try:
+        print(f"Rerun {'web ' if viewer.web else ''}viewer: {viewer.url}", flush=True)
+        if not args.no_panel:
+            server = _viser_server(args.host, args.panel_port)
+
+            def switch(path: Path):
+                s = load(path)
+                recs.append(inspect_recording(s, viewer.grpc_url, None))
+                return s
+
+            folder = Path(args.scenario).parent
+            panel = Panel(
+                server, None, scenarios=sorted(folder.glob("*.json")), inspect_fn=switch, current=Path(args.scenario)
+            )
+            panel.draw_scene(scene)
+            print(f"viser panel: http://{_shown(args.host)}:{server.get_port()}", flush=True)
+        print("serving; press Ctrl-C to quit", flush=True)
+        while viewer.proc.poll() is None:
+            time.sleep(0.3)
+        return 0
+    except KeyboardInterrupt:
+        return 0
+    finally:
+        for r in recs:
+            r.disconnect()
+        if panel is not None:
+            panel.close()
+        if server is not None:
+            server.stop()
+        viewer.stop()

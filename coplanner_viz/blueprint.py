@@ -1,0 +1,101 @@
+"""The default Rerun layouts, built in one place: the debugger's and the scenario inspector's.
+
+Debugger first screen: the bird's-eye view (with a denoising tab and the run's info beside it) on the
+left; on the right the chosen plan's sub-scores over time, the candidate score table and the
+decision log. The time panel starts on the ``tick`` timeline.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import rerun.blueprint as rrb
+
+from . import entities as E
+
+
+def view_bounds(xy: np.ndarray, margin: float = 25.0, aspect: float = 1.6) -> rrb.VisualBounds2D:
+    """2D bounds around points (M, 2) [m] plus a margin, widened to the view's aspect ratio (w / h).
+
+    The 2D view's y axis points down; the map is drawn with y flipped (see ``world_transform``),
+    hence the negated y range.
+    """
+    lo, hi = xy.min(0) - margin, xy.max(0) + margin
+    w, h = hi - lo
+    if w / h < aspect:
+        lo[0], hi[0] = lo[0] - (h * aspect - w) / 2, hi[0] + (h * aspect - w) / 2
+    else:
+        lo[1], hi[1] = lo[1] - (w / aspect - h) / 2, hi[1] + (w / aspect - h) / 2
+    return rrb.VisualBounds2D(x_range=[float(lo[0]), float(hi[0])], y_range=[float(-hi[1]), float(-lo[1])])
+
+
+def _birds_eye(name: str, bounds, exclude_denoise: bool = True) -> rrb.Spatial2DView:
+    contents = ["+ world/**"]
+    if exclude_denoise:
+        contents.append(f"- {E.DENOISE}/**")
+    return rrb.Spatial2DView(origin="/", contents=contents, name=name, visual_bounds=bounds, background=(25, 25, 30))
+
+
+def debugger_blueprint(focus_xy: np.ndarray | None = None, active_tab: int = 0) -> rrb.Blueprint:
+    """Layout of a closed-loop run; focus_xy (M, 2) are world points the bird's-eye view should frame.
+
+    active_tab: 0 bird's-eye, 1 denoising, 2 scenario info.
+    """
+    bounds = view_bounds(np.asarray(focus_xy, float)) if focus_xy is not None and len(focus_xy) else None
+    world = rrb.Tabs(
+        _birds_eye("bird's-eye", bounds),
+        rrb.Spatial2DView(
+            origin="/",
+            contents=["+ world/map/**", f"+ {E.DENOISE}/**", f"+ {E.EGO_BOX}", f"+ {E.AGENTS}"],
+            name="denoising",
+            visual_bounds=bounds,
+            background=(25, 25, 30),
+        ),
+        rrb.TextDocumentView(origin=E.INFO, name="scenario"),
+        active_tab=active_tab,
+    )
+    right = rrb.Vertical(
+        rrb.Tabs(
+            rrb.TimeSeriesView(
+                origin=E.SERIES_PLAN, name="chosen plan sub-scores", axis_y=rrb.ScalarAxis(range=(-0.05, 1.05))
+            ),
+            rrb.TimeSeriesView(
+                origin=E.SERIES_PREFILTER, name="pre-filter per anchor", axis_y=rrb.ScalarAxis(range=(-0.05, 1.05))
+            ),
+            rrb.TimeSeriesView(origin=E.SERIES_TIMING, name="timing [ms]"),
+            rrb.TimeSeriesView(
+                origin="/", contents=[f"+ {E.SERIES_SPEED}", f"+ {E.SERIES_EMERGENCY}"], name="speed / brake"
+            ),
+            rrb.TextDocumentView(origin=E.METRICS_SUMMARY, name="metrics"),
+            active_tab=0,
+        ),
+        rrb.TextDocumentView(origin=E.SCORES_TABLE, name="candidate scores"),
+        rrb.TextLogView(origin=E.DECISIONS, name="decisions"),
+        row_shares=[1.0, 1.3, 0.8],
+    )
+    return rrb.Blueprint(
+        rrb.Horizontal(world, right, column_shares=[1.6, 1.0]),
+        rrb.TimePanel(timeline=E.TL_TICK, state="expanded"),
+        rrb.SelectionPanel(state="collapsed"),
+        rrb.BlueprintPanel(state="collapsed"),
+        collapse_panels=False,
+    )
+
+
+def inspector_blueprint(focus_xy: np.ndarray | None = None) -> rrb.Blueprint:
+    """Layout of the scenario inspector (``inspect``): map + tracks over ``frame``, metadata, warnings."""
+    bounds = view_bounds(np.asarray(focus_xy, float)) if focus_xy is not None and len(focus_xy) else None
+    return rrb.Blueprint(
+        rrb.Horizontal(
+            _birds_eye("scenario", bounds),
+            rrb.Vertical(
+                rrb.TextDocumentView(origin=E.INFO, name="metadata"),
+                rrb.TextLogView(origin=E.VALIDATION, name="validation"),
+                row_shares=[2.0, 1.0],
+            ),
+            column_shares=[1.8, 1.0],
+        ),
+        rrb.TimePanel(timeline=E.TL_FRAME, state="expanded"),
+        rrb.SelectionPanel(state="collapsed"),
+        rrb.BlueprintPanel(state="collapsed"),
+        collapse_panels=False,
+    )

@@ -1,0 +1,750 @@
+"""Log a closed-loop run (and every CoPlanner intermediate) to an explicit Rerun RecordingStream.
+
+One ``log_*`` function per entity family (paths and colours: ``entities``). Shapes follow the
+legend of ``core.datatypes``; all poses are world-frame [x, y, heading] in metres / radians.
+``RerunObserver`` subscribes to a ``core.simulator.Simulation`` and logs it tick by tick.
+Library code never touches Rerun's global recording: every function takes ``rec``.
+"""
+
+from __future__ import annotations
+
+import uuid
+from collections.abc import Callable, Iterable, Sequence
+from dataclasses import fields, is_dataclass
+from typing import Any
+
+import numpy as np
+import rerun as rr
+
+from core.datatypes import DT, AgentType, EgoSpec, Observation, PlanResult, Scene, StateIndex
+from core.geometry import box_corners, rear_axle_to_center
+from core.records import DenoiseStep, TickRecord
+from core.simulator import SimObserver
+
+from . import entities as E
+
+SCORE_COLUMNS = ("no_collision", "drivable", "direction", "progress", "ttc", "comfort", "total")
+
+
+# ------------------------------------------------------------------ recording and time
+def make_recording(name: str, recording_id: str | None = None) -> rr.RecordingStream:
+    """A new explicit recording of the debugger's application id, named e.g. "merge · pivot K3 N3 seed0"."""
+    rec = rr.RecordingStream(E.APP_ID, recording_id=recording_id or str(uuid.uuid4()))
+    rec.send_recording_name(name)
+    return rec
+
+
+def set_tick(rec: rr.RecordingStream, tick: int) -> None:
+    """Point ``tick`` and ``sim_time`` at a closed-loop tick and leave the denoising timelines."""
+    rec.set_time(E.TL_TICK, sequence=int(tick))
+    rec.set_time(E.TL_SIM_TIME, duration=float(tick) * DT)
+    rec.disable_timeline(E.TL_DENOISE_STEP)
+    rec.disable_timeline(E.TL_DENOISE_GLOBAL)
+
+
+# ------------------------------------------------------------------ geometry helpers
+def box_strips(xy: np.ndarray, heading: np.ndarray, length, width) -> np.ndarray:
+    """Closed heading-marked outlines (M, 7, 2) of boxes centred at xy (M, 2).
+
+    The strip runs front-centre -> FL -> RL -> RR -> FR -> front-centre -> centre: a closed box
+    with a line from the centre to the front bumper so the heading reads at a glance.
+    """
+    c = box_corners(xy, heading, length, width)  # (M, 4, 2) FL, RL, RR, FR
+    front = 0.5 * (c[:, 0] + c[:, 3])
+    return np.stack([front, c[:, 0], c[:, 1], c[:, 2], c[:, 3], front, np.asarray(xy, float)], 1)
+
+
+def _finite_strips(poses: np.ndarray, use: np.ndarray | None = None) -> tuple[list[np.ndarray], np.ndarray]:
+    """Split (M, T, >=2) into strips of xy, dropping non-finite points and rows with use[i] False.
+
+    Returns (strips, index of each strip's row).
+    """
+    strips, kept = [], []
+    for i, p in enumerate(poses):
+        if use is not None and not use[i]:
+            continue
+        ok = np.isfinite(p[:, :2]).all(-1)
+        if ok.sum() >= 2:
+            strips.append(np.ascontiguousarray(p[ok, :2], np.float32))
+            kept.append(i)
+    return strips, np.array(kept, int)
+
+
+def real_agents(agent_ids: Sequence[str], num: int) -> np.ndarray:
+    """(A,) bool: generated agent slots that hold an agent (the model pads to a fixed A with empty ids)."""
+    ids = list(agent_ids) + [""] * max(0, num - len(agent_ids))
+    mask = np.array([bool(i) for i in ids[:num]], bool)
+    mask[:1] = True  # slot 0 is the ego
+    return mask
+
+
+def _stride_index(n: int, stride: int) -> np.ndarray:
+    """Every stride-th frame of n, always keeping the last (decimation of denoising states)."""
+    idx = np.arange(0, n, max(1, stride))
+    return idx if idx[-1] == n - 1 else np.append(idx, n - 1)
+
+
+def _score_fields(res: Any) -> dict[str, np.ndarray]:
+    """Sub-score arrays of a core.scorer.ScoreResult (or any object with as_dict / attributes)."""
+    if res is None:
+        return {}
+    d = res.as_dict() if hasattr(res, "as_dict") else dict(vars(res))
+    return {k: np.asarray(d[k], float) for k in SCORE_COLUMNS if k in d}
+
+
+# ------------------------------------------------------------------ static: map, route, series styles
+def log_scene(rec: rr.RecordingStream, scene: Scene, info: dict[str, Any] | None = None) -> None:
+    """Map (lanes, boundaries, crosswalks, drivable areas, stop lines), route, metadata: all static."""
+    m = scene.map
+    lanes = list(m.lanes.values())
+    # the 2D view's y axis points down; flip it once here so the world frame reads as seen from above
+    rec.log(E.WORLD, rr.Transform3D(mat3x3=[[1, 0, 0], [0, -1, 0], [0, 0, 1]]), static=True)
+    rec.log(
+        E.MAP_LANES,
+        rr.LineStrips2D([ln.centerline for ln in lanes], colors=E.COLOR_LANE, radii=E.RADIUS_MAP * 0.5, draw_order=1),
+        rr.AnyValues(lane_id=[ln.id for ln in lanes], type=[ln.type for ln in lanes]),
+        static=True,
+    )
+    rec.log(
+        E.MAP_BOUNDARIES,
+        rr.LineStrips2D(
+            [b for ln in lanes for b in (ln.left_boundary, ln.right_boundary)],
+            colors=E.COLOR_BOUNDARY,
+            radii=E.RADIUS_MAP,
+            draw_order=0,
+        ),
+        static=True,
+    )
+    closed = lambda p: np.concatenate([p, p[:1]])  # noqa: E731
+    if m.crosswalks:
+        rec.log(
+            E.MAP_CROSSWALKS,
+            rr.LineStrips2D([closed(c.polygon) for c in m.crosswalks], colors=E.COLOR_CROSSWALK, radii=0.1),
+            static=True,
+        )
+    if m.drivable_areas:
+        rec.log(
+            E.MAP_DRIVABLE,
+            rr.LineStrips2D([closed(d.polygon) for d in m.drivable_areas], colors=E.COLOR_DRIVABLE, radii=0.08),
+            static=True,
+        )
+    if m.stop_lines:
+        rec.log(
+            E.MAP_STOP_LINES,
+            rr.LineStrips2D([s.points for s in m.stop_lines], colors=E.COLOR_STOP_LINE, radii=0.15),
+            static=True,
+        )
+    route = route_polyline(scene)
+    if route is not None:
+        rec.log(E.MAP_ROUTE, rr.LineStrips2D([route], colors=E.COLOR_ROUTE, radii=1.0, draw_order=0.5), static=True)
+    log_info(rec, scene, info or {})
+    log_series_styles(rec, int((info or {}).get("K", 3)))
+
+
+def route_polyline(scene: Scene) -> np.ndarray | None:
+    """(P, 2) the route's reference path (core.route), or the concatenated route centerlines."""
+    try:
+        from core.route import route_path
+
+        path = route_path(scene.map, scene.route)
+        return np.asarray(getattr(path, "points", path), float)[:, :2]
+    except Exception:  # a map the route builder rejects still shows its lanes
+        pts = [scene.map.lanes[i].centerline for i in scene.route if i in scene.map.lanes]
+        return np.concatenate(pts) if pts else None
+
+
+def log_info(rec: rr.RecordingStream, scene: Scene, info: dict[str, Any]) -> None:
+    """Scenario metadata and the run's knobs as a static markdown document."""
+    lines = [f"# {scene.name}", ""]
+    meta = {k: v for k, v in scene.metadata.items() if k != "name"}
+    rows = [*info.items(), *meta.items()]
+    if rows:
+        lines += ["| key | value |", "|---|---|"]
+        lines += [f"| {k} | {_md(v)} |" for k, v in rows]
+    lines += [
+        "",
+        f"{len(scene.agents)} agents, {scene.num_frames} frames, {scene.num_ticks} ticks, route: {', '.join(scene.route)}",
+    ]
+    rec.log(E.INFO, rr.TextDocument("\n".join(lines), media_type=rr.MediaType.MARKDOWN), static=True)
+
+
+def _md(v: Any) -> str:
+    s = str(v).replace("|", "/").replace("\n", " ")
+    return s if len(s) <= 160 else s[:157] + "..."
+
+
+def log_series_styles(rec: rr.RecordingStream, max_anchors: int = 3) -> None:
+    """Names and colours of the time series (static, so every tick's Scalars inherit them)."""
+    palette = {"total": (255, 215, 0), "no_collision": (230, 60, 60), "drivable": (120, 120, 255)}
+    for name in E.PLAN_SUB_SCORES:
+        rec.log(
+            E.plan_series_path(name), rr.SeriesLines(names=name, colors=palette.get(name, (180, 180, 180))), static=True
+        )
+    for k in range(max_anchors):
+        rec.log(E.prefilter_series_path(k), rr.SeriesLines(names=f"anchor {k}", colors=E.anchor_color(k)), static=True)
+    rec.log(E.SERIES_EMERGENCY, rr.SeriesLines(names="emergency brake", colors=E.COLOR_EMERGENCY), static=True)
+    rec.log(E.SERIES_SPEED, rr.SeriesLines(names="ego speed [m/s]", colors=E.COLOR_EGO), static=True)
+
+
+# ------------------------------------------------------------------ per tick: world state
+def log_lights(rec: rr.RecordingStream, scene: Scene, lights: dict) -> None:
+    """Light-controlled lanes (centerlines) coloured by their state at this tick."""
+    lanes = [(lid, s) for lid, s in lights.items() if lid in scene.map.lanes]
+    if not lanes:
+        return
+    states = [getattr(s, "value", str(s)) for _, s in lanes]
+    rec.log(
+        E.LIGHTS,
+        rr.LineStrips2D(
+            [scene.map.lanes[lid].centerline for lid, _ in lanes],
+            colors=[E.LIGHT_COLORS.get(s, E.LIGHT_COLORS["unknown"]) for s in states],
+            radii=0.35,
+            draw_order=2,
+        ),
+        rr.AnyValues(lane_id=[lid for lid, _ in lanes], light=states),
+    )
+
+
+def log_agents(
+    rec: rr.RecordingStream,
+    ids: Sequence[str],
+    types: Sequence[AgentType],
+    sizes: np.ndarray,
+    xy: np.ndarray,
+    heading: np.ndarray,
+    velocity: np.ndarray,
+    valid: np.ndarray | None = None,
+) -> None:
+    """Agent boxes: sizes (A, 2) [length, width], xy (A, 2), heading (A,), velocity (A, 2); labels = ids."""
+    keep = np.ones(len(ids), bool) if valid is None else np.asarray(valid, bool)
+    if len(ids) == 0 or not keep.any():
+        rec.log(E.AGENTS, rr.Clear(recursive=False))
+        return
+    idx = np.flatnonzero(keep)
+    tv = [getattr(types[i], "value", str(types[i])) for i in idx]
+    strips = box_strips(xy[idx], heading[idx], sizes[idx, 0], sizes[idx, 1])
+    rec.log(
+        E.AGENTS,
+        rr.LineStrips2D(
+            strips,
+            colors=[E.AGENT_COLORS.get(t, E.AGENT_COLORS["vehicle"]) for t in tv],
+            radii=0.1,
+            labels=[ids[i] for i in idx],
+            show_labels=True,
+            draw_order=5,
+        ),
+        rr.AnyValues(id=[ids[i] for i in idx], type=tv, speed=np.hypot(velocity[idx, 0], velocity[idx, 1])),
+    )
+
+
+def log_ego(rec: rr.RecordingStream, state: np.ndarray, spec: EgoSpec, driven: np.ndarray | None = None) -> None:
+    """Ego box from a rear-axle state (STATE_DIM,), and the driven rear-axle path (n, >=2) so far."""
+    h = float(state[StateIndex.HEADING])
+    centre = rear_axle_to_center(state[:2], h, spec.rear_axle_to_center)
+    rec.log(
+        E.EGO_BOX,
+        rr.LineStrips2D(
+            box_strips(centre[None], np.array([h]), spec.length, spec.width),
+            colors=E.COLOR_EGO,
+            radii=0.15,
+            draw_order=6,
+        ),
+        rr.AnyValues(speed=[float(state[StateIndex.VX])], accel=[float(state[StateIndex.AX])], heading=[h]),
+    )
+    if driven is not None and len(driven) >= 2:
+        rec.log(
+            E.EGO_DRIVEN, rr.LineStrips2D([np.asarray(driven)[:, :2]], colors=E.COLOR_DRIVEN, radii=0.2, draw_order=4)
+        )
+    rec.log(E.SERIES_SPEED, rr.Scalars(float(state[StateIndex.VX])))
+
+
+def log_plan(
+    rec: rr.RecordingStream, plan: PlanResult, chosen: tuple[int, int] | None = None, score: float = np.nan
+) -> None:
+    """The planner's output trajectory (T + 1, 3) and its emergency-brake flag."""
+    traj = np.asarray(plan.trajectory, float)
+    color = E.COLOR_EMERGENCY if plan.emergency_brake else E.COLOR_PLAN
+    k, n = chosen if chosen is not None else (-1, -1)
+    rec.log(
+        E.PLAN,
+        rr.LineStrips2D([traj[:, :2]], colors=color, radii=0.3, draw_order=7),
+        rr.AnyValues(
+            anchor=[k],
+            branch=[n],
+            score=[score],
+            emergency_brake=[bool(plan.emergency_brake)],
+            reason=[plan.reason or ""],
+        ),
+    )
+    rec.log(E.SERIES_EMERGENCY, rr.Scalars(1.0 if plan.emergency_brake else 0.0))
+
+
+# ------------------------------------------------------------------ per tick: CoPlanner intermediates
+def log_anchors(rec: rr.RecordingStream, record: TickRecord) -> None:
+    """K x A shared segments (K, A, tb + 1, 3) in one entity: colour per anchor, grey if dropped; ego thicker."""
+    anchors = np.asarray(record.anchors, float)
+    if anchors.ndim != 4 or anchors.shape[0] == 0:
+        rec.log(E.ANCHORS, rr.Clear(recursive=False))
+        return
+    K, A = anchors.shape[:2]
+    real = real_agents(record.agent_ids, A)
+    strips, kept_idx = _finite_strips(anchors.reshape(K * A, *anchors.shape[2:]), np.tile(real, K))
+    k_of, a_of = kept_idx // A, kept_idx % A
+    kept = np.asarray(record.kept, bool) if record.kept is not None else np.ones(K, bool)
+    colors = [E.anchor_color(int(k)) if kept[k] else E.COLOR_DROPPED for k in k_of]
+    radii = np.where(a_of == 0, E.RADIUS_EGO * 1.6, E.RADIUS_AGENT * 2)
+    ids = list(record.agent_ids)
+    rec.log(
+        E.ANCHORS,
+        rr.LineStrips2D(strips, colors=colors, radii=radii, draw_order=8),
+        rr.AnyValues(anchor=k_of, agent=[ids[a] if a < len(ids) else str(a) for a in a_of], kept=kept[k_of]),
+    )
+
+
+def log_branches(rec: rr.RecordingStream, record: TickRecord, clear_up_to: int = 0) -> None:
+    """Branches (K, N, A, T + 1, 3): one entity per anchor k holding its N x A strips (per-strip colours).
+
+    Anchors k >= K up to ``clear_up_to`` (left over from an earlier tick with more anchors) are cleared.
+    """
+    branches = np.asarray(record.branches, float) if record.branches is not None else np.zeros((0,))
+    K = branches.shape[0] if branches.ndim == 5 else 0
+    ids = list(record.agent_ids)
+    for k in range(K):
+        N, A = branches.shape[1:3]
+        real = real_agents(record.agent_ids, A)
+        strips, kept_idx = _finite_strips(branches[k].reshape(N * A, *branches.shape[3:]), np.tile(real, N))
+        if not strips:
+            rec.log(E.branch_path(k), rr.Clear(recursive=False))
+            continue
+        n_of, a_of = kept_idx // A, kept_idx % A
+        base = np.array(E.anchor_color(k), float)
+        # shade branch n a little so the N futures of one anchor stay distinguishable
+        shade = 1.0 - 0.45 * n_of / max(N - 1, 1)
+        colors = np.concatenate([base[None, :3] * shade[:, None], np.where(a_of == 0, 255, 150)[:, None]], 1)
+        rec.log(
+            E.branch_path(k),
+            rr.LineStrips2D(
+                strips,
+                colors=colors.astype(np.uint8),
+                radii=np.where(a_of == 0, E.RADIUS_EGO, E.RADIUS_AGENT),
+                draw_order=3,
+            ),
+            rr.AnyValues(
+                anchor=np.full(len(kept_idx), k), branch=n_of, agent=[ids[a] if a < len(ids) else str(a) for a in a_of]
+            ),
+        )
+    for k in range(K, clear_up_to):
+        rec.log(E.branch_path(k), rr.Clear(recursive=False))
+
+
+def group_sub_scores(record: TickRecord) -> dict[tuple[int, int], dict[str, float]]:
+    """(k, n) -> mean over the group's futures of each sub-score of candidate n of kept group k."""
+    out = {}
+    for k, res in enumerate(record.scores or ()):
+        f = _score_fields(res)
+        if not f:
+            continue
+        for n in range(f["total"].shape[0]):
+            out[(k, n)] = {name: float(np.mean(v[n])) for name, v in f.items()}
+    return out
+
+
+def log_candidates(rec: rr.RecordingStream, record: TickRecord) -> None:
+    """The K x N tracked ego candidates (K, N, T + 1, STATE_DIM), coloured by aggregate score, hover = sub-scores."""
+    cand = np.asarray(record.candidates, float) if record.candidates is not None else np.zeros((0,))
+    if cand.ndim != 4 or cand.shape[0] == 0:
+        rec.log(E.CANDIDATES, rr.Clear(recursive=False))
+        return
+    K, N = cand.shape[:2]
+    strips, kept_idx = _finite_strips(cand.reshape(K * N, *cand.shape[2:]))
+    if not strips:
+        rec.log(E.CANDIDATES, rr.Clear(recursive=False))
+        return
+    k_of, n_of = kept_idx // N, kept_idx % N
+    agg = np.asarray(record.aggregate, float).reshape(K, N) if record.aggregate is not None else np.full((K, N), np.nan)
+    subs = group_sub_scores(record)
+    hover = {c: [subs.get((int(k), int(n)), {}).get(c, np.nan) for k, n in zip(k_of, n_of)] for c in SCORE_COLUMNS}
+    rec.log(
+        E.CANDIDATES,
+        rr.LineStrips2D(
+            strips, colors=[E.score_color(agg[k, n]) for k, n in zip(k_of, n_of)], radii=0.12, draw_order=6.5
+        ),
+        rr.AnyValues(anchor=k_of, branch=n_of, aggregate=agg[k_of, n_of], **{f"mean_{c}": v for c, v in hover.items()}),
+    )
+
+
+def scores_markdown(record: TickRecord) -> str:
+    """Markdown: the pre-filter per anchor, then every candidate x future sub-score and the aggregate."""
+    cfg = record.config or {}
+    lines = [
+        f"**strategy** {cfg.get('strategy', '?')} · **aggregator** {cfg.get('aggregator', '?')} · "
+        f"K={cfg.get('K', '?')} N={cfg.get('N', '?')} t_b={cfg.get('tb', '?')} s · steps={cfg.get('steps', '?')}",
+        "",
+    ]
+    if record.emergency_brake:
+        lines += [f"**EMERGENCY BRAKE**: {record.reason or 'no reason given'}", ""]
+    pre = _score_fields(record.prefilter)
+    if pre:
+        lines += ["### pre-filter over [0, t_b]", "", "| anchor | kept | " + " | ".join(SCORE_COLUMNS) + " |"]
+        lines += ["|---" * (len(SCORE_COLUMNS) + 2) + "|"]
+        kept = np.asarray(record.kept, bool)
+        for k in range(len(pre["total"])):
+            vals = " | ".join(f"{pre[c][k]:.2f}" for c in SCORE_COLUMNS if c in pre)
+            lines.append(f"| {k} | {'yes' if kept[k] else 'no'} | {vals} |")
+        lines.append("")
+    agg = np.asarray(record.aggregate, float) if record.aggregate is not None else None
+    lines += ["### candidates x futures over [0, T]", "", "| k | cand | future | " + " | ".join(SCORE_COLUMNS) + " |"]
+    lines += ["|---" * (len(SCORE_COLUMNS) + 3) + "|"]
+    for k, res in enumerate(record.scores or ()):
+        f = _score_fields(res)
+        if not f:
+            continue
+        for n in range(f["total"].shape[0]):
+            chosen = record.chosen is not None and tuple(record.chosen) == (k, n)
+            for m in range(f["total"].shape[1]):
+                vals = " | ".join(f"{f[c][n, m]:.2f}" for c in SCORE_COLUMNS if c in f)
+                lines.append(f"| {k} | {n} | {m} | {vals} |")
+            a = agg[k, n] if agg is not None and agg.ndim == 2 else np.nan
+            mark = " **chosen**" if chosen else ""
+            lines.append(
+                f"| {k} | {n} | **{cfg.get('aggregator', 'agg')}** | "
+                + " | " * (len(SCORE_COLUMNS) - 1)
+                + f"**{a:.3f}**{mark} |"
+            )
+    return "\n".join(lines)
+
+
+def log_scores(rec: rr.RecordingStream, record: TickRecord) -> None:
+    """Pre-filter scores (series + hover), the candidate table, and the chosen candidate's sub-scores as series."""
+    pre = _score_fields(record.prefilter)
+    if pre:
+        K = len(pre["total"])
+        rec.log(E.SCORES_PREFILTER, rr.AnyValues(anchor=np.arange(K), kept=np.asarray(record.kept, bool), **pre))
+        for k in range(K):
+            rec.log(E.prefilter_series_path(k), rr.Scalars(float(pre["total"][k])))
+    rec.log(E.SCORES_TABLE, rr.TextDocument(scores_markdown(record), media_type=rr.MediaType.MARKDOWN))
+    if record.chosen is not None:
+        chosen = group_sub_scores(record).get(tuple(record.chosen), {})
+        for name in E.PLAN_SUB_SCORES:
+            if name in chosen:
+                rec.log(E.plan_series_path(name), rr.Scalars(chosen[name]))
+    for stage, ms in (record.timings_ms or {}).items():
+        rec.log(E.timing_path(stage), rr.Scalars(float(ms)))
+
+
+def decision_line(tick: int, record: TickRecord) -> str:
+    """One line for the decision log, e.g. "tick 12: kept anchors 0,2; chose group 2 candidate 1 (0.93)"."""
+    kept = [str(k) for k in np.flatnonzero(np.asarray(record.kept, bool))] if record.kept is not None else []
+    parts = [f"tick {tick}: kept anchors {','.join(kept) or 'none'}"]
+    if record.chosen is not None:
+        k, n = record.chosen
+        agg = np.asarray(record.aggregate, float)
+        parts.append(f"chose group {k} candidate {n} ({agg[k, n]:.2f})")
+    if record.emergency_brake:
+        parts.append(f"EMERGENCY BRAKE: {record.reason or 'no reason given'}")
+    elif record.reason:
+        parts.append(record.reason)
+    if record.timings_ms:
+        parts.append(f"{sum(record.timings_ms.values()):.0f} ms")
+    return "; ".join(parts)
+
+
+def log_denoise_step(
+    rec: rr.RecordingStream, step: DenoiseStep, global_index: int, stride: int = 1, agent_ids: Sequence[str] = ()
+) -> None:
+    """Every sample's noisy state and x0 estimate (B, A, T', 3) at one reverse step, one entity each.
+
+    Logged on ``denoise_step`` (within the tick) and ``denoise_global`` (the run's running index);
+    ``stride`` keeps every stride-th frame (plus the last) to bound the recording's size.
+    """
+    rec.set_time(E.TL_DENOISE_STEP, sequence=int(step.step))
+    rec.set_time(E.TL_DENOISE_GLOBAL, sequence=int(global_index))
+    for which, x in (("x_t", step.x_t), ("x0", step.x0)):
+        x = np.asarray(x, np.float32)
+        B, A, T = x.shape[:3]
+        flat = x.reshape(B * A, T, x.shape[-1])[:, _stride_index(T, stride)]
+        use = np.tile(real_agents(agent_ids, A), B) if agent_ids else None
+        strips, kept_idx = _finite_strips(flat, use)
+        if not strips:
+            continue
+        b_of, a_of = kept_idx // A, kept_idx % A
+        alpha = np.where(a_of == 0, 230, 110)
+        colors = np.array([E.anchor_color(int(b) % len(E.ANCHOR_PALETTE)) for b in b_of], np.uint8)
+        colors[:, 3] = alpha
+        rec.log(
+            E.denoise_path(step.stage, which),
+            rr.LineStrips2D(
+                strips, colors=colors, radii=np.where(a_of == 0, 0.15, 0.06), draw_order=9 if which == "x0" else 2
+            ),
+            rr.AnyValues(sample=b_of, agent_slot=a_of, step=[step.step], h=[step.h], sigma=[step.sigma]),
+        )
+
+
+def log_tick_record(
+    rec: rr.RecordingStream,
+    tick: int,
+    record: TickRecord,
+    denoise: bool = True,
+    global_start: int = 0,
+    stride: int = 1,
+    clear_up_to: int = 0,
+) -> int:
+    """Everything of one CoPlanner tick; returns how many denoising steps were logged."""
+    log_anchors(rec, record)
+    log_branches(rec, record, clear_up_to=clear_up_to)
+    log_candidates(rec, record)
+    log_scores(rec, record)
+    level = rr.TextLogLevel.WARN if record.emergency_brake else rr.TextLogLevel.INFO
+    rec.log(E.DECISIONS, rr.TextLog(decision_line(tick, record), level=level))
+    n = 0
+    if denoise:
+        for i, step in enumerate(record.denoise):
+            log_denoise_step(rec, step, global_start + i, stride, record.agent_ids)
+            n += 1
+        set_tick(rec, tick)  # leave the denoising timelines
+    return n
+
+
+def log_tick(
+    rec: rr.RecordingStream,
+    tick: int,
+    scene: Scene,
+    obs: Observation,
+    plan: PlanResult,
+    driven: np.ndarray | None = None,
+    **kw,
+) -> int:
+    """World state at a tick (lights, agents, ego, driven path), the plan, and the TickRecord if there is one."""
+    set_tick(rec, tick)
+    log_lights(rec, scene, obs.traffic_lights)
+    ag = obs.agents
+    log_agents(rec, ag.ids, ag.types, ag.sizes, ag.xy[-1], ag.heading[-1], ag.velocity[-1], ag.valid[-1])
+    log_ego(rec, obs.ego_state, obs.ego_spec, driven)
+    record = plan.info.get("record") if isinstance(plan.info, dict) else None
+    if isinstance(record, TickRecord):
+        chosen = record.chosen
+        score = float(np.asarray(record.aggregate, float)[chosen]) if chosen is not None else np.nan
+        log_plan(rec, plan, chosen, score)
+        return log_tick_record(rec, tick, record, **kw)
+    log_plan(rec, plan)
+    rec.log(
+        E.DECISIONS,
+        rr.TextLog(f"tick {tick}: {plan.reason or 'planned'}" + (" (EMERGENCY BRAKE)" if plan.emergency_brake else "")),
+    )
+    return 0
+
+
+def log_metrics(rec: rr.RecordingStream, tick: int, metrics: Any, table: bool = True) -> None:
+    """Closed-loop metrics at a tick: Scalars metrics/{name} (+ metrics/score) and, with table, a markdown summary.
+
+    metrics: a core.metrics.MetricsResult (metrics dict, score, details) or any dict of numbers.
+    """
+    if hasattr(metrics, "metrics") and hasattr(metrics, "score"):
+        values = {"score": metrics.score, **metrics.metrics}
+        details = dict(_flatten(getattr(metrics, "details", {}) or {}))
+    else:
+        values, details = dict(_flatten(metrics)), {}
+    set_tick(rec, tick)
+    lines = [f"closed-loop metrics after tick {tick}", "", "| metric | value |", "|---|---|"]
+    for name, v in values.items():
+        if isinstance(v, (bool, int, float, np.floating, np.integer)) and np.isfinite(float(v)):
+            rec.log(E.metric_path(name), rr.Scalars(float(v)))
+            lines.append(f"| {name} | {float(v):.4g} |")
+    if table:
+        if details:
+            lines += ["", "| detail | value |", "|---|---|"] + [f"| {k} | {_md(v)} |" for k, v in details.items()]
+        rec.log(E.METRICS_SUMMARY, rr.TextDocument("\n".join(lines), media_type=rr.MediaType.MARKDOWN))
+
+
+def truncate_log(log, ticks: int):
+    """The first ``ticks`` ticks of a SimLog (frames 0..ticks), for metrics over time."""
+    from dataclasses import replace
+
+    a, f = log.agents, ticks + 1
+    agents = replace(a, xy=a.xy[:f], heading=a.heading[:f], velocity=a.velocity[:f], valid=a.valid[:f])
+    return replace(
+        log,
+        ego_states=log.ego_states[:f],
+        agents=agents,
+        plans=log.plans[:ticks],
+        lights=log.lights[:f],
+        tick_wall_s=log.tick_wall_s[:ticks],
+    )
+
+
+def log_metrics_over_time(rec: rr.RecordingStream, log, compute: Callable, every: int = 10) -> Any:
+    """Metrics of the run's prefixes every ``every`` ticks (a time series) and of the whole run (with the table)."""
+    n = log.num_ticks
+    for t in range(every, n, every):
+        try:
+            log_metrics(rec, t, compute(truncate_log(log, t)), table=False)
+        except ValueError:  # a prefix too short for some metric
+            continue
+    final = compute(log)
+    log_metrics(rec, n, final)
+    return final
+
+
+def _flatten(obj: Any, prefix: str = "") -> Iterable[tuple[str, Any]]:
+    if is_dataclass(obj) and not isinstance(obj, type):
+        obj = {f.name: getattr(obj, f.name) for f in fields(obj)}
+    elif hasattr(obj, "as_dict"):
+        obj = obj.as_dict()
+    if isinstance(obj, dict):
+        for k, v in obj.items():
+            yield from _flatten(v, f"{prefix}{k}/" if isinstance(v, dict) else f"{prefix}{k}")
+    elif isinstance(obj, np.ndarray) and obj.size == 1:
+        yield prefix.rstrip("/"), obj.item()
+    else:
+        yield prefix.rstrip("/"), obj
+
+
+# ------------------------------------------------------------------ the observer
+class RerunObserver(SimObserver):
+    """Logs a Simulation as it runs: the map once, then every tick (and every denoising step).
+
+    denoise: log the denoising steps (off: ``--no-denoise``); denoise_stride: keep every n-th frame
+    of a denoising state; metrics: compute core.metrics on the finished run when that module exists.
+    """
+
+    def __init__(
+        self,
+        rec: rr.RecordingStream,
+        info: dict[str, Any] | None = None,
+        denoise: bool = True,
+        denoise_stride: int = 1,
+        metrics: bool = True,
+        metrics_every: int = 25,
+    ):
+        self.rec = rec
+        self.metrics_every = metrics_every
+        self.result = None  # the final core.metrics result once the run ended
+        self.info = info or {}
+        self.denoise = denoise
+        self.denoise_stride = denoise_stride
+        self.metrics = metrics
+        self.global_step = 0
+        self.ticks_logged = 0
+        self.max_k = 0
+        self._scene_logged = False
+
+    def on_start(self, sim) -> None:
+        if not self._scene_logged:  # reset() of the same run: the map is already there
+            log_scene(self.rec, sim.scene, self.info)
+            self._scene_logged = True
+
+    def on_plan(self, sim, tick: int, obs: Observation, plan: PlanResult, wall_s: float) -> None:
+        driven = sim.ego_states()[:, :2]
+        self.global_step += log_tick(
+            self.rec,
+            tick,
+            sim.scene,
+            obs,
+            plan,
+            driven,
+            denoise=self.denoise,
+            global_start=self.global_step,
+            stride=self.denoise_stride,
+            clear_up_to=self.max_k,
+        )
+        rec = plan.info.get("record") if isinstance(plan.info, dict) else None
+        if isinstance(rec, TickRecord) and rec.branches is not None and np.ndim(rec.branches) == 5:
+            self.max_k = max(self.max_k, int(np.shape(rec.branches)[0]))
+        self.rec.log(E.timing_path("total"), rr.Scalars(wall_s * 1e3))
+        self.ticks_logged += 1
+
+    def on_end(self, sim, log) -> None:
+        if not self.metrics:
+            return
+        try:
+            from core.metrics import compute_metrics
+        except ImportError:
+            return  # the metrics module has not landed in this build
+        try:
+            self.result = log_metrics_over_time(self.rec, log, compute_metrics, self.metrics_every)
+        except Exception as err:  # a metric failure must not lose the recording
+            set_tick(self.rec, sim.tick)
+            self.rec.log(E.DECISIONS, rr.TextLog(f"metrics failed: {err}", level=rr.TextLogLevel.ERROR))
+
+
+# ------------------------------------------------------------------ the scenario inspector
+def scene_warnings(scene: Scene) -> list[str]:
+    """Cheap plausibility checks of a loaded scenario (the loader already rejected invalid files)."""
+    import shapely
+
+    out = []
+    start = scene.start_frame
+    if scene.num_ticks < 150:
+        out.append(f"log supports {scene.num_ticks} ticks (< 150 = 15 s)")
+    drivable = scene.map.drivable_union
+    ego0 = scene.ego.track.xy[start]
+    if not drivable.contains(shapely.Point(*ego0)):
+        out.append(f"ego starts off the drivable area at ({ego0[0]:.1f}, {ego0[1]:.1f})")
+    route_union = shapely.union_all([scene.map.lanes[i].polygon for i in scene.route])
+    if route_union.distance(shapely.Point(*ego0)) > 2.0:
+        out.append("ego starts more than 2 m away from its route lanes")
+    for a in scene.agents:
+        tr = a.track
+        if not tr.valid[start]:
+            continue
+        if a.type.is_dynamic and a.type is AgentType.VEHICLE and not drivable.contains(shapely.Point(*tr.xy[start])):
+            out.append(f"agent {a.id}: vehicle starts off the drivable area")
+        ok = tr.valid[1:] & tr.valid[:-1]
+        if ok.any():
+            implied = np.hypot(*np.diff(tr.xy, axis=0).T) / scene.dt
+            jump = np.abs(implied - tr.speed[1:])[ok]
+            if jump.max() > 5.0:
+                out.append(f"agent {a.id}: positions and velocities disagree by {jump.max():.1f} m/s")
+        if tr.valid.sum() < 0.5 * tr.num_frames:
+            out.append(f"agent {a.id}: valid in only {tr.valid.sum()} of {tr.num_frames} frames")
+    return out
+
+
+def log_inspection(rec: rr.RecordingStream, scene: Scene, warnings: Sequence[str] = ()) -> None:
+    """A scenario without planning: static map and tracks, every object per ``frame``, metadata, warnings."""
+    info = {"family": scene.metadata.get("family", "-"), "start_frame": scene.start_frame}
+    log_scene(rec, scene, info)
+    everyone = [scene.ego, *scene.agents]
+    strips = [a.track.xy[a.track.valid] for a in everyone]
+    keep = [i for i, s in enumerate(strips) if len(s) >= 2]
+    rec.log(
+        E.TRACKS,
+        rr.LineStrips2D(
+            [strips[i] for i in keep],
+            colors=[E.COLOR_EGO if i == 0 else E.COLOR_TRACK for i in keep],
+            radii=0.1,
+            draw_order=1.5,
+        ),
+        rr.AnyValues(id=[everyone[i].id for i in keep], type=[everyone[i].type.value for i in keep]),
+        static=True,
+    )
+    for w in warnings:
+        rec.log(E.VALIDATION, rr.TextLog(w, level=rr.TextLogLevel.WARN), static=False)
+    if not warnings:
+        rec.log(E.VALIDATION, rr.TextLog("no validation warnings", level=rr.TextLogLevel.INFO))
+    ids = tuple(a.id for a in scene.agents)
+    types = tuple(a.type for a in scene.agents)
+    sizes = np.array([[a.length, a.width] for a in scene.agents]).reshape(-1, 2)
+    spec = scene.ego_spec
+    for f in range(scene.num_frames):
+        rec.set_time(E.TL_FRAME, sequence=f)
+        log_lights(rec, scene, scene.light_states(f))
+        if ids:
+            log_agents(
+                rec,
+                ids,
+                types,
+                sizes,
+                np.stack([a.track.xy[f] for a in scene.agents]),
+                np.array([a.track.heading[f] for a in scene.agents]),
+                np.stack([a.track.velocity[f] for a in scene.agents]),
+                np.array([a.track.valid[f] for a in scene.agents]),
+            )
+        e = scene.ego.track
+        rec.log(
+            E.EGO_BOX,
+            rr.LineStrips2D(
+                box_strips(e.xy[f][None], e.heading[f : f + 1], spec.length, spec.width), colors=E.COLOR_EGO, radii=0.15
+            ),
+        )
+    rec.disable_timeline(E.TL_FRAME)

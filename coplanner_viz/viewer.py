@@ -1,0 +1,152 @@
+"""Start and stop the bundled Rerun viewer binary ourselves, bound to 127.0.0.1 unless told otherwise.
+
+``rr.serve_*`` and ``ViewerClient.spawn`` bind 0.0.0.0, so the debugger never uses them: it runs
+``rerun_cli/rerun`` (the native viewer, or ``--serve-web`` on a machine without a display) with
+``--bind HOST`` and streams to its gRPC proxy.
+"""
+
+from __future__ import annotations
+
+import os
+import shutil
+import socket
+import subprocess
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from urllib.parse import quote
+
+from .errors import UserError
+
+
+def has_display() -> bool:
+    return bool(os.environ.get("DISPLAY") or os.environ.get("WAYLAND_DISPLAY"))
+
+
+def viewer_binary() -> str:
+    """Path of the viewer binary shipped in the rerun-sdk wheel (not the Python shim in venv/bin)."""
+    try:
+        import rerun_cli
+
+        exe = Path(rerun_cli.__file__).parent / "rerun"
+        if exe.exists():
+            return str(exe)
+    except ImportError:
+        pass
+    found = shutil.which("rerun")
+    if found is None:
+        raise UserError("the Rerun viewer binary was not found (pip install rerun-sdk)")
+    return found
+
+
+def check_port_free(host: str, port: int, option: str) -> None:
+    """Raise UserError (one line) when host:port cannot be bound; port 0 means any port."""
+    if port == 0:
+        return
+    with socket.socket(socket.AF_INET6 if ":" in host else socket.AF_INET, socket.SOCK_STREAM) as s:
+        try:
+            s.bind((host, port))
+        except OSError as err:
+            reason = "already in use" if err.errno in (98, 48, 10048) else err.strerror
+            raise UserError(f"{option} {port} on {host}: {reason} (choose another with {option})") from None
+
+
+def free_port(host: str = "127.0.0.1") -> int:
+    with socket.socket() as s:
+        s.bind((host, 0))
+        return s.getsockname()[1]
+
+
+def _url_host(host: str) -> str:
+    if host in ("0.0.0.0", "::", ""):
+        return "127.0.0.1"
+    return f"[{host}]" if ":" in host else host
+
+
+def _wait_listening(host: str, port: int, proc: subprocess.Popen, timeout: float) -> None:
+    t_end = time.monotonic() + timeout
+    while time.monotonic() < t_end:
+        if proc.poll() is not None:
+            err = (
+                (proc.stderr.read().decode(errors="replace").strip().splitlines() or ["no output"])[-1]
+                if proc.stderr
+                else ""
+            )
+            raise UserError(f"the Rerun viewer exited with code {proc.returncode}: {err}")
+        try:
+            with socket.create_connection((_url_host(host).strip("[]"), port), timeout=0.5):
+                return
+        except OSError:
+            time.sleep(0.1)
+    proc.terminate()
+    raise UserError(f"the Rerun viewer did not listen on {host}:{port} within {timeout:.0f} s")
+
+
+@dataclass
+class Viewer:
+    """A running viewer child process; ``grpc_url`` is where a RecordingStream connects."""
+
+    proc: subprocess.Popen
+    grpc_url: str
+    url: str  # what to print for the user: the web viewer's address, or the gRPC address of the native one
+    web: bool
+
+    def stop(self) -> None:
+        if self.proc.poll() is None:
+            self.proc.terminate()
+            try:
+                self.proc.wait(timeout=5)
+            except subprocess.TimeoutExpired:
+                self.proc.kill()
+                self.proc.wait()
+
+
+def start_viewer(
+    host: str = "127.0.0.1",
+    grpc_port: int = 9876,
+    web_port: int = 9090,
+    web: bool | None = None,
+    files: tuple[str, ...] = (),
+    timeout: float = 20.0,
+) -> Viewer:
+    """Start the native viewer (with a display) or the web viewer (``web`` or no display).
+
+    Both host a gRPC proxy on host:grpc_port; the web viewer is served on host:web_port.
+    files: .rrd files to load. Raises UserError for a busy port or a viewer that fails to start.
+    """
+    web = (not has_display()) if web is None else web
+    check_port_free(host, grpc_port, "--viewer-port")
+    if web:
+        check_port_free(host, web_port, "--web-port")
+    cmd = [viewer_binary(), *files, "--bind", host, "--port", str(grpc_port), "--hide-welcome-screen"]
+    if web:
+        cmd += ["--serve-web", "--web-viewer-port", str(web_port)]
+    env = dict(os.environ)
+    proc = subprocess.Popen(
+        cmd,
+        stdin=subprocess.DEVNULL,
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.PIPE,
+        env=env,
+        start_new_session=True,  # Ctrl-C reaches us first; we flush, then end the viewer
+    )
+    _wait_listening(host, grpc_port, proc, timeout)
+    if web:
+        _wait_listening(host, web_port, proc, timeout)
+    h = _url_host(host)
+    grpc_url = f"rerun+http://{h}:{grpc_port}/proxy"
+    url = f"http://{h}:{web_port}/?url={quote(grpc_url, safe='')}" if web else grpc_url
+    if proc.stderr is not None:
+        _drain(proc)
+    return Viewer(proc, grpc_url, url, web)
+
+
+def _drain(proc: subprocess.Popen) -> None:
+    """Keep reading the viewer's stderr so a chatty viewer never blocks on a full pipe."""
+    import threading
+
+    def pump():
+        for _ in iter(proc.stderr.readline, b""):
+            pass
+
+    threading.Thread(target=pump, daemon=True).start()

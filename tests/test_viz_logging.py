@@ -1,0 +1,316 @@
+"""Visual debugger logging: entities on the right timelines, TickRecord logging, interrupts, bad input.
+
+Recordings are read back with ``rr.chunk.RrdReader`` (no viewer). Helpers here (``read_rrd``,
+``checkpoint`` fixture) are shared by the other tests/test_viz_*.py files.
+"""
+
+from __future__ import annotations
+
+import os
+import socket
+from pathlib import Path
+
+import numpy as np
+import pyarrow as pa
+import pytest
+import rerun as rr
+
+from coplanner_viz import entities as E
+from coplanner_viz.logging import (
+    RerunObserver,
+    decision_line,
+    log_tick_record,
+    make_recording,
+    scores_markdown,
+    set_tick,
+)
+from core.records import TickRecord
+from core.scenario import save_scene
+from core.simulator import SimConfig, SimObserver, Simulation
+from tests.scene_builders import straight_road_scene
+
+REPO = Path(__file__).resolve().parents[1]
+SHIPPED = REPO / "core" / "checkpoints"
+
+
+# ------------------------------------------------------------------ shared helpers
+class Recording:
+    """Rows of a .rrd by entity: each row a dict of timeline values and decoded columns."""
+
+    def __init__(self, path: Path):
+        self.rows: dict[str, list[dict]] = {}
+        self.static: dict[str, list[dict]] = {}
+        self.timelines: dict[str, set[str]] = {}
+        for chunk in rr.chunk.RrdReader(str(path)).stream().to_chunks():
+            rb = chunk.to_record_batch()
+            cols = [c.cast(pa.int64()) if pa.types.is_temporal(c.type) else c for c in rb.columns]  # log_time, sim_time
+            table = pa.RecordBatch.from_arrays(cols, names=rb.schema.names).to_pylist()
+            target = self.static if chunk.is_static else self.rows
+            target.setdefault(chunk.entity_path, []).extend(table)
+            if not chunk.is_static:
+                self.timelines.setdefault(chunk.entity_path, set()).update(chunk.timeline_names)
+
+    @property
+    def entities(self) -> set[str]:
+        return set(self.rows) | set(self.static)
+
+    def at(self, entity: str, column: str, timeline: str = E.TL_TICK) -> dict[int, list]:
+        """timeline value -> column value of the last row with that column (latest at each time)."""
+        out = {}
+        for r in sorted(self.rows.get("/" + entity, []), key=lambda r: r.get(timeline) or 0):
+            if r.get(column) is not None and r.get(timeline) is not None:
+                out[r[timeline]] = r[column]
+        return out
+
+
+def read_rrd(path: Path) -> Recording:
+    return Recording(Path(path))
+
+
+def strips(value) -> list[np.ndarray]:
+    return [np.array([[p["x"], p["y"]] if isinstance(p, dict) else p for p in s], float) for s in value]
+
+
+@pytest.fixture(scope="session")
+def checkpoint(tmp_path_factory) -> str:
+    """The shipped generator checkpoint, or an untrained one (same architecture) while it has not landed."""
+    if (SHIPPED / "G_shared.safetensors").is_file() and (SHIPPED / "G_full.safetensors").is_file():
+        return str(SHIPPED)
+    import torch
+
+    from core.model import build_model
+    from core.train import export_checkpoint
+
+    torch.manual_seed(0)
+    out = tmp_path_factory.mktemp("ckpt")
+    export_checkpoint(out, {n: build_model(n) for n in ("G_shared", "G_full")}, {"note": "untrained test checkpoint"})
+    return str(out)
+
+
+@pytest.fixture(autouse=True)
+def _rerun_config(tmp_path_factory, monkeypatch):
+    cfg = tmp_path_factory.getbasetemp() / "xdg"
+    monkeypatch.setenv("XDG_CONFIG_HOME", str(cfg))
+    monkeypatch.setenv("XDG_DATA_HOME", str(cfg))
+
+
+def small_scene(name: str = "straight"):
+    return straight_road_scene(agents=(("a1", 30.0, 0.0, 6.0), ("a2", 10.0, 3.6, 12.0)), name=name)
+
+
+def saved_recording(path: Path, name: str = "test") -> rr.RecordingStream:
+    rec = make_recording(name)
+    rec.save(str(path))
+    return rec
+
+
+# ------------------------------------------------------------------ tests
+def test_every_path_constant_is_in_the_documented_table():
+    doc = E.__doc__
+    paths = [v for k, v in vars(E).items() if k.isupper() and isinstance(v, str) and "/" in v]
+    assert len(paths) > 20
+    for p in paths:
+        assert p in doc or p.rsplit("/", 1)[0] in doc, p
+    assert len(set(paths)) == len(paths)
+
+
+def test_idm_run_logs_map_static_and_world_per_tick(tmp_path):
+    path = tmp_path / "idm.rrd"
+    rec = saved_recording(path)
+    from core.planners import make_planner
+
+    sim = Simulation(
+        small_scene(), make_planner("idm"), SimConfig(ticks=5), observers=[RerunObserver(rec, metrics=False)]
+    )
+    sim.run()
+    rec.disconnect()
+    r = read_rrd(path)
+    for p in (E.MAP_LANES, E.MAP_BOUNDARIES, E.MAP_ROUTE, E.INFO):
+        assert "/" + p in r.static, p
+        assert "/" + p not in r.rows, f"{p} must be static only"
+    for p in (E.AGENTS, E.EGO_BOX, E.EGO_DRIVEN, E.PLAN, E.DECISIONS):
+        assert {E.TL_TICK, E.TL_SIM_TIME} <= r.timelines["/" + p], p
+    agents = r.at(E.AGENTS, "LineStrips2D:strips")
+    assert sorted(agents) == [0, 1, 2, 3, 4]
+    assert all(len(v) == 2 for v in agents.values())  # two agents, one closed box each
+    labels = r.at(E.AGENTS, "LineStrips2D:labels")
+    assert set(labels[0]) == {"a1", "a2"}
+    box = strips(agents[0])[0]
+    assert len(box) == 7 and np.allclose(box[0], box[5])  # closed outline through the front-centre
+    driven = {t: len(strips(v)[0]) for t, v in r.at(E.EGO_DRIVEN, "LineStrips2D:strips").items()}
+    assert driven[4] == 5  # frames 0..4
+    plans = r.at(E.PLAN, "LineStrips2D:strips")
+    assert len(strips(plans[0])[0]) == 81
+
+
+def _fake_record(K: int, N: int, A: int = 3, emergency: bool = False) -> TickRecord:
+    rng = np.random.default_rng(0)
+    anchors = rng.normal(size=(K, A, 41, 3)).cumsum(2)
+    branches = np.concatenate([np.repeat(anchors[:, None], N, 1), rng.normal(size=(K, N, A, 40, 3))], 3)
+    agg = rng.uniform(size=(K, N))
+    return TickRecord(
+        config={"K": K, "N": N, "tb": 4.0, "steps": 2, "strategy": "pivot", "aggregator": "mean"},
+        agent_ids=("ego", "a", ""),
+        anchors=anchors,
+        prefilter=None,
+        kept=np.ones(K, bool),
+        branches=branches,
+        candidates=np.zeros((K, N, 81, 11)) + branches[:, :, 0, :, :1],
+        scores=(),
+        aggregate=agg,
+        chosen=None if emergency else (0, 0),
+        plan=branches[0, 0, 0],
+        emergency_brake=emergency,
+        reason="no anchor passed the pre-filter" if emergency else "",
+    )
+
+
+def test_fewer_anchors_clear_stale_branch_entities_and_padding_is_dropped(tmp_path):
+    path = tmp_path / "fake.rrd"
+    rec = saved_recording(path)
+    set_tick(rec, 0)
+    log_tick_record(rec, 0, _fake_record(3, 2), denoise=False)
+    set_tick(rec, 1)
+    log_tick_record(rec, 1, _fake_record(1, 2, emergency=True), denoise=False, clear_up_to=3)
+    rec.disconnect()
+    r = read_rrd(path)
+    assert len(r.at(E.ANCHORS, "LineStrips2D:strips")[0]) == 3 * 2  # the empty-id padding slot is not drawn
+    assert len(r.at(E.branch_path(0), "LineStrips2D:strips")[1]) == 2 * 2
+    for k in (1, 2):
+        ticks = [row.get(E.TL_TICK) for row in r.rows["/" + E.branch_path(k)]]
+        assert ticks.count(1) == 1 and ticks.count(0) == 1  # logged at tick 0, cleared at tick 1
+        assert r.at(E.branch_path(k), "LineStrips2D:strips").keys() == {0}
+    texts = r.at(E.DECISIONS, "TextLog:text")
+    assert texts[0][0].startswith("tick 0: kept anchors 0,1,2; chose group 0 candidate 0")
+    assert "EMERGENCY BRAKE: no anchor passed the pre-filter" in texts[1][0]
+    assert r.at(E.DECISIONS, "TextLog:level")[1] == ["WARN"]
+
+
+def test_decision_line_and_table_of_a_real_coplanner_tick(checkpoint):
+    from core.planners import make_planner
+
+    planner = make_planner("coplanner", K=2, N=2, steps=2, checkpoint=checkpoint)
+    sim = Simulation(small_scene(), planner, SimConfig(ticks=2))
+    rec: TickRecord = sim.plan().info["record"]
+    md = scores_markdown(rec)
+    rows = [ln for ln in md.splitlines() if ln.startswith("| ") and ln[2].isdigit()]
+    kept = int(np.sum(rec.kept))
+    assert (
+        len([ln for ln in rows if "**mean**" not in ln]) >= 2 + kept * 2 * 2
+    )  # pre-filter rows + candidates x futures
+    assert ("**chosen**" in md) == (rec.chosen is not None)
+    line = decision_line(0, rec)
+    assert line.startswith("tick 0: kept anchors")
+    if rec.chosen is not None:
+        assert f"chose group {rec.chosen[0]} candidate {rec.chosen[1]}" in line
+
+
+class _Interrupt(SimObserver):
+    def on_state(self, sim, tick):
+        if tick == 3:
+            raise KeyboardInterrupt
+
+
+def test_interrupted_run_leaves_a_readable_recording(tmp_path):
+    from coplanner_viz.app import run_headless
+    from coplanner_viz.panel import Knobs
+
+    path = tmp_path / "interrupted.rrd"
+    with pytest.raises(KeyboardInterrupt):
+        run_headless(small_scene(), Knobs(planner="idm", ticks=20), path, observers=[_Interrupt()])
+    rr.chunk.RrdReader(str(path)).store()  # has its footer: finalised in the finally
+    r = read_rrd(path)
+    assert sorted(r.at(E.EGO_BOX, "LineStrips2D:strips")) == [0, 1, 2]
+
+
+def _main(argv) -> int:
+    from coplanner_viz.__main__ import main
+
+    return main([str(a) for a in argv])
+
+
+def _one_error_line(capsys) -> str:
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1, err
+    assert err[0].startswith("error: ")
+    return err[0]
+
+
+def test_bad_scenario_paths_give_one_line_and_exit_2(tmp_path, capsys):
+    assert _main(["run", tmp_path / "missing.json", "--headless"]) == 2
+    assert "missing.json" in _one_error_line(capsys)
+    bad = tmp_path / "bad.json"
+    bad.write_text("{not json")
+    assert _main([bad, "--headless"]) == 2
+    assert "malformed JSON" in _one_error_line(capsys)
+    assert _main(["inspect", tmp_path / "missing.json", "--headless"]) == 2
+    _one_error_line(capsys)
+
+
+def test_unreadable_recordings_give_one_line(tmp_path, capsys):
+    assert _main(["open", tmp_path / "none.rrd"]) == 2
+    assert "no such recording" in _one_error_line(capsys)
+    junk = tmp_path / "junk.rrd"
+    junk.write_bytes(os.urandom(256))
+    assert _main(["open", junk]) == 2
+    assert "not a Rerun recording" in _one_error_line(capsys)
+
+
+def test_busy_port_gives_one_line(tmp_path, capsys):
+    scen = tmp_path / "straight.json"
+    save_scene(small_scene(), scen)
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        s.listen()
+        port = s.getsockname()[1]
+        assert _main(["run", scen, "--planner", "idm", "--viewer-port", port]) == 2
+        assert f"--viewer-port {port} on 127.0.0.1: already in use" in _one_error_line(capsys)
+        assert _main(["run", scen, "--planner", "idm", "--panel-port", port]) == 2
+        assert "--panel-port" in _one_error_line(capsys)
+
+
+def test_save_must_be_an_rrd(tmp_path, capsys):
+    scen = tmp_path / "straight.json"
+    save_scene(small_scene(), scen)
+    assert _main(["run", scen, "--planner", "idm", "--headless", "--save", tmp_path / "x.txt"]) == 2
+    assert ".rrd" in _one_error_line(capsys)
+
+
+def test_inspect_logs_tracks_frames_metadata_and_warnings(tmp_path, capsys):
+    scen = tmp_path / "straight.json"
+    save_scene(small_scene(), scen)
+    out = tmp_path / "inspect.rrd"
+    assert _main(["inspect", scen, "--headless", "--save", out]) == 0
+    assert str(out) in capsys.readouterr().out
+    r = read_rrd(out)
+    assert len(r.static["/" + E.TRACKS][0]["LineStrips2D:strips"]) == 3  # ego + 2 agents
+    frames = r.at(E.AGENTS, "LineStrips2D:strips", timeline=E.TL_FRAME)
+    assert len(frames) == small_scene().num_frames
+    assert "/" + E.VALIDATION in r.entities and "/" + E.INFO in r.static
+
+
+def test_help_documents_every_option(capsys):
+    with pytest.raises(SystemExit):
+        _main(["run", "--help"])
+    text = capsys.readouterr().out
+    for opt in (
+        "--planner",
+        "--mode",
+        "--K",
+        "--N",
+        "--tb",
+        "--steps",
+        "--strategy",
+        "--aggregator",
+        "--seed",
+        "--ticks",
+        "--host",
+        "--viewer-port",
+        "--web-port",
+        "--panel-port",
+        "--save",
+        "--headless",
+        "--no-denoise",
+        "--denoise-stride",
+    ):
+        assert opt in text, opt
