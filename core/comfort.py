@@ -30,7 +30,8 @@ class ComfortConfig:
     max_abs_lon_jerk: float = 4.13  # [m/s^3]
     max_abs_yaw_rate: float = 0.95  # [rad/s]
     max_abs_yaw_accel: float = 1.93  # [rad/s^2]
-    accel_window: int = 41  # [frames] accel smoothing; PDM uses n = 41 (capped at n, made odd)
+    accel_window: int = 41  # [frames] accel smoothing; PDM uses n = 41 (capped at n)
+    accel_window_odd: bool = True  # PDM's window stands for n: shorter signals get the odd length <= n
     jerk_smooth_window: int = 8  # [frames] accel smoothing before differentiation
     jerk_window: int = 41  # [frames] SG derivative window for jerk (capped at n, made odd)
     yaw_window: int = 5  # [frames]
@@ -38,7 +39,7 @@ class ComfortConfig:
 
 
 PDM_COMFORT = ComfortConfig()
-NUPLAN_COMFORT = ComfortConfig(accel_window=8, jerk_window=15, centre_offset=1.461)
+NUPLAN_COMFORT = ComfortConfig(accel_window=8, accel_window_odd=False, jerk_window=15, centre_offset=1.461)
 
 CHECKS = ("lon_accel", "lat_accel", "jerk", "lon_jerk", "yaw_rate", "yaw_accel")
 
@@ -88,7 +89,7 @@ def comfort_checks(
     if cfg.centre_offset:
         # spec §4.2: centre ax = ax_rear + d (omega^2 + alpha), as nuPlan's state extractor writes it.
         lon = ax + cfg.centre_offset * (np.asarray(yaw_rate) ** 2 + np.asarray(yaw_accel))
-    w_acc = _window(cfg.accel_window, n, 2, odd=cfg.accel_window > 8)
+    w_acc = _window(cfg.accel_window, n, 2, odd=cfg.accel_window_odd)
     w_smooth = _window(cfg.jerk_smooth_window, n, 2, odd=False)
     w_jerk = _window(cfg.jerk_window, n, 2, odd=True)
     w_yaw = _window(cfg.yaw_window, n, 3, odd=True)

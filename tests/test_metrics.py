@@ -96,6 +96,18 @@ def test_being_rear_ended_is_not_at_fault():
     assert res.metrics["time_to_collision_within_bound"] == 1.0  # tracks behind are not TTC candidates
 
 
+def test_lateral_contact_is_at_fault_only_when_straddling_lanes():
+    # a car alongside touches the ego's left side: not at fault inside lane r0, at fault across r0 / r1
+    in_lane = compute_metrics(make_log(cruise(), [straight_agent("side", AgentType.VEHICLE, 1.461, 10.0, y=2.0)]))
+    c = in_lane.details["no_ego_at_fault_collisions"]["collisions"]
+    assert [x["type"] for x in c] == ["ACTIVE_LATERAL"] and not c[0]["at_fault"]
+    assert in_lane.metrics["no_ego_at_fault_collisions"] == 1.0
+    straddle = states_along(10.0 * np.arange(N + 1) * DT, y=1.75)
+    across = compute_metrics(make_log(straddle, [straight_agent("side", AgentType.VEHICLE, 1.461, 10.0, y=3.8)]))
+    assert across.details["no_ego_at_fault_collisions"]["first_collision_type"] == "ACTIVE_LATERAL"
+    assert across.metrics["no_ego_at_fault_collisions"] == 0.0
+
+
 def test_static_objects_count_half_each():
     one = [straight_agent("cone", AgentType.STATIC, 40.0, 0.0, y=-1.0)]
     two = one + [straight_agent("cone2", AgentType.STATIC, 60.0, 0.0, y=1.0)]
