@@ -35,7 +35,7 @@ class ModelConfig:
     d_model: int = 128
     heads: int = 4
     encoder_layers: int = 1
-    dit_blocks: int = 3
+    dit_blocks: int = 2
     mlp_ratio: float = 2.0
     features: FeatureConfig = FeatureConfig()
 

@@ -1,0 +1,247 @@
+"""Model report on held-out generated scenes: accuracy, sample plausibility and mode coverage.
+
+Per val scene, at its start frame: ``samples`` full futures with the regular strategy (independent
+G_full samples) and, when ``--two-stage``, the CoPlanner pipeline (K anchors x N branches, pivot).
+
+* minADE / minFDE [m] over the samples, ego (rear axle) and agents (box centres, per agent then mean);
+* collision rate: share of samples in which the ego box overlaps a generated agent's box at any frame;
+* off-road rate: share of samples whose ego box centre leaves the drivable area at any frame
+  (beside the same rate of the logged future);
+* mode coverage: for scenes with a binary decision whose agent is generated, the share of samples
+  that ``classify_outcome`` assigns to the first outcome vs its true probability: MAE and Pearson
+  correlation per family, beside a scene-blind 50/50 answer and the sampling-noise floor of a perfect
+  model (binomial draws with the true probabilities and the same number of classified samples).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import time
+from collections import defaultdict
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from .collision import obb_intersect
+from .features import build_training_clip
+from .generator import Generator
+from .geometry import rear_axle_to_center
+from .observation import ego_states_from_log
+
+REPO = Path(__file__).resolve().parent.parent
+
+
+def _pearson(a, b) -> float:
+    a, b = np.asarray(a, float), np.asarray(b, float)
+    if len(a) < 3 or a.std() < 1e-9 or b.std() < 1e-9:
+        return float("nan")
+    return float(np.corrcoef(a, b)[0, 1])
+
+
+def _errors(pred: np.ndarray, true: np.ndarray, valid: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """pred (S, A, T, 3), true (A, T, 3), valid (A, T) -> minADE (A,), minFDE (A,) over S (NaN: no valid frame)."""
+    d = np.linalg.norm(pred[..., :2] - true[None, ..., :2], axis=-1)  # (S, A, T)
+    n = valid.sum(-1)  # (A,)
+    ade = (d * valid[None]).sum(-1) / np.maximum(n, 1)  # (S, A)
+    last = np.where(n > 0, valid.shape[1] - 1 - np.argmax(valid[:, ::-1], axis=1), 0)  # (A,)
+    fde = d[:, np.arange(d.shape[1]), last]  # (S, A)
+    bad = n == 0
+    mina, minf = ade.min(0), fde.min(0)
+    mina[bad], minf[bad] = np.nan, np.nan
+    return mina, minf
+
+
+def _collisions(poses: np.ndarray, feats, gen_mask: np.ndarray, scene) -> np.ndarray:
+    """(S,) bool: ego box overlaps any generated agent's box at any frame. poses (S, A, T, 3) world."""
+    spec = scene.ego_spec
+    sizes = feats.gen_sizes[0].numpy()
+    ego_c = rear_axle_to_center(poses[:, 0, :, :2], poses[:, 0, :, 2], spec.rear_axle_to_center)  # (S, T, 2)
+    hit = np.zeros(poses.shape[0], bool)
+    for j in np.nonzero(gen_mask)[0][1:]:
+        ov = obb_intersect(
+            ego_c,
+            poses[:, 0, :, 2],
+            spec.length / 2,
+            spec.width / 2,
+            poses[:, j, :, :2],
+            poses[:, j, :, 2],
+            sizes[j, 0] / 2,
+            sizes[j, 1] / 2,
+        )  # (S, T)  fmt: skip
+        hit |= ov.any(-1)
+    return hit
+
+
+def _offroad(ego_poses: np.ndarray, scene) -> np.ndarray:
+    """(S,) bool: ego box centre outside the drivable area at any frame. ego_poses (S, T, 3) rear axle."""
+    import shapely
+
+    c = rear_axle_to_center(ego_poses[..., :2], ego_poses[..., 2], scene.ego_spec.rear_axle_to_center)
+    inside = shapely.contains_xy(scene.map.drivable_union, c[..., 0].ravel(), c[..., 1].ravel())
+    return ~inside.reshape(c.shape[:-1]).all(-1)
+
+
+def _mode_shares(scene, feats, poses: np.ndarray, frame: int) -> list[dict]:
+    """Per binary decision whose agent is generated: share of samples showing the first outcome."""
+    from .families import classify_outcome
+
+    out = []
+    for dec in scene.metadata.get("decisions", []):
+        if len(dec.get("outcomes", [])) != 2 or dec.get("agent_id") not in feats.gen_ids[0]:
+            continue
+        j = feats.gen_ids[0].index(dec["agent_id"])
+        labels = [classify_outcome(scene, dec, poses[s, j, :, :2], frame) for s in range(poses.shape[0])]
+        first = sum(lab == dec["outcomes"][0] for lab in labels)
+        known = sum(lab is not None for lab in labels)
+        if known == 0:
+            continue
+        out.append(
+            {"p_true": float(dec["probability"][dec["outcomes"][0]]), "share": first / known, "classified": known}
+        )
+    return out
+
+
+def evaluate(gen: Generator, items, samples: int = 64, steps: int = 10, tb_frames: int = 40, two_stage: bool = True,
+             seed: int = 0, progress: bool = True) -> dict:  # fmt: skip
+    from tqdm import tqdm
+
+    from .families import generate_scene
+
+    g = torch.Generator().manual_seed(seed)
+    strategies = ["regular"] + (["two_stage"] if two_stage else [])
+    acc = {s: defaultdict(list) for s in strategies}
+    modes = {s: defaultdict(list) for s in strategies}
+    log_offroad = []
+    k = int(round(samples**0.5))
+    for family, sd in tqdm(items, desc="evaluate", disable=not progress):
+        scene = generate_scene(family, sd)
+        es = ego_states_from_log(scene)
+        frame = scene.start_frame
+        clip = build_training_clip(scene, frame, gen.feature_config, es)
+        feats, valid = clip.features, clip.valid.numpy()
+        true = gen.to_world(clip.target, feats)  # (A, T, 3)
+        gm = feats.gen_mask[0].numpy()
+        log_offroad.append(bool(_offroad(true[None, 0], scene)[0]))
+        ctx = gen.encode(feats)
+        for strat in strategies:
+            if strat == "regular":
+                x = gen.sample_full(ctx, None, samples, tb_frames, steps, "regular", generator=g)[0]
+            else:
+                anchors = gen.sample_shared(ctx, k, tb_frames, steps, generator=g)
+                x = gen.sample_full(ctx, anchors, k, tb_frames, steps, "pivot", generator=g).flatten(0, 1)
+            poses = gen.to_world(x, feats)  # (S, A, T, 3)
+            ade, fde = _errors(poses, true, valid & gm[:, None])
+            a = acc[strat]
+            a["ego_minADE"].append(ade[0])
+            a["ego_minFDE"].append(fde[0])
+            if np.isfinite(ade[1:]).any():
+                a["agent_minADE"].append(np.nanmean(ade[1:]))
+                a["agent_minFDE"].append(np.nanmean(fde[1:]))
+            a["collision"].append(_collisions(poses, feats, gm, scene).mean())
+            a["offroad"].append(_offroad(poses[:, 0], scene).mean())
+            for rec in _mode_shares(scene, feats, poses, frame):
+                modes[strat][family].append(rec)
+    return _summarise(acc, modes, log_offroad, samples, seed)
+
+
+def _summarise(acc, modes, log_offroad, samples, seed) -> dict:
+    rng = np.random.default_rng(seed)
+    report = {"samples_per_scene": samples, "strategies": {}, "reference": {}}
+    for strat, a in acc.items():
+        row = {k: float(np.mean(v)) for k, v in a.items()}
+        fams = {}
+        for fam, recs in sorted(modes[strat].items()):
+            p = np.array([r["p_true"] for r in recs])
+            s = np.array([r["share"] for r in recs])
+            fams[fam] = {"scenes": len(recs), "mae": float(np.abs(s - p).mean()), "corr": _pearson(s, p)}
+        row["mode_coverage"] = fams
+        report["strategies"][strat] = row
+    # references on the regular strategy's labelled scenes
+    ref_blind, ref_floor = {}, {}
+    for fam, recs in sorted(modes[next(iter(acc))].items()):
+        p = np.array([r["p_true"] for r in recs])
+        n = np.array([r["classified"] for r in recs])
+        ref_blind[fam] = {"scenes": len(recs), "mae": float(np.abs(0.5 - p).mean()), "corr": float("nan")}
+        maes, cors = [], []
+        for _ in range(200):
+            sim = rng.binomial(n, p) / n
+            maes.append(np.abs(sim - p).mean())
+            cors.append(_pearson(sim, p))
+        ref_floor[fam] = {"scenes": len(recs), "mae": float(np.mean(maes)), "corr": float(np.nanmean(cors))}
+    report["reference"] = {"blind_50_50": ref_blind, "sampling_floor": ref_floor}
+    report["logged_future_offroad"] = float(np.mean(log_offroad)) if log_offroad else float("nan")
+    return report
+
+
+def markdown(report: dict) -> str:
+    lines = [
+        "| strategy | ego minADE | ego minFDE | agent minADE | agent minFDE | collision | off-road |",
+        "|---|---|---|---|---|---|---|",
+    ]
+    for s, r in report["strategies"].items():
+        lines.append(
+            f"| {s} | {r.get('ego_minADE', float('nan')):.2f} | {r.get('ego_minFDE', float('nan')):.2f} | "
+            f"{r.get('agent_minADE', float('nan')):.2f} | {r.get('agent_minFDE', float('nan')):.2f} | "
+            f"{100 * r['collision']:.1f} % | {100 * r['offroad']:.1f} % |"
+        )
+    lines.append(f"\nlogged future off-road rate (reference): {100 * report['logged_future_offroad']:.1f} %\n")
+    rows = {f"model {s}": r["mode_coverage"] for s, r in report["strategies"].items()}
+    rows["blind 50/50"] = report["reference"]["blind_50_50"]
+    rows["perfect model, sampling floor"] = report["reference"]["sampling_floor"]
+    fams = sorted({f for r in rows.values() for f in r})
+    lines.append("mode coverage (MAE / Pearson r of the sampled outcome share vs the true probability)\n")
+    lines.append("| row | " + " | ".join(fams) + " |")
+    lines.append("|---|" + "---|" * len(fams))
+    for name, r in rows.items():
+        cells = [f"{r[f]['mae']:.3f} / {r[f]['corr']:.2f} (n={r[f]['scenes']})" if f in r else "-" for f in fams]
+        lines.append(f"| {name} | " + " | ".join(cells) + " |")
+    return "\n".join(lines)
+
+
+def add_evaluate_args(parser: argparse.ArgumentParser) -> argparse.ArgumentParser:
+    parser.add_argument("--checkpoint", default=None, help="checkpoint folder (default: the shipped one)")
+    parser.add_argument("--split", default="val")
+    parser.add_argument("--scenes", type=int, default=None, help="scenes of the split (default: the split's size)")
+    parser.add_argument("--samples", type=int, default=64, help="full samples per scene and strategy")
+    parser.add_argument("--steps", type=int, default=10)
+    parser.add_argument("--tb", type=int, default=40, help="pivot [frames] for the two-stage pipeline")
+    parser.add_argument("--no-two-stage", action="store_true")
+    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--threads", type=int, default=0)
+    parser.add_argument("--out", type=Path, default=REPO / "runs" / "model_report.json")
+    return parser
+
+
+def run_evaluate(args: argparse.Namespace) -> dict:
+    from .families import split_items
+
+    if args.threads:
+        torch.set_num_threads(args.threads)
+    gen = Generator.load(args.checkpoint)
+    items = split_items(args.split, args.scenes)
+    t0 = time.time()
+    report = evaluate(gen, items, args.samples, args.steps, args.tb, not args.no_two_stage, args.seed)
+    report.update(
+        split=args.split, scenes=len(items), checkpoint=str(args.checkpoint or "shipped"),
+        checkpoint_info={k: gen.info.get(k) for k in ("steps", "train_time_min", "git_commit", "seed")},
+        eval_time_s=round(time.time() - t0, 1),
+    )  # fmt: skip
+    text = markdown(report)
+    print(text)
+    args.out.parent.mkdir(parents=True, exist_ok=True)
+    args.out.write_text(json.dumps(report, indent=2))
+    args.out.with_suffix(".md").write_text(text + "\n")
+    print(f"\nwrote {args.out}")
+    return report
+
+
+def main(argv: list[str] | None = None) -> dict:
+    return run_evaluate(
+        add_evaluate_args(argparse.ArgumentParser(description="generator model report")).parse_args(argv)
+    )
+
+
+if __name__ == "__main__":
+    main()
