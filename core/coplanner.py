@@ -304,7 +304,7 @@ class CoPlanner:
         else:
             forecasts = [self._explicit_forecast(obs, futures_world[n], feats) for n in range(len(futures_world))]
         result = refine(obs, plan, forecasts, sctx, window=window, aggregator=lambda s: aggregate(s, self.cfg.aggregator, self.cfg.cvar_alpha))
-        return result.plan, result
+        return result.states[result.chosen, :, :3].copy(), result
 
     def _brake(self, obs, feats, anchors, prefilter, kept, timings, denoise, reason: str) -> PlanResult:
         cfg = self.cfg
