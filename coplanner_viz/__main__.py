@@ -11,7 +11,7 @@ import argparse
 import importlib
 import sys
 
-from .errors import UserError, user_error_types
+from .errors import user_error_types
 
 # command name -> module that defines it
 COMMANDS = {

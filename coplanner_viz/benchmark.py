@@ -17,6 +17,19 @@ from pathlib import Path
 from .errors import UserError
 
 SPLITS = ("val", "test-hard", "curated")
+PRESETS = {
+    "table1": {"planners": "expert,idm,pdm-closed,diffusion,coplanner,coplanner-refine", "variants": []},
+    "table2": {
+        "planners": "diffusion,coplanner",
+        "variants": [
+            "pdm-8s=diffusion:refine=true,score_window=8",
+            "pdm-4s=diffusion:refine=true,score_window=4",
+            "regular=coplanner:refine=true,strategy=regular",
+            "direct=coplanner:refine=true,strategy=direct",
+            "pivot=coplanner:refine=true,strategy=pivot",
+        ],
+    },
+}
 TABLE_METRICS = (
     ("no_ego_at_fault_collisions", "Collisions"),
     ("time_to_collision_within_bound", "TTC"),
@@ -44,8 +57,18 @@ def add_benchmark_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--workers", type=int, default=os.cpu_count() or 1, help="parallel worker processes")
     p.add_argument("--backend", default="pool", help="pool (multiprocessing, default) or ray (needs `pip install ray`)")
     p.add_argument("--out", default=None, help="output folder (default runs/benchmark-<split>-<time>)")
-    p.add_argument("--variant", action="append", default=[],
-                   help="extra planner variant LABEL=PLANNER:key=value,... (e.g. 'direct=coplanner:strategy=direct'); repeatable")
+    p.add_argument(
+        "--preset",
+        choices=sorted(PRESETS),
+        help="table1 (all planners, as the paper's Table I) or "
+        "table2 (the ablation blocks of Table II); overrides --planners and adds variants",
+    )
+    p.add_argument(
+        "--variant",
+        action="append",
+        default=[],
+        help="extra planner variant LABEL=PLANNER:key=value,... (e.g. 'direct=coplanner:strategy=direct'); repeatable",
+    )
     p.set_defaults(func=cmd_benchmark)
 
 
@@ -129,8 +152,13 @@ def run_job(job: Job) -> dict:
             **extra,
         }
     except Exception as err:  # recorded, so one broken scene does not lose the whole benchmark
-        return {"item": job.item, "planner": job.label, "mode": job.mode, "error": f"{type(err).__name__}: {err}",
-                "wall_s": time.perf_counter() - t0}
+        return {
+            "item": job.item,
+            "planner": job.label,
+            "mode": job.mode,
+            "error": f"{type(err).__name__}: {err}",
+            "wall_s": time.perf_counter() - t0,
+        }
 
 
 def _run_pool(jobs: list[Job], workers: int):
@@ -171,10 +199,13 @@ def _run_ray(jobs: list[Job]):
 
 
 def cmd_benchmark(args: argparse.Namespace) -> int:
-    from .cli_sim import knobs_from_args
-
     from core.planners import PLANNER_NAMES
 
+    from .cli_sim import knobs_from_args
+
+    if args.preset:
+        args.planners = PRESETS[args.preset]["planners"]
+        args.variant = PRESETS[args.preset]["variants"] + list(args.variant)
     planners = [p.strip() for p in args.planners.split(",") if p.strip()]
     for p in planners:
         if p not in PLANNER_NAMES:
@@ -196,8 +227,10 @@ def cmd_benchmark(args: argparse.Namespace) -> int:
         for mode in modes
         for item in items
     ]
-    print(f"benchmark: {len(items)} scenarios x {len(columns)} planners x {len(modes)} modes = {len(jobs)} episodes "
-          f"-> {out}")
+    print(
+        f"benchmark: {len(items)} scenarios x {len(columns)} planners x {len(modes)} modes = {len(jobs)} episodes "
+        f"-> {out}"
+    )
     t0 = time.perf_counter()
     results = []
     stream = _run_ray(jobs) if args.backend == "ray" else _run_pool(jobs, args.workers)
@@ -223,14 +256,28 @@ def write_reports(results: list[dict], out: Path, labels: list[str], modes: list
     with open(out / "results.csv", "w", newline="") as f:
         w = csv.writer(f)
         extra = sorted({k for r in ok for k in r if k.startswith("consistency_")})
-        w.writerow(["planner", "mode", "scenario", "item", "score", *metric_names, *extra, "planner_ms_median", "wall_s"])
+        w.writerow(
+            ["planner", "mode", "scenario", "item", "score", *metric_names, *extra, "planner_ms_median", "wall_s"]
+        )
         for r in sorted(ok, key=lambda r: (r["planner"], r["mode"], r["item"])):
-            w.writerow([r["planner"], r["mode"], r["scenario"], r["item"], f"{r['score']:.4f}",
-                        *[f"{r['metrics'].get(m, float('nan')):.4f}" for m in metric_names],
-                        *[f"{r.get(k, float('nan')):.4f}" for k in extra],
-                        f"{r['planner_ms_median']:.2f}", f"{r['wall_s']:.2f}"])
-    lines = [f"Split `{meta['split']}`, {len({r['item'] for r in results})} scenarios, "
-             f"{time.strftime('%Y-%m-%d')}; scores x100 (mean over scenarios).", ""]
+            w.writerow(
+                [
+                    r["planner"],
+                    r["mode"],
+                    r["scenario"],
+                    r["item"],
+                    f"{r['score']:.4f}",
+                    *[f"{r['metrics'].get(m, float('nan')):.4f}" for m in metric_names],
+                    *[f"{r.get(k, float('nan')):.4f}" for k in extra],
+                    f"{r['planner_ms_median']:.2f}",
+                    f"{r['wall_s']:.2f}",
+                ]
+            )
+    lines = [
+        f"Split `{meta['split']}`, {len({r['item'] for r in results})} scenarios, "
+        f"{time.strftime('%Y-%m-%d')}; scores x100 (mean over scenarios).",
+        "",
+    ]
     head = "| planner | mode | CLS | " + " | ".join(n for _, n in TABLE_METRICS) + " | ms/tick | n |"
     lines += [head, "|" + "---|" * (head.count("|") - 1)]
     summary = {}
@@ -243,18 +290,29 @@ def write_reports(results: list[dict], out: Path, labels: list[str], modes: list
             summary[(label, mode)] = cls
             subs = [100 * np.mean([r["metrics"].get(m, np.nan) for r in rs]) for m, _ in TABLE_METRICS]
             ms = np.median([r["planner_ms_median"] for r in rs])
-            lines.append(f"| {label} | {mode.upper()} | {cls:.2f} | " + " | ".join(f"{s:.2f}" for s in subs)
-                         + f" | {ms:.1f} | {len(rs)} |")
+            lines.append(
+                f"| {label} | {mode.upper()} | {cls:.2f} | "
+                + " | ".join(f"{s:.2f}" for s in subs)
+                + f" | {ms:.1f} | {len(rs)} |"
+            )
     cons = [r for r in ok if "consistency_shift_m" in r]
     if cons:
-        lines += ["", "Temporal consistency (mean over episodes): executed short-term segment shift between ticks, "
-                  "and chosen-group switch rate.", "", "| planner | mode | shift [m] | switch rate |", "|---|---|---|---|"]
+        lines += [
+            "",
+            "Temporal consistency (mean over episodes): executed short-term segment shift between ticks, "
+            "and chosen-group switch rate.",
+            "",
+            "| planner | mode | shift [m] | switch rate |",
+            "|---|---|---|---|",
+        ]
         for label in labels:
             for mode in modes:
                 rs = [r for r in cons if r["planner"] == label and r["mode"] == mode]
                 if rs:
-                    lines.append(f"| {label} | {mode.upper()} | {np.mean([r['consistency_shift_m'] for r in rs]):.3f} | "
-                                 f"{np.mean([r['consistency_switch_rate'] for r in rs]):.3f} |")
+                    lines.append(
+                        f"| {label} | {mode.upper()} | {np.mean([r['consistency_shift_m'] for r in rs]):.3f} | "
+                        f"{np.mean([r['consistency_switch_rate'] for r in rs]):.3f} |"
+                    )
     (out / "table.md").write_text("\n".join(lines) + "\n")
     (out / "summary.json").write_text(json.dumps({f"{k[0]}|{k[1]}": v for k, v in summary.items()} | meta, indent=1))
     _plot(summary, labels, modes, out / "plot.png")

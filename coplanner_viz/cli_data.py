@@ -52,6 +52,8 @@ def cmd_import(args: argparse.Namespace) -> int:
     t0 = time.perf_counter()
     scene = importers[args.source](args.path)
     save_scene(scene, args.output)
-    print(f"imported {scene.name}: {scene.num_frames} frames, {len(scene.agents)} agents, {len(scene.map.lanes)} lanes "
-          f"-> {args.output} ({time.perf_counter() - t0:.2f} s)")
+    print(
+        f"imported {scene.name}: {scene.num_frames} frames, {len(scene.agents)} agents, {len(scene.map.lanes)} lanes "
+        f"-> {args.output} ({time.perf_counter() - t0:.2f} s)"
+    )
     return 0

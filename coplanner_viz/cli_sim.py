@@ -103,8 +103,10 @@ def cmd_simulate(args: argparse.Namespace) -> int:
         print(json.dumps({k: out[k] for k in ("scenario", "planner", "mode", "score", "metrics")}))
         return 0
     print(f"scenario  {out['scenario']}  ({Path(args.scenario).name})")
-    print(f"planner   {out['planner']}   mode {out['mode']}   ticks {out['ticks']}   wall {out['wall_s']:.2f} s   "
-          f"planner median {out['planner_ms_median']:.1f} ms/tick")
+    print(
+        f"planner   {out['planner']}   mode {out['mode']}   ticks {out['ticks']}   wall {out['wall_s']:.2f} s   "
+        f"planner median {out['planner_ms_median']:.1f} ms/tick"
+    )
     width = max(len(k) for k in out["metrics"])
     for k, v in out["metrics"].items():
         print(f"  {k:<{width}}  {v:6.3f}")

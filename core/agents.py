@@ -157,7 +157,9 @@ class IDMAgents:
         self._log0 = log_frame(scene, f0)
         self.agents: list[_IDMAgent] = []
         self.removed = np.zeros(len(scene.agents), bool)
-        ego_corners = box_corners(scene.ego.track.xy[f0], scene.ego.track.heading[f0], scene.ego_spec.length, scene.ego_spec.width)
+        ego_corners = box_corners(
+            scene.ego.track.xy[f0], scene.ego.track.heading[f0], scene.ego_spec.length, scene.ego_spec.width
+        )
         import shapely
 
         occupied = [shapely.Polygon(ego_corners)]
@@ -262,13 +264,21 @@ class IDMAgents:
             lookahead = min(cfg.min_path_length + ag.v * cfg.idm.headway + 30.0, cfg.max_lookahead)
             near = (owner != ag.index) & (np.linalg.norm(centers - ag.xy, axis=1) < lookahead + 10.0)
             lead = leader_on_path(
-                ag.path, ag.s, ag.length, ag.width / 2.0, corners[near], speeds[near], headings[near], ag.heading, lookahead
+                ag.path,
+                ag.s,
+                ag.length,
+                ag.width / 2.0,
+                corners[near],
+                speeds[near],
+                headings[near],
+                ag.heading,
+                lookahead,
             )
             stop = self._red_stops(ag, lights)
             if ag.dead_end:
                 end = float(arc_length(ag.path)[-1])
                 stop = end if stop is None else min(stop, end)
-            gap, v_lead = (lead if lead is not None else (arc_length(ag.path)[-1] - ag.s - ag.length / 2.0, 0.0))
+            gap, v_lead = lead if lead is not None else (arc_length(ag.path)[-1] - ag.s - ag.length / 2.0, 0.0)
             if lead is None and stop is None:
                 gap, v_lead = 1e3, ag.v_target  # free road
             if stop is not None and stop - (ag.s + ag.length / 2.0) < gap:

@@ -109,7 +109,9 @@ class IDMPlanner:
         for i in range(FUTURE_FRAMES + 1):
             s_seq[i] = s
             h = float(np.interp(s, self._cum, self._heading))
-            lead = pick_leader(tuple(e[i] for e in ext), s, spec.length, spec.width / 2, cfg.lookahead, speeds, heads, h)
+            lead = pick_leader(
+                tuple(e[i] for e in ext), s, spec.length, spec.width / 2, cfg.lookahead, speeds, heads, h
+            )
             gap, v_lead = lead if lead is not None else (1e3, v_target)
             if stop is not None and stop - (s + spec.length / 2) < gap:
                 gap, v_lead = max(stop - (s + spec.length / 2), 0.0), 0.0

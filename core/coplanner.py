@@ -120,7 +120,9 @@ class CoPlanner:
 
     def reset(self, scene: Scene) -> None:
         if self.cfg.tb_frames > self.generator.max_tb_frames:
-            raise ConfigError(f"tb: {self.cfg.tb} s is beyond what G_shared was trained for ({self.generator.max_tb_frames * DT:.0f} s)")
+            raise ConfigError(
+                f"tb: {self.cfg.tb} s is beyond what G_shared was trained for ({self.generator.max_tb_frames * DT:.0f} s)"
+            )
         self._centerline = route_path(scene.map, scene.route)
         self._history = []
 
@@ -184,7 +186,16 @@ class CoPlanner:
             prefilter, kept = self._prefilter(obs, feats, sctx, anchors)
             lap("prefilter")
             if not kept.any():
-                return self._brake(obs, feats, anchors, prefilter, kept, timings, denoise, "every short-term segment scores 0 on [0, t_b]")
+                return self._brake(
+                    obs,
+                    feats,
+                    anchors,
+                    prefilter,
+                    kept,
+                    timings,
+                    denoise,
+                    "every short-term segment scores 0 on [0, t_b]",
+                )
 
             # 3. Step B: N branches per kept segment
             if cfg.strategy == "regular":
@@ -199,13 +210,17 @@ class CoPlanner:
                 group_ok = np.repeat(kept[:, None], cfg.N, 1)
                 lap("sample_full")
         except NonFiniteOutputError as err:
-            return self._brake(obs, feats, None, None, np.zeros(cfg.K, bool), timings, denoise, f"non-finite model output ({err})")
+            return self._brake(
+                obs, feats, None, None, np.zeros(cfg.K, bool), timings, denoise, f"non-finite model output ({err})"
+            )
 
         # 4. Step C: ego branches are the candidates; track them; Stage 2 against every future of the group
         groups = np.flatnonzero(group_ok.any(1))
         cand_poses = branches[groups, :, 0]  # (G, N, T+1, 3)
         states = np.full((cfg.K, cfg.N, FUTURE_FRAMES + 1, ego.shape[0]), np.nan)
-        states[groups] = simulate_plans(ego, cand_poses.reshape(-1, *cand_poses.shape[2:])).reshape(len(groups), cfg.N, FUTURE_FRAMES + 1, -1)
+        states[groups] = simulate_plans(ego, cand_poses.reshape(-1, *cand_poses.shape[2:])).reshape(
+            len(groups), cfg.N, FUTURE_FRAMES + 1, -1
+        )
         lap("track")
         window = int(round(cfg.score_window / DT))
         scores: list[ScoreResult | None] = [None] * cfg.K
@@ -303,7 +318,14 @@ class CoPlanner:
             forecasts = [Forecast.constant_velocity(obs, FUTURE_FRAMES + 1)]
         else:
             forecasts = [self._explicit_forecast(obs, futures_world[n], feats) for n in range(len(futures_world))]
-        result = refine(obs, plan, forecasts, sctx, window=window, aggregator=lambda s: aggregate(s, self.cfg.aggregator, self.cfg.cvar_alpha))
+        result = refine(
+            obs,
+            plan,
+            forecasts,
+            sctx,
+            window=window,
+            aggregator=lambda s: aggregate(s, self.cfg.aggregator, self.cfg.cvar_alpha),
+        )
         return result.states[result.chosen, :, :3].copy(), result
 
     def _brake(self, obs, feats, anchors, prefilter, kept, timings, denoise, reason: str) -> PlanResult:
@@ -361,7 +383,7 @@ def temporal_consistency(records: list[TickRecord], tb_frames: int) -> dict:
     ticks whose chosen anchor is not the anchor closest to the previous tick's chosen (advanced) segment."""
     shifts, switches = [], []
     for prev, cur in zip(records[:-1], records[1:]):
-        p, c = prev.plan[1 : tb_frames + 1, :2], cur.plan[: tb_frames, :2]
+        p, c = prev.plan[1 : tb_frames + 1, :2], cur.plan[:tb_frames, :2]
         m = min(len(p), len(c))
         shifts.append(float(np.linalg.norm(p[:m] - c[:m], axis=1).mean()))
         if cur.chosen is None or prev.chosen is None or len(cur.anchors) < 2:

@@ -1,7 +1,7 @@
 """Intelligent Driver Model: longitudinal acceleration towards a target speed behind a leader.
 
-    s* = s0 + v T + v (v - v_lead) / (2 sqrt(a_max b_max))
-    a  = a_max [1 - (v / v_target)^delta - (s* / gap)^2],  clipped to [-b_max, a_max]
+s* = s0 + v T + v (v - v_lead) / (2 sqrt(a_max b_max))
+a  = a_max [1 - (v / v_target)^delta - (s* / gap)^2],  clipped to [-b_max, a_max]
 """
 
 from __future__ import annotations

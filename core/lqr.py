@@ -94,10 +94,14 @@ def fit_profiles(poses: np.ndarray, cfg: LQRConfig = LQRConfig()) -> ReferencePr
     w = np.linalg.solve(normal, np.einsum("bki,bk->bi", av, dh)[..., None])[..., 0]  # (B, m)
     kappa = w @ a.T  # (B, m)
     # profiles at every pose: hold the last value for the final pose
-    return ReferenceProfiles(poses=poses, velocity=np.concatenate([v, v[:, -1:]], 1), curvature=np.concatenate([kappa, kappa[:, -1:]], 1))
+    return ReferenceProfiles(
+        poses=poses, velocity=np.concatenate([v, v[:, -1:]], 1), curvature=np.concatenate([kappa, kappa[:, -1:]], 1)
+    )
 
 
-def commands(state: np.ndarray, ref: ReferenceProfiles, index, cfg: LQRConfig = LQRConfig()) -> tuple[np.ndarray, np.ndarray]:
+def commands(
+    state: np.ndarray, ref: ReferenceProfiles, index, cfg: LQRConfig = LQRConfig()
+) -> tuple[np.ndarray, np.ndarray]:
     """Acceleration (B,) and steering-rate (B,) commands for states (B, STATE_DIM) at reference index (B,) or int."""
     state = np.atleast_2d(state)
     b, m = ref.velocity.shape

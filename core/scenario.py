@@ -217,7 +217,15 @@ def scene_from_dict(data: Any, source: str = "<scenario>") -> Scene:
         width = r.get(a, "width", path, float)
         if length <= 0 or width <= 0:
             r.fail(f"{path}.length", "length and width must be positive")
-        agents.append(Agent(agent_id, kind, length, width, _read_track(r, r.get(a, "track", path, dict), f"{path}.track", num_frames)))
+        agents.append(
+            Agent(
+                agent_id,
+                kind,
+                length,
+                width,
+                _read_track(r, r.get(a, "track", path, dict), f"{path}.track", num_frames),
+            )
+        )
 
     return Scene(
         name=meta["name"],
@@ -276,7 +284,9 @@ def _read_map(r: _Reader, raw: dict) -> MapData:
             centerline=r.points(r.get(ln, "centerline", path, list), f"{path}.centerline"),
             left_boundary=r.points(r.get(ln, "left_boundary", path, list), f"{path}.left_boundary"),
             right_boundary=r.points(r.get(ln, "right_boundary", path, list), f"{path}.right_boundary"),
-            successors=tuple(r.check(s, f"{path}.successors", str) for s in r.get(ln, "successors", path, list, True, [])),
+            successors=tuple(
+                r.check(s, f"{path}.successors", str) for s in r.get(ln, "successors", path, list, True, [])
+            ),
             predecessors=tuple(
                 r.check(s, f"{path}.predecessors", str) for s in r.get(ln, "predecessors", path, list, True, [])
             ),
@@ -290,7 +300,10 @@ def _read_map(r: _Reader, raw: dict) -> MapData:
                 if other not in lanes:
                     r.fail(f"map.lanes[{i}].{key}[{j}]", f"unknown lane id {other!r}")
     crosswalks = tuple(
-        Crosswalk(r.get(c, "id", f"map.crosswalks[{i}]", str), r.points(r.get(c, "polygon", f"map.crosswalks[{i}]", list), f"map.crosswalks[{i}].polygon", 3))
+        Crosswalk(
+            r.get(c, "id", f"map.crosswalks[{i}]", str),
+            r.points(r.get(c, "polygon", f"map.crosswalks[{i}]", list), f"map.crosswalks[{i}].polygon", 3),
+        )
         for i, c in enumerate(r.get(raw, "crosswalks", "map", list, True, []))
     )
     areas = tuple(
@@ -306,7 +319,9 @@ def _read_map(r: _Reader, raw: dict) -> MapData:
         lane_id = r.get(s, "lane_id", path, str)
         if lane_id not in lanes:
             r.fail(f"{path}.lane_id", f"unknown lane id {lane_id!r}")
-        stops.append(StopLine(r.get(s, "id", path, str), lane_id, r.points(r.get(s, "points", path, list), f"{path}.points")))
+        stops.append(
+            StopLine(r.get(s, "id", path, str), lane_id, r.points(r.get(s, "points", path, list), f"{path}.points"))
+        )
     return MapData(lanes=lanes, crosswalks=crosswalks, drivable_areas=areas, stop_lines=tuple(stops))
 
 

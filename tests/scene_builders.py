@@ -16,7 +16,12 @@ def straight_lane(lane_id: str, y: float, x0: float = -100.0, x1: float = 400.0,
 def const_track(x0: float, y0: float, v: float, frames: int, heading: float = 0.0) -> Track:
     t = np.arange(frames) * DT
     xy = np.stack([x0 + v * t * np.cos(heading), y0 + v * t * np.sin(heading)], -1)
-    return Track(xy, np.full(frames, heading), np.tile([v * np.cos(heading), v * np.sin(heading)], (frames, 1)), np.ones(frames, bool))
+    return Track(
+        xy,
+        np.full(frames, heading),
+        np.tile([v * np.cos(heading), v * np.sin(heading)], (frames, 1)),
+        np.ones(frames, bool),
+    )
 
 
 def straight_road_scene(
@@ -35,9 +40,7 @@ def straight_road_scene(
         "l1": straight_lane("l1", 3.6, speed_limit=speed_limit, roadblock="rb0"),
     }
     ego = Agent("ego", AgentType.VEHICLE, 5.176, 2.297, const_track(-20.0, 0.0, ego_speed, frames))
-    ags = tuple(
-        Agent(i, AgentType.VEHICLE, 4.8, 2.0, const_track(x, y, v, frames)) for i, x, y, v in agents
-    )
+    ags = tuple(Agent(i, AgentType.VEHICLE, 4.8, 2.0, const_track(x, y, v, frames)) for i, x, y, v in agents)
     return Scene(
         name=name,
         dt=DT,

@@ -37,7 +37,9 @@ def test_idm_agent_stops_behind_stopped_leader():
 def test_idm_agent_stops_at_red_light():
     lanes = {
         "l0": straight_lane("l0", 0.0, -100.0, 100.0, speed_limit=12.0, successors=("c0",)),
-        "c0": straight_lane("c0", 0.0, 100.0, 130.0, speed_limit=12.0, type="connector", predecessors=("l0",), successors=("l2",)),
+        "c0": straight_lane(
+            "c0", 0.0, 100.0, 130.0, speed_limit=12.0, type="connector", predecessors=("l0",), successors=("l2",)
+        ),
         "l2": straight_lane("l2", 0.0, 130.0, 400.0, speed_limit=12.0, predecessors=("c0",)),
         "side": straight_lane("side", 10.0, -300.0, 300.0),
     }

@@ -38,7 +38,10 @@ def test_aggregators_order_candidates_as_defined():
     assert np.allclose(aggregate(scores, "min"), [0.8, 0.0])
     assert np.allclose(aggregate(scores, "cvar", 0.5), [0.8, 0.5])  # mean of the worst ceil(1.5) = 2
     assert np.allclose(aggregate(scores, "cvar", 1.0), aggregate(scores, "mean"))
-    assert np.argmax(aggregate(scores, "mean")) == 0 and np.argmax(aggregate(np.array([[0.5, 0.5], [1.0, 0.2]]), "mean")) == 1
+    assert (
+        np.argmax(aggregate(scores, "mean")) == 0
+        and np.argmax(aggregate(np.array([[0.5, 0.5], [1.0, 0.2]]), "mean")) == 1
+    )
 
 
 def test_brake_profile_stops_at_constant_deceleration():

@@ -43,13 +43,28 @@ def _mutate(good, fn):
 
 CASES = [
     ("missing field", lambda d: d["ego"].pop("track"), "ego.track: missing field"),
-    ("wrong type", lambda d: d["agents"][0].__setitem__("length", "long"), "agents[0].length: expected a number, got str"),
+    (
+        "wrong type",
+        lambda d: d["agents"][0].__setitem__("length", "long"),
+        "agents[0].length: expected a number, got str",
+    ),
     ("unknown route lane", lambda d: d.__setitem__("route", ["l0", "nope"]), "route[1]: unknown lane id 'nope'"),
-    ("short track", lambda d: d["agents"][0]["track"].__setitem__("x", d["agents"][0]["track"]["x"][:50]),
-     "agents[0].track.x: track shorter than the scene: 50 of 171 frames"),
-    ("non-monotonic time", lambda d: d["timestamps_s"].__setitem__(5, 0.1), "timestamps_s[5]: time is not strictly increasing"),
+    (
+        "short track",
+        lambda d: d["agents"][0]["track"].__setitem__("x", d["agents"][0]["track"]["x"][:50]),
+        "agents[0].track.x: track shorter than the scene: 50 of 171 frames",
+    ),
+    (
+        "non-monotonic time",
+        lambda d: d["timestamps_s"].__setitem__(5, 0.1),
+        "timestamps_s[5]: time is not strictly increasing",
+    ),
     ("unknown type", lambda d: d["agents"][0].__setitem__("type", "tank"), "agents[0].type: unknown value 'tank'"),
-    ("unknown successor", lambda d: d["map"]["lanes"][0].__setitem__("successors", ["zz"]), "map.lanes[0].successors[0]: unknown lane id 'zz'"),
+    (
+        "unknown successor",
+        lambda d: d["map"]["lanes"][0].__setitem__("successors", ["zz"]),
+        "map.lanes[0].successors[0]: unknown lane id 'zz'",
+    ),
     ("no history", lambda d: d.__setitem__("start_frame", 5), "start_frame: needs >= 20 history frames"),
 ]
 

@@ -5,7 +5,7 @@ import pytest
 
 from core.baselines import PLANNERS, ConstantVelocityPlanner
 from core.datatypes import PlanResult, StateIndex
-from core.simulator import PlanError, SimConfig, Simulation, SimObserver, simulate
+from core.simulator import PlanError, SimConfig, SimObserver, Simulation, simulate
 from tests.scene_builders import straight_road_scene
 
 
