@@ -1,0 +1,218 @@
+"""The debugger CLI end to end: ``python -m coplanner_viz SCENARIO --headless`` with CoPlanner, read back.
+
+Runs scenarios/merge.json (a generated straight road while that file has not landed) for a few ticks
+with small knobs and checks the logged entities against the TickRecord contract.
+"""
+
+from __future__ import annotations
+
+import os
+import signal
+import subprocess
+import sys
+import time
+import warnings
+from pathlib import Path
+
+import numpy as np
+import pytest
+import rerun as rr
+
+from coplanner_viz import entities as E
+from core.datatypes import DT
+from core.scenario import save_scene
+from tests.test_viz_logging import REPO, checkpoint, read_rrd, small_scene, strips  # noqa: F401
+
+K, N, STEPS, TICKS, TB = 2, 2, 3, 4, 3.0
+
+
+@pytest.fixture(scope="module")
+def scenario(tmp_path_factory) -> Path:
+    merge = REPO / "scenarios" / "merge.json"
+    if merge.is_file():
+        return merge
+    path = tmp_path_factory.mktemp("scen") / "straight.json"
+    save_scene(small_scene(), path)
+    return path
+
+
+def _env(tmp: Path) -> dict:
+    env = dict(os.environ, XDG_CONFIG_HOME=str(tmp / "xdg"), XDG_DATA_HOME=str(tmp / "xdg"), PYTHONPATH=str(REPO))
+    env.pop("DISPLAY", None)
+    env.pop("WAYLAND_DISPLAY", None)
+    return env
+
+
+def _cli(*args, tmp: Path, **kw) -> subprocess.CompletedProcess:
+    cmd = [sys.executable, "-m", "coplanner_viz", *map(str, args)]
+    return subprocess.run(cmd, cwd=REPO, env=_env(tmp), capture_output=True, text=True, timeout=120, **kw)
+
+
+@pytest.fixture(scope="module")
+def recording(scenario, checkpoint, tmp_path_factory):  # noqa: F811
+    tmp = tmp_path_factory.mktemp("cli")
+    out = tmp / "run.rrd"
+    res = _cli(
+        scenario,
+        "--headless",
+        "--ticks",
+        TICKS,
+        "-K",
+        K,
+        "-N",
+        N,
+        "--steps",
+        STEPS,
+        "--tb",
+        TB,
+        "--checkpoint",
+        checkpoint,
+        "--save",
+        out,
+        tmp=tmp,
+    )
+    assert res.returncode == 0, res.stderr
+    assert str(out) in res.stdout
+    return read_rrd(out), out
+
+
+def _real_agents(r) -> int:
+    """Generated agents actually drawn per anchor (the model pads with empty ids)."""
+    vals = r.at(E.ANCHORS, "anchor")[0]
+    return sum(1 for v in vals if v == 0)
+
+
+def test_paths_exist_on_their_timelines(recording):
+    r, _ = recording
+    static = {E.MAP_LANES, E.MAP_BOUNDARIES, E.MAP_ROUTE, E.INFO}
+    per_tick = {
+        E.AGENTS,
+        E.EGO_BOX,
+        E.EGO_DRIVEN,
+        E.PLAN,
+        E.ANCHORS,
+        E.CANDIDATES,
+        E.SCORES_TABLE,
+        E.SCORES_PREFILTER,
+        E.DECISIONS,
+    }
+    per_tick |= {E.branch_path(k) for k in range(K)} | {E.plan_series_path(n) for n in E.PLAN_SUB_SCORES}
+    for p in static:
+        assert "/" + p in r.static, p
+    for p in per_tick:
+        assert {E.TL_TICK, E.TL_SIM_TIME} <= r.timelines.get("/" + p, set()), p
+        meta = {"rerun.controls.RowId", "log_time", E.TL_TICK, E.TL_SIM_TIME}
+        col = next(c for c in r.rows["/" + p][0] if c not in meta)
+        first = 1 if p == E.EGO_DRIVEN else 0  # a driven path needs two frames
+        assert sorted(r.at(p, col)) == list(range(first, TICKS)), p
+    for stage in ("shared", "full"):
+        for which in ("x_t", "x0"):
+            tl = r.timelines["/" + E.denoise_path(stage, which)]
+            assert {E.TL_TICK, E.TL_DENOISE_STEP, E.TL_DENOISE_GLOBAL} <= tl
+
+
+def test_each_tick_has_K_anchors_and_K_x_N_branches_that_agree_up_to_tb(recording):
+    r, _ = recording
+    A = _real_agents(r)
+    assert A >= 1
+    tb_frames = int(round(TB / DT))
+    anchors = r.at(E.ANCHORS, "LineStrips2D:strips")
+    anchor_ids = r.at(E.ANCHORS, "anchor")
+    for t in range(TICKS):
+        a_strips = strips(anchors[t])
+        assert len(a_strips) == K * A
+        assert sorted(set(anchor_ids[t])) == list(range(K))
+        assert all(s.shape == (tb_frames + 1, 2) for s in a_strips)
+        for k in range(K):
+            b_strips = strips(r.at(E.branch_path(k), "LineStrips2D:strips")[t])
+            assert len(b_strips) == N * A
+            assert all(s.shape == (81, 2) for s in b_strips)
+            for n in range(N):
+                for a in range(A):
+                    # pivot strategy: every branch equals its anchor on [0, t_b]
+                    np.testing.assert_allclose(b_strips[n * A + a][: tb_frames + 1], a_strips[k * A + a], atol=1e-3)
+
+
+def test_sub_scores_lie_in_0_1(recording):
+    r, _ = recording
+    for name in E.PLAN_SUB_SCORES:
+        vals = [v[0] for v in r.at(E.plan_series_path(name), "Scalars:scalars").values()]
+        if vals:
+            assert all(0.0 <= v <= 1.0 for v in vals), name
+    for col in ("total", "no_collision", "progress", "ttc", "comfort"):
+        for v in r.at(E.SCORES_PREFILTER, col).values():
+            assert all(0.0 <= x <= 1.0 for x in v), col
+    for t, v in r.at(E.CANDIDATES, "mean_total").items():
+        finite = [x for x in v if x == x]
+        assert finite and all(0.0 <= x <= 1.0 for x in finite)
+    assert "candidates x futures" in r.at(E.SCORES_TABLE, "TextDocument:text")[0][0]
+
+
+def test_chosen_plan_equals_a_logged_candidate(recording):
+    r, _ = recording
+    plans = r.at(E.PLAN, "LineStrips2D:strips")
+    for t in range(TICKS):
+        k, n = r.at(E.PLAN, "anchor")[t][0], r.at(E.PLAN, "branch")[t][0]
+        brake = r.at(E.PLAN, "emergency_brake")[t][0]
+        if brake:
+            assert k == -1
+            continue
+        cands = strips(r.at(E.CANDIDATES, "LineStrips2D:strips")[t])
+        ak, an = r.at(E.CANDIDATES, "anchor")[t], r.at(E.CANDIDATES, "branch")[t]
+        i = next(i for i in range(len(ak)) if (ak[i], an[i]) == (k, n))
+        np.testing.assert_allclose(strips(plans[t])[0], cands[i], atol=1e-3)
+
+
+def test_denoising_steps_per_tick_equal_the_solver_steps(recording):
+    r, _ = recording
+    for stage in ("shared", "full"):
+        rows = r.rows["/" + E.denoise_path(stage, "x0")]
+        per_tick: dict[int, list[int]] = {}
+        for row in rows:
+            per_tick.setdefault(row[E.TL_TICK], []).append(row[E.TL_DENOISE_STEP])
+        assert sorted(per_tick) == list(range(TICKS))
+        assert all(sorted(v) == list(range(STEPS)) for v in per_tick.values()), stage
+    glob = [row[E.TL_DENOISE_GLOBAL] for row in r.rows["/" + E.denoise_path("full", "x0")]]
+    assert len(set(glob)) == len(glob) == TICKS * STEPS  # each tick's denoising has its own global range
+
+
+def test_decision_log_and_recording_name(recording):
+    r, path = recording
+    texts = r.at(E.DECISIONS, "TextLog:text")
+    assert all(texts[t][0].startswith(f"tick {t}: kept anchors") for t in range(TICKS))
+    (entry,) = rr.chunk.RrdReader(str(path)).recordings()
+    assert entry.application_id == E.APP_ID
+    props = str(r.static.get("/__properties", []))
+    assert f"pivot K{K} N{N} seed0 tb{TB:g} S{STEPS}" in props
+
+
+def _ticks_in_partial_file(path: Path) -> int:
+    """Ticks of the ego box already in a file that is still being written (no footer yet)."""
+    if not path.exists():
+        return 0
+    try:
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")  # "no footer yet" is the point
+            chunks = list(rr.chunk.RrdReader(str(path)).stream().to_chunks())
+        return sum(c.to_record_batch().num_rows for c in chunks if c.entity_path == "/" + E.EGO_BOX)
+    except Exception:
+        return 0
+
+
+def test_sigint_leaves_a_readable_partial_recording(scenario, checkpoint, tmp_path):  # noqa: F811
+    out = tmp_path / "sigint.rrd"
+    cmd = [sys.executable, "-m", "coplanner_viz", str(scenario), "--headless", "-K", "1", "-N", "1", "--steps", "2"]
+    cmd += ["--checkpoint", checkpoint, "--save", str(out)]
+    proc = subprocess.Popen(
+        cmd, cwd=REPO, env=_env(tmp_path), stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True
+    )
+    t_end = time.monotonic() + 60
+    while time.monotonic() < t_end and _ticks_in_partial_file(out) < 2:
+        time.sleep(0.3)
+    proc.send_signal(signal.SIGINT)
+    _, err = proc.communicate(timeout=30)
+    assert proc.returncode == 130, err
+    assert "partial recording" in err and len(err.strip().splitlines()) == 1
+    rr.chunk.RrdReader(str(out)).store()  # complete footer
+    ticks = read_rrd(out).at(E.EGO_BOX, "LineStrips2D:strips")
+    assert 1 <= len(ticks) < 150

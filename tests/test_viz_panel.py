@@ -1,0 +1,148 @@
+"""The viser panel without a browser: setting handle values runs the callbacks synchronously."""
+
+from __future__ import annotations
+
+import threading
+from pathlib import Path
+
+import numpy as np
+import pytest
+import viser
+
+from coplanner_viz import entities as E
+from coplanner_viz.app import recording_factory, run_path
+from coplanner_viz.panel import Knobs, Panel, Session
+from coplanner_viz.viewer import free_port
+from core.planners import make_planner
+from core.scenario import load_scene, save_scene
+from tests.test_viz_logging import checkpoint, read_rrd, small_scene  # noqa: F401
+
+
+@pytest.fixture
+def server():
+    srv = viser.ViserServer(host="127.0.0.1", port=free_port(), verbose=False)
+    yield srv
+    srv.stop()
+
+
+@pytest.fixture
+def folder(tmp_path) -> Path:
+    save_scene(small_scene("straight"), tmp_path / "straight.json")
+    save_scene(small_scene("other"), tmp_path / "other.json")
+    return tmp_path
+
+
+def _panel(server, folder, knobs: Knobs, planner_factory=make_planner):
+    save = folder / "runs" / "panel.rrd"
+    save.parent.mkdir()
+    session = Session(
+        load_scene(folder / "straight.json"),
+        knobs,
+        recording_factory(None, save, knobs.ticks),
+        make_planner=planner_factory,
+    )
+    panel = Panel(
+        server,
+        session,
+        scenarios=sorted(folder.glob("*.json")),
+        load_scene=load_scene,
+        current=folder / "straight.json",
+    )
+    return panel, session, save
+
+
+def test_binds_loopback_only(server):
+    assert server.get_host() == "127.0.0.1"
+
+
+def test_buttons_step_replan_run_and_reset(server, folder):
+    panel, session, save = _panel(server, folder, Knobs(planner="idm", ticks=6))
+    panel.gui_step.value = True
+    panel.wait(30)
+    assert session.sim.tick == 1
+    panel.gui_replan.value = True
+    panel.wait(30)
+    assert session.sim.tick == 1 and session.last.obs.tick == 1
+    panel.gui_run.value = True
+    panel.wait(60)
+    assert session.sim.done and session.sim.tick == 6
+    assert "(done)" in panel.gui_status.content
+    panel.gui_reset.value = True
+    panel.wait(30)
+    assert session.sim.tick == 0 and len(session.runs) == 2
+    panel.close()
+    session.close()
+    first = read_rrd(save)
+    assert sorted(first.at(E.EGO_BOX, "LineStrips2D:strips")) == list(range(6))
+    assert run_path(save, 1).exists()
+
+
+def test_new_knobs_start_a_separately_named_run(server, folder, checkpoint):  # noqa: F811
+    knobs = Knobs(K=2, N=2, steps=2, ticks=3, checkpoint=checkpoint)
+    panel, session, save = _panel(server, folder, knobs)
+    first = session.name
+    assert first == "straight · pivot K2 N2 seed0 S2"
+    panel.gui_step.value = True
+    panel.wait(60)
+    panel.gui_strategy.value = "direct assignment"
+    panel.gui_K.value = 3
+    assert panel.pending and "reset" in panel.gui_status.content
+    assert session.knobs.strategy == "pivot"  # pending until reset
+    panel.gui_reset.value = True
+    panel.wait(60)
+    assert session.name == "straight · direct K3 N2 seed0 S2" and session.runs == [first, session.name]
+    panel.gui_step.value = True
+    panel.wait(60)
+    rec = session.last.plan.info["record"]
+    assert rec.config["strategy"] == "direct" and rec.anchors.shape[0] == 3
+    # the panel's own 3D view shows this tick's anchors and one segment set per anchor's branches
+    assert sorted(panel._branch_handles) == [0, 1, 2]
+    panel.close()
+    session.close()
+    assert "direct K3" in str(read_rrd(run_path(save, 1)).static["/__properties"])
+
+
+def test_switching_scenario_loads_it(server, folder):
+    panel, session, _ = _panel(server, folder, Knobs(planner="idm", ticks=3))
+    panel.gui_scenario.value = "other"
+    panel.wait(30)
+    assert session.scene.name == "other" and session.name == "other · idm nr"
+    panel.close()
+    session.close()
+
+
+class _Slow:
+    """A planner that waits for a go signal: lets the test see the panel while the worker is busy."""
+
+    name = "slow"
+
+    def __init__(self, go: threading.Event):
+        self.inner, self.go = make_planner("idm"), go
+
+    def reset(self, scene):
+        self.inner.reset(scene)
+
+    def plan(self, obs):
+        self.go.wait(20)
+        return self.inner.plan(obs)
+
+
+def test_buttons_are_disabled_while_planning_and_the_event_loop_stays_free(server, folder):
+    go = threading.Event()
+    panel, session, _ = _panel(server, folder, Knobs(planner="idm", ticks=3), planner_factory=lambda *a, **k: _Slow(go))
+    panel.gui_step.value = True  # returns at once: planning runs on the worker thread
+    assert panel.busy and all(b.disabled for b in panel.buttons)
+    panel.gui_step.value = True  # ignored while busy
+    go.set()
+    panel.wait(30)
+    assert not panel.busy and not any(b.disabled for b in panel.buttons)
+    assert session.sim.tick == 1
+    panel.close()
+    session.close()
+
+
+def test_polyline_segments_shape():
+    from coplanner_viz.panel import polyline_segments
+
+    seg = polyline_segments([np.zeros((5, 2)), np.ones((3, 2))], z=0.5)
+    assert seg.shape == (4 + 2, 2, 3) and np.all(seg[..., 2] == 0.5)
