@@ -142,7 +142,7 @@ def test_sub_scores_lie_in_0_1(recording):
     for col in ("total", "no_collision", "progress", "ttc", "comfort"):
         for v in r.at(E.SCORES_PREFILTER, col).values():
             assert all(0.0 <= x <= 1.0 for x in v), col
-    for t, v in r.at(E.CANDIDATES, "mean_total").items():
+    for v in r.at(E.CANDIDATES, "mean_total").values():
         finite = [x for x in v if x == x]
         assert finite and all(0.0 <= x <= 1.0 for x in finite)
     assert "candidates x futures" in r.at(E.SCORES_TABLE, "TextDocument:text")[0][0]
