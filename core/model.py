@@ -140,14 +140,18 @@ class ContextEncoder(nn.Module):
         self.norm = nn.LayerNorm(d)
 
     def forward(self, feats: Features) -> tuple[torch.Tensor, torch.Tensor]:
-        B = feats.batch_size
-        a = torch.cat([feats.agents.flatten(2), feats.agents_attr], -1)  # (B, Na, H*7 + 7)
-        la = torch.cat([feats.lanes.flatten(2), feats.lanes_attr], -1)  # (B, L, P*6 + 9)
+        B, A = feats.batch_size, feats.gen_mask.shape[1]
+        # Valid tokens come first in every slot group, so trailing all-padding slots of the batch are
+        # cut (exactly the same result, far fewer tokens: the families have few agents and lanes).
+        na = max(int(feats.agents_mask.sum(1).max()), A)
+        nl = max(int(feats.lanes_mask.sum(1).max()), 1)
+        a = torch.cat([feats.agents[:, :na].flatten(2), feats.agents_attr[:, :na]], -1)  # (B, Na, H*7 + 7)
+        la = torch.cat([feats.lanes[:, :nl].flatten(2), feats.lanes_attr[:, :nl]], -1)  # (B, L, P*6 + 9)
         ro = feats.route.flatten(2)  # (B, R, P*4)
         x = torch.cat(
             [self.agent_in(a) + self.kind[0], self.lane_in(la) + self.kind[1], self.route_in(ro) + self.kind[2]], 1
         )  # (B, N, C)
-        mask = torch.cat([feats.agents_mask, feats.lanes_mask, feats.route_mask], 1)  # (B, N)
+        mask = torch.cat([feats.agents_mask[:, :na], feats.lanes_mask[:, :nl], feats.route_mask], 1)  # (B, N)
         mask = mask.clone()
         mask[:, 0] = True  # the ego token always exists (no row attends to nothing)
         for layer in self.layers:

@@ -116,7 +116,10 @@ def _scene_clips(args) -> dict[str, np.ndarray]:
     family, seed, spec = args
     torch.set_num_threads(1)
     fam = _families()
-    scene = fam.generate_scene(family, seed)
+    try:
+        scene = fam.generate_scene(family, seed)
+    except Exception as err:  # noqa: BLE001 - a family that cannot build this seed is skipped (counted)
+        return {"error": f"{family} {seed}: {err!r}"[:300]}
     rng = np.random.default_rng([spec.seed, seed, zlib.crc32(family.encode())])
     es = ego_states_from_log(scene)
     out: dict[str, list] = {k: [] for k in FEATURE_KEYS + ("target", "valid")}
@@ -151,17 +154,24 @@ def generate_clips(spec: DataSpec, workers: int = 2, progress: bool = True) -> d
             parts.append(_scene_clips(it))
             bar.update()
     bar.close()
+    errors = [p["error"] for p in parts if "error" in p]
+    parts = [p for p in parts if "error" not in p]
+    if errors:
+        print(f"skipped {len(errors)} of {len(items)} scenes that failed to generate, e.g. {errors[:3]}", flush=True)
+    if not parts:
+        raise RuntimeError(f"no scene could be generated for {spec}")
     data = {k: np.concatenate([p[k] for p in parts]) for k in parts[0]}
+    data["num_failed"] = np.array([len(errors)])
     for k in HALF_KEYS:
         data[k] = data[k].astype(np.float16)
     return data
 
 
-def load_or_generate(spec: DataSpec, workers: int = 2) -> dict[str, np.ndarray]:
+def load_or_generate(spec: DataSpec, workers: int = 2, regenerate: bool = False) -> dict[str, np.ndarray]:
     from safetensors.numpy import load_file, save_file
 
     path = CACHE_DIR / f"{spec.key()}.safetensors"
-    if path.exists():
+    if path.exists() and not regenerate:
         return load_file(str(path))
     data = generate_clips(spec, workers)
     CACHE_DIR.mkdir(parents=True, exist_ok=True)
@@ -445,7 +455,7 @@ def add_train_args(parser: argparse.ArgumentParser) -> argparse.ArgumentParser:
     d, t = DataSpec(), TrainConfig()
     parser.add_argument("--scenes", type=int, default=d.num_scenes, help="training scenes (train split)")
     parser.add_argument("--clips-per-scene", type=int, default=d.clips_per_scene)
-    parser.add_argument("--val-scenes", type=int, default=300)
+    parser.add_argument("--val-scenes", type=int, default=200)
     parser.add_argument("--steps", type=int, default=t.steps, help="max optimiser steps per model")
     parser.add_argument("--minutes", type=float, default=t.budget_min, help="wall-time budget of the lr schedule")
     parser.add_argument("--batch", type=int, default=t.batch)
@@ -458,6 +468,7 @@ def add_train_args(parser: argparse.ArgumentParser) -> argparse.ArgumentParser:
         "--export", type=Path, default=REPO / "core" / "checkpoints", help="where the EMA weights are shipped"
     )
     parser.add_argument("--no-resume", action="store_true")
+    parser.add_argument("--regenerate", action="store_true", help="rebuild the cached clips (e.g. new families)")
     parser.add_argument("--ckpt-every-min", type=float, default=t.ckpt_every_min)
     return parser
 
@@ -487,6 +498,7 @@ def run_train(args: argparse.Namespace) -> dict:
         "data": asdict(spec),
         "data_key": spec.key(),
         "num_clips": int(len(data["target"])),
+        "num_failed_scenes": int(data["num_failed"][0]) if "num_failed" in data else 0,
         "data_gen_min": round(data_min, 2),
         "train": asdict(cfg),
         "features": asdict(FeatureConfig()),
