@@ -1,0 +1,155 @@
+"""Procedural scenario families with stochastic, outcome-labelled agent decisions.
+
+    generate_scene(family, seed)   deterministic Scene (171 frames, start_frame 20) whose expert passes check_expert
+    split_items(split, n)          (family, seed) pairs of the train / val / test-hard splits
+    classify_outcome(...)          which outcome of a decision a future agent track shows
+    check_expert(scene)            problems with the logged expert (empty: good driving)
+
+Each family lives in its own module with ``Params``, ``sample(rng)``, ``probability(features)``
+and ``build(params, choose, num_frames)``; see scenarios/FORMAT.md for the metadata they write.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, replace
+from types import ModuleType
+
+import numpy as np
+
+from ..datatypes import DT, EgoSpec, Scene
+from . import (
+    cut_in,
+    lane_change,
+    lead_brake,
+    merge,
+    narrow_passing,
+    pedestrian_crossing,
+    signalised_intersection,
+    unprotected_left,
+)
+from .checks import CheckConfig, check_expert
+from .common import GENERATOR_VERSION, LICENSE, START_FRAME, FamilyOutput, make_map, route_from_track
+from .outcomes import classify_outcome
+from .splits import interactivity, split_items
+
+FAMILIES: tuple[str, ...] = (
+    "merge",
+    "unprotected_left",
+    "cut_in",
+    "lead_brake",
+    "pedestrian_crossing",
+    "lane_change",
+    "signalised_intersection",
+    "narrow_passing",
+)
+
+MODULES: dict[str, ModuleType] = {
+    "merge": merge,
+    "unprotected_left": unprotected_left,
+    "cut_in": cut_in,
+    "lead_brake": lead_brake,
+    "pedestrian_crossing": pedestrian_crossing,
+    "lane_change": lane_change,
+    "signalised_intersection": signalised_intersection,
+    "narrow_passing": narrow_passing,
+}
+
+
+@dataclass(frozen=True)
+class GenerationConfig:
+    max_attempts: int = 40  # re-sample (deterministically) until the expert passes check_expert
+
+
+GENERATION = GenerationConfig()
+
+
+class GenerationError(RuntimeError):
+    """No attempt produced a scene whose expert passes check_expert."""
+
+
+def generate_scene(
+    family: str,
+    seed: int,
+    num_frames: int = 171,
+    *,
+    outcome: str | None = None,
+    params: dict | None = None,
+    validate: bool = True,
+) -> Scene:
+    """Deterministic scene of ``family`` for ``seed`` (start_frame 20; 171 frames = 2 s + 15 s + 1).
+
+    outcome forces the sampled decision's outcome, params overrides sampled parameters by name
+    (both for the curated library and tests). Attempts are re-sampled from (family, seed, attempt)
+    until check_expert passes (validate=False skips the check: faster, no guarantee).
+    """
+    if family not in MODULES:
+        raise ValueError(f"unknown family {family!r} (known: {', '.join(FAMILIES)})")
+    mod = MODULES[family]
+    if outcome is not None and outcome not in mod.OUTCOMES:
+        raise ValueError(f"{family}: unknown outcome {outcome!r} (allowed: {', '.join(mod.OUTCOMES)})")
+    last: list[str] = []
+    for attempt in range(GENERATION.max_attempts):
+        rng = np.random.default_rng([FAMILIES.index(family), seed, attempt])
+        p = mod.sample(rng)
+        if params:
+            p = replace(p, **params)
+        u = float(rng.random())  # drawn after the parameters: the outcome does not shift them
+
+        def choose(prob: float, u=u) -> str:
+            return outcome or (mod.OUTCOMES[0] if u < prob else mod.OUTCOMES[1])
+
+        out = mod.build(p, choose, num_frames)
+        scene = _assemble(family, seed, attempt, out)
+        last = out.problems + (check_expert(scene) if validate else [])
+        if validate:
+            for alt, (ego_track, agents, problems) in out.alternatives.items():
+                alt_scene = replace(scene, ego=replace(scene.ego, track=ego_track), agents=tuple(agents))
+                last += [f"[{alt}] {x}" for x in problems + check_expert(alt_scene)]
+        if not last:
+            return scene
+    raise GenerationError(f"{family} seed {seed}: no valid scene in {GENERATION.max_attempts} attempts: {last}")
+
+
+def _assemble(family: str, seed: int, attempt: int, out: FamilyOutput) -> Scene:
+    from ..datatypes import Agent, AgentType
+
+    spec = EgoSpec()
+    ego = Agent("ego", AgentType.VEHICLE, spec.length, spec.width, out.ego)
+    name = f"{family}_{seed}"
+    meta = {
+        "name": name,
+        "description": out.description,
+        "source": f"procedural:{family}",
+        "license": LICENSE,
+        "family": family,
+        "seed": seed,
+        "attempt": attempt,
+        "generator_version": GENERATOR_VERSION,
+        "decisions": out.decisions,
+        "params": out.params,
+    }
+    return Scene(
+        name=name,
+        dt=DT,
+        start_frame=START_FRAME,
+        map=make_map(out),
+        route=route_from_track(out.lanes, out.ego.xy, out.route_hint),
+        ego=ego,
+        agents=tuple(out.agents),
+        traffic_lights=out.lights,
+        ego_spec=spec,
+        metadata=meta,
+    )
+
+
+__all__ = [
+    "FAMILIES",
+    "MODULES",
+    "CheckConfig",
+    "GenerationError",
+    "check_expert",
+    "classify_outcome",
+    "generate_scene",
+    "interactivity",
+    "split_items",
+]

@@ -1,0 +1,146 @@
+"""Family "cut_in": a car in the neighbouring lane, slightly ahead, may cut in front of the ego.
+
+Decision (kind "cut_in_or_stay"): the car crosses into the ego lane (2.5-4 s lane change) or drifts
+back to its lane centre. p(cut_in) = sigmoid(5 (drift - 0.35) + 1.5 (thw - 1.8) + 0.4 (dv - 1)) with
+drift = its lateral offset towards the ego lane at the start frame (m), thw = the bumper gap from the
+ego's front to its rear divided by the ego speed (s), dv = its speed minus the ego's (m/s).
+"""
+
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass
+
+import numpy as np
+
+from ..datatypes import AgentType
+from .common import (
+    EGO,
+    START_FRAME,
+    Chooser,
+    FamilyOutput,
+    agent,
+    build_road,
+    speed_at,
+    truncate,
+    vehicle_size,
+)
+from .expert import EgoTask, plan_expert
+from .motion import LateralMove, integrate, lateral_profile, smoothstep, speed_profile, track_on_ref
+from .outcomes import make_decision, sigmoid
+from .roads import make_ref
+
+KIND = "cut_in_or_stay"
+OUTCOMES = ("cut_in", "stay")
+
+
+@dataclass(frozen=True)
+class Params:
+    lane_width: float  # [m]
+    curvature: float  # [1/m]
+    speed_limit: float  # [m/s]
+    v_ego: float  # [m/s] at frame 0
+    dv: float  # [m/s] cutter speed - ego speed
+    gap_s: float  # [s] nominal bumper gap ahead of the ego / ego speed at the start frame
+    drift_m: float  # [m] lateral drift towards the ego lane during the history
+    decision_delay_s: float  # [s]
+    lc_duration_s: float  # [s] of the cut-in
+    far_leader: bool  # a car far ahead in the ego lane
+    n_behind: int  # cars behind the cutter in its lane
+    bg_seed: int
+
+
+def sample(rng: np.random.Generator) -> Params:
+    limit = float(rng.choice([13.4, 15.6, 17.9, 20.1]))
+    return Params(
+        lane_width=float(rng.uniform(3.4, 3.8)),
+        curvature=float(rng.choice([0.0, 1.0]) * rng.uniform(-1 / 300, 1 / 300)),
+        speed_limit=limit,
+        v_ego=float(rng.uniform(8.0, limit - 1.0)),
+        dv=float(rng.uniform(0.0, 3.0)),
+        gap_s=float(rng.uniform(1.1, 2.6)),
+        drift_m=float(rng.uniform(0.0, 0.7)),
+        decision_delay_s=float(rng.uniform(0.5, 2.5)),
+        lc_duration_s=float(rng.uniform(2.5, 4.0)),
+        far_leader=bool(rng.random() < 0.5),
+        n_behind=int(rng.integers(0, 3)),
+        bg_seed=int(rng.integers(2**31)),
+    )
+
+
+def probability(f: dict) -> float:
+    return sigmoid(5.0 * (f["drift_m"] - 0.35) + 1.5 * (f["thw_s"] - 1.8) + 0.4 * (f["rel_speed_mps"] - 1.0))
+
+
+def build(p: Params, choose: Chooser, num_frames: int) -> FamilyOutput:
+    rng = np.random.default_rng(p.bg_seed)
+    F, S = num_frames, START_FRAME
+    w = p.lane_width
+    ref = make_ref((0.0, 0.0), float(rng.uniform(-np.pi, np.pi)), [(100, 0.0), (250, p.curvature), (300, 0.0)])
+    road = build_road(ref, 2, w, [210, 210, 230], p.speed_limit)
+    size = vehicle_size(rng, 0.1)
+    s_ego_start = 60.0 + p.v_ego * S * 0.1
+    v_c = min(p.v_ego + p.dv, p.speed_limit - 0.3)
+    s_c = s_ego_start + EGO.length / 2 + p.gap_s * p.v_ego + size[0] / 2
+    dec = S + max(int(round(p.decision_delay_s * 10)), 5)
+    s_track = integrate(np.full(F, v_c), S, s_c)
+    hist = w - p.drift_m * smoothstep(np.arange(F) / S)
+    tracks = {}
+    for o in OUTCOMES:
+        move = LateralMove(dec, 0.0, p.lc_duration_s) if o == "cut_in" else LateralMove(dec, w, 2.0)
+        d = np.where(np.arange(F) < dec, hist, lateral_profile(F, hist[dec], (move,)))
+        tracks[o] = track_on_ref(ref, s_track, d)
+    agents = []
+    if p.far_leader:
+        v = float(rng.uniform(p.v_ego - 1.0, p.speed_limit - 0.5))
+        s = s_ego_start + float(rng.uniform(3.5, 5.0)) * max(p.v_ego, v) + 30
+        agents.append(
+            agent(
+                "lead",
+                AgentType.VEHICLE,
+                vehicle_size(rng, 0.2),
+                track_on_ref(ref, integrate(speed_profile(F, S, v), S, s), np.zeros(F)),
+            )
+        )
+    for j in range(p.n_behind):  # followers of the cutter in its lane, a little slower
+        s = s_c - (j + 1) * float(rng.uniform(22, 32))
+        track = track_on_ref(ref, integrate(np.full(F, v_c - 0.3), S, s), np.full(F, w))
+        agents.append(agent(f"adj{j}", AgentType.VEHICLE, vehicle_size(rng, 0.15), track))
+    limit = np.full_like(ref.s, p.speed_limit)
+    s0 = s_ego_start - p.v_ego * S * 0.1
+
+    cache: dict = {}
+
+    def task(track, n):
+        ags = [agent("cutter", AgentType.VEHICLE, size, track)] + agents
+        return EgoTask(
+            ref, s0, p.v_ego, limit, truncate(ags, n), EGO.length, EGO.width, num_frames=n, cruise=p.v_ego, cache=cache
+        )
+
+    pre = plan_expert(task(tracks["stay"], S + 1))
+    v_e = float(pre.v[S])
+    feats = {
+        "drift_m": float(w - hist[S]),
+        "gap_m": s_c - float(pre.s[S]) - (EGO.length + size[0]) / 2,
+        "rel_speed_mps": speed_at(tracks["stay"], S) - v_e,
+        "thw_s": (s_c - float(pre.s[S]) - (EGO.length + size[0]) / 2) / max(v_e, 0.1),
+        "ego_speed_mps": v_e,
+    }
+    prob = probability(feats)
+    outcome = choose(prob)
+    egos = {o: plan_expert(task(tracks[o], F)).track for o in OUTCOMES}
+    cutter = {o: agent("cutter", AgentType.VEHICLE, size, tracks[o]) for o in OUTCOMES}
+    decision = make_decision("cutter", KIND, OUTCOMES, prob, outcome, tracks, feats)
+    return FamilyOutput(
+        lanes=road.lanes,
+        ego=egos[outcome],
+        agents=[cutter[outcome]] + agents,
+        route_hint=tuple(road.lane_id(k, 0) for k in range(3)),
+        description=(
+            f"Two-lane road ({p.speed_limit:.1f} m/s limit): a car {feats['gap_m']:.0f} m ahead in the left lane, "
+            f"drifting {feats['drift_m']:.2f} m towards the ego lane, "
+            f"{'cuts in front of the ego' if outcome == 'cut_in' else 'stays in its lane'} (p(cut_in) = {prob:.2f})."
+        ),
+        decisions=[decision],
+        params=asdict(p),
+        alternatives={o: (egos[o], [cutter[o]] + agents, []) for o in OUTCOMES if o != outcome},
+    )

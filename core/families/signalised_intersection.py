@@ -1,0 +1,185 @@
+"""Family "signalised_intersection": the ego drives straight through a signalised crossroads behind a
+lead car while the lights change (green -> yellow -> red -> cross traffic -> green again).
+
+Phase A (connectors from S and N) starts green and turns yellow at the decision frame; phase B (E, W)
+gets green after an all-red, queued cross traffic then drives off. Decision (kind "stop_or_go", agent
+"lead"): at the yellow the lead car brakes to a stop at the line, or drives through.
+p(go) = sigmoid(2 (2.8 - t_lead)) with t_lead the lead car's time to its stop line at the start frame (s).
+"""
+
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass
+
+import numpy as np
+
+from ..datatypes import AgentType, LightState
+from .common import EGO, START_FRAME, Chooser, FamilyOutput, agent, speed_at, truncate, vehicle_size
+from .expert import EgoTask, StopPoint, plan_expert
+from .motion import SpeedChange, integrate, speed_profile, track_on_ref
+from .outcomes import make_decision, sigmoid
+from .pedestrians import corner_pedestrians
+from .roads import ARMS, IntersectionSpec, build_intersection, path_through
+
+KIND = "stop_or_go"
+OUTCOMES = ("go", "stop")
+EGO_ROUTE = ("S_in", "S_N", "N_out")
+
+
+@dataclass(frozen=True)
+class Params:
+    half_size: float  # [m]
+    lane_width: float  # [m]
+    speed_limit: float  # [m/s]
+    v_lead: float  # [m/s]
+    t_lead: float  # [s] lead time to its stop line at the yellow onset
+    headway_s: float  # [s] ego bumper gap behind the lead / speed
+    decision_delay_s: float  # [s] start frame -> yellow
+    yellow_s: float  # [s]
+    all_red_s: float  # [s]
+    cross_green_s: float  # [s] phase B green
+    lead_decel: float  # [m/s^2] peak when stopping
+    n_cross: int  # queued cars on each cross arm
+    n_pedestrians: int
+    bg_seed: int
+
+
+def sample(rng: np.random.Generator) -> Params:
+    limit = float(rng.choice([11.2, 13.4]))
+    return Params(
+        half_size=float(rng.uniform(9.0, 13.0)),
+        lane_width=float(rng.uniform(3.3, 3.7)),
+        speed_limit=limit,
+        v_lead=float(rng.uniform(8.0, limit - 0.8)),
+        t_lead=float(rng.uniform(2.0, 3.0)),
+        headway_s=float(rng.uniform(1.6, 2.6)),
+        decision_delay_s=float(rng.uniform(0.5, 2.0)),
+        yellow_s=float(rng.uniform(3.0, 3.5)),
+        all_red_s=float(rng.uniform(2.0, 2.5)),
+        cross_green_s=float(rng.uniform(3.5, 5.0)),
+        lead_decel=float(rng.uniform(3.5, 4.5)),
+        n_cross=int(rng.integers(0, 3)),
+        n_pedestrians=int(rng.integers(0, 4)),
+        bg_seed=int(rng.integers(2**31)),
+    )
+
+
+def probability(f: dict) -> float:
+    return sigmoid(2.0 * (2.8 - f["lead_time_to_line_s"]) + 0.0 * f["lead_speed_mps"])
+
+
+def _phases(p: Params, dec: int, num_frames: int) -> dict[str, tuple[LightState, ...]]:
+    """Light states per frame for phase A (N-S) and B (E-W)."""
+    fr = np.arange(num_frames)
+    y0 = dec
+    r0 = y0 + int(round(p.yellow_s * 10))
+    b_green = r0 + int(round(p.all_red_s * 10))
+    b_yellow = b_green + int(round(p.cross_green_s * 10))
+    b_red = b_yellow + 30
+    a_green = b_red + int(round(p.all_red_s * 10))
+    G, Y, R = LightState.GREEN, LightState.YELLOW, LightState.RED
+    a = np.where(fr < y0, 0, np.where(fr < r0, 1, np.where(fr < a_green, 2, 0)))
+    b = np.where(fr < b_green, 2, np.where(fr < b_yellow, 0, np.where(fr < b_red, 1, 2)))
+    names = (G, Y, R)
+    return {"A": tuple(names[i] for i in a), "B": tuple(names[i] for i in b), "b_green": b_green}
+
+
+def build(p: Params, choose: Chooser, num_frames: int) -> FamilyOutput:
+    rng = np.random.default_rng(p.bg_seed)
+    F, S = num_frames, START_FRAME
+    spec = IntersectionSpec(p.half_size, 120.0, p.lane_width, p.speed_limit, None)
+    inter = build_intersection(spec, crosswalk_width=float(rng.uniform(3.0, 4.0)))
+    path = path_through(inter.lanes, EGO_ROUTE)
+    s_line = spec.arm_length
+    dec = S + max(int(round(p.decision_delay_s * 10)), 5)
+    ph = _phases(p, dec, F)
+    lights = {}
+    for lane_id, lane in inter.lanes.items():
+        if lane.is_connector:
+            lights[lane_id] = ph["A"] if lane_id[0] in "SN" else ph["B"]
+    lead_size = vehicle_size(rng, 0.1)
+    # lead front bumper reaches the line t_lead after the yellow onset
+    s_lead = s_line - lead_size[0] / 2 - p.v_lead * (p.t_lead + (dec - S) * 0.1)
+    tracks = {}
+    for o in OUTCOMES:
+        if o == "stop":
+            room = p.t_lead * p.v_lead - 1.0  # stop 1 m before the line
+            peak = min(max(1.5 * 0.75 * p.v_lead**2 / room, 2.0), p.lead_decel)
+            ch = (SpeedChange(dec, 0.0, peak), SpeedChange(ph["b_green"] + 200, p.v_lead, 1.0))
+        else:
+            ch = ()
+        v = speed_profile(F, S, p.v_lead, 0.0, ch)
+        tracks[o] = track_on_ref(path, integrate(v, S, s_lead), np.zeros(F))
+    # cross traffic queued at the E and W lines, leaving on phase B green
+    others = []
+    for arm in ("E", "W"):
+        for q in range(p.n_cross):
+            size = vehicle_size(rng, 0.1)
+            cpath = path_through(
+                inter.lanes,
+                (f"{arm}_in", f"{arm}_{ARMS[(ARMS.index(arm) + 2) % 4]}", f"{ARMS[(ARMS.index(arm) + 2) % 4]}_out"),
+            )
+            s_q = s_line - 1.5 - size[0] / 2 - q * (size[0] + 2.5)
+            start = ph["b_green"] + 10 + 15 * q  # reaction time, then the queue dissolves
+            v = speed_profile(F, S, 0.0, 0.0, (SpeedChange(start, float(rng.uniform(8, 10)), 1.6),))
+            others.append(
+                agent(
+                    f"cross_{arm}{q}", AgentType.VEHICLE, size, track_on_ref(cpath, integrate(v, S, s_q), np.zeros(F))
+                )
+            )
+    others += corner_pedestrians(rng, p.n_pedestrians, spec, F)
+    limit = np.full_like(path.s, p.speed_limit)
+    v_e = p.v_lead
+    s_ego_start = s_lead - p.v_lead * (dec - S) * 0.1 * 0 - (lead_size[0] + EGO.length) / 2 - p.headway_s * v_e
+    s0 = s_ego_start - v_e * S * 0.1
+    stops = (StopPoint(s_line, ph["A"]),)
+    cache: dict = {}
+
+    def task(track, n):
+        ags = [agent("lead", AgentType.VEHICLE, lead_size, track)] + others
+        return EgoTask(
+            path,
+            s0,
+            v_e,
+            limit,
+            truncate(ags, n),
+            EGO.length,
+            EGO.width,
+            stops=stops,
+            num_frames=n,
+            cruise=v_e + 0.3,
+            path_frame_prediction=False,
+            cache=cache,
+        )
+
+    pre = plan_expert(task(tracks["go"], S + 1))
+    lead_front = s_lead + lead_size[0] / 2
+    feats = {
+        "lead_time_to_line_s": (s_line - lead_front) / p.v_lead,
+        "lead_speed_mps": speed_at(tracks["go"], S),
+        "ego_headway_s": (s_lead - lead_size[0] / 2 - float(pre.s[S]) - EGO.length / 2) / max(float(pre.v[S]), 0.1),
+    }
+    prob = probability(feats)
+    outcome = choose(prob)
+    runs = {o: plan_expert(task(tracks[o], F)) for o in OUTCOMES}
+    lead = {o: agent("lead", AgentType.VEHICLE, lead_size, tracks[o]) for o in OUTCOMES}
+    decision = make_decision("lead", KIND, OUTCOMES, prob, outcome, tracks, feats)
+    return FamilyOutput(
+        lanes=inter.lanes,
+        ego=runs[outcome].track,
+        agents=[lead[outcome]] + others,
+        route_hint=EGO_ROUTE,
+        crosswalks=inter.crosswalks,
+        drivable_areas=inter.drivable_areas,
+        stop_lines=inter.stop_lines,
+        lights=lights,
+        description=(
+            f"Signalised crossroads: the ego follows a car towards a green light that turns yellow "
+            f"{(dec - S) / 10:.1f} s after the start; the lead car "
+            f"{'drives through on yellow' if outcome == 'go' else 'stops at the line'} (p(go) = {prob:.2f}); "
+            f"the ego stops for the red, cross traffic goes, then the ego's light turns green again."
+        ),
+        decisions=[decision],
+        params=asdict(p),
+        alternatives={o: (runs[o].track, [lead[o]] + others, []) for o in OUTCOMES if o != outcome},
+    )
