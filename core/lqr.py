@@ -88,10 +88,11 @@ def fit_profiles(poses: np.ndarray, cfg: LQRConfig = LQRConfig()) -> ReferencePr
     v = z @ a.T  # (B, m) speed during each displacement
 
     dh = wrap_angle(np.diff(poses[..., 2], axis=1))  # (B, m)
-    av = dt * v[:, :, None] * a[None]  # (B, m, m)
-    pen = np.diag(np.r_[cfg.initial_curvature_penalty, np.full(m - 1, cfg.curvature_rate_penalty)])
-    normal = np.einsum("bki,bkj->bij", av, av) + pen
-    w = np.linalg.solve(normal, np.einsum("bki,bk->bi", av, dh)[..., None])[..., 0]  # (B, m)
+    # normal equations of || dt v (A w) - dh ||^2: A^T diag((dt v)^2) A, batched through BLAS
+    dv = dt * v  # (B, m)
+    normal = (a.T[None] * (dv**2)[:, None, :]) @ a[None]  # (B, m, m)
+    normal += np.diag(np.r_[cfg.initial_curvature_penalty, np.full(m - 1, cfg.curvature_rate_penalty)])
+    w = np.linalg.solve(normal, ((dv * dh) @ a)[..., None])[..., 0]  # (B, m)
     kappa = w @ a.T  # (B, m)
     # profiles at every pose: hold the last value for the final pose
     return ReferenceProfiles(

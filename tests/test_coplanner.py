@@ -1,0 +1,121 @@
+"""CoPlanner pipeline on the shipped generator: shared anchors, emergency brake, choice = candidate, seeds."""
+
+from dataclasses import replace
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from core.coplanner import CoPlanner, CoPlannerConfig
+from core.datatypes import DT, Agent, AgentType
+from core.scorer import score_against_futures
+from core.simulator import SimConfig, Simulation
+from tests.scene_builders import const_track, straight_road_scene
+
+CHECKPOINT = Path(__file__).resolve().parents[1] / "core" / "checkpoints" / "G_full.safetensors"
+
+
+@pytest.fixture(scope="module")
+def gen():
+    if not CHECKPOINT.exists():
+        pytest.skip("no shipped generator checkpoint in core/checkpoints/")
+    from core.generator import Generator
+
+    return Generator.load()
+
+
+def _scene():
+    return straight_road_scene(ego_speed=10.0, agents=(("lead", 40.0, 0.0, 8.0), ("side", 5.0, 3.6, 10.0)))
+
+
+def _plan(gen, scene, **cfg):
+    planner = CoPlanner(CoPlannerConfig(**cfg), gen)
+    sim = Simulation(scene, planner, SimConfig(ticks=3))
+    return sim, sim.plan()
+
+
+@pytest.mark.parametrize("strategy", ["pivot", "direct"])
+def test_candidates_of_a_group_share_the_anchor_up_to_tb(gen, strategy):
+    _, res = _plan(gen, _scene(), strategy=strategy)
+    rec = res.info["record"]
+    assert not rec.emergency_brake, rec.reason
+    tb = rec.config["tb"]
+    n_tb = int(round(tb / DT))
+    for k in np.flatnonzero(rec.kept):
+        for n in range(rec.branches.shape[1]):
+            # all generated agents, ego included, are the anchor's on [0, t_b]
+            np.testing.assert_allclose(rec.branches[k, n, :, : n_tb + 1], rec.anchors[k], atol=1e-4)
+
+
+def test_record_shapes(gen):
+    _, res = _plan(gen, _scene(), K=2, N=4, tb=3.0)
+    rec = res.info["record"]
+    a = gen.num_agents
+    assert rec.anchors.shape == (2, a, 31, 3)
+    assert rec.branches.shape == (2, 4, a, 81, 3)
+    assert rec.candidates.shape == (2, 4, 81, 11)
+    assert rec.aggregate.shape == (2, 4)
+
+
+def test_chosen_plan_is_a_candidate_and_its_score_matches_a_rescore(gen):
+    sim, res = _plan(gen, _scene())
+    rec = res.info["record"]
+    k, n = rec.chosen
+    np.testing.assert_allclose(res.trajectory, rec.candidates[k, n, :, :3])
+    obs = sim.observation()
+    planner = sim.planner
+    futures = [
+        planner._explicit_forecast(obs, rec.branches[k, j], planner.generator.build_features(obs)) for j in range(3)
+    ]
+    from core.scorer import ScoringContext
+
+    again = score_against_futures(
+        rec.candidates[k], futures, ScoringContext.from_observation(obs, planner._centerline), 80
+    )
+    np.testing.assert_allclose(again.total, rec.scores[k].total)
+    assert rec.aggregate[k, n] == pytest.approx(again.total[n].mean())
+    assert rec.aggregate[k, n] == pytest.approx(np.nanmax(rec.aggregate))
+    for name in ("no_collision", "drivable", "direction", "progress", "ttc", "comfort", "total"):
+        v = np.asarray(getattr(rec.scores[k], name), float)
+        assert ((v >= 0) & (v <= 1)).all()
+
+
+def test_identical_seeds_give_identical_plans(gen):
+    a = _plan(gen, _scene(), seed=7)[1].trajectory
+    b = _plan(gen, _scene(), seed=7)[1].trajectory
+    c = _plan(gen, _scene(), seed=8)[1].trajectory
+    np.testing.assert_array_equal(a, b)
+    assert not np.allclose(a, c)
+
+
+def test_emergency_brake_when_every_segment_collides(gen):
+    # a wall of static objects 2 m in front of the bumper across both lanes: every anchor hits it
+    scene = _scene()
+    x_wall = -20.0 + 2.0 * 10.0 + 2.6 + 3.0
+    walls = tuple(
+        Agent(f"wall{i}", AgentType.STATIC, 1.0, 2.0, const_track(x_wall, y, 0.0, scene.num_frames))
+        for i, y in enumerate((-1.0, 1.0, 2.6, 4.6))
+    )
+    scene = replace(scene, agents=walls)
+    _, res = _plan(gen, scene)
+    rec = res.info["record"]
+    assert res.emergency_brake and rec.emergency_brake
+    assert "scores 0" in rec.reason
+    assert (rec.prefilter.total == 0).all()
+    v = np.diff(res.trajectory[:, 0]) / DT
+    assert (np.diff(v) <= 1e-9).all()  # monotone deceleration to a stop
+
+
+def test_non_finite_model_output_brakes_instead_of_crashing(gen, monkeypatch):
+    model = gen.shared
+    original = model.forward
+
+    def broken(*args, **kwargs):
+        return original(*args, **kwargs) * torch.tensor(float("nan"))
+
+    monkeypatch.setattr(model, "forward", broken)
+    _, res = _plan(gen, _scene())
+    assert res.emergency_brake
+    assert "non-finite" in res.reason
+    assert np.isfinite(res.trajectory).all()
