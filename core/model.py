@@ -244,6 +244,13 @@ class TrajectoryDiT(nn.Module):
         known_mask (B, T) float {0, 1}, known_values (B, A, T, D) clean known frames (G_full only).
         """
         B, A, T, D = x.shape
+        n = int(agent_mask.sum(1).max())  # valid agents come first: padding slots are skipped
+        if n < A:
+            kv_n = None if known_values is None else known_values[:, :n]
+            ctx_n = EncodedContext(ctx.tokens, ctx.mask, ctx.agent_tokens[:, :n], ctx.kv)
+            out = x.new_zeros(B, A, T, D)  # padding slots: zero = constant velocity in model units
+            out[:, :n] = self(x[:, :n], h, ctx_n, agent_mask[:, :n], known_mask, kv_n)  # (B, n, T, D)
+            return out  # (B, A, T, D)
         inp = x.flatten(2)  # (B, A, T*D)
         if self.cfg.conditional:
             if known_mask is None:

@@ -419,7 +419,7 @@ def train(
             torch.nn.utils.clip_grad_norm_(models[n].parameters(), cfg.grad_clip)
             opts[n].step()
             ema_update(emas[n], models[n], cfg.ema if step > cfg.warmup else 0.9)
-            losses[n] = float(loss)
+            losses[n] = float(loss.detach())
             ema_loss[n] = losses[n] if ema_loss[n] is None else 0.98 * ema_loss[n] + 0.02 * losses[n]
         step += 1
         bar.update()

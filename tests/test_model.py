@@ -67,6 +67,7 @@ def test_padded_context_and_padded_agents_are_ignored():
         c = model.denoise(x2, h, model.encode(f), f.gen_mask, SCHEDULE)
     assert torch.allclose(a[:, :5], b[:, :5], atol=1e-5)  # real agents unaffected by padding content
     assert torch.allclose(a[:, :5], c[:, :5], atol=1e-5)
+    assert (a[:, 5:] == 0).all()  # padding slots are skipped: zero = constant velocity
 
 
 def test_shared_context_batch_matches_per_sample_context():
