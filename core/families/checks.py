@@ -79,10 +79,15 @@ def check_expert(scene: Scene, cfg: CheckConfig = CheckConfig()) -> list[str]:
         if hit.any():
             problems.append(f"collision with {a.id} at frame {int(np.argmax(hit))}")
     # 2. drivable area: all four corners inside lanes or drivable areas
-    area = scene.map.drivable_union.buffer(cfg.drivable_tolerance)
+    # a corner is fine inside the union of lanes and drivable areas, or within the tolerance of it
+    area = scene.map.drivable_union
     shapely.prepare(area)
     corners = box_corners(tr.xy, tr.heading, spec.length, spec.width).reshape(-1, 2)
-    inside = shapely.contains_xy(area, corners[:, 0], corners[:, 1]).reshape(F, 4).all(1)
+    ok = shapely.contains_xy(area, corners[:, 0], corners[:, 1])
+    if not ok.all():
+        out = np.nonzero(~ok)[0]
+        ok[out] = shapely.distance(area, shapely.points(corners[out])) <= cfg.drivable_tolerance
+    inside = ok.reshape(F, 4).all(1)
     if not inside.all():
         problems.append(f"off the drivable area at frame {int(np.argmin(inside))}")
     # 3. speed limits of the lanes under the ego centre

@@ -253,3 +253,19 @@ def sidewalk_pedestrians(
             )
         )
     return out
+
+
+def shoulder_cyclists(
+    rng: np.random.Generator, ref: RoadRef, n: int, d: float, s_centre: float, num_frames: int
+) -> list[Agent]:
+    """n cyclists riding along the road edge at offset d (left positive), 3.5-6 m/s."""
+    from .motion import track_on_ref
+
+    out = []
+    t = (np.arange(num_frames) - START_FRAME) * 0.1
+    for j in range(n):
+        v = float(rng.uniform(3.5, 6.0))
+        s = float(s_centre + rng.uniform(20, 120))
+        size = (SIZES.cyclist_length, SIZES.cyclist_width)
+        out.append(agent(f"cyclist{j}", AgentType.CYCLIST, size, track_on_ref(ref, s + v * t, np.full(num_frames, d))))
+    return out

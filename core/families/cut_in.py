@@ -20,6 +20,7 @@ from .common import (
     FamilyOutput,
     agent,
     build_road,
+    shoulder_cyclists,
     speed_at,
     truncate,
     vehicle_size,
@@ -46,6 +47,7 @@ class Params:
     lc_duration_s: float  # [s] of the cut-in
     far_leader: bool  # a car far ahead in the ego lane
     n_behind: int  # cars behind the cutter in its lane
+    n_cyclists: int  # on the shoulder beside the ego lane
     bg_seed: int
 
 
@@ -63,6 +65,7 @@ def sample(rng: np.random.Generator) -> Params:
         lc_duration_s=float(rng.uniform(2.5, 4.0)),
         far_leader=bool(rng.random() < 0.5),
         n_behind=int(rng.integers(0, 3)),
+        n_cyclists=int(rng.random() < 0.3),
         bg_seed=int(rng.integers(2**31)),
     )
 
@@ -105,6 +108,7 @@ def build(p: Params, choose: Chooser, num_frames: int) -> FamilyOutput:
         s = s_c - (j + 1) * float(rng.uniform(22, 32))
         track = track_on_ref(ref, integrate(np.full(F, v_c - 0.3), S, s), np.full(F, w))
         agents.append(agent(f"adj{j}", AgentType.VEHICLE, vehicle_size(rng, 0.15), track))
+    agents += shoulder_cyclists(rng, ref, p.n_cyclists, -w / 2 - 0.9, s_ego_start, F)
     limit = np.full_like(ref.s, p.speed_limit)
     s0 = s_ego_start - p.v_ego * S * 0.1
 

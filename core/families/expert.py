@@ -43,6 +43,7 @@ class ExpertConfig:
     conflict_zone_horizon_s: float = 14.0  # [s] CV look-ahead that sets the zone's extent along the path
     conflict_zone_reach: float = 160.0  # [m] ... but at most this far
     conflict_samples: int = 64  # points sampled along each agent's CV line
+    conflict_every: int = 3  # [frames] conflict predictions are refreshed this often (cost)
     conflict_margin_s: float = 1.5  # [s] required separation in time at a conflict zone
     conflict_stop_gap: float = 1.5  # [m] stop this far before a conflict zone
     yellow_stop_decel: float = 2.8  # [m/s^2] stop for yellow if this decel suffices ...
@@ -182,33 +183,40 @@ def _agents_in_path(task: EgoTask, tree: cKDTree, cfg: ExpertConfig) -> _Agents:
         if task.cache is not None and key in task.cache:
             tin[:, j], tout[:, j], z0[:, j], z1[:, j] = task.cache[key]
             continue
+        # evaluated every conflict_every frames and held in between (times counted down)
+        rows = np.arange(0, F, cfg.conflict_every)
         if task.path_frame_prediction:  # roads: extrapolate (s, d), so oncoming cars follow the curve
-            v = np.maximum(np.hypot(vs[:, j], vd_abs[:, j]), 1e-3)  # (F,)
+            v = np.maximum(np.hypot(vs[rows, j], vd_abs[rows, j]), 1e-3)  # (R,)
         else:
-            v = np.maximum(speed[:, j], 1e-3)
-        reach = np.minimum(v * cfg.conflict_zone_horizon_s, cfg.conflict_zone_reach)  # (F,) [m]
-        r = reach[:, None] * frac[None]  # (F, M) distance along the line
+            v = np.maximum(speed[rows, j], 1e-3)
+        reach = np.minimum(v * cfg.conflict_zone_horizon_s, cfg.conflict_zone_reach)  # (R,) [m]
+        r = reach[:, None] * frac[None]  # (R, M) distance along the line
         taus = r / v[:, None]
         if task.path_frame_prediction:
-            sp = s[:, j, None] + vs[:, j, None] * taus
-            dp = d_abs[:, j, None] + vd_abs[:, j, None] * taus
+            sp = s[rows, j, None] + vs[rows, j, None] * taus
+            dp = d_abs[rows, j, None] + vd_abs[rows, j, None] * taus
         else:
-            unit = vel[:, j] / v[:, None]
-            sp, dp = project(path, tree, xy[:, j, None, :] + unit[:, None, :] * r[..., None])  # (F, M)
+            unit = vel[rows, j] / v[:, None]
+            sp, dp = project(path, tree, xy[rows, j, None, :] + unit[:, None, :] * r[..., None])  # (R, M)
         dp = dp - np.interp(sp, path.s, nudge)
         thr = (task.width + widths[j]) / 2 + cfg.conflict_lat_margin
-        zone = (np.abs(dp) < thr) & (sp > path.s[0] - 5) & valid[:, j, None]  # (F, M)
+        zone = (np.abs(dp) < thr) & (sp > path.s[0] - 5) & valid[rows, j, None]  # (R, M)
         inside = zone & (taus <= cfg.conflict_horizon_s)
         any_in = inside.any(1)
-        rows = np.arange(F)
+        ri = np.arange(len(rows))
         first = np.argmax(inside, 1)
         last = inside.shape[1] - 1 - np.argmax(inside[:, ::-1], 1)
         step = reach / max(cfg.conflict_samples - 1, 1) / v
-        tin[:, j] = np.where(any_in, taus[rows, first], np.inf)
-        tout[:, j] = np.where(any_in & ~zone[:, -1], taus[rows, last] + step, np.inf)
-        tout[:, j] = np.where(any_in & (speed[:, j] < 0.2), np.inf, tout[:, j])  # standing in the way
-        z0[:, j] = np.where(any_in, np.where(zone, sp, np.inf).min(1) - lengths[j] / 2, np.inf)
-        z1[:, j] = np.where(any_in, np.where(zone, sp, -np.inf).max(1) + lengths[j] / 2, np.inf)
+        c_in = np.where(any_in, taus[ri, first], np.inf)
+        c_out = np.where(any_in & ~zone[:, -1], taus[ri, last] + step, np.inf)
+        c_out = np.where(any_in & (speed[rows, j] < 0.2), np.inf, c_out)  # standing in the way
+        c_z0 = np.where(any_in, np.where(zone, sp, np.inf).min(1) - lengths[j] / 2, np.inf)
+        c_z1 = np.where(any_in, np.where(zone, sp, -np.inf).max(1) + lengths[j] / 2, np.inf)
+        src = np.arange(F) // cfg.conflict_every
+        age = (np.arange(F) - rows[src]) * DT
+        tin[:, j] = np.where(c_in[src] > 0, np.maximum(c_in[src] - age, 1e-3), 0.0)
+        tout[:, j] = np.maximum(c_out[src] - age, 1e-3)
+        z0[:, j], z1[:, j] = c_z0[src], c_z1[src]
         if task.cache is not None:
             task.cache[key] = (tin[:, j], tout[:, j], z0[:, j], z1[:, j])
     s = np.where(valid, s, np.inf)

@@ -19,6 +19,7 @@ from .common import (
     FamilyOutput,
     agent,
     build_road,
+    shoulder_cyclists,
     speed_at,
     truncate,
     vehicle_size,
@@ -47,6 +48,7 @@ class Params:
     lead_truck: bool
     n_adjacent: int  # vehicles in the neighbouring lane
     n_pedestrians: int  # on the sidewalk
+    n_cyclists: int  # on the shoulder beside the ego lane
     bg_seed: int
 
 
@@ -67,6 +69,7 @@ def sample(rng: np.random.Generator) -> Params:
         lead_truck=bool(rng.random() < 0.2),
         n_adjacent=int(rng.integers(0, 4)),
         n_pedestrians=int(rng.integers(0, 3)),
+        n_cyclists=int(rng.random() < 0.3),
         bg_seed=int(rng.integers(2**31)),
     )
 
@@ -114,6 +117,7 @@ def build(p: Params, choose: Chooser, num_frames: int) -> FamilyOutput:
                 track_on_ref(ref, s + v * (np.arange(F) - S) * 0.1, np.full(F, -w / 2 - 2.5), int(direction)),
             )
         )
+    agents += shoulder_cyclists(rng, ref, p.n_cyclists, -w / 2 - 0.9, s_ego_start, F)
     limit = np.full_like(ref.s, p.speed_limit)
     s0 = s_ego_start - p.v_ego * S * 0.1
 

@@ -4,7 +4,7 @@ Map: a two-lane main road (lanes ``<seg>0`` right, ``<seg>1`` left), an on-ramp 
 acceleration lane ``Baux`` that runs beside ``B0`` (same roadblock) and ends. Decision (kind
 "yield_or_go", agent "key"): the main-lane car nearest the ego slows by 2.5-4 m/s for ~3 s to let the
 ego in ahead of it, or keeps its speed (the ego merges behind it).
-p(yield) = sigmoid(0.2 (lead + 3) + 0.5 dv) with lead = how far the ego is ahead of that car along the
+p(yield) = sigmoid(0.2 (lead - 1) + 0.5 dv) with lead = how far the ego is ahead of that car along the
 road at the start frame (m; negative: behind) and dv = the ego's speed minus its speed (m/s).
 """
 
@@ -80,7 +80,7 @@ def sample(rng: np.random.Generator) -> Params:
 
 
 def probability(f: dict) -> float:
-    return sigmoid(0.2 * (f["ego_lead_m"] + 3.0) + 0.5 * f["rel_speed_mps"])
+    return sigmoid(0.2 * (f["ego_lead_m"] - 1.0) + 0.5 * f["rel_speed_mps"])
 
 
 def build(p: Params, choose: Chooser, num_frames: int) -> FamilyOutput:

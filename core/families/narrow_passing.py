@@ -2,7 +2,7 @@
 
 The ego nudges left around it, into the oncoming lane. Decision (kind "yield_or_go"): the oncoming
 car stops short of the narrow section to let the ego through, or drives on (then the ego waits).
-p(yield) = sigmoid(1.2 (t_onc - t_ego) + 1.5 (protrusion - 0.9)) with t_onc, t_ego the oncoming
+p(yield) = sigmoid(1.2 (t_onc - t_ego - 4.1) + 1.5 (protrusion - 0.9)) with t_onc, t_ego the oncoming
 car's and the ego's times to reach the parked car at the start frame (s) and the protrusion (m).
 """
 
@@ -75,7 +75,7 @@ def sample(rng: np.random.Generator) -> Params:
 
 
 def probability(f: dict) -> float:
-    return sigmoid(1.2 * (f["oncoming_time_s"] - f["ego_time_s"]) + 1.5 * (f["protrusion_m"] - 0.9))
+    return sigmoid(1.2 * (f["oncoming_time_s"] - f["ego_time_s"] - 4.1) + 1.5 * (f["protrusion_m"] - 0.9))
 
 
 def build(p: Params, choose: Chooser, num_frames: int) -> FamilyOutput:

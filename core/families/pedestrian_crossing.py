@@ -1,7 +1,7 @@
 """Family "pedestrian_crossing": a pedestrian walks up to a zebra crossing ahead of the ego.
 
 Decision (kind "cross_or_wait"): the pedestrian steps onto the crossing and walks across, or stops
-at the kerb and waits. p(cross) = sigmoid(0.8 (t_ego - 4.5) + 2 (v_ped - 0.6)) with t_ego the ego's
+at the kerb and waits. p(cross) = sigmoid(0.8 (t_ego - 7) + 2 (v_ped - 0.5)) with t_ego the ego's
 time to reach the crossing at the start frame (s) and v_ped the pedestrian's approach speed (m/s).
 The ego yields when the pedestrian's constant-velocity prediction enters its path.
 """
@@ -71,7 +71,7 @@ def sample(rng: np.random.Generator) -> Params:
 
 
 def probability(f: dict) -> float:
-    return sigmoid(0.8 * (f["ego_time_to_crossing_s"] - 4.5) + 2.0 * (f["ped_approach_speed_mps"] - 0.6))
+    return sigmoid(0.8 * (f["ego_time_to_crossing_s"] - 7.0) + 2.0 * (f["ped_approach_speed_mps"] - 0.5))
 
 
 def build(p: Params, choose: Chooser, num_frames: int) -> FamilyOutput:

@@ -4,7 +4,7 @@ lead car while the lights change (green -> yellow -> red -> cross traffic -> gre
 Phase A (connectors from S and N) starts green and turns yellow at the decision frame; phase B (E, W)
 gets green after an all-red, queued cross traffic then drives off. Decision (kind "stop_or_go", agent
 "lead"): at the yellow the lead car brakes to a stop at the line, or drives through.
-p(go) = sigmoid(2 (2.8 - t_lead)) with t_lead the lead car's time to its stop line at the start frame (s).
+p(go) = sigmoid(2.5 (3.7 - t_lead)) with t_lead the lead car's time to its stop line at the start frame (s).
 """
 
 from __future__ import annotations
@@ -24,6 +24,7 @@ from .roads import ARMS, IntersectionSpec, build_intersection, path_through
 KIND = "stop_or_go"
 OUTCOMES = ("go", "stop")
 EGO_ROUTE = ("S_in", "S_N", "N_out")
+B_YELLOW_FRAMES = 25  # [frames] yellow of the cross phase (2.5 s)
 
 
 @dataclass(frozen=True)
@@ -53,10 +54,10 @@ def sample(rng: np.random.Generator) -> Params:
         v_lead=float(rng.uniform(8.0, limit - 0.8)),
         t_lead=float(rng.uniform(2.0, 3.0)),
         headway_s=float(rng.uniform(1.6, 2.6)),
-        decision_delay_s=float(rng.uniform(0.5, 2.0)),
+        decision_delay_s=float(rng.uniform(0.5, 1.5)),
         yellow_s=float(rng.uniform(3.0, 3.5)),
-        all_red_s=float(rng.uniform(2.0, 2.5)),
-        cross_green_s=float(rng.uniform(3.5, 5.0)),
+        all_red_s=float(rng.uniform(1.5, 2.0)),
+        cross_green_s=float(rng.uniform(3.0, 4.0)),
         lead_decel=float(rng.uniform(3.5, 4.5)),
         n_cross=int(rng.integers(0, 3)),
         n_pedestrians=int(rng.integers(0, 4)),
@@ -65,7 +66,7 @@ def sample(rng: np.random.Generator) -> Params:
 
 
 def probability(f: dict) -> float:
-    return sigmoid(2.0 * (2.8 - f["lead_time_to_line_s"]) + 0.0 * f["lead_speed_mps"])
+    return sigmoid(2.5 * (3.7 - f["lead_time_to_line_s"]))
 
 
 def _phases(p: Params, dec: int, num_frames: int) -> dict[str, tuple[LightState, ...]]:
@@ -75,7 +76,7 @@ def _phases(p: Params, dec: int, num_frames: int) -> dict[str, tuple[LightState,
     r0 = y0 + int(round(p.yellow_s * 10))
     b_green = r0 + int(round(p.all_red_s * 10))
     b_yellow = b_green + int(round(p.cross_green_s * 10))
-    b_red = b_yellow + 30
+    b_red = b_yellow + B_YELLOW_FRAMES
     a_green = b_red + int(round(p.all_red_s * 10))
     G, Y, R = LightState.GREEN, LightState.YELLOW, LightState.RED
     a = np.where(fr < y0, 0, np.where(fr < r0, 1, np.where(fr < a_green, 2, 0)))

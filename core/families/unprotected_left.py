@@ -3,7 +3,7 @@
 Map: 4-arm intersection (``build_intersection``); the ego drives S_in -> S_W -> W_out, the oncoming
 car N_in -> N_S -> S_out. Decision (kind "yield_or_go", agent "oncoming"): the oncoming car stops at
 its stop line to let the ego turn, or drives straight through (the ego waits inside the box).
-p(yield) = sigmoid(1.2 (t_onc - t_ego) - 0.15 (v_onc - 9)) with t_onc, t_ego the oncoming car's and
+p(yield) = sigmoid(t_onc - t_ego - 3.3 - 0.15 (v_onc - 9)) with t_onc, t_ego the oncoming car's and
 the ego's times to the crossing point of their paths at the start frame (s), v_onc its speed (m/s).
 """
 
@@ -62,7 +62,7 @@ def sample(rng: np.random.Generator) -> Params:
 
 
 def probability(f: dict) -> float:
-    return sigmoid(1.2 * (f["oncoming_time_s"] - f["ego_time_s"]) - 0.15 * (f["oncoming_speed_mps"] - 9.0))
+    return sigmoid(1.0 * (f["oncoming_time_s"] - f["ego_time_s"] - 3.3) - 0.15 * (f["oncoming_speed_mps"] - 9.0))
 
 
 def build(p: Params, choose: Chooser, num_frames: int) -> FamilyOutput:

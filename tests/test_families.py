@@ -1,0 +1,208 @@
+"""Procedural families: determinism, metadata, calibrated decisions, outcome classification, expert validity."""
+
+from __future__ import annotations
+
+from dataclasses import replace
+from functools import cache
+
+import numpy as np
+import pytest
+
+from core.datatypes import DT, AgentType, LightState, Track
+from core.families import (
+    FAMILIES,
+    MODULES,
+    check_expert,
+    classify_outcome,
+    generate_scene,
+    interactivity,
+    split_items,
+)
+from core.families.splits import HARD, SEED_BASE
+
+N_SEEDS = 20  # per family for the validity and calibration tests
+
+
+@cache
+def scene(family: str, seed: int, outcome: str | None = None):
+    return generate_scene(family, seed, outcome=outcome)
+
+
+def decision_agent(sc):
+    d = sc.metadata["decisions"][0]
+    return d, next(a for a in sc.agents if a.id == d["agent_id"])
+
+
+def test_families_are_exactly_the_published_tuple():
+    assert FAMILIES == (
+        "merge",
+        "unprotected_left",
+        "cut_in",
+        "lead_brake",
+        "pedestrian_crossing",
+        "lane_change",
+        "signalised_intersection",
+        "narrow_passing",
+    )
+
+
+@pytest.mark.parametrize("family", FAMILIES)
+def test_generation_is_deterministic_and_seed_dependent(family):
+    a, b = generate_scene(family, 3), generate_scene(family, 3)
+    np.testing.assert_array_equal(a.ego.track.xy, b.ego.track.xy)
+    assert [x.id for x in a.agents] == [x.id for x in b.agents]
+    for x, y in zip(a.agents, b.agents):
+        np.testing.assert_array_equal(x.track.xy, y.track.xy)
+    assert a.metadata == b.metadata
+    c = scene(family, 4)
+    assert not np.array_equal(a.ego.track.xy, c.ego.track.xy)
+
+
+@pytest.mark.parametrize("family", FAMILIES)
+def test_metadata_and_time_base(family):
+    sc = scene(family, 0)
+    m = sc.metadata
+    assert sc.num_frames == 171 and sc.start_frame == 20 and sc.dt == pytest.approx(DT)
+    assert m["source"] == f"procedural:{family}" and m["family"] == family and m["seed"] == 0
+    assert m["license"] == "MIT (procedurally generated)"
+    assert m["name"] and len(m["description"]) > 40 and m["generator_version"]
+    assert isinstance(m["params"], dict) and m["params"]
+    d = m["decisions"][0]
+    assert d["agent_id"] in sc.agent_index
+    assert len(d["outcomes"]) == 2 and d["outcome"] in d["outcomes"]
+    assert sum(d["probability"].values()) == pytest.approx(1.0)
+    # revealed 0.5-3 s after the start frame: the history cannot tell the outcomes apart
+    assert sc.start_frame + 5 <= d["decision_frame"] <= sc.start_frame + 30
+    assert {a.type for a in sc.agents} <= set(AgentType)
+
+
+@pytest.mark.parametrize("family", FAMILIES)
+def test_probability_is_the_family_model_of_start_frame_features(family):
+    for seed in range(3):
+        d = scene(family, seed).metadata["decisions"][0]
+        p = MODULES[family].probability(d["features"])
+        assert d["probability"][d["outcomes"][0]] == pytest.approx(p, abs=2e-3)
+
+
+@pytest.mark.parametrize("family", FAMILIES)
+def test_probabilities_vary_across_scenes(family):
+    ps = np.array([scene(family, s).metadata["decisions"][0]["probability"] for s in range(N_SEEDS)])
+    p = np.array([list(x.values())[0] for x in ps])
+    assert ((p > 0) & (p < 1)).all()
+    assert p.min() < 0.35 and p.max() > 0.65, p
+    assert p.std() > 0.12
+
+
+@pytest.mark.parametrize("family", FAMILIES)
+def test_expert_passes_the_checker_over_seeds(family):
+    for seed in range(N_SEEDS):
+        sc = scene(family, seed)
+        assert check_expert(sc) == [], (family, seed)
+        route = sc.route
+        for a, b in zip(route, route[1:]):
+            la, lb = sc.map.lanes[a], sc.map.lanes[b]
+            assert b in la.successors or (la.roadblock == lb.roadblock and la.roadblock), (family, seed, route)
+
+
+@pytest.mark.parametrize("family", FAMILIES)
+def test_both_outcomes_share_history_and_are_classified(family):
+    mod = MODULES[family]
+    for seed in range(3):
+        a, b = (scene(family, seed, o) for o in mod.OUTCOMES)
+        assert a.metadata["attempt"] == b.metadata["attempt"]  # kept only if both outcomes are valid
+        S = a.start_frame
+        np.testing.assert_allclose(a.ego.track.xy[: S + 1], b.ego.track.xy[: S + 1])
+        for x, y in zip(a.agents, b.agents):
+            np.testing.assert_allclose(x.track.xy[: S + 1], y.track.xy[: S + 1])
+        for sc, o in ((a, mod.OUTCOMES[0]), (b, mod.OUTCOMES[1])):
+            d, ag = decision_agent(sc)
+            assert d["outcome"] == o
+            for frame in (S, d["decision_frame"] - 1, d["decision_frame"] + 10):
+                fut = ag.track.xy[frame + 1 : frame + 81]
+                assert classify_outcome(sc, d, fut, frame) == o, (family, seed, frame)
+            other = next(x for x in (a, b) if x is not sc)
+            _, ag2 = decision_agent(other)
+            assert classify_outcome(sc, d, ag2.track.xy[S + 1 : S + 81], S) != o
+            assert classify_outcome(sc, d, ag.track.xy[S + 1 : S + 3], S) is None  # too short to tell
+
+
+def test_outcome_difference_is_large_within_8_s():
+    for family in FAMILIES:
+        d = scene(family, 0).metadata["decisions"][0]
+        ra, rb = (np.asarray(d["reference_xy"][o]) for o in d["outcomes"])
+        assert np.linalg.norm(ra - rb, axis=1).max() > 3.0, family
+
+
+@pytest.mark.parametrize("family", FAMILIES)
+def test_tracks_are_kinematically_consistent(family):
+    sc = scene(family, 1)
+    for a in (sc.ego, *sc.agents):
+        tr = a.track
+        np.testing.assert_allclose(np.gradient(tr.xy, DT, axis=0), tr.velocity, atol=1e-6)
+        moving = tr.speed > 1.0
+        if a.type is AgentType.VEHICLE and moving.any():
+            motion = np.arctan2(tr.velocity[:, 1], tr.velocity[:, 0])
+            err = np.abs(np.angle(np.exp(1j * (motion - tr.heading))))[moving]
+            assert err.max() < 0.05, a.id
+
+
+def test_checker_flags_collisions_offroad_and_speeding():
+    sc = scene("lead_brake", 0)
+    tr = sc.ego.track
+    # an agent parked on the ego's position at frame 50
+    blocker = replace(
+        sc.agents[0],
+        id="blocker",
+        track=Track(
+            np.repeat(tr.xy[50:51], 171, 0), np.repeat(tr.heading[50:51], 171), np.zeros((171, 2)), np.ones(171, bool)
+        ),
+    )
+    assert any("collision with blocker" in p for p in check_expert(replace(sc, agents=sc.agents + (blocker,))))
+    # the ego 30 m to the side of the road
+    off = replace(sc.ego, track=replace(tr, xy=tr.xy + np.array([0.0, 30.0])))
+    assert any("drivable" in p for p in check_expert(replace(sc, ego=off)))
+    # the ego twice as fast (positions stretched consistently)
+    fast_xy = tr.xy[0] + 2.0 * (tr.xy - tr.xy[0])
+    fast = replace(sc.ego, track=replace(tr, xy=fast_xy, velocity=np.gradient(fast_xy, DT, axis=0)))
+    assert any("over the limit" in p for p in check_expert(replace(sc, ego=fast)))
+
+
+def test_checker_flags_a_red_light_run():
+    sc = scene("unprotected_left", 0)  # the ego turns through S_W, whose stop line has no light
+    assert "S_W" in sc.route and not any("red light" in p for p in check_expert(sc))
+    reds = {"S_W": tuple(LightState.RED for _ in range(sc.num_frames))}
+    assert any("ran the red light of S_W" in p for p in check_expert(replace(sc, traffic_lights=reds)))
+
+
+def test_forced_outcome_and_param_overrides():
+    sc = generate_scene("lead_brake", 7, outcome="brake", params={"brake_to": 0.0, "lead_truck": True})
+    d, lead = decision_agent(sc)
+    assert d["outcome"] == "brake" and lead.length > 7.0
+    assert lead.track.speed[-1] < 0.1
+    with pytest.raises(ValueError):
+        generate_scene("lead_brake", 0, outcome="swerve")
+    with pytest.raises(ValueError):
+        generate_scene("no_such_family", 0)
+
+
+def test_splits_are_disjoint_balanced_and_sized():
+    val = split_items("val")
+    assert len(val) == 104
+    assert {f: sum(1 for x, _ in val if x == f) for f in FAMILIES} == {f: 13 for f in FAMILIES}
+    train = split_items("train", 40)
+    assert len(train) == 40 and len(set(train)) == 40
+    assert all(SEED_BASE["train"] <= s < SEED_BASE["val"] for _, s in train)
+    assert all(SEED_BASE["val"] <= s < SEED_BASE["test-hard"] for _, s in val)
+    assert split_items("train", 16)[:8] == train[:8]
+    with pytest.raises(ValueError):
+        split_items("train")
+    with pytest.raises(ValueError):
+        split_items("holdout", 3)
+
+
+def test_test_hard_keeps_only_contested_scenes():
+    hard = split_items("test-hard", 8)
+    assert sorted(f for f, _ in hard) == sorted(FAMILIES)
+    for family, seed in hard:
+        assert seed >= SEED_BASE["test-hard"]
+        assert interactivity(generate_scene(family, seed)) >= HARD.min_score
