@@ -73,20 +73,30 @@ def check_expert(scene: Scene, cfg: CheckConfig = CheckConfig()) -> list[str]:
         tr.xy, tr.heading, spec.length + 2 * cfg.collision_margin, spec.width + 2 * cfg.collision_margin
     )
     # 1. collisions with every agent, whenever it is valid
+    reach_e = np.hypot(spec.length, spec.width) / 2 + cfg.collision_margin * 1.5
     for a in scene.agents:
-        c = box_corners(a.track.xy, a.track.heading, a.length, a.width)
-        hit = _boxes_overlap(ego_c, c) & a.track.valid
+        # only frames where the bounding circles touch can overlap
+        near = np.hypot(*(a.track.xy - tr.xy).T) <= reach_e + np.hypot(a.length, a.width) / 2
+        near &= a.track.valid
+        if not near.any():
+            continue
+        c = box_corners(a.track.xy[near], a.track.heading[near], a.length, a.width)
+        hit = np.zeros(F, bool)
+        hit[near] = _boxes_overlap(ego_c[near], c)
         if hit.any():
             problems.append(f"collision with {a.id} at frame {int(np.argmax(hit))}")
     # 2. drivable area: all four corners inside lanes or drivable areas
-    # a corner is fine inside the union of lanes and drivable areas, or within the tolerance of it
-    area = scene.map.drivable_union
-    shapely.prepare(area)
+    # a corner is fine inside some lane or drivable area, or within the tolerance of one
+    polys = scene.map.drivable_polygons
+    tree = shapely.STRtree(polys)
     corners = box_corners(tr.xy, tr.heading, spec.length, spec.width).reshape(-1, 2)
-    ok = shapely.contains_xy(area, corners[:, 0], corners[:, 1])
+    pts = shapely.points(corners)
+    ok = np.zeros(len(corners), bool)
+    ok[tree.query(pts, predicate="within")[0]] = True
     if not ok.all():
         out = np.nonzero(~ok)[0]
-        ok[out] = shapely.distance(area, shapely.points(corners[out])) <= cfg.drivable_tolerance
+        near, _ = tree.query_nearest(pts[out], max_distance=cfg.drivable_tolerance)
+        ok[out[near]] = True
     inside = ok.reshape(F, 4).all(1)
     if not inside.all():
         problems.append(f"off the drivable area at frame {int(np.argmin(inside))}")

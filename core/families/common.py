@@ -12,6 +12,7 @@ from ..datatypes import Agent, AgentType, Crosswalk, DrivableArea, EgoSpec, Lane
 from .roads import RoadRef, lane_on_ref, link, strip_polygon
 
 START_FRAME = 20  # 2 s of history
+FULL_LOG_FRAMES = 171  # 2 s history + now + 15 s
 EGO = EgoSpec()
 GENERATOR_VERSION = "families-1"
 LICENSE = "MIT (procedurally generated)"
@@ -58,6 +59,7 @@ class FamilyOutput:
     # the other outcomes' (ego track, agents, problems): a parameter set is kept only if every outcome's
     # expert is valid, otherwise rejection would skew the outcome frequencies away from the probabilities
     alternatives: dict[str, tuple[Track, list[Agent], list[str]]] = field(default_factory=dict)
+    map_data: MapData | None = None  # a prebuilt (cached) map; else built from the fields above
 
 
 @dataclass(frozen=True)
@@ -137,7 +139,7 @@ def route_from_track(lanes: dict[str, Lane], xy: np.ndarray, hint: tuple[str, ..
     neighbours, then hinted lanes, so that the route is a connected chain."""
     ids = list(lanes)
     tree = shapely.STRtree([lanes[i].polygon for i in ids])
-    pts = shapely.points(xy[::2])
+    pts = shapely.points(xy)
     q_pt, q_ln = tree.query(pts, predicate="within")
     cands: list[list[str]] = [[] for _ in range(len(pts))]
     for p, li in zip(q_pt, q_ln):
@@ -155,12 +157,23 @@ def route_from_track(lanes: dict[str, Lane], xy: np.ndarray, hint: tuple[str, ..
         cur = lanes[route[-1]]
         succ = [x for x in c if x in cur.successors]
         side = [x for x in c if lanes[x].roadblock == cur.roadblock and x != cur.id]
-        pick = succ or side or c
-        route.append(min(pick, key=lambda x: rank.get(x, 1_000)))
+        pick = min(succ or side or c, key=lambda x: rank.get(x, 1_000))
+        if not succ and not side:
+            # changed lanes across a roadblock boundary: bridge through the successor beside the target
+            # or the neighbour whose successor it is, so the route stays a connected chain
+            rb = lanes[pick].roadblock
+            bridge = [s for s in cur.successors if lanes[s].roadblock == rb] + [
+                n for n in lanes if lanes[n].roadblock == cur.roadblock and n != cur.id and pick in lanes[n].successors
+            ]
+            if bridge:
+                route.append(bridge[0])
+        route.append(pick)
     return tuple(route) if route else hint[:1]
 
 
 def make_map(out: FamilyOutput) -> MapData:
+    if out.map_data is not None:
+        return out.map_data
     return MapData(
         lanes=out.lanes, crosswalks=out.crosswalks, drivable_areas=out.drivable_areas, stop_lines=out.stop_lines
     )

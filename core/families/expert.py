@@ -42,7 +42,8 @@ class ExpertConfig:
     commit_speed: float = 3.0  # [m/s] inside a conflict zone above this speed the ego clears it
     conflict_zone_horizon_s: float = 14.0  # [s] CV look-ahead that sets the zone's extent along the path
     conflict_zone_reach: float = 160.0  # [m] ... but at most this far
-    conflict_samples: int = 64  # points sampled along each agent's CV line
+    conflict_samples: int = 64  # at most this many points sampled along each agent's CV line ...
+    conflict_spacing: float = 2.5  # [m] ... about this far apart
     conflict_every: int = 3  # [frames] conflict predictions are refreshed this often (cost)
     conflict_margin_s: float = 1.5  # [s] required separation in time at a conflict zone
     conflict_stop_gap: float = 1.5  # [m] stop this far before a conflict zone
@@ -50,7 +51,7 @@ class ExpertConfig:
     yellow_margin_s: float = 0.5  # [s] ... or if the line would not be passed this long before the red
     stop_line_gap: float = 0.8  # [m] front bumper stops this far before a stop line
     lc_front_headway_s: float = 1.15  # [s] gap to the target-lane leader needed to start a lane change
-    lc_rear_headway_s: float = 0.7  # [s] gap to the target-lane follower (at its speed)
+    lc_rear_headway_s: float = 0.6  # [s] gap to the target-lane follower (at its speed)
     lc_rear_closing_s: float = 3.0  # [s] extra rear gap per m/s the follower is faster (~ the manoeuvre)
     lc_min_speed: float = 4.0  # [m/s] no lane change slower than this (heading would swing)
     lc_min_gap: float = 4.0  # [m]
@@ -177,8 +178,13 @@ def _agents_in_path(task: EgoTask, tree: cKDTree, cfg: ExpertConfig) -> _Agents:
     tin, tout, z0, z1 = inf.copy(), inf.copy(), inf.copy(), inf.copy()
     widths = np.array([a.width for a in task.agents])
     lengths = np.array([a.length for a in task.agents])
-    frac = np.linspace(0.0, 1.0, cfg.conflict_samples)  # (M,)
     for j in (j for j in range(A) if not aligned[:, j].all()):
+        reach_max = min(float(speed[:, j].max()) * cfg.conflict_zone_horizon_s, cfg.conflict_zone_reach)
+        if np.abs(d_abs[:, j]).min() > reach_max + task.width + widths[j] + cfg.conflict_lat_margin:
+            continue  # never comes near the path
+        # samples ~conflict_spacing apart along the longest line, at least 8
+        m = int(np.clip(np.ceil(reach_max / cfg.conflict_spacing), 8, cfg.conflict_samples))
+        frac = np.linspace(0.0, 1.0, m)  # (M,)
         key = (id(task.agents[j].track), F)
         if task.cache is not None and key in task.cache:
             tin[:, j], tout[:, j], z0[:, j], z1[:, j] = task.cache[key]
@@ -206,7 +212,7 @@ def _agents_in_path(task: EgoTask, tree: cKDTree, cfg: ExpertConfig) -> _Agents:
         ri = np.arange(len(rows))
         first = np.argmax(inside, 1)
         last = inside.shape[1] - 1 - np.argmax(inside[:, ::-1], 1)
-        step = reach / max(cfg.conflict_samples - 1, 1) / v
+        step = reach / max(m - 1, 1) / v
         c_in = np.where(any_in, taus[ri, first], np.inf)
         c_out = np.where(any_in & ~zone[:, -1], taus[ri, last] + step, np.inf)
         c_out = np.where(any_in & (speed[rows, j] < 0.2), np.inf, c_out)  # standing in the way
@@ -256,6 +262,11 @@ def plan_expert(task: EgoTask, cfg: ExpertConfig = ExpertConfig()) -> ExpertResu
     limit = task.speed_limit if task.cruise is None else np.minimum(task.speed_limit, task.cruise + cfg.speed_margin)
     v_des_grid = desired_speed(path, limit, cfg)
     v_lim_grid = desired_speed(path, task.speed_limit, cfg)
+    # the desired speed on a uniform 0.5 m grid, so the loop can index it instead of calling np.interp
+    ps0, ds = float(path.s[0]), 0.5
+    s_uniform = np.arange(ps0, float(path.s[-1]) + ds, ds)
+    v_des_list = np.interp(s_uniform, path.s, v_des_grid).tolist()
+    n_grid = len(v_des_list)
     ps = path.s
     half_l, half_w = task.length / 2, task.width / 2
     lc = task.lane_change
@@ -281,7 +292,9 @@ def plan_expert(task: EgoTask, cfg: ExpertConfig = ExpertConfig()) -> ExpertResu
         off_out[k] = off
         if k == F - 1:
             break
-        v0 = float(np.interp(s_e, ps, v_des_grid))
+        u = min(max((s_e - ps0) / ds, 0.0), n_grid - 1.000001)  # uniform grid: interpolate by hand
+        i0 = int(u)
+        v0 = v_des_list[i0] + (u - i0) * (v_des_list[i0 + 1] - v_des_list[i0])
         front = s_e + half_l
         # 1. leaders: aligned agents in (or entering) the corridor ahead
         gap_best, v_lead = math.inf, 0.0  # nearest obstacle (for the lane-change trigger)

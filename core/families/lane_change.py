@@ -16,6 +16,7 @@ import numpy as np
 from ..datatypes import AgentType
 from .common import (
     EGO,
+    FULL_LOG_FRAMES,
     START_FRAME,
     Chooser,
     FamilyOutput,
@@ -129,7 +130,9 @@ def build(p: Params, choose: Chooser, num_frames: int) -> FamilyOutput:
     )
     limit = np.full_like(ref.s, p.speed_limit)
     s0 = s_ego_start - p.v_ego * S * 0.1
-    lc = LaneChange(offset=w, s_min=0.0, duration_s=p.lc_duration_s, lane_half_width=w / 2, need_slow_leader=True)
+    # the ego starts its lane change only once the deciding car has shown its choice
+    s_reveal = s_ego_start + p.v_ego * ((dec - S) * 0.1 + 0.5)
+    lc = LaneChange(offset=w, s_min=s_reveal, duration_s=p.lc_duration_s, lane_half_width=w / 2, need_slow_leader=True)
     cache: dict = {}
 
     def task(track, n):
@@ -161,7 +164,9 @@ def build(p: Params, choose: Chooser, num_frames: int) -> FamilyOutput:
     runs = {o: plan_expert(task(tracks[o], F)) for o in OUTCOMES}
     rear = {o: agent("rear", AgentType.VEHICLE, rear_size, tracks[o]) for o in OUTCOMES}
     decision = make_decision("rear", KIND, OUTCOMES, prob, outcome, tracks, feats)
-    problems = {o: [] if runs[o].lane_change_frame is not None else ["ego never changed lanes"] for o in OUTCOMES}
+    # a full-length log must show the manoeuvre (shorter logs may end before it)
+    done = {o: runs[o].lane_change_frame is not None or num_frames < FULL_LOG_FRAMES for o in OUTCOMES}
+    problems = {o: [] if done[o] else ["ego never changed lanes"] for o in OUTCOMES}
     hint = (
         road.lane_id(0, 0),
         road.lane_id(0, 1),

@@ -17,6 +17,7 @@ import numpy as np
 from ..datatypes import AgentType
 from .common import (
     EGO,
+    FULL_LOG_FRAMES,
     START_FRAME,
     Chooser,
     FamilyOutput,
@@ -33,6 +34,7 @@ from .roads import bezier, lane_from_centerline, lane_on_ref, link, make_ref, re
 
 KIND = "yield_or_go"
 OUTCOMES = ("yield", "go")
+YIELD_ROOM_M = 15.0  # [m] a yielding key car falls back this far behind the ego before it speeds up again
 
 
 @dataclass(frozen=True)
@@ -120,7 +122,10 @@ def build(p: Params, choose: Chooser, num_frames: int) -> FamilyOutput:
     tracks = {}
     for o in OUTCOMES:
         # a yielding car slows for a while, then resumes the traffic speed
-        back = dec + int(round((1.5 * p.yield_dv / 1.5 + 3.0) * 10))
+        # ... long enough to drop ~15 m behind the ego's position (ramp time 1.5 dv / peak 1.5 m/s^2)
+        ramp_s = 1.5 * p.yield_dv / 1.5
+        hold_s = max(3.0, (YIELD_ROOM_M + max(-p.lead_m, 0.0)) / p.yield_dv - ramp_s)
+        back = dec + int(round((ramp_s + hold_s) * 10))
         ch = (SpeedChange(dec, v_m - p.yield_dv, 1.5), SpeedChange(back, v_m, 1.0)) if o == "yield" else ()
         tracks[o] = track_on_ref(ref, integrate(speed_profile(F, S, v_m, 0.0, ch), S, s_key), np.zeros(F))
     others = []
@@ -196,7 +201,9 @@ def build(p: Params, choose: Chooser, num_frames: int) -> FamilyOutput:
     runs = {o: plan_expert(task(tracks[o], F)) for o in OUTCOMES}
     key = {o: agent("key", AgentType.VEHICLE, key_size, tracks[o]) for o in OUTCOMES}
     decision = make_decision("key", KIND, OUTCOMES, prob, outcome, tracks, feats)
-    problems = {o: [] if runs[o].lane_change_frame is not None else ["ego never merged"] for o in OUTCOMES}
+    # a full-length log must show the manoeuvre (shorter logs may end before it)
+    done = {o: runs[o].lane_change_frame is not None or num_frames < FULL_LOG_FRAMES for o in OUTCOMES}
+    problems = {o: [] if done[o] else ["ego never merged"] for o in OUTCOMES}
     return FamilyOutput(
         lanes=lanes,
         ego=runs[outcome].track,

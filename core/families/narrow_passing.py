@@ -15,6 +15,7 @@ import numpy as np
 from ..datatypes import AgentType, DrivableArea
 from .common import (
     EGO,
+    FULL_LOG_FRAMES,
     START_FRAME,
     Chooser,
     FamilyOutput,
@@ -163,7 +164,8 @@ def build(p: Params, choose: Chooser, num_frames: int) -> FamilyOutput:
     onc = {o: agent("oncoming", AgentType.VEHICLE, onc_size, tracks[o]) for o in OUTCOMES}
     decision = make_decision("oncoming", KIND, OUTCOMES, prob, outcome, tracks, feats)
     # the ego must at least reach the parked car within the log (it may still be waiting there)
-    problems = {o: [] if runs[o].s[-1] > a0 - ramp else ["ego never reached the parked car"] for o in OUTCOMES}
+    reached = {o: runs[o].s[-1] > a0 - ramp or num_frames < FULL_LOG_FRAMES for o in OUTCOMES}
+    problems = {o: [] if reached[o] else ["ego never reached the parked car"] for o in OUTCOMES}
     return FamilyOutput(
         lanes=road.lanes,
         ego=runs[outcome].track,

@@ -8,10 +8,11 @@ are parallel offsets of it, so positions given in road coordinates map to the wo
 from __future__ import annotations
 
 from dataclasses import dataclass
+from functools import lru_cache
 
 import numpy as np
 
-from ..datatypes import Crosswalk, DrivableArea, Lane, StopLine
+from ..datatypes import Crosswalk, DrivableArea, Lane, MapData, StopLine
 from ..geometry import resample_polyline
 
 REF_SPACING = 1.0  # [m] internal spacing of reference curves
@@ -104,9 +105,10 @@ def lane_on_ref(
 ) -> Lane:
     """A lane along ref from s0 to s1 at lateral offset d (s1 < s0: driving against the reference)."""
     sign = 1.0 if s1 >= s0 else -1.0
-    centre = ref.polyline(s0, s1, d)
-    left = ref.polyline(s0, s1, d + sign * width / 2)
-    right = ref.polyline(s0, s1, d - sign * width / 2)
+    n = max(int(np.ceil(abs(s1 - s0) / LANE_SPACING)), 1)
+    s = np.linspace(s0, s1, n + 1)
+    offsets = np.array([d, d + sign * width / 2, d - sign * width / 2])[:, None]  # centre, left, right
+    centre, left, right = ref.to_world(np.broadcast_to(s, (3, n + 1)), np.broadcast_to(offsets, (3, n + 1)))
     return Lane(lane_id, centre, left, right, (), (), speed_limit, kind, roadblock)
 
 
@@ -180,6 +182,7 @@ class Intersection:
     """A 4-arm, one-lane-per-direction intersection centred at the origin.
 
     lanes: "<arm>_in", "<arm>_out" and connectors "<from>_<to>" (e.g. "S_W" is a left turn from the south).
+    Built once per spec (cached; the families sample specs on a grid), so its map polygons are shared.
     """
 
     lanes: dict[str, Lane]
@@ -187,6 +190,7 @@ class Intersection:
     drivable_areas: tuple[DrivableArea, ...]
     stop_lines: tuple[StopLine, ...]
     spec: IntersectionSpec
+    map_data: MapData  # the same lanes as a MapData (its cached polygons are reused across scenes)
 
 
 def _turn(a_from: str, a_to: str) -> str:
@@ -194,6 +198,7 @@ def _turn(a_from: str, a_to: str) -> str:
     return {1: "right", 2: "straight", 3: "left"}.get(k, "uturn")
 
 
+@lru_cache(maxsize=256)
 def build_intersection(spec: IntersectionSpec, crosswalk_width: float | None = None) -> Intersection:
     h, w, L = spec.half_size, spec.lane_width, spec.arm_length
     lanes: dict[str, Lane] = {}
@@ -251,7 +256,9 @@ def build_intersection(spec: IntersectionSpec, crosswalk_width: float | None = N
                     ),
                 )
             )
-    return Intersection(lanes, tuple(crosswalks), (DrivableArea("intersection", box),), tuple(stops), spec)
+    areas = (DrivableArea("intersection", box),)
+    map_data = MapData(lanes=lanes, crosswalks=tuple(crosswalks), drivable_areas=areas, stop_lines=tuple(stops))
+    return Intersection(lanes, tuple(crosswalks), areas, tuple(stops), spec, map_data)
 
 
 def path_through(lanes: dict[str, Lane], ids: tuple[str, ...]) -> RoadRef:

@@ -48,8 +48,8 @@ class Params:
 def sample(rng: np.random.Generator) -> Params:
     limit = float(rng.choice([11.2, 13.4]))
     return Params(
-        half_size=float(rng.uniform(9.0, 13.0)),
-        lane_width=float(rng.uniform(3.3, 3.7)),
+        half_size=round(float(rng.uniform(9.0, 13.0)) * 2) / 2,  # 0.5 m grid: cached maps
+        lane_width=round(float(rng.uniform(3.3, 3.7)), 1),
         speed_limit=limit,
         v_lead=float(rng.uniform(8.0, limit - 0.8)),
         t_lead=float(rng.uniform(2.0, 3.0)),
@@ -89,7 +89,7 @@ def build(p: Params, choose: Chooser, num_frames: int) -> FamilyOutput:
     rng = np.random.default_rng(p.bg_seed)
     F, S = num_frames, START_FRAME
     spec = IntersectionSpec(p.half_size, 120.0, p.lane_width, p.speed_limit, None)
-    inter = build_intersection(spec, crosswalk_width=float(rng.uniform(3.0, 4.0)))
+    inter = build_intersection(spec, crosswalk_width=float(rng.choice([3.0, 3.5, 4.0])))
     path = path_through(inter.lanes, EGO_ROUTE)
     s_line = spec.arm_length
     dec = S + max(int(round(p.decision_delay_s * 10)), 5)
@@ -173,6 +173,7 @@ def build(p: Params, choose: Chooser, num_frames: int) -> FamilyOutput:
         crosswalks=inter.crosswalks,
         drivable_areas=inter.drivable_areas,
         stop_lines=inter.stop_lines,
+        map_data=inter.map_data,
         lights=lights,
         description=(
             f"Signalised crossroads: the ego follows a car towards a green light that turns yellow "

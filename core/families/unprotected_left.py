@@ -46,8 +46,8 @@ class Params:
 def sample(rng: np.random.Generator) -> Params:
     limit = float(rng.choice([11.2, 13.4]))
     return Params(
-        half_size=float(rng.uniform(9.0, 14.0)),
-        lane_width=float(rng.uniform(3.3, 3.7)),
+        half_size=round(float(rng.uniform(9.0, 14.0)) * 2) / 2,  # 0.5 m grid: cached maps
+        lane_width=round(float(rng.uniform(3.3, 3.7)), 1),
         speed_limit=limit,
         v_ego=float(rng.uniform(6.0, limit - 1.5)),
         t_ego=float(rng.uniform(2.0, 4.5)),
@@ -69,7 +69,7 @@ def build(p: Params, choose: Chooser, num_frames: int) -> FamilyOutput:
     rng = np.random.default_rng(p.bg_seed)
     F, S = num_frames, START_FRAME
     spec = IntersectionSpec(p.half_size, 120.0, p.lane_width, p.speed_limit, None)
-    inter = build_intersection(spec, crosswalk_width=float(rng.uniform(3.0, 4.0)))
+    inter = build_intersection(spec, crosswalk_width=float(rng.choice([3.0, 3.5, 4.0])))
     path = path_through(inter.lanes, EGO_ROUTE)
     onc_path = path_through(inter.lanes, ONC_ROUTE)
     s_line = spec.arm_length  # both in-lanes end at their stop line
@@ -131,6 +131,7 @@ def build(p: Params, choose: Chooser, num_frames: int) -> FamilyOutput:
         crosswalks=inter.crosswalks,
         drivable_areas=inter.drivable_areas,
         stop_lines=inter.stop_lines,
+        map_data=inter.map_data,
         description=(
             f"Unprotected left turn at a {2 * p.half_size:.0f} m crossroads without signals; the oncoming car "
             f"({p.v_onc:.1f} m/s) {'stops and lets the ego turn' if outcome == 'yield' else 'goes first while the ego waits'} "
