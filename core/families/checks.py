@@ -36,7 +36,7 @@ class CheckConfig:
 def _smooth(x: np.ndarray, n: int) -> np.ndarray:
     if n <= 1 or len(x) < n:
         return x
-    pad = np.pad(x, (n // 2, n - 1 - n // 2), mode="edge")
+    pad = np.concatenate([np.full(n // 2, x[0]), x, np.full(n - 1 - n // 2, x[-1])])
     return np.convolve(pad, np.ones(n) / n, mode="valid")
 
 
@@ -86,30 +86,27 @@ def check_expert(scene: Scene, cfg: CheckConfig = CheckConfig()) -> list[str]:
         if hit.any():
             problems.append(f"collision with {a.id} at frame {int(np.argmax(hit))}")
     # 2. drivable area: all four corners inside lanes or drivable areas
-    # a corner is fine inside some lane or drivable area, or within the tolerance of one
-    polys = scene.map.drivable_polygons
-    tree = shapely.STRtree(polys)
+    # a corner is fine inside the union of lanes and drivable areas (cached on the map, shared by
+    # both outcomes of a scene), or within the tolerance of it
+    area = scene.map.drivable_union
+    shapely.prepare(area)
     corners = box_corners(tr.xy, tr.heading, spec.length, spec.width).reshape(-1, 2)
-    pts = shapely.points(corners)
-    ok = np.zeros(len(corners), bool)
-    ok[tree.query(pts, predicate="within")[0]] = True
+    ok = shapely.contains_xy(area, corners[:, 0], corners[:, 1])
     if not ok.all():
         out = np.nonzero(~ok)[0]
-        near, _ = tree.query_nearest(pts[out], max_distance=cfg.drivable_tolerance)
-        ok[out[near]] = True
+        ok[out] = shapely.distance(area, shapely.points(corners[out])) <= cfg.drivable_tolerance
     inside = ok.reshape(F, 4).all(1)
     if not inside.all():
         problems.append(f"off the drivable area at frame {int(np.argmin(inside))}")
     # 3. speed limits of the lanes under the ego centre
     sig = comfort_signals(scene, cfg)
     speed = np.hypot(tr.velocity[:, 0], tr.velocity[:, 1])
-    lanes = [scene.map.lanes[i] for i in scene.map.lane_ids]
-    pts = shapely.points(tr.xy)
-    pair = scene.map.lane_tree.query(pts, predicate="within")
-    limit = np.full(F, -np.inf)
-    for f, li in zip(*pair):
-        lim = lanes[li].speed_limit
-        limit[f] = max(limit[f], np.inf if lim is None else lim)
+    limit = np.full(F, -np.inf)  # the highest limit among the lanes containing the centre
+    for lane in scene.map.lanes.values():
+        poly = lane.polygon
+        shapely.prepare(poly)
+        inside_lane = shapely.contains_xy(poly, tr.xy[:, 0], tr.xy[:, 1])
+        limit[inside_lane] = np.maximum(limit[inside_lane], np.inf if lane.speed_limit is None else lane.speed_limit)
     limit[limit == -np.inf] = np.inf
     over = speed > limit + cfg.speed_tolerance
     if over.any():

@@ -10,6 +10,7 @@ p(go) = sigmoid(2.5 (3.7 - t_lead)) with t_lead the lead car's time to its stop 
 from __future__ import annotations
 
 from dataclasses import asdict, dataclass
+from functools import lru_cache
 
 import numpy as np
 
@@ -85,12 +86,22 @@ def _phases(p: Params, dec: int, num_frames: int) -> dict[str, tuple[LightState,
     return {"A": tuple(names[i] for i in a), "B": tuple(names[i] for i in b), "b_green": b_green}
 
 
+@lru_cache(maxsize=256)
+def _geometry(spec: IntersectionSpec, crosswalk_width: float):
+    """Map, the ego path and the straight cross-traffic paths from E and W, cached per spec."""
+    inter = build_intersection(spec, crosswalk_width=crosswalk_width)
+    cross = {}
+    for arm in ("E", "W"):
+        opposite = ARMS[(ARMS.index(arm) + 2) % 4]
+        cross[arm] = path_through(inter.lanes, (f"{arm}_in", f"{arm}_{opposite}", f"{opposite}_out"))
+    return inter, path_through(inter.lanes, EGO_ROUTE), cross
+
+
 def build(p: Params, choose: Chooser, num_frames: int) -> FamilyOutput:
     rng = np.random.default_rng(p.bg_seed)
     F, S = num_frames, START_FRAME
     spec = IntersectionSpec(p.half_size, 120.0, p.lane_width, p.speed_limit, None)
-    inter = build_intersection(spec, crosswalk_width=float(rng.choice([3.0, 3.5, 4.0])))
-    path = path_through(inter.lanes, EGO_ROUTE)
+    inter, path, cross_paths = _geometry(spec, float(rng.choice([3.0, 3.5, 4.0])))
     s_line = spec.arm_length
     dec = S + max(int(round(p.decision_delay_s * 10)), 5)
     ph = _phases(p, dec, F)
@@ -116,10 +127,7 @@ def build(p: Params, choose: Chooser, num_frames: int) -> FamilyOutput:
     for arm in ("E", "W"):
         for q in range(p.n_cross):
             size = vehicle_size(rng, 0.1)
-            cpath = path_through(
-                inter.lanes,
-                (f"{arm}_in", f"{arm}_{ARMS[(ARMS.index(arm) + 2) % 4]}", f"{ARMS[(ARMS.index(arm) + 2) % 4]}_out"),
-            )
+            cpath = cross_paths[arm]
             s_q = s_line - 1.5 - size[0] / 2 - q * (size[0] + 2.5)
             start = ph["b_green"] + 10 + 15 * q  # reaction time, then the queue dissolves
             v = speed_profile(F, S, 0.0, 0.0, (SpeedChange(start, float(rng.uniform(8, 10)), 1.6),))

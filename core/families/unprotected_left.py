@@ -10,6 +10,7 @@ the ego's times to the crossing point of their paths at the start frame (s), v_o
 from __future__ import annotations
 
 from dataclasses import asdict, dataclass
+from functools import lru_cache
 
 import numpy as np
 
@@ -65,15 +66,20 @@ def probability(f: dict) -> float:
     return sigmoid(1.0 * (f["oncoming_time_s"] - f["ego_time_s"] - 3.3) - 0.15 * (f["oncoming_speed_mps"] - 9.0))
 
 
+@lru_cache(maxsize=256)
+def _geometry(spec: IntersectionSpec, crosswalk_width: float):
+    """Map, ego and oncoming paths and where they cross (path s of each), cached per spec."""
+    inter = build_intersection(spec, crosswalk_width=crosswalk_width)
+    path, onc_path = path_through(inter.lanes, EGO_ROUTE), path_through(inter.lanes, ONC_ROUTE)
+    return inter, path, onc_path, crossing_point(path, onc_path)
+
+
 def build(p: Params, choose: Chooser, num_frames: int) -> FamilyOutput:
     rng = np.random.default_rng(p.bg_seed)
     F, S = num_frames, START_FRAME
     spec = IntersectionSpec(p.half_size, 120.0, p.lane_width, p.speed_limit, None)
-    inter = build_intersection(spec, crosswalk_width=float(rng.choice([3.0, 3.5, 4.0])))
-    path = path_through(inter.lanes, EGO_ROUTE)
-    onc_path = path_through(inter.lanes, ONC_ROUTE)
+    inter, path, onc_path, (s_ego_x, s_onc_x) = _geometry(spec, float(rng.choice([3.0, 3.5, 4.0])))
     s_line = spec.arm_length  # both in-lanes end at their stop line
-    s_ego_x, s_onc_x = crossing_point(path, onc_path)
     s_ego_start = s_line - EGO.length / 2 - p.t_ego * p.v_ego
     dec = S + max(int(round(p.decision_delay_s * 10)), 5)
     onc_size = vehicle_size(rng, 0.1)
