@@ -126,6 +126,24 @@ def test_both_outcomes_share_history_and_are_classified(family):
             assert classify_outcome(sc, d, ag.track.xy[S + 1 : S + 3], S) is None  # too short to tell
 
 
+def test_classification_tolerates_noisy_shifted_samples():
+    rng = np.random.default_rng(0)
+    for family in FAMILIES:
+        for o in MODULES[family].OUTCOMES:
+            sc = scene(family, 0, o)
+            d, ag = decision_agent(sc)
+            S = sc.start_frame
+            h = ag.track.heading[S]
+            # a model-like sample: 0.5 m jitter and 2 m ahead of the logged future
+            fut = ag.track.xy[S + 1 : S + 81] + rng.normal(0.0, 0.5, (80, 2)) + 2.0 * np.array([np.cos(h), np.sin(h)])
+            assert classify_outcome(sc, d, fut, S) == o, (family, o)
+
+
+def test_all_agent_types_occur():
+    types = {a.type for f in FAMILIES for s in range(4) for a in scene(f, s).agents}
+    assert types == set(AgentType)
+
+
 def test_outcome_difference_is_large_within_8_s():
     for family in FAMILIES:
         d = scene(family, 0).metadata["decisions"][0]
