@@ -144,11 +144,23 @@ def test_all_agent_types_occur():
     assert types == set(AgentType)
 
 
-def test_outcome_difference_is_large_within_8_s():
-    for family in FAMILIES:
-        d = scene(family, 0).metadata["decisions"][0]
-        ra, rb = (np.asarray(d["reference_xy"][o]) for o in d["outcomes"])
-        assert np.linalg.norm(ra - rb, axis=1).max() > 3.0, family
+@pytest.mark.parametrize("family", FAMILIES)
+def test_outcomes_are_clearly_visible_within_8_s(family):
+    a, b = (scene(family, 0, o) for o in MODULES[family].OUTCOMES)
+    d, ta = decision_agent(a)
+    _, tb = decision_agent(b)
+    k = d["decision_frame"]
+    window = slice(k, k + 80)
+    apart = np.linalg.norm(ta.track.xy[window] - tb.track.xy[window], axis=1).max()
+    dv = np.abs(ta.track.speed[window] - tb.track.speed[window]).max()
+    if family == "cut_in":
+        assert apart > 3.0  # a full lane apart: one car crossed the boundary, the other did not
+    elif family == "pedestrian_crossing":
+        assert apart > 5.0  # one is on the far side of the road, the other at the kerb
+    else:
+        assert dv >= 2.0 and apart > 5.0, (dv, apart)  # a yielding / braking agent is >= 2 m/s slower
+    ra, rb = (np.asarray(d["reference_xy"][o]) for o in d["outcomes"])
+    assert np.linalg.norm(ra - rb, axis=1).max() > 3.0
 
 
 @pytest.mark.parametrize("family", FAMILIES)
