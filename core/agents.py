@@ -63,14 +63,22 @@ def log_frame(scene: Scene, frame: int) -> Frame:
     )
 
 
-def box_extents_on_path(path: np.ndarray, cum: np.ndarray, s_lo: float, s_hi: float, corners: np.ndarray):
+def box_extents_on_path(path: np.ndarray, cum: np.ndarray, s_lo: float, s_hi: float, corners: np.ndarray, tree=None):
     """Project boxes (..., 4, 2) onto the part [s_lo, s_hi] of a path (P, 2) with arc lengths cum (P,).
 
     Returns s_min, s_max, d_min, d_max (...): the boxes' extent along and across the path.
+    tree: a cKDTree of the whole path, if the caller keeps one (then the whole path is used).
     """
+    shape = corners.shape[:-2]
+    if tree is not None:
+        if corners.size == 0:
+            inf = np.full(shape, np.inf)
+            return inf, inf, inf, inf
+        ps, pd = project_to_dense_polyline(corners.reshape(-1, 2), path, tree)
+        ps, pd = ps.reshape(*shape, 4), pd.reshape(*shape, 4)
+        return ps.min(-1), ps.max(-1), pd.min(-1), pd.max(-1)
     lo = max(int(np.searchsorted(cum, s_lo)) - 1, 0)
     hi = min(int(np.searchsorted(cum, s_hi)) + 1, len(path))
-    shape = corners.shape[:-2]
     if hi - lo < 2 or corners.size == 0:
         inf = np.full(shape, np.inf)
         return inf, inf, inf, inf

@@ -5,6 +5,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
+from scipy.spatial import cKDTree
 
 from .agents import box_extents_on_path, pick_leader
 from .datatypes import DT, FUTURE_FRAMES, LightState, Observation, PlanResult, Scene, StateIndex
@@ -14,9 +15,10 @@ from .geometry import (
     center_to_rear_axle,
     interpolate_polyline,
     polyline_headings,
+    project_to_dense_polyline,
     project_to_polyline,
 )
-from .idm import IDMConfig, idm_accel
+from .idm import IDMConfig, idm_accel_scalar
 from .observation import ego_states_from_log
 from .route import route_path
 
@@ -80,6 +82,7 @@ class IDMPlanner:
         self._path = route_path(scene.map, scene.route)
         self._cum = arc_length(self._path)
         self._heading = np.unwrap(polyline_headings(self._path))
+        self._tree = cKDTree(self._path)
         # per path point: the lane it belongs to (speed limits and lights)
         self._lane_of = _lanes_along(scene, self._path)
 
@@ -102,20 +105,34 @@ class IDMPlanner:
         s, v = s0, max(float(ego[StateIndex.VX]), 0.0)
         # other agents move at constant velocity over the unroll: project all their future boxes at once
         steps = np.arange(FUTURE_FRAMES + 1) * DT
-        moved = corners[None] + (vel[None, :, None, :] * steps[:, None, None, None])  # (T+1, O, 4, 2)
         reach = s0 + v * steps[-1] + 0.5 * cfg.idm.accel_max * steps[-1] ** 2 + cfg.lookahead
-        ext = box_extents_on_path(self._path, self._cum, s0 - 5.0, reach, moved)  # 4 x (T+1, O)
+        # only agents whose centre comes near the corridor can lead: test centres first (4x fewer points)
+        centres = ag.xy[-1][now][None] + vel[None] * steps[:, None, None]  # (T+1, O, 2)
+        if len(centres[0]):
+            cs, cd = project_to_dense_polyline(centres.reshape(-1, 2), self._path, self._tree)
+            cs, cd = cs.reshape(centres.shape[:2]), cd.reshape(centres.shape[:2])
+            reach_d = spec.width / 2 + np.hypot(ag.sizes[now, 0], ag.sizes[now, 1]) / 2 + 0.5  # (O,)
+            near = ((np.abs(cd) < reach_d) & (cs > s0 - 10.0) & (cs < reach)).any(0)
+        else:
+            near = np.zeros(0, bool)
+        corners, speeds, heads, vel = corners[near], speeds[near], heads[near], vel[near]
+        moved = corners[None] + (vel[None, :, None, :] * steps[:, None, None, None])  # (T+1, O', 4, 2)
+        ext = box_extents_on_path(self._path, self._cum, s0 - 5.0, reach, moved, self._tree)  # 4 x (T+1, O')
         s_seq = np.zeros(FUTURE_FRAMES + 1)
+        front_off = spec.length / 2
         for i in range(FUTURE_FRAMES + 1):
             s_seq[i] = s
-            h = float(np.interp(s, self._cum, self._heading))
-            lead = pick_leader(
-                tuple(e[i] for e in ext), s, spec.length, spec.width / 2, cfg.lookahead, speeds, heads, h
-            )
-            gap, v_lead = lead if lead is not None else (1e3, v_target)
-            if stop is not None and stop - (s + spec.length / 2) < gap:
-                gap, v_lead = max(stop - (s + spec.length / 2), 0.0), 0.0
-            a = float(idm_accel(v, v_target, gap, v_lead, cfg.idm))
+            gap, v_lead = 1e3, v_target
+            if len(speeds):
+                h = float(np.interp(s, self._cum, self._heading))
+                lead = pick_leader(
+                    tuple(e[i] for e in ext), s, spec.length, spec.width / 2, cfg.lookahead, speeds, heads, h
+                )
+                if lead is not None:
+                    gap, v_lead = lead
+            if stop is not None and stop - (s + front_off) < gap:
+                gap, v_lead = max(stop - (s + front_off), 0.0), 0.0
+            a = idm_accel_scalar(v, v_target, gap, v_lead, cfg.idm)
             s += DT * v
             v = max(0.0, v + DT * a)
         poses = interpolate_polyline(self._path, s_seq, self._cum)

@@ -6,6 +6,7 @@ a  = a_max [1 - (v / v_target)^delta - (s* / gap)^2],  clipped to [-b_max, a_max
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import numpy as np
@@ -32,3 +33,12 @@ def idm_accel(v, v_target, gap, v_lead, cfg: IDMConfig = AGENT_IDM) -> np.ndarra
     gap = np.maximum(np.asarray(gap, float), cfg.min_gap)
     a = cfg.accel_max * (1.0 - (np.abs(v) / v_target) ** cfg.exponent - (s_star / gap) ** 2)
     return np.clip(a, -cfg.decel_max, cfg.accel_max)
+
+
+def idm_accel_scalar(v: float, v_target: float, gap: float, v_lead: float, cfg: IDMConfig = AGENT_IDM) -> float:
+    """``idm_accel`` for Python floats (the planners' unroll loops call it thousands of times a second)."""
+    v_target = max(v_target, 1e-3)
+    s_star = cfg.min_gap + v * cfg.headway + v * (v - v_lead) / (2.0 * math.sqrt(cfg.accel_max * cfg.decel_max))
+    gap = max(gap, cfg.min_gap)
+    a = cfg.accel_max * (1.0 - (abs(v) / v_target) ** cfg.exponent - (s_star / gap) ** 2)
+    return min(max(a, -cfg.decel_max), cfg.accel_max)

@@ -69,3 +69,11 @@ def _with_ego_at(scene, x, y):
     from dataclasses import replace
 
     return replace(scene, ego=replace(scene.ego, track=const_track(x, y, 0.0, scene.num_frames)))
+
+
+def test_scalar_idm_equals_vector_idm():
+    from core.idm import idm_accel_scalar
+
+    rng = np.random.default_rng(1)
+    for v, vt, gap, vl in rng.uniform([0, 1, 0, 0], [20, 20, 80, 20], (50, 4)):
+        assert idm_accel_scalar(v, vt, gap, vl) == pytest.approx(float(idm_accel(v, vt, gap, vl)))
