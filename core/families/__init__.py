@@ -6,7 +6,24 @@
     check_expert(scene)            problems with the logged expert (empty: good driving)
 
 Each family lives in its own module with ``Params``, ``sample(rng)``, ``probability(features)``
-and ``build(params, choose, num_frames)``; see scenarios/FORMAT.md for the metadata they write.
+and ``build(params, choose, num_frames)``. One agent per scene takes a binary decision, revealed
+0.5-3 s after the start frame, with a probability that is a logistic function of quantities
+observable at the start frame (``decision["features"]``; t = time, thw = time headway):
+
+    merge                    p(yield)   = sigmoid(0.2 (ego lead over the key car - 1 m) + 0.5 dv)
+    unprotected_left         p(yield)   = sigmoid(t_onc - t_ego - 3.3 - 0.15 (v_onc - 9))
+    cut_in                   p(cut_in)  = sigmoid(5 (drift - 0.35) + 1.5 (thw - 1.8) + 0.4 (dv - 1))
+    lead_brake               p(brake)   = sigmoid(4 (lead decel over the last 1 s - 0.3) + 0.8 (thw - 2.4))
+    pedestrian_crossing      p(cross)   = sigmoid(0.8 (t_ego to crossing - 7) + 2 (v_ped approach - 0.5))
+    lane_change              p(yield)   = sigmoid(0.3 (rear gap - 7) - (dv - 1))
+    signalised_intersection  p(go)      = sigmoid(2.5 (3.7 - t_lead to its line))
+    narrow_passing           p(yield)   = sigmoid(1.2 (t_onc - t_ego - 4.1) + 1.5 (protrusion - 0.9))
+
+The expert (``expert.py``) is generated after the agents and reacts causally to them, so its
+history is the same under both outcomes. A parameter set is kept only if the expert of *both*
+outcomes passes ``check_expert`` (rejecting on the sampled outcome alone would bias the outcome
+frequencies away from the probabilities); otherwise the seed is re-sampled (``attempt``).
+See scenarios/FORMAT.md for the metadata written.
 """
 
 from __future__ import annotations
