@@ -1,0 +1,81 @@
+"""`simulate` and `benchmark` commands end to end (small runs)."""
+
+import csv
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def _run(*args, timeout=300):
+    return subprocess.run(
+        [sys.executable, "-m", "coplanner_viz", *args], capture_output=True, text=True, timeout=timeout, cwd=ROOT
+    )
+
+
+def test_simulate_json_schema():
+    proc = _run("simulate", "scenarios/lead_brake.json", "--planner", "idm", "--mode", "r", "--ticks", "20", "--json")
+    assert proc.returncode == 0, proc.stderr
+    out = json.loads(proc.stdout)
+    assert set(out) == {"scenario", "planner", "mode", "score", "metrics"}
+    assert out["planner"] == "idm" and out["mode"] == "r"
+    assert 0.0 <= out["score"] <= 1.0
+    assert set(out["metrics"]) >= {"no_ego_at_fault_collisions", "drivable_area_compliance", "ego_is_comfortable"}
+
+
+@pytest.mark.parametrize(
+    "args,text",
+    [
+        (["simulate", "scenarios/merge.json", "--planner", "nope"], "planner: unknown name 'nope'"),
+        (["simulate", "scenarios/merge.json", "--mode", "x"], "--mode: unknown value 'x'"),
+        (
+            ["simulate", "scenarios/merge.json", "--planner", "coplanner", "--K", "0"],
+            "K: 0 is outside its valid range 1..16",
+        ),
+        (
+            ["simulate", "scenarios/merge.json", "--planner", "coplanner", "--tb", "9"],
+            "tb: 9.0 is outside its valid range",
+        ),
+        (["simulate", "scenarios/merge.json", "--planner", "coplanner", "--strategy", "zig"], "strategy: 'zig'"),
+        (["simulate", "missing.json"], "missing.json: file not found"),
+        (["benchmark", "--split", "nowhere"], "--split: 'nowhere' is neither"),
+    ],
+)
+def test_user_errors_are_one_line(args, text):
+    proc = _run(*args)
+    assert proc.returncode == 2
+    assert text in proc.stderr
+    assert len(proc.stderr.strip().splitlines()) == 1 and "Traceback" not in proc.stderr
+
+
+def test_benchmark_writes_tables(tmp_path):
+    out = tmp_path / "bench"
+    proc = _run(
+        "benchmark",
+        "--split",
+        "curated",
+        "--limit",
+        "2",
+        "--planners",
+        "expert,constant-velocity",
+        "--modes",
+        "nr",
+        "--workers",
+        "1",
+        "--out",
+        str(out),
+    )
+    assert proc.returncode == 0, proc.stderr + proc.stdout
+    rows = list(csv.DictReader(open(out / "results.csv")))
+    assert len(rows) == 4
+    assert {r["planner"] for r in rows} == {"expert", "constant-velocity"}
+    table = (out / "table.md").read_text()
+    assert "| expert | NR |" in table and "| constant-velocity | NR |" in table
+    assert len(list((out / "episodes").glob("*.json"))) == 4
+    expert = [float(r["score"]) for r in rows if r["planner"] == "expert"]
+    assert min(expert) >= 0.9
+    assert (out / "plot.png").stat().st_size > 1000
