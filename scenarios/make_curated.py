@@ -116,12 +116,13 @@ LIBRARY = (
         "go",
         "Signalised crossroads with lights changing during the log: the ego's light turns yellow 0.5 s after "
         "the start; the lead car drives through on yellow, the ego stops at the line for the red, queued cross "
-        "traffic leaves on its green, and the ego's light turns green again before the end of the log.",
+        "traffic leaves on its green, then the ego's light turns green again and it moves off into the "
+        "intersection (yielding to the last crossing car) before the end of the log.",
         {
             "decision_delay_s": 0.5,
             "yellow_s": 3.0,
-            "all_red_s": 1.5,
-            "cross_green_s": 3.0,
+            "all_red_s": 1.2,
+            "cross_green_s": 2.5,
             "t_lead": 2.2,
             "headway_s": 1.6,
             "n_cross": 2,
