@@ -22,6 +22,7 @@ import numpy as np
 import rerun as rr
 
 from .errors import UserError
+from .logging import DEFAULT_DENOISE_STRIDE
 
 DEFAULT_VIEWER_PORT = 9876
 DEFAULT_WEB_PORT = 9090
@@ -124,8 +125,9 @@ def add_parser(subparsers) -> None:
     g.add_argument(
         "--denoise-stride",
         type=_positive_int("denoise-stride"),
-        default=1,
-        help="keep every n-th frame of a denoising state",
+        default=DEFAULT_DENOISE_STRIDE,
+        help="keep every n-th frame (and the last) of each logged denoising state; every step is logged. "
+        "1 = full resolution (about 70 MB for 15 s of merge); the default keeps a 15 s run well under 50 MB",
     )
     _add_server_options(run)
     run.set_defaults(func=cmd_run)
@@ -194,10 +196,14 @@ def knobs_from_args(args):
     )
 
 
-def focus_points(scene, ticks: int | None = None) -> np.ndarray:
-    """World points (M, 2) the bird's-eye view frames: the ego's logged path over the run."""
-    n = min(ticks or scene.num_ticks, scene.num_ticks)
-    return scene.ego.track.xy[scene.start_frame : scene.start_frame + n + 1]
+def focus_points(scene, ticks: int | None = None, start_tick: int = 0, window: int = 60) -> np.ndarray:
+    """World points (M, 2) the bird's-eye view frames: the ego's logged path over ``window`` ticks from start_tick.
+
+    A 2D view cannot follow the ego, so the default frames the first 6 s (zoom out or pan for the rest).
+    """
+    n = min(ticks or scene.num_ticks, scene.num_ticks, start_tick + window)
+    f0 = scene.start_frame + min(start_tick, n)
+    return scene.ego.track.xy[f0 : scene.start_frame + n + 1]
 
 
 def run_path(save: Path, index: int) -> Path:
@@ -257,7 +263,9 @@ def _prepare_save(path: Path) -> Path:
     return path
 
 
-def run_headless(scene, knobs, path: Path, denoise: bool = True, stride: int = 1, observers=()) -> tuple[int, float]:
+def run_headless(
+    scene, knobs, path: Path, denoise: bool = True, stride: int = DEFAULT_DENOISE_STRIDE, observers=()
+) -> tuple[int, float]:
     """Closed loop straight into a file; returns (ticks, seconds). The file is finalised even on Ctrl-C."""
     from .panel import Session
 

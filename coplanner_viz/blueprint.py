@@ -13,10 +13,10 @@ import rerun.blueprint as rrb
 from . import entities as E
 
 
-def view_bounds(xy: np.ndarray, margin: float = 25.0, aspect: float = 1.6) -> rrb.VisualBounds2D:
-    """2D bounds around points (M, 2) [m] plus a margin, widened to the view's aspect ratio (w / h).
+def bounds_ranges(xy: np.ndarray, margin: float = 15.0, aspect: float = 1.3) -> tuple[list[float], list[float]]:
+    """(x_range, y_range) around points (M, 2) [m] plus a margin, widened to the view's aspect ratio (w / h).
 
-    The 2D view's y axis points down; the map is drawn with y flipped (see ``world_transform``),
+    The map is logged with y flipped (the 2D view's y axis points down, see ``logging.log_scene``),
     hence the negated y range.
     """
     lo, hi = xy.min(0) - margin, xy.max(0) + margin
@@ -25,7 +25,12 @@ def view_bounds(xy: np.ndarray, margin: float = 25.0, aspect: float = 1.6) -> rr
         lo[0], hi[0] = lo[0] - (h * aspect - w) / 2, hi[0] + (h * aspect - w) / 2
     else:
         lo[1], hi[1] = lo[1] - (w / aspect - h) / 2, hi[1] + (w / aspect - h) / 2
-    return rrb.VisualBounds2D(x_range=[float(lo[0]), float(hi[0])], y_range=[float(-hi[1]), float(-lo[1])])
+    return [float(lo[0]), float(hi[0])], [float(-hi[1]), float(-lo[1])]
+
+
+def view_bounds(xy: np.ndarray, margin: float = 15.0, aspect: float = 1.3) -> rrb.VisualBounds2D:
+    x, y = bounds_ranges(xy, margin, aspect)
+    return rrb.VisualBounds2D(x_range=x, y_range=y)
 
 
 def _birds_eye(name: str, bounds, exclude_denoise: bool = True) -> rrb.Spatial2DView:
@@ -74,7 +79,7 @@ def debugger_blueprint(focus_xy: np.ndarray | None = None, active_tab: int = 0) 
     )
     return rrb.Blueprint(
         rrb.Horizontal(world, right, column_shares=[1.6, 1.0]),
-        rrb.TimePanel(timeline=E.TL_TICK, state="expanded"),
+        rrb.TimePanel(timeline=E.TL_TICK, state="collapsed"),
         rrb.SelectionPanel(state="collapsed"),
         rrb.BlueprintPanel(state="collapsed"),
         collapse_panels=False,

@@ -23,6 +23,8 @@ from core.simulator import SimObserver
 
 from . import entities as E
 
+DEFAULT_DENOISE_STRIDE = 3  # [frames] 0.3 s between the logged points of a denoising state (keeps 15 s < 50 MB)
+DENOISE_STAGES = ("shared", "full", "regular")  # core.records.DenoiseStep.stage
 SCORE_COLUMNS = ("no_collision", "drivable", "direction", "progress", "ttc", "comfort", "total")
 
 
@@ -231,7 +233,7 @@ def log_agents(
             radii=0.1,
             labels=[ids[i] for i in idx],
             show_labels=True,
-            draw_order=5,
+            draw_order=11,
         ),
         rr.AnyValues(id=[ids[i] for i in idx], type=tv, speed=np.hypot(velocity[idx, 0], velocity[idx, 1])),
     )
@@ -247,7 +249,7 @@ def log_ego(rec: rr.RecordingStream, state: np.ndarray, spec: EgoSpec, driven: n
             box_strips(centre[None], np.array([h]), spec.length, spec.width),
             colors=E.COLOR_EGO,
             radii=0.15,
-            draw_order=6,
+            draw_order=12,
         ),
         rr.AnyValues(speed=[float(state[StateIndex.VX])], accel=[float(state[StateIndex.AX])], heading=[h]),
     )
@@ -267,7 +269,7 @@ def log_plan(
     k, n = chosen if chosen is not None else (-1, -1)
     rec.log(
         E.PLAN,
-        rr.LineStrips2D([traj[:, :2]], colors=color, radii=0.3, draw_order=7),
+        rr.LineStrips2D([traj[:, :2]], colors=color, radii=0.18, draw_order=10),  # a core inside its anchor
         rr.AnyValues(
             anchor=[k],
             branch=[n],
@@ -292,11 +294,11 @@ def log_anchors(rec: rr.RecordingStream, record: TickRecord) -> None:
     k_of, a_of = kept_idx // A, kept_idx % A
     kept = np.asarray(record.kept, bool) if record.kept is not None else np.ones(K, bool)
     colors = [E.anchor_color(int(k)) if kept[k] else E.COLOR_DROPPED for k in k_of]
-    radii = np.where(a_of == 0, E.RADIUS_EGO * 1.6, E.RADIUS_AGENT * 2)
+    radii = np.where(a_of == 0, E.RADIUS_EGO * 1.5, E.RADIUS_AGENT * 2)
     ids = list(record.agent_ids)
     rec.log(
         E.ANCHORS,
-        rr.LineStrips2D(strips, colors=colors, radii=radii, draw_order=8),
+        rr.LineStrips2D(strips, colors=colors, radii=radii, draw_order=8),  # under the plan
         rr.AnyValues(anchor=k_of, agent=[ids[a] if a < len(ids) else str(a) for a in a_of], kept=kept[k_of]),
     )
 
@@ -374,43 +376,58 @@ def log_candidates(rec: rr.RecordingStream, record: TickRecord) -> None:
 
 
 def scores_markdown(record: TickRecord) -> str:
-    """Markdown: the pre-filter per anchor, then every candidate x future sub-score and the aggregate."""
+    """Markdown: a compact candidate summary, the pre-filter per anchor, then every candidate x future sub-score."""
     cfg = record.config or {}
+    agg_name = cfg.get("aggregator", "agg")
     lines = [
-        f"**strategy** {cfg.get('strategy', '?')} · **aggregator** {cfg.get('aggregator', '?')} · "
+        f"**strategy** {cfg.get('strategy', '?')} · **aggregator** {agg_name} · "
         f"K={cfg.get('K', '?')} N={cfg.get('N', '?')} t_b={cfg.get('tb', '?')} s · steps={cfg.get('steps', '?')}",
         "",
     ]
     if record.emergency_brake:
         lines += [f"**EMERGENCY BRAKE**: {record.reason or 'no reason given'}", ""]
     pre = _score_fields(record.prefilter)
+    kept = np.asarray(record.kept, bool) if record.kept is not None else None
+    agg = np.asarray(record.aggregate, float) if record.aggregate is not None else None
+    groups = [(k, _score_fields(res), res) for k, res in enumerate(record.scores or ())]
+    groups = [(k, f, res) for k, f, res in groups if f]
+    if groups:
+        E_ = max(f["total"].shape[1] for _, f, _ in groups)
+        lines += [f"**candidates**: total on each future -> {agg_name}", ""]
+        lines += [
+            "| k | cand | " + " | ".join(f"future {m}" for m in range(E_)) + f" | {agg_name} |",
+            "|---" * (E_ + 3) + "|",
+        ]
+        for k, f, _ in groups:
+            for n in range(f["total"].shape[0]):
+                a = agg[k, n] if agg is not None and agg.ndim == 2 else np.nan
+                chosen = record.chosen is not None and tuple(record.chosen) == (k, n)
+                cells = " | ".join(f"{v:.2f}" for v in f["total"][n])
+                mark = f"**{a:.3f} chosen**" if chosen else f"{a:.3f}"
+                lines.append(f"| {k} | {n} | {cells} | {mark} |")
+        lines.append("")
     if pre:
-        lines += ["### pre-filter over [0, t_b]", "", "| anchor | kept | " + " | ".join(SCORE_COLUMNS) + " |"]
+        lines += ["**pre-filter** over [0, t_b]", "", "| anchor | kept | " + " | ".join(SCORE_COLUMNS) + " |"]
         lines += ["|---" * (len(SCORE_COLUMNS) + 2) + "|"]
-        kept = np.asarray(record.kept, bool)
         for k in range(len(pre["total"])):
             vals = " | ".join(f"{pre[c][k]:.2f}" for c in SCORE_COLUMNS if c in pre)
-            lines.append(f"| {k} | {'yes' if kept[k] else 'no'} | {vals} |")
+            lines.append(f"| {k} | {'yes' if kept is not None and kept[k] else 'no'} | {vals} |")
         lines.append("")
-    agg = np.asarray(record.aggregate, float) if record.aggregate is not None else None
-    lines += ["### candidates x futures over [0, T]", "", "| k | cand | future | " + " | ".join(SCORE_COLUMNS) + " |"]
-    lines += ["|---" * (len(SCORE_COLUMNS) + 3) + "|"]
-    for k, res in enumerate(record.scores or ()):
-        f = _score_fields(res)
-        if not f:
-            continue
+    lines += ["**sub-scores**: candidates x futures over [0, T]", ""]
+    lines += [
+        "| k | cand | future | " + " | ".join(SCORE_COLUMNS) + " | first collision |",
+        "|---" * (len(SCORE_COLUMNS) + 4) + "|",
+    ]
+    for k, f, res in groups:
+        d = res.as_dict() if hasattr(res, "as_dict") else {}
+        step, agent = d.get("collision_step"), d.get("collision_agent")
         for n in range(f["total"].shape[0]):
-            chosen = record.chosen is not None and tuple(record.chosen) == (k, n)
             for m in range(f["total"].shape[1]):
                 vals = " | ".join(f"{f[c][n, m]:.2f}" for c in SCORE_COLUMNS if c in f)
-                lines.append(f"| {k} | {n} | {m} | {vals} |")
-            a = agg[k, n] if agg is not None and agg.ndim == 2 else np.nan
-            mark = " **chosen**" if chosen else ""
-            lines.append(
-                f"| {k} | {n} | **{cfg.get('aggregator', 'agg')}** | "
-                + " | " * (len(SCORE_COLUMNS) - 1)
-                + f"**{a:.3f}**{mark} |"
-            )
+                hit = ""
+                if step is not None and np.ndim(step) == 2 and int(step[n, m]) >= 0:
+                    hit = f"{agent[n, m]} @ {int(step[n, m]) * DT:.1f} s"
+                lines.append(f"| {k} | {n} | {m} | {vals} | {hit} |")
     return "\n".join(lines)
 
 
@@ -502,6 +519,10 @@ def log_tick_record(
             log_denoise_step(rec, step, global_start + i, stride, record.agent_ids)
             n += 1
         set_tick(rec, tick)  # leave the denoising timelines
+        ran = {s.stage for s in record.denoise}
+        for stage in DENOISE_STAGES:
+            if stage not in ran:  # e.g. no full stage after an emergency brake: do not show the last tick's
+                rec.log(f"{E.DENOISE}/{stage}", rr.Clear(recursive=True))
     return n
 
 
@@ -612,7 +633,7 @@ class RerunObserver(SimObserver):
         rec: rr.RecordingStream,
         info: dict[str, Any] | None = None,
         denoise: bool = True,
-        denoise_stride: int = 1,
+        denoise_stride: int = DEFAULT_DENOISE_STRIDE,
         metrics: bool = True,
         metrics_every: int = 25,
     ):

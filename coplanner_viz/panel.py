@@ -28,7 +28,7 @@ from core.records import TickRecord
 from core.simulator import SimConfig, SimObserver, Simulation
 
 from . import entities as E
-from .logging import RerunObserver, box_strips, route_polyline
+from .logging import DEFAULT_DENOISE_STRIDE, RerunObserver, box_strips, route_polyline
 
 STRATEGIES = {"pivot": "pivot", "direct assignment": "direct", "regular": "regular"}
 AGGREGATORS = ("mean", "min", "cvar")
@@ -106,7 +106,7 @@ class Session:
         factory: RecordingFactory,
         make_planner: Callable | None = None,
         denoise: bool = True,
-        denoise_stride: int = 1,
+        denoise_stride: int = DEFAULT_DENOISE_STRIDE,
     ):
         from core.planners import make_planner as core_make_planner
 

@@ -76,6 +76,11 @@ def recording(scenario, checkpoint, tmp_path_factory):  # noqa: F811
     return read_rrd(out), out
 
 
+def _braked(r) -> set[int]:
+    """Ticks where the planner emergency-braked (no branches, candidates or full-stage denoising then)."""
+    return {t for t, v in r.at(E.PLAN, "emergency_brake").items() if v[0]}
+
+
 def _real_agents(r) -> int:
     """Generated agents actually drawn per anchor (the model pads with empty ids)."""
     vals = r.at(E.ANCHORS, "anchor")[0]
@@ -91,20 +96,22 @@ def test_paths_exist_on_their_timelines(recording):
         E.EGO_DRIVEN,
         E.PLAN,
         E.ANCHORS,
-        E.CANDIDATES,
         E.SCORES_TABLE,
         E.SCORES_PREFILTER,
         E.DECISIONS,
     }
-    per_tick |= {E.branch_path(k) for k in range(K)} | {E.plan_series_path(n) for n in E.PLAN_SUB_SCORES}
+    planned = {E.CANDIDATES} | {E.plan_series_path(n) for n in E.PLAN_SUB_SCORES}  # not on emergency-brake ticks
+    braked = _braked(r)
+    assert len(braked) < TICKS, "every tick emergency-braked: nothing to check"
     for p in static:
         assert "/" + p in r.static, p
-    for p in per_tick:
+    meta = {"rerun.controls.RowId", "log_time", E.TL_TICK, E.TL_SIM_TIME}
+    for p in per_tick | planned:
         assert {E.TL_TICK, E.TL_SIM_TIME} <= r.timelines.get("/" + p, set()), p
-        meta = {"rerun.controls.RowId", "log_time", E.TL_TICK, E.TL_SIM_TIME}
-        col = next(c for c in r.rows["/" + p][0] if c not in meta)
+        col = next(c for row in r.rows["/" + p] for c in row if c not in meta and not c.startswith("Clear:"))
         first = 1 if p == E.EGO_DRIVEN else 0  # a driven path needs two frames
-        assert sorted(r.at(p, col)) == list(range(first, TICKS)), p
+        expect = [t for t in range(first, TICKS) if p in per_tick or t not in braked]
+        assert sorted(r.at(p, col)) == expect, p
     for stage in ("shared", "full"):
         for which in ("x_t", "x0"):
             tl = r.timelines["/" + E.denoise_path(stage, which)]
@@ -117,14 +124,22 @@ def test_each_tick_has_K_anchors_and_K_x_N_branches_that_agree_up_to_tb(recordin
     assert A >= 1
     tb_frames = int(round(TB / DT))
     anchors = r.at(E.ANCHORS, "LineStrips2D:strips")
-    anchor_ids = r.at(E.ANCHORS, "anchor")
+    anchor_ids, kept = r.at(E.ANCHORS, "anchor"), r.at(E.ANCHORS, "kept")
+    braked = _braked(r)
     for t in range(TICKS):
         a_strips = strips(anchors[t])
         assert len(a_strips) == K * A
         assert sorted(set(anchor_ids[t])) == list(range(K))
         assert all(s.shape == (tb_frames + 1, 2) for s in a_strips)
+        if t in braked:
+            assert not any(kept[t])
+            continue
         for k in range(K):
-            b_strips = strips(r.at(E.branch_path(k), "LineStrips2D:strips")[t])
+            logged = r.at(E.branch_path(k), "LineStrips2D:strips")
+            if not kept[t][k * A]:  # a dropped anchor has no branches
+                assert t not in logged
+                continue
+            b_strips = strips(logged[t])
             assert len(b_strips) == N * A
             assert all(s.shape == (81, 2) for s in b_strips)
             for n in range(N):
@@ -151,10 +166,10 @@ def test_sub_scores_lie_in_0_1(recording):
 def test_chosen_plan_equals_a_logged_candidate(recording):
     r, _ = recording
     plans = r.at(E.PLAN, "LineStrips2D:strips")
+    braked = _braked(r)
     for t in range(TICKS):
         k, n = r.at(E.PLAN, "anchor")[t][0], r.at(E.PLAN, "branch")[t][0]
-        brake = r.at(E.PLAN, "emergency_brake")[t][0]
-        if brake:
+        if t in braked:
             assert k == -1
             continue
         cands = strips(r.at(E.CANDIDATES, "LineStrips2D:strips")[t])
@@ -170,10 +185,13 @@ def test_denoising_steps_per_tick_equal_the_solver_steps(recording):
         per_tick: dict[int, list[int]] = {}
         for row in rows:
             per_tick.setdefault(row[E.TL_TICK], []).append(row[E.TL_DENOISE_STEP])
-        assert sorted(per_tick) == list(range(TICKS))
+        # the full stage does not run on emergency-brake ticks (no anchor passed the pre-filter)
+        expect = [t for t in range(TICKS) if stage == "shared" or t not in _braked(r)]
+        assert sorted(per_tick) == expect, stage
         assert all(sorted(v) == list(range(STEPS)) for v in per_tick.values()), stage
-    glob = [row[E.TL_DENOISE_GLOBAL] for row in r.rows["/" + E.denoise_path("full", "x0")]]
-    assert len(set(glob)) == len(glob) == TICKS * STEPS  # each tick's denoising has its own global range
+    glob = [row[E.TL_DENOISE_GLOBAL] for s in ("shared", "full") for row in r.rows["/" + E.denoise_path(s, "x0")]]
+    assert len(set(glob)) == len(glob)  # each step of each tick has its own global index
+    assert sorted(glob) == list(range(len(glob)))
 
 
 def test_decision_log_and_recording_name(recording):

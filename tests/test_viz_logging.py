@@ -195,10 +195,9 @@ def test_decision_line_and_table_of_a_real_coplanner_tick(checkpoint):
     md = scores_markdown(rec)
     rows = [ln for ln in md.splitlines() if ln.startswith("| ") and ln[2].isdigit()]
     kept = int(np.sum(rec.kept))
-    assert (
-        len([ln for ln in rows if "**mean**" not in ln]) >= 2 + kept * 2 * 2
-    )  # pre-filter rows + candidates x futures
-    assert ("**chosen**" in md) == (rec.chosen is not None)
+    # summary (one per candidate) + pre-filter (one per anchor) + detail (candidates x futures)
+    assert len(rows) == kept * 2 + 2 + kept * 2 * 2
+    assert (" chosen**" in md) == (rec.chosen is not None)
     line = decision_line(0, rec)
     assert line.startswith("tick 0: kept anchors")
     if rec.chosen is not None:

@@ -1,0 +1,126 @@
+"""Cost of the visual debugger's logging on the merge scenario (medians over repeats).
+
+    .venv/bin/python bench/bench_logging.py [--ticks 150] [--repeats 3] [--checkpoint DIR]
+
+Measures, for CoPlanner closed-loop on scenarios/merge.json:
+  1. wall time without any logging (record_denoising off, no observer) vs logging everything
+     (every denoising step of every tick, the TickRecord, metrics) into an .rrd; runs interleaved
+     A B A B ... so load from other processes hits both alike; also the logging share measured
+     inside the logged run (time spent in the observer / planner wall time), which is robust to load;
+  2. the size of the .rrd of the whole run;
+  3. the time the native viewer needs to open that recording and render it (headless screenshot).
+Targets (issue 6): overhead <= 30 %, .rrd <= 50 MB for 15 s, open <= 5 s.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import statistics
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+REPO = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(REPO))
+
+from coplanner_viz.app import recording_factory  # noqa: E402
+from coplanner_viz.logging import DEFAULT_DENOISE_STRIDE, RerunObserver  # noqa: E402
+from coplanner_viz.viewer import free_port, viewer_binary  # noqa: E402
+from core.planners import make_planner  # noqa: E402
+from core.scenario import load_scene  # noqa: E402
+from core.simulator import SimConfig, Simulation  # noqa: E402
+
+
+class TimedObserver(RerunObserver):
+    """RerunObserver that adds up its own time."""
+
+    spent = 0.0
+
+    def on_plan(self, *a, **k):
+        t0 = time.perf_counter()
+        super().on_plan(*a, **k)
+        self.spent += time.perf_counter() - t0
+
+    def on_end(self, *a, **k):
+        t0 = time.perf_counter()
+        super().on_end(*a, **k)
+        self.spent += time.perf_counter() - t0
+
+
+def run(scene, ticks: int, checkpoint, log_to: Path | None, stride: int) -> dict:
+    knobs = {"checkpoint": checkpoint} if checkpoint else {}
+    planner = make_planner("coplanner", record_denoising=log_to is not None, **knobs)
+    observers, rec = [], None
+    if log_to is not None:
+        rec = recording_factory(None, log_to, ticks)("bench", 0, scene)
+        observers.append(TimedObserver(rec, info={"run": "bench"}, denoise_stride=stride))
+    sim = Simulation(scene, planner, SimConfig(ticks=ticks), observers=observers)
+    t0 = time.perf_counter()
+    sim.run()
+    if rec is not None:
+        rec.flush()
+        rec.disconnect()
+    wall = time.perf_counter() - t0
+    out = {"wall_s": wall, "planner_s": float(sum(sim.wall))}
+    if observers:
+        out["observer_s"] = observers[0].spent
+        out["rrd_mb"] = log_to.stat().st_size / 1e6
+    return out
+
+
+def open_time(rrd: Path, png: Path) -> float:
+    cmd = [viewer_binary(), str(rrd), "--headless", "--screenshot-to", str(png), "--window-size", "1600x900"]
+    cmd += ["--bind", "127.0.0.1", "--port", str(free_port())]
+    t0 = time.perf_counter()
+    subprocess.run(cmd, check=True, capture_output=True)
+    return time.perf_counter() - t0
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--scenario", type=Path, default=REPO / "scenarios" / "merge.json")
+    ap.add_argument("--ticks", type=int, default=150, help="closed-loop ticks (150 = 15 s)")
+    ap.add_argument("--repeats", type=int, default=3)
+    ap.add_argument("--stride", type=int, default=DEFAULT_DENOISE_STRIDE, help="--denoise-stride")
+    ap.add_argument("--checkpoint", default=None, help="generator checkpoint folder (default: shipped)")
+    ap.add_argument("--json", type=Path, default=None, help="also write the figures here")
+    args = ap.parse_args()
+    os.environ.setdefault("XDG_CONFIG_HOME", tempfile.mkdtemp())
+    scene = load_scene(args.scenario)
+    base, logged = [], []
+    with tempfile.TemporaryDirectory() as d:
+        rrd = Path(d) / "bench.rrd"
+        for i in range(args.repeats):
+            base.append(run(scene, args.ticks, args.checkpoint, None, args.stride))
+            logged.append(run(scene, args.ticks, args.checkpoint, rrd, args.stride))
+            print(f"repeat {i}: plain {base[-1]['wall_s']:.1f} s, logged {logged[-1]['wall_s']:.1f} s", flush=True)
+        opens = [open_time(rrd, Path(d) / f"open{i}.png") for i in range(args.repeats)]
+    med = lambda rows, key: statistics.median(r[key] for r in rows)  # noqa: E731
+    share = statistics.median(r["observer_s"] / r["planner_s"] for r in logged)
+    figures = {
+        "ticks": args.ticks,
+        "repeats": args.repeats,
+        "denoise_stride": args.stride,
+        "wall_plain_s": med(base, "wall_s"),
+        "wall_logged_s": med(logged, "wall_s"),
+        "overhead_wall": med(logged, "wall_s") / med(base, "wall_s") - 1.0,
+        "observer_share_of_planner": share,
+        "rrd_mb": med(logged, "rrd_mb"),
+        "open_screenshot_s": statistics.median(opens),
+    }
+    print(json.dumps(figures, indent=2))
+    print(
+        f"overhead {figures['overhead_wall'] * 100:+.1f} % wall (observer {share * 100:.1f} % of planner time; target <= 30 %), "
+        f".rrd {figures['rrd_mb']:.1f} MB (<= 50), open + render {figures['open_screenshot_s']:.1f} s (<= 5)"
+    )
+    if args.json:
+        args.json.write_text(json.dumps(figures, indent=2))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,191 @@
+"""Regenerate the debugger's screenshots: Rerun viewer on a merge recording, and the viser panel.
+
+    .venv/bin/python screenshots/make_screenshots.py [--scenario scenarios/merge.json] [--ticks 60]
+
+Needs mesa-vulkan-drivers (the native viewer renders headless on lavapipe) and, for the panel,
+playwright + Debian's chromium. Writes screenshots/rerun_tick_*.png, rerun_denoising.png,
+rerun_inspect.png and viser_panel.png.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+REPO = Path(__file__).resolve().parents[1]
+OUT = REPO / "screenshots"
+sys.path.insert(0, str(REPO))
+
+import rerun as rr  # noqa: E402
+
+from coplanner_viz import entities as E  # noqa: E402
+from coplanner_viz.viewer import free_port, viewer_binary  # noqa: E402
+
+MAX_SIZE = 1600  # [px] longest side of a PNG
+
+
+def _cli(*args: str) -> None:
+    subprocess.run([sys.executable, "-m", "coplanner_viz", *args], cwd=REPO, check=True)
+
+
+def _headless_viewer(rrd: Path, size: str = "1600x900"):
+    port = free_port()
+    proc = subprocess.Popen(
+        [viewer_binary(), str(rrd), "--headless", "--bind", "127.0.0.1", "--port", str(port), "--window-size", size],
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.DEVNULL,
+    )
+    url = f"rerun+http://127.0.0.1:{port}/proxy"
+    t_end = time.monotonic() + 30
+    while True:
+        try:
+            client = rr.experimental.ViewerClient.connect(url)
+            client.get_state()
+            return proc, client, url
+        except Exception:
+            if time.monotonic() > t_end or proc.poll() is not None:
+                proc.kill()
+                raise RuntimeError("the headless viewer did not start (is mesa-vulkan-drivers installed?)") from None
+            time.sleep(0.5)
+
+
+def _shot(client, path: Path, settle: float = 1.5) -> None:
+    time.sleep(settle)
+    path.write_bytes(client.take_screenshot(max_size=MAX_SIZE))
+    print(f"wrote {path.relative_to(REPO)}")
+
+
+def _frame(client, xy, tab: str | None = None) -> None:
+    """Point every 2D view at the world points xy (M, 2) and optionally switch the Tabs to view ``tab``.
+
+    A 2D view cannot follow the ego, so each screenshot edits the live blueprint (read, change, write).
+    """
+    from coplanner_viz.blueprint import bounds_ranges
+
+    x, y = bounds_ranges(xy)
+    bp = client.get_blueprint().blueprint
+    names = {k.lstrip("/"): v["ViewBlueprint"].get("display_name") for k, v in bp.items() if "ViewBlueprint" in v}
+    for v in bp.values():
+        if "VisualBounds2D" in v:
+            v["VisualBounds2D"]["range"] = {"x_range": x, "y_range": y}
+        c = v.get("ContainerBlueprint", {})
+        if tab and c.get("container_kind") == "Tabs":
+            for item in c.get("contents", []):
+                if names.get(item) == tab:
+                    c["active_tab"] = item
+    client.set_blueprint(bp)
+
+
+def rerun_screenshots(rrd: Path, ticks: list[int], denoise_tick: int, steps: int, scene) -> None:
+    from coplanner_viz.app import focus_points
+
+    proc, client, _ = _headless_viewer(rrd)
+    try:
+        time.sleep(6)  # let the start-up notifications fade
+        for t in ticks:
+            client.set_time(E.TL_TICK, sequence=t, play_state="paused")
+            _frame(client, focus_points(scene, start_tick=t, window=70), tab="bird's-eye")
+            _shot(client, OUT / f"rerun_tick_{t:03d}.png")
+        # denoising: the denoising tab, denoise_global mid-way through one tick's full stage
+        g = denoise_tick * 2 * steps + steps + steps // 2
+        client.set_time(E.TL_DENOISE_GLOBAL, sequence=g, play_state="paused")
+        _frame(client, focus_points(scene, start_tick=denoise_tick, window=70), tab="denoising")
+        _shot(client, OUT / "rerun_denoising.png", settle=2.5)
+    finally:
+        proc.terminate()
+        proc.wait(10)
+
+
+def inspect_screenshot(scenario: Path, tmp: Path) -> None:
+    rrd = tmp / "inspect.rrd"
+    _cli("inspect", str(scenario), "--headless", "--save", str(rrd))
+    proc, client, _ = _headless_viewer(rrd)
+    try:
+        time.sleep(6)
+        client.set_time(E.TL_FRAME, sequence=60, play_state="paused")
+        _shot(client, OUT / "rerun_inspect.png")
+    finally:
+        proc.terminate()
+        proc.wait(10)
+
+
+def panel_screenshot(scenario: Path, tmp: Path, checkpoint: str | None) -> None:
+    import viser
+    from playwright.sync_api import sync_playwright
+
+    from coplanner_viz.app import recording_factory
+    from coplanner_viz.panel import Knobs, Panel, Session
+    from core.scenario import load_scene
+
+    scene = load_scene(scenario)
+    session = Session(scene, Knobs(ticks=40, checkpoint=checkpoint), recording_factory(None, tmp / "panel.rrd"))
+    server = viser.ViserServer(host="127.0.0.1", port=free_port(), verbose=False)
+    panel = Panel(
+        server, session, scenarios=sorted(scenario.parent.glob("*.json")), load_scene=load_scene, current=scenario
+    )
+    for _ in range(10):
+        session.step()
+    panel.redraw()
+    try:
+        with sync_playwright() as p:
+            browser = p.chromium.launch(
+                executable_path="/usr/bin/chromium",
+                headless=True,
+                args=["--no-sandbox", "--disable-gpu", "--disable-background-networking", "--no-first-run"],
+            )
+            page = browser.new_page(viewport={"width": 1400, "height": 850})
+            page.goto(f"http://127.0.0.1:{server.get_port()}", timeout=60_000)
+            page.get_by_role("button", name="step one tick").wait_for(timeout=60_000)
+            time.sleep(15)  # SwiftShader needs a while for the first frames
+            page.screenshot(path=str(OUT / "viser_panel.png"))
+            print("wrote screenshots/viser_panel.png")
+            browser.close()
+    finally:
+        panel.close()
+        session.close()
+        server.stop()
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--scenario", type=Path, default=REPO / "scenarios" / "merge.json")
+    ap.add_argument("--ticks", type=int, default=60, help="closed-loop ticks to record")
+    ap.add_argument("--steps", type=int, default=10, help="solver steps")
+    ap.add_argument("--checkpoint", default=None, help="generator checkpoint folder (default: shipped)")
+    ap.add_argument("--skip-panel", action="store_true")
+    args = ap.parse_args()
+    os.environ.setdefault("XDG_CONFIG_HOME", tempfile.mkdtemp())
+    subprocess.run([viewer_binary(), "analytics", "disable"], capture_output=True)
+    from core.scenario import load_scene
+
+    scene = load_scene(args.scenario)
+    with tempfile.TemporaryDirectory() as d:
+        tmp = Path(d)
+        rrd = tmp / "merge.rrd"
+        extra = ["--checkpoint", args.checkpoint] if args.checkpoint else []
+        _cli(
+            str(args.scenario),
+            "--headless",
+            "--ticks",
+            str(args.ticks),
+            "--steps",
+            str(args.steps),
+            "--save",
+            str(rrd),
+            *extra,
+        )
+        t = args.ticks
+        rerun_screenshots(rrd, [min(5, t - 1), t // 3, (2 * t) // 3, t - 1], t // 3, args.steps, scene)
+        inspect_screenshot(args.scenario, tmp)
+        if not args.skip_panel:
+            panel_screenshot(args.scenario, tmp, args.checkpoint)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
