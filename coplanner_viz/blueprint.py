@@ -99,7 +99,7 @@ def inspector_blueprint(focus_xy: np.ndarray | None = None) -> rrb.Blueprint:
             ),
             column_shares=[1.8, 1.0],
         ),
-        rrb.TimePanel(timeline=E.TL_FRAME, state="expanded"),
+        rrb.TimePanel(timeline=E.TL_FRAME, state="collapsed"),
         rrb.SelectionPanel(state="collapsed"),
         rrb.BlueprintPanel(state="collapsed"),
         collapse_panels=False,

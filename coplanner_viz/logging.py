@@ -95,7 +95,7 @@ def _score_fields(res: Any) -> dict[str, np.ndarray]:
 
 
 # ------------------------------------------------------------------ static: map, route, series styles
-def log_scene(rec: rr.RecordingStream, scene: Scene, info: dict[str, Any] | None = None) -> None:
+def log_scene(rec: rr.RecordingStream, scene: Scene, info: dict[str, Any] | None = None, series: bool = True) -> None:
     """Map (lanes, boundaries, crosswalks, drivable areas, stop lines), route, metadata: all static."""
     m = scene.map
     lanes = list(m.lanes.values())
@@ -140,7 +140,8 @@ def log_scene(rec: rr.RecordingStream, scene: Scene, info: dict[str, Any] | None
     if route is not None:
         rec.log(E.MAP_ROUTE, rr.LineStrips2D([route], colors=E.COLOR_ROUTE, radii=1.0, draw_order=0.5), static=True)
     log_info(rec, scene, info or {})
-    log_series_styles(rec, int((info or {}).get("K", 3)))
+    if series:
+        log_series_styles(rec, int((info or {}).get("K", 3)))
 
 
 def route_polyline(scene: Scene) -> np.ndarray | None:
@@ -156,23 +157,37 @@ def route_polyline(scene: Scene) -> np.ndarray | None:
 
 
 def log_info(rec: rr.RecordingStream, scene: Scene, info: dict[str, Any]) -> None:
-    """Scenario metadata and the run's knobs as a static markdown document."""
+    """Scenario metadata (family, recorded agent decisions, ...) and the run's knobs as a static markdown document."""
+    import json
+
     lines = [f"# {scene.name}", ""]
     meta = {k: v for k, v in scene.metadata.items() if k != "name"}
-    rows = [*info.items(), *meta.items()]
+    rows = [(k, v) for k, v in [*info.items(), *meta.items()] if not isinstance(v, (list, dict))]
+    nested = [(k, v) for k, v in meta.items() if isinstance(v, (list, dict))]
+    lines.append(
+        f"{len(scene.agents)} agents, {scene.num_frames} frames, {scene.num_ticks} ticks, route: {', '.join(scene.route)}"
+    )
+    lines.append("")
     if rows:
         lines += ["| key | value |", "|---|---|"]
         lines += [f"| {k} | {_md(v)} |" for k, v in rows]
-    lines += [
-        "",
-        f"{len(scene.agents)} agents, {scene.num_frames} frames, {scene.num_ticks} ticks, route: {', '.join(scene.route)}",
-    ]
+    short = lambda v: json.dumps(v, default=str, separators=(",", ":")) if isinstance(v, (list, dict)) else str(v)  # noqa: E731
+    for k, v in nested:  # e.g. the recorded agent decisions with their outcome probabilities
+        lines += ["", f"**{k}**", ""]
+        if isinstance(v, list) and v and all(isinstance(x, dict) for x in v):
+            cols = [c for c in v[0] if all(len(short(x.get(c, ""))) <= 80 for x in v)]  # long fields: hover/JSON
+            lines += ["| " + " | ".join(cols) + " |", "|---" * len(cols) + "|"]
+            lines += ["| " + " | ".join(_md(short(x.get(c, ""))) for c in cols) + " |" for x in v]
+        elif isinstance(v, dict):
+            lines += ["| key | value |", "|---|---|"] + [f"| {a} | {_md(short(b))} |" for a, b in v.items()]
+        else:
+            lines.append(_md(short(v)))
     rec.log(E.INFO, rr.TextDocument("\n".join(lines), media_type=rr.MediaType.MARKDOWN), static=True)
 
 
 def _md(v: Any) -> str:
     s = str(v).replace("|", "/").replace("\n", " ")
-    return s if len(s) <= 160 else s[:157] + "..."
+    return s if len(s) <= 400 else s[:397] + "..."
 
 
 def log_series_styles(rec: rr.RecordingStream, max_anchors: int = 3) -> None:
@@ -723,8 +738,7 @@ def scene_warnings(scene: Scene) -> list[str]:
 
 def log_inspection(rec: rr.RecordingStream, scene: Scene, warnings: Sequence[str] = ()) -> None:
     """A scenario without planning: static map and tracks, every object per ``frame``, metadata, warnings."""
-    info = {"family": scene.metadata.get("family", "-"), "start_frame": scene.start_frame}
-    log_scene(rec, scene, info)
+    log_scene(rec, scene, {"start_frame": scene.start_frame}, series=False)
     everyone = [scene.ego, *scene.agents]
     strips = [a.track.xy[a.track.valid] for a in everyone]
     keep = [i for i, s in enumerate(strips) if len(s) >= 2]
@@ -739,8 +753,9 @@ def log_inspection(rec: rr.RecordingStream, scene: Scene, warnings: Sequence[str
         rr.AnyValues(id=[everyone[i].id for i in keep], type=[everyone[i].type.value for i in keep]),
         static=True,
     )
+    rec.set_time(E.TL_FRAME, sequence=0)  # on the inspector's timeline, so the log view lists them
     for w in warnings:
-        rec.log(E.VALIDATION, rr.TextLog(w, level=rr.TextLogLevel.WARN), static=False)
+        rec.log(E.VALIDATION, rr.TextLog(w, level=rr.TextLogLevel.WARN))
     if not warnings:
         rec.log(E.VALIDATION, rr.TextLog("no validation warnings", level=rr.TextLogLevel.INFO))
     ids = tuple(a.id for a in scene.agents)

@@ -129,8 +129,8 @@ def panel_screenshot(scenario: Path, tmp: Path, checkpoint: str | None) -> None:
         server, session, scenarios=sorted(scenario.parent.glob("*.json")), load_scene=load_scene, current=scenario
     )
     for _ in range(10):
-        session.step()
-    panel.redraw()
+        panel.submit(panel._act, "step")
+        panel.wait(120)
     try:
         with sync_playwright() as p:
             browser = p.chromium.launch(
@@ -142,6 +142,11 @@ def panel_screenshot(scenario: Path, tmp: Path, checkpoint: str | None) -> None:
             page.goto(f"http://127.0.0.1:{server.get_port()}", timeout=60_000)
             page.get_by_role("button", name="step one tick").wait_for(timeout=60_000)
             time.sleep(15)  # SwiftShader needs a while for the first frames
+            try:  # close the "software WebGL" notice
+                page.locator(".mantine-Notification-closeButton").first.click(timeout=2000)
+                time.sleep(1)
+            except Exception:
+                pass
             page.screenshot(path=str(OUT / "viser_panel.png"))
             print("wrote screenshots/viser_panel.png")
             browser.close()
