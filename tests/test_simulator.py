@@ -1,5 +1,7 @@
 """Closed-loop simulator: log shapes, observer events, NR vs R agents, baseline planners."""
 
+from pathlib import Path
+
 import numpy as np
 import pytest
 
@@ -101,3 +103,19 @@ def test_bad_plan_is_rejected():
 def test_unknown_mode():
     with pytest.raises(ValueError, match="mode: unknown value 'x'"):
         SimConfig(mode="x")
+
+
+CURATED = sorted((Path(__file__).resolve().parents[1] / "scenarios").glob("*.json"))
+
+
+@pytest.mark.parametrize("path", CURATED, ids=[p.stem for p in CURATED])
+def test_every_curated_scenario_simulates(path):
+    from core.metrics import compute_metrics
+    from core.scenario import load_scene
+
+    scene = load_scene(path)
+    expert = compute_metrics(simulate(scene, PLANNERS["expert"](), SimConfig(mode="nr")))
+    assert expert.score >= 0.9, expert.metrics
+    for mode in ("nr", "r"):
+        log = simulate(scene, PLANNERS["idm"](), SimConfig(mode=mode, ticks=30))
+        assert log.num_ticks == 30 and np.isfinite(log.ego_states).all()
