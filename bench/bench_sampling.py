@@ -37,7 +37,7 @@ def _scene(family: str):
 def main():
     p = argparse.ArgumentParser()
     p.add_argument("--rounds", type=int, default=30)
-    p.add_argument("--threads", type=int, default=2)
+    p.add_argument("--threads", type=int, default=1, help="torch threads (1 is fastest on a loaded 2-core CPU)")
     p.add_argument("--checkpoint", default=None)
     p.add_argument("--K", type=int, default=3)
     p.add_argument("--N", type=int, default=3)

@@ -27,7 +27,16 @@ def _arrays(n_scenes=2, frames=(25, 40)):
     return data
 
 
-def test_tiny_model_overfits_a_single_scene():
+@pytest.fixture
+def one_thread():
+    """Tiny ops: one thread avoids oversubscription on the shared 2-core machine."""
+    n = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(n)
+
+
+def test_tiny_model_overfits_a_single_scene(one_thread):
     torch.manual_seed(0)
     cfg = ModelConfig(horizon=80, conditional=True, d_model=32, heads=2, dit_blocks=1)
     model = TrajectoryDiT(cfg)
@@ -62,7 +71,7 @@ def test_shared_loss_uses_six_seconds():
     assert torch.isfinite(loss) and tgt.shape[2] == 80 and model.cfg.horizon == 60
 
 
-def test_train_resumes_and_exports_loadable_checkpoint(tmp_path):
+def test_train_resumes_and_exports_loadable_checkpoint(tmp_path, one_thread):
     data = _arrays()
     cfg = TrainConfig(steps=3, batch=4, warmup=1, log_every=1)
     run, out = tmp_path / "run", tmp_path / "ckpt"
