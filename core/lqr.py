@@ -45,11 +45,16 @@ class LQRConfig:
 
 @dataclass(frozen=True)
 class ReferenceProfiles:
-    """Fitted profiles of B references: poses (B, M, 3), velocity (B, M), curvature (B, M)."""
+    """Fitted profiles of B references: poses (B, M, 3), velocity (B, M), curvature (B, M).
+
+    moments (B, M, 6): weighted sums of the N curvature values ahead of each index (see
+    ``_curvature_moments``) so that the lateral model is a few multiply-adds per tracking step.
+    """
 
     poses: np.ndarray
     velocity: np.ndarray
     curvature: np.ndarray
+    moments: np.ndarray | None = None
 
 
 @lru_cache(maxsize=16)
@@ -95,9 +100,29 @@ def fit_profiles(poses: np.ndarray, cfg: LQRConfig = LQRConfig()) -> ReferencePr
     w = np.linalg.solve(normal, ((dv * dh) @ a)[..., None])[..., 0]  # (B, m)
     kappa = w @ a.T  # (B, m)
     # profiles at every pose: hold the last value for the final pose
+    curvature = np.concatenate([kappa, kappa[:, -1:]], 1)
     return ReferenceProfiles(
-        poses=poses, velocity=np.concatenate([v, v[:, -1:]], 1), curvature=np.concatenate([kappa, kappa[:, -1:]], 1)
+        poses=poses,
+        velocity=np.concatenate([v, v[:, -1:]], 1),
+        curvature=curvature,
+        moments=_curvature_moments(curvature, cfg.horizon),
     )
+
+
+@lru_cache(maxsize=4)
+def _moment_weights(n: int) -> np.ndarray:
+    """(N, 6) weights u_j of the curvature moments K0(N), K1(N), sum_k K0(k), sum_k K1(k), sum_k k K0(k),
+    sum_k k K1(k), where K0(k) = sum_{j<k} w_j, K1(k) = sum_{j<k} j w_j and k runs over 0..N-1."""
+    j = np.arange(n, dtype=float)
+    after = n - 1 - j  # #{k : j < k <= N - 1}
+    k_after = np.array([np.arange(i + 1, n).sum() for i in range(n)], float)  # sum of those k
+    return np.stack([np.ones(n), j, after, j * after, k_after, j * k_after], -1)
+
+
+def _curvature_moments(curvature: np.ndarray, n: int) -> np.ndarray:
+    m = curvature.shape[1]
+    window = curvature[:, np.minimum(np.arange(m)[:, None] + np.arange(n)[None], m - 1)]  # (B, M, N)
+    return window @ _moment_weights(n)  # (B, M, 6)
 
 
 def commands(
@@ -117,23 +142,18 @@ def commands(
     # lateral: errors against the reference pose at the current index
     pose = ref.poses[rows, np.minimum(i, m - 1)]
     dx, dy = state[:, StateIndex.X] - pose[:, 0], state[:, StateIndex.Y] - pose[:, 1]
-    x0 = np.stack(
-        [
-            -dx * np.sin(pose[:, 2]) + dy * np.cos(pose[:, 2]),
-            wrap_angle(state[:, StateIndex.HEADING] - pose[:, 2]),
-            state[:, StateIndex.STEERING],
-        ],
-        -1,
-    )  # (B, 3) lateral error, heading error, steering
-    kappa = ref.curvature[rows[:, None], np.minimum(i[:, None] + np.arange(n)[None], m - 1)]  # (B, N)
-    big_a, big_b, g = lateral_model(v0, accel, kappa, cfg)
-    # A is unipotent upper triangular: A x0 written out
-    e_lat = x0[:, 0] + big_a[:, 0, 1] * x0[:, 1] + big_a[:, 0, 2] * x0[:, 2] + g[:, 0]
-    e_head = wrap_angle(x0[:, 1] + big_a[:, 1, 2] * x0[:, 2] + g[:, 1])
-    e_steer = wrap_angle(x0[:, 2])
+    sin_r, cos_r = np.sin(pose[:, 2]), np.cos(pose[:, 2])
+    x_lat = -dx * sin_r + dy * cos_r  # lateral error
+    x_head = wrap_angle(state[:, StateIndex.HEADING] - pose[:, 2])  # heading error
+    x_steer = state[:, StateIndex.STEERING]
+    a01, a02, a12, b0, b1, b2, g0, g1 = _lateral_terms(v0, accel, ref.moments[rows, np.minimum(i, m - 1)], n, cfg)
+    # x_N = A x0 + g with A unipotent upper triangular, written out; heading and steering wrapped
+    e_lat = x_lat + a01 * x_head + a02 * x_steer + g0
+    e_head = wrap_angle(x_head + a12 * x_steer + g1)
+    e_steer = wrap_angle(x_steer)
     q0, q1, q2 = cfg.q_lateral
-    num = big_b[:, 0] * q0 * e_lat + big_b[:, 1] * q1 * e_head + big_b[:, 2] * q2 * e_steer
-    den = q0 * big_b[:, 0] ** 2 + q1 * big_b[:, 1] ** 2 + q2 * big_b[:, 2] ** 2 + cfg.r_lateral
+    num = b0 * q0 * e_lat + b1 * q1 * e_head + b2 * q2 * e_steer
+    den = q0 * b0**2 + q1 * b1**2 + q2 * b2**2 + cfg.r_lateral
     steer_rate = -num / den
 
     stopping = (v_ref <= cfg.stopping_velocity) & (v0 <= cfg.stopping_velocity)
@@ -167,3 +187,50 @@ def lateral_model(v0: np.ndarray, accel: np.ndarray, kappa: np.ndarray, cfg: LQR
     big_b = np.stack([(a * s_jb[:, :n]).sum(1), s_jb[:, n], np.full(len(v0), n * dt)], -1)
     g = np.stack([(a * s_g[:, :n]).sum(1), s_g[:, n], np.zeros(len(v0))], -1)
     return big_a, big_b, g
+
+
+@lru_cache(maxsize=4)
+def _power_sums(n: int) -> tuple[float, ...]:
+    k = np.arange(n, dtype=float)
+    t1 = k * (k - 1) / 2  # sum_{j<k} j
+    t2 = (k - 1) * k * (2 * k - 1) / 6  # sum_{j<k} j^2
+    return (
+        k.sum(),
+        (k**2).sum(),
+        t1.sum(),
+        (k * t1).sum(),
+        t2.sum(),
+        (k * t2).sum(),
+        t1[-1] + (n - 1),
+        t2[-1] + (n - 1) ** 2,
+    )
+
+
+def _lateral_terms(v0, accel, moments, n: int, cfg: LQRConfig):
+    """Non-trivial entries of ``lateral_model`` from the curvature moments: with v_k = v0 + k c (c = dt accel)
+    every sum over the horizon is a polynomial in v0 and c whose coefficients are power sums of k or
+    curvature moments. Returns (A01, A02, A12, B0, B1, B2, g0, g1), each (B,)."""
+    dt, wb = cfg.dt, cfg.wheelbase
+    p1, p2, st1, skt1, st2, skt2, t1n, t2n = _power_sums(n)
+    c = dt * accel
+    vv, vc, cc = v0 * v0, v0 * c, c * c
+    lin = n * v0 + c * t1n
+    return (
+        dt * lin,
+        dt**2 / wb * (vv * p1 + vc * (st1 + p2) + cc * skt1),
+        dt / wb * lin,
+        dt**3 / wb * (vv * st1 + vc * (st2 + skt1) + cc * skt2),
+        dt**2 / wb * (v0 * t1n + c * t2n),
+        n * dt,
+        -(dt**2) * (vv * moments[:, 2] + vc * (moments[:, 3] + moments[:, 4]) + cc * moments[:, 5]),
+        -dt * (v0 * moments[:, 0] + c * moments[:, 1]),
+    )
+
+
+def _lateral_from_moments(v0, accel, moments, n: int, cfg: LQRConfig):
+    """``lateral_model``'s (A, B, g) assembled from ``_lateral_terms`` (for tests and introspection)."""
+    a01, a02, a12, b0, b1, b2, g0, g1 = _lateral_terms(v0, accel, moments, n, cfg)
+    b = len(v0)
+    big_a = np.broadcast_to(np.eye(3), (b, 3, 3)).copy()
+    big_a[:, 0, 1], big_a[:, 0, 2], big_a[:, 1, 2] = a01, a02, a12
+    return big_a, np.stack([b0, b1, np.full(b, b2)], -1), np.stack([g0, g1, np.zeros(b)], -1)

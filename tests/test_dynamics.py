@@ -121,3 +121,18 @@ def test_closed_form_lateral_model_matches_step_composition():
         g[:, 1] -= vk * kappa[:, k] * dt
     a2, b2, g2 = lqr.lateral_model(v0, accel, kappa)
     assert np.allclose(a2, big_a) and np.allclose(b2, big_b) and np.allclose(g2, g)
+
+
+def test_moment_form_matches_the_explicit_lateral_model():
+    rng = np.random.default_rng(3)
+    t = np.arange(61) * 0.1
+    plans = np.stack([8 * t, 2 * np.sin(0.3 * t), np.arctan2(0.6 * np.cos(0.3 * t), 8)], -1)[None].repeat(4, 0)
+    plans[1:, :, 1] *= rng.uniform(0.5, 2.0, (3, 1))
+    ref = lqr.fit_profiles(plans)
+    v0, accel = rng.uniform(0, 12, 4), rng.uniform(-3, 2, 4)
+    for i in (0, 7, 55, 60):
+        kappa = ref.curvature[:, np.minimum(i + np.arange(10), 60)]
+        expected = lqr.lateral_model(v0, accel, kappa)
+        got = lqr._lateral_from_moments(v0, accel, ref.moments[:, i], 10, lqr.LQRConfig())
+        for e, g in zip(expected, got):
+            np.testing.assert_allclose(g, e, rtol=1e-9, atol=1e-12)
