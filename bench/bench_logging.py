@@ -1,14 +1,14 @@
 """Cost of the visual debugger's logging on the merge scenario (medians over repeats).
 
-    .venv/bin/python bench/bench_logging.py [--ticks 150] [--repeats 3] [--checkpoint DIR]
+    .venv/bin/python bench/bench_logging.py [--ticks 150] [--overhead-ticks 30] [--repeats 3] [--checkpoint DIR]
 
 Measures, for CoPlanner closed-loop on scenarios/merge.json:
-  1. wall time without any logging (record_denoising off, no observer) vs logging everything
-     (every denoising step of every tick, the TickRecord, metrics) into an .rrd; runs interleaved
-     A B A B ... so load from other processes hits both alike; also the logging share measured
-     inside the logged run (time spent in the observer / planner wall time), which is robust to load;
-  2. the size of the .rrd of the whole run;
-  3. the time the native viewer needs to open that recording and render it (headless screenshot).
+  1. one fully logged run of --ticks (150 = 15 s): the size of its .rrd, and the logging share
+     measured inside it (time spent in the observer / planner wall time; robust to machine load);
+  2. wall time of --overhead-ticks without any logging (record_denoising off, no observer) vs
+     logging everything (every denoising step of every tick, the TickRecord, metrics) into an .rrd,
+     interleaved A B A B ... so load from other processes hits both alike (medians);
+  3. the time the native viewer needs to open the 15 s recording and render it (headless screenshot).
 Targets (issue 6): overhead <= 30 %, .rrd <= 50 MB for 15 s, open <= 5 s.
 """
 
@@ -83,7 +83,10 @@ def open_time(rrd: Path, png: Path) -> float:
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--scenario", type=Path, default=REPO / "scenarios" / "merge.json")
-    ap.add_argument("--ticks", type=int, default=150, help="closed-loop ticks (150 = 15 s)")
+    ap.add_argument(
+        "--ticks", type=int, default=150, help="ticks of the logged run for size and open time (150 = 15 s)"
+    )
+    ap.add_argument("--overhead-ticks", type=int, default=30, help="ticks of each run of the wall-time comparison")
     ap.add_argument("--repeats", type=int, default=3)
     ap.add_argument("--stride", type=int, default=DEFAULT_DENOISE_STRIDE, help="--denoise-stride")
     ap.add_argument("--checkpoint", default=None, help="generator checkpoint folder (default: shipped)")
@@ -93,25 +96,28 @@ def main() -> int:
     scene = load_scene(args.scenario)
     base, logged = [], []
     with tempfile.TemporaryDirectory() as d:
-        rrd = Path(d) / "bench.rrd"
+        full_rrd, rrd = Path(d) / "full.rrd", Path(d) / "bench.rrd"
+        full = run(scene, args.ticks, args.checkpoint, full_rrd, args.stride)
+        print(f"logged {args.ticks} ticks: {full['wall_s']:.1f} s, {full['rrd_mb']:.1f} MB", flush=True)
+        opens = [open_time(full_rrd, Path(d) / f"open{i}.png") for i in range(args.repeats)]
         for i in range(args.repeats):
-            base.append(run(scene, args.ticks, args.checkpoint, None, args.stride))
-            logged.append(run(scene, args.ticks, args.checkpoint, rrd, args.stride))
+            base.append(run(scene, args.overhead_ticks, args.checkpoint, None, args.stride))
+            logged.append(run(scene, args.overhead_ticks, args.checkpoint, rrd, args.stride))
             print(f"repeat {i}: plain {base[-1]['wall_s']:.1f} s, logged {logged[-1]['wall_s']:.1f} s", flush=True)
-        opens = [open_time(rrd, Path(d) / f"open{i}.png") for i in range(args.repeats)]
     med = lambda rows, key: statistics.median(r[key] for r in rows)  # noqa: E731
-    share = statistics.median(r["observer_s"] / r["planner_s"] for r in logged)
     figures = {
         "ticks": args.ticks,
+        "overhead_ticks": args.overhead_ticks,
         "repeats": args.repeats,
         "denoise_stride": args.stride,
+        "rrd_mb": full["rrd_mb"],
+        "observer_share_of_planner": full["observer_s"] / full["planner_s"],
         "wall_plain_s": med(base, "wall_s"),
         "wall_logged_s": med(logged, "wall_s"),
         "overhead_wall": med(logged, "wall_s") / med(base, "wall_s") - 1.0,
-        "observer_share_of_planner": share,
-        "rrd_mb": med(logged, "rrd_mb"),
         "open_screenshot_s": statistics.median(opens),
     }
+    share = figures["observer_share_of_planner"]
     print(json.dumps(figures, indent=2))
     print(
         f"overhead {figures['overhead_wall'] * 100:+.1f} % wall (observer {share * 100:.1f} % of planner time; target <= 30 %), "

@@ -223,6 +223,7 @@ class Panel:
         self.inspect_fn = inspect_fn
         self._pool = ThreadPoolExecutor(max_workers=1, thread_name_prefix="planner")
         self._future: Future | None = None
+        self._working = False  # set on submit, cleared when the job ends (before the final status refresh)
         self._stop = threading.Event()
         self.error: str | None = None
         self._branch_handles: dict = {}
@@ -315,12 +316,13 @@ class Panel:
         self._stop.clear()
         for b in self.buttons:
             b.disabled = True
+        self._working = True
         self._future = self._pool.submit(self._guarded, fn, *args)
         return self._future
 
     @property
     def busy(self) -> bool:
-        return self._future is not None and not self._future.done()
+        return self._working
 
     def wait(self, timeout: float | None = None) -> None:
         """Block until the worker is idle (tests)."""
@@ -335,6 +337,7 @@ class Panel:
             self.error = f"{type(err).__name__}: {err}"
             traceback.print_exc()
         finally:
+            self._working = False
             for b in self.buttons:
                 b.disabled = False
             self._refresh_status()

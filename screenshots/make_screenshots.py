@@ -78,7 +78,19 @@ def _frame(client, xy, tab: str | None = None) -> None:
             for item in c.get("contents", []):
                 if names.get(item) == tab:
                     c["active_tab"] = item
-    client.set_blueprint(bp)
+    client.set_blueprint(bp, of="recording")
+
+
+def _mid_denoise_index(rrd: Path, tick: int) -> int:
+    """The denoise_global index half-way through the full stage of the first tick >= tick that has one."""
+    rows = []
+    for chunk in rr.chunk.RrdReader(str(rrd)).stream().to_chunks():
+        if chunk.entity_path == "/" + E.denoise_path("full", "x0"):
+            rb = chunk.to_record_batch()
+            rows += zip(rb.column(E.TL_TICK).to_pylist(), rb.column(E.TL_DENOISE_GLOBAL).to_pylist())
+    ticks = sorted({t for t, _ in rows if t >= tick}) or sorted({t for t, _ in rows})
+    g = sorted(g for t, g in rows if t == ticks[0])
+    return g[len(g) // 2]
 
 
 def rerun_screenshots(rrd: Path, ticks: list[int], denoise_tick: int, steps: int, scene) -> None:
@@ -92,7 +104,7 @@ def rerun_screenshots(rrd: Path, ticks: list[int], denoise_tick: int, steps: int
             _frame(client, focus_points(scene, start_tick=t, window=70), tab="bird's-eye")
             _shot(client, OUT / f"rerun_tick_{t:03d}.png")
         # denoising: the denoising tab, denoise_global mid-way through one tick's full stage
-        g = denoise_tick * 2 * steps + steps + steps // 2
+        g = _mid_denoise_index(rrd, denoise_tick)
         client.set_time(E.TL_DENOISE_GLOBAL, sequence=g, play_state="paused")
         _frame(client, focus_points(scene, start_tick=denoise_tick, window=70), tab="denoising")
         _shot(client, OUT / "rerun_denoising.png", settle=2.5)
@@ -163,6 +175,7 @@ def main() -> int:
     ap.add_argument("--steps", type=int, default=10, help="solver steps")
     ap.add_argument("--checkpoint", default=None, help="generator checkpoint folder (default: shipped)")
     ap.add_argument("--skip-panel", action="store_true")
+    ap.add_argument("--rrd", type=Path, default=None, help="keep the merge recording here (reused when it exists)")
     args = ap.parse_args()
     os.environ.setdefault("XDG_CONFIG_HOME", tempfile.mkdtemp())
     subprocess.run([viewer_binary(), "analytics", "disable"], capture_output=True)
