@@ -241,9 +241,10 @@ class CoPlanner:
         if cfg.refine:
             plan, refined = self._refine(obs, sctx, plan, branches[k_best], feats, window)
             lap("refine")
-        record = TickRecord(
-            config=asdict(cfg),
-            agent_ids=feats.gen_ids[0],
+        return self._finish(
+            feats,
+            denoise,
+            timings,
             anchors=anchors,
             prefilter=prefilter,
             kept=kept,
@@ -253,14 +254,8 @@ class CoPlanner:
             aggregate=agg,
             chosen=(int(k_best), int(n_best)),
             plan=plan,
-            emergency_brake=False,
-            reason="",
-            denoise=tuple(denoise),
-            timings_ms=timings,
             refined=refined,
         )
-        self._history.append(record)
-        return PlanResult(plan, info={"record": record, "score": float(flat[k_best, n_best])})
 
     # ------------------------------------------------------------------ stages
     def _prefilter(self, obs, feats, sctx, anchors: np.ndarray) -> tuple[ScoreResult, np.ndarray]:
@@ -289,9 +284,10 @@ class CoPlanner:
         if cfg.refine:
             plan, refined = self._refine(obs, sctx, plan, None, feats, window)
             lap("refine")
-        record = TickRecord(
-            config=asdict(cfg),
-            agent_ids=feats.gen_ids[0],
+        return self._finish(
+            feats,
+            denoise,
+            timings,
             anchors=np.zeros((0, world.shape[1], cfg.tb_frames + 1, 3)),
             prefilter=None,
             kept=np.zeros(0, bool),
@@ -301,14 +297,8 @@ class CoPlanner:
             aggregate=res.total[None],
             chosen=(0, best),
             plan=plan,
-            emergency_brake=False,
-            reason="",
-            denoise=tuple(denoise),
-            timings_ms=timings,
             refined=refined,
         )
-        self._history.append(record)
-        return PlanResult(plan, info={"record": record, "score": float(res.total[best])})
 
     def _refine(self, obs, sctx, plan, futures_world, feats, window):
         """PDM-Closed-style refinement: the plan competes with IDM speed / lateral variants along its path."""
@@ -332,9 +322,10 @@ class CoPlanner:
         cfg = self.cfg
         plan = brake_poses(obs.ego_state, cfg.brake_decel)
         a = self.generator.num_agents
-        record = TickRecord(
-            config=asdict(cfg),
-            agent_ids=feats.gen_ids[0],
+        return self._finish(
+            feats,
+            denoise,
+            timings,
             anchors=anchors if anchors is not None else np.zeros((0, a, cfg.tb_frames + 1, 3)),
             prefilter=prefilter,
             kept=kept,
@@ -346,11 +337,18 @@ class CoPlanner:
             plan=plan,
             emergency_brake=True,
             reason=reason,
-            denoise=tuple(denoise),
-            timings_ms=timings,
+        )
+
+    def _finish(self, feats, denoise, timings, **fields) -> PlanResult:
+        """Wrap the tick's intermediates in a TickRecord, remember it, and return the plan."""
+        record = TickRecord(
+            config=asdict(self.cfg), agent_ids=feats.gen_ids[0], denoise=tuple(denoise), timings_ms=timings, **fields
         )
         self._history.append(record)
-        return PlanResult(plan, info={"record": record}, emergency_brake=True, reason=reason)
+        info = {"record": record}
+        if record.chosen is not None:
+            info["score"] = float(record.aggregate[record.chosen])
+        return PlanResult(record.plan, info=info, emergency_brake=record.emergency_brake, reason=record.reason)
 
     def _recorder(self, out: list, feats):
         gen = self.generator

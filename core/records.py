@@ -39,7 +39,11 @@ class TickRecord:
     branches       (K, N, A, T + 1, 3) long-term completions (equal to the anchor up to t_b under pivot/direct)
     candidates     (K, N, T + 1, STATE_DIM) ego branches tracked through LQR + bicycle
     scores         per kept group k: scorer result of shape (N candidates, N futures) or None
-    aggregate      (K, N) aggregated score of each candidate over its group's futures (NaN for dropped groups)
+    aggregate      (K, N) aggregated score of each candidate over its group's futures (NaN for dropped groups,
+                   -inf for regular-strategy samples that failed their own pre-filter)
+    (strategy "regular": anchors are the [0, t_b] prefixes of all K x N samples, each its own anchor, and
+    prefilter / kept have K x N rows; single-stage "diffusion": no anchors, branches (1, K x N, ...), one
+    (K x N,) CV-forecast score)
     chosen         (k, n) indices of the output plan, or None under emergency brake
     """
 
@@ -54,8 +58,8 @@ class TickRecord:
     aggregate: np.ndarray
     chosen: tuple[int, int] | None
     plan: np.ndarray  # (T + 1, 3) the output trajectory
-    emergency_brake: bool
-    reason: str
+    emergency_brake: bool = False
+    reason: str = ""
     denoise: tuple[DenoiseStep, ...] = ()
     timings_ms: dict[str, float] = field(default_factory=dict)
     refined: Any = None  # refine stage result when enabled
