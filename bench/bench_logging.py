@@ -28,7 +28,7 @@ REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
 from coplanner_viz.app import recording_factory  # noqa: E402
-from coplanner_viz.logging import DEFAULT_DENOISE_STRIDE, RerunObserver  # noqa: E402
+from coplanner_viz.logging import DEFAULT_DENOISE_EGO_STRIDE, DEFAULT_DENOISE_STRIDE, RerunObserver  # noqa: E402
 from coplanner_viz.viewer import free_port, viewer_binary  # noqa: E402
 from core.planners import make_planner  # noqa: E402
 from core.scenario import load_scene  # noqa: E402
@@ -51,21 +51,23 @@ class TimedObserver(RerunObserver):
         self.spent += time.perf_counter() - t0
 
 
-def run(scene, ticks: int, checkpoint, log_to: Path | None, stride: int) -> dict:
+def run(scene, ticks: int, checkpoint, log_to: Path | None, stride: int, ego_stride: int) -> dict:
     knobs = {"checkpoint": checkpoint} if checkpoint else {}
     planner = make_planner("coplanner", record_denoising=log_to is not None, **knobs)
     observers, rec = [], None
     if log_to is not None:
         rec = recording_factory(None, log_to, ticks)("bench", 0, scene)
-        observers.append(TimedObserver(rec, info={"run": "bench"}, denoise_stride=stride))
+        observers.append(
+            TimedObserver(rec, info={"run": "bench"}, denoise_stride=stride, denoise_ego_stride=ego_stride)
+        )
     sim = Simulation(scene, planner, SimConfig(ticks=ticks), observers=observers)
-    t0 = time.perf_counter()
+    t0, c0 = time.perf_counter(), time.process_time()
     sim.run()
     if rec is not None:
         rec.flush()
         rec.disconnect()
-    wall = time.perf_counter() - t0
-    out = {"wall_s": wall, "planner_s": float(sum(sim.wall))}
+    wall, cpu = time.perf_counter() - t0, time.process_time() - c0  # cpu: all threads of this process
+    out = {"wall_s": wall, "cpu_s": cpu, "planner_s": float(sum(sim.wall))}
     if observers:
         out["observer_s"] = observers[0].spent
         out["rrd_mb"] = log_to.stat().st_size / 1e6
@@ -89,6 +91,7 @@ def main() -> int:
     ap.add_argument("--overhead-ticks", type=int, default=30, help="ticks of each run of the wall-time comparison")
     ap.add_argument("--repeats", type=int, default=3)
     ap.add_argument("--stride", type=int, default=DEFAULT_DENOISE_STRIDE, help="--denoise-stride")
+    ap.add_argument("--ego-stride", type=int, default=DEFAULT_DENOISE_EGO_STRIDE, help="--denoise-ego-stride")
     ap.add_argument("--checkpoint", default=None, help="generator checkpoint folder (default: shipped)")
     ap.add_argument("--json", type=Path, default=None, help="also write the figures here")
     args = ap.parse_args()
@@ -97,30 +100,40 @@ def main() -> int:
     base, logged = [], []
     with tempfile.TemporaryDirectory() as d:
         full_rrd, rrd = Path(d) / "full.rrd", Path(d) / "bench.rrd"
-        full = run(scene, args.ticks, args.checkpoint, full_rrd, args.stride)
+        full = run(scene, args.ticks, args.checkpoint, full_rrd, args.stride, args.ego_stride)
         print(f"logged {args.ticks} ticks: {full['wall_s']:.1f} s, {full['rrd_mb']:.1f} MB", flush=True)
         opens = [open_time(full_rrd, Path(d) / f"open{i}.png") for i in range(args.repeats)]
         for i in range(args.repeats):
-            base.append(run(scene, args.overhead_ticks, args.checkpoint, None, args.stride))
-            logged.append(run(scene, args.overhead_ticks, args.checkpoint, rrd, args.stride))
-            print(f"repeat {i}: plain {base[-1]['wall_s']:.1f} s, logged {logged[-1]['wall_s']:.1f} s", flush=True)
+            base.append(run(scene, args.overhead_ticks, args.checkpoint, None, args.stride, args.ego_stride))
+            logged.append(run(scene, args.overhead_ticks, args.checkpoint, rrd, args.stride, args.ego_stride))
+            b, lg = base[-1], logged[-1]
+            print(
+                f"repeat {i}: plain {b['wall_s']:.1f} s wall / {b['cpu_s']:.1f} s cpu, "
+                f"logged {lg['wall_s']:.1f} s wall / {lg['cpu_s']:.1f} s cpu",
+                flush=True,
+            )
     med = lambda rows, key: statistics.median(r[key] for r in rows)  # noqa: E731
     figures = {
         "ticks": args.ticks,
         "overhead_ticks": args.overhead_ticks,
         "repeats": args.repeats,
         "denoise_stride": args.stride,
+        "denoise_ego_stride": args.ego_stride,
         "rrd_mb": full["rrd_mb"],
         "observer_share_of_planner": full["observer_s"] / full["planner_s"],
         "wall_plain_s": med(base, "wall_s"),
         "wall_logged_s": med(logged, "wall_s"),
         "overhead_wall": med(logged, "wall_s") / med(base, "wall_s") - 1.0,
+        "cpu_plain_s": med(base, "cpu_s"),
+        "cpu_logged_s": med(logged, "cpu_s"),
+        "overhead_cpu": med(logged, "cpu_s") / med(base, "cpu_s") - 1.0,
         "open_screenshot_s": statistics.median(opens),
     }
     share = figures["observer_share_of_planner"]
     print(json.dumps(figures, indent=2))
     print(
-        f"overhead {figures['overhead_wall'] * 100:+.1f} % wall (observer {share * 100:.1f} % of planner time; target <= 30 %), "
+        f"overhead {figures['overhead_wall'] * 100:+.1f} % wall, {figures['overhead_cpu'] * 100:+.1f} % cpu "
+        f"(observer {share * 100:.1f} % of planner time; target <= 30 %), "
         f".rrd {figures['rrd_mb']:.1f} MB (<= 50), open + render {figures['open_screenshot_s']:.1f} s (<= 5)"
     )
     if args.json:

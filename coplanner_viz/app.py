@@ -22,7 +22,7 @@ import numpy as np
 import rerun as rr
 
 from .errors import UserError
-from .logging import DEFAULT_DENOISE_STRIDE
+from .logging import DEFAULT_DENOISE_EGO_STRIDE, DEFAULT_DENOISE_STRIDE
 
 DEFAULT_VIEWER_PORT = 9876
 DEFAULT_WEB_PORT = 9090
@@ -126,8 +126,14 @@ def add_parser(subparsers) -> None:
         "--denoise-stride",
         type=_positive_int("denoise-stride"),
         default=DEFAULT_DENOISE_STRIDE,
-        help="keep every n-th frame (and the last) of each logged denoising state; every step is logged. "
-        "1 = full resolution (about 70 MB for 15 s of merge); the default keeps a 15 s run well under 50 MB",
+        help="keep every n-th frame (and the last) of each agent's logged denoising state; every step of every "
+        "sample is logged. 1 = full resolution (about 150 MB for 15 s of merge); the default keeps 15 s < 50 MB",
+    )
+    g.add_argument(
+        "--denoise-ego-stride",
+        type=_positive_int("denoise-ego-stride"),
+        default=DEFAULT_DENOISE_EGO_STRIDE,
+        help="the same for the ego's denoising states",
     )
     _add_server_options(run)
     run.set_defaults(func=cmd_run)
@@ -264,7 +270,13 @@ def _prepare_save(path: Path) -> Path:
 
 
 def run_headless(
-    scene, knobs, path: Path, denoise: bool = True, stride: int = DEFAULT_DENOISE_STRIDE, observers=()
+    scene,
+    knobs,
+    path: Path,
+    denoise: bool = True,
+    stride: int = DEFAULT_DENOISE_STRIDE,
+    observers=(),
+    ego_stride: int = DEFAULT_DENOISE_EGO_STRIDE,
 ) -> tuple[int, float]:
     """Closed loop straight into a file; returns (ticks, seconds). The file is finalised even on Ctrl-C."""
     from .panel import Session
@@ -276,6 +288,7 @@ def run_headless(
         make_planner=_make_planner,
         denoise=denoise,
         denoise_stride=stride,
+        denoise_ego_stride=ego_stride,
     )
     session.sim.observers.extend(observers)
     t0 = time.perf_counter()
@@ -295,7 +308,9 @@ def cmd_run(args) -> int:
         path = _prepare_save(args.save or RUNS_DIR / f"{Path(args.scenario).stem}.rrd")
         ticks = 0
         try:
-            ticks, secs = run_headless(scene, knobs, path, denoise, args.denoise_stride)
+            ticks, secs = run_headless(
+                scene, knobs, path, denoise, args.denoise_stride, ego_stride=args.denoise_ego_stride
+            )
         except KeyboardInterrupt:
             print(f"interrupted; partial recording: {path}", file=sys.stderr)
             return 130
@@ -323,6 +338,7 @@ def _serve_run(args, scene, knobs, denoise: bool) -> int:
             make_planner=_make_planner,
             denoise=denoise,
             denoise_stride=args.denoise_stride,
+            denoise_ego_stride=args.denoise_ego_stride,
         )
         print(f"Rerun {'web ' if viewer.web else ''}viewer: {viewer.url}", flush=True)
         if not args.no_panel:
@@ -336,7 +352,7 @@ def _serve_run(args, scene, knobs, denoise: bool) -> int:
                 current=Path(args.scenario),
             )
             print(f"viser panel: http://{_shown(args.host)}:{server.get_port()}", flush=True)
-            panel.submit(panel._act, "run")
+            panel.submit(panel.act, "run")
         else:
             session.run_to_end()
         if save is not None:

@@ -23,7 +23,8 @@ from core.simulator import SimObserver
 
 from . import entities as E
 
-DEFAULT_DENOISE_STRIDE = 3  # [frames] 0.3 s between the logged points of a denoising state (keeps 15 s < 50 MB)
+DEFAULT_DENOISE_STRIDE = 12  # [frames] 1.2 s between the logged points of an agent's denoising state (15 s < 50 MB)
+DEFAULT_DENOISE_EGO_STRIDE = 4  # [frames] the ego's denoising strips keep more detail than the agents'
 DENOISE_STAGES = ("shared", "full", "regular")  # core.records.DenoiseStep.stage
 SCORE_COLUMNS = ("no_collision", "drivable", "direction", "progress", "ttc", "comfort", "total")
 
@@ -482,33 +483,44 @@ def decision_line(tick: int, record: TickRecord) -> str:
 
 
 def log_denoise_step(
-    rec: rr.RecordingStream, step: DenoiseStep, global_index: int, stride: int = 1, agent_ids: Sequence[str] = ()
+    rec: rr.RecordingStream,
+    step: DenoiseStep,
+    global_index: int,
+    stride: int = DEFAULT_DENOISE_STRIDE,
+    agent_ids: Sequence[str] = (),
+    ego_stride: int = DEFAULT_DENOISE_EGO_STRIDE,
+    group: int = 1,
 ) -> None:
     """Every sample's noisy state and x0 estimate (B, A, T', 3) at one reverse step, one entity each.
 
-    Logged on ``denoise_step`` (within the tick) and ``denoise_global`` (the run's running index);
-    ``stride`` keeps every stride-th frame (plus the last) to bound the recording's size.
+    Logged on ``denoise_step`` (within the tick) and ``denoise_global`` (the run's running index).
+    To bound the recording's size each strip keeps every stride-th frame (ego: ego_stride-th) plus
+    the last. group: samples per colour (N for the full stage: one colour per anchor, as its branches).
     """
     rec.set_time(E.TL_DENOISE_STEP, sequence=int(step.step))
     rec.set_time(E.TL_DENOISE_GLOBAL, sequence=int(global_index))
     for which, x in (("x_t", step.x_t), ("x0", step.x0)):
         x = np.asarray(x, np.float32)
         B, A, T = x.shape[:3]
-        flat = x.reshape(B * A, T, x.shape[-1])[:, _stride_index(T, stride)]
-        use = np.tile(real_agents(agent_ids, A), B) if agent_ids else None
-        strips, kept_idx = _finite_strips(flat, use)
+        real = real_agents(agent_ids, A) if agent_ids else np.ones(A, bool)
+        ego_idx, ag_idx = _stride_index(T, ego_stride), _stride_index(T, stride)
+        strips, b_of, a_of = [], [], []
+        for bi in range(B):
+            for ai in np.flatnonzero(real):
+                p = x[bi, ai, ego_idx if ai == 0 else ag_idx, :2]
+                if np.isfinite(p).all():
+                    strips.append(p)
+                    b_of.append(bi)
+                    a_of.append(ai)
         if not strips:
             continue
-        b_of, a_of = kept_idx // A, kept_idx % A
-        alpha = np.where(a_of == 0, 230, 110)
-        colors = np.array([E.anchor_color(int(b) % len(E.ANCHOR_PALETTE)) for b in b_of], np.uint8)
-        colors[:, 3] = alpha
+        b_of, a_of = np.array(b_of, np.uint16), np.array(a_of)
+        colors = np.array([E.anchor_color(int(b) // max(group, 1)) for b in b_of], np.uint8)
+        colors[:, 3] = np.where(a_of == 0, 230, 110)
         rec.log(
             E.denoise_path(step.stage, which),
-            rr.LineStrips2D(
-                strips, colors=colors, radii=np.where(a_of == 0, 0.15, 0.06), draw_order=9 if which == "x0" else 2
-            ),
-            rr.AnyValues(sample=b_of, agent_slot=a_of, step=[step.step], h=[step.h], sigma=[step.sigma]),
+            rr.LineStrips2D(strips, colors=colors, radii=0.08, draw_order=9 if which == "x0" else 2),
+            rr.AnyValues(sample=b_of, step=[step.step], h=[step.h], sigma=[step.sigma]),
         )
 
 
@@ -518,8 +530,9 @@ def log_tick_record(
     record: TickRecord,
     denoise: bool = True,
     global_start: int = 0,
-    stride: int = 1,
+    stride: int = DEFAULT_DENOISE_STRIDE,
     clear_up_to: int = 0,
+    ego_stride: int = DEFAULT_DENOISE_EGO_STRIDE,
 ) -> int:
     """Everything of one CoPlanner tick; returns how many denoising steps were logged."""
     log_anchors(rec, record)
@@ -531,7 +544,8 @@ def log_tick_record(
     n = 0
     if denoise:
         for i, step in enumerate(record.denoise):
-            log_denoise_step(rec, step, global_start + i, stride, record.agent_ids)
+            group = int((record.config or {}).get("N", 1)) if step.stage == "full" else 1
+            log_denoise_step(rec, step, global_start + i, stride, record.agent_ids, ego_stride, group)
             n += 1
         set_tick(rec, tick)  # leave the denoising timelines
         ran = {s.stage for s in record.denoise}
@@ -639,8 +653,9 @@ def _flatten(obj: Any, prefix: str = "") -> Iterable[tuple[str, Any]]:
 class RerunObserver(SimObserver):
     """Logs a Simulation as it runs: the map once, then every tick (and every denoising step).
 
-    denoise: log the denoising steps (off: ``--no-denoise``); denoise_stride: keep every n-th frame
-    of a denoising state; metrics: compute core.metrics on the finished run when that module exists.
+    denoise: log the denoising steps (off: ``--no-denoise``); denoise_stride / denoise_ego_stride: keep
+    every n-th frame of an agent's / the ego's denoising state; metrics: compute core.metrics on the
+    finished run (prefixes every metrics_every ticks, then the whole run).
     """
 
     def __init__(
@@ -651,8 +666,10 @@ class RerunObserver(SimObserver):
         denoise_stride: int = DEFAULT_DENOISE_STRIDE,
         metrics: bool = True,
         metrics_every: int = 25,
+        denoise_ego_stride: int = DEFAULT_DENOISE_EGO_STRIDE,
     ):
         self.rec = rec
+        self.denoise_ego_stride = denoise_ego_stride
         self.metrics_every = metrics_every
         self.result = None  # the final core.metrics result once the run ended
         self.info = info or {}
@@ -682,6 +699,7 @@ class RerunObserver(SimObserver):
             global_start=self.global_step,
             stride=self.denoise_stride,
             clear_up_to=self.max_k,
+            ego_stride=self.denoise_ego_stride,
         )
         rec = plan.info.get("record") if isinstance(plan.info, dict) else None
         if isinstance(rec, TickRecord) and rec.branches is not None and np.ndim(rec.branches) == 5:

@@ -28,7 +28,7 @@ from core.records import TickRecord
 from core.simulator import SimConfig, SimObserver, Simulation
 
 from . import entities as E
-from .logging import DEFAULT_DENOISE_STRIDE, RerunObserver, box_strips, route_polyline
+from .logging import DEFAULT_DENOISE_EGO_STRIDE, DEFAULT_DENOISE_STRIDE, RerunObserver, box_strips, route_polyline
 
 STRATEGIES = {"pivot": "pivot", "direct assignment": "direct", "regular": "regular"}
 AGGREGATORS = ("mean", "min", "cvar")
@@ -107,6 +107,7 @@ class Session:
         make_planner: Callable | None = None,
         denoise: bool = True,
         denoise_stride: int = DEFAULT_DENOISE_STRIDE,
+        denoise_ego_stride: int = DEFAULT_DENOISE_EGO_STRIDE,
     ):
         from core.planners import make_planner as core_make_planner
 
@@ -115,7 +116,7 @@ class Session:
         self.factory = factory
         self.make_planner = make_planner or core_make_planner
         self.denoise = denoise
-        self.denoise_stride = denoise_stride
+        self.denoise_stride, self.denoise_ego_stride = denoise_stride, denoise_ego_stride
         self.lock = threading.RLock()  # one planner call at a time; the panel reads under it too
         self.runs: list[str] = []
         self.rec: rr.RecordingStream | None = None
@@ -137,7 +138,13 @@ class Session:
             self.runs.append(name)
             self.rec = self.factory(name, len(self.runs) - 1, self.scene)
             info = {"run": name, **{k: v for k, v in asdict(knobs).items() if v is not None}}
-            self.observer = RerunObserver(self.rec, info=info, denoise=self.denoise, denoise_stride=self.denoise_stride)
+            self.observer = RerunObserver(
+                self.rec,
+                info=info,
+                denoise=self.denoise,
+                denoise_stride=self.denoise_stride,
+                denoise_ego_stride=self.denoise_ego_stride,
+            )
             self.last = _LastTick()
             self.sim = Simulation(
                 self.scene, planner, SimConfig(mode=knobs.mode, ticks=knobs.ticks), observers=[self.observer, self.last]
@@ -277,10 +284,10 @@ class Panel:
             self.gui_run = gui.add_button("run to the end")
             self.gui_reset = gui.add_button("reset (new run with these knobs)")
             self.gui_stop = gui.add_button("stop", color="red")
-        self.gui_replan.on_click(lambda _: self.submit(self._act, "replan"))
-        self.gui_step.on_click(lambda _: self.submit(self._act, "step"))
-        self.gui_run.on_click(lambda _: self.submit(self._act, "run"))
-        self.gui_reset.on_click(lambda _: self.submit(self._act, "reset"))
+        self.gui_replan.on_click(lambda _: self.submit(self.act, "replan"))
+        self.gui_step.on_click(lambda _: self.submit(self.act, "step"))
+        self.gui_run.on_click(lambda _: self.submit(self.act, "run"))
+        self.gui_reset.on_click(lambda _: self.submit(self.act, "reset"))
         self.gui_stop.on_click(lambda _: self._stop.set())
         self.buttons = [self.gui_replan, self.gui_step, self.gui_run, self.gui_reset]
         self._refresh_status()
@@ -343,7 +350,8 @@ class Panel:
             self._refresh_status()
             self.redraw()
 
-    def _act(self, action: str) -> None:
+    def act(self, action: str) -> None:
+        """One button's work ("replan" | "step" | "run" | "reset"); call it through ``submit``."""
         s = self.session
         if action == "reset" or (self.pending and s.sim.tick == 0):
             s.new_run(self.knobs())

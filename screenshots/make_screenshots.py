@@ -141,7 +141,7 @@ def panel_screenshot(scenario: Path, tmp: Path, checkpoint: str | None) -> None:
         server, session, scenarios=sorted(scenario.parent.glob("*.json")), load_scene=load_scene, current=scenario
     )
     for _ in range(10):
-        panel.submit(panel._act, "step")
+        panel.submit(panel.act, "step")
         panel.wait(120)
     try:
         with sync_playwright() as p:
