@@ -127,7 +127,7 @@ def add_parser(subparsers) -> None:
         type=_positive_int("denoise-stride"),
         default=DEFAULT_DENOISE_STRIDE,
         help="keep every n-th frame (and the last) of each agent's logged denoising state; every step of every "
-        "sample is logged. 1 = full resolution (about 150 MB for 15 s of merge); the default keeps 15 s < 50 MB",
+        "sample is logged. 1 = full resolution (about 240 MB for 15 s of merge); the default keeps 15 s < 50 MB",
     )
     g.add_argument(
         "--denoise-ego-stride",

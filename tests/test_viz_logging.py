@@ -313,3 +313,25 @@ def test_help_documents_every_option(capsys):
         "--denoise-stride",
     ):
         assert opt in text, opt
+
+
+def test_viewer_binary_is_started_bound_to_loopback(monkeypatch):
+    from coplanner_viz import viewer
+    from coplanner_viz.errors import UserError
+
+    seen = {}
+
+    class FakeProc:
+        returncode, stderr = 1, None
+
+        def __init__(self, cmd, **kw):
+            seen["cmd"] = cmd
+
+        def poll(self):
+            return 1
+
+    monkeypatch.setattr(viewer.subprocess, "Popen", FakeProc)
+    with pytest.raises(UserError, match="exited with code 1"):
+        viewer.start_viewer(grpc_port=viewer.free_port(), web_port=viewer.free_port(), web=True)
+    cmd = seen["cmd"]
+    assert cmd[cmd.index("--bind") + 1] == "127.0.0.1" and "--serve-web" in cmd
