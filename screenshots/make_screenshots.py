@@ -184,19 +184,11 @@ def main() -> int:
     scene = load_scene(args.scenario)
     with tempfile.TemporaryDirectory() as d:
         tmp = Path(d)
-        rrd = tmp / "merge.rrd"
+        rrd = args.rrd or tmp / "merge.rrd"
         extra = ["--checkpoint", args.checkpoint] if args.checkpoint else []
-        _cli(
-            str(args.scenario),
-            "--headless",
-            "--ticks",
-            str(args.ticks),
-            "--steps",
-            str(args.steps),
-            "--save",
-            str(rrd),
-            *extra,
-        )
+        if not rrd.exists():
+            ticks, steps = str(args.ticks), str(args.steps)
+            _cli(str(args.scenario), "--headless", "--ticks", ticks, "--steps", steps, "--save", str(rrd), *extra)
         t = args.ticks
         rerun_screenshots(rrd, [min(5, t - 1), t // 3, (2 * t) // 3, t - 1], t // 3, args.steps, scene)
         inspect_screenshot(args.scenario, tmp)
