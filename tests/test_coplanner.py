@@ -90,12 +90,12 @@ def test_identical_seeds_give_identical_plans(gen):
 
 
 def test_emergency_brake_when_every_segment_collides(gen):
-    # a wall of static objects 2 m in front of the bumper across both lanes: every anchor hits it
+    # stopped cars 0.5 m ahead of the bumper (10 m/s) across the road: no anchor can avoid an at-fault hit
     scene = _scene()
-    x_wall = -20.0 + 2.0 * 10.0 + 2.6 + 3.0
+    x_wall = -20.0 + 2.0 * 10.0 + 2.588 + 0.5 + 2.4
     walls = tuple(
-        Agent(f"wall{i}", AgentType.STATIC, 1.0, 2.0, const_track(x_wall, y, 0.0, scene.num_frames))
-        for i, y in enumerate((-1.0, 1.0, 2.6, 4.6))
+        Agent(f"car{i}", AgentType.VEHICLE, 4.8, 2.0, const_track(x_wall, y, 0.0, scene.num_frames))
+        for i, y in enumerate((-1.2, 1.2, 3.6, 6.0))
     )
     scene = replace(scene, agents=walls)
     _, res = _plan(gen, scene)
