@@ -229,6 +229,19 @@ def full_loss(model: TrajectoryDiT, schedule: VPSchedule, feats, target, valid, 
     return x0_loss(x0_hat, x0, w)
 
 
+class Objective(torch.nn.Module):
+    """The training loss of one model as a module (so DDP can wrap it)."""
+
+    def __init__(self, model: TrajectoryDiT, name: str, schedule: VPSchedule, cfg: TrainConfig):
+        super().__init__()
+        self.model, self.name, self.schedule, self.cfg = model, name, schedule, cfg
+
+    def forward(self, feats, target, valid, gen):
+        if self.name == "G_shared":
+            return shared_loss(self.model, self.schedule, feats, target, valid, gen)
+        return full_loss(self.model, self.schedule, feats, target, valid, gen, self.cfg)
+
+
 # ----------------------------------------------------------------------------- checkpoints
 
 
@@ -371,11 +384,12 @@ def train(
     if resume and state_path.exists():
         step, elapsed0 = load_train_state(state_path, models, emas, opts)
         print(f"resumed from {state_path} at step {step} ({elapsed0 / 60:.1f} min)", flush=True)
-    wrapped = models
-    if ddp:
+    objectives = {n: Objective(m, n, schedule, cfg) for n, m in models.items()}
+    if ddp:  # the loss runs inside DDP's forward so that gradients are all-reduced
         from torch.nn.parallel import DistributedDataParallel as DDP
 
-        wrapped = {n: DDP(m, device_ids=[device.index] if device.type == "cuda" else None) for n, m in models.items()}
+        ids = [device.index] if device.type == "cuda" else None
+        objectives = {n: DDP(o, device_ids=ids) for n, o in objectives.items()}
     world = int(os.environ.get("WORLD_SIZE", "1"))
     N = len(data["target"])
     rng = np.random.default_rng([cfg.seed, rank, step])
@@ -405,13 +419,10 @@ def train(
         idx = rng.integers(0, N, cfg.batch // world)
         feats, tgt, val_mask = batch_from_arrays(data, idx, device)
         losses = {}
-        for n, m in wrapped.items():
+        for n, objective in objectives.items():
             for g in opts[n].param_groups:
                 g["lr"] = cfg.lr * fac
-            if n == "G_shared":
-                loss = shared_loss(m.module if ddp else m, schedule, feats, tgt, val_mask, gen)
-            else:
-                loss = full_loss(m.module if ddp else m, schedule, feats, tgt, val_mask, gen, cfg)
+            loss = objective(feats, tgt, val_mask, gen)
             if not torch.isfinite(loss):
                 raise FloatingPointError(f"non-finite {n} loss at step {step}")
             opts[n].zero_grad(set_to_none=True)
