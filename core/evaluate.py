@@ -53,8 +53,9 @@ def _errors(pred: np.ndarray, true: np.ndarray, valid: np.ndarray) -> tuple[np.n
     return mina, minf
 
 
-def _collisions(poses: np.ndarray, feats, gen_mask: np.ndarray, scene) -> np.ndarray:
-    """(S,) bool: ego box overlaps any generated agent's box at any frame. poses (S, A, T, 3) world."""
+def _collisions(poses: np.ndarray, feats, gen_mask: np.ndarray, scene, valid: np.ndarray | None = None) -> np.ndarray:
+    """(S,) bool: ego box overlaps any generated agent's box at any frame. poses (S, A, T, 3) world;
+    valid (A, T) restricts the check to frames where both boxes exist (logged futures)."""
     spec = scene.ego_spec
     sizes = feats.gen_sizes[0].numpy()
     ego_c = rear_axle_to_center(poses[:, 0, :, :2], poses[:, 0, :, 2], spec.rear_axle_to_center)  # (S, T, 2)
@@ -70,6 +71,8 @@ def _collisions(poses: np.ndarray, feats, gen_mask: np.ndarray, scene) -> np.nda
             sizes[j, 0] / 2,
             sizes[j, 1] / 2,
         )  # (S, T)  fmt: skip
+        if valid is not None:
+            ov &= valid[0] & valid[j]
         hit |= ov.any(-1)
     return hit
 
@@ -113,7 +116,7 @@ def evaluate(gen: Generator, items, samples: int = 64, steps: int = 10, tb_frame
     strategies = ["regular"] + (["two_stage"] if two_stage else [])
     acc = {s: defaultdict(list) for s in strategies}
     modes = {s: defaultdict(list) for s in strategies}
-    log_offroad = []
+    log_offroad, log_collision = [], []
     k = int(round(samples**0.5))
     for family, sd in tqdm(items, desc="evaluate", disable=not progress):
         scene = generate_scene(family, sd)
@@ -124,6 +127,7 @@ def evaluate(gen: Generator, items, samples: int = 64, steps: int = 10, tb_frame
         true = gen.to_world(clip.target, feats)  # (A, T, 3)
         gm = feats.gen_mask[0].numpy()
         log_offroad.append(bool(_offroad(true[None, 0], scene)[0]))
+        log_collision.append(bool(_collisions(true[None], feats, gm, scene, valid)[0]))
         ctx = gen.encode(feats)
         for strat in strategies:
             if strat == "regular":
@@ -143,7 +147,9 @@ def evaluate(gen: Generator, items, samples: int = 64, steps: int = 10, tb_frame
             a["offroad"].append(_offroad(poses[:, 0], scene).mean())
             for rec in _mode_shares(scene, feats, poses, frame):
                 modes[strat][family].append(rec)
-    return _summarise(acc, modes, log_offroad, samples, seed)
+    report = _summarise(acc, modes, log_offroad, samples, seed)
+    report["logged_future_collision"] = float(np.mean(log_collision)) if log_collision else float("nan")
+    return report
 
 
 def _summarise(acc, modes, log_offroad, samples, seed) -> dict:
@@ -169,7 +175,12 @@ def _summarise(acc, modes, log_offroad, samples, seed) -> dict:
             sim = rng.binomial(n, p) / n
             maes.append(np.abs(sim - p).mean())
             cors.append(_pearson(sim, p))
-        ref_floor[fam] = {"scenes": len(recs), "mae": float(np.mean(maes)), "corr": float(np.nanmean(cors))}
+        cors = [c for c in cors if np.isfinite(c)]
+        ref_floor[fam] = {
+            "scenes": len(recs),
+            "mae": float(np.mean(maes)),
+            "corr": float(np.mean(cors)) if cors else float("nan"),
+        }
     report["reference"] = {"blind_50_50": ref_blind, "sampling_floor": ref_floor}
     report["logged_future_offroad"] = float(np.mean(log_offroad)) if log_offroad else float("nan")
     return report
@@ -186,7 +197,10 @@ def markdown(report: dict) -> str:
             f"{r.get('agent_minADE', float('nan')):.2f} | {r.get('agent_minFDE', float('nan')):.2f} | "
             f"{100 * r['collision']:.1f} % | {100 * r['offroad']:.1f} % |"
         )
-    lines.append(f"\nlogged future off-road rate (reference): {100 * report['logged_future_offroad']:.1f} %\n")
+    lines.append(
+        f"\nlogged future (reference): collision {100 * report.get('logged_future_collision', float('nan')):.1f} %, "
+        f"off-road {100 * report['logged_future_offroad']:.1f} %\n"
+    )
     rows = {f"model {s}": r["mode_coverage"] for s, r in report["strategies"].items()}
     rows["blind 50/50"] = report["reference"]["blind_50_50"]
     rows["perfect model, sampling floor"] = report["reference"]["sampling_floor"]
