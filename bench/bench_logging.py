@@ -51,9 +51,11 @@ class TimedObserver(RerunObserver):
         self.spent += time.perf_counter() - t0
 
 
-def run(scene, ticks: int, checkpoint, log_to: Path | None, stride: int, ego_stride: int) -> dict:
+def run(scene, ticks: int, checkpoint, log_to: Path | None, stride: int, ego_stride: int, record=None) -> dict:
+    """One closed loop; record: the planner's record_denoising (default: on when logging)."""
     knobs = {"checkpoint": checkpoint} if checkpoint else {}
-    planner = make_planner("coplanner", record_denoising=log_to is not None, **knobs)
+    record = log_to is not None if record is None else record
+    planner = make_planner("coplanner", record_denoising=record, **knobs)
     observers, rec = [], None
     if log_to is not None:
         rec = recording_factory(None, log_to, ticks)("bench", 0, scene)
@@ -94,21 +96,33 @@ def main() -> int:
     ap.add_argument("--ego-stride", type=int, default=DEFAULT_DENOISE_EGO_STRIDE, help="--denoise-ego-stride")
     ap.add_argument("--checkpoint", default=None, help="generator checkpoint folder (default: shipped)")
     ap.add_argument("--json", type=Path, default=None, help="also write the figures here")
+    ap.add_argument(
+        "--threads", type=int, default=0, help="torch threads (1 keeps CPU times stable on a loaded machine)"
+    )
+    ap.add_argument("--skip-full", action="store_true", help="only the wall/CPU comparison (no 15 s run, no open time)")
     args = ap.parse_args()
+    if args.threads:
+        import torch
+
+        torch.set_num_threads(args.threads)
     os.environ.setdefault("XDG_CONFIG_HOME", tempfile.mkdtemp())
     scene = load_scene(args.scenario)
-    base, logged = [], []
+    base, recorded, logged = [], [], []
     with tempfile.TemporaryDirectory() as d:
         full_rrd, rrd = Path(d) / "full.rrd", Path(d) / "bench.rrd"
-        full = run(scene, args.ticks, args.checkpoint, full_rrd, args.stride, args.ego_stride)
-        print(f"logged {args.ticks} ticks: {full['wall_s']:.1f} s, {full['rrd_mb']:.1f} MB", flush=True)
-        opens = [open_time(full_rrd, Path(d) / f"open{i}.png") for i in range(args.repeats)]
+        full, opens = {"rrd_mb": float("nan"), "observer_s": float("nan"), "planner_s": 1.0}, [float("nan")]
+        if not args.skip_full:
+            full = run(scene, args.ticks, args.checkpoint, full_rrd, args.stride, args.ego_stride)
+            print(f"logged {args.ticks} ticks: {full['wall_s']:.1f} s, {full['rrd_mb']:.1f} MB", flush=True)
+            opens = [open_time(full_rrd, Path(d) / f"open{i}.png") for i in range(args.repeats)]
         for i in range(args.repeats):
             base.append(run(scene, args.overhead_ticks, args.checkpoint, None, args.stride, args.ego_stride))
+            recorded.append(run(scene, args.overhead_ticks, args.checkpoint, None, args.stride, args.ego_stride, True))
             logged.append(run(scene, args.overhead_ticks, args.checkpoint, rrd, args.stride, args.ego_stride))
             b, lg = base[-1], logged[-1]
             print(
                 f"repeat {i}: plain {b['wall_s']:.1f} s wall / {b['cpu_s']:.1f} s cpu, "
+                f"core recording the denoising only {recorded[-1]['wall_s']:.1f} s wall, "
                 f"logged {lg['wall_s']:.1f} s wall / {lg['cpu_s']:.1f} s cpu",
                 flush=True,
             )
@@ -117,6 +131,7 @@ def main() -> int:
         "ticks": args.ticks,
         "overhead_ticks": args.overhead_ticks,
         "repeats": args.repeats,
+        "torch_threads": args.threads or "default",
         "denoise_stride": args.stride,
         "denoise_ego_stride": args.ego_stride,
         "rrd_mb": full["rrd_mb"],
@@ -124,6 +139,8 @@ def main() -> int:
         "wall_plain_s": med(base, "wall_s"),
         "wall_logged_s": med(logged, "wall_s"),
         "overhead_wall": med(logged, "wall_s") / med(base, "wall_s") - 1.0,
+        "wall_record_only_s": med(recorded, "wall_s"),
+        "overhead_wall_core_record_only": med(recorded, "wall_s") / med(base, "wall_s") - 1.0,
         "cpu_plain_s": med(base, "cpu_s"),
         "cpu_logged_s": med(logged, "cpu_s"),
         "overhead_cpu": med(logged, "cpu_s") / med(base, "cpu_s") - 1.0,

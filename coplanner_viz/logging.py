@@ -14,6 +14,7 @@ from dataclasses import fields, is_dataclass
 from typing import Any
 
 import numpy as np
+import pyarrow as pa
 import rerun as rr
 
 from core.datatypes import DT, AgentType, EgoSpec, Observation, PlanResult, Scene, StateIndex
@@ -26,6 +27,7 @@ from . import entities as E
 DEFAULT_DENOISE_STRIDE = 12  # [frames] 1.2 s between the logged points of an agent's denoising state (15 s < 50 MB)
 DEFAULT_DENOISE_EGO_STRIDE = 4  # [frames] the ego's denoising strips keep more detail than the agents'
 DENOISE_STAGES = ("shared", "full", "regular")  # core.records.DenoiseStep.stage
+_PALETTE = np.array([E.anchor_color(k) for k in range(len(E.ANCHOR_PALETTE))], np.uint8)  # (8, 4) RGBA
 SCORE_COLUMNS = ("no_collision", "drivable", "direction", "progress", "ttc", "comfort", "total")
 
 
@@ -57,11 +59,28 @@ def box_strips(xy: np.ndarray, heading: np.ndarray, length, width) -> np.ndarray
     return np.stack([front, c[:, 0], c[:, 1], c[:, 2], c[:, 3], front, np.asarray(xy, float)], 1)
 
 
-def _finite_strips(poses: np.ndarray, use: np.ndarray | None = None) -> tuple[list[np.ndarray], np.ndarray]:
+def strips_array(points: np.ndarray, lengths: np.ndarray) -> pa.Array:
+    """LineStrip2D arrow array from concatenated points (M, 2) and strip lengths (S,).
+
+    Building the arrow array ourselves skips Rerun's per-strip Python conversion (the bulk of the
+    logging time for the K x N x A denoising strips).
+    """
+    dtype = rr.components.LineStrip2DBatch._ARROW_DATATYPE  # list<fixed_size_list<float not null>[2] not null>
+    flat = pa.array(np.ascontiguousarray(points, np.float32).reshape(-1))
+    values = pa.FixedSizeListArray.from_arrays(flat, type=dtype.value_type)
+    offsets = pa.array(np.concatenate([[0], np.cumsum(lengths)]).astype(np.int32))
+    return pa.ListArray.from_arrays(offsets, values, type=dtype)
+
+
+def _finite_strips(poses: np.ndarray, use: np.ndarray | None = None) -> tuple[list[np.ndarray] | pa.Array, np.ndarray]:
     """Split (M, T, >=2) into strips of xy, dropping non-finite points and rows with use[i] False.
 
-    Returns (strips, index of each strip's row).
+    Returns (strips, index of each strip's row); strips is one arrow array when every kept row is finite.
     """
+    rows = np.arange(len(poses)) if use is None else np.flatnonzero(use)
+    xy = poses[rows, :, :2]
+    if len(rows) and np.isfinite(xy).all():  # fast path: equal-length strips
+        return strips_array(xy.reshape(-1, 2), np.full(len(rows), xy.shape[1])), rows
     strips, kept = [], []
     for i, p in enumerate(poses):
         if use is not None and not use[i]:
@@ -482,46 +501,65 @@ def decision_line(tick: int, record: TickRecord) -> str:
     return "; ".join(parts)
 
 
-def log_denoise_step(
+def log_denoise_steps(
     rec: rr.RecordingStream,
-    step: DenoiseStep,
-    global_index: int,
+    tick: int,
+    steps: Sequence[DenoiseStep],
+    global_start: int,
     stride: int = DEFAULT_DENOISE_STRIDE,
     agent_ids: Sequence[str] = (),
     ego_stride: int = DEFAULT_DENOISE_EGO_STRIDE,
     group: int = 1,
 ) -> None:
-    """Every sample's noisy state and x0 estimate (B, A, T', 3) at one reverse step, one entity each.
+    """Every sample's noisy state and x0 estimate (B, A, T', 3) at each reverse step of one stage.
 
-    Logged on ``denoise_step`` (within the tick) and ``denoise_global`` (the run's running index).
-    To bound the recording's size each strip keeps every stride-th frame (ego: ego_stride-th) plus
-    the last. group: samples per colour (N for the full stage: one colour per anchor, as its branches).
+    One entity per stage and state, a row per step on ``denoise_step`` (within the tick) and
+    ``denoise_global`` (global_start + i: the run's running index), at this ``tick``; all steps go in
+    one ``send_columns`` call per entity (far cheaper than a ``log`` per step). Per sample the ego
+    strip comes first, then its agents; a strip keeps every stride-th frame (ego: ego_stride-th) plus
+    the last; one colour per anchor (``group`` consecutive samples share it).
     """
-    rec.set_time(E.TL_DENOISE_STEP, sequence=int(step.step))
-    rec.set_time(E.TL_DENOISE_GLOBAL, sequence=int(global_index))
-    for which, x in (("x_t", step.x_t), ("x0", step.x0)):
-        x = np.asarray(x, np.float32)
-        B, A, T = x.shape[:3]
-        real = real_agents(agent_ids, A) if agent_ids else np.ones(A, bool)
-        ego_idx, ag_idx = _stride_index(T, ego_stride), _stride_index(T, stride)
-        strips, b_of, a_of = [], [], []
-        for bi in range(B):
-            for ai in np.flatnonzero(real):
-                p = x[bi, ai, ego_idx if ai == 0 else ag_idx, :2]
-                if np.isfinite(p).all():
-                    strips.append(p)
-                    b_of.append(bi)
-                    a_of.append(ai)
-        if not strips:
+    if not steps:
+        return
+    stage = steps[0].stage
+    B, A, T = np.shape(steps[0].x0)[:3]
+    real = real_agents(agent_ids, A) if agent_ids else np.ones(A, bool)
+    others = np.flatnonzero(real[1:]) + 1
+    e_idx, a_idx = _stride_index(T, ego_stride), _stride_index(T, stride)
+    per_sample = 1 + len(others)
+    sample = np.repeat(np.arange(B, dtype=np.uint16), per_sample)  # (B * per_sample,)
+    colors = _PALETTE[(sample // max(group, 1)) % len(_PALETTE)]
+    colors[:, 3] = np.tile(np.r_[230, np.full(len(others), 110)], B)  # the ego stands out
+    lengths = np.tile(np.r_[len(e_idx), np.full(len(others), len(a_idx))], B)
+    for which in ("x_t", "x0"):
+        x = np.stack([np.asarray(getattr(st, which), np.float32) for st in steps])  # (S, B, A, T', 3)
+        ego = x[:, :, 0][:, :, e_idx, :2]  # (S, B, Le, 2)
+        ags = x[:, :, others][:, :, :, a_idx, :2]  # (S, B, A', La, 2)
+        ok = np.isfinite(ego).all((1, 2, 3)) & np.isfinite(ags).all((1, 2, 3, 4))  # (S,) a non-finite step: skip
+        rows = np.flatnonzero(ok)
+        if not len(rows):
             continue
-        b_of, a_of = np.array(b_of, np.uint16), np.array(a_of)
-        colors = np.array([E.anchor_color(int(b) // max(group, 1)) for b in b_of], np.uint8)
-        colors[:, 3] = np.where(a_of == 0, 230, 110)
-        rec.log(
-            E.denoise_path(step.stage, which),
-            rr.LineStrips2D(strips, colors=colors, radii=0.08, draw_order=9 if which == "x0" else 2),
-            rr.AnyValues(sample=b_of, step=[step.step], h=[step.h], sigma=[step.sigma]),
-        )
+        n = len(rows)
+        points = np.concatenate([ego[rows], ags[rows].reshape(n, B, -1, 2)], 2).reshape(-1, 2)
+        per_row = [len(lengths)] * n
+        indexes = [
+            rr.TimeColumn(E.TL_TICK, sequence=[tick] * n),
+            rr.TimeColumn(E.TL_SIM_TIME, duration=[tick * DT] * n),
+            rr.TimeColumn(E.TL_DENOISE_STEP, sequence=[int(steps[i].step) for i in rows]),
+            rr.TimeColumn(E.TL_DENOISE_GLOBAL, sequence=[global_start + int(i) for i in rows]),
+        ]
+        strips = strips_array(points, np.tile(lengths, n))
+        cols = [
+            *rr.LineStrips2D.columns(strips=strips, colors=np.tile(colors, (n, 1))).partition(per_row),
+            *rr.LineStrips2D.columns(radii=[0.08] * n, draw_order=[9.0 if which == "x0" else 2.0] * n),
+        ]
+        if which == "x0":  # hover values once per step
+            cols += [
+                *rr.AnyValues.columns(sample=np.tile(sample, n)).partition(per_row),
+                *rr.AnyValues.columns(step=[int(steps[i].step) for i in rows], h=[steps[i].h for i in rows]),
+                *rr.AnyValues.columns(sigma=[steps[i].sigma for i in rows]),
+            ]
+        rec.send_columns(E.denoise_path(stage, which), indexes=indexes, columns=cols)
 
 
 def log_tick_record(
@@ -543,10 +581,18 @@ def log_tick_record(
     rec.log(E.DECISIONS, rr.TextLog(decision_line(tick, record), level=level))
     n = 0
     if denoise:
-        for i, step in enumerate(record.denoise):
-            group = int((record.config or {}).get("N", 1)) if step.stage == "full" else 1
-            log_denoise_step(rec, step, global_start + i, stride, record.agent_ids, ego_stride, group)
-            n += 1
+        i = 0
+        while i < len(record.denoise):  # the steps of one stage are contiguous
+            stage = record.denoise[i].stage
+            j = i
+            while j < len(record.denoise) and record.denoise[j].stage == stage:
+                j += 1
+            group = int((record.config or {}).get("N", 1)) if stage == "full" else 1
+            log_denoise_steps(
+                rec, tick, record.denoise[i:j], global_start + i, stride, record.agent_ids, ego_stride, group
+            )
+            i = j
+        n = len(record.denoise)
         set_tick(rec, tick)  # leave the denoising timelines
         ran = {s.stage for s in record.denoise}
         for stage in DENOISE_STAGES:
