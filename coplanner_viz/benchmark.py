@@ -51,6 +51,7 @@ class Job:
 def add_benchmark_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--split", default="val", help="val | test-hard | curated | a folder of scenario .json files")
     p.add_argument("--limit", type=int, help="use only the first N scenarios of the split")
+    p.add_argument("--per-family", type=int, help="procedural splits: use only the first N scenes of each family")
     p.add_argument("--planners", default="expert,idm,pdm-closed", help="comma-separated planner names")
     p.add_argument("--modes", default="nr,r", help="comma-separated modes: nr, r")
     p.add_argument("--ticks", type=int, help="ticks per episode (default: the whole log)")
@@ -72,11 +73,19 @@ def add_benchmark_args(p: argparse.ArgumentParser) -> None:
     p.set_defaults(func=cmd_benchmark)
 
 
-def split_items(split: str, limit: int | None) -> list[str]:
+def split_items(split: str, limit: int | None, per_family: int | None = None) -> list[str]:
     if split in ("val", "test-hard"):
         from core.families import split_items as family_split
 
-        items = [f"{family}:{seed}" for family, seed in family_split(split)]
+        pairs = family_split(split)
+        if per_family:
+            kept, count = [], {}
+            for family, seed in pairs:
+                count[family] = count.get(family, 0) + 1
+                if count[family] <= per_family:
+                    kept.append((family, seed))
+            pairs = kept
+        items = [f"{family}:{seed}" for family, seed in pairs]
     elif split == "curated":
         items = sorted(str(p) for p in Path(__file__).resolve().parents[1].joinpath("scenarios").glob("*.json"))
     else:
@@ -218,7 +227,7 @@ def cmd_benchmark(args: argparse.Namespace) -> int:
         raise UserError(f"--backend: unknown value {args.backend!r} (allowed: pool, ray)")
     base = knobs_from_args(args)
     columns = [(p, p, base) for p in planners] + [_parse_variant(v, base) for v in args.variant]
-    items = split_items(args.split, args.limit)
+    items = split_items(args.split, args.limit, args.per_family)
     out = Path(args.out or f"runs/benchmark-{Path(args.split).name}-{time.strftime('%Y%m%d-%H%M%S')}")
     (out / "episodes").mkdir(parents=True, exist_ok=True)
     jobs = [
