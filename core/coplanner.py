@@ -48,6 +48,9 @@ class CoPlannerConfig:
     score_window: float = 8.0  # [s] Stage-2 PDM window T (ablation: 4 s)
     two_stage: bool = True  # False: single-stage diffusion baseline (no anchors, CV forecasts)
     refine: bool = False  # PDM-Closed-style refinement of the chosen plan
+    # [m] lateral offsets of the refine variants around the plan's own path. Offsets relative to the plan
+    # accumulate tick after tick (the ego drifts off the lane), so by default only speed variants compete.
+    refine_offsets: tuple[float, ...] = (0.0,)
     seed: int = 0
     record_denoising: bool = False  # keep every denoising step in the TickRecord (the debugger)
     brake_decel: float = 4.0  # [m/s^2] emergency stop, just inside PDM's comfort bound 4.05
@@ -302,7 +305,7 @@ class CoPlanner:
 
     def _refine(self, obs, sctx, plan, futures_world, feats, window):
         """PDM-Closed-style refinement: the plan competes with IDM speed / lateral variants along its path."""
-        from .pdm_closed import refine
+        from .pdm_closed import ProposalConfig, RefineConfig, refine
 
         if futures_world is None:
             forecasts = [Forecast.constant_velocity(obs, FUTURE_FRAMES + 1)]
@@ -315,6 +318,7 @@ class CoPlanner:
             sctx,
             window=window,
             aggregator=lambda s: aggregate(s, self.cfg.aggregator, self.cfg.cvar_alpha),
+            cfg=RefineConfig(proposals=ProposalConfig(lateral_offsets=tuple(self.cfg.refine_offsets))),
         )
         return result.states[result.chosen, :, :3].copy(), result
 
