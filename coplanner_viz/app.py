@@ -31,43 +31,36 @@ RUNS_DIR = Path("runs")
 
 
 # ------------------------------------------------------------------ argument parsing
-def _positive_int(name: str):
-    def parse(text: str) -> int:
+def _bounded(kind, name: str, lo, hi=None, what: str = "a number"):
+    """argparse type: a ``kind`` (int or float) in [lo, hi] (hi None: no upper bound), one-line errors."""
+
+    def parse(text: str):
         try:
-            v = int(text)
+            v = kind(text)
         except ValueError:
-            raise argparse.ArgumentTypeError(f"{name} must be an integer, got {text!r}") from None
-        if v < 1:
-            raise argparse.ArgumentTypeError(f"{name} must be >= 1, got {v}")
+            raise argparse.ArgumentTypeError(f"{name} must be {what}, got {text!r}") from None
+        if v < lo or (hi is not None and v > hi):
+            rng = f">= {lo}" if hi is None else f"in [{lo:g}, {hi:g}]" if kind is float else f"in {lo}..{hi}"
+            raise argparse.ArgumentTypeError(f"{name} must be {rng}, got {v}")
         return v
 
     return parse
 
 
-def _port(text: str) -> int:
-    try:
-        v = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"port must be an integer, got {text!r}") from None
-    if not 0 <= v <= 65535:
-        raise argparse.ArgumentTypeError(f"port must be in 0..65535, got {v}")
-    return v
+def _positive_int(name: str):
+    return _bounded(int, name, 1, what="an integer")
 
 
-def _tb(text: str) -> float:
-    try:
-        v = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"tb must be a number of seconds, got {text!r}") from None
-    if not 1.0 <= v <= 6.0:
-        raise argparse.ArgumentTypeError(f"tb must be in [1, 6] s, got {v}")
-    return v
+_port = _bounded(int, "port", 0, 65535, what="an integer")
+_tb = _bounded(float, "tb", 1.0, 6.0, what="a number of seconds")
 
 
 def _add_server_options(p: argparse.ArgumentParser, panel: bool = True) -> None:
     g = p.add_argument_group("servers (all bind to --host, 127.0.0.1 by default)")
     g.add_argument(
-        "--host", default="127.0.0.1", help="address the viewer and panel bind to; 0.0.0.0 exposes them to the network"
+        "--host",
+        default="127.0.0.1",
+        help="address the viewer and panel bind to; an all-interfaces address exposes them to the network",
     )
     g.add_argument("--viewer-port", type=_port, default=DEFAULT_VIEWER_PORT, help="gRPC port of the Rerun viewer")
     g.add_argument(
@@ -323,7 +316,7 @@ def _serve_run(args, scene, knobs, denoise: bool) -> int:
     from core.scenario import load_scene
 
     from .panel import Panel, Session
-    from .viewer import check_port_free, has_display, start_viewer
+    from .viewer import check_port_free, has_display, start_viewer, url_host
 
     save = _prepare_save(args.save) if args.save else None
     if not args.no_panel:
@@ -351,7 +344,7 @@ def _serve_run(args, scene, knobs, denoise: bool) -> int:
                 load_scene=load_scene,
                 current=Path(args.scenario),
             )
-            print(f"viser panel: http://{_shown(args.host)}:{server.get_port()}", flush=True)
+            print(f"viser panel: http://{url_host(args.host)}:{server.get_port()}", flush=True)
             panel.submit(panel.act, "run")
         else:
             session.run_to_end()
@@ -371,10 +364,6 @@ def _serve_run(args, scene, knobs, denoise: bool) -> int:
         if server is not None:
             server.stop()
         viewer.stop()
-
-
-def _shown(host: str) -> str:
-    return "127.0.0.1" if host in ("0.0.0.0", "::") else host
 
 
 def _viser_server(host: str, port: int):
@@ -450,7 +439,7 @@ def inspect_recording(scene, grpc_url: str | None, save: Path | None) -> rr.Reco
 
 
 def cmd_inspect(args) -> int:
-    from .viewer import has_display, start_viewer
+    from .viewer import has_display, start_viewer, url_host
 
     scene = load(args.scenario)
     if args.headless:
@@ -483,7 +472,7 @@ def cmd_inspect(args) -> int:
                 server, None, scenarios=sorted(folder.glob("*.json")), inspect_fn=switch, current=Path(args.scenario)
             )
             panel.draw_scene(scene)
-            print(f"viser panel: http://{_shown(args.host)}:{server.get_port()}", flush=True)
+            print(f"viser panel: http://{url_host(args.host)}:{server.get_port()}", flush=True)
         print("serving; press Ctrl-C to quit", flush=True)
         while viewer.proc.poll() is None:
             time.sleep(0.3)

@@ -1,12 +1,13 @@
 """Start and stop the bundled Rerun viewer binary ourselves, bound to 127.0.0.1 unless told otherwise.
 
-``rr.serve_*`` and ``ViewerClient.spawn`` bind 0.0.0.0, so the debugger never uses them: it runs
+``rr.serve_*`` and ``ViewerClient.spawn`` bind every interface, so the debugger never uses them: it runs
 ``rerun_cli/rerun`` (the native viewer, or ``--serve-web`` on a machine without a display) with
 ``--bind HOST`` and streams to its gRPC proxy.
 """
 
 from __future__ import annotations
 
+import ipaddress
 import os
 import shutil
 import socket
@@ -59,9 +60,13 @@ def free_port(host: str = "127.0.0.1") -> int:
         return s.getsockname()[1]
 
 
-def _url_host(host: str) -> str:
-    if host in ("0.0.0.0", "::", ""):
-        return "127.0.0.1"
+def url_host(host: str) -> str:
+    """A browsable host for a bind address: the loopback for the all-interfaces wildcard, IPv6 bracketed."""
+    try:
+        if not host or ipaddress.ip_address(host).is_unspecified:
+            return "127.0.0.1"
+    except ValueError:  # a host name
+        return host
     return f"[{host}]" if ":" in host else host
 
 
@@ -76,7 +81,7 @@ def _wait_listening(host: str, port: int, proc: subprocess.Popen, timeout: float
             )
             raise UserError(f"the Rerun viewer exited with code {proc.returncode}: {err}")
         try:
-            with socket.create_connection((_url_host(host).strip("[]"), port), timeout=0.5):
+            with socket.create_connection((url_host(host).strip("[]"), port), timeout=0.5):
                 return
         except OSError:
             time.sleep(0.1)
@@ -135,7 +140,7 @@ def start_viewer(
     _wait_listening(host, grpc_port, proc, timeout)
     if web:
         _wait_listening(host, web_port, proc, timeout)
-    h = _url_host(host)
+    h = url_host(host)
     grpc_url = f"rerun+http://{h}:{grpc_port}/proxy"
     url = f"http://{h}:{web_port}/?url={quote(grpc_url, safe='')}" if web else grpc_url
     if proc.stderr is not None:
