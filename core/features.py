@@ -329,6 +329,78 @@ def build_features(obs: Observation, cfg: FeatureConfig = FeatureConfig()) -> Fe
     )
 
 
+# ----------------------------------------------------------------------------- derived agent features
+
+DERIVED_AGENT_DIM = 9  # see derived_agent_features
+
+
+def derived_agent_features(feats: Features, cfg: FeatureConfig = FeatureConfig(), num_agents: int | None = None):
+    """Per context agent, cues a linear layer cannot read off ``pos_scale``-normalised history (B, Na, 9).
+
+    Computed in torch from the feature tensors themselves (so cached training clips need no
+    rebuild, and the result is exactly as invariant to world-frame moves as the features are):
+
+    0-1  ego-frame position at t=0 in metres / 10, clipped to +-6 (fine resolution near the ego)
+    2    longitudinal acceleration over the last second (own heading; m/s^2, clipped to +-5; 0 if
+         the agent was not seen a second ago)
+    3    own speed minus the ego's speed (m/s / 5)
+    4    signed lateral offset from the nearest heading-compatible lane centreline (m, clipped to
+         +-3; + is left of the lane direction)
+    5    heading relative to that lane (sin)
+    6    lateral velocity relative to that lane (m/s / 2, + to the left)
+    7    1 if such a lane point exists within 6 m, else 0 (then 4-6 are 0)
+    8    1 for a valid agent
+    """
+    na = feats.agents.shape[1] if num_agents is None else num_agents
+    ag = feats.agents[:, :na]  # (B, Na, H, 7)
+    cur = ag[:, :, -1]  # (B, Na, 7)
+    valid = feats.agents_mask[:, :na].to(ag.dtype)  # (B, Na)
+    pos = cur[..., 0:2] * cfg.pos_scale  # (B, Na, 2) m
+    c, s = cur[..., 2], cur[..., 3]
+    vel = cur[..., 4:6] * cfg.vel_scale  # (B, Na, 2) m/s, ego frame
+    v_lon = vel[..., 0] * c + vel[..., 1] * s  # (B, Na)
+    lag = min(10, ag.shape[2] - 1)
+    old = ag[:, :, -1 - lag]
+    v_old = (old[..., 4] * old[..., 2] + old[..., 5] * old[..., 3]) * cfg.vel_scale
+    seen = old[..., 6] > 0.5
+    acc = torch.where(seen, (v_lon - v_old) / (lag * DT), torch.zeros_like(v_lon))
+    rel_v = v_lon - v_lon[:, :1]
+
+    lanes = feats.lanes  # (B, L, P, 6)
+    B, L, P, _ = lanes.shape
+    lp = lanes[..., 0:2].reshape(B, 1, L * P, 2) * cfg.pos_scale
+    lc, ls = lanes[..., 2].reshape(B, 1, L * P), lanes[..., 3].reshape(B, 1, L * P)
+    lmask = feats.lanes_mask[:, None, :, None].expand(B, 1, L, P).reshape(B, 1, L * P)
+    d = pos[:, :, None, :] - lp  # (B, Na, LP, 2)
+    dist = d.norm(dim=-1)  # (B, Na, LP)
+    compatible = (c[..., None] * lc + s[..., None] * ls) > 0.5
+    cost = torch.where(lmask & compatible, dist, torch.full_like(dist, 1e6))
+    best = cost.argmin(-1, keepdim=True)  # (B, Na, 1)
+    near = cost.gather(-1, best)[..., 0] < 6.0  # (B, Na)
+    dx, dy = d[..., 0].gather(-1, best)[..., 0], d[..., 1].gather(-1, best)[..., 0]
+    bc = lc.expand_as(dist).gather(-1, best)[..., 0]
+    bs = ls.expand_as(dist).gather(-1, best)[..., 0]
+    off = -bs * dx + bc * dy
+    rel_head = s * bc - c * bs
+    v_lat = -bs * vel[..., 0] + bc * vel[..., 1]
+    nf = near.to(ag.dtype)
+    out = torch.stack(
+        [
+            (pos[..., 0] / 10.0).clamp(-6, 6),
+            (pos[..., 1] / 10.0).clamp(-6, 6),
+            acc.clamp(-5, 5),
+            rel_v / 5.0,
+            off.clamp(-3, 3) * nf,
+            rel_head * nf,
+            (v_lat / 2.0).clamp(-3, 3) * nf,
+            nf,
+            torch.ones_like(nf),
+        ],
+        -1,
+    )
+    return out * valid[..., None]  # (B, Na, 9)
+
+
 # ----------------------------------------------------------------------------- model units <-> world
 
 

@@ -50,6 +50,7 @@ class Context:
 def _model_config_from_dict(d: dict) -> ModelConfig:
     d = dict(d)
     feats = FeatureConfig(**d.pop("features", {}))
+    d.setdefault("derived_agent_features", False)  # checkpoints from before the derived agent cues
     names = {f.name for f in fields(ModelConfig)}
     return ModelConfig(**{k: v for k, v in d.items() if k in names}, features=feats)
 

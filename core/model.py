@@ -22,9 +22,11 @@ from .features import (
     AGENT_FRAME_DIM,
     LANE_ATTR_DIM,
     LANE_POINT_DIM,
+    DERIVED_AGENT_DIM,
     ROUTE_POINT_DIM,
     FeatureConfig,
     Features,
+    derived_agent_features,
 )
 
 
@@ -37,12 +39,13 @@ class ModelConfig:
     encoder_layers: int = 1
     dit_blocks: int = 2
     mlp_ratio: float = 2.0
+    derived_agent_features: bool = True  # append features.derived_agent_features to each agent token
     features: FeatureConfig = FeatureConfig()
 
 
 MODEL_CONFIGS = {
-    "G_shared": ModelConfig(horizon=60, conditional=False),
-    "G_full": ModelConfig(horizon=80, conditional=True),
+    "G_shared": ModelConfig(horizon=60, conditional=False, encoder_layers=2),
+    "G_full": ModelConfig(horizon=80, conditional=True, encoder_layers=2),
 }
 
 
@@ -132,9 +135,12 @@ class ContextEncoder(nn.Module):
     def __init__(self, cfg: ModelConfig):
         super().__init__()
         f, d = cfg.features, cfg.d_model
-        self.agent_in = Mlp(f.history_frames * AGENT_FRAME_DIM + AGENT_ATTR_DIM, d, d)
+        self.derived = cfg.derived_agent_features
+        d_agent = f.history_frames * AGENT_FRAME_DIM + AGENT_ATTR_DIM + (DERIVED_AGENT_DIM if self.derived else 0)
+        self.agent_in = Mlp(d_agent, d, d)
         self.lane_in = Mlp(f.lane_points * LANE_POINT_DIM + LANE_ATTR_DIM, d, d)
         self.route_in = Mlp(f.route_points * ROUTE_POINT_DIM, d, d)
+        self.cfg_features = f
         self.kind = nn.Parameter(torch.zeros(3, d))
         self.layers = nn.ModuleList([EncoderLayer(d, cfg.heads, cfg.mlp_ratio) for _ in range(cfg.encoder_layers)])
         self.norm = nn.LayerNorm(d)
@@ -145,7 +151,10 @@ class ContextEncoder(nn.Module):
         # cut (exactly the same result, far fewer tokens: the families have few agents and lanes).
         na = max(int(feats.agents_mask.sum(1).max()), A)
         nl = max(int(feats.lanes_mask.sum(1).max()), 1)
-        a = torch.cat([feats.agents[:, :na].flatten(2), feats.agents_attr[:, :na]], -1)  # (B, Na, H*7 + 7)
+        a = [feats.agents[:, :na].flatten(2), feats.agents_attr[:, :na]]  # (B, Na, H*7), (B, Na, 7)
+        if self.derived:
+            a.append(derived_agent_features(feats, self.cfg_features, na))  # (B, Na, 9)
+        a = torch.cat(a, -1)  # (B, Na, H*7 + 7 [+ 9])
         la = torch.cat([feats.lanes[:, :nl].flatten(2), feats.lanes_attr[:, :nl]], -1)  # (B, L, P*6 + 9)
         ro = feats.route.flatten(2)  # (B, R, P*4)
         x = torch.cat(

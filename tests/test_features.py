@@ -3,10 +3,18 @@
 from __future__ import annotations
 
 import numpy as np
+import pytest
 import torch
 
 from core.datatypes import Agent, AgentType, Lane, LightState, MapData, Scene, Track
-from core.features import FeatureConfig, build_features, build_training_clip, from_world, to_world
+from core.features import (
+    FeatureConfig,
+    build_features,
+    build_training_clip,
+    derived_agent_features,
+    from_world,
+    to_world,
+)
 from core.observation import observation_from_log
 
 
@@ -121,3 +129,31 @@ def test_model_units_round_trip_and_logged_future():
     zero = to_world(np.zeros((11, 80, 4)), clip.features)
     k = clip.features.gen_ids[0].index("a2")
     assert np.allclose(zero[k, -1, 0] - zero[k, 0, 0], 9.0 * 7.9, atol=1e-3)
+
+
+def test_derived_agent_features_hand_computed():
+    """a1 brakes at 2 m/s^2 from frame 60; a2 drives 0.4 m left of lane l1's centre at 9 m/s."""
+    scene = tiny_scene(0)
+    if scene.metadata["decisions"][0]["outcome"] != "brake":
+        scene = tiny_scene(
+            next(s for s in range(1, 20) if tiny_scene(s).metadata["decisions"][0]["outcome"] == "brake")
+        )
+    a2 = scene.agents[1]
+    shifted = Track(a2.track.xy + [0.0, 0.4], a2.track.heading, a2.track.velocity, a2.track.valid)
+    scene = Scene(
+        **{
+            **scene.__dict__,
+            "agents": (scene.agents[0], Agent("a2", AgentType.VEHICLE, 4.5, 2.0, shifted), *scene.agents[2:]),
+        }
+    )
+    f = build_features(observation_from_log(scene, 75))  # 1.5 s into a1's braking
+    d = derived_agent_features(f)[0]  # (Na, 9)
+    ids = f.gen_ids[0]
+    i1, i2 = ids.index("a1"), ids.index("a2")
+    assert d[i1, 2].item() == pytest.approx(-2.0, abs=1e-3)  # m/s^2 over the last second
+    assert d[i2, 2].item() == pytest.approx(0.0, abs=1e-4)
+    assert d[i2, 3].item() == pytest.approx((9.0 - 8.0) / 5.0, abs=1e-4)  # speed minus the ego's
+    assert d[i2, 4].item() == pytest.approx(0.4, abs=1e-3)  # left of l1 (y = 3.5)
+    assert d[i2, 7].item() == 1.0 and d[0, 4].item() == pytest.approx(0.0, abs=1e-4)
+    assert d[i2, 1].item() == pytest.approx((3.9 - 0.0) / 10.0, abs=1e-3)
+    assert (d[~f.agents_mask[0]] == 0).all()  # padding slots stay zero
