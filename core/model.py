@@ -20,9 +20,9 @@ from .diffusion import VPSchedule
 from .features import (
     AGENT_ATTR_DIM,
     AGENT_FRAME_DIM,
+    DERIVED_AGENT_DIM,
     LANE_ATTR_DIM,
     LANE_POINT_DIM,
-    DERIVED_AGENT_DIM,
     ROUTE_POINT_DIM,
     FeatureConfig,
     Features,
