@@ -1,7 +1,8 @@
 """The default Rerun layouts, built in one place: the debugger's and the scenario inspector's.
 
 Debugger first screen: the bird's-eye view (with a denoising tab and the run's info beside it) on the
-left; on the right the chosen plan's sub-scores over time, the candidate score table and the
+left, showing ``world/**`` less the denoising states (so anchors, branches, candidates and the refine
+candidates); on the right the chosen plan's sub-scores over time, the candidate score table and the
 decision log. The time panel starts on the ``tick`` timeline.
 """
 
@@ -68,7 +69,9 @@ def debugger_blueprint(focus_xy: np.ndarray | None = None, active_tab: int = 0) 
             ),
             rrb.TimeSeriesView(origin=E.SERIES_TIMING, name="timing [ms]"),
             rrb.TimeSeriesView(
-                origin="/", contents=[f"+ {E.SERIES_SPEED}", f"+ {E.SERIES_EMERGENCY}"], name="speed / brake"
+                origin="/",
+                contents=[f"+ {E.SERIES_SPEED}", f"+ {E.SERIES_EMERGENCY}", f"+ {E.SERIES_REFINE_IMPROVED}"],
+                name="speed / brake / refine",
             ),
             rrb.TextDocumentView(origin=E.METRICS_SUMMARY, name="metrics"),
             active_tab=0,

@@ -21,6 +21,7 @@ so one tick's denoising can be scrubbed on its own). The scenario inspector logs
 | world/anchors                          | LineStrips2D         | tick, sim_time                | K x A shared segments [0, t_b], colour per anchor   |
 | world/branches/k{k}                    | LineStrips2D         | tick, sim_time                | N x A branches of anchor k (one entity per anchor)  |
 | world/candidates                       | LineStrips2D         | tick, sim_time                | K x N tracked ego candidates; AnyValues sub-scores  |
+| world/refine                           | LineStrips2D         | tick, sim_time                | C refine candidates (tracked), winner thick; scores |
 | world/denoise/{stage}/x_t, .../x0      | LineStrips2D         | tick, denoise_step, _global   | every sample's noisy state / x0 estimate per step   |
 | world/tracks                           | LineStrips2D         | static (inspector)            | every logged track over the whole scenario          |
 | scores/table                           | TextDocument         | tick, sim_time                | markdown table: pre-filter + every candidate        |
@@ -28,6 +29,7 @@ so one tick's denoising can be scrubbed on its own). The scenario inspector logs
 | series/plan/{sub_score}                | Scalars              | tick, sim_time                | the chosen candidate's sub-scores (mean over futures)|
 | series/prefilter/k{k}                  | Scalars              | tick, sim_time                | pre-filter total of anchor k                        |
 | series/emergency_brake                 | Scalars              | tick, sim_time                | 1 when the planner braked                           |
+| series/refine/improved                 | Scalars              | tick, sim_time                | 1 when refine replaced the plan (ticks it ran)      |
 | series/timing/{stage}                  | Scalars              | tick, sim_time                | wall time [ms] of the planning stages               |
 | series/speed                           | Scalars              | tick, sim_time                | ego speed [m/s]                                     |
 | metrics/{name}                         | Scalars              | tick (last)                   | closed-loop metrics after the run                   |
@@ -65,6 +67,7 @@ PLAN = "world/ego/plan"
 ANCHORS = "world/anchors"
 BRANCHES = "world/branches"
 CANDIDATES = "world/candidates"
+REFINE = "world/refine"  # the refine stage's tracked candidates (core.pdm_closed.RefineResult)
 DENOISE = "world/denoise"
 TRACKS = "world/tracks"
 
@@ -74,6 +77,7 @@ SERIES = "series"
 SERIES_PLAN = "series/plan"
 SERIES_PREFILTER = "series/prefilter"
 SERIES_EMERGENCY = "series/emergency_brake"
+SERIES_REFINE_IMPROVED = "series/refine/improved"
 SERIES_TIMING = "series/timing"
 SERIES_SPEED = "series/speed"
 METRICS = "metrics"
@@ -125,6 +129,8 @@ COLOR_PLAN = (255, 215, 0, 255)
 COLOR_TRACK = (150, 150, 150, 90)
 COLOR_EMERGENCY = (255, 40, 40, 255)
 COLOR_DROPPED = (110, 110, 110, 120)  # anchors that failed the pre-filter
+COLOR_REFINE = (170, 170, 230, 70)  # refine candidates that lost
+COLOR_REFINE_CHOSEN = (0, 230, 255, 255)  # the refine winner
 
 AGENT_COLORS = {  # by core.datatypes.AgentType value
     "vehicle": (230, 140, 60, 255),
@@ -156,6 +162,8 @@ ANCHOR_PALETTE = (
 RADIUS_EGO = 0.25
 RADIUS_AGENT = 0.08
 RADIUS_MAP = 0.06
+RADIUS_REFINE = 0.06
+RADIUS_REFINE_CHOSEN = 0.3  # a halo around the plan (0.18)
 
 
 def anchor_color(k: int, alpha: int = 255) -> tuple[int, int, int, int]:

@@ -220,6 +220,9 @@ def log_series_styles(rec: rr.RecordingStream, max_anchors: int = 3) -> None:
     for k in range(max_anchors):
         rec.log(E.prefilter_series_path(k), rr.SeriesLines(names=f"anchor {k}", colors=E.anchor_color(k)), static=True)
     rec.log(E.SERIES_EMERGENCY, rr.SeriesLines(names="emergency brake", colors=E.COLOR_EMERGENCY), static=True)
+    rec.log(
+        E.SERIES_REFINE_IMPROVED, rr.SeriesLines(names="refine improved", colors=E.COLOR_REFINE_CHOSEN), static=True
+    )
     rec.log(E.SERIES_SPEED, rr.SeriesLines(names="ego speed [m/s]", colors=E.COLOR_EGO), static=True)
 
 
@@ -410,6 +413,90 @@ def log_candidates(rec: rr.RecordingStream, record: TickRecord) -> None:
     )
 
 
+def refine_summary(refined: Any) -> dict[str, np.ndarray] | None:
+    """Per-candidate numbers of a core.pdm_closed.RefineResult: label, aggregate, and where present
+    mean_total (mean over the group's generated futures) and observed_total (against the observed world)."""
+    if refined is None:
+        return None
+    agg = np.asarray(refined.aggregate, float).reshape(-1)
+    C = len(agg)
+    labels = [str(x) for x in (getattr(refined, "labels", None) or ())]
+    if len(labels) != C:
+        labels = [f"candidate {i}" for i in range(C)]
+    out = {"label": np.array(labels, dtype=object), "aggregate": agg}
+    futures = _score_fields(getattr(refined, "scores", None)).get("total")
+    if futures is not None:
+        out["mean_total"] = futures.reshape(C, -1).mean(1)
+    observed = _score_fields(getattr(refined, "observed_scores", None)).get("total")
+    if observed is not None:
+        out["observed_total"] = observed.reshape(C, -1).mean(1)
+    return out
+
+
+def refine_outcome(refined: Any) -> str:
+    """e.g. "kept the plan" or "'centerline offset +0 m, 0.8 x limit' (aggregate 0.91 vs plan 0.84)"."""
+    s = refine_summary(refined)
+    chosen = int(refined.chosen)
+    if chosen == 0:
+        return f"kept the plan (aggregate {s['aggregate'][0]:.2f})"
+    return f"'{s['label'][chosen]}' (aggregate {s['aggregate'][chosen]:.2f} vs plan {s['aggregate'][0]:.2f})"
+
+
+def log_refine(rec: rr.RecordingStream, refined: Any) -> None:
+    """The refine stage (core.pdm_closed.RefineResult or None): C tracked candidates (xy of ``states``) in
+    one entity, the winner thick and coloured, the others faint; hover = label, aggregate and scores.
+
+    Also series/refine/improved (1 when the winner is not the original plan). No result: the entity is
+    cleared, so an earlier tick's candidates never linger.
+    """
+    s = refine_summary(refined)
+    states = np.asarray(refined.states, float) if s is not None else np.zeros((0,))
+    if s is None or states.ndim != 3 or states.shape[0] == 0:
+        rec.log(E.REFINE, rr.Clear(recursive=False))
+        return
+    chosen = int(refined.chosen)
+    rec.log(E.SERIES_REFINE_IMPROVED, rr.Scalars(1.0 if chosen != 0 else 0.0))
+    strips, idx = _finite_strips(states)
+    if not len(idx):
+        rec.log(E.REFINE, rr.Clear(recursive=False))
+        return
+    win = idx == chosen
+    rec.log(
+        E.REFINE,
+        rr.LineStrips2D(
+            strips,
+            colors=np.where(win[:, None], E.COLOR_REFINE_CHOSEN, E.COLOR_REFINE).astype(np.uint8),
+            radii=np.where(win, E.RADIUS_REFINE_CHOSEN, E.RADIUS_REFINE),
+            labels=[str(x) for x in s["label"][idx]],
+            show_labels=False,  # a dozen or more overlapping labels: read them on hover
+            draw_order=9,  # over the anchors, under the plan
+        ),
+        rr.AnyValues(
+            candidate=idx, chosen=win, **{k: (v[idx].tolist() if k == "label" else v[idx]) for k, v in s.items()}
+        ),
+    )
+
+
+def refine_markdown(refined: Any) -> list[str]:
+    """Markdown lines of the refine stage: outcome, then one row per candidate (winner in bold)."""
+    s = refine_summary(refined)
+    if s is None:
+        return []
+    chosen = int(refined.chosen)
+    cols = [c for c in ("mean_total", "observed_total") if c in s]
+    heads = {"mean_total": "mean total (futures)", "observed_total": "observed total"}
+    lines = [f"**refine**: {refine_outcome(refined)}", ""]
+    lines += [
+        "| # | candidate | " + "".join(f"{heads[c]} | " for c in cols) + "aggregate |",
+        "|---" * (len(cols) + 3) + "|",
+    ]
+    for i in range(len(s["aggregate"])):
+        cells = "".join(f"{s[c][i]:.2f} | " for c in cols)
+        a = f"**{s['aggregate'][i]:.3f} chosen**" if i == chosen else f"{s['aggregate'][i]:.3f}"
+        lines.append(f"| {i} | {_md(s['label'][i])} | {cells}{a} |")
+    return lines + [""]
+
+
 def scores_markdown(record: TickRecord) -> str:
     """Markdown: a compact candidate summary, the pre-filter per anchor, then every candidate x future sub-score."""
     cfg = record.config or {}
@@ -441,6 +528,7 @@ def scores_markdown(record: TickRecord) -> str:
                 mark = f"**{a:.3f} chosen**" if chosen else f"{a:.3f}"
                 lines.append(f"| {k} | {n} | {cells} | {mark} |")
         lines.append("")
+    lines += refine_markdown(getattr(record, "refined", None))
     if pre:
         lines += ["**pre-filter** over [0, t_b]", "", "| anchor | kept | " + " | ".join(SCORE_COLUMNS) + " |"]
         lines += ["|---" * (len(SCORE_COLUMNS) + 2) + "|"]
@@ -492,6 +580,8 @@ def decision_line(tick: int, record: TickRecord) -> str:
         k, n = record.chosen
         agg = np.asarray(record.aggregate, float)
         parts.append(f"chose group {k} candidate {n} ({agg[k, n]:.2f})")
+    if getattr(record, "refined", None) is not None:
+        parts.append(f"refine: {refine_outcome(record.refined)}")
     if record.emergency_brake:
         parts.append(f"EMERGENCY BRAKE: {record.reason or 'no reason given'}")
     elif record.reason:
@@ -576,6 +666,7 @@ def log_tick_record(
     log_anchors(rec, record)
     log_branches(rec, record, clear_up_to=clear_up_to)
     log_candidates(rec, record)
+    log_refine(rec, getattr(record, "refined", None))
     log_scores(rec, record)
     level = rr.TextLogLevel.WARN if record.emergency_brake else rr.TextLogLevel.INFO
     rec.log(E.DECISIONS, rr.TextLog(decision_line(tick, record), level=level))

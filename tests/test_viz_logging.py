@@ -186,6 +186,94 @@ def test_fewer_anchors_clear_stale_branch_entities_and_padding_is_dropped(tmp_pa
     assert r.at(E.DECISIONS, "TextLog:level")[1] == ["WARN"]
 
 
+def _fake_refine(chosen: int = 2, observed: bool = True):
+    """A RefineResult of 3 candidates (plan, a slower variant, a centreline proposal) against E = 2 futures."""
+    from dataclasses import fields as dc_fields
+
+    from core.pdm_closed import RefineResult
+    from core.scorer import ScoreResult
+
+    def scores(total: np.ndarray) -> ScoreResult:
+        arrays = {
+            f.name: np.zeros(total.shape) for f in dc_fields(ScoreResult) if f.name not in ("comfort_checks", "window")
+        }
+        return ScoreResult(**{**arrays, "total": total})
+
+    t = np.arange(41) * 0.1
+    xy = np.stack([np.stack([8.0 * t, np.full_like(t, dy)], -1) for dy in (0.0, 0.5, 1.0)])  # (3, 41, 2)
+    poses = np.concatenate([xy, np.zeros((3, 41, 1))], -1)
+    states = np.concatenate([poses, np.zeros((3, 41, 8))], -1)  # (C, T + 1, STATE_DIM)
+    futures = np.array([[0.8, 0.88], [0.5, 0.7], [0.9, 0.92]])  # (C, E)
+    return RefineResult(
+        plan=poses[chosen],
+        candidates=poses,
+        states=states,
+        scores=scores(futures),
+        aggregate=np.array([0.84, 0.6, 0.91]),
+        chosen=chosen,
+        labels=("plan", "offset +0.0 m, 0.4 x limit", "centerline offset +1 m, 0.6 x limit"),
+        observed_scores=scores(np.array([0.7, 0.4, 0.95])) if observed else None,
+    )
+
+
+def test_refine_candidates_are_one_entity_with_the_winner_highlighted_and_cleared_later(tmp_path):
+    from dataclasses import replace
+
+    path = tmp_path / "refine.rrd"
+    rec = saved_recording(path)
+    set_tick(rec, 0)
+    log_tick_record(rec, 0, replace(_fake_record(2, 2), refined=_fake_refine()), denoise=False)
+    set_tick(rec, 1)
+    log_tick_record(rec, 1, replace(_fake_record(2, 2), refined=_fake_refine(chosen=0, observed=False)), denoise=False)
+    set_tick(rec, 2)
+    log_tick_record(rec, 2, _fake_record(2, 2), denoise=False)  # refine off
+    rec.disconnect()
+    r = read_rrd(path)
+    assert {E.TL_TICK, E.TL_SIM_TIME} <= r.timelines["/" + E.REFINE]
+    assert not any(p.startswith("/" + E.REFINE + "/") for p in r.entities)  # one batched entity
+    got = r.at(E.REFINE, "LineStrips2D:strips")
+    assert sorted(got) == [0, 1]
+    s0 = strips(got[0])
+    assert len(s0) == 3
+    assert np.allclose(s0[2][:, 1], 1.0) and np.allclose(s0[2][-1, 0], 32.0)  # xy of states[2]
+    colors = r.at(E.REFINE, "LineStrips2D:colors")[0]
+    radii = r.at(E.REFINE, "LineStrips2D:radii")[0]
+    assert colors[2] != colors[0] and colors[0] == colors[1]
+    assert radii[2] > radii[0] == radii[1]
+    assert r.at(E.REFINE, "LineStrips2D:labels")[0][2] == "centerline offset +1 m, 0.6 x limit"
+    assert np.allclose(r.at(E.REFINE, "aggregate")[0], [0.84, 0.6, 0.91])
+    assert np.allclose(r.at(E.REFINE, "observed_total")[0], [0.7, 0.4, 0.95])
+    assert np.allclose(r.at(E.REFINE, "mean_total")[0], [0.84, 0.6, 0.91])
+    assert r.at(E.REFINE, "chosen")[0] == [False, False, True]
+    # tick 1: the plan kept -> the plan is the thick one
+    assert r.at(E.REFINE, "LineStrips2D:radii")[1][0] > r.at(E.REFINE, "LineStrips2D:radii")[1][2]
+    assert 1 not in r.at(E.REFINE, "observed_total")
+    # tick 2 (no refine): a Clear row and no strips, so tick 1's strips do not linger
+    tick2 = [row for row in r.rows["/" + E.REFINE] if row.get(E.TL_TICK) == 2]
+    assert len(tick2) == 1 and tick2[0].get("LineStrips2D:strips") is None
+    assert any(k.startswith("Clear:") and v is not None for k, v in tick2[0].items())
+    assert r.at(E.SERIES_REFINE_IMPROVED, "Scalars:scalars") == {0: [1.0], 1: [0.0]}
+
+
+def test_decision_line_and_table_name_the_refine_winner():
+    from dataclasses import replace
+
+    record = replace(_fake_record(2, 2), refined=_fake_refine())
+    line = decision_line(3, record)
+    assert line.startswith("tick 3: kept anchors 0,1; chose group 0 candidate 0")
+    assert "refine: 'centerline offset +1 m, 0.6 x limit' (aggregate 0.91 vs plan 0.84)" in line
+    md = scores_markdown(record)
+    assert "**refine**: 'centerline offset +1 m, 0.6 x limit' (aggregate 0.91 vs plan 0.84)" in md
+    assert "| 2 | centerline offset +1 m, 0.6 x limit | 0.91 | 0.95 | **0.910 chosen** |" in md
+    assert "| 0 | plan | 0.84 | 0.70 | 0.840 |" in md
+    kept = replace(_fake_record(2, 2), refined=_fake_refine(chosen=0, observed=False))
+    assert "refine: kept the plan" in decision_line(0, kept)
+    assert "| 0 | plan | 0.84 | **0.840 chosen** |" in scores_markdown(kept)
+    assert "observed total" not in scores_markdown(kept)
+    plain = _fake_record(2, 2)
+    assert "refine" not in decision_line(0, plain) and "refine" not in scores_markdown(plain)
+
+
 def test_decision_line_and_table_of_a_real_coplanner_tick(checkpoint):
     from core.planners import make_planner
 
