@@ -51,6 +51,11 @@ class CoPlannerConfig:
     # [m] lateral offsets of the refine variants around the plan's own path. Offsets relative to the plan
     # accumulate tick after tick (the ego drifts off the lane), so by default only speed variants compete.
     refine_offsets: tuple[float, ...] = (0.0,)
+    # Hybrid refine (PDM-Hybrid style): PDM-Closed's 15 route-centreline IDM proposals compete too ...
+    refine_centerline: bool = True
+    # ... and every candidate is also scored against the observed world (CV forecast, PDM-Closed's 4 s
+    # window) as one more future beside the group's generated futures.
+    refine_observed: bool = True
     seed: int = 0
     record_denoising: bool = False  # keep every denoising step in the TickRecord (the debugger)
     brake_decel: float = 4.0  # [m/s^2] emergency stop, just inside PDM's comfort bound 4.05
@@ -128,6 +133,11 @@ class CoPlanner:
             )
         self._centerline = route_path(scene.map, scene.route)
         self._history = []
+        self._pdm = None
+        if self.cfg.refine and self.cfg.refine_centerline:
+            from .pdm_closed import PDMClosedPlanner
+
+            self._pdm = PDMClosedPlanner()
 
     # ------------------------------------------------------------------ helpers
     def _explicit_forecast(self, obs: Observation, poses: np.ndarray, feats) -> Forecast:
@@ -304,21 +314,36 @@ class CoPlanner:
         )
 
     def _refine(self, obs, sctx, plan, futures_world, feats, window):
-        """PDM-Closed-style refinement: the plan competes with IDM speed / lateral variants along its path."""
-        from .pdm_closed import ProposalConfig, RefineConfig, refine
+        """Refinement: the plan competes with IDM speed / lateral variants along its path (and, by
+        default, PDM-Closed's centreline proposals), scored against the group's futures (and the
+        observed world)."""
+        from .pdm_closed import PDMClosedPlanner, ProposalConfig, RefineConfig, refine
 
-        if futures_world is None:
+        cfg = self.cfg
+        observed = None
+        if futures_world is None:  # single stage: its candidates were scored on the CV forecast already
             forecasts = [Forecast.constant_velocity(obs, FUTURE_FRAMES + 1)]
         else:
             forecasts = [self._explicit_forecast(obs, futures_world[n], feats) for n in range(len(futures_world))]
+            if cfg.refine_observed:
+                observed = Forecast.constant_velocity(obs, FUTURE_FRAMES + 1)
+        extra, collided = None, ()
+        if cfg.refine_centerline:
+            if getattr(self, "_pdm", None) is None:
+                self._pdm = PDMClosedPlanner()
+            extra = self._pdm.proposals(obs)
+            collided = self._pdm.collided_ids
         result = refine(
             obs,
             plan,
             forecasts,
             sctx,
             window=window,
-            aggregator=lambda s: aggregate(s, self.cfg.aggregator, self.cfg.cvar_alpha),
-            cfg=RefineConfig(proposals=ProposalConfig(lateral_offsets=tuple(self.cfg.refine_offsets))),
+            aggregator=lambda s: aggregate(s, cfg.aggregator, cfg.cvar_alpha),
+            cfg=RefineConfig(proposals=ProposalConfig(lateral_offsets=tuple(cfg.refine_offsets))),
+            collided_ids=collided,
+            extra=extra,
+            observed=observed,
         )
         return result.states[result.chosen, :, :3].copy(), result
 

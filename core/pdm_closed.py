@@ -372,23 +372,17 @@ class PDMClosedPlanner:
         self._lanes: tuple[str, ...] = ()
         self._collided: set[str] = set()  # persistent for the scenario (spec §1.3)
 
-    def plan(self, obs: Observation) -> PlanResult:
+    def _ensure_paths(self, obs: Observation) -> None:
         cfg, pc = self.cfg, self.cfg.proposals
-        state = obs.ego_state
-        if not np.isfinite(state).all():
-            raise ValueError("pdm_closed: ego state is not finite")
-        # 1. centerline and 4. paths (iteration 0 only, spec §1.1)
         if self._paths is None or cfg.recompute_paths:
             self._centerline, self._lanes = route_centerline(
-                obs.map, obs.route, state, obs.ego_spec, cfg.centerline_length
+                obs.map, obs.route, obs.ego_state, obs.ego_spec, cfg.centerline_length
             )
             base = Path.from_polyline(self._centerline, pc.path_spacing)
             self._paths = [base.offset(d, pc.path_spacing) for d in pc.lateral_offsets]
-        # 2. context and 3. forecast
-        ctx = ScoringContext.from_observation(obs, self._centerline)
-        forecast = Forecast.constant_velocity(obs, cfg.output_steps + 1, cfg.forecast)
-        self._collided |= touching_ids(obs, forecast, ctx)
-        # 5. IDM unroll of 3 paths x 5 speeds (to 8 s; the first 4 s are the scored proposals)
+
+    def _unroll(self, obs: Observation, forecast: Forecast, ctx: ScoringContext):
+        cfg, pc, state = self.cfg, self.cfg.proposals, obs.ego_state
         limit = speed_limit_at(obs.map, lane_under(obs.map, state[:2], state[2], self._lanes), pc.fallback_speed_limit)
         path_index = np.repeat(np.arange(len(self._paths)), len(pc.speed_fractions))
         v_target = np.tile(np.asarray(pc.speed_fractions) * limit, len(self._paths))
@@ -403,13 +397,44 @@ class PDMClosedPlanner:
             ctx.red_lights,
             sorted(self._collided),
             pc,
-        )  # (15, 81, 3)  fmt: skip
+        )  # (P x S, output_steps + 1, 3)  fmt: skip
+        labels = tuple(f"offset {d:+.0f} m, {f:.1f} x limit" for d in pc.lateral_offsets for f in pc.speed_fractions)
+        return poses, labels, limit
+
+    def proposals(self, obs: Observation) -> tuple[np.ndarray, tuple[str, ...]]:
+        """PDM-Closed's route-centreline IDM proposals (15, output_steps + 1, 3) and labels, for a hybrid
+        planner's refine stage. Keeps this planner's state (paths from the first call, collided ids)."""
+        if not np.isfinite(obs.ego_state).all():
+            raise ValueError("pdm_closed: ego state is not finite")
+        self._ensure_paths(obs)
+        ctx = ScoringContext.from_observation(obs, self._centerline)
+        forecast = Forecast.constant_velocity(obs, self.cfg.output_steps + 1, self.cfg.forecast)
+        self._collided |= touching_ids(obs, forecast, ctx)
+        poses, labels, _ = self._unroll(obs, forecast, ctx)
+        return poses, tuple(f"centerline {x}" for x in labels)
+
+    @property
+    def collided_ids(self) -> tuple[str, ...]:
+        return tuple(sorted(self._collided))
+
+    def plan(self, obs: Observation) -> PlanResult:
+        cfg = self.cfg
+        state = obs.ego_state
+        if not np.isfinite(state).all():
+            raise ValueError("pdm_closed: ego state is not finite")
+        # 1. centerline and 4. paths (iteration 0 only, spec §1.1)
+        self._ensure_paths(obs)
+        # 2. context and 3. forecast
+        ctx = ScoringContext.from_observation(obs, self._centerline)
+        forecast = Forecast.constant_velocity(obs, cfg.output_steps + 1, cfg.forecast)
+        self._collided |= touching_ids(obs, forecast, ctx)
+        # 5. IDM unroll of 3 paths x 5 speeds (to 8 s; the first 4 s are the scored proposals)
+        poses, labels, limit = self._unroll(obs, forecast, ctx)  # (15, 81, 3)
         # 6. simulate and 7. score over 4 s
         proposals = poses[:, : cfg.score_steps + 1]
         states = simulate_plans(state, proposals)
         scores = score_candidates(states, forecast, ctx, cfg.score_steps, sorted(self._collided), cfg.scorer)
         best = scores.best
-        labels = tuple(f"offset {d:+.0f} m, {f:.1f} x limit" for d in pc.lateral_offsets for f in pc.speed_fractions)
         info = {
             "proposals": proposals,
             "states": states,
@@ -450,10 +475,11 @@ class RefineResult:
     plan: np.ndarray
     candidates: np.ndarray
     states: np.ndarray
-    scores: ScoreResult
+    scores: ScoreResult | None
     aggregate: np.ndarray
     chosen: int
     labels: tuple[str, ...] = field(default_factory=tuple)
+    observed_scores: ScoreResult | None = None  # (C,) against the observed world (CV forecast), when used
 
     @property
     def improved(self) -> bool:
@@ -500,21 +526,41 @@ def refine(
     aggregator: Callable[[np.ndarray], np.ndarray] | None = None,
     cfg: RefineConfig = RefineConfig(),
     collided_ids: Sequence[str] = (),
+    extra: tuple[np.ndarray, tuple[str, ...]] | None = None,
+    observed: Forecast | None = None,
+    observed_window: int = 40,
 ) -> RefineResult:
-    """Let a plan (T + 1, 3) compete with IDM variants of itself under the caller's score.
+    """Let a plan (T + 1, 3) compete with IDM variants of itself (and ``extra`` candidates) under the caller's score.
 
     Every candidate is tracked (LQR + bicycle) and scored against each of the E ``forecasts``
-    (score_against_futures, (C, E)); ``aggregator`` maps the (C, E) totals to (C,) (default: mean,
-    CoPlanner passes its mean / min / CVaR). The argmax wins; ties and gains <= ``cfg.min_gain``
-    keep the original plan (index 0). Variants' IDM sees the CV forecast of ``obs``.
+    (score_against_futures, (C, E)). ``observed`` (a CV forecast of the observation) adds one more
+    column: the PDM score over ``observed_window`` steps against the world as it is observed now, as
+    PDM-Closed scores. ``aggregator`` maps the (C, E [+ 1]) totals to (C,) (default: mean, CoPlanner
+    passes its mean / min / CVaR). ``extra`` = (poses (M, >= T + 1, 3), labels): more candidates,
+    e.g. PDM-Closed's centreline proposals (a hybrid refine). The argmax wins; ties and gains
+    <= ``cfg.min_gain`` keep the original plan (index 0). Variants' IDM sees the CV forecast of ``obs``.
     """
-    if len(forecasts) == 0:
+    if len(forecasts) == 0 and observed is None:
         raise ValueError("refine: need at least one forecast to score against")
     candidates, labels = refine_candidates(obs, plan_poses, None, cfg)
+    if extra is not None:
+        poses, names = extra
+        poses = np.asarray(poses, float)[:, : candidates.shape[1]]
+        if poses.ndim != 3 or poses.shape[1:] != candidates.shape[1:] or len(poses) != len(names):
+            raise ValueError(f"refine: extra candidates must be (M, {candidates.shape[1]}, 3), got {poses.shape}")
+        candidates, labels = np.concatenate([candidates, poses]), labels + tuple(names)
     states = simulate_plans(obs.ego_state, candidates)
-    scores = score_against_futures(states, forecasts, ctx, window, collided_ids, cfg.scorer)
-    agg = np.asarray(scores.total.mean(-1) if aggregator is None else aggregator(scores.total), float)
+    columns, scores, seen = [], None, None
+    if len(forecasts):
+        scores = score_against_futures(states, forecasts, ctx, window, collided_ids, cfg.scorer)
+        columns.append(scores.total)  # (C, E)
+    if observed is not None:
+        w = min(observed_window, states.shape[1] - 1)
+        seen = score_candidates(states, observed, ctx, w, collided_ids, cfg.scorer)
+        columns.append(seen.total[:, None])  # (C, 1)
+    totals = np.concatenate(columns, 1)  # (C, E [+ 1])
+    agg = np.asarray(totals.mean(-1) if aggregator is None else aggregator(totals), float)
     best = int(np.argmax(agg))
     if agg[best] <= agg[0] + cfg.min_gain:
         best = 0
-    return RefineResult(candidates[best], candidates, states, scores, agg, best, labels)
+    return RefineResult(candidates[best], candidates, states, scores, agg, best, labels, seen)
