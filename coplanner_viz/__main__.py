@@ -26,6 +26,10 @@ COMMANDS = {
 }
 
 
+# commands whose options are parsed by their own module (core.train, core.evaluate)
+DELEGATED = ("train", "evaluate-model")
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="python -m coplanner_viz",
@@ -51,7 +55,11 @@ def main(argv: list[str] | None = None) -> int:
     if argv and argv[0] not in COMMANDS and not argv[0].startswith("-"):
         argv = ["run", *argv]  # python -m coplanner_viz scenarios/merge.json
     parser = build_parser()
-    args = parser.parse_args(argv)
+    if argv and argv[0] in DELEGATED:  # their options are parsed by their own module (argparse's
+        args = parser.parse_args(argv[:1])  # REMAINDER drops a leading --option in a subparser)
+        args.rest = argv[1:]
+    else:
+        args = parser.parse_args(argv)
     if not getattr(args, "func", None):
         parser.print_help()
         return 2

@@ -18,9 +18,9 @@ def user_error_types() -> tuple[type[BaseException], ...]:
     except ImportError:
         pass
     try:
-        from core.errors import ConfigError
+        from core.errors import CheckpointError, ConfigError
 
-        types.append(ConfigError)
+        types += [ConfigError, CheckpointError]
     except ImportError:
         pass
     return tuple(types)

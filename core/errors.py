@@ -5,3 +5,7 @@ from __future__ import annotations
 
 class ConfigError(ValueError):
     """A knob outside its valid range; str(err) names the knob and the range."""
+
+
+class CheckpointError(RuntimeError):
+    """A checkpoint file is missing, corrupt or does not match the model code; the message names the file."""

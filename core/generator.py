@@ -22,6 +22,7 @@ import numpy as np
 import torch
 
 from .diffusion import VPSchedule
+from .errors import CheckpointError
 from .features import FeatureConfig, Features, build_features, to_world
 from .model import MODEL_CONFIGS, EncodedContext, ModelConfig, TrajectoryDiT
 from .sampler import SAMPLERS, STRATEGIES, KnownFrames, SamplerConfig, time_grid
@@ -32,10 +33,6 @@ MODEL_NAMES = ("G_shared", "G_full")
 
 class NonFiniteOutputError(RuntimeError):
     """The generator produced NaN or infinite values (the planner emergency-brakes on this)."""
-
-
-class CheckpointError(RuntimeError):
-    """A checkpoint file is missing, corrupt or does not match the model code; the message names the file."""
 
 
 @dataclass(frozen=True)

@@ -43,6 +43,10 @@ def test_simulate_json_schema():
         (["simulate", "scenarios/merge.json", "--planner", "coplanner", "--strategy", "zig"], "strategy: 'zig'"),
         (["simulate", "missing.json"], "missing.json: file not found"),
         (["benchmark", "--split", "nowhere"], "--split: 'nowhere' is neither"),
+        (
+            ["evaluate-model", "--checkpoint", "nowhere", "--scenes", "2"],
+            "G_shared.safetensors: checkpoint file not found",
+        ),
     ],
 )
 def test_user_errors_are_one_line(args, text):
