@@ -35,7 +35,8 @@ def _delegate(name: str, module_name: str):
         adder = getattr(module, "add_train_args" if name == "train" else "add_evaluate_args")
         runner = getattr(module, "run_train" if name == "train" else "run_evaluate")
         adder(parser)
-        return int(runner(parser.parse_args(args.rest)) or 0)
+        runner(parser.parse_args(args.rest))  # returns its summary dict; failures raise
+        return 0
 
     return run
 
