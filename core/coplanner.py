@@ -327,11 +327,11 @@ class CoPlanner:
             forecasts = [self._explicit_forecast(obs, futures_world[n], feats) for n in range(len(futures_world))]
             if cfg.refine_observed:
                 observed = Forecast.constant_velocity(obs, FUTURE_FRAMES + 1)
-        extra, collided = None, ()
+        paths, names, collided = [], (), ()
         if cfg.refine_centerline:
             if getattr(self, "_pdm", None) is None:
                 self._pdm = PDMClosedPlanner()
-            extra = self._pdm.proposals(obs)
+            paths, names = self._pdm.refine_paths(obs)
             collided = self._pdm.collided_ids
         result = refine(
             obs,
@@ -342,7 +342,8 @@ class CoPlanner:
             aggregator=lambda s: aggregate(s, cfg.aggregator, cfg.cvar_alpha),
             cfg=RefineConfig(proposals=ProposalConfig(lateral_offsets=tuple(cfg.refine_offsets))),
             collided_ids=collided,
-            extra=extra,
+            extra_paths=paths,
+            extra_names=names,
             observed=observed,
         )
         return result.states[result.chosen, :, :3].copy(), result

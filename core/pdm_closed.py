@@ -401,17 +401,17 @@ class PDMClosedPlanner:
         labels = tuple(f"offset {d:+.0f} m, {f:.1f} x limit" for d in pc.lateral_offsets for f in pc.speed_fractions)
         return poses, labels, limit
 
-    def proposals(self, obs: Observation) -> tuple[np.ndarray, tuple[str, ...]]:
-        """PDM-Closed's route-centreline IDM proposals (15, output_steps + 1, 3) and labels, for a hybrid
-        planner's refine stage. Keeps this planner's state (paths from the first call, collided ids)."""
+    def refine_paths(self, obs: Observation) -> tuple[list[Path], tuple[str, ...]]:
+        """PDM-Closed's route-centreline paths (3 lateral offsets) and their names, for a hybrid planner's
+        refine stage (``refine(..., extra_paths=...)``). Updates this planner's state as ``plan`` does
+        (paths from the first call; collided ids)."""
         if not np.isfinite(obs.ego_state).all():
             raise ValueError("pdm_closed: ego state is not finite")
         self._ensure_paths(obs)
         ctx = ScoringContext.from_observation(obs, self._centerline)
         forecast = Forecast.constant_velocity(obs, self.cfg.output_steps + 1, self.cfg.forecast)
         self._collided |= touching_ids(obs, forecast, ctx)
-        poses, labels, _ = self._unroll(obs, forecast, ctx)
-        return poses, tuple(f"centerline {x}" for x in labels)
+        return list(self._paths), tuple(f"centerline {d:+.0f} m" for d in self.cfg.proposals.lateral_offsets)
 
     @property
     def collided_ids(self) -> tuple[str, ...]:
@@ -487,33 +487,43 @@ class RefineResult:
 
 
 def refine_candidates(
-    obs: Observation, plan_poses: np.ndarray, forecast: Forecast | None = None, cfg: RefineConfig = RefineConfig()
+    obs: Observation,
+    plan_poses: np.ndarray,
+    forecast: Forecast | None = None,
+    cfg: RefineConfig = RefineConfig(),
+    extra_paths: Sequence[Path] = (),
+    extra_names: Sequence[str] = (),
+    ignore: Sequence[str] = (),
 ) -> tuple[np.ndarray, tuple[str, ...]]:
-    """(C, T + 1, 3) rear-axle candidates: the plan itself, then IDM speed variants x lateral offsets along its path.
+    """(C, T + 1, 3) rear-axle candidates: the plan itself, then IDM speed variants x lateral offsets along
+    its path, then the same speed variants along ``extra_paths`` (e.g. PDM-Closed's centreline paths),
+    all unrolled in one batch.
 
     The path is the plan's xy polyline extended straight by ``path_extension``; IDM targets are the
-    speed fractions of the lane's limit and the leading agents come from ``forecast`` (CV by default).
+    speed fractions of the lane's limit and the leading agents come from ``forecast`` (CV by default),
+    minus the ``ignore`` ids (PDM's collided tokens).
     """
     plan_poses = np.asarray(plan_poses, float)
     if plan_poses.ndim != 2 or plan_poses.shape[1] != 3 or len(plan_poses) < 2:
         raise ValueError(f"refine: plan must be (T + 1 >= 2, 3) rear-axle poses, got {plan_poses.shape}")
     if not np.isfinite(plan_poses).all():
         raise ValueError("refine: plan contains NaN or infinite poses")
+    if len(extra_paths) != len(extra_names):
+        raise ValueError(f"refine: {len(extra_paths)} extra paths but {len(extra_names)} names")
     pc, state = cfg.proposals, obs.ego_state
     steps = len(plan_poses) - 1
     if forecast is None:
         forecast = Forecast.constant_velocity(obs, steps + 1, cfg.forecast)
     xy = extend_straight(np.concatenate([state[None, :2], plan_poses[:, :2]]), state[2], pc.path_extension)
     base = Path.from_polyline(xy, pc.path_spacing)
-    paths = [base.offset(d, pc.path_spacing) for d in pc.lateral_offsets]
+    paths = [base.offset(d, pc.path_spacing) for d in pc.lateral_offsets] + list(extra_paths)
+    names = [f"offset {d:+.1f} m" for d in pc.lateral_offsets] + list(extra_names)
     limit = speed_limit_at(obs.map, lane_under(obs.map, state[:2], state[2], obs.route), pc.fallback_speed_limit)
     path_index = np.repeat(np.arange(len(paths)), len(pc.speed_fractions))
     v_target = np.tile(np.asarray(pc.speed_fractions) * limit, len(paths))
     ctx_red = ScoringContext.build(obs.map, obs.route, obs.ego_spec, xy, obs.traffic_lights).red_lights
-    variants = idm_unroll(paths, path_index, v_target, state, forecast, obs.ego_spec, steps, ctx_red, (), pc)
-    labels = ("plan",) + tuple(
-        f"offset {d:+.1f} m, {f:.1f} x limit" for d in pc.lateral_offsets for f in pc.speed_fractions
-    )
+    variants = idm_unroll(paths, path_index, v_target, state, forecast, obs.ego_spec, steps, ctx_red, ignore, pc)
+    labels = ("plan",) + tuple(f"{n}, {f:.1f} x limit" for n in names for f in pc.speed_fractions)
     return np.concatenate([plan_poses[None], variants]), labels
 
 
@@ -526,7 +536,8 @@ def refine(
     aggregator: Callable[[np.ndarray], np.ndarray] | None = None,
     cfg: RefineConfig = RefineConfig(),
     collided_ids: Sequence[str] = (),
-    extra: tuple[np.ndarray, tuple[str, ...]] | None = None,
+    extra_paths: Sequence[Path] = (),
+    extra_names: Sequence[str] = (),
     observed: Forecast | None = None,
     observed_window: int = 40,
 ) -> RefineResult:
@@ -536,19 +547,14 @@ def refine(
     (score_against_futures, (C, E)). ``observed`` (a CV forecast of the observation) adds one more
     column: the PDM score over ``observed_window`` steps against the world as it is observed now, as
     PDM-Closed scores. ``aggregator`` maps the (C, E [+ 1]) totals to (C,) (default: mean, CoPlanner
-    passes its mean / min / CVaR). ``extra`` = (poses (M, >= T + 1, 3), labels): more candidates,
-    e.g. PDM-Closed's centreline proposals (a hybrid refine). The argmax wins; ties and gains
+    passes its mean / min / CVaR). ``extra_paths`` (named ``extra_names``) add the same IDM speed
+    variants along more paths, e.g. PDM-Closed's centreline paths (a hybrid refine); ``collided_ids``
+    are ignored as leaders and in the collision score, as PDM does. The argmax wins; ties and gains
     <= ``cfg.min_gain`` keep the original plan (index 0). Variants' IDM sees the CV forecast of ``obs``.
     """
     if len(forecasts) == 0 and observed is None:
         raise ValueError("refine: need at least one forecast to score against")
-    candidates, labels = refine_candidates(obs, plan_poses, None, cfg)
-    if extra is not None:
-        poses, names = extra
-        poses = np.asarray(poses, float)[:, : candidates.shape[1]]
-        if poses.ndim != 3 or poses.shape[1:] != candidates.shape[1:] or len(poses) != len(names):
-            raise ValueError(f"refine: extra candidates must be (M, {candidates.shape[1]}, 3), got {poses.shape}")
-        candidates, labels = np.concatenate([candidates, poses]), labels + tuple(names)
+    candidates, labels = refine_candidates(obs, plan_poses, None, cfg, extra_paths, extra_names, collided_ids)
     states = simulate_plans(obs.ego_state, candidates)
     columns, scores, seen = [], None, None
     if len(forecasts):

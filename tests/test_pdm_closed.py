@@ -114,6 +114,39 @@ def test_refine_keeps_a_plan_that_is_already_best():
     assert out.chosen == 0 and not out.improved
 
 
+def test_hybrid_refine_takes_a_centreline_proposal_when_the_plan_leaves_the_road():
+    obs = observation(two_lane_road(), ego_state(v=10.0), [])
+    ctx = ScoringContext.from_observation(obs, centerline())
+    t = np.arange(81) * 0.1
+    off_road = np.stack([10.0 * t, -1.5 * t**2, -0.3 * t], -1)  # curls right, off the road within 4 s
+    fc = [Forecast.constant_velocity(obs, 81)]
+    alone = refine(obs, off_road, fc, ctx, window=80)
+    assert alone.scores.drivable[:, 0].max() == 0.0  # every variant along the plan's own path leaves the road
+    paths, names = PDMClosedPlanner().refine_paths(obs)
+    assert names == ("centerline +0 m", "centerline -1 m", "centerline +1 m")
+    out = refine(obs, off_road, fc, ctx, window=80, extra_paths=paths, extra_names=names)
+    assert out.candidates.shape == (1 + 15 + 15, 81, 3) and len(out.labels) == 31
+    assert out.labels[out.chosen].startswith("centerline") and out.scores.drivable[out.chosen, 0] == 1.0
+    np.testing.assert_allclose(out.states[out.chosen, :, StateIndex.Y], 0.0, atol=0.3)
+
+
+def test_observed_future_vetoes_a_plan_that_hits_a_car_the_generated_futures_miss():
+    road = two_lane_road()
+    seen = observation(road, ego_state(v=10.0), [("car", AgentType.VEHICLE, 45.0, 0.0, 0.0, 0.0)])
+    blind = [Forecast.constant_velocity(observation(road, ego_state(v=10.0), []), 81)] * 2  # no car in them
+    ctx = ScoringContext.from_observation(seen, centerline())
+    kept = refine(seen, _plan_at(10.0), blind, ctx, window=80)
+    assert kept.chosen == 0 and kept.observed_scores is None
+    out = refine(seen, _plan_at(10.0), blind, ctx, window=80, observed=Forecast.constant_velocity(seen, 81))
+    assert out.observed_scores.total.shape == (16,) and out.observed_scores.window == 40
+    assert out.observed_scores.no_collision[0] == 0.0  # the plan hits the observed car within 4 s
+    assert out.improved and out.observed_scores.no_collision[out.chosen] == 1.0
+    # the aggregate is the mean over the two generated futures and the observed one
+    np.testing.assert_allclose(
+        out.aggregate, np.concatenate([out.scores.total, out.observed_scores.total[:, None]], 1).mean(1)
+    )
+
+
 def test_refine_rejects_bad_plans():
     obs = observation(two_lane_road(), ego_state(v=10.0), [])
     ctx = ScoringContext.from_observation(obs, centerline())
