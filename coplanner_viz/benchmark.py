@@ -27,6 +27,10 @@ PRESETS = {
             "regular=coplanner:refine=true,strategy=regular",
             "direct=coplanner:refine=true,strategy=direct",
             "pivot=coplanner:refine=true,strategy=pivot",
+            # the strategies without refine as well: the hybrid refine's centreline proposals and
+            # observed-world future can mask differences between the generated futures
+            "regular-norefine=coplanner:strategy=regular",
+            "direct-norefine=coplanner:strategy=direct",
         ],
     },
 }
