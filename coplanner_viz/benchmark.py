@@ -63,6 +63,12 @@ def add_benchmark_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--backend", default="pool", help="pool (multiprocessing, default) or ray (needs `pip install ray`)")
     p.add_argument("--out", default=None, help="output folder (default runs/benchmark-<split>-<time>)")
     p.add_argument(
+        "--resume",
+        action="store_true",
+        help="reuse the episodes already in --out that were run with the same planner, knobs and generator "
+        "weights (an interrupted or extended benchmark); the tables cover old and new episodes",
+    )
+    p.add_argument(
         "--preset",
         choices=sorted(PRESETS),
         help="table1 (all planners, as the paper's Table I) or "
@@ -157,6 +163,9 @@ def run_job(job: Job) -> dict:
             "item": job.item,
             "planner": job.label,
             "mode": job.mode,
+            "base_planner": job.planner,
+            "knobs": dict(job.knobs),
+            "weights": _weights(job),
             "score": float(res.score),
             "metrics": {k: float(v) for k, v in res.metrics.items()},
             "ticks": log.num_ticks,
@@ -172,6 +181,46 @@ def run_job(job: Job) -> dict:
             "error": f"{type(err).__name__}: {err}",
             "wall_s": time.perf_counter() - t0,
         }
+
+
+MODEL_PLANNERS = ("diffusion", "coplanner", "coplanner-refine")
+
+
+def _weights(job: Job) -> str | None:
+    """Digest of the generator weights a model-based planner uses (None for the others)."""
+    if job.planner not in MODEL_PLANNERS:
+        return None
+    from core.generator import checkpoint_digest
+
+    return checkpoint_digest(dict(job.knobs).get("checkpoint"))
+
+
+def _episode_key(label: str, mode: str, item: str, planner: str, knobs: dict, weights: str | None) -> str:
+    return json.dumps([label, mode, item, planner, sorted(knobs.items()), weights], default=str)
+
+
+def load_done(out: Path, jobs: list[Job]) -> tuple[list[dict], list[Job]]:
+    """Episodes in out/episodes matching a job exactly (same planner, knobs, weights); the rest still to run."""
+    done: dict[str, dict] = {}
+    for file in sorted((out / "episodes").glob("*.json")):
+        try:
+            r = json.loads(file.read_text())
+        except ValueError:
+            continue  # a torn file: run the episode again
+        if "error" in r or "knobs" not in r:
+            continue
+        key = _episode_key(r["planner"], r["mode"], r["item"], r["base_planner"], r["knobs"], r.get("weights"))
+        done[key] = r
+    digests: dict = {}
+    reused, todo = [], []
+    for job in jobs:
+        ck = dict(job.knobs).get("checkpoint")
+        if job.planner in MODEL_PLANNERS and ck not in digests:
+            digests[ck] = _weights(job)
+        weights = digests.get(ck) if job.planner in MODEL_PLANNERS else None
+        hit = done.get(_episode_key(job.label, job.mode, job.item, job.planner, dict(job.knobs), weights))
+        (reused.append(hit) if hit is not None else todo.append(job))
+    return reused, todo
 
 
 def _run_pool(jobs: list[Job], workers: int):
@@ -244,15 +293,20 @@ def cmd_benchmark(args: argparse.Namespace) -> int:
         f"benchmark: {len(items)} scenarios x {len(columns)} planners x {len(modes)} modes = {len(jobs)} episodes "
         f"-> {out}"
     )
+    results: list[dict] = []
+    if args.resume:
+        results, jobs = load_done(out, jobs)
+        print(f"resume: {len(results)} episodes reused from {out / 'episodes'}, {len(jobs)} to run")
+    reused = len(results)
     t0 = time.perf_counter()
-    results = []
     stream = _run_ray(jobs) if args.backend == "ray" else _run_pool(jobs, args.workers)
     for res in stream:
         results.append(res)
         name = f"{res['planner']}__{res['mode']}__{Path(res['item']).stem.replace(':', '-')}.json"
         (out / "episodes" / name).write_text(json.dumps(res, indent=1))
     wall = time.perf_counter() - t0
-    write_reports(results, out, [c[0] for c in columns], modes, meta={"split": args.split, "wall_s": wall})
+    meta = {"split": args.split, "wall_s": wall, "episodes_run": len(results) - reused, "episodes_reused": reused}
+    write_reports(results, out, [c[0] for c in columns], modes, meta=meta)
     errors = [r for r in results if "error" in r]
     print((out / "table.md").read_text())
     print(f"wrote {out}/results.csv, table.md, plot.png; {len(errors)} failed episodes; wall {wall / 60:.1f} min")

@@ -31,6 +31,22 @@ CHECKPOINT_DIR = Path(__file__).resolve().parent / "checkpoints"
 MODEL_NAMES = ("G_shared", "G_full")
 
 
+def checkpoint_digest(path: str | Path | None = None) -> str:
+    """Short sha256 over a checkpoint folder's model files (which weights produced a result)."""
+    import hashlib
+
+    folder = Path(path) if path is not None else CHECKPOINT_DIR
+    if folder.is_file():
+        folder = folder.parent
+    h = hashlib.sha256()
+    for name in MODEL_NAMES:
+        file = folder / f"{name}.safetensors"
+        if not file.is_file():
+            raise CheckpointError(f"{file}: checkpoint file not found")
+        h.update(file.read_bytes())
+    return h.hexdigest()[:12]
+
+
 class NonFiniteOutputError(RuntimeError):
     """The generator produced NaN or infinite values (the planner emergency-brakes on this)."""
 

@@ -83,3 +83,25 @@ def test_benchmark_writes_tables(tmp_path):
     expert = [float(r["score"]) for r in rows if r["planner"] == "expert"]
     assert min(expert) >= 0.9
     assert (out / "plot.png").stat().st_size > 1000
+
+
+def test_benchmark_resume_reuses_matching_episodes_only(tmp_path):
+    out = tmp_path / "bench"
+    common = ("benchmark", "--split", "curated", "--limit", "2", "--modes", "nr", "--workers", "1", "--out", str(out))
+    first = _run(*common, "--planners", "expert")
+    assert first.returncode == 0, first.stderr
+    before = {p.name: p.stat().st_mtime_ns for p in (out / "episodes").glob("*.json")}
+    assert len(before) == 2
+    # add a planner; a variant with other knobs under an existing label must not be reused either
+    second = _run(*common, "--planners", "expert,constant-velocity", "--resume")
+    assert second.returncode == 0, second.stderr
+    assert "resume: 2 episodes reused" in second.stdout and "2 to run" in second.stdout
+    after = {p.name: p.stat().st_mtime_ns for p in (out / "episodes").glob("*.json")}
+    assert all(after[n] == t for n, t in before.items())  # the expert's episodes were not rerun
+    rows = list(csv.DictReader(open(out / "results.csv")))
+    assert len(rows) == 4 and {r["planner"] for r in rows} == {"expert", "constant-velocity"}
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["episodes_reused"] == 2 and summary["episodes_run"] == 2
+    third = _run(*common, "--planners", "", "--variant", "expert=idm", "--resume")
+    assert third.returncode == 0, third.stderr
+    assert "resume: 0 episodes reused" in third.stdout  # same label, different planner: rerun
