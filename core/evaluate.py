@@ -217,7 +217,13 @@ def markdown(report: dict) -> str:
 def add_evaluate_args(parser: argparse.ArgumentParser) -> argparse.ArgumentParser:
     parser.add_argument("--checkpoint", default=None, help="checkpoint folder (default: the shipped one)")
     parser.add_argument("--split", default="val")
-    parser.add_argument("--scenes", type=int, default=None, help="scenes of the split (default: the split's size)")
+    parser.add_argument(
+        "--scenes",
+        type=int,
+        default=400,
+        help="scenes of the split, families interleaved (default 400 = 50 per family: seeds beyond the 13 per family "
+        "of the closed-loop val benchmark are still held out from training, and 13 scenes are too few for a stable r)",
+    )
     parser.add_argument("--samples", type=int, default=64, help="full samples per scene and strategy")
     parser.add_argument("--steps", type=int, default=10)
     parser.add_argument("--tb", type=int, default=40, help="pivot [frames] for the two-stage pipeline")
