@@ -81,6 +81,24 @@ def test_chosen_plan_is_a_candidate_and_its_score_matches_a_rescore(gen):
         assert ((v >= 0) & (v <= 1)).all()
 
 
+def test_refine_output_is_its_chosen_candidate_and_includes_centreline_proposals(gen):
+    _, res = _plan(gen, _scene(), refine=True)
+    rec = res.info["record"]
+    ref = rec.refined
+    k, n = rec.chosen
+    np.testing.assert_allclose(ref.candidates[0], rec.candidates[k, n, :, :3])  # the CoPlanner plan competes first
+    np.testing.assert_allclose(res.trajectory, ref.states[ref.chosen, :, :3])
+    assert sum(label.startswith("centerline") for label in ref.labels) == 15
+    assert ref.scores.total.shape == (len(ref.labels), 3) and ref.observed_scores.total.shape == (len(ref.labels),)
+    both = np.concatenate([ref.scores.total, ref.observed_scores.total[:, None]], 1)
+    np.testing.assert_allclose(ref.aggregate, both.mean(1))  # mean over 3 generated futures + the observed one
+    assert ref.aggregate[ref.chosen] == pytest.approx(ref.aggregate.max())
+    # both knobs off: only the plan's own speed variants, scored on the generated futures alone
+    _, res2 = _plan(gen, _scene(), refine=True, refine_centerline=False, refine_observed=False)
+    r2 = res2.info["record"].refined
+    assert len(r2.labels) == 6 and r2.observed_scores is None
+
+
 def test_identical_seeds_give_identical_plans(gen):
     a = _plan(gen, _scene(), seed=7)[1].trajectory
     b = _plan(gen, _scene(), seed=7)[1].trajectory
