@@ -19,6 +19,9 @@ KNOB_HELP = {
     "aggregator": "score aggregation over futures: mean | min | cvar",
     "cvar_alpha": "CVaR level (share of worst futures averaged), (0, 1]",
     "seed": "random seed of the sampler",
+    "score_window": "Stage-2 PDM window T in seconds, 1..8",
+    "refine_centerline": "refine (coplanner-refine): PDM-Closed's centreline proposals compete too (default on)",
+    "refine_observed": "refine: also score against the observed world, CV forecast over 4 s (default on)",
 }
 
 
@@ -33,11 +36,17 @@ def add_planner_knobs(p: argparse.ArgumentParser) -> None:
     g.add_argument("--aggregator", help=KNOB_HELP["aggregator"])
     g.add_argument("--cvar-alpha", dest="cvar_alpha", type=float, help=KNOB_HELP["cvar_alpha"])
     g.add_argument("--seed", type=int, help=KNOB_HELP["seed"])
+    g.add_argument("--score-window", dest="score_window", type=float, help=KNOB_HELP["score_window"])
+    for name in ("refine_centerline", "refine_observed"):
+        g.add_argument(
+            "--" + name.replace("_", "-"), dest=name, action=argparse.BooleanOptionalAction, help=KNOB_HELP[name]
+        )
     g.add_argument("--checkpoint", help="generator checkpoint folder (default: the shipped one)")
 
 
 def knobs_from_args(args: argparse.Namespace) -> dict:
-    keys = ("K", "N", "tb", "steps", "strategy", "aggregator", "cvar_alpha", "seed", "checkpoint")
+    keys = ("K", "N", "tb", "steps", "strategy", "aggregator", "cvar_alpha", "seed", "score_window")
+    keys += ("refine_centerline", "refine_observed", "checkpoint")
     return {k: getattr(args, k) for k in keys if getattr(args, k, None) is not None}
 
 
