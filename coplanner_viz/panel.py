@@ -8,6 +8,10 @@ worker thread, never on viser's event loop; the buttons are disabled while it wo
 Knob semantics: changed knobs are *pending* until "reset", which starts a new, separately named run
 (a new recording in the same application id, e.g. "merge · pivot K3 N3 seed0"). While the current
 run is still at tick 0 (nothing to lose) any button applies pending knobs first.
+
+Refine: the "refine (hybrid PDM)" checkbox switches between the planners ``coplanner`` and
+``coplanner-refine`` (it is disabled for every other planner, ``diffusion`` included); its two
+sub-knobs (centreline proposals, scoring against the observed world) count only while refine is on.
 """
 
 from __future__ import annotations
@@ -34,6 +38,7 @@ STRATEGIES = {"pivot": "pivot", "direct assignment": "direct", "regular": "regul
 AGGREGATORS = ("mean", "min", "cvar")
 MODES = {"NR (log replay)": "nr", "R (reactive IDM)": "r"}
 COPLANNERS = ("coplanner", "coplanner-refine", "diffusion")
+REFINE_PLANNERS = {False: "coplanner", True: "coplanner-refine"}  # the panel's refine switch
 
 
 @dataclass(frozen=True)
@@ -52,12 +57,28 @@ class Knobs:
     ticks: int | None = None
     record_denoising: bool = True
     checkpoint: str | None = None  # generator checkpoint folder; None: the shipped one
+    # the hybrid refine's knobs (they act only when refine is on, i.e. coplanner-refine); the defaults
+    # are CoPlannerConfig's (core.coplanner is not imported here: it pulls in torch)
+    refine_centerline: bool = True  # PDM-Closed's route-centreline proposals compete too
+    refine_observed: bool = True  # candidates are also scored against the observed world (CV forecast)
+
+    @property
+    def refine(self) -> bool:
+        """Whether the planner runs the refine stage: the planner is ``coplanner-refine``."""
+        return self.planner == REFINE_PLANNERS[True]
+
+    def with_refine(self, on: bool) -> Knobs:
+        """Switch refine: coplanner <-> coplanner-refine; every other planner is returned unchanged."""
+        if self.planner not in REFINE_PLANNERS.values():
+            return self
+        return replace(self, planner=REFINE_PLANNERS[bool(on)])
 
     def planner_kwargs(self) -> dict:
         if self.planner not in COPLANNERS:
             return {}
         kw = dict(K=self.K, N=self.N, tb=self.tb, strategy=self.strategy, aggregator=self.aggregator, seed=self.seed)
         kw["record_denoising"] = self.record_denoising
+        kw["refine_centerline"], kw["refine_observed"] = self.refine_centerline, self.refine_observed
         if self.steps is not None:
             kw["steps"] = self.steps
         if self.checkpoint is not None:
@@ -76,6 +97,10 @@ class Knobs:
             name += f" S{self.steps}"
         if self.aggregator != "mean":
             name += f" {self.aggregator}"
+        if self.refine and not self.refine_centerline:
+            name += " no-centreline"
+        if self.refine and not self.refine_observed:
+            name += " no-observed"
         if self.mode != "nr":
             name += f" {self.mode.upper()}"
         return name
@@ -266,6 +291,21 @@ class Panel:
             self.gui_aggregator = gui.add_dropdown("aggregator", list(AGGREGATORS), initial_value=k.aggregator)
             minv = {v: lbl for lbl, v in MODES.items()}
             self.gui_mode = gui.add_dropdown("mode", list(MODES), initial_value=minv[k.mode])
+            self._refinable = k.planner in REFINE_PLANNERS.values()
+            self.gui_refine = gui.add_checkbox(
+                "refine (hybrid PDM)",
+                initial_value=k.refine,
+                disabled=not self._refinable,
+                hint="PDM-Closed-style refine of the chosen plan (planner coplanner-refine)"
+                if self._refinable
+                else f"only for coplanner / coplanner-refine (this run: {k.planner})",
+            )
+            self.gui_refine_centerline = gui.add_checkbox(
+                "refine: centreline proposals", initial_value=k.refine_centerline, disabled=not k.refine
+            )
+            self.gui_refine_observed = gui.add_checkbox(
+                "refine: score vs observed world", initial_value=k.refine_observed, disabled=not k.refine
+            )
             self._steps_touched = k.steps is not None
             for h in (
                 self.gui_K,
@@ -275,9 +315,12 @@ class Panel:
                 self.gui_strategy,
                 self.gui_aggregator,
                 self.gui_mode,
+                self.gui_refine_centerline,
+                self.gui_refine_observed,
             ):
                 h.on_update(lambda _: self._refresh_status())
             self.gui_steps.on_update(self._on_steps)
+            self.gui_refine.on_update(self._on_refine)
         with gui.add_folder("Run"):
             self.gui_replan = gui.add_button("re-plan this tick", icon=None)
             self.gui_step = gui.add_button("step one tick")
@@ -296,10 +339,15 @@ class Panel:
         self._steps_touched = True
         self._refresh_status()
 
+    def _on_refine(self, _) -> None:
+        on = self._refinable and bool(self.gui_refine.value)
+        self.gui_refine_centerline.disabled = self.gui_refine_observed.disabled = not on
+        self._refresh_status()
+
     def knobs(self) -> Knobs:
         """The knobs as the GUI shows them now."""
         base = self.session.knobs
-        return replace(
+        knobs = replace(
             base,
             K=int(self.gui_K.value),
             N=int(self.gui_N.value),
@@ -310,6 +358,15 @@ class Panel:
             aggregator=self.gui_aggregator.value,
             mode=MODES[self.gui_mode.value],
         )
+        if self._refinable:
+            knobs = knobs.with_refine(bool(self.gui_refine.value))
+            if knobs.refine:  # the sub-knobs count only while refine is on
+                knobs = replace(
+                    knobs,
+                    refine_centerline=bool(self.gui_refine_centerline.value),
+                    refine_observed=bool(self.gui_refine_observed.value),
+                )
+        return knobs
 
     @property
     def pending(self) -> bool:
@@ -393,6 +450,7 @@ class Panel:
             return
         s = self.session
         lines = [f"**run** {s.name}", f"tick {s.sim.tick} / {s.sim.num_ticks}" + (" (done)" if s.sim.done else "")]
+        lines.append(self._refine_line())
         if self.busy:
             lines.append("_planning ..._")
         if self.pending:
@@ -409,6 +467,24 @@ class Panel:
         if self.error:
             lines.append(f"**error** {self.error}")
         self.gui_status.content = "  \n".join(lines)
+
+    def _refine_line(self) -> str:
+        """The status line on refine: the current run's state, and the pending one if it differs."""
+        k = self.session.knobs
+        if k.planner not in REFINE_PLANNERS.values():
+            return f"refine **off** (the refine switch is for coplanner only; planner {k.planner})"
+
+        def state(kn: Knobs, bold: str = "") -> str:
+            if not kn.refine:
+                return f"{bold}off{bold}"
+            onoff = {True: "on", False: "off"}
+            return (
+                f"{bold}on{bold} (hybrid PDM: centreline proposals {onoff[kn.refine_centerline]}, "
+                f"observed world {onoff[kn.refine_observed]})"
+            )
+
+        line, new = f"refine {state(k, '**')}", state(self.knobs())
+        return line if new == state(k) else f"{line} · after reset: {new}"
 
     def draw_scene(self, scene: Scene) -> None:
         """Static map of a scene and a camera above the ego's start."""

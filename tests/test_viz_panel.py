@@ -146,3 +146,99 @@ def test_polyline_segments_shape():
 
     seg = polyline_segments([np.zeros((5, 2)), np.ones((3, 2))], z=0.5)
     assert seg.shape == (4 + 2, 2, 3) and np.all(seg[..., 2] == 0.5)
+
+
+def _recording_factory(built: list):
+    """make_planner that remembers every planner it built (the reset's planner is built[-1])."""
+
+    def factory(name, **kw):
+        built.append(make_planner(name, **kw))
+        return built[-1]
+
+    return factory
+
+
+def test_refine_checkbox_switches_coplanner_and_coplanner_refine(server, folder, checkpoint):  # noqa: F811
+    built = []
+    knobs = Knobs(K=2, N=2, steps=2, ticks=3, checkpoint=checkpoint)
+    panel, session, _ = _panel(server, folder, knobs, planner_factory=_recording_factory(built))
+    assert built[-1].cfg.refine is False and built[-1].name == "coplanner"
+    assert panel.gui_refine.value is False and not panel.gui_refine.disabled
+    assert panel.gui_refine_centerline.disabled and panel.gui_refine_observed.disabled
+    assert "refine **off**" in panel.gui_status.content and not panel.pending
+
+    panel.gui_refine.value = True
+    assert panel.knobs().planner == "coplanner-refine" and panel.knobs().refine
+    assert panel.pending and session.knobs.planner == "coplanner"  # pending until reset
+    assert not panel.gui_refine_centerline.disabled and not panel.gui_refine_observed.disabled
+    assert "after reset: on" in panel.gui_status.content
+    panel.gui_refine_centerline.value = False
+    assert panel.knobs().refine_centerline is False and panel.knobs().refine_observed is True
+
+    # refine off again: the sub-knobs no longer count, nothing is pending
+    panel.gui_refine.value = False
+    assert panel.knobs() == session.knobs and not panel.pending
+    assert panel.gui_refine_centerline.disabled
+
+    panel.gui_refine.value = True
+    panel.gui_reset.value = True
+    panel.wait(60)
+    cfg = session.sim.planner.cfg
+    assert session.sim.planner is built[-1] and session.sim.planner.name == "coplanner-refine"
+    assert cfg.refine is True and cfg.refine_centerline is False and cfg.refine_observed is True
+    assert session.knobs.planner == "coplanner-refine" and not panel.pending
+    assert session.name == "straight · coplanner-refine pivot K2 N2 seed0 S2 no-centreline"
+    assert "refine **on** (hybrid PDM: centreline proposals off, observed world on)" in panel.gui_status.content
+
+    panel.gui_refine.value = False
+    assert panel.pending and panel.knobs().planner == "coplanner"
+    panel.gui_reset.value = True
+    panel.wait(60)
+    assert session.sim.planner.name == "coplanner" and session.sim.planner.cfg.refine is False
+    assert session.name == "straight · pivot K2 N2 seed0 S2 #2" and len(built) == 3  # same name as run 1
+    assert "refine **off**" in panel.gui_status.content
+    panel.close()
+    session.close()
+
+
+def test_refine_checkboxes_start_from_the_session_knobs(server, folder, checkpoint):  # noqa: F811
+    knobs = Knobs(planner="coplanner-refine", K=2, N=2, steps=2, ticks=3, refine_observed=False, checkpoint=checkpoint)
+    panel, session, _ = _panel(server, folder, knobs)
+    assert panel.gui_refine.value is True and panel.gui_refine_centerline.value is True
+    assert panel.gui_refine_observed.value is False and not panel.gui_refine_observed.disabled
+    assert panel.knobs() == knobs and not panel.pending
+    cfg = session.sim.planner.cfg
+    assert cfg.refine is True and cfg.refine_centerline is True and cfg.refine_observed is False
+    assert "observed world off" in panel.gui_status.content
+    panel.gui_refine_observed.value = True
+    assert panel.pending and panel.knobs().refine_observed is True
+    assert "after reset: on (hybrid PDM: centreline proposals on, observed world on)" in panel.gui_status.content
+    panel.close()
+    session.close()
+
+
+def test_refine_checkbox_is_disabled_for_other_planners(server, folder):
+    panel, session, _ = _panel(server, folder, Knobs(planner="idm", ticks=3))
+    assert panel.gui_refine.disabled and panel.gui_refine.value is False
+    panel.gui_refine.value = True  # a browser cannot, but even so: no effect on the knobs
+    assert panel.knobs() == session.knobs and not panel.pending
+    assert "refine **off**" in panel.gui_status.content
+    panel.close()
+    session.close()
+
+
+def test_knobs_refine_switch_and_defaults():
+    from core.coplanner import CoPlannerConfig
+
+    k = Knobs()
+    assert not k.refine and k.with_refine(True).planner == "coplanner-refine" and k.with_refine(True).refine
+    assert k.with_refine(True).with_refine(False) == k
+    assert Knobs(planner="diffusion").with_refine(True).planner == "diffusion"  # single stage: unchanged
+    assert (k.refine_centerline, k.refine_observed) == (
+        CoPlannerConfig.refine_centerline,
+        CoPlannerConfig.refine_observed,
+    )
+    kw = Knobs(planner="diffusion", refine_observed=False).planner_kwargs()
+    assert kw["refine_centerline"] is True and kw["refine_observed"] is False
+    assert make_planner("diffusion", **Knobs(planner="diffusion").planner_kwargs()).cfg.refine is False
+    assert Knobs(planner="idm").planner_kwargs() == {}
