@@ -26,7 +26,7 @@ PRESETS = {
             "pdm-4s=diffusion:refine=true,score_window=4",
             "regular=coplanner:refine=true,strategy=regular",
             "direct=coplanner:refine=true,strategy=direct",
-            "pivot=coplanner:refine=true,strategy=pivot",
+            "pivot=coplanner-refine",  # pivot is the default strategy (reuses Table I episodes)
             # the strategies without refine as well: the hybrid refine's centreline proposals and
             # observed-world future can mask differences between the generated futures
             "regular-norefine=coplanner:strategy=regular",
@@ -67,6 +67,13 @@ def add_benchmark_args(p: argparse.ArgumentParser) -> None:
         action="store_true",
         help="reuse the episodes already in --out that were run with the same planner, knobs and generator "
         "weights (an interrupted or extended benchmark); the tables cover old and new episodes",
+    )
+    p.add_argument(
+        "--reuse",
+        action="append",
+        default=[],
+        metavar="DIR",
+        help="also reuse matching episodes from another benchmark's output folder (repeatable; implies --resume)",
     )
     p.add_argument(
         "--preset",
@@ -195,22 +202,24 @@ def _weights(job: Job) -> str | None:
     return checkpoint_digest(dict(job.knobs).get("checkpoint"))
 
 
-def _episode_key(label: str, mode: str, item: str, planner: str, knobs: dict, weights: str | None) -> str:
-    return json.dumps([label, mode, item, planner, sorted(knobs.items()), weights], default=str)
+def _episode_key(mode: str, item: str, planner: str, knobs: dict, weights: str | None) -> str:
+    """What determines an episode's result (the column label is only its name)."""
+    return json.dumps([mode, item, planner, sorted(knobs.items()), weights], default=str)
 
 
-def load_done(out: Path, jobs: list[Job]) -> tuple[list[dict], list[Job]]:
-    """Episodes in out/episodes matching a job exactly (same planner, knobs, weights); the rest still to run."""
+def load_done(folders: list[Path], jobs: list[Job]) -> tuple[list[dict], list[Job]]:
+    """Episodes in <folder>/episodes run with exactly a job's planner, knobs and weights (relabelled to the
+    job's column); the jobs still to run."""
     done: dict[str, dict] = {}
-    for file in sorted((out / "episodes").glob("*.json")):
-        try:
-            r = json.loads(file.read_text())
-        except ValueError:
-            continue  # a torn file: run the episode again
-        if "error" in r or "knobs" not in r:
-            continue
-        key = _episode_key(r["planner"], r["mode"], r["item"], r["base_planner"], r["knobs"], r.get("weights"))
-        done[key] = r
+    for folder in folders:
+        for file in sorted((folder / "episodes").glob("*.json")):
+            try:
+                r = json.loads(file.read_text())
+            except ValueError:
+                continue  # a torn file: run the episode again
+            if "error" in r or "knobs" not in r:
+                continue
+            done.setdefault(_episode_key(r["mode"], r["item"], r["base_planner"], r["knobs"], r.get("weights")), r)
     digests: dict = {}
     reused, todo = [], []
     for job in jobs:
@@ -218,8 +227,8 @@ def load_done(out: Path, jobs: list[Job]) -> tuple[list[dict], list[Job]]:
         if job.planner in MODEL_PLANNERS and ck not in digests:
             digests[ck] = _weights(job)
         weights = digests.get(ck) if job.planner in MODEL_PLANNERS else None
-        hit = done.get(_episode_key(job.label, job.mode, job.item, job.planner, dict(job.knobs), weights))
-        (reused.append(hit) if hit is not None else todo.append(job))
+        hit = done.get(_episode_key(job.mode, job.item, job.planner, dict(job.knobs), weights))
+        (reused.append({**hit, "planner": job.label}) if hit is not None else todo.append(job))
     return reused, todo
 
 
@@ -294,9 +303,17 @@ def cmd_benchmark(args: argparse.Namespace) -> int:
         f"-> {out}"
     )
     results: list[dict] = []
-    if args.resume:
-        results, jobs = load_done(out, jobs)
-        print(f"resume: {len(results)} episodes reused from {out / 'episodes'}, {len(jobs)} to run")
+    if args.resume or args.reuse:
+        folders = [out] + [Path(d) for d in args.reuse]
+        for d in folders[1:]:
+            if not (d / "episodes").is_dir():
+                raise UserError(f"--reuse: {d} has no episodes/ folder")
+        results, jobs = load_done(folders, jobs)
+        print(f"resume: {len(results)} episodes reused from {', '.join(str(d) for d in folders)}, {len(jobs)} to run")
+        for r in results:  # the relabelled copies belong to this output folder too
+            name = f"{r['planner']}__{r['mode']}__{Path(r['item']).stem.replace(':', '-')}.json"
+            if not (out / "episodes" / name).exists():
+                (out / "episodes" / name).write_text(json.dumps(r, indent=1))
     reused = len(results)
     t0 = time.perf_counter()
     stream = _run_ray(jobs) if args.backend == "ray" else _run_pool(jobs, args.workers)

@@ -105,3 +105,9 @@ def test_benchmark_resume_reuses_matching_episodes_only(tmp_path):
     third = _run(*common, "--planners", "", "--variant", "expert=idm", "--resume")
     assert third.returncode == 0, third.stderr
     assert "resume: 0 episodes reused" in third.stdout  # same label, different planner: rerun
+    # another folder's episodes under another label are reused when planner and knobs match
+    other = tmp_path / "other"
+    fourth = _run(*common[:-1], str(other), "--planners", "", "--variant", "cv=constant-velocity", "--reuse", str(out))
+    assert fourth.returncode == 0, fourth.stderr
+    assert "resume: 2 episodes reused" in fourth.stdout and "0 to run" in fourth.stdout
+    assert {r["planner"] for r in csv.DictReader(open(other / "results.csv"))} == {"cv"}
