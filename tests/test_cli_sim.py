@@ -111,3 +111,23 @@ def test_benchmark_resume_reuses_matching_episodes_only(tmp_path):
     assert fourth.returncode == 0, fourth.stderr
     assert "resume: 2 episodes reused" in fourth.stdout and "0 to run" in fourth.stdout
     assert {r["planner"] for r in csv.DictReader(open(other / "results.csv"))} == {"cv"}
+
+
+def test_benchmark_ray_backend_matches_pool(tmp_path):
+    """`--backend ray` on a local Ray instance gives the same episodes as the process pool."""
+    pytest.importorskip("ray", reason="ray is optional (pip install ray)")
+    common = ("benchmark", "--split", "curated", "--limit", "2", "--planners", "idm", "--modes", "nr")
+    pool = _run(*common, "--workers", "1", "--out", str(tmp_path / "pool"))
+    ray = _run(*common, "--backend", "ray", "--out", str(tmp_path / "ray"))
+    assert pool.returncode == 0, pool.stderr
+    assert ray.returncode == 0, ray.stderr
+    assert "episodes (ray)" in ray.stderr
+
+    def scores(folder):
+        return {
+            (r["scenario"], r["mode"]): float(r["score"])
+            for r in csv.DictReader(open(tmp_path / folder / "results.csv"))
+        }
+
+    assert len(scores("pool")) == 2
+    assert scores("ray") == scores("pool")
