@@ -27,7 +27,9 @@ def main() -> None:
     ap.add_argument("--scenario", default=str(ROOT / "scenarios" / "merge.json"))
     ap.add_argument("--strategy", default="pivot")
     ap.add_argument("--ticks", type=int, default=150)
-    ap.add_argument("--threads", type=int, default=1, help="torch threads (1 is fastest on this loaded 2-core CPU)")
+    ap.add_argument(
+        "--threads", type=int, default=1, help="torch threads (1 was fastest on this 2-core CPU: 93 vs 104 ms per tick)"
+    )
     args = ap.parse_args()
     torch.set_num_threads(args.threads)
     gen = Generator.load()

@@ -115,7 +115,7 @@ def test_benchmark_resume_reuses_matching_episodes_only(tmp_path):
 
 def test_benchmark_ray_backend_matches_pool(tmp_path):
     """`--backend ray` on a local Ray instance gives the same episodes as the process pool."""
-    pytest.importorskip("ray", reason="ray is optional (pip install ray)")
+    pytest.importorskip("ray", reason='ray is optional (pip install -e ".[ray]")')
     common = ("benchmark", "--split", "curated", "--limit", "2", "--planners", "idm", "--modes", "nr")
     pool = _run(*common, "--workers", "1", "--out", str(tmp_path / "pool"))
     ray = _run(*common, "--backend", "ray", "--out", str(tmp_path / "ray"))
