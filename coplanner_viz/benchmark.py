@@ -16,7 +16,7 @@ from pathlib import Path
 
 from .errors import UserError
 
-SPLITS = ("val", "test-hard", "curated")
+SPLITS = ("train", "val", "test-hard", "curated")
 PRESETS = {
     "table1": {"planners": "expert,idm,pdm-closed,diffusion,coplanner,coplanner-refine", "variants": []},
     "table2": {
@@ -53,7 +53,12 @@ class Job:
 
 
 def add_benchmark_args(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--split", default="val", help="val | test-hard | curated | a folder of scenario .json files")
+    p.add_argument(
+        "--split",
+        default="val",
+        help="val | test-hard | train (training seeds, with --limit or --per-family: tune knobs there, not on val) "
+        "| curated | a folder of scenario .json files",
+    )
     p.add_argument("--limit", type=int, help="use only the first N scenarios of the split")
     p.add_argument("--per-family", type=int, help="procedural splits: use only the first N scenes of each family")
     p.add_argument("--planners", default="expert,idm,pdm-closed", help="comma-separated planner names")
@@ -91,10 +96,17 @@ def add_benchmark_args(p: argparse.ArgumentParser) -> None:
 
 
 def split_items(split: str, limit: int | None, per_family: int | None = None) -> list[str]:
-    if split in ("val", "test-hard"):
+    if split in ("train", "val", "test-hard"):
         from core.families import split_items as family_split
 
-        pairs = family_split(split)
+        if split == "train":  # unbounded: take what --limit / --per-family ask for
+            from core.families import FAMILIES
+
+            if not (limit or per_family):
+                raise UserError("--split train: give --limit or --per-family (the training split has no end)")
+            pairs = family_split("train", limit or per_family * len(FAMILIES))
+        else:
+            pairs = family_split(split)
         if per_family:
             kept, count = [], {}
             for family, seed in pairs:
@@ -108,7 +120,7 @@ def split_items(split: str, limit: int | None, per_family: int | None = None) ->
     else:
         folder = Path(split)
         if not folder.is_dir():
-            raise UserError(f"--split: {split!r} is neither val, test-hard, curated nor a folder")
+            raise UserError(f"--split: {split!r} is neither train, val, test-hard, curated nor a folder")
         items = sorted(str(p) for p in folder.glob("*.json"))
         if not items:
             raise UserError(f"--split: no .json scenarios in {folder}")

@@ -22,6 +22,8 @@ KNOB_HELP = {
     "score_window": "Stage-2 PDM window T in seconds, 1..8",
     "refine_centerline": "refine (coplanner-refine): PDM-Closed's centreline proposals compete too (default on)",
     "refine_observed": "refine: also score against the observed world, CV forecast over 4 s (default on)",
+    "refine_observed_weight": "refine: weight w of the observed-world score, w * observed + (1 - w) * aggregate "
+    "of the generated futures, 0..1 (default: one future among E + 1)",
 }
 
 
@@ -41,12 +43,15 @@ def add_planner_knobs(p: argparse.ArgumentParser) -> None:
         g.add_argument(
             "--" + name.replace("_", "-"), dest=name, action=argparse.BooleanOptionalAction, help=KNOB_HELP[name]
         )
+    g.add_argument(
+        "--refine-observed-weight", dest="refine_observed_weight", type=float, help=KNOB_HELP["refine_observed_weight"]
+    )
     g.add_argument("--checkpoint", help="generator checkpoint folder (default: the shipped one)")
 
 
 def knobs_from_args(args: argparse.Namespace) -> dict:
     keys = ("K", "N", "tb", "steps", "strategy", "aggregator", "cvar_alpha", "seed", "score_window")
-    keys += ("refine_centerline", "refine_observed", "checkpoint")
+    keys += ("refine_centerline", "refine_observed", "refine_observed_weight", "checkpoint")
     return {k: getattr(args, k) for k in keys if getattr(args, k, None) is not None}
 
 

@@ -27,12 +27,15 @@ import torch
 from .datatypes import DT, FUTURE_FRAMES, Observation, PlanResult, Scene, SimLog, StateIndex
 from .errors import ConfigError
 from .forecast import Forecast
+from .geometry import wrap_angle
 from .records import DenoiseStep, TickRecord
 from .route import route_path
-from .scorer import ScoreResult, ScoringContext, score_against_futures, score_candidates
+from .scorer import ScoreResult, ScoringContext, score_against_futures, score_candidates, score_groups
 from .tracking import simulate_plans
 
 STRATEGIES = ("pivot", "direct", "regular")
+BRAKE_PATH_OFFSET = 2.0  # [m] the emergency stop follows the route centreline within this lateral offset ...
+BRAKE_PATH_HEADING = np.deg2rad(30.0)  # [rad] ... and this heading difference, else it is straight
 AGGREGATORS = ("mean", "min", "cvar")
 
 
@@ -56,6 +59,9 @@ class CoPlannerConfig:
     # ... and every candidate is also scored against the observed world (CV forecast, PDM-Closed's 4 s
     # window) as one more future beside the group's generated futures.
     refine_observed: bool = True
+    # Weight of that observed-world score in the refine's aggregate: None = one future among the E + 1
+    # (weight 1 / (E + 1), the mean); w in [0, 1] = w * observed + (1 - w) * aggregator(generated futures).
+    refine_observed_weight: float | None = None
     seed: int = 0
     record_denoising: bool = False  # keep every denoising step in the TickRecord (the debugger)
     brake_decel: float = 4.0  # [m/s^2] emergency stop, just inside PDM's comfort bound 4.05
@@ -75,6 +81,8 @@ class CoPlannerConfig:
         check("cvar_alpha", 0.0 < float(self.cvar_alpha) <= 1.0, "(0, 1]")
         check("score_window", 1.0 <= float(self.score_window) <= FUTURE_FRAMES * DT, "1..8 s")
         check("brake_decel", 0.5 <= float(self.brake_decel) <= 10.0, "0.5..10 m/s^2")
+        w = self.refine_observed_weight
+        check("refine_observed_weight", w is None or 0.0 <= float(w) <= 1.0, "0..1 (or None: one future of E + 1)")
 
     @property
     def tb_frames(self) -> int:
@@ -93,13 +101,29 @@ def aggregate(scores: np.ndarray, how: str, alpha: float = 0.5) -> np.ndarray:
     raise ConfigError(f"aggregator: unknown value {how!r} (allowed: {', '.join(AGGREGATORS)})")
 
 
-def brake_poses(state: np.ndarray, decel: float, horizon: int = FUTURE_FRAMES) -> np.ndarray:
-    """(horizon + 1, 3) rear-axle poses of a straight stop at constant deceleration along the heading."""
+def brake_poses(state: np.ndarray, decel: float, horizon: int = FUTURE_FRAMES, path=None) -> np.ndarray:
+    """(horizon + 1, 3) rear-axle poses of a stop at constant deceleration.
+
+    Along ``path`` (a pdm_closed.Path, e.g. the route centreline) at the ego's current lateral offset when
+    the ego is on it (offset <= BRAKE_PATH_OFFSET, heading within BRAKE_PATH_HEADING of the path's), so a
+    stop in a bend stays in its lane; otherwise straight along the heading."""
     t = np.arange(horizon + 1) * DT
     v0 = max(float(state[StateIndex.VX]), 0.0)
     t_stop = v0 / decel
     s = np.where(t < t_stop, v0 * t - 0.5 * decel * t**2, 0.5 * v0 * t_stop)
     h = state[StateIndex.HEADING]
+    if path is not None:
+        s0 = float(path.project(state[None, :2])[0])
+        ref = path.interpolate(np.array([s0]))[0]
+        normal = np.array([-np.sin(ref[2]), np.cos(ref[2])])
+        offset = float((state[:2] - ref[:2]) @ normal)
+        along = abs(wrap_angle(h - ref[2])) <= BRAKE_PATH_HEADING
+        if along and abs(offset) <= BRAKE_PATH_OFFSET and s0 + s[-1] <= path.length:
+            poses = path.interpolate(s0 + s)  # (horizon + 1, 3)
+            poses[:, :2] += offset * np.stack([-np.sin(poses[:, 2]), np.cos(poses[:, 2])], -1)
+            poses[0] = state[:3]
+            poses[:, 2] = h + np.unwrap(wrap_angle(poses[:, 2] - h))
+            return poses
     return np.stack([state[0] + s * np.cos(h), state[1] + s * np.sin(h), np.full_like(t, h)], -1)
 
 
@@ -131,7 +155,10 @@ class CoPlanner:
             raise ConfigError(
                 f"tb: {self.cfg.tb} s is beyond what G_shared was trained for ({self.generator.max_tb_frames * DT:.0f} s)"
             )
+        from .pdm_closed import Path
+
         self._centerline = route_path(scene.map, scene.route)
+        self._brake_path = Path.from_polyline(self._centerline, 0.5) if len(self._centerline) >= 2 else None
         self._history = []
         self._pdm = None
         if self.cfg.refine and self.cfg.refine_centerline:
@@ -208,6 +235,7 @@ class CoPlanner:
                     timings,
                     denoise,
                     "every short-term segment scores 0 on [0, t_b]",
+                    sctx,
                 )
 
             # 3. Step B: N branches per kept segment
@@ -224,7 +252,15 @@ class CoPlanner:
                 lap("sample_full")
         except NonFiniteOutputError as err:
             return self._brake(
-                obs, feats, None, None, np.zeros(cfg.K, bool), timings, denoise, f"non-finite model output ({err})"
+                obs,
+                feats,
+                None,
+                None,
+                np.zeros(cfg.K, bool),
+                timings,
+                denoise,
+                f"non-finite model output ({err})",
+                sctx,
             )
 
         # 4. Step C: ego branches are the candidates; track them; Stage 2 against every future of the group
@@ -238,9 +274,8 @@ class CoPlanner:
         window = int(round(cfg.score_window / DT))
         scores: list[ScoreResult | None] = [None] * cfg.K
         agg = np.full((cfg.K, cfg.N), np.nan)
-        for k in groups:
-            futures = [self._explicit_forecast(obs, branches[k, n], feats) for n in range(cfg.N)]
-            res = score_against_futures(states[k], futures, sctx, window=window)  # (N cand, N fut)
+        futures = [[self._explicit_forecast(obs, branches[k, n], feats) for n in range(cfg.N)] for k in groups]
+        for k, res in zip(groups, score_groups(states[groups], futures, sctx, window=window)):  # (N cand, N fut)
             scores[k] = res
             a = aggregate(res.total, cfg.aggregator, cfg.cvar_alpha)
             agg[k] = np.where(group_ok[k], a, -np.inf)
@@ -252,7 +287,8 @@ class CoPlanner:
         plan = states[k_best, n_best, :, :3].copy()
         refined = None
         if cfg.refine:
-            plan, refined = self._refine(obs, sctx, plan, branches[k_best], feats, window)
+            best_futures = futures[int(np.flatnonzero(groups == k_best)[0])]  # built for Stage 2 already
+            plan, refined = self._refine(obs, sctx, plan, best_futures, feats, window)
             lap("refine")
         return self._finish(
             feats,
@@ -313,18 +349,21 @@ class CoPlanner:
             refined=refined,
         )
 
-    def _refine(self, obs, sctx, plan, futures_world, feats, window):
+    def _refine(self, obs, sctx, plan, futures, feats, window, brake: bool = False):
         """Refinement: the plan competes with IDM speed / lateral variants along its path (and, by
         default, PDM-Closed's centreline proposals), scored against the group's futures (and the
-        observed world)."""
+        observed world). futures: the group's Forecasts (None: single stage). ``brake``: the plan is the
+        emergency stop and only the observed world scores."""
         from .pdm_closed import PDMClosedPlanner, ProposalConfig, RefineConfig, refine
 
         cfg = self.cfg
         observed = None
-        if futures_world is None:  # single stage: its candidates were scored on the CV forecast already
+        if brake:  # no executable generated future: PDM-Closed's view of the world decides
+            forecasts, observed = [], Forecast.constant_velocity(obs, FUTURE_FRAMES + 1)
+        elif futures is None:  # single stage: its candidates were scored on the CV forecast already
             forecasts = [Forecast.constant_velocity(obs, FUTURE_FRAMES + 1)]
         else:
-            forecasts = [self._explicit_forecast(obs, futures_world[n], feats) for n in range(len(futures_world))]
+            forecasts = list(futures)
             if cfg.refine_observed:
                 observed = Forecast.constant_velocity(obs, FUTURE_FRAMES + 1)
         paths, names, collided = [], (), ()
@@ -345,13 +384,26 @@ class CoPlanner:
             extra_paths=paths,
             extra_names=names,
             observed=observed,
+            plan_label="emergency brake" if brake else "plan",
+            observed_weight=None if cfg.refine_observed_weight is None else float(cfg.refine_observed_weight),
         )
         return result.states[result.chosen, :, :3].copy(), result
 
-    def _brake(self, obs, feats, anchors, prefilter, kept, timings, denoise, reason: str) -> PlanResult:
+    def _brake(self, obs, feats, anchors, prefilter, kept, timings, denoise, reason: str, sctx=None) -> PlanResult:
+        """Emergency stop along the lane. With refine (and its observed-world score) on, the refine stage
+        post-processes the brake as any plan: PDM-Closed's proposals scored against the observed world
+        compete with it, and one that beats it replaces it (the tick is then not an emergency brake)."""
         cfg = self.cfg
-        plan = brake_poses(obs.ego_state, cfg.brake_decel)
+        plan = brake_poses(obs.ego_state, cfg.brake_decel, path=getattr(self, "_brake_path", None))
         a = self.generator.num_agents
+        refined, braking = None, True
+        if cfg.refine and cfg.refine_observed and sctx is not None:
+            t0 = time.perf_counter()
+            plan, refined = self._refine(obs, sctx, plan, None, feats, int(round(cfg.score_window / DT)), brake=True)
+            timings["refine"] = (time.perf_counter() - t0) * 1e3
+            if refined.chosen != 0:
+                braking = False
+                reason = f"{reason}; the refine replaced the brake with {refined.labels[refined.chosen]}"
         return self._finish(
             feats,
             denoise,
@@ -365,8 +417,9 @@ class CoPlanner:
             aggregate=np.zeros((0, cfg.N)),
             chosen=None,
             plan=plan,
-            emergency_brake=True,
+            emergency_brake=braking,
             reason=reason,
+            refined=refined,
         )
 
     def _finish(self, feats, denoise, timings, **fields) -> PlanResult:

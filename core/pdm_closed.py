@@ -23,10 +23,12 @@ the IDM unroll runs to 8 s for all proposals at once (steps 5 and 9 share one lo
 
 from __future__ import annotations
 
+import math
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from functools import cached_property
 
+import numba
 import numpy as np
 import shapely
 from scipy.spatial import cKDTree
@@ -205,6 +207,55 @@ def _rect_distance(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     return np.where(boxes_intersect(a, b), 0.0, np.minimum(d[:k], d[k:]))
 
 
+@numba.njit(cache=True)
+def _nearest_leaders(ego_box, cand, corners):
+    """Per proposal b the nearest candidate agent: ego boxes (B, 4, 2), cand (B, A) bool, agent boxes (A, 4, 2)
+    -> (distance (B,), agent (B,), -1 if none). Distance as ``_rect_distance`` (0 when the boxes touch),
+    ties to the lowest agent index (the numpy version's stable sort)."""
+    nb, na = cand.shape
+    best = np.full(nb, np.inf)
+    agent = np.full(nb, -1, np.int64)
+    for b in range(nb):
+        for a in range(na):
+            if not cand[b, a]:
+                continue
+            d = _box_distance(ego_box[b], corners[a])
+            if d < best[b]:
+                best[b], agent[b] = d, a
+    return best, agent
+
+
+@numba.njit(cache=True)
+def _box_distance(p, q):
+    """Distance between rectangles p, q (4, 2): 0 if they overlap or touch (SAT), else the vertex-edge minimum."""
+    apart = False
+    for axis_box in range(2):
+        r = p if axis_box == 0 else q
+        for e in range(2):
+            ax, ay = r[e + 1, 0] - r[e, 0], r[e + 1, 1] - r[e, 1]
+            pmin, pmax, qmin, qmax = np.inf, -np.inf, np.inf, -np.inf
+            for i in range(4):
+                u = ax * p[i, 0] + ay * p[i, 1]
+                w = ax * q[i, 0] + ay * q[i, 1]
+                pmin, pmax, qmin, qmax = min(pmin, u), max(pmax, u), min(qmin, w), max(qmax, w)
+            if pmax < qmin or qmax < pmin:
+                apart = True
+    if not apart:
+        return 0.0
+    best = np.inf
+    for side in range(2):
+        v, e = (p, q) if side == 0 else (q, p)
+        for j in range(4):
+            x0, y0 = e[j, 0], e[j, 1]
+            bx, by = e[(j + 1) % 4, 0] - x0, e[(j + 1) % 4, 1] - y0
+            den = max(bx * bx + by * by, 1e-12)
+            for i in range(4):
+                px, py = v[i, 0] - x0, v[i, 1] - y0
+                u = min(max((px * bx + py * by) / den, 0.0), 1.0)
+                best = min(best, math.hypot(px - u * bx, py - u * by))
+    return best
+
+
 def idm_unroll(
     paths: Sequence[Path],
     path_index: np.ndarray,
@@ -274,27 +325,26 @@ def idm_unroll(
     lengths = np.array([paths[p].length for p in path_index])
     offset = base[path_index]
 
-    def poses_at(s_now):  # (B, 3) clipped to [1e-5, length] (spec §1.2)
-        q = np.clip(s_now, 1e-5, lengths) + offset
+    def poses_at(s_now):  # (B,) or (B * (steps + 1),) proposal-major -> (..., 3), clipped to [1e-5, length] (§1.2)
+        reps = len(s_now) // b
+        q = np.clip(s_now, 1e-5, np.repeat(lengths, reps)) + np.repeat(offset, reps)
         return np.stack([np.interp(q, table_s, table[:, j]) for j in range(3)], -1)
 
-    out = np.empty((b, steps + 1, 3))
-    pose = poses_at(s)
-    out[:, 0] = pose
+    s_all = np.empty((steps + 1, b))  # arc length per step; poses are looked up once at the end
+    s_all[0] = s
     s_lead, v_lead, l_rear = lengths.copy(), np.zeros(b), np.full(b, spec.length / 2)
     for k in range(steps):
         if k % cfg.leader_update_steps == 0 and k < frames:
+            pose = poses_at(s)  # (B, 3) the ego now, for the leader search
             s_lead, v_lead, l_rear = lengths.copy(), np.zeros(b), np.full(b, spec.length / 2)
             centre = pose[:, :2] + spec.rear_axle_to_center * np.stack([np.cos(pose[:, 2]), np.sin(pose[:, 2])], -1)
             ego_box = box_corners(centre, pose[:, 2], spec.length, spec.width)  # (B, 4, 2)
             best = np.full(b, np.inf)
             cand = in_corridor[path_index, :, k] & (s_obj[path_index, :, k] > s[:, None])  # (B, A)
-            bi, ai = np.nonzero(cand)
-            if len(bi):
-                dist = _rect_distance(ego_box[bi], a_corners[ai, k])
-                order = np.lexsort((dist, bi))
-                first = order[np.unique(bi[order], return_index=True)[1]]
-                bi, ai, dist = bi[first], ai[first], dist[first]
+            if cand.any():
+                near, agent = _nearest_leaders(ego_box, cand, np.ascontiguousarray(a_corners[:, k]))
+                bi = np.flatnonzero(agent >= 0)
+                ai, dist = agent[bi], near[bi]
                 best[bi] = dist
                 speed = np.where(static[ai], 0.0, a_speed[ai, k] * np.cos(a_poses[ai, k, 2] - pose[bi, 2]))
                 s_lead[bi], v_lead[bi], l_rear[bi] = s[bi] + dist, speed, 0.0
@@ -311,9 +361,8 @@ def idm_unroll(
         acc = idm_accel(v, v_target, gap, v_lead, cfg.idm)
         s = s + DT * v  # forward Euler, no v >= 0 clamp (spec §1.2)
         v = v + DT * acc
-        pose = poses_at(s)
-        out[:, k + 1] = pose
-    return out
+        s_all[k + 1] = s
+    return poses_at(s_all.T.reshape(-1)).reshape(b, steps + 1, 3)
 
 
 # --------------------------------------------------------------------------------------------------
@@ -540,6 +589,8 @@ def refine(
     extra_names: Sequence[str] = (),
     observed: Forecast | None = None,
     observed_window: int = 40,
+    observed_weight: float | None = None,
+    plan_label: str = "plan",
 ) -> RefineResult:
     """Let a plan (T + 1, 3) compete with IDM variants of itself (and ``extra`` candidates) under the caller's score.
 
@@ -547,7 +598,8 @@ def refine(
     (score_against_futures, (C, E)). ``observed`` (a CV forecast of the observation) adds one more
     column: the PDM score over ``observed_window`` steps against the world as it is observed now, as
     PDM-Closed scores. ``aggregator`` maps the (C, E [+ 1]) totals to (C,) (default: mean, CoPlanner
-    passes its mean / min / CVaR). ``extra_paths`` (named ``extra_names``) add the same IDM speed
+    passes its mean / min / CVaR); with ``observed_weight`` w the aggregate is instead
+    w * observed + (1 - w) * aggregator(the E forecasts' totals). ``extra_paths`` (named ``extra_names``) add the same IDM speed
     variants along more paths, e.g. PDM-Closed's centreline paths (a hybrid refine); ``collided_ids``
     are ignored as leaders and in the collision score, as PDM does. The argmax wins; ties and gains
     <= ``cfg.min_gain`` keep the original plan (index 0). Variants' IDM sees the CV forecast of ``obs``.
@@ -555,6 +607,7 @@ def refine(
     if len(forecasts) == 0 and observed is None:
         raise ValueError("refine: need at least one forecast to score against")
     candidates, labels = refine_candidates(obs, plan_poses, None, cfg, extra_paths, extra_names, collided_ids)
+    labels = (plan_label,) + labels[1:]
     states = simulate_plans(obs.ego_state, candidates)
     columns, scores, seen = [], None, None
     if len(forecasts):
@@ -564,8 +617,13 @@ def refine(
         w = min(observed_window, states.shape[1] - 1)
         seen = score_candidates(states, observed, ctx, w, collided_ids, cfg.scorer)
         columns.append(seen.total[:, None])  # (C, 1)
-    totals = np.concatenate(columns, 1)  # (C, E [+ 1])
-    agg = np.asarray(totals.mean(-1) if aggregator is None else aggregator(totals), float)
+    reduce = (lambda s: s.mean(-1)) if aggregator is None else aggregator
+    if observed_weight is not None and observed is not None and scores is not None:
+        if not 0.0 <= observed_weight <= 1.0:
+            raise ValueError(f"refine: observed_weight must be in [0, 1], got {observed_weight}")
+        agg = observed_weight * seen.total + (1.0 - observed_weight) * np.asarray(reduce(scores.total), float)
+    else:
+        agg = np.asarray(reduce(np.concatenate(columns, 1)), float)  # over the (C, E [+ 1]) totals
     best = int(np.argmax(agg))
     if agg[best] <= agg[0] + cfg.min_gain:
         best = 0

@@ -504,6 +504,54 @@ def score_against_futures(
     return _assemble(ego, [_collisions(ego, f, collided, cfg) for f in forecasts], window, cfg, squeeze=False)
 
 
+def _ego_rows(ego: _Ego, rows: slice) -> _Ego:
+    """The candidates ``rows`` of a batched _Ego (every per-candidate array sliced on its first axis)."""
+    kw = {}
+    for f in fields(ego):
+        v = getattr(ego, f.name)
+        if isinstance(v, np.ndarray):
+            kw[f.name] = v[rows]
+        elif isinstance(v, dict):
+            kw[f.name] = {k: x[rows] for k, x in v.items()}
+        else:
+            kw[f.name] = v
+    return _Ego(**kw)
+
+
+def score_groups(
+    states: np.ndarray,
+    forecasts: Sequence[Sequence[Forecast]],
+    ctx: ScoringContext,
+    window: int | None = None,
+    collided_ids: Sequence[str] = (),
+    cfg: ScorerConfig = ScorerConfig(),
+) -> list[ScoreResult]:
+    """Score G groups of candidates (G, C, F, STATE_DIM), group g against its own futures ``forecasts[g]``.
+
+    Equals ``[score_against_futures(states[g], forecasts[g], ...) for g]`` (progress is normalised within
+    each group), with the forecast-independent ego part computed once for all G x C candidates.
+    """
+    states = np.asarray(states, float)
+    if states.ndim != 4 or len(forecasts) != states.shape[0]:
+        raise ValueError(
+            f"score_groups: states (G, C, F, D) and G forecast lists, got {states.shape}, {len(forecasts)}"
+        )
+    g, c = states.shape[:2]
+    flat, window = _check_states(states.reshape(g * c, *states.shape[2:]), window)
+    for group in forecasts:
+        if len(group) == 0:
+            raise ValueError("score_groups: every group needs at least one forecast")
+        for f in group:
+            _check_forecast(f, window + 1)
+    ego = _ego(flat, ctx, cfg)
+    collided = set(collided_ids)
+    out = []
+    for k, group in enumerate(forecasts):
+        sub = _ego_rows(ego, slice(k * c, (k + 1) * c))
+        out.append(_assemble(sub, [_collisions(sub, f, collided, cfg) for f in group], window, cfg, squeeze=False))
+    return out
+
+
 def window_frames(horizon_s: float) -> int:
     """Window index for a horizon in seconds (e.g. t_b = 4 s -> 40)."""
     return int(round(horizon_s / DT))

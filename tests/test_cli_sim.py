@@ -43,6 +43,11 @@ def test_simulate_json_schema():
         (["simulate", "scenarios/merge.json", "--planner", "coplanner", "--strategy", "zig"], "strategy: 'zig'"),
         (["simulate", "missing.json"], "missing.json: file not found"),
         (["benchmark", "--split", "nowhere"], "--split: 'nowhere' is neither"),
+        (["benchmark", "--split", "train"], "--split train: give --limit or --per-family"),
+        (
+            ["simulate", "scenarios/merge.json", "--planner", "coplanner-refine", "--refine-observed-weight", "2"],
+            "refine_observed_weight: 2.0 is outside its valid range 0..1",
+        ),
         (
             ["evaluate-model", "--checkpoint", "nowhere", "--scenes", "2"],
             "G_shared.safetensors: checkpoint file not found",

@@ -5,7 +5,7 @@ import pytest
 
 from core import bicycle, lqr
 from core.datatypes import STATE_DIM, StateIndex
-from core.tracking import simulate_plans
+from core.tracking import simulate_plans, simulate_plans_reference
 
 
 def _state(x=0.0, y=0.0, heading=0.0, v=0.0, accel=0.0, steering=0.0):
@@ -136,3 +136,24 @@ def test_moment_form_matches_the_explicit_lateral_model():
         got = lqr._lateral_from_moments(v0, accel, ref.moments[:, i], 10, lqr.LQRConfig())
         for e, g in zip(expected, got):
             np.testing.assert_allclose(g, e, rtol=1e-9, atol=1e-12)
+
+
+def test_compiled_tracker_equals_the_numpy_reference():
+    # random curvy references from random states, including a stop (the stopping controller) and
+    # headings around +-pi (angle wrapping): the kernel must reproduce lqr.commands + bicycle.propagate
+    rng = np.random.default_rng(3)
+    t = np.arange(81) * 0.1
+    v = np.r_[rng.uniform(0.0, 18.0, 11), 0.0][:, None]
+    h0 = np.r_[rng.uniform(-np.pi, np.pi, 11), np.pi - 0.01][:, None]
+    k = rng.uniform(-0.08, 0.08, (12, 1))
+    h = h0 + k * v * t
+    plans = np.stack([np.cumsum(v * np.cos(h) * 0.1, 1), np.cumsum(v * np.sin(h) * 0.1, 1), h], -1)
+    starts = np.stack([_state(y=rng.uniform(-1, 1), heading=float(h0[i, 0]) + rng.uniform(-0.2, 0.2),
+                              v=rng.uniform(0, 15), accel=rng.uniform(-2, 2), steering=rng.uniform(-0.1, 0.1))
+                       for i in range(12)])  # fmt: skip
+    starts[-1, StateIndex.VX] = 0.1  # standing still on a standing reference
+    fast, ref = simulate_plans(starts, plans), simulate_plans_reference(starts, plans)
+    assert fast.shape == ref.shape == (12, 81, STATE_DIM)
+    np.testing.assert_allclose(fast, ref, rtol=0, atol=1e-9)
+    short = simulate_plans(starts, plans, steps=30)
+    np.testing.assert_allclose(short, ref[:, :31], rtol=0, atol=1e-9)

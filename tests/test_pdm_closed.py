@@ -147,6 +147,24 @@ def test_observed_future_vetoes_a_plan_that_hits_a_car_the_generated_futures_mis
     )
 
 
+def test_observed_weight_mixes_the_observed_score_with_the_aggregate_of_the_generated_futures():
+    road = two_lane_road()
+    seen = observation(road, ego_state(v=10.0), [("car", AgentType.VEHICLE, 45.0, 0.0, 0.0, 0.0)])
+    blind = [Forecast.constant_velocity(observation(road, ego_state(v=10.0), []), 81)] * 2
+    ctx = ScoringContext.from_observation(seen, centerline())
+    observed = Forecast.constant_velocity(seen, 81)
+    for w in (0.0, 0.3, 1.0):
+        out = refine(seen, _plan_at(10.0), blind, ctx, window=80, observed=observed, observed_weight=w,
+                     aggregator=lambda s: s.min(-1))  # fmt: skip
+        want = w * out.observed_scores.total + (1 - w) * out.scores.total.min(1)
+        np.testing.assert_allclose(out.aggregate, want)
+        assert out.chosen == int(np.argmax(want)) or want[out.chosen] == want[0]
+    # w = 1 is PDM-Closed's view: only the observed world counts, so the plan into the car loses
+    assert out.observed_scores.no_collision[out.chosen] == 1.0 and out.improved
+    with pytest.raises(ValueError, match="observed_weight"):
+        refine(seen, _plan_at(10.0), blind, ctx, window=80, observed=observed, observed_weight=2.0)
+
+
 def test_refine_rejects_bad_plans():
     obs = observation(two_lane_road(), ego_state(v=10.0), [])
     ctx = ScoringContext.from_observation(obs, centerline())

@@ -11,7 +11,15 @@ from core.comfort import comfort_checks
 from core.datatypes import DT, AgentType, StateIndex
 from core.forecast import Forecast, ForecastConfig
 from core.geometry import box_corners
-from core.scorer import NAMES, ScorerConfig, ScoringContext, score_against_futures, score_candidates, window_frames
+from core.scorer import (
+    NAMES,
+    ScorerConfig,
+    ScoringContext,
+    score_against_futures,
+    score_candidates,
+    score_groups,
+    window_frames,
+)
 from tests.roads import centerline, ego_state, observation, straight_states, two_lane_road
 
 F = 41  # 4 s candidates
@@ -177,6 +185,24 @@ def test_against_futures_matches_single_calls():
         single = score_candidates(states, f, ctx)
         np.testing.assert_allclose(joint.total[:, e], single.total)
         np.testing.assert_array_equal(joint.collision_step[:, e], single.collision_step)
+
+
+def test_groups_match_per_group_calls():
+    agents = [("a", AgentType.VEHICLE, 30.0, 0.0, 0.0, 0.0), ("b", AgentType.VEHICLE, 25.0, 3.5, 0.0, 3.0)]
+    obs, ctx, cv = setup(agents)
+    shifted = Forecast.with_explicit(obs, ["a"], cv.poses[:1] + [60.0, 0.0, 0.0], F)
+    groups = np.stack(
+        [np.stack([const(10.0), const(6.0)]), np.stack([const(3.0, y=3.5), const(12.0)])]
+    )  # (G=2, C=2, F, D): progress is normalised within a group, so the groups must not mix
+    futures = [[cv, shifted], [shifted]]
+    out = score_groups(groups, futures, ctx, window=30)
+    assert [r.total.shape for r in out] == [(2, 2), (2, 1)]
+    for g in range(2):
+        want = score_against_futures(groups[g], futures[g], ctx, window=30)
+        for name in ("total", "progress", "no_collision", "ttc", "drivable", "collision_step"):
+            np.testing.assert_array_equal(getattr(out[g], name), getattr(want, name), err_msg=name)
+    with pytest.raises(ValueError, match="at least one forecast"):
+        score_groups(groups, [[cv], []], ctx)
 
 
 def test_scores_are_bounded_and_best_progress_is_one():
