@@ -56,6 +56,8 @@ class CoPlannerConfig:
     refine_offsets: tuple[float, ...] = (0.0,)
     # Hybrid refine (PDM-Hybrid style): PDM-Closed's 15 route-centreline IDM proposals compete too ...
     refine_centerline: bool = True
+    # [m] lateral offsets of those centreline paths (PDM-Closed's are 0, -1, +1 m)
+    refine_centerline_offsets: tuple[float, ...] = (0.0, -1.0, 1.0)
     # ... and every candidate is also scored against the observed world (CV forecast, PDM-Closed's 4 s
     # window) as one more future beside the group's generated futures.
     refine_observed: bool = True
@@ -162,9 +164,14 @@ class CoPlanner:
         self._history = []
         self._pdm = None
         if self.cfg.refine and self.cfg.refine_centerline:
-            from .pdm_closed import PDMClosedPlanner
+            self._pdm = self._refine_pdm()
 
-            self._pdm = PDMClosedPlanner()
+    def _refine_pdm(self):
+        """The per-episode PDM-Closed whose centreline paths and collided tokens the hybrid refine uses."""
+        from .pdm_closed import PDMClosedConfig, PDMClosedPlanner, ProposalConfig
+
+        offsets = tuple(float(x) for x in self.cfg.refine_centerline_offsets)
+        return PDMClosedPlanner(PDMClosedConfig(proposals=ProposalConfig(lateral_offsets=offsets)))
 
     # ------------------------------------------------------------------ helpers
     def _explicit_forecast(self, obs: Observation, poses: np.ndarray, feats) -> Forecast:
@@ -354,7 +361,7 @@ class CoPlanner:
         default, PDM-Closed's centreline proposals), scored against the group's futures (and the
         observed world). futures: the group's Forecasts (None: single stage). ``brake``: the plan is the
         emergency stop and only the observed world scores."""
-        from .pdm_closed import PDMClosedPlanner, ProposalConfig, RefineConfig, refine
+        from .pdm_closed import ProposalConfig, RefineConfig, refine
 
         cfg = self.cfg
         observed = None
@@ -369,7 +376,7 @@ class CoPlanner:
         paths, names, collided = [], (), ()
         if cfg.refine_centerline:
             if getattr(self, "_pdm", None) is None:
-                self._pdm = PDMClosedPlanner()
+                self._pdm = self._refine_pdm()
             paths, names = self._pdm.refine_paths(obs)
             collided = self._pdm.collided_ids
         result = refine(
@@ -387,7 +394,7 @@ class CoPlanner:
             plan_label="emergency brake" if brake else "plan",
             observed_weight=None if cfg.refine_observed_weight is None else float(cfg.refine_observed_weight),
         )
-        return result.states[result.chosen, :, :3].copy(), result
+        return result.candidates[result.chosen].copy(), result
 
     def _brake(self, obs, feats, anchors, prefilter, kept, timings, denoise, reason: str, sctx=None) -> PlanResult:
         """Emergency stop along the lane. With refine (and its observed-world score) on, the refine stage

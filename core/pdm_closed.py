@@ -460,7 +460,7 @@ class PDMClosedPlanner:
         ctx = ScoringContext.from_observation(obs, self._centerline)
         forecast = Forecast.constant_velocity(obs, self.cfg.output_steps + 1, self.cfg.forecast)
         self._collided |= touching_ids(obs, forecast, ctx)
-        return list(self._paths), tuple(f"centerline {d:+.0f} m" for d in self.cfg.proposals.lateral_offsets)
+        return list(self._paths), tuple(f"centerline {d:+g} m" for d in self.cfg.proposals.lateral_offsets)
 
     @property
     def collided_ids(self) -> tuple[str, ...]:

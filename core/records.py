@@ -44,7 +44,8 @@ class TickRecord:
     (strategy "regular": anchors are the [0, t_b] prefixes of all K x N samples, each its own anchor, and
     prefilter / kept have K x N rows; single-stage "diffusion": no anchors, branches (1, K x N, ...), one
     (K x N,) CV-forecast score)
-    chosen         (k, n) indices of the output plan, or None under emergency brake
+    chosen         (k, n) indices of the output plan, or None when no group was executable: an emergency
+                   brake, or (refine on) the refine's proposal that replaced it (``refined`` holds it)
     """
 
     config: dict[str, Any]

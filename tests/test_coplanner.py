@@ -87,7 +87,8 @@ def test_refine_output_is_its_chosen_candidate_and_includes_centreline_proposals
     ref = rec.refined
     k, n = rec.chosen
     np.testing.assert_allclose(ref.candidates[0], rec.candidates[k, n, :, :3])  # the CoPlanner plan competes first
-    np.testing.assert_allclose(res.trajectory, ref.states[ref.chosen, :, :3])
+    # the output is the chosen candidate itself (the reference its score was tracked from), not its tracked poses
+    np.testing.assert_allclose(res.trajectory, ref.candidates[ref.chosen])
     assert sum(label.startswith("centerline") for label in ref.labels) == 15
     assert ref.scores.total.shape == (len(ref.labels), 3) and ref.observed_scores.total.shape == (len(ref.labels),)
     both = np.concatenate([ref.scores.total, ref.observed_scores.total[:, None]], 1)
@@ -188,7 +189,7 @@ def test_refine_replaces_the_brake_when_a_proposal_is_executable(gen, monkeypatc
     assert not res.emergency_brake and not rec.emergency_brake
     assert rec.refined.labels[0] == "emergency brake" and rec.refined.chosen != 0
     assert "the refine replaced the brake" in rec.reason
-    np.testing.assert_allclose(res.trajectory, rec.refined.states[rec.refined.chosen, :, :3])
+    np.testing.assert_allclose(res.trajectory, rec.refined.candidates[rec.refined.chosen])
     assert res.trajectory[-1, 0] - res.trajectory[0, 0] > braked.trajectory[-1, 0] - braked.trajectory[0, 0] + 20.0
 
 
