@@ -28,7 +28,7 @@ def main() -> None:
     ap.add_argument("--strategy", default="pivot")
     ap.add_argument("--ticks", type=int, default=150)
     ap.add_argument(
-        "--threads", type=int, default=1, help="torch threads (1 was fastest on this 2-core CPU: 93 vs 104 ms per tick)"
+        "--threads", type=int, default=1, help="torch threads (default 1: what each benchmark worker uses)"
     )
     args = ap.parse_args()
     torch.set_num_threads(args.threads)
