@@ -27,9 +27,7 @@ def main() -> None:
     ap.add_argument("--scenario", default=str(ROOT / "scenarios" / "merge.json"))
     ap.add_argument("--strategy", default="pivot")
     ap.add_argument("--ticks", type=int, default=150)
-    ap.add_argument(
-        "--threads", type=int, default=1, help="torch threads (default 1: what each benchmark worker uses)"
-    )
+    ap.add_argument("--threads", type=int, default=1, help="torch threads (default 1: what each benchmark worker uses)")
     args = ap.parse_args()
     torch.set_num_threads(args.threads)
     gen = Generator.load()
