@@ -219,7 +219,9 @@ def _ticks_in_partial_file(path: Path) -> int:
 
 def test_sigint_leaves_a_readable_partial_recording(scenario, checkpoint, tmp_path):  # noqa: F811
     out = tmp_path / "sigint.rrd"
-    cmd = [sys.executable, "-m", "coplanner_viz", str(scenario), "--headless", "-K", "1", "-N", "1", "--steps", "2"]
+    # default knobs (K = N = 3, 10 steps, every denoising step logged): the 150-tick run lasts long
+    # enough that the interrupt lands mid-run (a tiny K = N = 1 run can finish before the first flush)
+    cmd = [sys.executable, "-m", "coplanner_viz", str(scenario), "--headless"]
     cmd += ["--checkpoint", checkpoint, "--save", str(out)]
     proc = subprocess.Popen(
         cmd, cwd=REPO, env=_env(tmp_path), stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True
