@@ -219,16 +219,17 @@ def _ticks_in_partial_file(path: Path) -> int:
 
 def test_sigint_leaves_a_readable_partial_recording(scenario, checkpoint, tmp_path):  # noqa: F811
     out = tmp_path / "sigint.rrd"
-    # default knobs (K = N = 3, 10 steps, every denoising step logged): the 150-tick run lasts long
-    # enough that the interrupt lands mid-run (a tiny K = N = 1 run can finish before the first flush)
-    cmd = [sys.executable, "-m", "coplanner_viz", str(scenario), "--headless"]
+    # K = N = 2 with 4 steps: long enough that the interrupt lands mid-run (a K = N = 1, 2-step run can
+    # finish before the first flush), short enough to start quickly on a loaded machine
+    cmd = [sys.executable, "-m", "coplanner_viz", str(scenario), "--headless", "-K", "2", "-N", "2", "--steps", "4"]
     cmd += ["--checkpoint", checkpoint, "--save", str(out)]
     proc = subprocess.Popen(
         cmd, cwd=REPO, env=_env(tmp_path), stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True
     )
     t_end = time.monotonic() + 60
-    while time.monotonic() < t_end and _ticks_in_partial_file(out) < 2:
+    while time.monotonic() < t_end and proc.poll() is None and _ticks_in_partial_file(out) < 2:
         time.sleep(0.3)
+    assert proc.poll() is None, "the run ended before it could be interrupted"
     proc.send_signal(signal.SIGINT)
     _, err = proc.communicate(timeout=30)
     assert proc.returncode == 130, err
