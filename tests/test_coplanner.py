@@ -108,16 +108,19 @@ def test_identical_seeds_give_identical_plans(gen):
     assert not np.allclose(a, c)
 
 
-def test_emergency_brake_when_every_segment_collides(gen):
-    # stopped cars 0.5 m ahead of the bumper (10 m/s) across the road: no anchor can avoid an at-fault hit
+def _wall_scene():
+    """Stopped cars 0.5 m ahead of the bumper (10 m/s) across the road: nothing can avoid an at-fault hit."""
     scene = _scene()
     x_wall = -20.0 + 2.0 * 10.0 + 2.588 + 0.5 + 2.4
     walls = tuple(
         Agent(f"car{i}", AgentType.VEHICLE, 4.8, 2.0, const_track(x_wall, y, 0.0, scene.num_frames))
         for i, y in enumerate((-1.2, 1.2, 3.6, 6.0))
     )
-    scene = replace(scene, agents=walls)
-    _, res = _plan(gen, scene)
+    return replace(scene, agents=walls)
+
+
+def test_emergency_brake_when_every_segment_collides(gen):
+    _, res = _plan(gen, _wall_scene())
     rec = res.info["record"]
     assert res.emergency_brake and rec.emergency_brake
     assert "scores 0" in rec.reason
@@ -194,13 +197,7 @@ def test_refine_replaces_the_brake_when_a_proposal_is_executable(gen, monkeypatc
 
 
 def test_refine_keeps_the_brake_when_every_proposal_collides(gen):
-    scene = _scene()
-    x_wall = -20.0 + 2.0 * 10.0 + 2.588 + 0.5 + 2.4
-    walls = tuple(
-        Agent(f"car{i}", AgentType.VEHICLE, 4.8, 2.0, const_track(x_wall, y, 0.0, scene.num_frames))
-        for i, y in enumerate((-1.2, 1.2, 3.6, 6.0))
-    )
-    _, res = _plan(gen, replace(scene, agents=walls), refine=True)
+    _, res = _plan(gen, _wall_scene(), refine=True)
     rec = res.info["record"]
     assert res.emergency_brake and rec.refined is not None and rec.refined.chosen == 0
     assert "scores 0" in rec.reason and "replaced" not in rec.reason
