@@ -11,7 +11,6 @@ import signal
 import subprocess
 import sys
 import time
-import warnings
 from pathlib import Path
 
 import numpy as np
@@ -204,19 +203,6 @@ def test_decision_log_and_recording_name(recording):
     assert f"pivot K{K} N{N} seed0 tb{TB:g} S{STEPS}" in props
 
 
-def _ticks_in_partial_file(path: Path) -> int:
-    """Ticks of the ego box already in a file that is still being written (no footer yet)."""
-    if not path.exists():
-        return 0
-    try:
-        with warnings.catch_warnings():
-            warnings.simplefilter("ignore")  # "no footer yet" is the point
-            chunks = list(rr.chunk.RrdReader(str(path)).stream().to_chunks())
-        return sum(c.to_record_batch().num_rows for c in chunks if c.entity_path == "/" + E.EGO_BOX)
-    except Exception:
-        return 0
-
-
 def test_sigint_leaves_a_readable_partial_recording(scenario, checkpoint, tmp_path):  # noqa: F811
     out = tmp_path / "sigint.rrd"
     # K = N = 2 with 4 steps: long enough that the interrupt lands mid-run (a K = N = 1, 2-step run can
@@ -227,8 +213,10 @@ def test_sigint_leaves_a_readable_partial_recording(scenario, checkpoint, tmp_pa
         cmd, cwd=REPO, env=_env(tmp_path), stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True
     )
     t_end = time.monotonic() + 60
-    while time.monotonic() < t_end and proc.poll() is None and _ticks_in_partial_file(out) < 2:
-        time.sleep(0.3)
+    # interrupt once the recording has a few ticks in it (~1 MB of the ~14 MB run): by size, because
+    # re-parsing the growing file for ticks on every poll can lag behind a fast run
+    while time.monotonic() < t_end and proc.poll() is None and (not out.exists() or out.stat().st_size < 1_000_000):
+        time.sleep(0.05)
     assert proc.poll() is None, "the run ended before it could be interrupted"
     proc.send_signal(signal.SIGINT)
     _, err = proc.communicate(timeout=30)
