@@ -606,6 +606,8 @@ def refine(
     """
     if len(forecasts) == 0 and observed is None:
         raise ValueError("refine: need at least one forecast to score against")
+    if observed_weight is not None and not 0.0 <= observed_weight <= 1.0:
+        raise ValueError(f"refine: observed_weight must be in [0, 1], got {observed_weight}")
     candidates, labels = refine_candidates(obs, plan_poses, None, cfg, extra_paths, extra_names, collided_ids)
     labels = (plan_label,) + labels[1:]
     states = simulate_plans(obs.ego_state, candidates)
@@ -619,8 +621,6 @@ def refine(
         columns.append(seen.total[:, None])  # (C, 1)
     reduce = (lambda s: s.mean(-1)) if aggregator is None else aggregator
     if observed_weight is not None and observed is not None and scores is not None:
-        if not 0.0 <= observed_weight <= 1.0:
-            raise ValueError(f"refine: observed_weight must be in [0, 1], got {observed_weight}")
         agg = observed_weight * seen.total + (1.0 - observed_weight) * np.asarray(reduce(scores.total), float)
     else:
         agg = np.asarray(reduce(np.concatenate(columns, 1)), float)  # over the (C, E [+ 1]) totals

@@ -496,12 +496,8 @@ def score_against_futures(
     """
     if len(forecasts) == 0:
         raise ValueError("score_against_futures: need at least one forecast")
-    states, window = _check_states(states, window)
-    for f in forecasts:
-        _check_forecast(f, window + 1)
-    ego = _ego(states, ctx, cfg)
-    collided = set(collided_ids)
-    return _assemble(ego, [_collisions(ego, f, collided, cfg) for f in forecasts], window, cfg, squeeze=False)
+    states, window = _check_states(states, window)  # the one-candidate-set messages
+    return score_groups(states[None], [forecasts], ctx, window, collided_ids, cfg)[0]
 
 
 def _ego_rows(ego: _Ego, rows: slice) -> _Ego:

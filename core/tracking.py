@@ -8,12 +8,34 @@ the per-step loop runs in a numba kernel (``_track``): the same arithmetic as ``
 from __future__ import annotations
 
 import math
+from functools import lru_cache
 
 import numba
 import numpy as np
 
 from . import bicycle, lqr
 from .datatypes import STATE_DIM, StateIndex
+
+
+def _setup(initial_state, plans, steps, lqr_cfg):
+    """Validated plans -> (initial states (B, STATE_DIM), fitted references, steps)."""
+    plans = np.asarray(plans, float)
+    if plans.ndim != 3 or plans.shape[-1] != 3:
+        raise ValueError(f"plans must have shape (B, M, 3), got {plans.shape}")
+    if not np.isfinite(plans).all():
+        raise ValueError("plans contain NaN or infinite poses")
+    b, m, _ = plans.shape
+    state = np.broadcast_to(np.asarray(initial_state, float), (b, STATE_DIM)).copy()
+    return state, lqr.fit_profiles(plans, lqr_cfg), m - 1 if steps is None else steps
+
+
+@lru_cache(maxsize=8)
+def _kernel_constants(c: lqr.LQRConfig, bc: bicycle.BicycleConfig) -> tuple[np.ndarray, np.ndarray]:
+    """The kernel's power sums and controller / vehicle constants (built once per configuration)."""
+    params = [c.horizon, c.dt, c.q_longitudinal, c.r_longitudinal, *c.q_lateral, c.r_lateral, c.stopping_gain]
+    params += [c.stopping_velocity, c.wheelbase, bc.wheelbase, bc.max_steering, bc.accel_time_constant]
+    params += [bc.steering_time_constant, bc.dt]
+    return np.array(lqr._power_sums(c.horizon)), np.array(params, float)
 
 
 def simulate_plans(
@@ -28,44 +50,11 @@ def simulate_plans(
     initial_state (STATE_DIM,) or (B, STATE_DIM); plans (B, M, 3) rear-axle poses at DT whose index 0 is
     now. Returns states (B, steps + 1, STATE_DIM), row 0 the initial state; steps defaults to M - 1.
     """
-    plans = np.asarray(plans, float)
-    if plans.ndim != 3 or plans.shape[-1] != 3:
-        raise ValueError(f"plans must have shape (B, M, 3), got {plans.shape}")
-    if not np.isfinite(plans).all():
-        raise ValueError("plans contain NaN or infinite poses")
-    b, m, _ = plans.shape
-    steps = m - 1 if steps is None else steps
-    state = np.ascontiguousarray(np.broadcast_to(np.asarray(initial_state, float), (b, STATE_DIM)))
-    ref = lqr.fit_profiles(plans, lqr_cfg)
-    out = np.empty((b, steps + 1, STATE_DIM))
-    c, bc = lqr_cfg, bicycle_cfg
-    _track(
-        state,
-        np.ascontiguousarray(ref.poses),
-        np.ascontiguousarray(ref.velocity),
-        np.ascontiguousarray(ref.moments),
-        out,
-        np.array(lqr._power_sums(c.horizon)),
-        np.array(
-            [
-                c.horizon,
-                c.dt,
-                c.q_longitudinal,
-                c.r_longitudinal,
-                *c.q_lateral,
-                c.r_lateral,
-                c.stopping_gain,
-                c.stopping_velocity,
-                c.wheelbase,
-                bc.wheelbase,
-                bc.max_steering,
-                bc.accel_time_constant,
-                bc.steering_time_constant,
-                bc.dt,
-            ],
-            float,
-        ),
-    )
+    state, ref, steps = _setup(initial_state, plans, steps, lqr_cfg)
+    out = np.empty((len(state), steps + 1, STATE_DIM))
+    power_sums, params = _kernel_constants(lqr_cfg, bicycle_cfg)
+    poses, velocity, moments = (np.ascontiguousarray(x) for x in (ref.poses, ref.velocity, ref.moments))
+    _track(state, poses, velocity, moments, out, power_sums, params)
     return out
 
 
@@ -77,12 +66,8 @@ def simulate_plans_reference(
     bicycle_cfg: bicycle.BicycleConfig = bicycle.BicycleConfig(),
 ) -> np.ndarray:
     """``simulate_plans`` written with the vectorised numpy ``lqr.commands`` / ``bicycle.propagate`` per step."""
-    plans = np.asarray(plans, float)
-    b, m, _ = plans.shape
-    steps = m - 1 if steps is None else steps
-    state = np.broadcast_to(np.asarray(initial_state, float), (b, STATE_DIM)).copy()
-    ref = lqr.fit_profiles(plans, lqr_cfg)
-    out = np.empty((b, steps + 1, STATE_DIM))
+    state, ref, steps = _setup(initial_state, plans, steps, lqr_cfg)
+    out = np.empty((len(state), steps + 1, STATE_DIM))
     out[:, 0] = state
     for k in range(steps):
         accel, steer_rate = lqr.commands(state, ref, k, lqr_cfg)

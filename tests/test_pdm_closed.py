@@ -197,3 +197,23 @@ def test_rect_distance_matches_shapely():
     ref = shapely.distance(shapely.polygons(a), shapely.polygons(b))
     assert (ref == 0).any() and (ref > 0).any()
     np.testing.assert_allclose(_rect_distance(a, b), ref, atol=1e-9)
+
+
+def test_leader_kernel_distance_matches_the_numpy_rectangle_distance():
+    from core.geometry import box_corners
+    from core.pdm_closed import _box_distance, _nearest_leaders, _rect_distance
+
+    rng = np.random.default_rng(5)
+    n = 400
+    a = box_corners(rng.uniform(-6, 6, (n, 2)), rng.uniform(-np.pi, np.pi, n), 4.8, 2.0)
+    b = box_corners(rng.uniform(-6, 6, (n, 2)), rng.uniform(-np.pi, np.pi, n), rng.uniform(0.5, 5, n), 1.8)
+    want = _rect_distance(a, b)
+    got = np.array([_box_distance(a[i], b[i]) for i in range(n)])
+    np.testing.assert_allclose(got, want, atol=1e-9)
+    assert (want == 0).any() and (want > 0).any()  # both overlapping and separate pairs
+    cand = rng.random((n // 40, n)) < 0.3
+    near, agent = _nearest_leaders(a[: n // 40], cand, b)
+    for i in range(n // 40):
+        d = _rect_distance(np.repeat(a[i : i + 1], n, 0), b)
+        d[~cand[i]] = np.inf
+        assert agent[i] == int(np.argmin(d)) and near[i] == pytest.approx(d.min(), abs=1e-9)
