@@ -203,6 +203,14 @@ def run_job(job: Job) -> dict:
 
 
 MODEL_PLANNERS = ("diffusion", "coplanner", "coplanner-refine")
+# relative wall time of one episode (this machine, 2026-12-15), only used to order the jobs
+EPISODE_COST = {"coplanner-refine": 12.0, "coplanner": 9.0, "diffusion": 6.0, "pdm-closed": 2.0, "idm": 0.6}
+
+
+def _episode_cost(job: Job) -> float:
+    """Expected relative wall time of a job (a refine knob adds the refine's share), for the job order."""
+    refine = str(dict(job.knobs).get("refine", "")).lower() in ("true", "1")
+    return EPISODE_COST.get(job.planner, 0.2) + (3.0 if refine and job.planner != "coplanner-refine" else 0.0)
 
 
 def _weights(job: Job) -> str | None:
@@ -310,6 +318,9 @@ def cmd_benchmark(args: argparse.Namespace) -> int:
         for mode in modes
         for item in items
     ]
+    # longest episodes first (greedy LPT), so that the workers finish together instead of one idling while
+    # the other runs the last, slowest planner's episodes; results are sorted when written
+    jobs.sort(key=lambda j: -_episode_cost(j))
     print(
         f"benchmark: {len(items)} scenarios x {len(columns)} planners x {len(modes)} modes = {len(jobs)} episodes "
         f"-> {out}"
@@ -433,9 +444,11 @@ def _plot(summary: dict, labels: list[str], modes: list[str], path: Path) -> Non
         ax.bar_label(bars, fmt="%.1f", fontsize=7)
     ax.set_xticks(x + width * (len(modes) - 1) / 2, labels, rotation=20, ha="right")
     ax.set_ylabel("closed-loop score (x100)")
-    ax.set_ylim(0, 100)
-    ax.legend()
-    ax.set_title("CLS per planner and mode")
+    ax.set_ylim(0, 112)  # headroom for the bar labels
+    ax.set_yticks(range(0, 101, 20))
+    # the legend sits above the axes, where no bar (CLS <= 100) can be under it
+    ax.legend(loc="lower right", bbox_to_anchor=(1.0, 1.0), ncol=len(modes), frameon=False, fontsize=8)
+    ax.set_title("CLS per planner and mode", loc="left")
     fig.tight_layout()
     fig.savefig(path, dpi=110)
     plt.close(fig)

@@ -1,7 +1,8 @@
-"""Angles, frames, oriented boxes and polyline projection (numpy, vectorised)."""
+"""Angles, frames, oriented boxes and polyline projection (numpy, vectorised; the projection scan compiled)."""
 
 from __future__ import annotations
 
+import numba
 import numpy as np
 
 
@@ -97,29 +98,46 @@ def project_to_polyline(points: np.ndarray, polyline: np.ndarray) -> tuple[np.nd
     """Arc length s (M,) and signed lateral offset d (M,) (left positive) of points (M, 2).
 
     Points before the start or past the end project onto the extended end segments, so s can be
-    negative or exceed the length (useful for progress along a route).
+    negative or exceed the length (useful for progress along a route). The nearest segment (ties to
+    the lowest index) is found by a compiled scan over all segments: exact, O(M P) without the
+    (M, P, 2) temporaries (the scorer projects every candidate on a ~600-point route each tick).
     """
-    points = np.atleast_2d(np.asarray(points, float))
-    a, b = polyline[:-1], polyline[1:]  # (P-1, 2)
-    ab = b - a
-    seg_len2 = np.maximum((ab**2).sum(-1), 1e-12)
-    ap = points[:, None, :] - a[None]  # (M, P-1, 2)
-    u = (ap * ab[None]).sum(-1) / seg_len2  # (M, P-1)
-    lo = np.zeros_like(u)
-    hi = np.ones_like(u)
-    lo[:, 0] = -np.inf
-    hi[:, -1] = np.inf
-    uc = np.clip(u, lo, hi)
-    foot = a[None] + uc[..., None] * ab[None]
-    dist2 = ((points[:, None, :] - foot) ** 2).sum(-1)
-    k = np.argmin(dist2, axis=1)
-    rows = np.arange(len(points))
-    cum = arc_length(polyline)
-    seg_len = np.sqrt(seg_len2)
-    s = cum[k] + uc[rows, k] * seg_len[k]
-    cross = ab[k, 0] * ap[rows, k, 1] - ab[k, 1] * ap[rows, k, 0]
-    d = cross / seg_len[k]
-    return s, d
+    points = np.ascontiguousarray(np.atleast_2d(np.asarray(points, float)))
+    polyline = np.ascontiguousarray(polyline, dtype=float)
+    if len(polyline) < 2:
+        raise ValueError(f"project_to_polyline: the polyline needs >= 2 points, got {len(polyline)}")
+    k, uc = _nearest_segment(points, polyline)  # (M,) segment index, clipped parameter
+    a, ab = polyline[k], polyline[k + 1] - polyline[k]  # (M, 2)
+    ap = points - a
+    seg_len = np.sqrt(np.maximum((ab**2).sum(-1), 1e-12))
+    s = arc_length(polyline)[k] + uc * seg_len
+    cross = ab[:, 0] * ap[:, 1] - ab[:, 1] * ap[:, 0]
+    return s, cross / seg_len
+
+
+@numba.njit(cache=True)
+def _nearest_segment(points, polyline):
+    """Per point the segment with the smallest squared distance (first on ties) and its parameter u,
+    clipped to [0, 1] except below 0 on the first and above 1 on the last segment (extended ends)."""
+    m, n = len(points), len(polyline) - 1
+    best_k = np.zeros(m, np.int64)
+    best_u = np.zeros(m)
+    for i in range(m):
+        px, py = points[i, 0], points[i, 1]
+        best = np.inf
+        for j in range(n):
+            ax, ay = polyline[j, 0], polyline[j, 1]
+            bx, by = polyline[j + 1, 0] - ax, polyline[j + 1, 1] - ay
+            u = ((px - ax) * bx + (py - ay) * by) / max(bx * bx + by * by, 1e-12)
+            if j > 0:
+                u = max(u, 0.0)
+            if j < n - 1:
+                u = min(u, 1.0)
+            dx, dy = px - (ax + u * bx), py - (ay + u * by)
+            d2 = dx * dx + dy * dy
+            if d2 < best:
+                best, best_k[i], best_u[i] = d2, j, u
+    return best_k, best_u
 
 
 def offset_polyline(polyline: np.ndarray, offset: float) -> np.ndarray:

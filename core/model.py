@@ -49,8 +49,18 @@ MODEL_CONFIGS = {
 }
 
 
-def modulate(x: torch.Tensor, shift: torch.Tensor, scale: torch.Tensor) -> torch.Tensor:
-    return x * (1 + scale.unsqueeze(1)) + shift.unsqueeze(1)
+def modulate(x: torch.Tensor, shift: torch.Tensor, scale1: torch.Tensor) -> torch.Tensor:
+    """adaLN: x (B, A, C) * (1 + scale) + shift, with shift and scale1 = 1 + scale as (B or 1, 1, C)."""
+    return torch.addcmul(shift, x, scale1)
+
+
+def _as_modulation(chunks: tuple[torch.Tensor, ...]) -> tuple[torch.Tensor, ...]:
+    """adaLN chunks (B, C) in (shift, scale, gate) triples -> (B, 1, C) with 1 + scale (what ``modulate`` and
+    the gated residuals read), computed once per diffusion time instead of once per use."""
+    out = []
+    for i, x in enumerate(chunks):
+        out.append((x + 1.0 if i % 3 == 1 else x).unsqueeze(1))
+    return tuple(out)
 
 
 class Mlp(nn.Module):
@@ -180,13 +190,14 @@ class DiTBlock(nn.Module):
         self.mlp = Mlp(d, int(d * mlp_ratio), d)
         self.ada = nn.Sequential(nn.SiLU(), nn.Linear(d, 9 * d))
 
-    def forward(self, x, c, agent_mask, kv, ctx_mask):
-        """x (B, A, C), c (B, C), agent_mask (B or 1, A), kv cached context (Bc, h, N, c)."""
-        s1, b1, g1, s2, b2, g2, s3, b3, g3 = self.ada(c).chunk(9, dim=-1)  # 9 x (B, C)
+    def forward(self, x, mod, agent_mask, kv, ctx_mask):
+        """x (B, A, C), mod the 9 adaLN chunks of ``self.ada(c)`` as ``_as_modulation`` gives them,
+        agent_mask (B or 1, A), kv cached context (Bc, h, N, c)."""
+        s1, b1, g1, s2, b2, g2, s3, b3, g3 = mod  # 9 x (B or 1, 1, C): shift, 1 + scale, gate
         h = modulate(self.norm1(x), s1, b1)  # (B, A, C)
-        x = x + g1.unsqueeze(1) * self.attn(h, self.attn.project_kv(h), agent_mask)  # (B, A, C)
-        x = x + g2.unsqueeze(1) * self.cross(modulate(self.norm2(x), s2, b2), kv, ctx_mask)  # (B, A, C)
-        return x + g3.unsqueeze(1) * self.mlp(modulate(self.norm3(x), s3, b3))  # (B, A, C)
+        x = torch.addcmul(x, g1, self.attn(h, self.attn.project_kv(h), agent_mask))  # (B, A, C)
+        x = torch.addcmul(x, g2, self.cross(modulate(self.norm2(x), s2, b2), kv, ctx_mask))  # (B, A, C)
+        return torch.addcmul(x, g3, self.mlp(modulate(self.norm3(x), s3, b3)))  # (B, A, C)
 
 
 class FinalLayer(nn.Module):
@@ -196,9 +207,9 @@ class FinalLayer(nn.Module):
         self.ada = nn.Sequential(nn.SiLU(), nn.Linear(d, 2 * d))
         self.linear = nn.Linear(d, out)
 
-    def forward(self, x: torch.Tensor, c: torch.Tensor) -> torch.Tensor:
-        shift, scale = self.ada(c).chunk(2, dim=-1)  # (B, C) each
-        return self.linear(modulate(self.norm(x), shift, scale))  # (B, A, out)
+    def forward(self, x: torch.Tensor, mod: tuple[torch.Tensor, torch.Tensor]) -> torch.Tensor:
+        shift, scale1 = mod  # the 2 chunks of self.ada(c) as _as_modulation gives them, (B or 1, 1, C) each
+        return self.linear(modulate(self.norm(x), shift, scale1))  # (B, A, out)
 
 
 class TrajectoryDiT(nn.Module):
@@ -216,6 +227,8 @@ class TrajectoryDiT(nn.Module):
         self.blocks = nn.ModuleList([DiTBlock(d, cfg.heads, cfg.mlp_ratio) for _ in range(cfg.dit_blocks)])
         self.final = FinalLayer(d, T * D)
         self.initialize_weights()
+        self._cond_cache: dict[float, tuple] = {}
+        self._cond_version = -1
 
     def initialize_weights(self):
         def basic(m):
@@ -246,6 +259,30 @@ class TrajectoryDiT(nn.Module):
         kv = tuple(blk.cross.project_kv(tokens) for blk in self.blocks)
         return EncodedContext(tokens=tokens, mask=mask, agent_tokens=agent_tokens, kv=kv)
 
+    def time_conditioning(self, h: torch.Tensor) -> tuple:
+        """adaLN modulations for diffusion times h (B,): per block the 9 chunks of ``ada(c)``, then the final
+        layer's (shift, scale); c = t_embed(h). Each (B, 1, C), scales as 1 + scale (``_as_modulation``)."""
+        c = self.t_embed(h)  # (B, C)
+        blocks = tuple(_as_modulation(blk.ada(c).chunk(9, dim=-1)) for blk in self.blocks)
+        return blocks + (_as_modulation(self.final.ada(c).chunk(2, dim=-1)),)
+
+    def _conditioning(self, h: torch.Tensor) -> tuple:
+        """``time_conditioning``, cached at inference. A sampler's batch shares one time and its grid is the
+        same every tick, so the modulations are computed once per distinct time (on one row, broadcast over
+        the batch) and reused until a parameter changes (in-place updates bump ``_version``: EMA, training)."""
+        if torch.is_grad_enabled() or h.numel() == 0 or bool((h != h[0]).any()):
+            return self.time_conditioning(h)
+        version = sum(p._version for m in (self.t_embed, self.final.ada, *(b.ada for b in self.blocks))
+                      for p in m.parameters())  # fmt: skip
+        if version != self._cond_version:
+            self._cond_cache.clear()
+            self._cond_version = version
+        key = float(h[0])
+        cond = self._cond_cache.get(key)
+        if cond is None:
+            cond = self._cond_cache[key] = self.time_conditioning(h[:1])  # (1, C) chunks
+        return cond
+
     def forward(self, x, h, ctx: EncodedContext, agent_mask, known_mask=None, known_values=None):
         """Raw network output F (B, A, T, D).
 
@@ -269,10 +306,10 @@ class TrajectoryDiT(nn.Module):
             m_in = known_mask[:, None, :].expand(B, A, T)  # (B, A, T)
             inp = torch.cat([inp, kv_in, m_in], -1)  # (B, A, 2*T*D + T)
         tok = self.x_in(inp) + ctx.agent_tokens  # (B, A, C)
-        c = self.t_embed(h)  # (B, C)
-        for blk, kv in zip(self.blocks, ctx.kv):
-            tok = blk(tok, c, agent_mask, kv, ctx.mask)  # (B, A, C)
-        return self.final(tok, c).view(B, A, T, D)  # (B, A, T, D)
+        *mods, final = self._conditioning(h)  # per block 9 x (B or 1, 1, C); final 2 x (B or 1, 1, C)
+        for blk, kv, mod in zip(self.blocks, ctx.kv, mods):
+            tok = blk(tok, mod, agent_mask, kv, ctx.mask)  # (B, A, C)
+        return self.final(tok, final).view(B, A, T, D)  # (B, A, T, D)
 
     def denoise(self, x, h, ctx, agent_mask, schedule: VPSchedule, known_mask=None, known_values=None):
         """x0 estimate (B, A, T, D) = c_skip(h) x + c_out(h) F(c_in(h) x, h)."""

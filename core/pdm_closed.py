@@ -208,24 +208,6 @@ def _rect_distance(a: np.ndarray, b: np.ndarray) -> np.ndarray:
 
 
 @numba.njit(cache=True)
-def _nearest_leaders(ego_box, cand, corners):
-    """Per proposal b the nearest candidate agent: ego boxes (B, 4, 2), cand (B, A) bool, agent boxes (A, 4, 2)
-    -> (distance (B,), agent (B,), -1 if none). Distance as ``_rect_distance`` (0 when the boxes touch),
-    ties to the lowest agent index (the numpy version's stable sort)."""
-    nb, na = cand.shape
-    best = np.full(nb, np.inf)
-    agent = np.full(nb, -1, np.int64)
-    for b in range(nb):
-        for a in range(na):
-            if not cand[b, a]:
-                continue
-            d = _box_distance(ego_box[b], corners[a])
-            if d < best[b]:
-                best[b], agent[b] = d, a
-    return best, agent
-
-
-@numba.njit(cache=True)
 def _box_distance(p, q):
     """Distance between rectangles p, q (4, 2): 0 if they overlap or touch (SAT), else the vertex-edge minimum."""
     apart = False
@@ -267,6 +249,7 @@ def idm_unroll(
     obstacles: dict | None = None,
     ignore: Sequence[str] = (),
     cfg: ProposalConfig = ProposalConfig(),
+    compiled: bool = True,
 ) -> np.ndarray:
     """IDM speed profiles along paths: rear-axle poses (B, steps + 1, 3) at DT, row 0 at the ego's projection.
 
@@ -275,6 +258,7 @@ def idm_unroll(
     polygons, e.g. red-light connectors) that intersect the path's corridor, are not ignored and
     project ahead of the proposal's progress, the nearest by polygon distance from the ego footprint;
     its speed along the ego heading is the leader speed. Recomputed every ``cfg.leader_update_steps``.
+    The step loop is a numba kernel (``_idm_loop``); ``compiled=False`` runs the numpy + shapely reference.
     """
     b = len(path_index)
     s = np.empty(b)
@@ -321,48 +305,228 @@ def idm_unroll(
     # all paths in one monotone table: path p lives at arc lengths [base_p, base_p + length_p]
     base = np.concatenate([[0.0], np.cumsum([pa.length + 1.0 for pa in paths])[:-1]])
     table_s = np.concatenate([pa.s + base[p] for p, pa in enumerate(paths)])
-    table = np.concatenate([pa.poses for pa in paths])  # (sum P, 3)
+    table = np.ascontiguousarray(np.concatenate([pa.poses for pa in paths]).T)  # (3, sum P)
     lengths = np.array([paths[p].length for p in path_index])
     offset = base[path_index]
+    idm = cfg.idm
+    geometry = (
+        lengths, offset, table_s, table,
+        np.ascontiguousarray(in_corridor[path_index]), np.ascontiguousarray(s_obj[path_index]),  # (B, A, F)
+        np.ascontiguousarray(a_corners[:, :frames]), np.ascontiguousarray(a_speed[:, :frames]),
+        np.ascontiguousarray(a_poses[:, :frames, 2]), static,
+        np.ascontiguousarray(obs_in[path_index]), np.ascontiguousarray(obs_s[path_index]),  # (B, O)
+    )  # fmt: skip
+    params = (
+        steps, frames, cfg.leader_update_steps, spec.rear_axle_to_center, spec.length, spec.width,
+        idm.min_gap, idm.headway, idm.accel_max, idm.decel_max, idm.exponent,
+    )  # fmt: skip
+    if compiled:
+        s_all = _idm_loop(s, v, v_target, *geometry, *_polygon_rings(obs_geoms), *params)
+    else:
+        s_all = _idm_loop_reference(s, v, v_target, *geometry, obs_geoms, *params)
+    q = np.clip(s_all.T, 1e-5, lengths[:, None]) + offset[:, None]  # (B, steps + 1), clipped to [1e-5, length]
+    return np.stack([np.interp(q, table_s, table[j]) for j in range(3)], -1)  # (B, steps + 1, 3)
 
-    def poses_at(s_now):  # (B,) or (B * (steps + 1),) proposal-major -> (..., 3), clipped to [1e-5, length] (§1.2)
-        reps = len(s_now) // b
-        q = np.clip(s_now, 1e-5, np.repeat(lengths, reps)) + np.repeat(offset, reps)
-        return np.stack([np.interp(q, table_s, table[:, j]) for j in range(3)], -1)
 
-    s_all = np.empty((steps + 1, b))  # arc length per step; poses are looked up once at the end
+def _polygon_rings(geoms: Sequence) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Obstacle polygons as closed rings for the kernel: vertices (V, 2), ring starts (R + 1,) into them
+    (each ring repeats its first vertex last), and per obstacle its rings (O + 1,): obstacle o owns rings
+    rings[o] .. rings[o + 1] (exterior and holes, every part of a multi-polygon)."""
+    verts, starts, rings = [np.zeros((0, 2))], [0], [0]
+    for g in geoms:
+        for ring in shapely.get_rings(shapely.get_parts(g)):
+            xy = shapely.get_coordinates(ring)
+            verts.append(xy)
+            starts.append(starts[-1] + len(xy))
+        rings.append(len(starts) - 1)
+    return np.concatenate(verts), np.array(starts, np.int64), np.array(rings, np.int64)
+
+
+@numba.njit(cache=True)
+def _ego_box(px, py, h, rear_to_center, length, width, out):
+    """Corners (4, 2) of the ego box for a rear-axle pose, in ``box_corners``' order and arithmetic."""
+    c, s = math.cos(h), math.sin(h)
+    cx, cy = px + rear_to_center * c, py + rear_to_center * s
+    hl, hw = length / 2.0, width / 2.0
+    lx = (hl, -hl, -hl, hl)
+    ly = (hw, hw, -hw, -hw)
+    for i in range(4):
+        out[i, 0] = c * lx[i] - s * ly[i] + cx
+        out[i, 1] = s * lx[i] + c * ly[i] + cy
+
+
+@numba.njit(cache=True)
+def _inside_rings(x, y, verts, starts, r0, r1):
+    """Even-odd point-in-polygon over rings r0..r1 (exterior and holes)."""
+    inside = False
+    for r in range(r0, r1):
+        for j in range(starts[r], starts[r + 1] - 1):
+            x0, y0, x1, y1 = verts[j, 0], verts[j, 1], verts[j + 1, 0], verts[j + 1, 1]
+            if (y0 > y) != (y1 > y) and x < x0 + (y - y0) * (x1 - x0) / (y1 - y0):
+                inside = not inside
+    return inside
+
+
+@numba.njit(cache=True)
+def _segments_cross(ax, ay, bx, by, cx, cy, dx, dy):
+    """Whether segments ab and cd share a point (touching included)."""
+    d1 = (dx - cx) * (ay - cy) - (dy - cy) * (ax - cx)
+    d2 = (dx - cx) * (by - cy) - (dy - cy) * (bx - cx)
+    d3 = (bx - ax) * (cy - ay) - (by - ay) * (cx - ax)
+    d4 = (bx - ax) * (dy - ay) - (by - ay) * (dx - ax)
+    if ((d1 > 0 and d2 < 0) or (d1 < 0 and d2 > 0)) and ((d3 > 0 and d4 < 0) or (d3 < 0 and d4 > 0)):
+        return True
+    return (
+        (d1 == 0 and min(cx, dx) <= ax <= max(cx, dx) and min(cy, dy) <= ay <= max(cy, dy))
+        or (d2 == 0 and min(cx, dx) <= bx <= max(cx, dx) and min(cy, dy) <= by <= max(cy, dy))
+        or (d3 == 0 and min(ax, bx) <= cx <= max(ax, bx) and min(ay, by) <= cy <= max(ay, by))
+        or (d4 == 0 and min(ax, bx) <= dx <= max(ax, bx) and min(ay, by) <= dy <= max(ay, by))
+    )
+
+
+@numba.njit(cache=True)
+def _point_segment(px, py, x0, y0, x1, y1):
+    bx, by = x1 - x0, y1 - y0
+    u = min(max(((px - x0) * bx + (py - y0) * by) / max(bx * bx + by * by, 1e-12), 0.0), 1.0)
+    return math.hypot(px - x0 - u * bx, py - y0 - u * by)
+
+
+@numba.njit(cache=True)
+def _box_polygon_distance(box, verts, starts, r0, r1):
+    """shapely.distance(box polygon, polygon of rings r0..r1): 0 if they intersect, else the nearest
+    vertex-to-edge distance between the two boundaries (the minimum of two disjoint polygons is there)."""
+    for i in range(4):
+        if _inside_rings(box[i, 0], box[i, 1], verts, starts, r0, r1):
+            return 0.0
+    best = np.inf
+    for r in range(r0, r1):
+        for j in range(starts[r], starts[r + 1] - 1):
+            x0, y0, x1, y1 = verts[j, 0], verts[j, 1], verts[j + 1, 0], verts[j + 1, 1]
+            for i in range(4):
+                ax, ay, bx, by = box[i, 0], box[i, 1], box[(i + 1) % 4, 0], box[(i + 1) % 4, 1]
+                if _segments_cross(ax, ay, bx, by, x0, y0, x1, y1):
+                    return 0.0
+                best = min(best, _point_segment(ax, ay, x0, y0, x1, y1), _point_segment(x0, y0, ax, ay, bx, by))
+    # no corner inside the polygon and no crossing edges: they intersect only if the polygon lies in the box
+    if r1 > r0 and _inside_rings(verts[starts[r0], 0], verts[starts[r0], 1], _box_ring(box), _RING4, 0, 1):
+        return 0.0
+    return best
+
+
+_RING4 = np.array([0, 5], np.int64)
+
+
+@numba.njit(cache=True)
+def _box_ring(box):
+    ring = np.empty((5, 2))
+    ring[:4] = box
+    ring[4] = box[0]
+    return ring
+
+
+@numba.njit(cache=True)
+def _idm_loop(
+    s, v, v_target, lengths, offset, table_s, table, in_corr, s_obj, a_corners, a_speed, a_heading, static,
+    obs_in, obs_s, verts, starts, rings,
+    steps, frames, update, rear_to_center, length, width, s0, headway, a_max, b_max, delta,
+):  # fmt: skip
+    """The IDM unroll of ``idm_unroll`` for all B proposals: arc lengths (steps + 1, B).
+
+    Every ``update`` steps (while k < frames) the leader is re-searched: agents in the proposal's
+    corridor at frame k that project ahead of it, nearest by box distance (ties to the lowest index),
+    with their speed along the ego heading (0 for static objects); then obstacle polygons ahead in
+    the corridor, distance 0 when touching, at speed 0 if nearer. Forward Euler, no v >= 0 clamp."""
+    b = len(s)
+    num_a = in_corr.shape[1]
+    num_o = obs_in.shape[1]
+    s_all = np.empty((steps + 1, b))
+    s = s.copy()
+    v = v.copy()
     s_all[0] = s
-    s_lead, v_lead, l_rear = lengths.copy(), np.zeros(b), np.full(b, spec.length / 2)
+    s_lead = lengths.copy()
+    v_lead = np.zeros(b)
+    l_rear = np.full(b, length / 2.0)
+    box = np.empty((4, 2))
+    sqrt_ab = 2.0 * math.sqrt(a_max * b_max)
     for k in range(steps):
-        if k % cfg.leader_update_steps == 0 and k < frames:
-            pose = poses_at(s)  # (B, 3) the ego now, for the leader search
-            s_lead, v_lead, l_rear = lengths.copy(), np.zeros(b), np.full(b, spec.length / 2)
-            centre = pose[:, :2] + spec.rear_axle_to_center * np.stack([np.cos(pose[:, 2]), np.sin(pose[:, 2])], -1)
-            ego_box = box_corners(centre, pose[:, 2], spec.length, spec.width)  # (B, 4, 2)
+        if k % update == 0 and k < frames:
+            for i in range(b):
+                q = min(max(s[i], 1e-5), lengths[i]) + offset[i]
+                px = np.interp(q, table_s, table[0])
+                py = np.interp(q, table_s, table[1])
+                ph = np.interp(q, table_s, table[2])
+                _ego_box(px, py, ph, rear_to_center, length, width, box)
+                s_lead[i], v_lead[i], l_rear[i] = lengths[i], 0.0, length / 2.0
+                best = np.inf
+                agent = -1
+                for a in range(num_a):
+                    if in_corr[i, a, k] and s_obj[i, a, k] > s[i]:
+                        d = _box_distance(box, a_corners[a, k])
+                        if d < best:
+                            best, agent = d, a
+                if agent >= 0:
+                    speed = 0.0 if static[agent] else a_speed[agent, k] * math.cos(a_heading[agent, k] - ph)
+                    s_lead[i], v_lead[i], l_rear[i] = s[i] + best, speed, 0.0
+                for o in range(num_o):
+                    if obs_in[i, o] and obs_s[i, o] > s[i]:
+                        d = _box_polygon_distance(box, verts, starts, rings[o], rings[o + 1])
+                        if d < best:
+                            best = d
+                            s_lead[i], v_lead[i], l_rear[i] = s[i] + d, 0.0, 0.0
+        for i in range(b):  # idm.idm_accel, elementwise
+            vt = max(v_target[i], 1e-3)
+            s_star = s0 + v[i] * headway + v[i] * (v[i] - v_lead[i]) / sqrt_ab
+            gap = max(s_lead[i] - s[i] - l_rear[i], s0)
+            acc = min(max(a_max * (1.0 - (abs(v[i]) / vt) ** delta - (s_star / gap) ** 2), -b_max), a_max)
+            s[i] = s[i] + DT * v[i]
+            v[i] = v[i] + DT * acc
+        s_all[k + 1] = s
+    return s_all
+
+
+def _idm_loop_reference(
+    s, v, v_target, lengths, offset, table_s, table, in_corr, s_obj, a_corners, a_speed, a_heading, static,
+    obs_in, obs_s, obs_geoms,
+    steps, frames, update, rear_to_center, length, width, s0, headway, a_max, b_max, delta,
+):  # fmt: skip
+    """numpy + shapely version of ``_idm_loop`` (the spec's formulation, the kernel is tested against it)."""
+    b = len(s)
+    cfg = IDMConfig(min_gap=s0, headway=headway, accel_max=a_max, decel_max=b_max, exponent=delta)
+    s_all = np.empty((steps + 1, b))
+    s_all[0] = s
+    s_lead, v_lead, l_rear = lengths.copy(), np.zeros(b), np.full(b, length / 2)
+    for k in range(steps):
+        if k % update == 0 and k < frames:
+            q = np.clip(s, 1e-5, lengths) + offset
+            pose = np.stack([np.interp(q, table_s, table[j]) for j in range(3)], -1)  # (B, 3)
+            s_lead, v_lead, l_rear = lengths.copy(), np.zeros(b), np.full(b, length / 2)
+            centre = pose[:, :2] + rear_to_center * np.stack([np.cos(pose[:, 2]), np.sin(pose[:, 2])], -1)
+            ego_box = box_corners(centre, pose[:, 2], length, width)  # (B, 4, 2)
             best = np.full(b, np.inf)
-            cand = in_corridor[path_index, :, k] & (s_obj[path_index, :, k] > s[:, None])  # (B, A)
+            cand = in_corr[:, :, k] & (s_obj[:, :, k] > s[:, None])  # (B, A)
             if cand.any():
-                near, agent = _nearest_leaders(ego_box, cand, np.ascontiguousarray(a_corners[:, k]))
-                bi = np.flatnonzero(agent >= 0)
-                ai, dist = agent[bi], near[bi]
+                d = np.where(cand, 0.0, np.inf)
+                for a in range(cand.shape[1]):
+                    bi = np.flatnonzero(cand[:, a])
+                    d[bi, a] = _rect_distance(ego_box[bi], np.repeat(a_corners[a : a + 1, k], len(bi), 0))
+                agent = np.argmin(d, 1)  # ties to the lowest index
+                bi = np.flatnonzero(np.isfinite(d[np.arange(b), agent]))
+                ai, dist = agent[bi], d[bi, agent[bi]]
                 best[bi] = dist
-                speed = np.where(static[ai], 0.0, a_speed[ai, k] * np.cos(a_poses[ai, k, 2] - pose[bi, 2]))
+                speed = np.where(static[ai], 0.0, a_speed[ai, k] * np.cos(a_heading[ai, k] - pose[bi, 2]))
                 s_lead[bi], v_lead[bi], l_rear[bi] = s[bi] + dist, speed, 0.0
-            if obs_geoms:
-                cand = obs_in[path_index] & (obs_s[path_index] > s[:, None])  # (B, O)
-                bi, oi = np.nonzero(cand)
-                if len(bi):
-                    dist = shapely.distance(shapely.polygons(ego_box[bi]), np.array(obs_geoms, dtype=object)[oi])
-                    for j in np.argsort(-dist):  # nearest written last
-                        if dist[j] < best[bi[j]]:
-                            best[bi[j]] = dist[j]
-                            s_lead[bi[j]], v_lead[bi[j]], l_rear[bi[j]] = s[bi[j]] + dist[j], 0.0, 0.0
-        gap = s_lead - s - l_rear
-        acc = idm_accel(v, v_target, gap, v_lead, cfg.idm)
+            bi, oi = np.nonzero(obs_in & (obs_s > s[:, None]))  # (B, O)
+            if len(bi):
+                dist = shapely.distance(shapely.polygons(ego_box[bi]), np.array(obs_geoms, dtype=object)[oi])
+                for j in np.argsort(-dist):  # nearest written last
+                    if dist[j] < best[bi[j]]:
+                        best[bi[j]] = dist[j]
+                        s_lead[bi[j]], v_lead[bi[j]], l_rear[bi[j]] = s[bi[j]] + dist[j], 0.0, 0.0
+        acc = idm_accel(v, v_target, s_lead - s - l_rear, v_lead, cfg)
         s = s + DT * v  # forward Euler, no v >= 0 clamp (spec §1.2)
         v = v + DT * acc
         s_all[k + 1] = s
-    return poses_at(s_all.T.reshape(-1)).reshape(b, steps + 1, 3)
+    return s_all
 
 
 # --------------------------------------------------------------------------------------------------

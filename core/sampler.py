@@ -16,6 +16,7 @@ from __future__ import annotations
 
 from collections.abc import Callable
 from dataclasses import dataclass
+from functools import cached_property
 
 import torch
 
@@ -70,8 +71,22 @@ class KnownFrames:
         m = self.mask.view(1, 1, -1, 1) if self.mask.dim() == 1 else self.mask[:, None, :, None]  # (B|1, 1, T, 1)
         if self.strategy == "direct" or sigma == 0.0:
             return torch.where(m, self.anchor, x)
+        tb = self._prefix
+        if tb is not None:  # known frames [0, tb) (the pivot): noise is drawn for those frames only
+            out = x.clone()
+            eps = torch.randn((*x.shape[:2], tb, x.shape[3]), generator=generator, dtype=x.dtype, device=x.device)
+            out[:, :, :tb] = alpha * self.anchor[:, :, :tb] + sigma * eps  # (B, A, tb, D)
+            return out
         eps = torch.randn(x.shape, generator=generator, dtype=x.dtype, device=x.device)
         return torch.where(m, alpha * self.anchor + sigma * eps, x)
+
+    @cached_property
+    def _prefix(self) -> int | None:
+        """tb when the mask is one (T,) prefix [0, tb), else None."""
+        if self.mask.dim() != 1:
+            return None
+        tb = int(self.mask.sum())
+        return tb if bool(self.mask[:tb].all()) else None
 
 
 Denoise = Callable[[torch.Tensor, torch.Tensor], torch.Tensor]

@@ -230,6 +230,9 @@ def area_masks(corners: np.ndarray, centre: np.ndarray, rear: np.ndarray, ctx: S
         & (pts[None, :, 1] >= b[:, None, 1])
         & (pts[None, :, 1] <= b[:, None, 3])
     )  # (L, M) bounding-box prefilter
+    # only the points a mask reads: corners everywhere, centres on route lanes, rear axles in connectors
+    kind = np.arange(len(pts)) % 6  # 0-3 corners, 4 centre, 5 rear axle
+    near &= (kind < 4) | ((kind == 4) & ctx.on_route[:, None]) | ((kind == 5) & ctx.connector[:, None])
     for k, poly in enumerate(ctx.polygons):
         idx = np.flatnonzero(near[k])
         if len(idx):

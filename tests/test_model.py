@@ -82,6 +82,37 @@ def test_shared_context_batch_matches_per_sample_context():
     assert torch.allclose(one, many, atol=1e-5)
 
 
+def test_cached_time_conditioning_matches_and_follows_weight_updates():
+    """At inference one time per batch is conditioned once and reused; the cache must give the uncached
+    result and must not outlive an in-place weight update (EMA, optimiser steps, load_state_dict)."""
+    model = _perturb(TrajectoryDiT(SMALL)).eval()
+    f = _feats()
+    enc = model.encode(f)
+    x = torch.randn(3, 11, 80, 4)
+    h = torch.full((3,), 0.4)
+
+    def run(grad: bool):
+        with torch.set_grad_enabled(grad):
+            return model.denoise(x, h, enc, f.gen_mask, SCHEDULE).detach()
+
+    with torch.no_grad():
+        enc = model.encode(f)
+    ref = run(True)  # grad enabled: never cached
+    assert torch.allclose(run(False), ref, atol=1e-5) and len(model._cond_cache) == 1
+    assert torch.equal(run(False), run(False))  # second call: from the cache
+    _perturb(model, seed=1)  # in place, like an EMA update
+    with torch.no_grad():
+        enc = model.encode(f)
+    new = run(True)
+    assert not torch.allclose(new, ref, atol=1e-3)
+    assert torch.allclose(run(False), new, atol=1e-5)
+    mixed = torch.tensor([0.4, 0.4, 0.7])  # different times in one batch: computed per row
+    with torch.no_grad():
+        per_row = model.denoise(x, mixed, enc, f.gen_mask, SCHEDULE)
+        last = model.denoise(x[2:], mixed[2:], enc, f.gen_mask, SCHEDULE)
+    assert torch.allclose(per_row[2:], last, atol=1e-5)
+
+
 @pytest.fixture(scope="module")
 def generator(tmp_path_factory) -> tuple[Generator, Path]:
     torch.manual_seed(0)

@@ -200,8 +200,7 @@ def test_rect_distance_matches_shapely():
 
 
 def test_leader_kernel_distance_matches_the_numpy_rectangle_distance():
-    from core.geometry import box_corners
-    from core.pdm_closed import _box_distance, _nearest_leaders, _rect_distance
+    from core.pdm_closed import _box_distance, _rect_distance
 
     rng = np.random.default_rng(5)
     n = 400
@@ -211,9 +210,60 @@ def test_leader_kernel_distance_matches_the_numpy_rectangle_distance():
     got = np.array([_box_distance(a[i], b[i]) for i in range(n)])
     np.testing.assert_allclose(got, want, atol=1e-9)
     assert (want == 0).any() and (want > 0).any()  # both overlapping and separate pairs
-    cand = rng.random((n // 40, n)) < 0.3
-    near, agent = _nearest_leaders(a[: n // 40], cand, b)
-    for i in range(n // 40):
-        d = _rect_distance(np.repeat(a[i : i + 1], n, 0), b)
-        d[~cand[i]] = np.inf
-        assert agent[i] == int(np.argmin(d)) and near[i] == pytest.approx(d.min(), abs=1e-9)
+
+
+def test_box_to_polygon_kernel_distance_matches_shapely():
+    """The unroll kernel's obstacle distance (red-light connectors) against shapely.distance: concave
+    polygons, a polygon with a hole, a multi-polygon, a polygon inside the box and the box inside one."""
+    import shapely
+
+    from core.pdm_closed import _box_polygon_distance, _polygon_rings
+
+    ring = np.array([[0, 0], [10, 0], [10, 10], [6, 10], [6, 3], [4, 3], [4, 10], [0, 10]], float)  # a U
+    polys = [
+        shapely.Polygon(ring),
+        shapely.Polygon([[-20, -20], [20, -20], [20, 20], [-20, 20]], [[[-3, -3], [3, -3], [3, 3], [-3, 3]]]),
+        shapely.MultiPolygon([shapely.Polygon(ring + 15), shapely.box(-14, -14, -12, -12)]),
+        shapely.box(0.2, 0.2, 0.4, 0.5),  # small: lies inside boxes near the origin
+    ]
+    verts, starts, rings = _polygon_rings(polys)
+    rng = np.random.default_rng(3)
+    n = 300
+    boxes = box_corners(rng.uniform(-16, 24, (n, 2)), rng.uniform(-np.pi, np.pi, n), 4.8, 2.0)
+    boxes[:20] = box_corners(rng.uniform(-0.5, 1.0, (20, 2)), rng.uniform(-np.pi, np.pi, 20), 4.8, 2.0)
+    for o, poly in enumerate(polys):
+        want = shapely.distance(shapely.polygons(boxes), poly)
+        got = np.array([_box_polygon_distance(bx, verts, starts, rings[o], rings[o + 1]) for bx in boxes])
+        np.testing.assert_allclose(got, want, atol=1e-9, err_msg=f"polygon {o}")
+        assert (want == 0).any() and (want > 0).any()
+
+
+def test_compiled_idm_unroll_equals_the_reference(monkeypatch):
+    """Every IDM unroll PDM-Closed and the refine run in a few closed-loop episodes (leaders, red-light
+    obstacles, static objects), compiled kernel vs the numpy + shapely reference."""
+    import core.pdm_closed as pc
+    from core.families import generate_scene
+    from core.simulator import SimConfig, simulate
+
+    real = pc.idm_unroll
+    calls = {"all": 0, "obstacles": 0}
+
+    def both(*args, **kwargs):
+        got = real(*args, **kwargs)
+        want = real(*args, **kwargs, compiled=False)
+        np.testing.assert_allclose(got, want, rtol=0, atol=1e-9)
+        calls["all"] += 1
+        obstacles = args[7] if len(args) > 7 else kwargs.get("obstacles")
+        calls["obstacles"] += bool(obstacles)
+        return got
+
+    monkeypatch.setattr(pc, "idm_unroll", both)
+    for family, seed in (("narrow_passing", 1000000), ("lead_brake", 1000001)):
+        simulate(generate_scene(family, seed), PDMClosedPlanner(), SimConfig(mode="r", ticks=40))
+    lanes = {  # a red connector ahead: an obstacle polygon in the corridor
+        "a": straight_lane("a", 0.0, -50.0, 40.0, successors=("c",), roadblock="ra"),
+        "c": straight_lane("c", 0.0, 40.0, 60.0, type="connector", predecessors=("a",), successors=("b",)),
+        "b": straight_lane("b", 0.0, 60.0, 300.0, predecessors=("c",), roadblock="rb"),
+    }
+    closed_loop(MapData(lanes=lanes), ego_state(v=8.0), [], 40, route=("a", "c", "b"), lights={"c": LightState.RED})
+    assert calls["all"] == 120 and calls["obstacles"] == 40

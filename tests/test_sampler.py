@@ -63,9 +63,17 @@ def test_pivot_hook_renoises_anchor_to_the_level():
     hook = KnownFrames(mask, anchor, "pivot")
     x = torch.zeros_like(anchor)
     out = hook(x, 0.6, 0.8, torch.Generator().manual_seed(3))
-    eps = torch.randn(x.shape, generator=torch.Generator().manual_seed(3), dtype=x.dtype)
-    assert torch.equal(out[:, :, :5], (0.6 * anchor + 0.8 * eps)[:, :, :5])
+    # a prefix mask draws noise for the known frames only (B, A, 5, D)
+    eps = torch.randn((*x.shape[:2], 5, x.shape[3]), generator=torch.Generator().manual_seed(3), dtype=x.dtype)
+    assert torch.equal(out[:, :, :5], 0.6 * anchor[:, :, :5] + 0.8 * eps)
     assert torch.equal(out[:, :, 5:], x[:, :, 5:])
+    assert torch.equal(x, torch.zeros_like(anchor))  # the input state is not modified in place
+    # any other mask (here frames 2..6 and one per-sample row pattern) takes the general path
+    for other in (torch.arange(mask.numel()).ge(2) & torch.arange(mask.numel()).lt(7), mask.expand(len(anchor), -1)):
+        out = KnownFrames(other, anchor, "pivot")(x, 0.6, 0.8, torch.Generator().manual_seed(3))
+        eps = torch.randn(x.shape, generator=torch.Generator().manual_seed(3), dtype=x.dtype)
+        m = other.view(1, 1, -1, 1) if other.dim() == 1 else other[:, None, :, None]
+        assert torch.equal(out, torch.where(m, 0.6 * anchor + 0.8 * eps, x))
     assert torch.equal(KnownFrames(mask, anchor, "direct")(x, 0.6, 0.8)[:, :, :5], anchor[:, :, :5])
     assert torch.equal(hook(x, 1.0, 0.0)[:, :, :5], anchor[:, :, :5])
 
