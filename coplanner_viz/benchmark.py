@@ -207,6 +207,12 @@ MODEL_PLANNERS = ("diffusion", "coplanner", "coplanner-refine")
 EPISODE_COST = {"coplanner-refine": 12.0, "coplanner": 9.0, "diffusion": 6.0, "pdm-closed": 2.0, "idm": 0.6}
 
 
+def order_jobs(jobs: list[Job]) -> list[Job]:
+    """Longest episodes first (greedy LPT), so that the workers finish together instead of one idling while
+    the other runs the slowest planner's last episodes; stable within a planner. Reports sort their rows."""
+    return sorted(jobs, key=lambda j: -_episode_cost(j))
+
+
 def _episode_cost(job: Job) -> float:
     """Expected relative wall time of a job (a refine knob adds the refine's share), for the job order."""
     refine = str(dict(job.knobs).get("refine", "")).lower() in ("true", "1")
@@ -318,9 +324,7 @@ def cmd_benchmark(args: argparse.Namespace) -> int:
         for mode in modes
         for item in items
     ]
-    # longest episodes first (greedy LPT), so that the workers finish together instead of one idling while
-    # the other runs the last, slowest planner's episodes; results are sorted when written
-    jobs.sort(key=lambda j: -_episode_cost(j))
+    jobs = order_jobs(jobs)
     print(
         f"benchmark: {len(items)} scenarios x {len(columns)} planners x {len(modes)} modes = {len(jobs)} episodes "
         f"-> {out}"

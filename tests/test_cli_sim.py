@@ -136,3 +136,26 @@ def test_benchmark_ray_backend_matches_pool(tmp_path):
 
     assert len(scores("pool")) == 2
     assert scores("ray") == scores("pool")
+
+
+def test_benchmark_runs_the_longest_episodes_first():
+    from coplanner_viz.benchmark import Job, order_jobs
+
+    jobs = [
+        Job(f"s{i}", planner, mode, knobs, label)
+        for planner, knobs, label in (
+            ("expert", (), "expert"),
+            ("coplanner", (("refine", True),), "direct"),
+            ("idm", (), "idm"),
+            ("coplanner-refine", (), "coplanner-refine"),
+            ("coplanner", (), "coplanner"),
+        )
+        for mode in ("nr", "r")
+        for i in range(2)
+    ]
+    ordered = order_jobs(jobs)
+    assert sorted(ordered, key=repr) == sorted(jobs, key=repr)  # same jobs
+    labels = [j.label for j in ordered]
+    # coplanner with the refine knob costs what coplanner-refine costs: the two lead, in input order
+    assert labels == ["direct"] * 4 + ["coplanner-refine"] * 4 + ["coplanner"] * 4 + ["idm"] * 4 + ["expert"] * 4
+    assert [j.item + j.mode for j in ordered[:4]] == ["s0nr", "s1nr", "s0r", "s1r"]  # stable within a planner
