@@ -227,7 +227,7 @@ class TrajectoryDiT(nn.Module):
         self.blocks = nn.ModuleList([DiTBlock(d, cfg.heads, cfg.mlp_ratio) for _ in range(cfg.dit_blocks)])
         self.final = FinalLayer(d, T * D)
         self.initialize_weights()
-        self._cond_cache: dict[float, tuple] = {}
+        self._cond_cache: dict[tuple, tuple] = {}
         self._cond_version = -1
 
     def initialize_weights(self):
@@ -277,10 +277,12 @@ class TrajectoryDiT(nn.Module):
         if version != self._cond_version:
             self._cond_cache.clear()
             self._cond_version = version
-        key = float(h[0])
+        key = (float(h[0]), h.device, h.dtype)
         cond = self._cond_cache.get(key)
         if cond is None:
-            cond = self._cond_cache[key] = self.time_conditioning(h[:1])  # (1, C) chunks
+            if len(self._cond_cache) >= 1024:  # bounded: a few time grids are in use at once
+                self._cond_cache.clear()
+            cond = self._cond_cache[key] = self.time_conditioning(h[:1])  # (1, 1, C) chunks
         return cond
 
     def forward(self, x, h, ctx: EncodedContext, agent_mask, known_mask=None, known_values=None):

@@ -407,9 +407,12 @@ def _box_polygon_distance(box, verts, starts, r0, r1):
                 if _segments_cross(ax, ay, bx, by, x0, y0, x1, y1):
                     return 0.0
                 best = min(best, _point_segment(ax, ay, x0, y0, x1, y1), _point_segment(x0, y0, ax, ay, bx, by))
-    # no corner inside the polygon and no crossing edges: they intersect only if the polygon lies in the box
-    if r1 > r0 and _inside_rings(verts[starts[r0], 0], verts[starts[r0], 1], _box_ring(box), _RING4, 0, 1):
-        return 0.0
+    # no corner inside the polygon and no crossing edges: they intersect only if a ring (a part of a
+    # multi-polygon, or a hole's boundary) lies inside the box, and then so does its first vertex
+    ring4 = _box_ring(box)
+    for r in range(r0, r1):
+        if _inside_rings(verts[starts[r], 0], verts[starts[r], 1], ring4, _RING4, 0, 1):
+            return 0.0
     return best
 
 

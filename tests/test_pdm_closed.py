@@ -225,6 +225,7 @@ def test_box_to_polygon_kernel_distance_matches_shapely():
         shapely.Polygon([[-20, -20], [20, -20], [20, 20], [-20, 20]], [[[-3, -3], [3, -3], [3, 3], [-3, 3]]]),
         shapely.MultiPolygon([shapely.Polygon(ring + 15), shapely.box(-14, -14, -12, -12)]),
         shapely.box(0.2, 0.2, 0.4, 0.5),  # small: lies inside boxes near the origin
+        shapely.MultiPolygon([shapely.box(30, 30, 31, 31), shapely.box(0.3, 0.3, 0.5, 0.4)]),  # 2nd part inside
     ]
     verts, starts, rings = _polygon_rings(polys)
     rng = np.random.default_rng(3)
