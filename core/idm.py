@@ -9,6 +9,7 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 
+import numba
 import numpy as np
 
 
@@ -42,3 +43,13 @@ def idm_accel_scalar(v: float, v_target: float, gap: float, v_lead: float, cfg: 
     gap = max(gap, cfg.min_gap)
     a = cfg.accel_max * (1.0 - (abs(v) / v_target) ** cfg.exponent - (s_star / gap) ** 2)
     return min(max(a, -cfg.decel_max), cfg.accel_max)
+
+
+@numba.njit(cache=True)
+def idm_accel_compiled(v, v_target, gap, v_lead, min_gap, headway, accel_max, decel_max, exponent):
+    """``idm_accel_scalar`` for compiled loops (PDM's IDM unroll kernel), the config passed as numbers."""
+    v_target = max(v_target, 1e-3)
+    s_star = min_gap + v * headway + v * (v - v_lead) / (2.0 * math.sqrt(accel_max * decel_max))
+    gap = max(gap, min_gap)
+    a = accel_max * (1.0 - (abs(v) / v_target) ** exponent - (s_star / gap) ** 2)
+    return min(max(a, -decel_max), accel_max)

@@ -37,7 +37,7 @@ from .collision import boxes_intersect
 from .datatypes import DT, FUTURE_FRAMES, EgoSpec, MapData, Observation, PlanResult, Scene, StateIndex
 from .forecast import Forecast, ForecastConfig
 from .geometry import arc_length, box_corners, project_to_polyline, resample_polyline
-from .idm import PDM_IDM, IDMConfig, idm_accel
+from .idm import PDM_IDM, IDMConfig, idm_accel, idm_accel_compiled
 from .scorer import ScorerConfig, ScoreResult, ScoringContext, score_against_futures, score_candidates
 from .tracking import simulate_plans
 
@@ -228,13 +228,9 @@ def _box_distance(p, q):
     for side in range(2):
         v, e = (p, q) if side == 0 else (q, p)
         for j in range(4):
-            x0, y0 = e[j, 0], e[j, 1]
-            bx, by = e[(j + 1) % 4, 0] - x0, e[(j + 1) % 4, 1] - y0
-            den = max(bx * bx + by * by, 1e-12)
+            x0, y0, x1, y1 = e[j, 0], e[j, 1], e[(j + 1) % 4, 0], e[(j + 1) % 4, 1]
             for i in range(4):
-                px, py = v[i, 0] - x0, v[i, 1] - y0
-                u = min(max((px * bx + py * by) / den, 0.0), 1.0)
-                best = min(best, math.hypot(px - u * bx, py - u * by))
+                best = min(best, _point_segment(v[i, 0], v[i, 1], x0, y0, x1, y1))
     return best
 
 
@@ -450,7 +446,6 @@ def _idm_loop(
     v_lead = np.zeros(b)
     l_rear = np.full(b, length / 2.0)
     box = np.empty((4, 2))
-    sqrt_ab = 2.0 * math.sqrt(a_max * b_max)
     for k in range(steps):
         if k % update == 0 and k < frames:
             for i in range(b):
@@ -476,11 +471,9 @@ def _idm_loop(
                         if d < best:
                             best = d
                             s_lead[i], v_lead[i], l_rear[i] = s[i] + d, 0.0, 0.0
-        for i in range(b):  # idm.idm_accel, elementwise
-            vt = max(v_target[i], 1e-3)
-            s_star = s0 + v[i] * headway + v[i] * (v[i] - v_lead[i]) / sqrt_ab
-            gap = max(s_lead[i] - s[i] - l_rear[i], s0)
-            acc = min(max(a_max * (1.0 - (abs(v[i]) / vt) ** delta - (s_star / gap) ** 2), -b_max), a_max)
+        for i in range(b):
+            gap = s_lead[i] - s[i] - l_rear[i]
+            acc = idm_accel_compiled(v[i], v_target[i], gap, v_lead[i], s0, headway, a_max, b_max, delta)
             s[i] = s[i] + DT * v[i]
             v[i] = v[i] + DT * acc
         s_all[k + 1] = s
