@@ -138,6 +138,21 @@ def load_item(item: str):
     return generate_scene(family, int(seed))
 
 
+def scene_version(item: str) -> str:
+    """What an item's scene is made from: the families' version for a procedural item, the file's digest
+    for a scenario file. Part of an episode's resume key, so a changed scene is run again."""
+    if item.endswith(".json"):
+        import hashlib
+
+        try:
+            return "sha1:" + hashlib.sha1(Path(item).read_bytes()).hexdigest()[:16]
+        except OSError:
+            return "missing"
+    from core.families.common import GENERATOR_VERSION
+
+    return GENERATOR_VERSION
+
+
 def _parse_variant(text: str, base_knobs: dict) -> tuple[str, str, dict]:
     if "=" not in text.split(":")[0]:
         raise UserError(f"--variant: expected LABEL=PLANNER[:key=value,...], got {text!r}")
@@ -185,6 +200,7 @@ def run_job(job: Job) -> dict:
             "base_planner": job.planner,
             "knobs": dict(job.knobs),
             "weights": _weights(job),
+            "scene_version": scene_version(job.item),
             "score": float(res.score),
             "metrics": {k: float(v) for k, v in res.metrics.items()},
             "ticks": log.num_ticks,
@@ -228,14 +244,14 @@ def _weights(job: Job) -> str | None:
     return checkpoint_digest(dict(job.knobs).get("checkpoint"))
 
 
-def _episode_key(mode: str, item: str, planner: str, knobs: dict, weights: str | None) -> str:
+def _episode_key(mode: str, item: str, planner: str, knobs: dict, weights: str | None, scene: str | None) -> str:
     """What determines an episode's result (the column label is only its name)."""
-    return json.dumps([mode, item, planner, sorted(knobs.items()), weights], default=str)
+    return json.dumps([mode, item, scene, planner, sorted(knobs.items()), weights], default=str)
 
 
 def load_done(folders: list[Path], jobs: list[Job]) -> tuple[list[dict], list[Job]]:
-    """Episodes in <folder>/episodes run with exactly a job's planner, knobs and weights (relabelled to the
-    job's column); the jobs still to run."""
+    """Episodes in <folder>/episodes run with exactly a job's planner, knobs and weights on the same scene
+    version (relabelled to the job's column); the jobs still to run."""
     done: dict[str, dict] = {}
     for folder in folders:
         for file in sorted((folder / "episodes").glob("*.json")):
@@ -245,15 +261,19 @@ def load_done(folders: list[Path], jobs: list[Job]) -> tuple[list[dict], list[Jo
                 continue  # a torn file: run the episode again
             if "error" in r or "knobs" not in r:
                 continue
-            done.setdefault(_episode_key(r["mode"], r["item"], r["base_planner"], r["knobs"], r.get("weights")), r)
+            key = _episode_key(
+                r["mode"], r["item"], r["base_planner"], r["knobs"], r.get("weights"), r.get("scene_version")
+            )
+            done.setdefault(key, r)
     digests: dict = {}
+    versions = {item: scene_version(item) for item in {job.item for job in jobs}}
     reused, todo = [], []
     for job in jobs:
         ck = dict(job.knobs).get("checkpoint")
         if job.planner in MODEL_PLANNERS and ck not in digests:
             digests[ck] = _weights(job)
         weights = digests.get(ck) if job.planner in MODEL_PLANNERS else None
-        hit = done.get(_episode_key(job.mode, job.item, job.planner, dict(job.knobs), weights))
+        hit = done.get(_episode_key(job.mode, job.item, job.planner, dict(job.knobs), weights, versions[job.item]))
         (reused.append({**hit, "planner": job.label}) if hit is not None else todo.append(job))
     return reused, todo
 

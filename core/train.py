@@ -32,6 +32,7 @@ import numpy as np
 import torch
 
 from .diffusion import VPSchedule, add_noise, sample_times, x0_loss
+from .families.common import GENERATOR_VERSION
 from .features import FeatureConfig, Features, build_training_clip
 from .model import MODEL_CONFIGS, TrajectoryDiT
 from .observation import ego_states_from_log
@@ -58,6 +59,7 @@ class DataSpec:
 
     def key(self) -> str:
         blob = json.dumps(asdict(self), sort_keys=True) + json.dumps(asdict(FeatureConfig()), sort_keys=True)
+        blob += GENERATOR_VERSION  # scenes change with the families' version
         return f"{self.split}-{self.num_scenes}x{self.clips_per_scene}-{hashlib.sha1(blob.encode()).hexdigest()[:8]}"
 
 
@@ -246,12 +248,20 @@ class Objective(torch.nn.Module):
 
 
 def _git_commit() -> str:
+    """HEAD, with "+dirty" when tracked files differ from it (the run's code is then not exactly HEAD's)."""
     try:
-        return subprocess.run(
-            ["git", "rev-parse", "HEAD"], cwd=REPO, capture_output=True, text=True, timeout=5
-        ).stdout.strip()
+        head = subprocess.run(["git", "rev-parse", "HEAD"], cwd=REPO, capture_output=True, text=True, timeout=5)
+        status = subprocess.run(
+            ["git", "status", "--porcelain", "--untracked-files=no"],
+            cwd=REPO,
+            capture_output=True,
+            text=True,
+            timeout=5,
+        )
     except Exception:  # noqa: BLE001
         return "unknown"
+    commit = head.stdout.strip() or "unknown"
+    return commit + ("+dirty" if status.stdout.strip() else "")
 
 
 def save_train_state(path: Path, models, emas, opts, step: int, elapsed: float, meta: dict):
@@ -514,6 +524,7 @@ def run_train(args: argparse.Namespace) -> dict:
         "train": asdict(cfg),
         "features": asdict(FeatureConfig()),
         "git_commit": _git_commit(),
+        "generator_version": GENERATOR_VERSION,  # the procedural families that made the clips
         "torch": torch.__version__,
     }
     summary = train(

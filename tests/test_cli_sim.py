@@ -118,6 +118,27 @@ def test_benchmark_resume_reuses_matching_episodes_only(tmp_path):
     assert {r["planner"] for r in csv.DictReader(open(other / "results.csv"))} == {"cv"}
 
 
+def test_benchmark_resume_reruns_episodes_of_a_changed_scene(tmp_path):
+    """The resume key holds the scene's version (a file's digest, the families' version): an edited
+    scenario file is run again instead of reusing its stale episode."""
+    scenes = tmp_path / "scenes"
+    scenes.mkdir()
+    src = (ROOT / "scenarios" / "merge.json").read_text()
+    (scenes / "merge.json").write_text(src)
+    out = tmp_path / "bench"
+    common = ("benchmark", "--split", str(scenes), "--planners", "expert", "--modes", "nr", "--workers", "1")
+    first = _run(*common, "--out", str(out))
+    assert first.returncode == 0, first.stderr
+    episode = json.loads(next((out / "episodes").glob("*.json")).read_text())
+    assert episode["scene_version"].startswith("sha1:")
+    same = _run(*common, "--out", str(out), "--resume")
+    assert "resume: 1 episodes reused" in same.stdout and "0 to run" in same.stdout
+    (scenes / "merge.json").write_text(src.replace('"description":"On-ramp', '"description":"Edited on-ramp', 1))
+    changed = _run(*common, "--out", str(out), "--resume")
+    assert changed.returncode == 0, changed.stderr
+    assert "resume: 0 episodes reused" in changed.stdout and "1 to run" in changed.stdout
+
+
 def test_benchmark_ray_backend_matches_pool(tmp_path):
     """`--backend ray` on a local Ray instance gives the same episodes as the process pool."""
     pytest.importorskip("ray", reason='ray is optional (pip install -e ".[ray]")')

@@ -111,9 +111,9 @@ def test_both_outcomes_share_history_and_are_classified(family):
         a, b = (scene(family, seed, o) for o in mod.OUTCOMES)
         assert a.metadata["attempt"] == b.metadata["attempt"]  # kept only if both outcomes are valid
         S = a.start_frame
-        np.testing.assert_allclose(a.ego.track.xy[: S + 1], b.ego.track.xy[: S + 1])
+        np.testing.assert_array_equal(a.ego.track.xy[: S + 1], b.ego.track.xy[: S + 1])
         for x, y in zip(a.agents, b.agents):
-            np.testing.assert_allclose(x.track.xy[: S + 1], y.track.xy[: S + 1])
+            np.testing.assert_array_equal(x.track.xy[: S + 1], y.track.xy[: S + 1])
         for sc, o in ((a, mod.OUTCOMES[0]), (b, mod.OUTCOMES[1])):
             d, ag = decision_agent(sc)
             assert d["outcome"] == o
@@ -124,6 +124,32 @@ def test_both_outcomes_share_history_and_are_classified(family):
             _, ag2 = decision_agent(other)
             assert classify_outcome(sc, d, ag2.track.xy[S + 1 : S + 81], S) != o
             assert classify_outcome(sc, d, ag.track.xy[S + 1 : S + 3], S) is None  # too short to tell
+
+
+@pytest.mark.parametrize("family", FAMILIES)
+def test_the_start_frame_observation_does_not_reveal_the_outcome(family):
+    """Everything a planner or the generator sees at the start frame (history, map, route, lights, model
+    features) is the same for both outcomes: the outcome's probability is all the scene can tell. Seeds
+    that used to leak it: lane_change 0/3 (route showed where the ego merges), lead_brake 0 (route ended
+    where the braking ego stopped), narrow_passing 3 (the expert's past depended on the oncoming car's
+    future top speed)."""
+    from core.features import FeatureConfig, build_features
+    from core.observation import observation_from_log
+
+    mod = MODULES[family]
+    for seed in (0, 1, 2, 3, 1_000_000, 1_000_003):
+        a, b = (scene(family, seed, o) for o in mod.OUTCOMES)
+        assert a.route == b.route, (family, seed)
+        assert a.traffic_lights.keys() == b.traffic_lights.keys()
+        for k in a.traffic_lights:
+            assert list(a.traffic_lights[k][: a.start_frame + 1]) == list(b.traffic_lights[k][: b.start_frame + 1])
+        fa, fb = (build_features(observation_from_log(sc, sc.start_frame), FeatureConfig()) for sc in (a, b))
+        for name, x in vars(fa).items():
+            y = getattr(fb, name)
+            if hasattr(x, "shape"):
+                assert x.shape == y.shape and bool((x == y).all()), (family, seed, name)
+            else:
+                assert x == y, (family, seed, name)
 
 
 def test_classification_tolerates_noisy_shifted_samples():

@@ -45,7 +45,7 @@ from . import (
     unprotected_left,
 )
 from .checks import CheckConfig, check_expert
-from .common import GENERATOR_VERSION, LICENSE, START_FRAME, FamilyOutput, make_map, route_from_track
+from .common import GENERATOR_VERSION, LICENSE, START_FRAME, FamilyOutput, make_map, mission_route
 from .outcomes import classify_outcome
 from .splits import interactivity, split_items
 
@@ -116,7 +116,7 @@ def generate_scene(
             return outcome or (mod.OUTCOMES[0] if u < prob else mod.OUTCOMES[1])
 
         out = mod.build(p, choose, num_frames)
-        scene = _assemble(family, seed, attempt, out)
+        scene = _assemble(family, seed, attempt, out, mod.OUTCOMES)
         last = out.problems + (check_expert(scene) if validate else [])
         if validate:
             for alt, (ego_track, agents, problems) in out.alternatives.items():
@@ -127,7 +127,7 @@ def generate_scene(
     raise GenerationError(f"{family} seed {seed}: no valid scene in {GENERATION.max_attempts} attempts: {last}")
 
 
-def _assemble(family: str, seed: int, attempt: int, out: FamilyOutput) -> Scene:
+def _assemble(family: str, seed: int, attempt: int, out: FamilyOutput, outcomes: tuple[str, ...] = ()) -> Scene:
     from ..datatypes import Agent, AgentType
 
     spec = EgoSpec()
@@ -150,7 +150,7 @@ def _assemble(family: str, seed: int, attempt: int, out: FamilyOutput) -> Scene:
         dt=DT,
         start_frame=START_FRAME,
         map=make_map(out),
-        route=route_from_track(out.lanes, out.ego.xy, out.route_hint),
+        route=mission_route(out, outcomes),
         ego=ego,
         agents=tuple(out.agents),
         traffic_lights=out.lights,
