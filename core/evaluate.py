@@ -10,7 +10,11 @@ G_full samples) and, when ``--two-stage``, the CoPlanner pipeline (K anchors x N
 * mode coverage: for scenes with a binary decision whose agent is generated, the share of samples
   that ``classify_outcome`` assigns to the first outcome vs its true probability: MAE and Pearson
   correlation per family, beside a scene-blind 50/50 answer and the sampling-noise floor of a perfect
-  model (binomial draws with the true probabilities and the same number of classified samples).
+  model (binomial draws with the true probabilities and the same number of classified samples);
+* leak check: Pearson r of the sampled share with the outcome the log took, beside r of the true
+  probability with it. A model that knows only what the observation can tell (the probability)
+  cannot beat the latter by more than noise; a clearly higher r means the t = 0 observation reveals
+  the outcome (the families-1 routes did: lane_change 0.74 against 0.28).
 """
 
 from __future__ import annotations
@@ -86,8 +90,9 @@ def _offroad(ego_poses: np.ndarray, scene) -> np.ndarray:
     return ~inside.reshape(c.shape[:-1]).all(-1)
 
 
-def _mode_shares(scene, feats, poses: np.ndarray, frame: int) -> list[dict]:
-    """Per binary decision whose agent is generated: share of samples showing the first outcome."""
+def _mode_shares(scene, feats, poses: np.ndarray, frame: int, logged: np.ndarray | None = None) -> list[dict]:
+    """Per binary decision whose agent is generated: share of samples showing the first outcome (and,
+    given the logged future poses (A, T, 3), whether the log shows it: 1.0 / 0.0, None if unclassified)."""
     from .families import classify_outcome
 
     out = []
@@ -100,9 +105,11 @@ def _mode_shares(scene, feats, poses: np.ndarray, frame: int) -> list[dict]:
         known = sum(lab is not None for lab in labels)
         if known == 0:
             continue
-        out.append(
-            {"p_true": float(dec["probability"][dec["outcomes"][0]]), "share": first / known, "classified": known}
-        )
+        rec = {"p_true": float(dec["probability"][dec["outcomes"][0]]), "share": first / known, "classified": known}
+        if logged is not None:
+            lab = classify_outcome(scene, dec, logged[j, :, :2], frame)
+            rec["logged_first"] = None if lab is None else float(lab == dec["outcomes"][0])
+        out.append(rec)
     return out
 
 
@@ -145,7 +152,7 @@ def evaluate(gen: Generator, items, samples: int = 64, steps: int = 10, tb_frame
                 a["agent_minFDE"].append(np.nanmean(fde[1:]))
             a["collision"].append(_collisions(poses, feats, gm, scene).mean())
             a["offroad"].append(_offroad(poses[:, 0], scene).mean())
-            for rec in _mode_shares(scene, feats, poses, frame):
+            for rec in _mode_shares(scene, feats, poses, frame, true):
                 modes[strat][family].append(rec)
     report = _summarise(acc, modes, log_offroad, samples, seed)
     report["logged_future_collision"] = float(np.mean(log_collision)) if log_collision else float("nan")
@@ -161,15 +168,21 @@ def _summarise(acc, modes, log_offroad, samples, seed) -> dict:
         for fam, recs in sorted(modes[strat].items()):
             p = np.array([r["p_true"] for r in recs])
             s = np.array([r["share"] for r in recs])
-            fams[fam] = {"scenes": len(recs), "mae": float(np.abs(s - p).mean()), "corr": _pearson(s, p)}
+            fams[fam] = {
+                "scenes": len(recs),
+                "mae": float(np.abs(s - p).mean()),
+                "corr": _pearson(s, p),
+                "corr_logged": _corr_logged(recs, "share"),
+            }
         row["mode_coverage"] = fams
         report["strategies"][strat] = row
     # references on the regular strategy's labelled scenes
-    ref_blind, ref_floor = {}, {}
+    ref_blind, ref_floor, ref_prob = {}, {}, {}
     for fam, recs in sorted(modes[next(iter(acc))].items()):
         p = np.array([r["p_true"] for r in recs])
         n = np.array([r["classified"] for r in recs])
         ref_blind[fam] = {"scenes": len(recs), "mae": float(np.abs(0.5 - p).mean()), "corr": float("nan")}
+        ref_prob[fam] = {"scenes": len(recs), "corr_logged": _corr_logged(recs, "p_true")}
         maes, cors = [], []
         for _ in range(200):
             sim = rng.binomial(n, p) / n
@@ -181,9 +194,18 @@ def _summarise(acc, modes, log_offroad, samples, seed) -> dict:
             "mae": float(np.mean(maes)),
             "corr": float(np.mean(cors)) if cors else float("nan"),
         }
-    report["reference"] = {"blind_50_50": ref_blind, "sampling_floor": ref_floor}
+    report["reference"] = {"blind_50_50": ref_blind, "sampling_floor": ref_floor, "true_probability": ref_prob}
     report["logged_future_offroad"] = float(np.mean(log_offroad)) if log_offroad else float("nan")
     return report
+
+
+def _corr_logged(recs: list[dict], key: str) -> float:
+    """Pearson r of recs' ``key`` with the logged outcome (1 = first), over recs whose log is classified."""
+    pairs = [(r[key], r["logged_first"]) for r in recs if r.get("logged_first") is not None]
+    if len(pairs) < 3:
+        return float("nan")
+    a, b = np.array(pairs, float).T
+    return _pearson(a, b)
 
 
 def markdown(report: dict) -> str:
@@ -210,6 +232,16 @@ def markdown(report: dict) -> str:
     lines.append("|---|" + "---|" * len(fams))
     for name, r in rows.items():
         cells = [f"{r[f]['mae']:.3f} / {r[f]['corr']:.2f} (n={r[f]['scenes']})" if f in r else "-" for f in fams]
+        lines.append(f"| {name} | " + " | ".join(cells) + " |")
+    leak = {f"model {s}": r["mode_coverage"] for s, r in report["strategies"].items()}
+    leak["true probability"] = report["reference"].get("true_probability", {})
+    lines.append(
+        "\nleak check (Pearson r with the outcome the log took; the model should not beat the true probability)\n"
+    )
+    lines.append("| row | " + " | ".join(fams) + " |")
+    lines.append("|---|" + "---|" * len(fams))
+    for name, r in leak.items():
+        cells = [f"{r[f].get('corr_logged', float('nan')):.2f}" if f in r else "-" for f in fams]
         lines.append(f"| {name} | " + " | ".join(cells) + " |")
     return "\n".join(lines)
 

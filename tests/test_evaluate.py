@@ -1,0 +1,49 @@
+"""The model report's summary: mode-coverage MAE / r, the references and the leak check, on hand-made records."""
+
+from __future__ import annotations
+
+import math
+from collections import defaultdict
+
+import numpy as np
+import pytest
+
+from core.evaluate import _corr_logged, _summarise, markdown
+
+
+def _recs():
+    # p_true, share, logged outcome (1 = first outcome, None = log not classified)
+    rows = [(0.2, 0.0, 0.0), (0.5, 0.9, 1.0), (0.8, 1.0, 1.0), (0.9, 0.7, None)]
+    return [{"p_true": p, "share": s, "classified": 64, "logged_first": lg} for p, s, lg in rows]
+
+
+def test_corr_logged_uses_only_classified_logs():
+    recs = _recs()
+    # hand: share (0, 0.9, 1.0) vs logged (0, 1, 1): cov 0.6333 / sqrt(0.6067 * 0.6667) = 0.9958
+    assert _corr_logged(recs, "share") == pytest.approx(0.9958, abs=1e-4)
+    assert _corr_logged(recs, "share") == pytest.approx(np.corrcoef([0.0, 0.9, 1.0], [0, 1, 1])[0, 1])
+    assert _corr_logged(recs, "p_true") == pytest.approx(np.corrcoef([0.2, 0.5, 0.8], [0, 1, 1])[0, 1])
+    assert math.isnan(_corr_logged(recs[:2], "share"))  # fewer than 3 classified logs
+    assert math.isnan(_corr_logged([{**r, "logged_first": None} for r in recs], "share"))
+
+
+def test_summary_rows_and_leak_table():
+    acc = {"regular": defaultdict(list, {"collision": [0.0, 0.5], "offroad": [0.25, 0.25]})}
+    modes = {"regular": defaultdict(list, {"cut_in": _recs()})}
+    rep = _summarise(acc, modes, [False, False], samples=64, seed=0)
+    row = rep["strategies"]["regular"]
+    assert row["collision"] == pytest.approx(0.25) and row["offroad"] == pytest.approx(0.25)
+    cov = row["mode_coverage"]["cut_in"]
+    assert cov["scenes"] == 4
+    assert cov["mae"] == pytest.approx((0.2 + 0.4 + 0.2 + 0.2) / 4)
+    assert cov["corr"] == pytest.approx(np.corrcoef([0.0, 0.9, 1.0, 0.7], [0.2, 0.5, 0.8, 0.9])[0, 1])
+    assert cov["corr_logged"] == pytest.approx(0.9958, abs=1e-4)
+    ref = rep["reference"]
+    assert ref["blind_50_50"]["cut_in"]["mae"] == pytest.approx((0.3 + 0.0 + 0.3 + 0.4) / 4)
+    assert ref["true_probability"]["cut_in"]["corr_logged"] == pytest.approx(
+        0.8660, abs=1e-4
+    )  # 0.3 / sqrt(0.18 * 0.6667)
+    assert 0.0 < ref["sampling_floor"]["cut_in"]["mae"] < 0.1  # 64 binomial draws: ~0.04
+    rep["logged_future_collision"] = 0.0
+    text = markdown(rep)
+    assert "leak check" in text and "| true probability | 0.87 |" in text and "| model regular | 1.00 |" in text
