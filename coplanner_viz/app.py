@@ -107,6 +107,13 @@ def add_parser(subparsers) -> None:
     g.add_argument(
         "--checkpoint", default=None, help="generator checkpoint folder (default: the shipped core/checkpoints)"
     )
+    g.add_argument(
+        "--threads",
+        type=_positive_int("threads"),
+        default=1,
+        help="torch threads (default 1: the model is small, and more threads than free cores slow it down "
+        "by an order of magnitude)",
+    )
     g = run.add_argument_group("recording")
     g.add_argument(
         "--save", type=Path, default=None, help="write the recording to this .rrd (panel re-runs: PATH.runN.rrd)"
@@ -294,6 +301,9 @@ def run_headless(
 
 # ------------------------------------------------------------------ commands
 def cmd_run(args) -> int:
+    import torch
+
+    torch.set_num_threads(args.threads)
     scene = load(args.scenario)
     knobs = knobs_from_args(args)
     denoise = not args.no_denoise

@@ -225,3 +225,16 @@ def test_sigint_leaves_a_readable_partial_recording(scenario, checkpoint, tmp_pa
     rr.chunk.RrdReader(str(out)).store()  # complete footer
     ticks = read_rrd(out).at(E.EGO_BOX, "LineStrips2D:strips")
     assert 1 <= len(ticks) < 150
+
+
+def test_threads_option_defaults_to_one_and_rejects_zero():
+    import argparse
+
+    from coplanner_viz.app import add_parser
+
+    parser = argparse.ArgumentParser()
+    add_parser(parser.add_subparsers(dest="cmd"))
+    assert parser.parse_args(["run", "scenarios/merge.json"]).threads == 1
+    assert parser.parse_args(["run", "scenarios/merge.json", "--threads", "2"]).threads == 2
+    with pytest.raises(SystemExit):
+        parser.parse_args(["run", "scenarios/merge.json", "--threads", "0"])
