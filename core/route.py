@@ -7,11 +7,13 @@ to the other over ``change_length_m`` with a smoothstep weight).
 
 from __future__ import annotations
 
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 
-from .datatypes import MapData
+from .datatypes import Lane, MapData
 from .geometry import arc_length, project_to_polyline, resample_polyline
 
 
@@ -41,17 +43,20 @@ def _concat(map_data: MapData, lanes: list[str]) -> np.ndarray:
     return np.concatenate(pts)
 
 
-def _extend(map_data: MapData, lanes: list[str], length: float) -> list[str]:
-    """Append successors (first listed, preferring straight) until `length` metres are added."""
-    out = list(lanes)
+def extend_lanes(
+    lanes: Mapping[str, Lane], chain: Sequence[str], length: float, prefer: Callable[[str], Any] | None = None
+) -> list[str]:
+    """chain followed on through successors until ``length`` metres are added or the map ends; the
+    successor taken is the first listed (straight on), or the one with the smallest ``prefer(id)``."""
+    out = list(chain)
     added = 0.0
-    while added < length:
-        succ = map_data.lanes[out[-1]].successors
-        succ = [s for s in succ if s not in out]
+    while added < length and out and out[-1] in lanes:
+        succ = [s for s in lanes[out[-1]].successors if s in lanes and s not in out]
         if not succ:
             break
-        out.append(succ[0])
-        added += arc_length(map_data.lanes[succ[0]].centerline)[-1]
+        pick = succ[0] if prefer is None else min(succ, key=prefer)
+        out.append(pick)
+        added += arc_length(lanes[pick].centerline)[-1]
     return out
 
 
@@ -63,7 +68,7 @@ def _dedupe(points: np.ndarray) -> np.ndarray:
 def route_path(map_data: MapData, route: tuple[str, ...], cfg: RoutePathConfig = RoutePathConfig()) -> np.ndarray:
     """Reference polyline (P, 2) through the route, lane changes blended, resampled at cfg.spacing_m."""
     chains = _chains(map_data, tuple(route))
-    chains[-1] = _extend(map_data, chains[-1], cfg.extension_m)
+    chains[-1] = extend_lanes(map_data.lanes, chains[-1], cfg.extension_m)
     path = _dedupe(_concat(map_data, chains[0]))
     for chain in chains[1:]:
         nxt = _dedupe(_concat(map_data, chain))

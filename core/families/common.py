@@ -9,6 +9,7 @@ import numpy as np
 import shapely
 
 from ..datatypes import Agent, AgentType, Crosswalk, DrivableArea, EgoSpec, Lane, LightState, MapData, StopLine, Track
+from ..route import extend_lanes
 from .roads import RoadRef, lane_on_ref, link, strip_polygon
 
 START_FRAME = 20  # 2 s of history
@@ -16,6 +17,7 @@ FULL_LOG_FRAMES = 171  # 2 s history + now + 15 s
 EGO = EgoSpec()
 GENERATOR_VERSION = "families-2"
 LICENSE = "MIT (procedurally generated)"
+MISSION_REACH = 400.0  # [m] a procedural route goes on this far past the lanes the expert reaches
 
 Chooser = Callable[[float], str]  # p(first outcome) -> the outcome to build
 
@@ -171,38 +173,21 @@ def route_from_track(lanes: dict[str, Lane], xy: np.ndarray, hint: tuple[str, ..
     return tuple(route) if route else hint[:1]
 
 
-def extend_route(
-    lanes: dict[str, Lane], route: tuple[str, ...], hint: tuple[str, ...], reach: float = 400.0
-) -> tuple[str, ...]:
-    """route followed on through successors (hinted lanes first, then by id) for ``reach`` metres or to
-    the end of the map: a navigation route goes on past wherever the ego happens to be at the last frame
-    (where the logged ego stops must not show in the route, see mission_route)."""
-    rank = {lid: r for r, lid in enumerate(hint)}
-    out, seen, extra = list(route), set(route), 0.0
-    while extra < reach and out and out[-1] in lanes:
-        nxt = [x for x in lanes[out[-1]].successors if x in lanes and x not in seen]
-        if not nxt:
-            break
-        pick = min(nxt, key=lambda x: (rank.get(x, 1_000), x))
-        cl = np.asarray(lanes[pick].centerline, float)
-        extra += float(np.linalg.norm(np.diff(cl, axis=0), axis=1).sum())
-        out.append(pick)
-        seen.add(pick)
-    return tuple(out)
-
-
 def mission_route(out: FamilyOutput, outcomes: tuple[str, ...]) -> tuple[str, ...]:
     """The scene's route, the same whichever outcome its decision took.
 
     Read off the ego track of the family's first outcome (the built one or its alternative) and
-    extended beyond the track's end. Reading it off the logged track instead leaked the outcome into
+    continued MISSION_REACH metres beyond the track's end. Reading it off the logged track instead leaked the outcome into
     the t = 0 observation (a yielding ego's route ended sooner; a lane change's route showed where
     the ego would merge), which the generator learned to exploit.
     """
     track = out.ego
     if outcomes and outcomes[0] in out.alternatives:
         track = out.alternatives[outcomes[0]][0]
-    return extend_route(out.lanes, route_from_track(out.lanes, track.xy, out.route_hint), out.route_hint)
+    rank = {lid: r for r, lid in enumerate(out.route_hint)}
+    route = route_from_track(out.lanes, track.xy, out.route_hint)
+    # on through successors (hinted lanes first, then by id), like a navigation route past the log's end
+    return tuple(extend_lanes(out.lanes, route, MISSION_REACH, prefer=lambda x: (rank.get(x, 1_000), x)))
 
 
 def make_map(out: FamilyOutput) -> MapData:

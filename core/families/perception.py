@@ -73,15 +73,15 @@ def agents_in_path(task: EgoTask, tree: cKDTree, cfg: ExpertConfig) -> PathAgent
     tin, tout, z0, z1 = inf.copy(), inf.copy(), inf.copy(), inf.copy()
     widths = np.array([a.width for a in task.agents])
     lengths = np.array([a.length for a in task.agents])
+    # samples along the longest possible line (conflict_zone_reach), ~conflict_spacing apart, at least 8;
+    # not along each track's longest line: its top speed may lie after a decision, and the count set the
+    # zone's resolution before it (the expert's past then differed between outcomes)
+    m = int(np.clip(np.ceil(cfg.conflict_zone_reach / cfg.conflict_spacing), 8, cfg.conflict_samples))
+    frac = np.linspace(0.0, 1.0, m)  # (M,)
     for j in (j for j in range(A) if not aligned[:, j].all()):
         reach_max = min(float(speed[:, j].max()) * cfg.conflict_zone_horizon_s, cfg.conflict_zone_reach)
         if np.abs(d_abs[:, j]).min() > reach_max + task.width + widths[j] + cfg.conflict_lat_margin:
             continue  # never comes near the path
-        # samples along the longest possible line (conflict_zone_reach), ~conflict_spacing apart, at least 8;
-        # not along this track's longest line: its top speed may lie after a decision, and the count set
-        # the zone's resolution before it (the expert's past then differed between outcomes)
-        m = int(np.clip(np.ceil(cfg.conflict_zone_reach / cfg.conflict_spacing), 8, cfg.conflict_samples))
-        frac = np.linspace(0.0, 1.0, m)  # (M,)
         key = (id(task.agents[j].track), F)
         if task.cache is not None and key in task.cache:
             tin[:, j], tout[:, j], z0[:, j], z1[:, j] = task.cache[key]
