@@ -55,7 +55,10 @@ class FeatureConfig:
     speed_limit_scale: float = 20.0  # [m/s]
     traj_scale_base: float = 0.5  # [m] s(tau) at tau = 0
     traj_scale_rate: float = 1.0  # [m/s] growth of s(tau)
-    heading_scale: float = 4.0  # heading channels are multiplied by this (balances the x0 loss)
+    # heading channels are multiplied by this (weighs heading against position in the x0 loss). 1.0:
+    # every generator so far was trained with 1.0 (until 2026-12-15 ``from_world`` left the factor out
+    # while ``to_world`` divided by the then-default 4.0, which shrank decoded heading changes ~4x).
+    heading_scale: float = 1.0
     state_dim: int = 4  # D
 
     @property
@@ -455,7 +458,10 @@ def from_world(poses, feats: Features, cfg: FeatureConfig = FeatureConfig()) -> 
     rx, ry = ex - cur[..., 0], ey - cur[..., 1]
     lx, ly = ch * rx + sh * ry, -sh * rx + ch * ry
     dpsi = p[..., 2] - org[..., 2] - cur[..., 2]
-    out = np.stack([(lx - cur[..., 3] * tau) / sc, (ly - cur[..., 4] * tau) / sc, np.cos(dpsi) - 1.0, np.sin(dpsi)], -1)
+    k = cfg.heading_scale
+    out = np.stack(
+        [(lx - cur[..., 3] * tau) / sc, (ly - cur[..., 4] * tau) / sc, k * (np.cos(dpsi) - 1.0), k * np.sin(dpsi)], -1
+    )
     return out.astype(np.float32)
 
 

@@ -201,3 +201,25 @@ def test_refine_keeps_the_brake_when_every_proposal_collides(gen):
     rec = res.info["record"]
     assert res.emergency_brake and rec.refined is not None and rec.refined.chosen == 0
     assert "scores 0" in rec.reason and "replaced" not in rec.reason
+
+
+def test_generated_headings_follow_the_generated_paths_in_turns(gen):
+    """The decoded heading of every generated box points along its own path where that path turns (the
+    2026-12-15 decoding bug, heading_scale applied on decode only, gave a median error of 41 degrees)."""
+    from core.families import generate_scene
+    from core.features import build_training_clip
+    from core.geometry import wrap_angle
+
+    errors = []
+    for family, seed in (("unprotected_left", 5), ("unprotected_left", 1000001), ("signalised_intersection", 3)):
+        scene = generate_scene(family, seed)
+        feats = build_training_clip(scene, scene.start_frame, gen.feature_config).features
+        x = gen.sample_full(gen.encode(feats), None, 16, 40, 10, "regular", generator=torch.Generator().manual_seed(0))
+        poses = gen.to_world(x[0], feats)[:, feats.gen_mask[0].numpy()]  # (S, A, T, 3)
+        step = np.diff(poses[..., :2], axis=-2)  # (S, A, T-1, 2)
+        travel = np.arctan2(step[..., 1], step[..., 0])
+        turning = (np.linalg.norm(step, axis=-1) > 0.3) & (np.abs(wrap_angle(travel - travel[..., :1])) > 0.3)
+        errors.append(np.abs(wrap_angle(poses[..., 1:, 2] - travel))[turning])
+    e = np.degrees(np.concatenate(errors))
+    assert e.size > 200  # the scenes do turn
+    assert np.median(e) < 12.0, np.median(e)

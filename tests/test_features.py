@@ -157,3 +157,27 @@ def test_derived_agent_features_hand_computed():
     assert d[i2, 7].item() == 1.0 and d[0, 4].item() == pytest.approx(0.0, abs=1e-4)
     assert d[i2, 1].item() == pytest.approx((3.9 - 0.0) / 10.0, abs=1e-3)
     assert (d[~f.agents_mask[0]] == 0).all()  # padding slots stay zero
+
+
+@pytest.mark.parametrize("k", [1.0, 4.0])
+def test_model_units_round_trip_in_a_turn(k):
+    """Headings that change (a 90-degree left turn of the ego): from_world and to_world invert each other
+    for any heading_scale, and the heading channels are k (cos - 1), k sin of the heading change. Until
+    2026-12-15 from_world left k out while to_world divided by it: decoded turns came out ~4x too small."""
+    from core.families import generate_scene
+
+    cfg = FeatureConfig(heading_scale=k)
+    scene = generate_scene("unprotected_left", 5)  # the ego turns left within the 8 s horizon
+    frame = scene.start_frame
+    clip = build_training_clip(scene, frame, cfg)
+    ego_states = np.array(scene.ego.track.heading)
+    dpsi = ego_states[frame + 1 : frame + 81] - ego_states[frame]
+    assert np.ptp(dpsi) > 1.0  # the scene really turns
+    x = clip.target.numpy()
+    assert np.allclose(x[0, :, 2], k * (np.cos(dpsi) - 1.0), atol=1e-5)
+    assert np.allclose(x[0, :, 3], k * np.sin(dpsi), atol=1e-5)
+    world = to_world(clip.target, clip.features, cfg)  # (A, T, 3)
+    assert np.allclose(world[0, :, 2], ego_states[frame + 1 : frame + 81], atol=1e-5)
+    valid = clip.valid.numpy()
+    back = from_world(world, clip.features, cfg)
+    assert np.allclose(back[valid], x[valid], atol=1e-4)
