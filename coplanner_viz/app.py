@@ -99,6 +99,11 @@ def add_parser(subparsers) -> None:
     g.add_argument(
         "--strategy", default="pivot", choices=("pivot", "direct", "regular"), help="branch sampling strategy"
     )
+    g.add_argument(
+        "--continuity",
+        action="store_true",
+        help="pivot / direct: move each branch after t_b to continue from its anchor's last frame",
+    )
     g.add_argument("--aggregator", default="mean", choices=("mean", "min", "cvar"), help="aggregation over futures")
     g.add_argument("--seed", type=int, default=0, help="sampling seed")
     g.add_argument(
@@ -194,6 +199,7 @@ def knobs_from_args(args):
         tb=args.tb,
         steps=args.steps,
         strategy=args.strategy,
+        continuity=args.continuity,
         aggregator=args.aggregator,
         seed=args.seed,
         ticks=args.ticks,

@@ -16,6 +16,7 @@ KNOB_HELP = {
     "tb": "branching time t_b in seconds, 1..6",
     "steps": "denoising solver steps, 1..100",
     "strategy": "branch sampling strategy: pivot | direct | regular",
+    "continuity": "pivot / direct: move each branch after t_b to continue from its anchor's last frame (default off)",
     "aggregator": "score aggregation over futures: mean | min | cvar",
     "cvar_alpha": "CVaR level (share of worst futures averaged), (0, 1]",
     "seed": "random seed of the sampler",
@@ -39,7 +40,7 @@ def add_planner_knobs(p: argparse.ArgumentParser) -> None:
     g.add_argument("--cvar-alpha", dest="cvar_alpha", type=float, help=KNOB_HELP["cvar_alpha"])
     g.add_argument("--seed", type=int, help=KNOB_HELP["seed"])
     g.add_argument("--score-window", dest="score_window", type=float, help=KNOB_HELP["score_window"])
-    for name in ("refine_centerline", "refine_observed"):
+    for name in ("continuity", "refine_centerline", "refine_observed"):
         g.add_argument(
             "--" + name.replace("_", "-"), dest=name, action=argparse.BooleanOptionalAction, help=KNOB_HELP[name]
         )
@@ -50,7 +51,7 @@ def add_planner_knobs(p: argparse.ArgumentParser) -> None:
 
 
 def knobs_from_args(args: argparse.Namespace) -> dict:
-    keys = ("K", "N", "tb", "steps", "strategy", "aggregator", "cvar_alpha", "seed", "score_window")
+    keys = ("K", "N", "tb", "steps", "strategy", "continuity", "aggregator", "cvar_alpha", "seed", "score_window")
     keys += ("refine_centerline", "refine_observed", "refine_observed_weight", "checkpoint")
     return {k: getattr(args, k) for k in keys if getattr(args, k, None) is not None}
 

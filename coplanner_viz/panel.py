@@ -52,6 +52,7 @@ class Knobs:
     tb: float = 4.0  # [s]
     steps: int | None = None
     strategy: str = "pivot"
+    continuity: bool = False  # pivot / direct: branches continue from the anchor's last frame
     aggregator: str = "mean"
     seed: int = 0
     ticks: int | None = None
@@ -78,6 +79,8 @@ class Knobs:
             return {}
         kw = dict(K=self.K, N=self.N, tb=self.tb, strategy=self.strategy, aggregator=self.aggregator, seed=self.seed)
         kw["record_denoising"] = self.record_denoising
+        if self.continuity:
+            kw["continuity"] = True
         kw["refine_centerline"], kw["refine_observed"] = self.refine_centerline, self.refine_observed
         if self.steps is not None:
             kw["steps"] = self.steps
@@ -95,6 +98,8 @@ class Knobs:
             name += f" tb{self.tb:g}"
         if self.steps is not None:
             name += f" S{self.steps}"
+        if self.continuity:
+            name += " continuity"
         if self.aggregator != "mean":
             name += f" {self.aggregator}"
         if self.refine and not self.refine_centerline:
@@ -288,6 +293,11 @@ class Panel:
             self.gui_strategy = gui.add_dropdown(
                 "strategy", list(STRATEGIES), initial_value=inv.get(k.strategy, "pivot")
             )
+            self.gui_continuity = gui.add_checkbox(
+                "continuity at t_b",
+                initial_value=k.continuity,
+                hint="pivot / direct: move each branch after t_b to continue from its anchor's last frame",
+            )
             self.gui_aggregator = gui.add_dropdown("aggregator", list(AGGREGATORS), initial_value=k.aggregator)
             minv = {v: lbl for lbl, v in MODES.items()}
             self.gui_mode = gui.add_dropdown("mode", list(MODES), initial_value=minv[k.mode])
@@ -313,6 +323,7 @@ class Panel:
                 self.gui_tb,
                 self.gui_seed,
                 self.gui_strategy,
+                self.gui_continuity,
                 self.gui_aggregator,
                 self.gui_mode,
                 self.gui_refine_centerline,
@@ -355,6 +366,7 @@ class Panel:
             steps=int(self.gui_steps.value) if self._steps_touched else base.steps,
             seed=int(self.gui_seed.value),
             strategy=STRATEGIES[self.gui_strategy.value],
+            continuity=bool(self.gui_continuity.value),
             aggregator=self.gui_aggregator.value,
             mode=MODES[self.gui_mode.value],
         )

@@ -46,6 +46,9 @@ class CoPlannerConfig:
     tb: float = 4.0  # [s] branching time t_b
     steps: int = 10  # denoising solver steps per stage
     strategy: str = "pivot"  # pivot | direct | regular
+    # pivot / direct: move each branch after t_b so that it continues from its anchor's last frame
+    # (G_full's continuation follows its own estimate of the anchor, ~0.2 m off at t_b); see docs/design.md
+    continuity: bool = False
     aggregator: str = "mean"  # over the futures of a group: mean (paper) | min | cvar
     cvar_alpha: float = 0.5  # CVaR level: mean of the worst ceil(alpha * N) futures
     score_window: float = 8.0  # [s] Stage-2 PDM window T (ablation: 4 s)
@@ -251,7 +254,9 @@ class CoPlanner:
                 group_ok = kept.reshape(cfg.K, cfg.N)  # candidates that passed their own pre-filter
             else:
                 keep_idx = np.flatnonzero(kept)
-                x = gen.sample_full(ctx, anchors_x[keep_idx], cfg.N, tb, cfg.steps, cfg.strategy, rng, callback)
+                x = gen.sample_full(
+                    ctx, anchors_x[keep_idx], cfg.N, tb, cfg.steps, cfg.strategy, rng, callback, cfg.continuity
+                )
                 world = self._with_now(gen.to_world(x, feats), obs, feats)  # (K', N, A, T+1, 3)
                 branches = np.full((cfg.K, cfg.N, *world.shape[2:]), np.nan)
                 branches[keep_idx] = world

@@ -416,6 +416,11 @@ def _traj_scale(num_frames: int, cfg: FeatureConfig) -> tuple[np.ndarray, np.nda
     return tau, cfg.traj_scale_base + cfg.traj_scale_rate * tau
 
 
+def position_scale(num_frames: int, cfg: FeatureConfig = FeatureConfig()) -> np.ndarray:
+    """(T,) s(tau): metres per model unit of the position channels at each future frame."""
+    return _traj_scale(num_frames, cfg)[1]
+
+
 def to_world(x, feats: Features, cfg: FeatureConfig = FeatureConfig()) -> np.ndarray:
     """Model units (..., A, T, D) -> world poses (..., A, T, 3) [x, y, heading].
 

@@ -23,9 +23,9 @@ import torch
 
 from .diffusion import VPSchedule
 from .errors import CheckpointError
-from .features import FeatureConfig, Features, build_features, to_world
+from .features import FeatureConfig, Features, build_features, position_scale, to_world
 from .model import MODEL_CONFIGS, EncodedContext, ModelConfig, TrajectoryDiT
-from .sampler import SAMPLERS, STRATEGIES, KnownFrames, SamplerConfig, time_grid
+from .sampler import SAMPLERS, STRATEGIES, BoundaryShift, KnownFrames, SamplerConfig, time_grid
 
 CHECKPOINT_DIR = Path(__file__).resolve().parent / "checkpoints"
 MODEL_NAMES = ("G_shared", "G_full")
@@ -235,11 +235,13 @@ class Generator:
         strategy: str = "pivot",
         generator: torch.Generator | None = None,
         callback: Callable[[dict], None] | None = None,
+        continuity: bool = False,
     ) -> torch.Tensor:
         """Full-horizon joint futures (K, N, A, T, D), model units.
 
         anchors (K, A, tb_frames, D) for "pivot" (Algorithm 1) and "direct"; "regular" ignores anchors
-        and returns (1, N, A, T, D) independent unconditional samples.
+        and returns (1, N, A, T, D) independent unconditional samples. continuity: move each branch after
+        t_b so that it continues from its anchor's last frame (``sampler.BoundaryShift``).
         """
         if strategy not in STRATEGIES:
             raise ValueError(f"unknown strategy {strategy!r} (allowed: {', '.join(STRATEGIES)})")
@@ -260,7 +262,11 @@ class Generator:
             values = values.repeat_interleave(N, dim=0)  # (K*N, A, T, D)
             mask = torch.arange(T) < tb  # (T,)
             known_mask = mask.float().expand(K * N, T)  # (K*N, T)
-            hook = KnownFrames(mask, values, strategy)
+            shift = None
+            if continuity:
+                cfg = self.feature_config
+                shift = BoundaryShift(torch.from_numpy(position_scale(T, cfg)).float(), cfg.heading_scale)
+            hook = KnownFrames(mask, values, strategy, shift)
         x = torch.randn((K * N, A, T, D), generator=generator)  # (K*N, A, T, D)
         out = self._run(
             self.full, ctx.full, ctx.feats.gen_mask, x, hook, steps, generator, callback, "full", (known_mask, values)

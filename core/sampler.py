@@ -49,17 +49,48 @@ def time_grid(schedule: VPSchedule, steps: int, t_max: float = 1.0, t_last: floa
 
 
 @dataclass(frozen=True)
+class BoundaryShift:
+    """Continuity at the branching frame for a known prefix [0, tb).
+
+    A conditioned model's own estimate of the known frames misses the anchor by a little (G_full: ~0.2 m
+    at t_b), and its continuation follows its estimate, so overwriting the prefix leaves a step at t_b.
+    Given the final x0 (whose prefix is the model's estimate), this moves the continuation by the miss at
+    frame tb - 1: in the agent's own frame, positions by the same offset in metres (model units are
+    metres / ``scale[t]``), headings by the same angle (channels k (cos - 1), k sin, k = heading_scale).
+    """
+
+    scale: torch.Tensor  # (T,) s(tau) of the position channels [m per model unit]
+    heading_scale: float = 1.0
+
+    def __call__(self, x: torch.Tensor, anchor: torch.Tensor, tb: int) -> torch.Tensor:
+        """x, anchor (B, A, T, D); returns x with frames [tb, T) moved (the prefix is left as it is)."""
+        if tb >= x.shape[2]:
+            return x
+        out = x.clone()
+        s = self.scale.to(x.dtype)
+        miss = (anchor[:, :, tb - 1, 0:2] - x[:, :, tb - 1, 0:2]) * s[tb - 1]  # (B, A, 2) metres
+        out[:, :, tb:, 0:2] += miss[:, :, None, :] / s[tb:, None]  # (B, A, T - tb, 2)
+        k = self.heading_scale
+        head = lambda v: torch.atan2(v[..., 3] / k, v[..., 2] / k + 1.0)  # noqa: E731  heading change [rad]
+        dpsi = head(out[:, :, tb:]) + (head(anchor[:, :, tb - 1]) - head(x[:, :, tb - 1]))[:, :, None]
+        out[:, :, tb:, 2], out[:, :, tb:, 3] = k * (torch.cos(dpsi) - 1.0), k * torch.sin(dpsi)
+        return out
+
+
+@dataclass(frozen=True)
 class KnownFrames:
     """Known-frames condition. mask (T,) or (B, T) bool; anchor (B, A, T, D) clean values there.
 
     pivot: re-noise the anchor to the state's level, alpha * anchor + sigma * eps, and overwrite
     (Algorithm 1, lines 5 and 7); direct: overwrite with the clean anchor; regular: no-op.
-    At sigma = 0 both give the clean anchor exactly.
+    At sigma = 0 both give the clean anchor exactly; with ``shift`` (a prefix mask only), the frames after
+    the prefix are first moved to continue from the anchor (``BoundaryShift``).
     """
 
     mask: torch.Tensor
     anchor: torch.Tensor
     strategy: str = "pivot"
+    shift: BoundaryShift | None = None
 
     def __post_init__(self):
         if self.strategy not in STRATEGIES:
@@ -68,6 +99,11 @@ class KnownFrames:
     def __call__(self, x: torch.Tensor, alpha: float, sigma: float, generator: torch.Generator | None = None):
         if self.strategy == "regular":
             return x
+        if sigma == 0.0 and self.shift is not None:  # x is the final x0: its prefix is the model's estimate
+            tb = self._prefix
+            if tb is None:
+                raise ValueError("a boundary shift needs a known prefix [0, tb) as mask")
+            x = self.shift(x, self.anchor, tb)
         m = self.mask.view(1, 1, -1, 1) if self.mask.dim() == 1 else self.mask[:, None, :, None]  # (B|1, 1, T, 1)
         if self.strategy == "direct" or sigma == 0.0:
             return torch.where(m, self.anchor, x)

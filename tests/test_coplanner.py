@@ -223,3 +223,22 @@ def test_generated_headings_follow_the_generated_paths_in_turns(gen):
     e = np.degrees(np.concatenate(errors))
     assert e.size > 200  # the scenes do turn
     assert np.median(e) < 12.0, np.median(e)
+
+
+def test_continuity_removes_the_step_at_tb_and_keeps_the_anchor(gen):
+    """G_full's continuation follows its own estimate of the anchor; with continuity the branches start
+    where their anchor ends (measured on 24 val scenes: 0.20 m -> 0.02 m median second difference at t_b)."""
+    from core.families import generate_scene
+    from core.features import build_training_clip
+
+    scene = generate_scene("merge", 1000001)
+    feats = build_training_clip(scene, scene.start_frame, gen.feature_config).features
+    ctx, m = gen.encode(feats), feats.gen_mask[0].numpy()
+    anchors = gen.sample_shared(ctx, 3, 40, 10, generator=torch.Generator().manual_seed(1))
+    kink = {}
+    for on in (False, True):
+        x = gen.sample_full(ctx, anchors, 3, 40, 10, "pivot", generator=torch.Generator().manual_seed(2), continuity=on)
+        assert torch.equal(x[:, :, :, :40], anchors[:, None].expand(-1, 3, -1, -1, -1))
+        w = gen.to_world(x.flatten(0, 1), feats)[:, m, :, :2]  # (S, A, T, 2)
+        kink[on] = np.linalg.norm(w[:, :, 40] - 2 * w[:, :, 39] + w[:, :, 38], axis=-1).mean()
+    assert kink[True] < 0.5 * kink[False], kink

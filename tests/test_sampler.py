@@ -117,3 +117,44 @@ def test_time_grid_is_decreasing_and_in_range():
     for skip in ("logsnr", "time"):
         t = time_grid(SCHEDULE, 10, skip=skip)
         assert len(t) == 10 and (t[1:] < t[:-1]).all() and abs(float(t[0]) - 1.0) < 1e-6 and float(t[-1]) > 0
+
+
+@pytest.mark.parametrize("strategy", ["pivot", "direct"])
+def test_boundary_shift_moves_the_continuation_by_the_miss_at_tb(strategy):
+    """A denoiser that always answers the same x0 c: without the shift the output is the anchor a on
+    [0, tb) and c after it; with it, c's positions after tb move by the miss a - c at frame tb - 1 in
+    metres (model units times the scale s), and its headings by the heading miss there."""
+    from core.sampler import BoundaryShift
+
+    g = torch.Generator().manual_seed(1)
+    B, A, T, D, tb, k = 2, 3, 12, 4, 5, 4.0
+    c = torch.randn(B, A, T, D, generator=g, dtype=torch.float64) * 0.1
+    a = torch.randn(B, A, T, D, generator=g, dtype=torch.float64) * 0.1
+    scale = 0.5 + 0.1 * (torch.arange(T, dtype=torch.float64) + 1)
+    mask = torch.arange(T) < tb
+    times = time_grid(SCHEDULE, 4)
+    x = torch.randn(B, A, T, D, generator=g, dtype=torch.float64)
+
+    def run(shift):
+        hook = KnownFrames(mask, a, strategy, shift)
+        return sample_dpmpp_2m(lambda xt, h: c.clone(), x.clone(), times, SCHEDULE, hook, torch.Generator())
+
+    plain = run(None)
+    assert torch.equal(plain[:, :, :tb], a[:, :, :tb]) and torch.equal(plain[:, :, tb:], c[:, :, tb:])
+    out = run(BoundaryShift(scale, k))
+    assert torch.equal(out[:, :, :tb], a[:, :, :tb])  # the anchor stays exact
+    miss_m = (a[:, :, tb - 1, :2] - c[:, :, tb - 1, :2]) * scale[tb - 1]  # (B, A, 2) metres
+    assert torch.allclose(
+        out[:, :, tb:, :2] * scale[tb:, None], c[:, :, tb:, :2] * scale[tb:, None] + miss_m[:, :, None]
+    )
+
+    def heading(v):
+        return torch.atan2(v[..., 3] / k, v[..., 2] / k + 1.0)
+
+    turn = heading(a[:, :, tb - 1]) - heading(c[:, :, tb - 1])
+    want = heading(c[:, :, tb:]) + turn[:, :, None]
+    assert torch.allclose(heading(out[:, :, tb:]), torch.atan2(torch.sin(want), torch.cos(want)))
+    # the continuation now starts where the anchor ends: its first step equals c's own first step
+    step = (out[:, :, tb, :2] * scale[tb] - out[:, :, tb - 1, :2] * scale[tb - 1]).numpy()
+    own = (c[:, :, tb, :2] * scale[tb] - c[:, :, tb - 1, :2] * scale[tb - 1]).numpy()
+    assert abs(step - own).max() < 1e-12
