@@ -238,3 +238,14 @@ def test_threads_option_defaults_to_one_and_rejects_zero():
     assert parser.parse_args(["run", "scenarios/merge.json", "--threads", "2"]).threads == 2
     with pytest.raises(SystemExit):
         parser.parse_args(["run", "scenarios/merge.json", "--threads", "0"])
+
+
+def test_continuity_flag_reaches_the_knobs():
+    import argparse
+
+    from coplanner_viz.app import add_parser, knobs_from_args
+
+    parser = argparse.ArgumentParser()
+    add_parser(parser.add_subparsers(dest="cmd"))
+    assert knobs_from_args(parser.parse_args(["run", "scenarios/merge.json"])).continuity is False
+    assert knobs_from_args(parser.parse_args(["run", "scenarios/merge.json", "--continuity"])).continuity is True

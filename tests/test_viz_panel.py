@@ -242,3 +242,13 @@ def test_knobs_refine_switch_and_defaults():
     assert kw["refine_centerline"] is True and kw["refine_observed"] is False
     assert make_planner("diffusion", **Knobs(planner="diffusion").planner_kwargs()).cfg.refine is False
     assert Knobs(planner="idm").planner_kwargs() == {}
+
+
+def test_knobs_continuity_reaches_the_planner_and_names_the_run():
+    from core.coplanner import CoPlannerConfig
+
+    assert Knobs().continuity is CoPlannerConfig.continuity is False
+    assert "continuity" not in Knobs().planner_kwargs() and "continuity" not in Knobs().run_name("merge")
+    k = Knobs(continuity=True)
+    assert make_planner("coplanner", **k.planner_kwargs()).cfg.continuity is True
+    assert k.run_name("merge") == "merge · pivot K3 N3 seed0 continuity"
