@@ -9,7 +9,9 @@ medians over the scenes of:
 * step at t_b: the second difference |p[tb] - 2 p[tb-1] + p[tb-2]| of the positions at the first branch
   frame, plain and with ``continuity`` (a smooth path has the interior figure, also printed);
 * strategy gap: the mean distance after t_b between pivot and direct branches drawn with the SAME noise,
-  against the distance between pivot branches of two noise seeds (the sampling spread).
+  against the distance between pivot branches of two noise seeds (the sampling spread);
+* both again with the anchor withheld from G_full's conditioning channel (``condition=False``), where
+  only the strategy's overwrite of the noisy state carries the anchor, as in the paper's Algorithm 1.
 """
 
 from __future__ import annotations
@@ -43,9 +45,9 @@ def scene_figures(gen: Generator, family: str, seed: int) -> list[float]:
     ctx, m = gen.encode(feats), feats.gen_mask[0].numpy()
     anchors = gen.sample_shared(ctx, 3, TB, 10, generator=torch.Generator().manual_seed(1))
 
-    def branches(strategy: str, noise_seed: int, continuity: bool = False) -> np.ndarray:
+    def branches(strategy: str, noise_seed: int, continuity: bool = False, condition: bool = True) -> np.ndarray:
         g = torch.Generator().manual_seed(noise_seed)
-        x = gen.sample_full(ctx, anchors, 3, TB, 10, strategy, g, continuity=continuity)
+        x = gen.sample_full(ctx, anchors, 3, TB, 10, strategy, g, continuity=continuity, condition=condition)
         return gen.to_world(x.flatten(0, 1), feats)[:, m, :, :2]  # (9, A, T, 2)
 
     def after(a: np.ndarray, b: np.ndarray) -> float:
@@ -53,12 +55,17 @@ def scene_figures(gen: Generator, family: str, seed: int) -> list[float]:
 
     pivot, direct, pivot2 = branches("pivot", 2), branches("direct", 2), branches("pivot", 3)
     cont = branches("pivot", 2, continuity=True)
+    hook = [branches(s, n, condition=False) for s, n in (("pivot", 2), ("direct", 2), ("pivot", 3))]
     return [
         second_difference(pivot, TB),
         second_difference(cont, TB),
         second_difference(pivot, TB + 20),
         after(pivot, direct),
         after(pivot, pivot2),
+        second_difference(hook[0], TB),
+        second_difference(hook[1], TB),
+        after(hook[0], hook[1]),
+        after(hook[0], hook[2]),
     ]
 
 
@@ -74,6 +81,9 @@ def main():
     print(f"{len(rows)} val scenes ({args.seeds} per family), K=3, N=3, t_b=4 s, 10 steps, medians:")
     print(f"step at t_b:   plain {r[0]:.3f} m   continuity {r[1]:.3f} m   (interior, 2 s later: {r[2]:.3f} m)")
     print(f"strategy gap:  pivot vs direct, same noise {r[3]:.3f} m   pivot vs pivot, other noise {r[4]:.3f} m")
+    print("anchor withheld from G_full's conditioning (the strategy's overwrite alone enforces it):")
+    print(f"  step at t_b: pivot {r[5]:.3f} m   direct {r[6]:.3f} m")
+    print(f"  strategy gap: pivot vs direct, same noise {r[7]:.3f} m   pivot vs pivot, other noise {r[8]:.3f} m")
 
 
 if __name__ == "__main__":

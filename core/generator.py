@@ -236,12 +236,15 @@ class Generator:
         generator: torch.Generator | None = None,
         callback: Callable[[dict], None] | None = None,
         continuity: bool = False,
+        condition: bool = True,
     ) -> torch.Tensor:
         """Full-horizon joint futures (K, N, A, T, D), model units.
 
         anchors (K, A, tb_frames, D) for "pivot" (Algorithm 1) and "direct"; "regular" ignores anchors
         and returns (1, N, A, T, D) independent unconditional samples. continuity: move each branch after
-        t_b so that it continues from its anchor's last frame (``sampler.BoundaryShift``).
+        t_b so that it continues from its anchor's last frame (``sampler.BoundaryShift``). condition=False
+        withholds the anchor from G_full's conditioning channel, so that only the strategy's overwrite of
+        the state enforces it (Algorithm 1 with an unconditional model; an ablation, see docs/design.md).
         """
         if strategy not in STRATEGIES:
             raise ValueError(f"unknown strategy {strategy!r} (allowed: {', '.join(STRATEGIES)})")
@@ -267,8 +270,7 @@ class Generator:
                 cfg = self.feature_config
                 shift = BoundaryShift(torch.from_numpy(position_scale(T, cfg)).float(), cfg.heading_scale)
             hook = KnownFrames(mask, values, strategy, shift)
+        cond = (known_mask, values) if condition else (torch.zeros_like(known_mask), torch.zeros_like(values))
         x = torch.randn((K * N, A, T, D), generator=generator)  # (K*N, A, T, D)
-        out = self._run(
-            self.full, ctx.full, ctx.feats.gen_mask, x, hook, steps, generator, callback, "full", (known_mask, values)
-        )
+        out = self._run(self.full, ctx.full, ctx.feats.gen_mask, x, hook, steps, generator, callback, "full", cond)
         return out.view(K, N, A, T, D)  # (K, N, A, T, D)

@@ -242,3 +242,22 @@ def test_continuity_removes_the_step_at_tb_and_keeps_the_anchor(gen):
         w = gen.to_world(x.flatten(0, 1), feats)[:, m, :, :2]  # (S, A, T, 2)
         kink[on] = np.linalg.norm(w[:, :, 40] - 2 * w[:, :, 39] + w[:, :, 38], axis=-1).mean()
     assert kink[True] < 0.5 * kink[False], kink
+
+
+def test_withholding_the_anchor_from_the_conditioning_leaves_only_the_overwrite(gen):
+    """condition=False: G_full sees no known frames (as in training with the conditioning dropped), so its
+    branches differ from the conditioned ones, while the strategy's overwrite still keeps the anchor exact."""
+    from core.families import generate_scene
+    from core.features import build_training_clip
+
+    scene = generate_scene("cut_in", 1000002)
+    feats = build_training_clip(scene, scene.start_frame, gen.feature_config).features
+    ctx = gen.encode(feats)
+    anchors = gen.sample_shared(ctx, 2, 40, 10, generator=torch.Generator().manual_seed(1))
+    out = {
+        c: gen.sample_full(ctx, anchors, 2, 40, 10, "pivot", generator=torch.Generator().manual_seed(2), condition=c)
+        for c in (True, False)
+    }
+    for x in out.values():
+        assert torch.equal(x[:, :, :, :40], anchors[:, None].expand(-1, 2, -1, -1, -1))
+    assert (out[True][..., 40:, :] - out[False][..., 40:, :]).abs().max() > 0.05
