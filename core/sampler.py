@@ -71,10 +71,15 @@ class BoundaryShift:
         miss = (anchor[:, :, tb - 1, 0:2] - x[:, :, tb - 1, 0:2]) * s[tb - 1]  # (B, A, 2) metres
         out[:, :, tb:, 0:2] += miss[:, :, None, :] / s[tb:, None]  # (B, A, T - tb, 2)
         k = self.heading_scale
-        head = lambda v: torch.atan2(v[..., 3] / k, v[..., 2] / k + 1.0)  # noqa: E731  heading change [rad]
-        dpsi = head(out[:, :, tb:]) + (head(anchor[:, :, tb - 1]) - head(x[:, :, tb - 1]))[:, :, None]
+        turn = self._heading(anchor[:, :, tb - 1]) - self._heading(x[:, :, tb - 1])  # (B, A) rad
+        dpsi = self._heading(out[:, :, tb:]) + turn[:, :, None]  # (B, A, T - tb)
         out[:, :, tb:, 2], out[:, :, tb:, 3] = k * (torch.cos(dpsi) - 1.0), k * torch.sin(dpsi)
         return out
+
+    def _heading(self, v: torch.Tensor) -> torch.Tensor:
+        """Heading change [rad] from the channels k (cos - 1), k sin."""
+        k = self.heading_scale
+        return torch.atan2(v[..., 3] / k, v[..., 2] / k + 1.0)
 
 
 @dataclass(frozen=True)
