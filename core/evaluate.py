@@ -1,7 +1,8 @@
 """Model report on held-out generated scenes: accuracy, sample plausibility and mode coverage.
 
-Per val scene, at its start frame: ``samples`` full futures with the regular strategy (independent
-G_full samples) and, when ``--two-stage``, the CoPlanner pipeline (K anchors x N branches, pivot).
+Per val scene, at its start frame (or, ``--frame pre-decision``, 0.5 s before its first decision):
+``samples`` full futures with the regular strategy (independent G_full samples) and, when
+``--two-stage``, the CoPlanner pipeline (K anchors x N branches, pivot).
 
 * minADE / minFDE [m] over the samples, ego (rear axle) and agents (box centres, per agent then mean);
 * collision rate: share of samples in which the ego box overlaps a generated agent's box at any frame;
@@ -29,6 +30,7 @@ import numpy as np
 import torch
 
 from .collision import obb_intersect
+from .datatypes import StateIndex
 from .features import build_training_clip
 from .generator import Generator
 from .geometry import rear_axle_to_center
@@ -113,8 +115,41 @@ def _mode_shares(scene, feats, poses: np.ndarray, frame: int, logged: np.ndarray
     return out
 
 
+def _unscored_decision(scene, feats, frame: int, ego_xy: np.ndarray, radius: float) -> str | None:
+    """Why a binary decision cannot be scored at ``frame``: "beyond_radius" when its agent is not
+    observed within the feature radius of the ego (so the model cannot know it exists),
+    "not_generated" when it is observed but not among the generated agents; None when it is."""
+    for dec in scene.metadata.get("decisions", []):
+        if len(dec.get("outcomes", [])) != 2 or dec.get("agent_id") in feats.gen_ids[0]:
+            continue
+        agent = scene.agent_index.get(dec.get("agent_id"))
+        track = scene.agents[agent].track if agent is not None else None
+        if track is None or not track.valid[frame]:
+            return "beyond_radius"
+        dist = float(np.hypot(*(track.xy[frame] - ego_xy)))
+        return "beyond_radius" if dist > radius else "not_generated"
+    return None
+
+
+PRE_DECISION_FRAMES = 5  # [frames] --frame pre-decision evaluates 0.5 s before the scene's first decision
+
+
+def eval_frame(scene, where: str = "start") -> int:
+    """The frame a scene is evaluated at: its start frame, or (``pre-decision``) PRE_DECISION_FRAMES
+    before its first binary decision (never before the start frame). Both outcomes' observations are
+    identical up to there (tests/test_families.py), so the true probability is still the scene's."""
+    if where == "start":
+        return scene.start_frame
+    if where != "pre-decision":
+        raise ValueError(f"unknown evaluation frame {where!r} (start | pre-decision)")
+    decs = [d for d in scene.metadata.get("decisions", []) if len(d.get("outcomes", [])) == 2]
+    if not decs:
+        return scene.start_frame
+    return max(scene.start_frame, min(d["decision_frame"] for d in decs) - PRE_DECISION_FRAMES)
+
+
 def evaluate(gen: Generator, items, samples: int = 64, steps: int = 10, tb_frames: int = 40, two_stage: bool = True,
-             seed: int = 0, progress: bool = True) -> dict:  # fmt: skip
+             seed: int = 0, progress: bool = True, where: str = "start") -> dict:  # fmt: skip
     from tqdm import tqdm
 
     from .families import generate_scene
@@ -124,17 +159,24 @@ def evaluate(gen: Generator, items, samples: int = 64, steps: int = 10, tb_frame
     acc = {s: defaultdict(list) for s in strategies}
     modes = {s: defaultdict(list) for s in strategies}
     log_offroad, log_collision = [], []
+    unscored = defaultdict(lambda: {"decisions": 0, "beyond_radius": 0, "not_generated": 0})
     k = int(round(samples**0.5))
     for family, sd in tqdm(items, desc="evaluate", disable=not progress):
         scene = generate_scene(family, sd)
         es = ego_states_from_log(scene)
-        frame = scene.start_frame
+        frame = eval_frame(scene, where)
         clip = build_training_clip(scene, frame, gen.feature_config, es)
         feats, valid = clip.features, clip.valid.numpy()
         true = gen.to_world(clip.target, feats)  # (A, T, 3)
         gm = feats.gen_mask[0].numpy()
         log_offroad.append(bool(_offroad(true[None, 0], scene)[0]))
         log_collision.append(bool(_collisions(true[None], feats, gm, scene, valid)[0]))
+        if any(len(d.get("outcomes", [])) == 2 for d in scene.metadata.get("decisions", [])):
+            unscored[family]["decisions"] += 1
+            ego_xy = es[frame, [StateIndex.X, StateIndex.Y]]
+            why = _unscored_decision(scene, feats, frame, ego_xy, gen.feature_config.radius)
+            if why is not None:
+                unscored[family][why] += 1
         ctx = gen.encode(feats)
         for strat in strategies:
             if strat == "regular":
@@ -156,6 +198,7 @@ def evaluate(gen: Generator, items, samples: int = 64, steps: int = 10, tb_frame
                 modes[strat][family].append(rec)
     report = _summarise(acc, modes, log_offroad, samples, seed)
     report["logged_future_collision"] = float(np.mean(log_collision)) if log_collision else float("nan")
+    report["unscored_decisions"] = {f: dict(v) for f, v in sorted(unscored.items())}
     return report
 
 
@@ -233,6 +276,18 @@ def markdown(report: dict) -> str:
     for name, r in rows.items():
         cells = [f"{r[f]['mae']:.3f} / {r[f]['corr']:.2f} (n={r[f]['scenes']})" if f in r else "-" for f in fams]
         lines.append(f"| {name} | " + " | ".join(cells) + " |")
+    unscored = {
+        f: u for f, u in report.get("unscored_decisions", {}).items() if u["beyond_radius"] + u["not_generated"]
+    }
+    if unscored:
+        lines.append(
+            f"\ndecisions not scored (their agent is not generated at the {report.get('frame', 'start')} frame): "
+            + "; ".join(
+                f"{f} {u['beyond_radius'] + u['not_generated']} of {u['decisions']} "
+                f"({u['beyond_radius']} beyond the feature radius)"
+                for f, u in unscored.items()
+            )
+        )
     leak = {f"model {s}": r["mode_coverage"] for s, r in report["strategies"].items()}
     leak["true probability"] = report["reference"].get("true_probability", {})
     lines.append(
@@ -260,6 +315,13 @@ def add_evaluate_args(parser: argparse.ArgumentParser) -> argparse.ArgumentParse
     parser.add_argument("--steps", type=int, default=10)
     parser.add_argument("--tb", type=int, default=40, help="pivot [frames] for the two-stage pipeline")
     parser.add_argument("--no-two-stage", action="store_true")
+    parser.add_argument(
+        "--frame",
+        choices=("start", "pre-decision"),
+        default="start",
+        help="evaluate at each scene's start frame, or 0.5 s before its first decision (the deciding agent is "
+        "nearer, the outcome still unobservable)",
+    )
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--threads", type=int, default=0)
     parser.add_argument("--out", type=Path, default=REPO / "runs" / "model_report.json")
@@ -274,9 +336,9 @@ def run_evaluate(args: argparse.Namespace) -> dict:
     gen = Generator.load(args.checkpoint)
     items = split_items(args.split, args.scenes)
     t0 = time.time()
-    report = evaluate(gen, items, args.samples, args.steps, args.tb, not args.no_two_stage, args.seed)
+    report = evaluate(gen, items, args.samples, args.steps, args.tb, not args.no_two_stage, args.seed, where=args.frame)
     report.update(
-        split=args.split, scenes=len(items), checkpoint=str(args.checkpoint or "shipped"),
+        split=args.split, frame=args.frame, scenes=len(items), checkpoint=str(args.checkpoint or "shipped"),
         checkpoint_info={k: gen.info.get(k) for k in ("steps", "train_time_min", "git_commit", "seed")},
         eval_time_s=round(time.time() - t0, 1),
     )  # fmt: skip

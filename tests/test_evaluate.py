@@ -47,3 +47,40 @@ def test_summary_rows_and_leak_table():
     rep["logged_future_collision"] = 0.0
     text = markdown(rep)
     assert "leak check" in text and "| true probability | 0.87 |" in text and "| model regular | 1.00 |" in text
+
+
+def test_unscored_decisions_say_why():
+    """A decision whose agent is not generated is not scored; the report says whether the agent was
+    beyond the feature radius (narrow_passing val seed 1000000: the oncoming car is ~126 m away at the
+    start frame) or observed but not among the generated agents."""
+    from types import SimpleNamespace
+
+    from core.datatypes import StateIndex
+    from core.evaluate import _unscored_decision
+    from core.families import generate_scene
+    from core.features import FeatureConfig, build_features
+    from core.observation import ego_states_from_log, observation_from_log
+
+    for family, seed, expected in (("narrow_passing", 1_000_000, "beyond_radius"), ("merge", 1_000_000, None)):
+        sc = generate_scene(family, seed)
+        f = sc.start_frame
+        feats = build_features(observation_from_log(sc, f), FeatureConfig())
+        ego_xy = ego_states_from_log(sc)[f, [StateIndex.X, StateIndex.Y]]
+        assert _unscored_decision(sc, feats, f, ego_xy, 100.0) == expected, family
+        # the same decision with the agent left out of the generated set: observed, not generated
+        hidden = SimpleNamespace(
+            gen_ids=[[i for i in feats.gen_ids[0] if i != sc.metadata["decisions"][0]["agent_id"]]]
+        )
+        assert _unscored_decision(sc, hidden, f, ego_xy, 1e4) == "not_generated"
+        assert _unscored_decision(sc, hidden, f, ego_xy, 1.0) == "beyond_radius"
+
+    acc = {"regular": defaultdict(list, {"collision": [0.0], "offroad": [0.0]})}
+    modes = {"regular": defaultdict(list, {"cut_in": _recs()})}
+    rep = _summarise(acc, modes, [False], samples=64, seed=0)
+    rep["logged_future_collision"] = 0.0
+    rep["unscored_decisions"] = {
+        "cut_in": {"decisions": 4, "beyond_radius": 0, "not_generated": 0},
+        "narrow_passing": {"decisions": 50, "beyond_radius": 40, "not_generated": 2},
+    }
+    text = markdown(rep)
+    assert "narrow_passing 42 of 50 (40 beyond the feature radius)" in text and "cut_in 0 of" not in text

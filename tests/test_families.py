@@ -152,6 +152,33 @@ def test_the_start_frame_observation_does_not_reveal_the_outcome(family):
                 assert x == y, (family, seed, name)
 
 
+@pytest.mark.parametrize("family", FAMILIES)
+def test_the_pre_decision_observation_does_not_reveal_the_outcome(family):
+    """The model report's ``--frame pre-decision`` (0.5 s before the decision): the observation there is
+    still the same for both outcomes (1 frame before it is not: a velocity is a central difference)."""
+    from core.evaluate import PRE_DECISION_FRAMES, eval_frame
+    from core.features import FeatureConfig, build_features
+    from core.observation import observation_from_log
+
+    mod = MODULES[family]
+    for seed in (0, 1, 1_000_000, 1_000_003):
+        a, b = (scene(family, seed, o) for o in mod.OUTCOMES)
+        frame = eval_frame(a, "pre-decision")
+        assert (
+            frame
+            == eval_frame(b, "pre-decision")
+            == max(a.start_frame, a.metadata["decisions"][0]["decision_frame"] - PRE_DECISION_FRAMES)
+        )
+        assert eval_frame(a) == a.start_frame
+        fa, fb = (build_features(observation_from_log(sc, frame), FeatureConfig()) for sc in (a, b))
+        for name, x in vars(fa).items():
+            y = getattr(fb, name)
+            if hasattr(x, "shape"):
+                assert x.shape == y.shape and bool((x == y).all()), (family, seed, name)
+            else:
+                assert x == y, (family, seed, name)
+
+
 def test_classification_tolerates_noisy_shifted_samples():
     rng = np.random.default_rng(0)
     for family in FAMILIES:
