@@ -47,6 +47,9 @@ FEATURE_KEYS = (
 HALF_KEYS = ("agents", "lanes", "route")  # stored as float16 (context only; targets stay float32)
 
 
+CLIP_FRAME_SCHEMES = ("start", "uniform")
+
+
 @dataclass(frozen=True)
 class DataSpec:
     split: str = "train"
@@ -56,9 +59,20 @@ class DataSpec:
     late: float = 0.1  # share of extra clips after frame F - 81 (future partly valid)
     history_back: int = 10  # [frames] earliest clip frame = start_frame - history_back
     seed: int = 0
+    # "start": the start frame is always a clip, the others as above (every shipped generator so far);
+    # "uniform": every clip frame uniform over the closed-loop range [start - history_back, F - 41]
+    # (the start-frame scheme over-samples the start frame ~20x, docs/model.md)
+    frames: str = "start"
+
+    def __post_init__(self):
+        if self.frames not in CLIP_FRAME_SCHEMES:
+            raise ValueError(f"clip frames {self.frames!r}: expected one of {', '.join(CLIP_FRAME_SCHEMES)}")
 
     def key(self) -> str:
-        blob = json.dumps(asdict(self), sort_keys=True) + json.dumps(asdict(FeatureConfig()), sort_keys=True)
+        d = asdict(self)
+        if d["frames"] == "start":  # added later: the default keeps the earlier caches' keys
+            d.pop("frames")
+        blob = json.dumps(d, sort_keys=True) + json.dumps(asdict(FeatureConfig()), sort_keys=True)
         blob += GENERATOR_VERSION  # scenes change with the families' version
         return f"{self.split}-{self.num_scenes}x{self.clips_per_scene}-{hashlib.sha1(blob.encode()).hexdigest()[:8]}"
 
@@ -96,10 +110,13 @@ def _families():
 
 
 def clip_frames(scene, n: int, spec: DataSpec, rng: np.random.Generator) -> list[int]:
-    """n clip frames for one scene: the start frame, then mostly before the first decision."""
+    """n clip frames for one scene: the start frame, then mostly before the first decision
+    (``spec.frames == "start"``), or all uniform over the closed-loop range (``"uniform"``)."""
     F = scene.num_frames
     lo = max(scene.start_frame - spec.history_back, 0)
     hi = F - 1 - 80
+    if spec.frames == "uniform":
+        return [int(f) for f in rng.integers(lo, max(F - 41, lo) + 1, size=n)]
     decs = [d.get("decision_frame") for d in scene.metadata.get("decisions", []) if d.get("decision_frame") is not None]
     dec = int(min(decs)) if decs else hi
     frames = [min(scene.start_frame, hi)]
@@ -491,13 +508,22 @@ def add_train_args(parser: argparse.ArgumentParser) -> argparse.ArgumentParser:
     parser.add_argument("--no-resume", action="store_true")
     parser.add_argument("--regenerate", action="store_true", help="rebuild the cached clips (e.g. new families)")
     parser.add_argument("--ckpt-every-min", type=float, default=t.ckpt_every_min)
+    parser.add_argument(
+        "--clip-frames",
+        choices=CLIP_FRAME_SCHEMES,
+        default=d.frames,
+        help="start: every scene's start frame is a clip, the others mostly before its decision (the shipped "
+        "model); uniform: clip frames uniform over the closed-loop range",
+    )
     return parser
 
 
 def run_train(args: argparse.Namespace) -> dict:
     if args.threads:
         torch.set_num_threads(args.threads)
-    spec = DataSpec(num_scenes=args.scenes, clips_per_scene=args.clips_per_scene, seed=args.seed)
+    spec = DataSpec(
+        num_scenes=args.scenes, clips_per_scene=args.clips_per_scene, seed=args.seed, frames=args.clip_frames
+    )
     t0 = time.time()
     data = load_or_generate(spec, args.workers)
     val = load_or_generate(

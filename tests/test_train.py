@@ -109,3 +109,26 @@ def test_corrupt_or_mismatched_checkpoint_names_the_file(tmp_path):
     bad.unlink()
     with pytest.raises(CheckpointError, match="G_full.safetensors.*not found"):
         Generator.load(tmp_path)
+
+
+def test_clip_frame_schemes():
+    """ "start" (the shipped model's data): the start frame is always the first clip, the others mostly
+    before the decision; "uniform": every clip uniform over [start - 10, F - 41], the start frame no
+    more frequent than any other frame. The two schemes cache under different keys."""
+    from core.families import generate_scene
+    from core.train import DataSpec, clip_frames
+
+    scene = generate_scene("merge", 3)
+    lo, top = scene.start_frame - 10, scene.num_frames - 41
+    start = DataSpec()
+    rng = np.random.default_rng(0)
+    firsts = [clip_frames(scene, 3, start, rng) for _ in range(200)]
+    assert all(f[0] == scene.start_frame and lo <= min(f) and max(f) <= top for f in firsts)
+    uni = DataSpec(frames="uniform")
+    draws = np.concatenate([clip_frames(scene, 3, uni, rng) for _ in range(2000)])
+    assert draws.min() == lo and draws.max() == top  # 6000 draws over 121 frames reach both ends
+    counts = np.bincount(draws - lo, minlength=top - lo + 1)
+    assert counts[scene.start_frame - lo] < 2.0 * counts.mean()  # about 50 expected; "start" gives >2000
+    assert start.key() != uni.key() and start.key() == DataSpec(frames="start").key()
+    with pytest.raises(ValueError, match="clip frames 'late'"):
+        DataSpec(frames="late")
