@@ -115,12 +115,17 @@ def _mode_shares(scene, feats, poses: np.ndarray, frame: int, logged: np.ndarray
     return out
 
 
+def _binary_decisions(scene) -> list[dict]:
+    """The scene's decisions with two outcomes (the ones the report can score)."""
+    return [d for d in scene.metadata.get("decisions", []) if len(d.get("outcomes", [])) == 2]
+
+
 def _unscored_decision(scene, feats, frame: int, ego_xy: np.ndarray, radius: float) -> str | None:
     """Why a binary decision cannot be scored at ``frame``: "beyond_radius" when its agent is not
     observed within the feature radius of the ego (so the model cannot know it exists),
     "not_generated" when it is observed but not among the generated agents; None when it is."""
-    for dec in scene.metadata.get("decisions", []):
-        if len(dec.get("outcomes", [])) != 2 or dec.get("agent_id") in feats.gen_ids[0]:
+    for dec in _binary_decisions(scene):
+        if dec.get("agent_id") in feats.gen_ids[0]:
             continue
         agent = scene.agent_index.get(dec.get("agent_id"))
         track = scene.agents[agent].track if agent is not None else None
@@ -132,6 +137,7 @@ def _unscored_decision(scene, feats, frame: int, ego_xy: np.ndarray, radius: flo
 
 
 PRE_DECISION_FRAMES = 5  # [frames] --frame pre-decision evaluates 0.5 s before the scene's first decision
+EVAL_FRAMES = ("start", "pre-decision")
 
 
 def eval_frame(scene, where: str = "start") -> int:
@@ -140,9 +146,9 @@ def eval_frame(scene, where: str = "start") -> int:
     identical up to there (tests/test_families.py), so the true probability is still the scene's."""
     if where == "start":
         return scene.start_frame
-    if where != "pre-decision":
-        raise ValueError(f"unknown evaluation frame {where!r} (start | pre-decision)")
-    decs = [d for d in scene.metadata.get("decisions", []) if len(d.get("outcomes", [])) == 2]
+    if where not in EVAL_FRAMES:
+        raise ValueError(f"unknown evaluation frame {where!r} ({' | '.join(EVAL_FRAMES)})")
+    decs = _binary_decisions(scene)
     if not decs:
         return scene.start_frame
     return max(scene.start_frame, min(d["decision_frame"] for d in decs) - PRE_DECISION_FRAMES)
@@ -171,7 +177,7 @@ def evaluate(gen: Generator, items, samples: int = 64, steps: int = 10, tb_frame
         gm = feats.gen_mask[0].numpy()
         log_offroad.append(bool(_offroad(true[None, 0], scene)[0]))
         log_collision.append(bool(_collisions(true[None], feats, gm, scene, valid)[0]))
-        if any(len(d.get("outcomes", [])) == 2 for d in scene.metadata.get("decisions", [])):
+        if _binary_decisions(scene):
             unscored[family]["decisions"] += 1
             ego_xy = es[frame, [StateIndex.X, StateIndex.Y]]
             why = _unscored_decision(scene, feats, frame, ego_xy, gen.feature_config.radius)
@@ -317,7 +323,7 @@ def add_evaluate_args(parser: argparse.ArgumentParser) -> argparse.ArgumentParse
     parser.add_argument("--no-two-stage", action="store_true")
     parser.add_argument(
         "--frame",
-        choices=("start", "pre-decision"),
+        choices=EVAL_FRAMES,
         default="start",
         help="evaluate at each scene's start frame, or 0.5 s before its first decision (the deciding agent is "
         "nearer, the outcome still unobservable)",

@@ -126,6 +126,15 @@ def test_both_outcomes_share_history_and_are_classified(family):
             assert classify_outcome(sc, d, ag.track.xy[S + 1 : S + 3], S) is None  # too short to tell
 
 
+def _assert_same_features(fa, fb, where):
+    for name, x in vars(fa).items():
+        y = getattr(fb, name)
+        if hasattr(x, "shape"):
+            assert x.shape == y.shape and bool((x == y).all()), (*where, name)
+        else:
+            assert x == y, (*where, name)
+
+
 @pytest.mark.parametrize("family", FAMILIES)
 def test_the_start_frame_observation_does_not_reveal_the_outcome(family):
     """Everything a planner or the generator sees at the start frame (history, map, route, lights, model
@@ -144,12 +153,7 @@ def test_the_start_frame_observation_does_not_reveal_the_outcome(family):
         for k in a.traffic_lights:
             assert list(a.traffic_lights[k][: a.start_frame + 1]) == list(b.traffic_lights[k][: b.start_frame + 1])
         fa, fb = (build_features(observation_from_log(sc, sc.start_frame), FeatureConfig()) for sc in (a, b))
-        for name, x in vars(fa).items():
-            y = getattr(fb, name)
-            if hasattr(x, "shape"):
-                assert x.shape == y.shape and bool((x == y).all()), (family, seed, name)
-            else:
-                assert x == y, (family, seed, name)
+        _assert_same_features(fa, fb, (family, seed))
 
 
 @pytest.mark.parametrize("family", FAMILIES)
@@ -171,12 +175,7 @@ def test_the_pre_decision_observation_does_not_reveal_the_outcome(family):
         )
         assert eval_frame(a) == a.start_frame
         fa, fb = (build_features(observation_from_log(sc, frame), FeatureConfig()) for sc in (a, b))
-        for name, x in vars(fa).items():
-            y = getattr(fb, name)
-            if hasattr(x, "shape"):
-                assert x.shape == y.shape and bool((x == y).all()), (family, seed, name)
-            else:
-                assert x == y, (family, seed, name)
+        _assert_same_features(fa, fb, (family, seed))
 
 
 def test_classification_tolerates_noisy_shifted_samples():
