@@ -177,6 +177,16 @@ class CoPlanner:
         return PDMClosedPlanner(PDMClosedConfig(proposals=ProposalConfig(lateral_offsets=offsets)))
 
     # ------------------------------------------------------------------ helpers
+    def _cv(self, obs: Observation, num_frames: int) -> Forecast:
+        """The observation's constant-velocity forecast over num_frames, built once per observation (every
+        future of a tick shares it: the explicit forecasts override only the generated agents)."""
+        memo = getattr(self, "_cv_memo", None)
+        if memo is None or memo[0] is not obs:
+            memo = self._cv_memo = (obs, {})
+        if num_frames not in memo[1]:
+            memo[1][num_frames] = Forecast.constant_velocity(obs, num_frames)
+        return memo[1][num_frames]
+
     def _explicit_forecast(self, obs: Observation, poses: np.ndarray, feats) -> Forecast:
         """Forecast with the generated agents' futures (A, F, 3) (ego row 0 ignored), CV for the rest."""
         ids = feats.gen_ids[0]
@@ -188,6 +198,7 @@ class CoPlanner:
             poses.shape[1],
             sizes=feats.gen_sizes[0, sel].numpy().astype(float),
             types=[_agent_type(int(t)) for t in feats.gen_types[0, sel]],
+            cv=self._cv(obs, poses.shape[1]),
         )
 
     def _with_now(self, world: np.ndarray, obs: Observation, feats) -> np.ndarray:
@@ -337,7 +348,7 @@ class CoPlanner:
         states = simulate_plans(obs.ego_state, world[:, 0])  # (M, T+1, STATE_DIM)
         lap("track")
         window = int(round(cfg.score_window / DT))
-        res = score_candidates(states, Forecast.constant_velocity(obs, FUTURE_FRAMES + 1), sctx, window=window)
+        res = score_candidates(states, self._cv(obs, FUTURE_FRAMES + 1), sctx, window=window)
         lap("score")
         best = res.best
         plan = states[best, :, :3].copy()
@@ -371,13 +382,13 @@ class CoPlanner:
         cfg = self.cfg
         observed = None
         if brake:  # no executable generated future: PDM-Closed's view of the world decides
-            forecasts, observed = [], Forecast.constant_velocity(obs, FUTURE_FRAMES + 1)
+            forecasts, observed = [], self._cv(obs, FUTURE_FRAMES + 1)
         elif futures is None:  # single stage: its candidates were scored on the CV forecast already
-            forecasts = [Forecast.constant_velocity(obs, FUTURE_FRAMES + 1)]
+            forecasts = [self._cv(obs, FUTURE_FRAMES + 1)]
         else:
             forecasts = list(futures)
             if cfg.refine_observed:
-                observed = Forecast.constant_velocity(obs, FUTURE_FRAMES + 1)
+                observed = self._cv(obs, FUTURE_FRAMES + 1)
         paths, names, collided = [], (), ()
         if cfg.refine_centerline:
             if getattr(self, "_pdm", None) is None:

@@ -109,12 +109,14 @@ class Forecast:
         sizes: np.ndarray | None = None,
         types=None,
         cfg: ForecastConfig = ForecastConfig(),
+        cv: Forecast | None = None,
     ) -> Forecast:
         """CV forecast of everyone, with explicit futures (A', F, 3) box-centre poses overriding the given ids.
 
         poses[:, 0] is now. Ids not in the observation need ``sizes`` (A', 2) and ``types`` (A',).
         Speeds of explicit agents are finite differences of their poses. Explicit agents are kept
-        whatever their distance from the ego.
+        whatever their distance from the ego. ``cv``: ``constant_velocity(obs, num_frames, cfg)`` when the
+        caller has it already (many explicit forecasts of one observation share it).
         """
         ids = tuple(str(i) for i in ids)
         poses = np.asarray(poses, float)
@@ -127,7 +129,10 @@ class Forecast:
             )
         if not np.isfinite(poses).all():
             raise ValueError("Forecast.with_explicit: explicit futures contain NaN or infinite poses")
-        cv = Forecast.constant_velocity(obs, num_frames, cfg)
+        if cv is None:
+            cv = Forecast.constant_velocity(obs, num_frames, cfg)
+        elif cv.num_frames != num_frames:
+            raise ValueError(f"Forecast.with_explicit: cv has {cv.num_frames} frames, expected {num_frames}")
         index = {a: i for i, a in enumerate(obs.agents.ids)}
         exp_sizes = np.zeros((len(ids), 2))
         exp_types = []
@@ -149,7 +154,8 @@ class Forecast:
             exp_speeds = np.hypot(d[..., 0], d[..., 1])
         else:
             exp_speeds = np.zeros(poses.shape[:2])
-        rest = [i for i, a in enumerate(cv.ids) if a not in set(ids)]
+        explicit = set(ids)
+        rest = [i for i, a in enumerate(cv.ids) if a not in explicit]
         return Forecast(
             ids=ids + tuple(cv.ids[i] for i in rest),
             types=tuple(exp_types) + tuple(cv.types[i] for i in rest),

@@ -229,6 +229,13 @@ class TrajectoryDiT(nn.Module):
         self.initialize_weights()
         self._cond_cache: dict[tuple, tuple] = {}
         self._cond_version = -1
+        self._cond_params: list[torch.Tensor] | None = None
+        self._pre_cache: dict[tuple, tuple] = {}
+
+    def _apply(self, fn, *args, **kwargs):
+        """``to``, ``float``, ... may replace parameters: forget the cached modulations and their inputs."""
+        self._cond_cache, self._cond_version, self._cond_params, self._pre_cache = {}, -1, None, {}
+        return super()._apply(fn, *args, **kwargs)
 
     def initialize_weights(self):
         def basic(m):
@@ -272,8 +279,10 @@ class TrajectoryDiT(nn.Module):
         the batch) and reused until a parameter changes (in-place updates bump ``_version``: EMA, training)."""
         if torch.is_grad_enabled() or h.numel() == 0 or bool((h != h[0]).any()):
             return self.time_conditioning(h)
-        version = sum(p._version for m in (self.t_embed, self.final.ada, *(b.ada for b in self.blocks))
-                      for p in m.parameters())  # fmt: skip
+        if self._cond_params is None:  # the parameters the modulations read (``_apply`` resets the list)
+            modules = (self.t_embed, self.final.ada, *(b.ada for b in self.blocks))
+            self._cond_params = [p for m in modules for p in m.parameters()]
+        version = sum(p._version for p in self._cond_params)
         if version != self._cond_version:
             self._cond_cache.clear()
             self._cond_version = version
@@ -284,6 +293,19 @@ class TrajectoryDiT(nn.Module):
                 self._cond_cache.clear()
             cond = self._cond_cache[key] = self.time_conditioning(h[:1])  # (1, 1, C) chunks
         return cond
+
+    def _precondition(self, schedule: VPSchedule, h: torch.Tensor) -> tuple:
+        """``schedule.precondition(h)``, cached at inference like ``_conditioning``: a sampler's batch shares one
+        time, so the coefficients are computed once per (schedule, time) on one row and broadcast."""
+        if torch.is_grad_enabled() or h.numel() == 0 or bool((h != h[0]).any()):
+            return schedule.precondition(h)
+        key = (schedule, float(h[0]), h.device, h.dtype)
+        pre = self._pre_cache.get(key)
+        if pre is None:
+            if len(self._pre_cache) >= 1024:
+                self._pre_cache.clear()
+            pre = self._pre_cache[key] = schedule.precondition(h[:1])  # (1,) each
+        return pre
 
     def forward(self, x, h, ctx: EncodedContext, agent_mask, known_mask=None, known_values=None):
         """Raw network output F (B, A, T, D).
@@ -315,8 +337,10 @@ class TrajectoryDiT(nn.Module):
 
     def denoise(self, x, h, ctx, agent_mask, schedule: VPSchedule, known_mask=None, known_values=None):
         """x0 estimate (B, A, T, D) = c_skip(h) x + c_out(h) F(c_in(h) x, h)."""
-        c_in, c_skip, c_out, c_noise = schedule.precondition(h)  # (B,) each
+        c_in, c_skip, c_out, c_noise = self._precondition(schedule, h)  # (B,) or (1,) each
         out = self(c_in.view(-1, 1, 1, 1) * x, c_noise, ctx, agent_mask, known_mask, known_values)  # (B, A, T, D)
+        if not schedule.skip:  # c_skip = 0, c_out = 1: the x0 head (same values, two ops fewer per step)
+            return out  # (B, A, T, D)
         return c_skip.view(-1, 1, 1, 1) * x + c_out.view(-1, 1, 1, 1) * out  # (B, A, T, D)
 
 

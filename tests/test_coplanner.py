@@ -81,6 +81,17 @@ def test_chosen_plan_is_a_candidate_and_its_score_matches_a_rescore(gen):
         assert ((v >= 0) & (v <= 1)).all()
 
 
+def test_the_cv_forecast_is_built_once_per_observation(gen):
+    """Every explicit forecast of a tick shares one CV forecast; a new observation gets its own."""
+    sim, _ = _plan(gen, _scene())
+    obs, planner = sim.observation(), sim.planner
+    a = planner._cv(obs, 81)
+    assert planner._cv(obs, 81) is a and planner._cv(obs, 41).num_frames == 41
+    b = planner._cv(sim.observation(), 81)
+    assert b is not a and b.ids == a.ids
+    np.testing.assert_array_equal(b.poses, a.poses)
+
+
 def test_refine_output_is_its_chosen_candidate_and_includes_centreline_proposals(gen):
     _, res = _plan(gen, _scene(), refine=True)
     rec = res.info["record"]

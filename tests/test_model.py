@@ -113,6 +113,32 @@ def test_cached_time_conditioning_matches_and_follows_weight_updates():
     assert torch.allclose(per_row[2:], last, atol=1e-5)
 
 
+def test_cached_preconditioning_per_schedule_and_after_a_conversion():
+    """The inference caches (preconditioning per schedule and time, modulations) give the uncached result
+    for both parameterisations, and a conversion (``to``, ``float``: it may replace the parameters) starts
+    them afresh."""
+    model = _perturb(TrajectoryDiT(SMALL)).eval()
+    f = _feats()
+    x = torch.randn(2, 11, 80, 4)
+    h = torch.full((2,), 0.3)
+    edm = VPSchedule(skip=True)
+
+    def run(grad: bool, schedule: VPSchedule):
+        with torch.no_grad():
+            enc = model.encode(f)
+        with torch.set_grad_enabled(grad):
+            return model.denoise(x, h, enc, f.gen_mask, schedule).detach()
+
+    for schedule in (SCHEDULE, edm):
+        assert torch.allclose(run(False, schedule), run(True, schedule), atol=1e-6)
+    assert len(model._pre_cache) == 2  # one entry per (schedule, time)
+    assert not torch.allclose(run(False, SCHEDULE), run(False, edm), atol=1e-3)  # c_skip x differs
+    cached = run(False, SCHEDULE)
+    model.float()
+    assert model._pre_cache == {} and model._cond_cache == {} and model._cond_params is None
+    assert torch.equal(run(False, SCHEDULE), cached)
+
+
 @pytest.fixture(scope="module")
 def generator(tmp_path_factory) -> tuple[Generator, Path]:
     torch.manual_seed(0)

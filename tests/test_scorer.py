@@ -187,6 +187,21 @@ def test_against_futures_matches_single_calls():
         np.testing.assert_array_equal(joint.collision_step[:, e], single.collision_step)
 
 
+def test_explicit_forecast_with_a_given_cv_forecast_is_the_same():
+    """A caller may pass the observation's CV forecast (CoPlanner builds it once per tick for all its futures)."""
+    agents = [("a", AgentType.VEHICLE, 30.0, 0.0, 0.0, 0.0), ("b", AgentType.VEHICLE, 25.0, 3.5, 0.0, 3.0)]
+    obs, ctx, cv = setup(agents)
+    poses = cv.poses[:1] + [60.0, 0.0, 0.0]
+    a = Forecast.with_explicit(obs, ["a"], poses, F)
+    b = Forecast.with_explicit(obs, ["a"], poses, F, cv=Forecast.constant_velocity(obs, F))
+    assert a.ids == b.ids == ("a", "b") and a.types == b.types
+    for x, y in ((a.poses, b.poses), (a.speeds, b.speeds), (a.sizes, b.sizes)):
+        np.testing.assert_array_equal(x, y)
+    np.testing.assert_array_equal(b.poses[0], poses[0])  # the explicit future overrides a's CV rows
+    with pytest.raises(ValueError, match="cv has 30 frames"):
+        Forecast.with_explicit(obs, ["a"], poses, F, cv=Forecast.constant_velocity(obs, 30))
+
+
 def test_groups_match_per_group_calls():
     agents = [("a", AgentType.VEHICLE, 30.0, 0.0, 0.0, 0.0), ("b", AgentType.VEHICLE, 25.0, 3.5, 0.0, 3.0)]
     obs, ctx, cv = setup(agents)

@@ -1,0 +1,123 @@
+"""Speed figures relative to a same-run yardstick, so that figures from different days compare.
+
+    .venv/bin/python bench/bench_reference.py [--rounds 20] [--ticks 60] [--threads 1]
+
+The VMs this project is measured on differ by up to ~2.5x in speed from day to day (the same code's
+sampling round took 29-37 ms on 2026-12-15 and 63-87 ms on 2026-12-17). Issue 4 states its target
+against the public Diffusion Planner on the machine it was filed on: ~115 ms for one sample end to
+end (encoder ~31 ms). This script times that network's layout (``dp_reference.py``, random weights)
+interleaved with our sampling round and our CoPlanner tick, all in one process and one thread, and
+prints each of ours at the reference machine's speed. The yardstick is the reference's decoder part
+(one sample minus its encoder: 115 - 31 = 84 ms there): the DiT's cost does not depend on the scene,
+whereas the published encoder skips padded agents and lanes, so its 31 ms depends on how many the
+scene had (ours times all 107 valid and is slower). Targets there: round <= 60 ms, tick <= 100 ms.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import statistics
+import sys
+import time
+from pathlib import Path
+
+import torch
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path[:0] = [str(ROOT), str(ROOT / "bench")]
+
+from dp_reference import build, one_sample  # noqa: E402
+
+from core.coplanner import CoPlanner, CoPlannerConfig  # noqa: E402
+from core.generator import Generator  # noqa: E402
+from core.observation import observation_from_log  # noqa: E402
+from core.scenario import load_scene  # noqa: E402
+from core.simulator import SimConfig, Simulation  # noqa: E402
+
+REF_SAMPLE_MS, REF_ENCODER_MS = 115.0, 31.0  # issue 4's figures for the public Diffusion Planner "here"
+ROUND_TARGET_MS, TICK_TARGET_MS = 60.0, 100.0
+
+
+def _ms(fn) -> float:
+    t0 = time.perf_counter()
+    fn()
+    return (time.perf_counter() - t0) * 1e3
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--rounds", type=int, default=20, help="interleaved rounds (reference, sampling round, ticks)")
+    ap.add_argument("--ticks", type=int, default=60, help="CoPlanner ticks on merge.json (0: skip)")
+    ap.add_argument("--threads", type=int, default=1, help="torch threads (1: what each benchmark worker uses)")
+    ap.add_argument("--family", default="unprotected_left", help="scene of the sampling round (as bench_sampling)")
+    args = ap.parse_args()
+    torch.set_num_threads(args.threads)
+    load = os.getloadavg()[0]
+    print(
+        f"{os.cpu_count()} CPUs, load average {load:.2f} over the last minute"
+        + (" (other work is running: the figures below are not idle figures)" if load > 0.5 else "")
+    )
+
+    ref = build()
+    ref_in = ref.inputs(1, torch.Generator().manual_seed(0))
+    gen = Generator.load()
+    from core.families import generate_scene
+
+    scene = generate_scene(args.family, 0)
+    obs = observation_from_log(scene, scene.start_frame)
+    g = torch.Generator().manual_seed(0)
+
+    def round_():
+        ctx = gen.encode(gen.build_features(obs))
+        gen.sample_full(ctx, gen.sample_shared(ctx, 3, 40, 10, generator=g), 3, 40, 10, generator=g)
+
+    sim = None
+    if args.ticks:
+        sim = Simulation(
+            load_scene(ROOT / "scenarios" / "merge.json"), CoPlanner(CoPlannerConfig(), gen), SimConfig(mode="nr")
+        )
+    per_round = -(-args.ticks // args.rounds) if args.ticks else 0
+    enc, sample, rnd, tick = [], [], [], []
+    with torch.inference_mode():
+        for _ in range(2):  # warm-up
+            one_sample(ref, ref_in)
+            round_()
+        for _ in range(args.rounds):
+            enc.append(_ms(lambda: ref.encode(ref_in)))
+            sample.append(_ms(lambda: one_sample(ref, ref_in)))
+            rnd.append(_ms(round_))
+            ticks = []
+            for _ in range(per_round):
+                if sim.done:
+                    sim.reset()
+                ticks.append(_ms(sim.step))
+            if ticks:
+                tick.append(statistics.median(ticks))
+    # The machine's speed drifts within minutes: each round's figures are scaled by that round's yardstick.
+    ref_dec = REF_SAMPLE_MS - REF_ENCODER_MS
+    factors = [(s - e) / ref_dec for s, e in zip(sample, enc)]
+    med = {k: statistics.median(v) for k, v in (("enc", enc), ("sample", sample), ("round", rnd))}
+    dec, factor = statistics.median([s - e for s, e in zip(sample, enc)]), statistics.median(factors)
+    print(
+        f"reference (Diffusion Planner layout, {ref.num_params() / 1e6:.2f} M parameters, {ref.cfg.context_tokens} "
+        f"context tokens, {ref.cfg.steps} steps): one sample {med['sample']:.1f} ms = encoder {med['enc']:.1f} + "
+        f"decoder {dec:.1f} ms (issue 4's machine: {REF_SAMPLE_MS:.0f} = {REF_ENCODER_MS:.0f} + "
+        f"{REF_SAMPLE_MS - REF_ENCODER_MS:.0f} ms) -> speed factor {factor:.2f} (decoder / 84 ms; > 1: slower)"
+    )
+    r = statistics.median([x / f for x, f in zip(rnd, factors)])
+    print(
+        f"sampling round (K=3, N=3, 10 steps): {med['round']:.1f} ms here -> {r:.1f} ms at the reference machine's "
+        f"speed (target {ROUND_TARGET_MS:.0f} ms): {'PASS' if r <= ROUND_TARGET_MS else 'FAIL'}"
+    )
+    if tick:
+        t = statistics.median([x / f for x, f in zip(tick, factors)])
+        print(
+            f"CoPlanner tick (merge.json, w/o refine, {per_round * len(tick)} ticks): {statistics.median(tick):.1f} ms "
+            f"here -> {t:.1f} ms at the reference machine's speed (target {TICK_TARGET_MS:.0f} ms): "
+            f"{'PASS' if t <= TICK_TARGET_MS else 'FAIL'}"
+        )
+
+
+if __name__ == "__main__":
+    main()
