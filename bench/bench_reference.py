@@ -39,6 +39,22 @@ REF_SAMPLE_MS, REF_ENCODER_MS = 115.0, 31.0  # issue 4's figures for the public 
 ROUND_TARGET_MS, TICK_TARGET_MS = 60.0, 100.0
 
 
+def _busy_cpus(seconds: float = 1.0) -> float:
+    """CPUs' worth of work other processes did over ``seconds`` (Linux /proc/stat; the load average would
+    count this script's own earlier runs). NaN where /proc/stat is missing."""
+
+    def sample():
+        with open("/proc/stat") as f:
+            v = [int(x) for x in f.readline().split()[1:]]
+        return sum(v), v[3] + v[4]  # total, idle + iowait
+
+    try:
+        (t0, i0), _, (t1, i1) = sample(), time.sleep(seconds), sample()
+    except OSError:
+        return float("nan")
+    return (os.cpu_count() or 1) * (1.0 - (i1 - i0) / max(t1 - t0, 1))
+
+
 def _ms(fn) -> float:
     t0 = time.perf_counter()
     fn()
@@ -53,10 +69,10 @@ def main() -> None:
     ap.add_argument("--family", default="unprotected_left", help="scene of the sampling round (as bench_sampling)")
     args = ap.parse_args()
     torch.set_num_threads(args.threads)
-    load = os.getloadavg()[0]
+    busy = _busy_cpus()
     print(
-        f"{os.cpu_count()} CPUs, load average {load:.2f} over the last minute"
-        + (" (other work is running: the figures below are not idle figures)" if load > 0.5 else "")
+        f"{os.cpu_count()} CPUs, {busy:.2f} busy before the start"
+        + (" (other work is running: the figures below are not idle figures)" if busy > 0.2 else "")
     )
 
     ref = build()

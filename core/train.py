@@ -513,7 +513,7 @@ def add_train_args(parser: argparse.ArgumentParser) -> argparse.ArgumentParser:
         choices=CLIP_FRAME_SCHEMES,
         default=d.frames,
         help="start: every scene's start frame is a clip, the others mostly before its decision (the shipped "
-        "model); uniform: clip frames uniform over the closed-loop range",
+        "model); uniform: clip frames uniform over the closed-loop range (tried: worse, docs/model.md)",
     )
     return parser
 
