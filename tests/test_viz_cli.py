@@ -209,8 +209,16 @@ def test_sigint_leaves_a_readable_partial_recording(scenario, checkpoint, tmp_pa
     # finish before the first flush), short enough to start quickly on a loaded machine
     cmd = [sys.executable, "-m", "coplanner_viz", str(scenario), "--headless", "-K", "2", "-N", "2", "--steps", "4"]
     cmd += ["--checkpoint", checkpoint, "--save", str(out)]
+    # A suite started in the background by a non-interactive shell (`cmd &`) inherits SIGINT ignored, and
+    # Python then keeps it ignored; the child must get the default disposition, as from a terminal.
     proc = subprocess.Popen(
-        cmd, cwd=REPO, env=_env(tmp_path), stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True
+        cmd,
+        cwd=REPO,
+        env=_env(tmp_path),
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+        preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL),
     )
     t_end = time.monotonic() + 60
     # interrupt once the recording has a few ticks in it (~1 MB of the ~14 MB run): by size, because
