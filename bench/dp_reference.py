@@ -9,7 +9,7 @@ re-implementation of the published layout (Zheng et al., ICLR 2025: MLP-Mixer ag
 encoders, a 3-layer fusion transformer over 32 agents + 5 static objects + 70 lanes, a 3-block DiT
 decoder with self-attention over ego + 10 agents, cross-attention to the context and a route
 encoder run inside every denoiser call; hidden 192, 6 heads; 10 DPM-Solver++ steps), not its code
-or weights. ``build()`` prints ~5.9 M parameters; ``python bench/bench_reference.py`` times it.
+or weights: 6.04 M parameters (``build().num_params()``); ``python bench/bench_reference.py`` times it.
 """
 
 from __future__ import annotations
