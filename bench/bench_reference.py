@@ -27,6 +27,7 @@ import torch
 ROOT = Path(__file__).resolve().parents[1]
 sys.path[:0] = [str(ROOT), str(ROOT / "bench")]
 
+from bench_sampling import _scene  # noqa: E402
 from dp_reference import build, one_sample  # noqa: E402
 
 from core.coplanner import CoPlanner, CoPlannerConfig  # noqa: E402
@@ -78,9 +79,7 @@ def main() -> None:
     ref = build()
     ref_in = ref.inputs(1, torch.Generator().manual_seed(0))
     gen = Generator.load()
-    from core.families import generate_scene
-
-    scene = generate_scene(args.family, 0)
+    scene = _scene(args.family)  # the scene of bench_sampling.py
     obs = observation_from_log(scene, scene.start_frame)
     g = torch.Generator().manual_seed(0)
 

@@ -141,6 +141,7 @@ class CoPlanner:
         self.name = name or ("coplanner" if cfg.two_stage else "diffusion") + ("-refine" if cfg.refine else "")
         self._scene_key = None
         self._history: list[TickRecord] = []
+        self._cv_memo: tuple[Observation, dict[int, Forecast]] | None = None  # see _cv
 
     # ------------------------------------------------------------------ set-up
     @property
@@ -180,7 +181,7 @@ class CoPlanner:
     def _cv(self, obs: Observation, num_frames: int) -> Forecast:
         """The observation's constant-velocity forecast over num_frames, built once per observation (every
         future of a tick shares it: the explicit forecasts override only the generated agents)."""
-        memo = getattr(self, "_cv_memo", None)
+        memo = self._cv_memo
         if memo is None or memo[0] is not obs:
             memo = self._cv_memo = (obs, {})
         if num_frames not in memo[1]:

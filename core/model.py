@@ -273,11 +273,26 @@ class TrajectoryDiT(nn.Module):
         blocks = tuple(_as_modulation(blk.ada(c).chunk(9, dim=-1)) for blk in self.blocks)
         return blocks + (_as_modulation(self.final.ada(c).chunk(2, dim=-1)),)
 
+    @staticmethod
+    def _one_time(h: torch.Tensor) -> bool:
+        """Inference with one diffusion time for the whole batch: what the per-time caches may serve."""
+        return not torch.is_grad_enabled() and h.numel() > 0 and not bool((h != h[0]).any())
+
+    @staticmethod
+    def _cached(cache: dict, key: tuple, make):
+        """cache[key], made on a miss; bounded (a few time grids are in use at once)."""
+        value = cache.get(key)
+        if value is None:
+            if len(cache) >= 1024:
+                cache.clear()
+            value = cache[key] = make()
+        return value
+
     def _conditioning(self, h: torch.Tensor) -> tuple:
         """``time_conditioning``, cached at inference. A sampler's batch shares one time and its grid is the
         same every tick, so the modulations are computed once per distinct time (on one row, broadcast over
         the batch) and reused until a parameter changes (in-place updates bump ``_version``: EMA, training)."""
-        if torch.is_grad_enabled() or h.numel() == 0 or bool((h != h[0]).any()):
+        if not self._one_time(h):
             return self.time_conditioning(h)
         if self._cond_params is None:  # the parameters the modulations read (``_apply`` resets the list)
             modules = (self.t_embed, self.final.ada, *(b.ada for b in self.blocks))
@@ -287,25 +302,15 @@ class TrajectoryDiT(nn.Module):
             self._cond_cache.clear()
             self._cond_version = version
         key = (float(h[0]), h.device, h.dtype)
-        cond = self._cond_cache.get(key)
-        if cond is None:
-            if len(self._cond_cache) >= 1024:  # bounded: a few time grids are in use at once
-                self._cond_cache.clear()
-            cond = self._cond_cache[key] = self.time_conditioning(h[:1])  # (1, 1, C) chunks
-        return cond
+        return self._cached(self._cond_cache, key, lambda: self.time_conditioning(h[:1]))  # (1, 1, C) chunks
 
     def _precondition(self, schedule: VPSchedule, h: torch.Tensor) -> tuple:
         """``schedule.precondition(h)``, cached at inference like ``_conditioning``: a sampler's batch shares one
         time, so the coefficients are computed once per (schedule, time) on one row and broadcast."""
-        if torch.is_grad_enabled() or h.numel() == 0 or bool((h != h[0]).any()):
+        if not self._one_time(h):
             return schedule.precondition(h)
         key = (schedule, float(h[0]), h.device, h.dtype)
-        pre = self._pre_cache.get(key)
-        if pre is None:
-            if len(self._pre_cache) >= 1024:
-                self._pre_cache.clear()
-            pre = self._pre_cache[key] = schedule.precondition(h[:1])  # (1,) each
-        return pre
+        return self._cached(self._pre_cache, key, lambda: schedule.precondition(h[:1]))  # (1,) each
 
     def forward(self, x, h, ctx: EncodedContext, agent_mask, known_mask=None, known_values=None):
         """Raw network output F (B, A, T, D).
