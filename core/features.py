@@ -447,6 +447,23 @@ def to_world(x, feats: Features, cfg: FeatureConfig = FeatureConfig()) -> np.nda
     return np.stack([wx, wy, wrap_angle(cur[..., 2] + dpsi + org[..., 2])], -1)
 
 
+def to_ego_frame(x: torch.Tensor, feats: Features, cfg: FeatureConfig = FeatureConfig()) -> torch.Tensor:
+    """Differentiable ``to_world`` in the ego frame at t = 0 (torch in, torch out, same dtype).
+
+    x (B, A, T, D) model units, feats of batch B -> poses (B, A, T, 3) [x, y, heading]: ``to_world``
+    with the origin left out (training clips' origins are zero; collisions do not depend on it).
+    """
+    tau_np, sc_np = _traj_scale(x.shape[-2], cfg)
+    tau, sc = (torch.as_tensor(v, dtype=x.dtype, device=x.device) for v in (tau_np, sc_np))
+    cur = feats.gen_current.to(x.dtype)[..., None, :]  # (B, A, 1, 5)
+    lx = x[..., 0] * sc + cur[..., 3] * tau  # (B, A, T) own frame
+    ly = x[..., 1] * sc + cur[..., 4] * tau
+    k = cfg.heading_scale
+    dpsi = torch.atan2(x[..., 3] / k, x[..., 2] / k + 1.0)
+    ch, sh = torch.cos(cur[..., 2]), torch.sin(cur[..., 2])
+    return torch.stack([cur[..., 0] + ch * lx - sh * ly, cur[..., 1] + sh * lx + ch * ly, cur[..., 2] + dpsi], -1)
+
+
 def from_world(poses, feats: Features, cfg: FeatureConfig = FeatureConfig()) -> np.ndarray:
     """Inverse of ``to_world``: world poses (..., A, T, 3) -> model units (..., A, T, D), float32."""
     p = _np(poses).astype(np.float64)

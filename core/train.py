@@ -25,15 +25,16 @@ import subprocess
 import sys
 import time
 import zlib
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, replace
 from pathlib import Path
 
 import numpy as np
 import torch
 
+from .datatypes import EgoSpec
 from .diffusion import VPSchedule, add_noise, sample_times, x0_loss
 from .families.common import GENERATOR_VERSION
-from .features import FeatureConfig, Features, build_training_clip
+from .features import FeatureConfig, Features, build_training_clip, to_ego_frame
 from .model import MODEL_CONFIGS, TrajectoryDiT
 from .observation import ego_states_from_log
 
@@ -92,6 +93,14 @@ class TrainConfig:
     p_noisy_known: float = 0.5  # known frames of x_h re-noised (pivot) instead of clean (direct)
     tb_min: int = 10  # [frames] 1 s
     tb_max: int = 60  # [frames] 6 s
+    # weight of the ego-agent overlap penalty on x0_hat (``collision_penalty``); 0 = plain x0 loss
+    # (every shipped generator up to the third)
+    collision_weight: float = 0.0
+    # who the overlap penalty's gradient moves: "ego" (the agents' futures stay pure predictions) or "both"
+    collision_moves: str = "ego"
+    # weight of the ego's off-road penalty on x0_hat beyond the logged future's (``offroad_penalty``)
+    offroad_weight: float = 0.0
+    collision_alpha_power: float = 2.0  # both penalties are weighted by alpha(h)^this (higher: lower noise only)
     ckpt_every_min: float = 4.0  # [min]
     log_every: int = 50  # [steps]
     seed: int = 0
@@ -218,7 +227,145 @@ def batch_from_arrays(
 # ----------------------------------------------------------------------------- losses
 
 
-def shared_loss(model: TrajectoryDiT, schedule: VPSchedule, feats, target, valid, gen: torch.Generator):
+PENALTY_FRAME_STRIDE = 2  # the penalties look at every 2nd frame (0.2 s), for speed
+OFFROAD_NEAREST_POINTS = 32  # lane points searched per predicted ego position (with gradients)
+COLLISION_CIRCLES = 3  # circles per box along its long axis (inscribed: boxes that do not overlap never pay)
+
+
+def _box_circles(poses: torch.Tensor, sizes: torch.Tensor, n: int = COLLISION_CIRCLES):
+    """Inscribed circles of oriented boxes: poses (..., T, 3) box centres, sizes (..., 2) [length, width]
+    -> centres (..., T, n, 2), radii (..., 1, 1)."""
+    length, width = sizes[..., 0], sizes[..., 1]
+    half = ((length - width).clamp_min(0.0) / 2)[..., None, None]  # (..., 1, 1)
+    off = torch.linspace(-1.0, 1.0, n, dtype=poses.dtype, device=poses.device) * half  # (..., 1, n)
+    u = torch.stack([torch.cos(poses[..., 2]), torch.sin(poses[..., 2])], -1)  # (..., T, 2)
+    centres = poses[..., None, :2] + off[..., None] * u[..., None, :]  # (..., T, n, 2)
+    return centres, (torch.minimum(length, width) / 2)[..., None, None]
+
+
+def _ego_box_pose(rear: torch.Tensor, ego: EgoSpec) -> torch.Tensor:
+    """Ego rear-axle poses (..., 3) -> box-centre poses (..., 3)."""
+    h = rear[..., 2]
+    off = ego.rear_axle_to_center
+    return torch.stack([rear[..., 0] + off * torch.cos(h), rear[..., 1] + off * torch.sin(h), h], -1)
+
+
+def collision_penalty(x0_hat: torch.Tensor, feats: Features, valid: torch.Tensor, cfg: FeatureConfig = FeatureConfig(),
+                      ego: EgoSpec = EgoSpec(), move_agents: bool = True) -> torch.Tensor:  # fmt: skip
+    """(B,) mean squared penetration [m^2] per valid ego frame between the ego's box and each generated
+    agent's box in the decoded x0_hat (B, A, T, D), both approximated by inscribed circles.
+
+    Zero whenever no boxes overlap, so a logged (collision-free) future pays nothing; frames where the
+    ego or the agent is invalid (valid (B, A, T)) and padded agents are left out. Every
+    PENALTY_FRAME_STRIDE-th frame (an overlap lasts ~0.7 s in the samples that collide).
+    ``move_agents=False`` stops the gradient through the agents: only the ego is pushed away.
+    """
+    poses = to_ego_frame(x0_hat, feats, cfg)[:, :, ::PENALTY_FRAME_STRIDE]  # (B, A, T', 3); ego row = rear axle
+    valid = valid[:, :, ::PENALTY_FRAME_STRIDE]
+    ego_pose = _ego_box_pose(poses[:, 0], ego)  # (B, T', 3)
+    ego_size = torch.tensor([ego.length, ego.width], dtype=x0_hat.dtype, device=x0_hat.device).expand(
+        x0_hat.shape[0], 2
+    )
+    ce, re = _box_circles(ego_pose, ego_size)  # (B, T, n, 2), (B, 1, 1)
+    others = poses[:, 1:] if move_agents else poses[:, 1:].detach()
+    ca, ra = _box_circles(others, feats.gen_sizes[:, 1:].to(x0_hat.dtype))  # (B, A-1, T, n, 2), (B, A-1, 1, 1)
+    diff = ce[:, None, :, :, None, :] - ca[:, :, :, None, :, :]  # (B, A-1, T, n, n, 2)
+    dist = torch.sqrt((diff**2).sum(-1) + 1e-6)
+    pen = torch.relu(re[:, None, :, :, None] + ra[..., None] - dist) ** 2  # (B, A-1, T, n, n)
+    w = valid[:, :1].float() * valid[:, 1:].float() * feats.gen_mask[:, 1:, None].float()  # (B, A-1, T)
+    per_frame = (pen.sum((-1, -2)) * w).sum((1, 2))  # (B,)
+    return per_frame / valid[:, 0].float().sum(-1).clamp_min(1.0)
+
+
+def _lane_corridors(feats: Features, cfg: FeatureConfig, dtype) -> torch.Tensor:
+    """(B, L * P, 7) per lane point: x, y, tangent cos, sin, left and right width, half the spacing to its
+    neighbours [m]; padded segments get a far-away point with negative widths (never inside, never nearest)."""
+    lanes = feats.lanes.to(dtype)  # (B, L, P, 6)
+    B, L, P, _ = lanes.shape
+    c = lanes[..., :2] * cfg.pos_scale  # (B, L, P, 2)
+    step = torch.linalg.norm(c[:, :, 1:] - c[:, :, :-1], dim=-1)  # (B, L, P-1)
+    half = 0.5 * torch.maximum(torch.cat([step[..., :1], step], -1), torch.cat([step, step[..., -1:]], -1))
+    pad = ~feats.lanes_mask[:, :, None, None]
+    c = torch.where(pad, torch.full_like(c, 1e4), c)
+    widths = torch.where(pad, torch.full_like(lanes[..., 4:6], -1e4), lanes[..., 4:6] * cfg.size_scale)
+    out = torch.cat([c, lanes[..., 2:4], widths, half[..., None]], -1)
+    return out.reshape(B, L * P, 7)
+
+
+def lane_distance(xy: torch.Tensor, feats: Features, cfg: FeatureConfig = FeatureConfig(),
+                  near: torch.Tensor | None = None) -> torch.Tensor:  # fmt: skip
+    """(B, T) distance [m] of points xy (B, T, 2) (ego frame) outside every lane corridor of the features.
+
+    A lane point's corridor is the rectangle along its tangent from its right to its left width and
+    half the spacing to its neighbours back and forth; 0 inside any corridor of a valid lane segment.
+    Differentiable in xy. ``near`` (B, T, K) restricts each point to K lane points (indices into L * P).
+    """
+    cor = _lane_corridors(feats, cfg, xy.dtype)  # (B, LP, 7)
+    if near is None:
+        cor = cor[:, None]  # (B, 1, LP, 7)
+    else:
+        B, T, K = near.shape
+        cor = torch.gather(cor[:, None].expand(B, T, -1, 7), 2, near[..., None].expand(B, T, K, 7))  # (B, T, K, 7)
+    d = xy[:, :, None, :] - cor[..., :2]  # (B, T, LP or K, 2)
+    tx, ty = cor[..., 2], cor[..., 3]
+    lon = d[..., 0] * tx + d[..., 1] * ty
+    lat = -d[..., 0] * ty + d[..., 1] * tx
+    out2 = (
+        torch.relu(lon.abs() - cor[..., 6]) ** 2
+        + torch.relu(lat - cor[..., 4]) ** 2
+        + torch.relu(-lat - cor[..., 5]) ** 2
+    )
+    return torch.sqrt(out2.min(-1).values.clamp_min(1e-12))  # (the clamp: no infinite gradient inside)
+
+
+def _nearest_lane_points(
+    xy: torch.Tensor, feats: Features, cfg: FeatureConfig, k: int, stride: int = 1
+) -> torch.Tensor:
+    """(B, T, k) indices of the k lane points nearest to xy (B, T, 2), searched on every ``stride``-th
+    frame and shared by the frames after it (the ego moves < 1 m a frame, the corridors are ~2.8 m long)."""
+    cor = _lane_corridors(feats, cfg, xy.dtype)[..., :2]  # (B, LP, 2)
+    q = xy[:, ::stride]  # (B, T', 2)
+    d2 = (q**2).sum(-1, keepdim=True) + (cor**2).sum(-1)[:, None] - 2 * q @ cor.transpose(1, 2)  # (B, T', LP)
+    idx = d2.topk(min(k, d2.shape[-1]), dim=-1, largest=False).indices
+    return idx.repeat_interleave(stride, dim=1)[:, : xy.shape[1]]
+
+
+def offroad_penalty(x0_hat: torch.Tensor, x0: torch.Tensor, feats: Features, valid: torch.Tensor,
+                    cfg: FeatureConfig = FeatureConfig(), ego: EgoSpec = EgoSpec()) -> torch.Tensor:  # fmt: skip
+    """(B,) mean squared excess [m^2] per valid ego frame of the ego box centre's distance outside the lane
+    corridors (``lane_distance``) in x0_hat over the same distance in the logged x0.
+
+    Relative to the log, so a logged future pays nothing even where the corridors miss some drivable
+    area (intersections, lanes beyond the 48 nearest segments). Every PENALTY_FRAME_STRIDE-th frame.
+    """
+    sl = slice(None, None, PENALTY_FRAME_STRIDE)
+    ego_hat = _ego_box_pose(to_ego_frame(x0_hat[:, :1], feats, cfg)[:, 0, sl], ego)  # (B, T', 3)
+    with torch.no_grad():  # only the corridors near the prediction: the full search costs ~15x with gradients
+        ego_log = _ego_box_pose(to_ego_frame(x0[:, :1], feats, cfg)[:, 0, sl], ego)
+        base = lane_distance(ego_log[..., :2], feats, cfg, _nearest_lane_points(ego_log[..., :2], feats, cfg, 16, 2))
+        near = _nearest_lane_points(ego_hat[..., :2], feats, cfg, OFFROAD_NEAREST_POINTS, 2)
+    excess = torch.relu(lane_distance(ego_hat[..., :2], feats, cfg, near) - base) ** 2  # (B, T')
+    w = valid[:, 0, sl].float()
+    return (excess * w).sum(-1) / w.sum(-1).clamp_min(1.0)
+
+
+def _with_penalties(loss, x0_hat, x0, feats, valid, schedule: VPSchedule, h, cfg: TrainConfig):
+    """x0 loss + collision_weight * the overlap penalty + offroad_weight * the off-road penalty, both
+    weighted by alpha(h)^collision_alpha_power (the signal share keeps them off the blurred high-noise
+    estimates, whose mean over modes may overlap an agent or cut a corner)."""
+    if cfg.collision_weight <= 0 and cfg.offroad_weight <= 0:
+        return loss
+    pen = 0.0
+    if cfg.collision_weight > 0:
+        move = cfg.collision_moves == "both"
+        pen = pen + cfg.collision_weight * collision_penalty(x0_hat, feats, valid, move_agents=move)  # (B,)
+    if cfg.offroad_weight > 0:
+        pen = pen + cfg.offroad_weight * offroad_penalty(x0_hat, x0, feats, valid)  # (B,)
+    return loss + (schedule.alpha(h) ** cfg.collision_alpha_power * pen).mean()
+
+
+def shared_loss(model: TrajectoryDiT, schedule: VPSchedule, feats, target, valid, gen: torch.Generator,
+                cfg: TrainConfig | None = None):  # fmt: skip
     """G_shared: x0 loss on the first ``horizon`` frames (6 s)."""
     T = model.cfg.horizon
     x0, w = target[:, :, :T], valid[:, :, :T].float()  # (B, A, T, D), (B, A, T)
@@ -227,7 +374,8 @@ def shared_loss(model: TrajectoryDiT, schedule: VPSchedule, feats, target, valid
     x_t = add_noise(schedule, x0, h, noise)  # (B, A, T, D)
     ctx = model.encode(feats)
     x0_hat = model.denoise(x_t, h, ctx, feats.gen_mask, schedule)  # (B, A, T, D)
-    return x0_loss(x0_hat, x0, w)
+    loss = x0_loss(x0_hat, x0, w)
+    return loss if cfg is None else _with_penalties(loss, x0_hat, x0, feats, valid[:, :, :T], schedule, h, cfg)
 
 
 def full_loss(model: TrajectoryDiT, schedule: VPSchedule, feats, target, valid, gen: torch.Generator, cfg: TrainConfig):
@@ -245,7 +393,7 @@ def full_loss(model: TrajectoryDiT, schedule: VPSchedule, feats, target, valid, 
     x_t = torch.where((known & clean[:, None])[:, None, :, None], x0, x_t)  # (B, A, T, D)
     ctx = model.encode(feats)
     x0_hat = model.denoise(x_t, h, ctx, feats.gen_mask, schedule, known.float(), x0)  # (B, A, T, D)
-    return x0_loss(x0_hat, x0, w)
+    return _with_penalties(x0_loss(x0_hat, x0, w), x0_hat, x0, feats, valid, schedule, h, cfg)
 
 
 class Objective(torch.nn.Module):
@@ -257,7 +405,7 @@ class Objective(torch.nn.Module):
 
     def forward(self, feats, target, valid, gen):
         if self.name == "G_shared":
-            return shared_loss(self.model, self.schedule, feats, target, valid, gen)
+            return shared_loss(self.model, self.schedule, feats, target, valid, gen, self.cfg)
         return full_loss(self.model, self.schedule, feats, target, valid, gen, self.cfg)
 
 
@@ -368,8 +516,14 @@ def evaluate_loss(models, schedule, data, cfg: TrainConfig, device, n: int = 512
             feats, tgt, val = batch_from_arrays(data, idx[s : s + 128], device)
             if name == "G_shared":
                 losses.append(float(shared_loss(m, schedule, feats, tgt, val, gen)))
-            else:
-                losses.append(float(full_loss(m, schedule, feats, tgt, val, gen, cfg)))
+            else:  # the plain x0 loss, comparable across collision weights
+                losses.append(
+                    float(
+                        full_loss(
+                            m, schedule, feats, tgt, val, gen, replace(cfg, collision_weight=0.0, offroad_weight=0.0)
+                        )
+                    )
+                )
         out[name] = float(np.mean(losses))
         m.train()
     return out
@@ -385,8 +539,12 @@ def train(
     resume: bool = True,
     progress: bool = True,
     model_names: tuple[str, ...] = ("G_shared", "G_full"),
+    init: Path | None = None,
 ) -> dict:
-    """Train the models on clip arrays; returns a summary dict. Checkpoints land in run_dir."""
+    """Train the models on clip arrays; returns a summary dict. Checkpoints land in run_dir.
+
+    ``init``: an exported checkpoint folder whose weights start both the models and their EMA (a
+    fine-tune; ignored when resuming from run_dir's train state)."""
     import copy
 
     from tqdm import tqdm
@@ -411,6 +569,14 @@ def train(
     if resume and state_path.exists():
         step, elapsed0 = load_train_state(state_path, models, emas, opts)
         print(f"resumed from {state_path} at step {step} ({elapsed0 / 60:.1f} min)", flush=True)
+    elif init is not None:
+        from .generator import load_model
+
+        for n in model_names:
+            start = load_model(Path(init) / f"{n}.safetensors", n).state_dict()
+            models[n].load_state_dict(start)
+            emas[n].load_state_dict(start)
+        print(f"initialised from {init}", flush=True)
     objectives = {n: Objective(m, n, schedule, cfg) for n, m in models.items()}
     if ddp:  # the loss runs inside DDP's forward so that gradients are all-reduced
         from torch.nn.parallel import DistributedDataParallel as DDP
@@ -505,6 +671,33 @@ def add_train_args(parser: argparse.ArgumentParser) -> argparse.ArgumentParser:
     parser.add_argument(
         "--export", type=Path, default=REPO / "core" / "checkpoints", help="where the EMA weights are shipped"
     )
+    parser.add_argument(
+        "--collision-weight",
+        type=float,
+        default=t.collision_weight,
+        help="weight of the ego-agent overlap penalty on the predicted x0 (0 = plain x0 loss)",
+    )
+    parser.add_argument(
+        "--collision-moves",
+        choices=("ego", "both"),
+        default=t.collision_moves,
+        help="whose predicted future the overlap penalty pushes: the ego's only, or the ego's and the agents'",
+    )
+    parser.add_argument(
+        "--offroad-weight",
+        type=float,
+        default=t.offroad_weight,
+        help="weight of the ego's off-road penalty (beyond the logged future's) on the predicted x0",
+    )
+    parser.add_argument(
+        "--collision-alpha-power",
+        type=float,
+        default=t.collision_alpha_power,
+        help="both penalties are weighted by alpha(h)^this (higher: only the low-noise estimates pay)",
+    )
+    parser.add_argument(
+        "--init", type=Path, default=None, help="start from this exported checkpoint folder's weights (fine-tune)"
+    )
     parser.add_argument("--no-resume", action="store_true")
     parser.add_argument("--regenerate", action="store_true", help="rebuild the cached clips (e.g. new families)")
     parser.add_argument("--ckpt-every-min", type=float, default=t.ckpt_every_min)
@@ -538,6 +731,10 @@ def run_train(args: argparse.Namespace) -> dict:
         lr=args.lr,
         seed=args.seed,
         ckpt_every_min=args.ckpt_every_min,
+        collision_weight=args.collision_weight,
+        collision_alpha_power=args.collision_alpha_power,
+        offroad_weight=args.offroad_weight,
+        collision_moves=args.collision_moves,
     )
     meta = {
         "argv": sys.argv,
@@ -553,9 +750,17 @@ def run_train(args: argparse.Namespace) -> dict:
         "generator_version": GENERATOR_VERSION,  # the procedural families that made the clips
         "torch": torch.__version__,
     }
+    if args.init is not None:  # what the fine-tune started from (its steps and time add to this run's)
+        init_cfg = Path(args.init) / "config.json"
+        start = json.loads(init_cfg.read_text()) if init_cfg.is_file() else {}
+        meta["init"] = {
+            "path": str(args.init),
+            **{k: start.get(k) for k in ("steps", "train_time_min", "git_commit", "seed")},
+        }
     summary = train(
-        data, val, cfg, Path(args.run_dir), Path(args.export) if args.export else None, meta, resume=not args.no_resume
-    )
+        data, val, cfg, Path(args.run_dir), Path(args.export) if args.export else None, meta,
+        resume=not args.no_resume, init=args.init,
+    )  # fmt: skip
     print(json.dumps(summary, indent=2), flush=True)
     return summary
 

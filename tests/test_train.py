@@ -11,7 +11,15 @@ from core.features import build_training_clip
 from core.generator import CheckpointError, Generator
 from core.model import MODEL_CONFIGS, ModelConfig, TrajectoryDiT
 from core.observation import ego_states_from_log
-from core.train import FEATURE_KEYS, TrainConfig, export_checkpoint, full_loss, shared_loss, train
+from core.train import (
+    FEATURE_KEYS,
+    PENALTY_FRAME_STRIDE,
+    TrainConfig,
+    export_checkpoint,
+    full_loss,
+    shared_loss,
+    train,
+)  # fmt: skip
 from tests.test_features import tiny_scene
 
 
@@ -132,3 +140,143 @@ def test_clip_frame_schemes():
     assert start.key() != uni.key() and start.key() == DataSpec(frames="start").key()
     with pytest.raises(ValueError, match="clip frames 'late'"):
         DataSpec(frames="late")
+
+
+def _two_boxes(agent_xy=(1.461, 1.5), agent_size=(1.0, 1.0), T=8):
+    """Batch-1 features: the ego (rear axle at the origin, heading 0) and one agent, both standing still
+    (x = 0 is the constant-velocity future at zero velocity)."""
+    from core.features import Features
+
+    A = 11
+    gen_current = torch.zeros(1, A, 5)
+    gen_current[0, 1, :2] = torch.tensor(agent_xy)
+    gen_sizes = torch.zeros(1, A, 2)
+    gen_sizes[0, 0] = torch.tensor([5.176, 2.297])
+    gen_sizes[0, 1] = torch.tensor(agent_size)
+    gen_mask = torch.zeros(1, A, dtype=torch.bool)
+    gen_mask[0, :2] = True
+    z = torch.zeros(1, 1)
+    feats = Features(
+        agents=z, agents_attr=z, agents_mask=z, lanes=z, lanes_attr=z, lanes_mask=z, route=z, route_mask=z,
+        gen_current=gen_current, gen_mask=gen_mask, gen_sizes=gen_sizes, gen_types=torch.zeros(1, A, dtype=torch.long),
+        origin=torch.zeros(1, 3, dtype=torch.float64), gen_ids=(),
+    )  # fmt: skip
+    valid = torch.zeros(1, A, T, dtype=torch.bool)
+    valid[0, :2] = True
+    return feats, torch.zeros(1, A, T, 4), valid
+
+
+def test_collision_penalty_hand_computed():
+    from core.train import collision_penalty
+
+    # ego box: centre (1.461, 0), 5.176 x 2.297 -> circles r = 1.1485 at x = 1.461 +- 1.4395 and 1.461;
+    # a 1 m square agent at (1.461, 1.5) overlaps it by 0.1485 m in y: only the middle ego circle reaches
+    # it (the others are sqrt(1.4395^2 + 1.5^2) = 2.079 m > 1.6485 m away), and the agent's three circles
+    # coincide, so each frame pays 3 * 0.1485^2
+    feats, x, valid = _two_boxes()
+    pen = collision_penalty(x, feats, valid)
+    assert pen.shape == (1,) and float(pen[0]) == pytest.approx(3 * 0.1485**2, rel=1e-4)
+    valid[0, 1, 4:] = False  # the agent exists in half the frames: half the penalty per ego frame
+    assert float(collision_penalty(x, feats, valid)[0]) == pytest.approx(1.5 * 0.1485**2, rel=1e-4)
+    feats, x, valid = _two_boxes(agent_xy=(1.461, 1.66))  # 1 cm apart: boxes do not overlap, nothing to pay
+    assert float(collision_penalty(x, feats, valid)[0]) == 0.0
+    feats.gen_mask[0, 1] = False  # padded agents never pay
+    feats, x, valid = _two_boxes()
+    feats.gen_mask[0, 1] = False
+    assert float(collision_penalty(x, feats, valid)[0]) == 0.0
+
+
+def test_collision_penalty_pushes_the_boxes_apart():
+    from core.train import collision_penalty
+
+    feats, x, valid = _two_boxes()
+    x.requires_grad_(True)
+    collision_penalty(x, feats, valid).sum().backward()
+    k = PENALTY_FRAME_STRIDE
+    gy = x.grad[0, 1, ::k, 1]  # the agent's lateral channel (its own frame = ego frame here)
+    assert (gy < 0).all()  # moving the agent further out (+y) lowers the penalty
+    assert (x.grad[0, 0, ::k, 1] > 0).all()  # and moving the ego towards -y
+    assert torch.count_nonzero(x.grad[0, 2:]) == 0
+    assert k == 1 or torch.count_nonzero(x.grad[0, :, 1::k]) == 0  # frames between the looked-at ones
+    x.grad = None
+    collision_penalty(x, feats, valid, move_agents=False).sum().backward()  # --collision-moves ego
+    assert torch.count_nonzero(x.grad[0, 1:]) == 0 and (x.grad[0, 0, ::k, 1] > 0).all()
+
+
+def _straight_lane(feats, half_width=1.75):
+    """Give batch-1 features one lane along +x from -10 m to 40 m (10 points), half_width each side."""
+    from dataclasses import replace
+
+    lanes = torch.zeros(1, 1, 10, 6)
+    lanes[0, 0, :, 0] = torch.linspace(-10.0, 40.0, 10) / 50.0
+    lanes[0, 0, :, 2] = 1.0  # tangent (1, 0)
+    lanes[0, 0, :, 4:6] = half_width / 5.0
+    return replace(feats, lanes=lanes, lanes_mask=torch.ones(1, 1, dtype=torch.bool))
+
+
+def test_offroad_penalty_hand_computed():
+    from core.features import position_scale
+    from core.train import lane_distance, offroad_penalty
+
+    feats, x0, valid = _two_boxes(T=8)
+    feats = _straight_lane(feats)
+    # the ego (box centre at x = 1.461) pushed sideways to y = 2.75: 1.0 m beyond the lane's left edge
+    x = x0.clone()
+    x[0, 0, :, 1] = torch.as_tensor(2.75 / position_scale(8), dtype=torch.float32)
+    pen = offroad_penalty(x, x0, feats, valid)
+    assert float(pen[0]) == pytest.approx(1.0, rel=1e-3)
+    assert float(offroad_penalty(x, x, feats, valid)[0]) == 0.0  # relative to the log: the log's own excess is free
+    assert float(offroad_penalty(x0, x0, feats, valid)[0]) == 0.0
+    # inside, 1 m beyond the right edge, 5 m / 4 m beyond the end points
+    pts = torch.tensor([[[5.0, 1.7], [5.0, -2.75], [45.0, 0.0], [-14.0, 0.0]]])
+    d = lane_distance(pts, feats)[0]
+    half = 50.0 / 9 / 2  # half the point spacing: corridors reach that far beyond the end points
+    assert d.tolist() == pytest.approx([0.0, 1.0, 5.0 - half, 4.0 - half], abs=2e-3)
+    feats.lanes_mask[0, 0] = False  # no lane at all: every point is far outside
+    assert float(lane_distance(pts, feats)[0].min()) > 100
+
+
+def test_logged_futures_pay_no_penalty():
+    from core.train import batch_from_arrays, collision_penalty
+
+    data = _arrays(2, (25, 40, 55))
+    from core.train import offroad_penalty
+
+    feats, tgt, val = batch_from_arrays(data, np.arange(len(data["target"])))
+    assert torch.count_nonzero(collision_penalty(tgt, feats, val)) == 0
+    assert torch.count_nonzero(offroad_penalty(tgt, tgt, feats, val)) == 0
+
+
+def test_to_ego_frame_matches_to_world():
+    from core.features import to_ego_frame, to_world
+    from core.train import batch_from_arrays
+
+    data = _arrays(2, (25, 40))
+    feats, tgt, _ = batch_from_arrays(data, np.arange(4))
+    x = (tgt + 0.3 * torch.randn(tgt.shape, generator=torch.Generator().manual_seed(0))).double()
+    ours = to_ego_frame(x, feats).numpy()
+    ref = to_world(x, feats)  # origin zero in training clips
+    assert np.allclose(ours[..., :2], ref[..., :2], atol=1e-9)
+    assert np.allclose(np.cos(ours[..., 2] - ref[..., 2]), 1.0)
+
+
+def test_collision_weight_changes_the_loss_and_init_starts_from_a_checkpoint(tmp_path, one_thread):
+    data = _arrays()
+    from core.train import batch_from_arrays
+
+    feats, tgt, val = batch_from_arrays(data, np.arange(4))
+    model = TrajectoryDiT(MODEL_CONFIGS["G_full"])
+    torch.nn.init.normal_(model.final.linear.weight, std=0.5)  # a net whose x0 is far from the data
+    plain = full_loss(model, VPSchedule(), feats, tgt, val, torch.Generator().manual_seed(0), TrainConfig())
+    heavy = full_loss(
+        model, VPSchedule(), feats, tgt, val, torch.Generator().manual_seed(0), TrainConfig(collision_weight=10.0)
+    )
+    assert float(heavy.detach()) > float(plain.detach())  # same draws: the difference is the (non-negative) penalty
+    first = tmp_path / "first"
+    train(data, None, TrainConfig(steps=2, batch=4, warmup=1, log_every=1), tmp_path / "r1", first, {"seed": 0},
+          progress=False)  # fmt: skip
+    tuned = tmp_path / "tuned"  # zero steps: the export is the starting point itself
+    train(data, None, TrainConfig(steps=0, batch=4), tmp_path / "r2", tuned, {"seed": 0}, progress=False, init=first)
+    a, b = Generator.load(first), Generator.load(tuned)
+    for m, n in ((a.full, b.full), (a.shared, b.shared)):
+        assert all(torch.equal(v, n.state_dict()[k]) for k, v in m.state_dict().items())
