@@ -293,14 +293,15 @@ def _lane_corridors(feats: Features, cfg: FeatureConfig, dtype) -> torch.Tensor:
 
 
 def lane_distance(xy: torch.Tensor, feats: Features, cfg: FeatureConfig = FeatureConfig(),
-                  near: torch.Tensor | None = None) -> torch.Tensor:  # fmt: skip
+                  near: torch.Tensor | None = None, corridors: torch.Tensor | None = None) -> torch.Tensor:  # fmt: skip
     """(B, T) distance [m] of points xy (B, T, 2) (ego frame) outside every lane corridor of the features.
 
     A lane point's corridor is the rectangle along its tangent from its right to its left width and
     half the spacing to its neighbours back and forth; 0 inside any corridor of a valid lane segment.
-    Differentiable in xy. ``near`` (B, T, K) restricts each point to K lane points (indices into L * P).
+    Differentiable in xy. ``near`` (B, T, K) restricts each point to K lane points (indices into L * P);
+    ``corridors``: ``_lane_corridors`` of feats, when the caller already has them.
     """
-    cor = _lane_corridors(feats, cfg, xy.dtype)  # (B, LP, 7)
+    cor = _lane_corridors(feats, cfg, xy.dtype) if corridors is None else corridors  # (B, LP, 7)
     if near is None:
         cor = cor[:, None]  # (B, 1, LP, 7)
     else:
@@ -318,12 +319,11 @@ def lane_distance(xy: torch.Tensor, feats: Features, cfg: FeatureConfig = Featur
     return torch.sqrt(out2.min(-1).values.clamp_min(1e-12))  # (the clamp: no infinite gradient inside)
 
 
-def _nearest_lane_points(
-    xy: torch.Tensor, feats: Features, cfg: FeatureConfig, k: int, stride: int = 1
-) -> torch.Tensor:
-    """(B, T, k) indices of the k lane points nearest to xy (B, T, 2), searched on every ``stride``-th
-    frame and shared by the frames after it (the ego moves < 1 m a frame, the corridors are ~2.8 m long)."""
-    cor = _lane_corridors(feats, cfg, xy.dtype)[..., :2]  # (B, LP, 2)
+def _nearest_lane_points(xy: torch.Tensor, corridors: torch.Tensor, k: int, stride: int = 1) -> torch.Tensor:
+    """(B, T, k) indices of the k lane points (of ``_lane_corridors``) nearest to xy (B, T, 2), searched on
+    every ``stride``-th frame and shared by the frames after it (the ego moves < 1 m a frame, the
+    corridors are ~2.8 m long)."""
+    cor = corridors[..., :2]  # (B, LP, 2)
     q = xy[:, ::stride]  # (B, T', 2)
     d2 = (q**2).sum(-1, keepdim=True) + (cor**2).sum(-1)[:, None] - 2 * q @ cor.transpose(1, 2)  # (B, T', LP)
     idx = d2.topk(min(k, d2.shape[-1]), dim=-1, largest=False).indices
@@ -340,11 +340,12 @@ def offroad_penalty(x0_hat: torch.Tensor, x0: torch.Tensor, feats: Features, val
     """
     sl = slice(None, None, PENALTY_FRAME_STRIDE)
     ego_hat = _ego_box_pose(to_ego_frame(x0_hat[:, :1], feats, cfg)[:, 0, sl], ego)  # (B, T', 3)
+    cor = _lane_corridors(feats, cfg, x0_hat.dtype)  # (B, LP, 7), no gradient (features only)
     with torch.no_grad():  # only the corridors near the prediction: the full search costs ~15x with gradients
         ego_log = _ego_box_pose(to_ego_frame(x0[:, :1], feats, cfg)[:, 0, sl], ego)
-        base = lane_distance(ego_log[..., :2], feats, cfg, _nearest_lane_points(ego_log[..., :2], feats, cfg, 16, 2))
-        near = _nearest_lane_points(ego_hat[..., :2], feats, cfg, OFFROAD_NEAREST_POINTS, 2)
-    excess = torch.relu(lane_distance(ego_hat[..., :2], feats, cfg, near) - base) ** 2  # (B, T')
+        base = lane_distance(ego_log[..., :2], feats, cfg, _nearest_lane_points(ego_log[..., :2], cor, 16, 2), cor)
+        near = _nearest_lane_points(ego_hat[..., :2], cor, OFFROAD_NEAREST_POINTS, 2)
+    excess = torch.relu(lane_distance(ego_hat[..., :2], feats, cfg, near, cor) - base) ** 2  # (B, T')
     w = valid[:, 0, sl].float()
     return (excess * w).sum(-1) / w.sum(-1).clamp_min(1.0)
 
@@ -655,6 +656,21 @@ def train(
 # ----------------------------------------------------------------------------- CLI
 
 
+PENALTY_OPTIONS = {  # the x0 penalties' TrainConfig fields -> their option's type / choices and help
+    "collision_weight": dict(type=float, help="weight of the ego-agent overlap penalty on the predicted x0 (0 = off)"),
+    "collision_moves": dict(
+        choices=("ego", "both"),
+        help="whose predicted future the overlap penalty pushes: the ego's only, or the ego's and the agents'",
+    ),
+    "offroad_weight": dict(
+        type=float, help="weight of the ego's off-road penalty (beyond the logged future's) on the predicted x0"
+    ),
+    "collision_alpha_power": dict(
+        type=float, help="both penalties are weighted by alpha(h)^this (higher: only the low-noise estimates pay)"
+    ),
+}
+
+
 def add_train_args(parser: argparse.ArgumentParser) -> argparse.ArgumentParser:
     d, t = DataSpec(), TrainConfig()
     parser.add_argument("--scenes", type=int, default=d.num_scenes, help="training scenes (train split)")
@@ -671,30 +687,8 @@ def add_train_args(parser: argparse.ArgumentParser) -> argparse.ArgumentParser:
     parser.add_argument(
         "--export", type=Path, default=REPO / "core" / "checkpoints", help="where the EMA weights are shipped"
     )
-    parser.add_argument(
-        "--collision-weight",
-        type=float,
-        default=t.collision_weight,
-        help="weight of the ego-agent overlap penalty on the predicted x0 (0 = plain x0 loss)",
-    )
-    parser.add_argument(
-        "--collision-moves",
-        choices=("ego", "both"),
-        default=t.collision_moves,
-        help="whose predicted future the overlap penalty pushes: the ego's only, or the ego's and the agents'",
-    )
-    parser.add_argument(
-        "--offroad-weight",
-        type=float,
-        default=t.offroad_weight,
-        help="weight of the ego's off-road penalty (beyond the logged future's) on the predicted x0",
-    )
-    parser.add_argument(
-        "--collision-alpha-power",
-        type=float,
-        default=t.collision_alpha_power,
-        help="both penalties are weighted by alpha(h)^this (higher: only the low-noise estimates pay)",
-    )
+    for field, kw in PENALTY_OPTIONS.items():  # TrainConfig fields, one option each
+        parser.add_argument("--" + field.replace("_", "-"), default=getattr(t, field), **kw)
     parser.add_argument(
         "--init", type=Path, default=None, help="start from this exported checkpoint folder's weights (fine-tune)"
     )
@@ -731,10 +725,7 @@ def run_train(args: argparse.Namespace) -> dict:
         lr=args.lr,
         seed=args.seed,
         ckpt_every_min=args.ckpt_every_min,
-        collision_weight=args.collision_weight,
-        collision_alpha_power=args.collision_alpha_power,
-        offroad_weight=args.offroad_weight,
-        collision_moves=args.collision_moves,
+        **{field: getattr(args, field) for field in PENALTY_OPTIONS},
     )
     meta = {
         "argv": sys.argv,
