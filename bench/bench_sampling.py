@@ -1,9 +1,12 @@
 """Figure: one CoPlanner sampling round on CPU (features, encode, K anchors, K x N branches).
 
     .venv/bin/python bench/bench_sampling.py [--rounds 30] [--threads 2] [--checkpoint core/checkpoints]
+    .venv/bin/python bench/bench_sampling.py --guidance 1 --family pedestrian_crossing
 
 One round = build_features + encode once + sample_shared(K=3, 10 steps) + sample_full(3 x 3, 10 steps).
-Prints the median of each part in ms. Target: round <= 60 ms on the 2-core CPU.
+Prints the median of each part in ms. Target: round <= 60 ms on the 2-core CPU. With --guidance, rounds
+with and without collision guidance alternate in the same run and both medians are printed (the
+guidance only costs where generated boxes overlap, so the scene matters).
 """
 
 from __future__ import annotations
@@ -20,6 +23,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from core.generator import Generator
 from core.observation import observation_from_log
+from core.plausibility import Guidance
 
 
 def _scene(family: str):
@@ -45,30 +49,37 @@ def main():
     p.add_argument("--steps", type=int, default=10)
     p.add_argument("--sampler", default="dpmpp_2m")
     p.add_argument("--family", default="unprotected_left")
+    p.add_argument("--guidance", type=float, default=0.0, help="also time rounds with guidance of this strength")
     a = p.parse_args()
     torch.set_num_threads(a.threads)
     gen = Generator.load(a.checkpoint, sampler=a.sampler)
     scene = _scene(a.family)
     obs = observation_from_log(scene, scene.start_frame)
     g = torch.Generator().manual_seed(0)
-    parts = {"features": [], "encode": [], "shared": [], "full": [], "round": []}
+    variants = {"": None}
+    if a.guidance > 0:
+        variants[f"guided {a.guidance:g}"] = Guidance(strength=a.guidance)
+    parts = {v: {"features": [], "encode": [], "shared": [], "full": [], "round": []} for v in variants}
     for r in range(a.rounds + 3):
-        t0 = time.perf_counter()
-        feats = gen.build_features(obs)
-        t1 = time.perf_counter()
-        ctx = gen.encode(feats)
-        t2 = time.perf_counter()
-        anchors = gen.sample_shared(ctx, a.K, a.tb, a.steps, generator=g)
-        t3 = time.perf_counter()
-        gen.sample_full(ctx, anchors, a.N, a.tb, a.steps, generator=g)
-        t4 = time.perf_counter()
-        if r >= 3:  # warm-up rounds
-            for k, v in zip(parts, (t1 - t0, t2 - t1, t3 - t2, t4 - t3, t4 - t0)):
-                parts[k].append(v * 1e3)
-    med = {k: statistics.median(v) for k, v in parts.items()}
+        for name, guidance in variants.items():
+            t0 = time.perf_counter()
+            feats = gen.build_features(obs)
+            t1 = time.perf_counter()
+            ctx = gen.encode(feats)
+            t2 = time.perf_counter()
+            anchors = gen.sample_shared(ctx, a.K, a.tb, a.steps, generator=g, guidance=guidance)
+            t3 = time.perf_counter()
+            gen.sample_full(ctx, anchors, a.N, a.tb, a.steps, generator=g, guidance=guidance)
+            t4 = time.perf_counter()
+            if r >= 3:  # warm-up rounds
+                for k, v in zip(parts[name], (t1 - t0, t2 - t1, t3 - t2, t4 - t3, t4 - t0)):
+                    parts[name][k].append(v * 1e3)
     print(f"scene {scene.name}, K={a.K} N={a.N} steps={a.steps} tb={a.tb} threads={a.threads} sampler={a.sampler}")
-    print(" | ".join(f"{k} {v:.1f} ms" for k, v in med.items()))
-    print(f"round median {med['round']:.1f} ms (target <= 60 ms): {'PASS' if med['round'] <= 60 else 'FAIL'}")
+    for name in variants:
+        med = {k: statistics.median(v) for k, v in parts[name].items()}
+        print((f"{name}: " if name else "") + " | ".join(f"{k} {v:.1f} ms" for k, v in med.items()))
+        verdict = "PASS" if med["round"] <= 60 else "FAIL"
+        print(f"{name or 'round'} median {med['round']:.1f} ms (target <= 60 ms): {verdict}")
 
 
 if __name__ == "__main__":

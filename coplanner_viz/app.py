@@ -53,6 +53,7 @@ def _positive_int(name: str):
 
 _port = _bounded(int, "port", 0, 65535, what="an integer")
 _tb = _bounded(float, "tb", 1.0, 6.0, what="a number of seconds")
+_guidance = _bounded(float, "guidance", 0.0, 10.0, what="a strength")
 
 
 def _add_server_options(p: argparse.ArgumentParser, panel: bool = True) -> None:
@@ -103,6 +104,13 @@ def add_parser(subparsers) -> None:
         "--continuity",
         action="store_true",
         help="pivot / direct: move each branch after t_b to continue from its anchor's last frame",
+    )
+    g.add_argument(
+        "--guidance",
+        type=_guidance,
+        default=0.0,
+        help="collision guidance of the sampler's x0 estimates at this strength (0..10, 1 = default strength; "
+        "default 0 = off)",
     )
     g.add_argument("--aggregator", default="mean", choices=("mean", "min", "cvar"), help="aggregation over futures")
     g.add_argument("--seed", type=int, default=0, help="sampling seed")
@@ -200,6 +208,7 @@ def knobs_from_args(args):
         steps=args.steps,
         strategy=args.strategy,
         continuity=args.continuity,
+        guidance=args.guidance,
         aggregator=args.aggregator,
         seed=args.seed,
         ticks=args.ticks,

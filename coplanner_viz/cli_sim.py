@@ -17,6 +17,8 @@ KNOB_HELP = {
     "steps": "denoising solver steps, 1..100",
     "strategy": "branch sampling strategy: pivot | direct | regular",
     "continuity": "pivot / direct: move each branch after t_b to continue from its anchor's last frame (default off)",
+    "guidance": "collision guidance of the sampler's x0 estimates at this strength, 0..10 (1 = the default "
+    "Guidance; default 0 = off, as in Tables I and II)",
     "aggregator": "score aggregation over futures: mean | min | cvar",
     "cvar_alpha": "CVaR level (share of worst futures averaged), (0, 1]",
     "seed": "random seed of the sampler",
@@ -36,6 +38,7 @@ def add_planner_knobs(p: argparse.ArgumentParser) -> None:
     g.add_argument("--tb", type=float, help=KNOB_HELP["tb"])
     g.add_argument("--steps", type=int, help=KNOB_HELP["steps"])
     g.add_argument("--strategy", help=KNOB_HELP["strategy"])
+    g.add_argument("--guidance", type=float, help=KNOB_HELP["guidance"])
     g.add_argument("--aggregator", help=KNOB_HELP["aggregator"])
     g.add_argument("--cvar-alpha", dest="cvar_alpha", type=float, help=KNOB_HELP["cvar_alpha"])
     g.add_argument("--seed", type=int, help=KNOB_HELP["seed"])
@@ -51,7 +54,19 @@ def add_planner_knobs(p: argparse.ArgumentParser) -> None:
 
 
 def knobs_from_args(args: argparse.Namespace) -> dict:
-    keys = ("K", "N", "tb", "steps", "strategy", "continuity", "aggregator", "cvar_alpha", "seed", "score_window")
+    keys = (
+        "K",
+        "N",
+        "tb",
+        "steps",
+        "strategy",
+        "guidance",
+        "continuity",
+        "aggregator",
+        "cvar_alpha",
+        "seed",
+        "score_window",
+    )
     keys += ("refine_centerline", "refine_observed", "refine_observed_weight", "checkpoint")
     return {k: getattr(args, k) for k in keys if getattr(args, k, None) is not None}
 

@@ -53,6 +53,7 @@ class Knobs:
     steps: int | None = None
     strategy: str = "pivot"
     continuity: bool = False  # pivot / direct: branches continue from the anchor's last frame
+    guidance: float = 0.0  # collision guidance strength of the sampler (0 = off)
     aggregator: str = "mean"
     seed: int = 0
     ticks: int | None = None
@@ -81,6 +82,8 @@ class Knobs:
         kw["record_denoising"] = self.record_denoising
         if self.continuity:
             kw["continuity"] = True
+        if self.guidance:
+            kw["guidance"] = float(self.guidance)
         kw["refine_centerline"], kw["refine_observed"] = self.refine_centerline, self.refine_observed
         if self.steps is not None:
             kw["steps"] = self.steps
@@ -100,6 +103,8 @@ class Knobs:
             name += f" S{self.steps}"
         if self.continuity:
             name += " continuity"
+        if self.guidance:
+            name += f" guided{self.guidance:g}"
         if self.aggregator != "mean":
             name += f" {self.aggregator}"
         if self.refine and not self.refine_centerline:
@@ -298,6 +303,14 @@ class Panel:
                 initial_value=k.continuity,
                 hint="pivot / direct: move each branch after t_b to continue from its anchor's last frame",
             )
+            self.gui_guidance = gui.add_slider(
+                "collision guidance",
+                min=0.0,
+                max=3.0,
+                step=0.25,
+                initial_value=float(k.guidance),
+                hint="strength of the sampler's collision guidance of every step's x0 estimate (0 = off)",
+            )
             self.gui_aggregator = gui.add_dropdown("aggregator", list(AGGREGATORS), initial_value=k.aggregator)
             minv = {v: lbl for lbl, v in MODES.items()}
             self.gui_mode = gui.add_dropdown("mode", list(MODES), initial_value=minv[k.mode])
@@ -324,6 +337,7 @@ class Panel:
                 self.gui_seed,
                 self.gui_strategy,
                 self.gui_continuity,
+                self.gui_guidance,
                 self.gui_aggregator,
                 self.gui_mode,
                 self.gui_refine_centerline,
@@ -367,6 +381,7 @@ class Panel:
             seed=int(self.gui_seed.value),
             strategy=STRATEGIES[self.gui_strategy.value],
             continuity=bool(self.gui_continuity.value),
+            guidance=float(self.gui_guidance.value),
             aggregator=self.gui_aggregator.value,
             mode=MODES[self.gui_mode.value],
         )

@@ -28,6 +28,7 @@ from .datatypes import DT, FUTURE_FRAMES, Observation, PlanResult, Scene, SimLog
 from .errors import ConfigError
 from .forecast import Forecast
 from .geometry import wrap_angle
+from .plausibility import Guidance
 from .records import DenoiseStep, TickRecord
 from .route import route_path
 from .scorer import ScoreResult, ScoringContext, score_against_futures, score_candidates, score_groups
@@ -49,6 +50,9 @@ class CoPlannerConfig:
     # pivot / direct: move each branch after t_b so that it continues from its anchor's last frame
     # (G_full's continuation follows its own estimate of the anchor, ~0.2 m off at t_b); see docs/design.md
     continuity: bool = False
+    # collision guidance of every solver step's x0 estimate (core.plausibility.Guidance) at this strength;
+    # 0 = off (the paper's sampler; Tables I and II ran without it)
+    guidance: float = 0.0
     aggregator: str = "mean"  # over the futures of a group: mean (paper) | min | cvar
     cvar_alpha: float = 0.5  # CVaR level: mean of the worst ceil(alpha * N) futures
     score_window: float = 8.0  # [s] Stage-2 PDM window T (ablation: 4 s)
@@ -81,6 +85,7 @@ class CoPlannerConfig:
         check("N", isinstance(self.N, int) and 1 <= self.N <= 16, "1..16")
         check("tb", 1.0 <= float(self.tb) <= 6.0, "1..6 s (and below the 8 s horizon)")
         check("steps", isinstance(self.steps, int) and 1 <= self.steps <= 100, "1..100")
+        check("guidance", 0.0 <= float(self.guidance) <= 10.0, "0..10 (0 = off)")
         check("strategy", self.strategy in STRATEGIES, "pivot | direct | regular")
         check("aggregator", self.aggregator in AGGREGATORS, "mean | min | cvar")
         check("cvar_alpha", 0.0 < float(self.cvar_alpha) <= 1.0, "(0, 1]")
@@ -92,6 +97,10 @@ class CoPlannerConfig:
     @property
     def tb_frames(self) -> int:
         return int(round(self.tb / DT))
+
+    @property
+    def sampling_guidance(self) -> Guidance | None:
+        return Guidance(strength=float(self.guidance)) if self.guidance > 0 else None
 
 
 def aggregate(scores: np.ndarray, how: str, alpha: float = 0.5) -> np.ndarray:
@@ -229,6 +238,7 @@ class CoPlanner:
         ctx = gen.encode(feats)
         lap("encode")
         callback = self._recorder(denoise, feats) if cfg.record_denoising else None
+        guide = cfg.sampling_guidance
 
         from .generator import NonFiniteOutputError
 
@@ -237,12 +247,14 @@ class CoPlanner:
                 return self._single_stage(obs, feats, ctx, sctx, rng, callback, timings, denoise, lap)
             # 2. Step A: K short-term joint segments, pre-filter on [0, t_b]
             if cfg.strategy == "regular":
-                samples = gen.sample_full(ctx, None, cfg.K * cfg.N, tb, cfg.steps, "regular", rng, callback)[0]
+                samples = gen.sample_full(
+                    ctx, None, cfg.K * cfg.N, tb, cfg.steps, "regular", rng, callback, guidance=guide
+                )[0]
                 full_world = self._with_now(gen.to_world(samples, feats), obs, feats)  # (KN, A, T+1, 3)
                 anchors = full_world[:, :, : tb + 1]  # each sample is its own anchor
                 lap("sample")
             else:
-                anchors_x = gen.sample_shared(ctx, cfg.K, tb, cfg.steps, rng, callback)  # (K, A, tb, D)
+                anchors_x = gen.sample_shared(ctx, cfg.K, tb, cfg.steps, rng, callback, guide)  # (K, A, tb, D)
                 anchors = self._with_now(gen.to_world(anchors_x, feats), obs, feats)  # (K, A, tb+1, 3)
                 lap("sample_shared")
             prefilter, kept = self._prefilter(obs, feats, sctx, anchors)
@@ -267,7 +279,16 @@ class CoPlanner:
             else:
                 keep_idx = np.flatnonzero(kept)
                 x = gen.sample_full(
-                    ctx, anchors_x[keep_idx], cfg.N, tb, cfg.steps, cfg.strategy, rng, callback, cfg.continuity
+                    ctx,
+                    anchors_x[keep_idx],
+                    cfg.N,
+                    tb,
+                    cfg.steps,
+                    cfg.strategy,
+                    rng,
+                    callback,
+                    cfg.continuity,
+                    guidance=guide,
                 )
                 world = self._with_now(gen.to_world(x, feats), obs, feats)  # (K', N, A, T+1, 3)
                 branches = np.full((cfg.K, cfg.N, *world.shape[2:]), np.nan)
@@ -343,7 +364,9 @@ class CoPlanner:
 
     def _single_stage(self, obs, feats, ctx, sctx, rng, callback, timings, denoise, lap) -> PlanResult:
         cfg, gen = self.cfg, self.generator
-        samples = gen.sample_full(ctx, None, cfg.K * cfg.N, cfg.tb_frames, cfg.steps, "regular", rng, callback)[0]
+        samples = gen.sample_full(
+            ctx, None, cfg.K * cfg.N, cfg.tb_frames, cfg.steps, "regular", rng, callback, guidance=cfg.sampling_guidance
+        )[0]
         world = self._with_now(gen.to_world(samples, feats), obs, feats)  # (M, A, T+1, 3)
         lap("sample")
         states = simulate_plans(obs.ego_state, world[:, 0])  # (M, T+1, STATE_DIM)

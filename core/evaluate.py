@@ -24,6 +24,7 @@ import argparse
 import json
 import time
 from collections import defaultdict
+from dataclasses import asdict
 from pathlib import Path
 
 import numpy as np
@@ -35,6 +36,7 @@ from .features import build_training_clip
 from .generator import Generator
 from .geometry import rear_axle_to_center
 from .observation import ego_states_from_log
+from .plausibility import Guidance
 
 REPO = Path(__file__).resolve().parent.parent
 
@@ -155,7 +157,7 @@ def eval_frame(scene, where: str = "start") -> int:
 
 
 def evaluate(gen: Generator, items, samples: int = 64, steps: int = 10, tb_frames: int = 40, two_stage: bool = True,
-             seed: int = 0, progress: bool = True, where: str = "start") -> dict:  # fmt: skip
+             seed: int = 0, progress: bool = True, where: str = "start", guidance: Guidance | None = None) -> dict:  # fmt: skip
     from tqdm import tqdm
 
     from .families import generate_scene
@@ -186,10 +188,11 @@ def evaluate(gen: Generator, items, samples: int = 64, steps: int = 10, tb_frame
         ctx = gen.encode(feats)
         for strat in strategies:
             if strat == "regular":
-                x = gen.sample_full(ctx, None, samples, tb_frames, steps, "regular", generator=g)[0]
+                x = gen.sample_full(ctx, None, samples, tb_frames, steps, "regular", generator=g, guidance=guidance)[0]
             else:
-                anchors = gen.sample_shared(ctx, k, tb_frames, steps, generator=g)
-                x = gen.sample_full(ctx, anchors, k, tb_frames, steps, "pivot", generator=g).flatten(0, 1)
+                anchors = gen.sample_shared(ctx, k, tb_frames, steps, generator=g, guidance=guidance)
+                x = gen.sample_full(ctx, anchors, k, tb_frames, steps, "pivot", generator=g, guidance=guidance)
+                x = x.flatten(0, 1)
             poses = gen.to_world(x, feats)  # (S, A, T, 3)
             ade, fde = _errors(poses, true, valid & gm[:, None])
             a = acc[strat]
@@ -328,6 +331,14 @@ def add_evaluate_args(parser: argparse.ArgumentParser) -> argparse.ArgumentParse
         help="evaluate at each scene's start frame, or 0.5 s before its first decision (the deciding agent is "
         "nearer, the outcome still unobservable)",
     )
+    parser.add_argument(
+        "--guidance",
+        type=float,
+        default=0.0,
+        metavar="STRENGTH",
+        help="collision guidance of the solver's x0 estimates at this strength (core.plausibility.Guidance; "
+        "1 = its default; 0 = off, the default)",
+    )
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--threads", type=int, default=0)
     parser.add_argument("--out", type=Path, default=REPO / "runs" / "model_report.json")
@@ -342,9 +353,14 @@ def run_evaluate(args: argparse.Namespace) -> dict:
     gen = Generator.load(args.checkpoint)
     items = split_items(args.split, args.scenes)
     t0 = time.time()
-    report = evaluate(gen, items, args.samples, args.steps, args.tb, not args.no_two_stage, args.seed, where=args.frame)
+    guidance = Guidance(strength=args.guidance) if args.guidance > 0 else None
+    report = evaluate(
+        gen, items, args.samples, args.steps, args.tb, not args.no_two_stage, args.seed, where=args.frame,
+        guidance=guidance,
+    )  # fmt: skip
     report.update(
         split=args.split, frame=args.frame, scenes=len(items), checkpoint=str(args.checkpoint or "shipped"),
+        guidance=asdict(guidance) if guidance is not None else None,
         checkpoint_info={k: gen.info.get(k) for k in ("steps", "train_time_min", "git_commit", "seed")},
         eval_time_s=round(time.time() - t0, 1),
     )  # fmt: skip

@@ -25,6 +25,7 @@ from .diffusion import VPSchedule
 from .errors import CheckpointError
 from .features import FeatureConfig, Features, build_features, position_scale, to_world
 from .model import MODEL_CONFIGS, EncodedContext, ModelConfig, TrajectoryDiT
+from .plausibility import Guidance
 from .sampler import SAMPLERS, STRATEGIES, BoundaryShift, KnownFrames, SamplerConfig, time_grid
 
 CHECKPOINT_DIR = Path(__file__).resolve().parent / "checkpoints"
@@ -193,12 +194,21 @@ class Generator:
         c = self.sampler_config
         return time_grid(self.schedule, steps, c.t_max, c.t_last, c.skip)
 
-    def _run(self, model, enc, agent_mask, x, known, steps, generator, callback, stage, extra=None):
+    def _run(self, model, enc, feats, x, known, steps, generator, callback, stage, extra=None, guidance=None,
+             frozen=None):  # fmt: skip
+        agent_mask = feats.gen_mask
+        prepared = None if guidance is None else guidance.prepare(feats, x.shape[2], self.feature_config)
+
         def denoise(xt, h):
             if model.cfg.conditional:
                 km, kv = extra
-                return model.denoise(xt, h, enc, agent_mask, self.schedule, km, kv)  # (B, A, T, D)
-            return model.denoise(xt, h, enc, agent_mask, self.schedule)  # (B, A, T, D)
+                x0 = model.denoise(xt, h, enc, agent_mask, self.schedule, km, kv)  # (B, A, T, D)
+            else:
+                x0 = model.denoise(xt, h, enc, agent_mask, self.schedule)  # (B, A, T, D)
+            if guidance is None:
+                return x0
+            alpha = float(self.schedule.alpha(h[:1].double()))
+            return guidance(x0, feats, alpha, frozen, self.feature_config, scene=prepared)
 
         cb = None if callback is None else (lambda ev: callback(dict(ev, stage=stage)))
         out = SAMPLERS[self.sampler](denoise, x, self._times(steps), self.schedule, known, generator, cb)
@@ -215,13 +225,18 @@ class Generator:
         steps: int = 10,
         generator: torch.Generator | None = None,
         callback: Callable[[dict], None] | None = None,
+        guidance: Guidance | None = None,
     ) -> torch.Tensor:
-        """K = num joint short-term segments (num, A, tb_frames, D), model units (G_shared, cut to t_b)."""
+        """K = num joint short-term segments (num, A, tb_frames, D), model units (G_shared, cut to t_b).
+
+        guidance: collision guidance of every step's x0 estimate (``core.plausibility.Guidance``)."""
         if not 1 <= tb_frames <= self.max_tb_frames:
             raise ValueError(f"tb_frames must be in [1, {self.max_tb_frames}], got {tb_frames}")
         A, T, D = self.num_agents, self.shared.cfg.horizon, self.feature_config.state_dim
         x = torch.randn((num, A, T, D), generator=generator)  # (K, A, T, D)
-        out = self._run(self.shared, ctx.shared, ctx.feats.gen_mask, x, None, steps, generator, callback, "shared")
+        out = self._run(
+            self.shared, ctx.shared, ctx.feats, x, None, steps, generator, callback, "shared", None, guidance
+        )
         return out[:, :, :tb_frames].clone()  # (K, A, tb, D)
 
     @torch.inference_mode()
@@ -237,6 +252,7 @@ class Generator:
         callback: Callable[[dict], None] | None = None,
         continuity: bool = False,
         condition: bool = True,
+        guidance: Guidance | None = None,
     ) -> torch.Tensor:
         """Full-horizon joint futures (K, N, A, T, D), model units.
 
@@ -245,6 +261,8 @@ class Generator:
         t_b so that it continues from its anchor's last frame (``sampler.BoundaryShift``). condition=False
         withholds the anchor from G_full's conditioning channel, so that only the strategy's overwrite of
         the state enforces it (Algorithm 1 with an unconditional model; an ablation, see docs/design.md).
+        guidance: collision guidance of every step's x0 estimate (``core.plausibility.Guidance``); the
+        known frames [0, t_b) of pivot / direct branches are left where the anchor has them.
         """
         if strategy not in STRATEGIES:
             raise ValueError(f"unknown strategy {strategy!r} (allowed: {', '.join(STRATEGIES)})")
@@ -253,7 +271,7 @@ class Generator:
         if strategy == "regular" or anchors is None:
             if strategy != "regular":
                 raise ValueError(f"strategy {strategy!r} needs anchors (K, A, tb_frames, D)")
-            K, known_mask, values, hook = 1, torch.zeros(N, T), torch.zeros(N, A, T, D), None
+            K, known_mask, values, hook, frozen = 1, torch.zeros(N, T), torch.zeros(N, A, T, D), None, None
         else:
             K, tb = anchors.shape[0], anchors.shape[2]
             if anchors.shape[1:] != (A, tb_frames, D):
@@ -263,7 +281,7 @@ class Generator:
             values = torch.zeros(K, A, T, D)
             values[:, :, :tb] = anchors
             values = values.repeat_interleave(N, dim=0)  # (K*N, A, T, D)
-            mask = torch.arange(T) < tb  # (T,)
+            mask = frozen = torch.arange(T) < tb  # (T,)
             known_mask = mask.float().expand(K * N, T)  # (K*N, T)
             shift = None
             if continuity:
@@ -272,5 +290,7 @@ class Generator:
             hook = KnownFrames(mask, values, strategy, shift)
         cond = (known_mask, values) if condition else (torch.zeros_like(known_mask), torch.zeros_like(values))
         x = torch.randn((K * N, A, T, D), generator=generator)  # (K*N, A, T, D)
-        out = self._run(self.full, ctx.full, ctx.feats.gen_mask, x, hook, steps, generator, callback, "full", cond)
+        out = self._run(
+            self.full, ctx.full, ctx.feats, x, hook, steps, generator, callback, "full", cond, guidance, frozen
+        )
         return out.view(K, N, A, T, D)  # (K, N, A, T, D)

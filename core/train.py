@@ -31,12 +31,12 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from .datatypes import EgoSpec
 from .diffusion import VPSchedule, add_noise, sample_times, x0_loss
 from .families.common import GENERATOR_VERSION
-from .features import FeatureConfig, Features, build_training_clip, to_ego_frame
+from .features import FeatureConfig, Features, build_training_clip
 from .model import MODEL_CONFIGS, TrajectoryDiT
 from .observation import ego_states_from_log
+from .plausibility import PENALTY_FRAME_STRIDE, collision_penalty, lane_distance, offroad_penalty  # noqa: F401
 
 REPO = Path(__file__).resolve().parent.parent
 CACHE_DIR = REPO / "data_cache"
@@ -225,129 +225,6 @@ def batch_from_arrays(
 
 
 # ----------------------------------------------------------------------------- losses
-
-
-PENALTY_FRAME_STRIDE = 2  # the penalties look at every 2nd frame (0.2 s), for speed
-OFFROAD_NEAREST_POINTS = 32  # lane points searched per predicted ego position (with gradients)
-COLLISION_CIRCLES = 3  # circles per box along its long axis (inscribed: boxes that do not overlap never pay)
-
-
-def _box_circles(poses: torch.Tensor, sizes: torch.Tensor, n: int = COLLISION_CIRCLES):
-    """Inscribed circles of oriented boxes: poses (..., T, 3) box centres, sizes (..., 2) [length, width]
-    -> centres (..., T, n, 2), radii (..., 1, 1)."""
-    length, width = sizes[..., 0], sizes[..., 1]
-    half = ((length - width).clamp_min(0.0) / 2)[..., None, None]  # (..., 1, 1)
-    off = torch.linspace(-1.0, 1.0, n, dtype=poses.dtype, device=poses.device) * half  # (..., 1, n)
-    u = torch.stack([torch.cos(poses[..., 2]), torch.sin(poses[..., 2])], -1)  # (..., T, 2)
-    centres = poses[..., None, :2] + off[..., None] * u[..., None, :]  # (..., T, n, 2)
-    return centres, (torch.minimum(length, width) / 2)[..., None, None]
-
-
-def _ego_box_pose(rear: torch.Tensor, ego: EgoSpec) -> torch.Tensor:
-    """Ego rear-axle poses (..., 3) -> box-centre poses (..., 3)."""
-    h = rear[..., 2]
-    off = ego.rear_axle_to_center
-    return torch.stack([rear[..., 0] + off * torch.cos(h), rear[..., 1] + off * torch.sin(h), h], -1)
-
-
-def collision_penalty(x0_hat: torch.Tensor, feats: Features, valid: torch.Tensor, cfg: FeatureConfig = FeatureConfig(),
-                      ego: EgoSpec = EgoSpec(), move_agents: bool = True) -> torch.Tensor:  # fmt: skip
-    """(B,) mean squared penetration [m^2] per valid ego frame between the ego's box and each generated
-    agent's box in the decoded x0_hat (B, A, T, D), both approximated by inscribed circles.
-
-    Zero whenever no boxes overlap, so a logged (collision-free) future pays nothing; frames where the
-    ego or the agent is invalid (valid (B, A, T)) and padded agents are left out. Every
-    PENALTY_FRAME_STRIDE-th frame (an overlap lasts ~0.7 s in the samples that collide).
-    ``move_agents=False`` stops the gradient through the agents: only the ego is pushed away.
-    """
-    poses = to_ego_frame(x0_hat, feats, cfg)[:, :, ::PENALTY_FRAME_STRIDE]  # (B, A, T', 3); ego row = rear axle
-    valid = valid[:, :, ::PENALTY_FRAME_STRIDE]
-    ego_pose = _ego_box_pose(poses[:, 0], ego)  # (B, T', 3)
-    ego_size = torch.tensor([ego.length, ego.width], dtype=x0_hat.dtype, device=x0_hat.device).expand(
-        x0_hat.shape[0], 2
-    )
-    ce, re = _box_circles(ego_pose, ego_size)  # (B, T, n, 2), (B, 1, 1)
-    others = poses[:, 1:] if move_agents else poses[:, 1:].detach()
-    ca, ra = _box_circles(others, feats.gen_sizes[:, 1:].to(x0_hat.dtype))  # (B, A-1, T, n, 2), (B, A-1, 1, 1)
-    diff = ce[:, None, :, :, None, :] - ca[:, :, :, None, :, :]  # (B, A-1, T, n, n, 2)
-    dist = torch.sqrt((diff**2).sum(-1) + 1e-6)
-    pen = torch.relu(re[:, None, :, :, None] + ra[..., None] - dist) ** 2  # (B, A-1, T, n, n)
-    w = valid[:, :1].float() * valid[:, 1:].float() * feats.gen_mask[:, 1:, None].float()  # (B, A-1, T)
-    per_frame = (pen.sum((-1, -2)) * w).sum((1, 2))  # (B,)
-    return per_frame / valid[:, 0].float().sum(-1).clamp_min(1.0)
-
-
-def _lane_corridors(feats: Features, cfg: FeatureConfig, dtype) -> torch.Tensor:
-    """(B, L * P, 7) per lane point: x, y, tangent cos, sin, left and right width, half the spacing to its
-    neighbours [m]; padded segments get a far-away point with negative widths (never inside, never nearest)."""
-    lanes = feats.lanes.to(dtype)  # (B, L, P, 6)
-    B, L, P, _ = lanes.shape
-    c = lanes[..., :2] * cfg.pos_scale  # (B, L, P, 2)
-    step = torch.linalg.norm(c[:, :, 1:] - c[:, :, :-1], dim=-1)  # (B, L, P-1)
-    half = 0.5 * torch.maximum(torch.cat([step[..., :1], step], -1), torch.cat([step, step[..., -1:]], -1))
-    pad = ~feats.lanes_mask[:, :, None, None]
-    c = torch.where(pad, torch.full_like(c, 1e4), c)
-    widths = torch.where(pad, torch.full_like(lanes[..., 4:6], -1e4), lanes[..., 4:6] * cfg.size_scale)
-    out = torch.cat([c, lanes[..., 2:4], widths, half[..., None]], -1)
-    return out.reshape(B, L * P, 7)
-
-
-def lane_distance(xy: torch.Tensor, feats: Features, cfg: FeatureConfig = FeatureConfig(),
-                  near: torch.Tensor | None = None, corridors: torch.Tensor | None = None) -> torch.Tensor:  # fmt: skip
-    """(B, T) distance [m] of points xy (B, T, 2) (ego frame) outside every lane corridor of the features.
-
-    A lane point's corridor is the rectangle along its tangent from its right to its left width and
-    half the spacing to its neighbours back and forth; 0 inside any corridor of a valid lane segment.
-    Differentiable in xy. ``near`` (B, T, K) restricts each point to K lane points (indices into L * P);
-    ``corridors``: ``_lane_corridors`` of feats, when the caller already has them.
-    """
-    cor = _lane_corridors(feats, cfg, xy.dtype) if corridors is None else corridors  # (B, LP, 7)
-    if near is None:
-        cor = cor[:, None]  # (B, 1, LP, 7)
-    else:
-        B, T, K = near.shape
-        cor = torch.gather(cor[:, None].expand(B, T, -1, 7), 2, near[..., None].expand(B, T, K, 7))  # (B, T, K, 7)
-    d = xy[:, :, None, :] - cor[..., :2]  # (B, T, LP or K, 2)
-    tx, ty = cor[..., 2], cor[..., 3]
-    lon = d[..., 0] * tx + d[..., 1] * ty
-    lat = -d[..., 0] * ty + d[..., 1] * tx
-    out2 = (
-        torch.relu(lon.abs() - cor[..., 6]) ** 2
-        + torch.relu(lat - cor[..., 4]) ** 2
-        + torch.relu(-lat - cor[..., 5]) ** 2
-    )
-    return torch.sqrt(out2.min(-1).values.clamp_min(1e-12))  # (the clamp: no infinite gradient inside)
-
-
-def _nearest_lane_points(xy: torch.Tensor, corridors: torch.Tensor, k: int, stride: int = 1) -> torch.Tensor:
-    """(B, T, k) indices of the k lane points (of ``_lane_corridors``) nearest to xy (B, T, 2), searched on
-    every ``stride``-th frame and shared by the frames after it (the ego moves < 1 m a frame, the
-    corridors are ~2.8 m long)."""
-    cor = corridors[..., :2]  # (B, LP, 2)
-    q = xy[:, ::stride]  # (B, T', 2)
-    d2 = (q**2).sum(-1, keepdim=True) + (cor**2).sum(-1)[:, None] - 2 * q @ cor.transpose(1, 2)  # (B, T', LP)
-    idx = d2.topk(min(k, d2.shape[-1]), dim=-1, largest=False).indices
-    return idx.repeat_interleave(stride, dim=1)[:, : xy.shape[1]]
-
-
-def offroad_penalty(x0_hat: torch.Tensor, x0: torch.Tensor, feats: Features, valid: torch.Tensor,
-                    cfg: FeatureConfig = FeatureConfig(), ego: EgoSpec = EgoSpec()) -> torch.Tensor:  # fmt: skip
-    """(B,) mean squared excess [m^2] per valid ego frame of the ego box centre's distance outside the lane
-    corridors (``lane_distance``) in x0_hat over the same distance in the logged x0.
-
-    Relative to the log, so a logged future pays nothing even where the corridors miss some drivable
-    area (intersections, lanes beyond the 48 nearest segments). Every PENALTY_FRAME_STRIDE-th frame.
-    """
-    sl = slice(None, None, PENALTY_FRAME_STRIDE)
-    ego_hat = _ego_box_pose(to_ego_frame(x0_hat[:, :1], feats, cfg)[:, 0, sl], ego)  # (B, T', 3)
-    cor = _lane_corridors(feats, cfg, x0_hat.dtype)  # (B, LP, 7), no gradient (features only)
-    with torch.no_grad():  # only the corridors near the prediction: the full search costs ~15x with gradients
-        ego_log = _ego_box_pose(to_ego_frame(x0[:, :1], feats, cfg)[:, 0, sl], ego)
-        base = lane_distance(ego_log[..., :2], feats, cfg, _nearest_lane_points(ego_log[..., :2], cor, 16, 2), cor)
-        near = _nearest_lane_points(ego_hat[..., :2], cor, OFFROAD_NEAREST_POINTS, 2)
-    excess = torch.relu(lane_distance(ego_hat[..., :2], feats, cfg, near, cor) - base) ** 2  # (B, T')
-    w = valid[:, 0, sl].float()
-    return (excess * w).sum(-1) / w.sum(-1).clamp_min(1.0)
 
 
 def _with_penalties(loss, x0_hat, x0, feats, valid, schedule: VPSchedule, h, cfg: TrainConfig):
