@@ -1,6 +1,6 @@
 """Speed figures relative to a same-run yardstick, so that figures from different days compare.
 
-    .venv/bin/python bench/bench_reference.py [--rounds 20] [--ticks 60] [--threads 1]
+    .venv/bin/python bench/bench_reference.py [--rounds 20] [--ticks 60] [--threads 1] [--guidance 1]
 
 The VMs this project is measured on differ by up to ~2.5x in speed from day to day (the same code's
 sampling round took 29-37 ms on 2026-12-15 and 63-87 ms on 2026-12-17). Issue 4 states its target
@@ -11,6 +11,8 @@ prints each of ours at the reference machine's speed. The yardstick is the refer
 (one sample minus its encoder: 115 - 31 = 84 ms there): the DiT's cost does not depend on the scene,
 whereas the published encoder skips padded agents and lanes, so its 31 ms depends on how many the
 scene had (ours times all 107 valid and is slower). Targets there: round <= 60 ms, tick <= 100 ms.
+``--guidance S`` also times the round and the tick with the sampler's collision guidance at strength S,
+interleaved with the rest.
 """
 
 from __future__ import annotations
@@ -33,6 +35,7 @@ from dp_reference import build, one_sample  # noqa: E402
 from core.coplanner import CoPlanner, CoPlannerConfig  # noqa: E402
 from core.generator import Generator  # noqa: E402
 from core.observation import observation_from_log  # noqa: E402
+from core.plausibility import Guidance  # noqa: E402
 from core.scenario import load_scene  # noqa: E402
 from core.simulator import SimConfig, Simulation  # noqa: E402
 
@@ -68,6 +71,7 @@ def main() -> None:
     ap.add_argument("--ticks", type=int, default=60, help="CoPlanner ticks on merge.json (0: skip)")
     ap.add_argument("--threads", type=int, default=1, help="torch threads (1: what each benchmark worker uses)")
     ap.add_argument("--family", default="unprotected_left", help="scene of the sampling round (as bench_sampling)")
+    ap.add_argument("--guidance", type=float, default=0.0, help="also time the round and tick with guidance S")
     args = ap.parse_args()
     torch.set_num_threads(args.threads)
     busy = _busy_cpus()
@@ -83,17 +87,24 @@ def main() -> None:
     obs = observation_from_log(scene, scene.start_frame)
     g = torch.Generator().manual_seed(0)
 
-    def round_():
-        ctx = gen.encode(gen.build_features(obs))
-        gen.sample_full(ctx, gen.sample_shared(ctx, 3, 40, 10, generator=g), 3, 40, 10, generator=g)
+    guide = Guidance(strength=args.guidance) if args.guidance > 0 else None
 
-    sim = None
+    def round_(guidance=None):
+        ctx = gen.encode(gen.build_features(obs))
+        anchors = gen.sample_shared(ctx, 3, 40, 10, generator=g, guidance=guidance)
+        gen.sample_full(ctx, anchors, 3, 40, 10, generator=g, guidance=guidance)
+
+    sims = {}
     if args.ticks:
-        sim = Simulation(
-            load_scene(ROOT / "scenarios" / "merge.json"), CoPlanner(CoPlannerConfig(), gen), SimConfig(mode="nr")
-        )
+        for name, strength in (("", 0.0), ("guided", args.guidance)) if guide else (("", 0.0),):
+            sims[name] = Simulation(
+                load_scene(ROOT / "scenarios" / "merge.json"),
+                CoPlanner(CoPlannerConfig(guidance=strength), gen),
+                SimConfig(mode="nr"),
+            )
     per_round = -(-args.ticks // args.rounds) if args.ticks else 0
-    enc, sample, rnd, tick = [], [], [], []
+    enc, sample, rnd, rnd_g = [], [], [], []
+    tick = {name: [] for name in sims}
     with torch.inference_mode():
         for _ in range(2):  # warm-up
             one_sample(ref, ref_in)
@@ -102,13 +113,15 @@ def main() -> None:
             enc.append(_ms(lambda: ref.encode(ref_in)))
             sample.append(_ms(lambda: one_sample(ref, ref_in)))
             rnd.append(_ms(round_))
-            ticks = []
-            for _ in range(per_round):
-                if sim.done:
-                    sim.reset()
-                ticks.append(_ms(sim.step))
-            if ticks:
-                tick.append(statistics.median(ticks))
+            if guide:
+                rnd_g.append(_ms(lambda: round_(guide)))
+            for name, sim in sims.items():
+                ticks = []
+                for _ in range(per_round):
+                    if sim.done:
+                        sim.reset()
+                    ticks.append(_ms(sim.step))
+                tick[name].append(statistics.median(ticks))
     # The machine's speed drifts within minutes: each round's figures are scaled by that round's yardstick.
     ref_dec = REF_SAMPLE_MS - REF_ENCODER_MS
     factors = [(s - e) / ref_dec for s, e in zip(sample, enc)]
@@ -120,17 +133,21 @@ def main() -> None:
         f"decoder {dec:.1f} ms (issue 4's machine: {REF_SAMPLE_MS:.0f} = {REF_ENCODER_MS:.0f} + "
         f"{REF_SAMPLE_MS - REF_ENCODER_MS:.0f} ms) -> speed factor {factor:.2f} (decoder / 84 ms; > 1: slower)"
     )
-    r = statistics.median([x / f for x, f in zip(rnd, factors)])
-    print(
-        f"sampling round (K=3, N=3, 10 steps): {med['round']:.1f} ms here -> {r:.1f} ms at the reference machine's "
-        f"speed (target {ROUND_TARGET_MS:.0f} ms): {'PASS' if r <= ROUND_TARGET_MS else 'FAIL'}"
-    )
-    if tick:
-        t = statistics.median([x / f for x, f in zip(tick, factors)])
+    for label, times in (("", rnd), (f", guidance {args.guidance:g}", rnd_g)):
+        if not times:
+            continue
+        r = statistics.median([x / f for x, f in zip(times, factors)])
         print(
-            f"CoPlanner tick (merge.json, w/o refine, {per_round * len(tick)} ticks): {statistics.median(tick):.1f} ms "
-            f"here -> {t:.1f} ms at the reference machine's speed (target {TICK_TARGET_MS:.0f} ms): "
-            f"{'PASS' if t <= TICK_TARGET_MS else 'FAIL'}"
+            f"sampling round (K=3, N=3, 10 steps{label}): {statistics.median(times):.1f} ms here -> {r:.1f} ms at the "
+            f"reference machine's speed (target {ROUND_TARGET_MS:.0f} ms): {'PASS' if r <= ROUND_TARGET_MS else 'FAIL'}"
+        )
+    for name, times in tick.items():
+        t = statistics.median([x / f for x, f in zip(times, factors)])
+        label = f", guidance {args.guidance:g}" if name else ""
+        print(
+            f"CoPlanner tick (merge.json, w/o refine{label}, {per_round * len(times)} ticks): "
+            f"{statistics.median(times):.1f} ms here -> {t:.1f} ms at the reference machine's speed "
+            f"(target {TICK_TARGET_MS:.0f} ms): {'PASS' if t <= TICK_TARGET_MS else 'FAIL'}"
         )
 
 

@@ -32,6 +32,7 @@ import torch
 
 from .collision import obb_intersect
 from .datatypes import StateIndex
+from .errors import ConfigError
 from .features import build_training_clip
 from .generator import Generator
 from .geometry import rear_axle_to_center
@@ -261,7 +262,11 @@ def _corr_logged(recs: list[dict], key: str) -> float:
 
 
 def markdown(report: dict) -> str:
-    lines = [
+    lines = []
+    if report.get("guidance"):
+        g = report["guidance"]
+        lines.append("sampled with collision guidance: " + ", ".join(f"{k} {v:g}" for k, v in g.items()) + "\n")
+    lines += [
         "| strategy | ego minADE | ego minFDE | agent minADE | agent minFDE | collision | off-road |",
         "|---|---|---|---|---|---|---|",
     ]
@@ -353,6 +358,8 @@ def run_evaluate(args: argparse.Namespace) -> dict:
     gen = Generator.load(args.checkpoint)
     items = split_items(args.split, args.scenes)
     t0 = time.time()
+    if not 0.0 <= args.guidance <= 10.0:
+        raise ConfigError(f"--guidance: {args.guidance:g} is outside its valid range 0..10 (0 = off)")
     guidance = Guidance(strength=args.guidance) if args.guidance > 0 else None
     report = evaluate(
         gen, items, args.samples, args.steps, args.tb, not args.no_two_stage, args.seed, where=args.frame,

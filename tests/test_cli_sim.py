@@ -49,6 +49,11 @@ def test_simulate_json_schema():
             "refine_observed_weight: 2.0 is outside its valid range 0..1",
         ),
         (
+            ["simulate", "scenarios/merge.json", "--planner", "coplanner", "--guidance", "20"],
+            "guidance: 20.0 is outside its valid range 0..10",
+        ),
+        (["evaluate-model", "--guidance", "-1", "--scenes", "2"], "--guidance: -1 is outside its valid range 0..10"),
+        (
             ["evaluate-model", "--checkpoint", "nowhere", "--scenes", "2"],
             "G_shared.safetensors: checkpoint file not found",
         ),

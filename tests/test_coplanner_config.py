@@ -18,6 +18,7 @@ from core.errors import ConfigError
         ("strategy", "bogus", "strategy: 'bogus' is outside its valid range pivot | direct | regular"),
         ("aggregator", "max", "aggregator: 'max' is outside its valid range mean | min | cvar"),
         ("cvar_alpha", 0.0, "cvar_alpha: 0.0 is outside its valid range (0, 1]"),
+        ("guidance", -0.5, "guidance: -0.5 is outside its valid range 0..10"),
         ("refine_observed_weight", 1.5, "refine_observed_weight: 1.5 is outside its valid range 0..1"),
     ],
 )
