@@ -174,9 +174,6 @@ def _corridor_distance(xy: torch.Tensor, cor: torch.Tensor) -> tuple[torch.Tenso
 class GuidanceScene:
     """``Guidance.prepare``: one scene's constants, reused by every solver step."""
 
-    feats: Features
-    cfg: FeatureConfig
-    ego: EgoSpec
     num_frames: int
     along: torch.Tensor  # (1, A, 1, n, 1) circle offsets along each box's axis, in half-lengths
     radius: torch.Tensor  # (A,) circle radii incl. the margin (row 0: the ego)
@@ -193,15 +190,15 @@ class Guidance:
 
     At every solver step whose signal share alpha(h) gives weight ``strength * alpha^alpha_power`` of at
     least ``min_weight``, the x0 estimate is decoded to boxes (ego and generated agents as 3 circles along
-    their long axis, radius half the width + ``margin``) and moved ``iterations`` times by
-    -weight x the gradient, in metres, of the energy sum over frames and circle pairs of penetration^2:
-    overlapping ego and agent boxes are pushed apart, both of them. The off-road guard adds ``offroad`` x
-    the squared excess of the ego box centre's distance outside the lane corridors over the unguided
-    estimate's own to the energy from the second pass on (its step factor capped at 2, where a gradient step
-    on a squared excess stops shrinking it), and runs one last pass alone, so a push does not take the ego
-    further off the lanes than the model put it. Headings stay as the model
-    predicted; frames in ``frozen`` (a known prefix of pivot / direct branches) do not move. The solver
-    continues from the guided estimate, and the last step's estimate is the sample.
+    their long axis, radius half the width + ``margin``) and moved ``iterations`` times by -weight x the
+    gradient, in metres, of the energy sum over frames and circle pairs of penetration^2: overlapping ego
+    and agent boxes are pushed apart, both of them. The off-road guard adds ``offroad`` x the squared
+    excess of the ego box centre's distance outside the lane corridors over the unguided estimate's own
+    to the energy from the second pass on (its step factor capped at 2, where a gradient step on a
+    squared excess stops shrinking it) and runs one last pass alone, so a push does not take the ego
+    further off the lanes than the model put it. Headings stay as the model predicted; frames in
+    ``frozen`` (a known prefix of pivot / direct branches) do not move. The solver continues from the
+    guided estimate, and the last step's estimate is the sample.
     """
 
     strength: float = 1.0
@@ -232,7 +229,7 @@ class Guidance:
         reach = half + radius  # (A,) centre to the far edge of the last circle
         psi = feats.gen_current[0, :, 2].to(dtype)[None, :, None]  # (1, A, 1) each agent's own frame at t = 0
         return GuidanceScene(
-            feats=feats, cfg=cfg, ego=ego, num_frames=num_frames,
+            num_frames=num_frames,
             along=torch.linspace(-1.0, 1.0, COLLISION_CIRCLES, dtype=dtype)[:, None] * half[None, :, None, None, None],
             radius=radius, touch=reach[0] + reach[1:, None] + GUIDANCE_PAIR_SLACK,
             cos=torch.cos(psi), sin=torch.sin(psi),
