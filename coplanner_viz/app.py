@@ -53,7 +53,9 @@ def _positive_int(name: str):
 
 _port = _bounded(int, "port", 0, 65535, what="an integer")
 _tb = _bounded(float, "tb", 1.0, 6.0, what="a number of seconds")
-_guidance = _bounded(float, "guidance", 0.0, 10.0, what="a strength")
+_guidance = _bounded(
+    float, "guidance", 0.0, 10.0, what="a strength"
+)  # core.plausibility.GUIDANCE_MAX (not imported: torch)
 
 
 def _add_server_options(p: argparse.ArgumentParser, panel: bool = True) -> None:

@@ -54,19 +54,8 @@ def add_planner_knobs(p: argparse.ArgumentParser) -> None:
 
 
 def knobs_from_args(args: argparse.Namespace) -> dict:
-    keys = (
-        "K",
-        "N",
-        "tb",
-        "steps",
-        "strategy",
-        "guidance",
-        "continuity",
-        "aggregator",
-        "cvar_alpha",
-        "seed",
-        "score_window",
-    )
+    keys = ("K", "N", "tb", "steps", "strategy", "guidance", "continuity", "aggregator", "cvar_alpha", "seed")
+    keys += ("score_window",)
     keys += ("refine_centerline", "refine_observed", "refine_observed_weight", "checkpoint")
     return {k: getattr(args, k) for k in keys if getattr(args, k, None) is not None}
 

@@ -28,7 +28,7 @@ from .datatypes import DT, FUTURE_FRAMES, Observation, PlanResult, Scene, SimLog
 from .errors import ConfigError
 from .forecast import Forecast
 from .geometry import wrap_angle
-from .plausibility import Guidance
+from .plausibility import GUIDANCE_MAX, Guidance
 from .records import DenoiseStep, TickRecord
 from .route import route_path
 from .scorer import ScoreResult, ScoringContext, score_against_futures, score_candidates, score_groups
@@ -85,7 +85,7 @@ class CoPlannerConfig:
         check("N", isinstance(self.N, int) and 1 <= self.N <= 16, "1..16")
         check("tb", 1.0 <= float(self.tb) <= 6.0, "1..6 s (and below the 8 s horizon)")
         check("steps", isinstance(self.steps, int) and 1 <= self.steps <= 100, "1..100")
-        check("guidance", 0.0 <= float(self.guidance) <= 10.0, "0..10 (0 = off)")
+        check("guidance", 0.0 <= float(self.guidance) <= GUIDANCE_MAX, f"0..{GUIDANCE_MAX:g} (0 = off)")
         check("strategy", self.strategy in STRATEGIES, "pivot | direct | regular")
         check("aggregator", self.aggregator in AGGREGATORS, "mean | min | cvar")
         check("cvar_alpha", 0.0 < float(self.cvar_alpha) <= 1.0, "(0, 1]")

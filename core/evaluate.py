@@ -37,7 +37,7 @@ from .features import build_training_clip
 from .generator import Generator
 from .geometry import rear_axle_to_center
 from .observation import ego_states_from_log
-from .plausibility import Guidance
+from .plausibility import GUIDANCE_MAX, Guidance
 
 REPO = Path(__file__).resolve().parent.parent
 
@@ -358,8 +358,8 @@ def run_evaluate(args: argparse.Namespace) -> dict:
     gen = Generator.load(args.checkpoint)
     items = split_items(args.split, args.scenes)
     t0 = time.time()
-    if not 0.0 <= args.guidance <= 10.0:
-        raise ConfigError(f"--guidance: {args.guidance:g} is outside its valid range 0..10 (0 = off)")
+    if not 0.0 <= args.guidance <= GUIDANCE_MAX:
+        raise ConfigError(f"--guidance: {args.guidance:g} is outside its valid range 0..{GUIDANCE_MAX:g} (0 = off)")
     guidance = Guidance(strength=args.guidance) if args.guidance > 0 else None
     report = evaluate(
         gen, items, args.samples, args.steps, args.tb, not args.no_two_stage, args.seed, where=args.frame,

@@ -97,16 +97,20 @@ def lane_distance(xy: torch.Tensor, feats: Features, cfg: FeatureConfig = Featur
     else:
         B, T, K = near.shape
         cor = torch.gather(cor[:, None].expand(B, T, -1, 7), 2, near[..., None].expand(B, T, K, 7))  # (B, T, K, 7)
-    d = xy[:, :, None, :] - cor[..., :2]  # (B, T, LP or K, 2)
+    e_lon, e_left, e_right = _corridor_excess(xy, cor)  # (B, T, LP or K) each
+    out2 = e_lon**2 + e_left**2 + e_right**2
+    return torch.sqrt(out2.min(-1).values.clamp_min(1e-12))  # (the clamp: no infinite gradient inside)
+
+
+def _corridor_excess(xy: torch.Tensor, cor: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """How far points xy (B, T, 2) lie outside each of corridors cor (B, T or 1, K, 7) [m]: along the
+    tangent (signed: + ahead), beyond the left width and beyond the right width; each (B, T, K)."""
+    d = xy[:, :, None, :] - cor[..., :2]  # (B, T, K, 2)
     tx, ty = cor[..., 2], cor[..., 3]
     lon = d[..., 0] * tx + d[..., 1] * ty
     lat = -d[..., 0] * ty + d[..., 1] * tx
-    out2 = (
-        torch.relu(lon.abs() - cor[..., 6]) ** 2
-        + torch.relu(lat - cor[..., 4]) ** 2
-        + torch.relu(-lat - cor[..., 5]) ** 2
-    )
-    return torch.sqrt(out2.min(-1).values.clamp_min(1e-12))  # (the clamp: no infinite gradient inside)
+    e_lon = torch.relu(lon.abs() - cor[..., 6]) * torch.sign(lon)
+    return e_lon, torch.relu(lat - cor[..., 4]), torch.relu(-lat - cor[..., 5])
 
 
 def _nearest_lane_points(xy: torch.Tensor, corridors: torch.Tensor, k: int, stride: int = 1) -> torch.Tensor:
@@ -143,6 +147,7 @@ def offroad_penalty(x0_hat: torch.Tensor, x0: torch.Tensor, feats: Features, val
 # ----------------------------------------------------------------------------- sampling-time guidance
 
 
+GUIDANCE_MAX = 10.0  # the largest strength the planners and evaluate-model accept
 GUIDANCE_NEAREST_POINTS = 16  # lane points searched per ego position for the off-road guard
 GUIDANCE_PAIR_SLACK = 1.0  # [m] box pairs whose centres are this much beyond touching are left out
 
@@ -150,13 +155,10 @@ GUIDANCE_PAIR_SLACK = 1.0  # [m] box pairs whose centres are this much beyond to
 def _corridor_distance(xy: torch.Tensor, cor: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
     """Distance [m] of xy (S, T, 2) outside the nearest of its corridors cor (S, T, K, 7) (``_lane_corridors``
     rows), and its gradient in xy (S, T, 2) (0 inside a corridor)."""
-    d = xy[:, :, None, :] - cor[..., :2]  # (S, T, K, 2)
+    e_lon, e_left, e_right = _corridor_excess(xy, cor)  # (S, T, K) each
+    e_lat = e_left - e_right
+    out2 = e_lon**2 + e_left**2 + e_right**2  # (S, T, K)
     tx, ty = cor[..., 2], cor[..., 3]
-    lon = d[..., 0] * tx + d[..., 1] * ty
-    lat = -d[..., 0] * ty + d[..., 1] * tx
-    e_lon = torch.relu(lon.abs() - cor[..., 6]) * torch.sign(lon)
-    e_lat = torch.relu(lat - cor[..., 4]) - torch.relu(-lat - cor[..., 5])
-    out2 = e_lon**2 + e_lat**2  # (S, T, K)
     k = out2.argmin(-1, keepdim=True)
 
     def at(v):

@@ -36,7 +36,7 @@ from .families.common import GENERATOR_VERSION
 from .features import FeatureConfig, Features, build_training_clip
 from .model import MODEL_CONFIGS, TrajectoryDiT
 from .observation import ego_states_from_log
-from .plausibility import PENALTY_FRAME_STRIDE, collision_penalty, lane_distance, offroad_penalty  # noqa: F401
+from .plausibility import collision_penalty, offroad_penalty
 
 REPO = Path(__file__).resolve().parent.parent
 CACHE_DIR = REPO / "data_cache"
@@ -386,6 +386,7 @@ def ema_update(ema: torch.nn.Module, model: torch.nn.Module, decay: float):
 def evaluate_loss(models, schedule, data, cfg: TrainConfig, device, n: int = 512) -> dict[str, float]:
     gen = torch.Generator().manual_seed(1234)
     idx = np.arange(min(n, len(data["target"])))
+    plain = replace(cfg, collision_weight=0.0, offroad_weight=0.0)  # the x0 loss, comparable across penalties
     out = {}
     for name, m in models.items():
         m.eval()
@@ -394,14 +395,8 @@ def evaluate_loss(models, schedule, data, cfg: TrainConfig, device, n: int = 512
             feats, tgt, val = batch_from_arrays(data, idx[s : s + 128], device)
             if name == "G_shared":
                 losses.append(float(shared_loss(m, schedule, feats, tgt, val, gen)))
-            else:  # the plain x0 loss, comparable across collision weights
-                losses.append(
-                    float(
-                        full_loss(
-                            m, schedule, feats, tgt, val, gen, replace(cfg, collision_weight=0.0, offroad_weight=0.0)
-                        )
-                    )
-                )
+            else:
+                losses.append(float(full_loss(m, schedule, feats, tgt, val, gen, plain)))
         out[name] = float(np.mean(losses))
         m.train()
     return out

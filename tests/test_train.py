@@ -11,9 +11,9 @@ from core.features import build_training_clip
 from core.generator import CheckpointError, Generator
 from core.model import MODEL_CONFIGS, ModelConfig, TrajectoryDiT
 from core.observation import ego_states_from_log
+from core.plausibility import PENALTY_FRAME_STRIDE
 from core.train import (
     FEATURE_KEYS,
-    PENALTY_FRAME_STRIDE,
     TrainConfig,
     export_checkpoint,
     full_loss,
@@ -167,7 +167,7 @@ def _two_boxes(agent_xy=(1.461, 1.5), agent_size=(1.0, 1.0), T=8):
 
 
 def test_collision_penalty_hand_computed():
-    from core.train import collision_penalty
+    from core.plausibility import collision_penalty
 
     # ego box: centre (1.461, 0), 5.176 x 2.297 -> circles r = 1.1485 at x = 1.461 +- 1.4395 and 1.461;
     # a 1 m square agent at (1.461, 1.5) overlaps it by 0.1485 m in y: only the middle ego circle reaches
@@ -187,7 +187,7 @@ def test_collision_penalty_hand_computed():
 
 
 def test_collision_penalty_pushes_the_boxes_apart():
-    from core.train import collision_penalty
+    from core.plausibility import collision_penalty
 
     feats, x, valid = _two_boxes()
     x.requires_grad_(True)
@@ -216,7 +216,7 @@ def _straight_lane(feats, half_width=1.75):
 
 def test_offroad_penalty_hand_computed():
     from core.features import position_scale
-    from core.train import lane_distance, offroad_penalty
+    from core.plausibility import lane_distance, offroad_penalty
 
     feats, x0, valid = _two_boxes(T=8)
     feats = _straight_lane(feats)
@@ -237,10 +237,10 @@ def test_offroad_penalty_hand_computed():
 
 
 def test_logged_futures_pay_no_penalty():
-    from core.train import batch_from_arrays, collision_penalty
+    from core.plausibility import collision_penalty, offroad_penalty
+    from core.train import batch_from_arrays
 
     data = _arrays(2, (25, 40, 55))
-    from core.train import offroad_penalty
 
     feats, tgt, val = batch_from_arrays(data, np.arange(len(data["target"])))
     assert torch.count_nonzero(collision_penalty(tgt, feats, val)) == 0
