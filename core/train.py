@@ -49,6 +49,7 @@ HALF_KEYS = ("agents", "lanes", "route")  # stored as float16 (context only; tar
 
 
 CLIP_FRAME_SCHEMES = ("start", "uniform")
+OUTCOME_SCHEMES = ("logged", "both")
 
 
 @dataclass(frozen=True)
@@ -64,15 +65,23 @@ class DataSpec:
     # "uniform": every clip frame uniform over the closed-loop range [start - history_back, F - 41]
     # (the start-frame scheme over-samples the start frame ~20x, docs/model.md)
     frames: str = "start"
+    # "logged": each scene's clips show the outcome its seed drew (every shipped generator so far);
+    # "both": each clip is stored under both outcomes of the scene's decision, with the probability of
+    # each, and training draws one of the two afresh at every visit (``draw_clips``), so a scene seen
+    # E times over the run shows its outcomes at frequency ~p instead of one drawn label E times
+    outcomes: str = "logged"
 
     def __post_init__(self):
         if self.frames not in CLIP_FRAME_SCHEMES:
             raise ValueError(f"clip frames {self.frames!r}: expected one of {', '.join(CLIP_FRAME_SCHEMES)}")
+        if self.outcomes not in OUTCOME_SCHEMES:
+            raise ValueError(f"outcomes {self.outcomes!r}: expected one of {', '.join(OUTCOME_SCHEMES)}")
 
     def key(self) -> str:
         d = asdict(self)
-        if d["frames"] == "start":  # added later: the default keeps the earlier caches' keys
-            d.pop("frames")
+        for field, default in (("frames", "start"), ("outcomes", "logged")):
+            if d[field] == default:  # added later: the defaults keep the earlier caches' keys
+                d.pop(field)
         blob = json.dumps(d, sort_keys=True) + json.dumps(asdict(FeatureConfig()), sort_keys=True)
         blob += GENERATOR_VERSION  # scenes change with the families' version
         return f"{self.split}-{self.num_scenes}x{self.clips_per_scene}-{hashlib.sha1(blob.encode()).hexdigest()[:8]}"
@@ -140,24 +149,52 @@ def clip_frames(scene, n: int, spec: DataSpec, rng: np.random.Generator) -> list
     return frames
 
 
+def _scene_versions(fam, family: str, seed: int, spec: DataSpec) -> list[tuple[object, float]]:
+    """(scene, probability of the outcome it shows) pairs: the logged scene with probability 1 ("logged"),
+    or the scene under each outcome of its decision with that outcome's probability ("both")."""
+    if spec.outcomes == "logged":
+        return [(fam.generate_scene(family, seed), 1.0)]
+    outcomes = fam.MODULES[family].OUTCOMES
+    scenes = [fam.generate_scene(family, seed, outcome=o) for o in outcomes]
+    attempts = {s.metadata["attempt"] for s in scenes}
+    if len(attempts) != 1:  # both outcomes are validated on every attempt, so this means a bug
+        raise RuntimeError(f"outcomes of {family} {seed} were accepted on different attempts {sorted(attempts)}")
+    dec = scenes[0].metadata["decisions"][0]
+    return [(s, float(dec["probability"][o])) for s, o in zip(scenes, outcomes)]
+
+
 def _scene_clips(args) -> dict[str, np.ndarray]:
     family, seed, spec = args
     torch.set_num_threads(1)
     fam = _families()
     try:
-        scene = fam.generate_scene(family, seed)
+        versions = _scene_versions(fam, family, seed, spec)
     except Exception as err:  # noqa: BLE001 - a family that cannot build this seed is skipped (counted)
         return {"error": f"{family} {seed}: {err!r}"[:300]}
     rng = np.random.default_rng([spec.seed, seed, zlib.crc32(family.encode())])
-    es = ego_states_from_log(scene)
-    out: dict[str, list] = {k: [] for k in FEATURE_KEYS + ("target", "valid")}
-    for f in clip_frames(scene, spec.clips_per_scene, spec, rng):
-        clip = build_training_clip(scene, f, ego_states=es)
-        for k in FEATURE_KEYS:
-            out[k].append(getattr(clip.features, k)[0].numpy())
-        out["target"].append(clip.target.numpy())
-        out["valid"].append(clip.valid.numpy())
+    frames = clip_frames(versions[0][0], spec.clips_per_scene, spec, rng)
+    extra = ("outcome_p",) if spec.outcomes == "both" else ()
+    out: dict[str, list] = {k: [] for k in FEATURE_KEYS + ("target", "valid") + extra}
+    ego_states = [ego_states_from_log(scene) for scene, _ in versions]
+    for f in frames:  # "both": the clips of one frame are consecutive, one per outcome (see draw_clips)
+        for (scene, prob), es in zip(versions, ego_states):
+            clip = build_training_clip(scene, f, ego_states=es)
+            for k in FEATURE_KEYS:
+                out[k].append(getattr(clip.features, k)[0].numpy())
+            out["target"].append(clip.target.numpy())
+            out["valid"].append(clip.valid.numpy())
+            if extra:
+                out["outcome_p"].append(np.float32(prob))
     return {k: np.stack(v) for k, v in out.items()}
+
+
+def draw_clips(data: dict[str, np.ndarray], rng: np.random.Generator, n: int) -> np.ndarray:
+    """n clip indices drawn uniformly; for "both"-outcome data (``outcome_p``, clips in consecutive pairs of
+    one scene and frame) a pair is drawn uniformly and then one of its outcomes with its probability."""
+    if "outcome_p" not in data:
+        return rng.integers(0, len(data["target"]), n)
+    pair = rng.integers(0, len(data["target"]) // 2, n)
+    return 2 * pair + (rng.random(n) >= data["outcome_p"][2 * pair])
 
 
 def generate_clips(spec: DataSpec, workers: int = 2, progress: bool = True) -> dict[str, np.ndarray]:
@@ -457,7 +494,6 @@ def train(
         ids = [device.index] if device.type == "cuda" else None
         objectives = {n: DDP(o, device_ids=ids) for n, o in objectives.items()}
     world = int(os.environ.get("WORLD_SIZE", "1"))
-    N = len(data["target"])
     rng = np.random.default_rng([cfg.seed, rank, step])
     gen = torch.Generator().manual_seed(cfg.seed * 1000 + rank * 17 + step)
     t0 = time.time()
@@ -482,7 +518,7 @@ def train(
         if progress_frac >= 1.0:
             break
         fac = lr_factor(progress_frac, step, cfg)
-        idx = rng.integers(0, N, cfg.batch // world)
+        idx = draw_clips(data, rng, cfg.batch // world)
         feats, tgt, val_mask = batch_from_arrays(data, idx, device)
         losses = {}
         for n, objective in objectives.items():
@@ -574,6 +610,13 @@ def add_train_args(parser: argparse.ArgumentParser) -> argparse.ArgumentParser:
         help="start: every scene's start frame is a clip, the others mostly before its decision (the shipped "
         "model); uniform: clip frames uniform over the closed-loop range (tried: worse, docs/model.md)",
     )
+    parser.add_argument(
+        "--outcomes",
+        choices=OUTCOME_SCHEMES,
+        default=d.outcomes,
+        help="logged: each scene's clips show the outcome its seed drew (the shipped model); both: store every "
+        "clip under both outcomes of its decision and draw one with its probability at each visit",
+    )
     return parser
 
 
@@ -581,7 +624,11 @@ def run_train(args: argparse.Namespace) -> dict:
     if args.threads:
         torch.set_num_threads(args.threads)
     spec = DataSpec(
-        num_scenes=args.scenes, clips_per_scene=args.clips_per_scene, seed=args.seed, frames=args.clip_frames
+        num_scenes=args.scenes,
+        clips_per_scene=args.clips_per_scene,
+        seed=args.seed,
+        frames=args.clip_frames,
+        outcomes=args.outcomes,
     )
     t0 = time.time()
     data = load_or_generate(spec, args.workers)

@@ -142,6 +142,41 @@ def test_clip_frame_schemes():
         DataSpec(frames="late")
 
 
+def test_both_outcome_clips_pair_the_outcomes_and_draw_them_with_their_probability(one_thread):
+    """outcomes="both": every clip frame is stored once per outcome (consecutive), both copies see the same
+    start-frame observation but different futures, their probabilities are the decision's and sum to 1;
+    ``draw_clips`` then shows each outcome of a pair at its probability. The logged scheme keeps its key."""
+    from core.families import generate_scene
+    from core.train import DataSpec, draw_clips, generate_clips
+
+    spec = DataSpec(num_scenes=2, clips_per_scene=2, outcomes="both")
+    data = generate_clips(spec, workers=1, progress=False)
+    assert data["target"].shape[0] == 2 * 2 * 2 and data["outcome_p"].shape == (8,)
+    p = data["outcome_p"]
+    np.testing.assert_allclose(p[0::2] + p[1::2], 1.0, atol=1e-6)
+    # the first clip of each scene is its start frame: the same observation under both outcomes
+    for first in (0, 4):
+        for k in FEATURE_KEYS:
+            np.testing.assert_array_equal(data[k][first], data[k][first + 1], err_msg=k)
+    # and in the first scene (merge 0, whose key car is generated) two different futures
+    assert np.abs(data["target"][0] - data["target"][1]).max() > 0.1
+    # the probabilities are the scenes' own (split order: the first item's family and seed)
+    from core.families import MODULES, split_items
+
+    family, seed = split_items("train", 2)[0]
+    dec = generate_scene(family, seed).metadata["decisions"][0]
+    assert p[0] == pytest.approx(dec["probability"][MODULES[family].OUTCOMES[0]], abs=1e-6)
+    idx = draw_clips(data, np.random.default_rng(0), 40000)
+    first_pair = idx[idx < 2]
+    share = np.mean(first_pair == 0)
+    assert share == pytest.approx(p[0], abs=0.02)  # ~10,000 draws of this pair: sd ~0.005
+    assert DataSpec().key() == DataSpec(outcomes="logged").key() != DataSpec(outcomes="both").key()
+    logged = {"target": np.zeros((5, 1))}
+    assert set(draw_clips(logged, np.random.default_rng(0), 200)) == set(range(5))
+    with pytest.raises(ValueError, match="outcomes 'all'"):
+        DataSpec(outcomes="all")
+
+
 def _two_boxes(agent_xy=(1.461, 1.5), agent_size=(1.0, 1.0), T=8):
     """Batch-1 features: the ego (rear axle at the origin, heading 0) and one agent, both standing still
     (x = 0 is the constant-velocity future at zero velocity)."""
