@@ -346,7 +346,12 @@ def add_evaluate_args(parser: argparse.ArgumentParser) -> argparse.ArgumentParse
     )
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--threads", type=int, default=0)
-    parser.add_argument("--out", type=Path, default=REPO / "runs" / "model_report.json")
+    parser.add_argument(
+        "--out",
+        type=Path,
+        default=REPO / "runs" / "model_report.json",
+        help="report file (.json is added when missing); the markdown table goes beside it as .md",
+    )
     return parser
 
 
@@ -373,10 +378,11 @@ def run_evaluate(args: argparse.Namespace) -> dict:
     )  # fmt: skip
     text = markdown(report)
     print(text)
-    args.out.parent.mkdir(parents=True, exist_ok=True)
-    args.out.write_text(json.dumps(report, indent=2))
-    args.out.with_suffix(".md").write_text(text + "\n")
-    print(f"\nwrote {args.out}")
+    out = args.out if args.out.suffix == ".json" else args.out.with_name(args.out.name + ".json")
+    out.parent.mkdir(parents=True, exist_ok=True)
+    out.write_text(json.dumps(report, indent=2))
+    out.with_suffix(".md").write_text(text + "\n")
+    print(f"\nwrote {out} and {out.with_suffix('.md').name}")
     return report
 
 

@@ -1,12 +1,14 @@
-"""The model report's summary: mode-coverage MAE / r, the references and the leak check, on hand-made records."""
+"""The model report: mode-coverage MAE / r, the references and the leak check on hand-made records; the CLI's files."""
 
 from __future__ import annotations
 
+import json
 import math
 from collections import defaultdict
 
 import numpy as np
 import pytest
+import torch
 
 from core.evaluate import _corr_logged, _summarise, markdown
 
@@ -84,3 +86,16 @@ def test_unscored_decisions_say_why():
     }
     text = markdown(rep)
     assert "narrow_passing 42 of 50 (40 beyond the feature radius)" in text and "cut_in 0 of" not in text
+
+
+def test_evaluate_model_writes_json_and_markdown_beside_it(tmp_path):
+    """--out without a suffix gets .json (it used to be written without one), the table goes beside it."""
+    from core.evaluate import main
+
+    torch.set_num_threads(1)
+    report = main(["--scenes", "1", "--samples", "4", "--steps", "2", "--no-two-stage", "--out", str(tmp_path / "r")])
+    saved = json.loads((tmp_path / "r.json").read_text())
+    assert saved["scenes"] == 1 and saved["samples_per_scene"] == 4 and set(saved["strategies"]) == {"regular"}
+    assert saved["strategies"]["regular"]["ego_minADE"] == pytest.approx(report["strategies"]["regular"]["ego_minADE"])
+    assert (tmp_path / "r.md").read_text().startswith("| strategy | ego minADE")
+    assert not (tmp_path / "r").exists()
