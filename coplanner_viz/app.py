@@ -53,9 +53,8 @@ def _positive_int(name: str):
 
 _port = _bounded(int, "port", 0, 65535, what="an integer")
 _tb = _bounded(float, "tb", 1.0, 6.0, what="a number of seconds")
-_guidance = _bounded(
-    float, "guidance", 0.0, 10.0, what="a strength"
-)  # core.plausibility.GUIDANCE_MAX (not imported: torch)
+# 10 = core.plausibility.GUIDANCE_MAX (not imported here: it would import torch at start-up)
+_guidance = _bounded(float, "guidance", 0.0, 10.0, what="a strength")
 
 
 def _add_server_options(p: argparse.ArgumentParser, panel: bool = True) -> None:

@@ -358,13 +358,13 @@ def add_evaluate_args(parser: argparse.ArgumentParser) -> argparse.ArgumentParse
 def run_evaluate(args: argparse.Namespace) -> dict:
     from .families import split_items
 
+    if not 0.0 <= args.guidance <= GUIDANCE_MAX:  # before the model loads: bad input fails at once
+        raise ConfigError(f"--guidance: {args.guidance:g} is outside its valid range 0..{GUIDANCE_MAX:g} (0 = off)")
     if args.threads:
         torch.set_num_threads(args.threads)
     gen = Generator.load(args.checkpoint)
     items = split_items(args.split, args.scenes)
     t0 = time.time()
-    if not 0.0 <= args.guidance <= GUIDANCE_MAX:
-        raise ConfigError(f"--guidance: {args.guidance:g} is outside its valid range 0..{GUIDANCE_MAX:g} (0 = off)")
     guidance = Guidance(strength=args.guidance) if args.guidance > 0 else None
     report = evaluate(
         gen, items, args.samples, args.steps, args.tb, not args.no_two_stage, args.seed, where=args.frame,

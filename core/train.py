@@ -154,13 +154,9 @@ def _scene_versions(fam, family: str, seed: int, spec: DataSpec) -> list[tuple[o
     or the scene under each outcome of its decision with that outcome's probability ("both")."""
     if spec.outcomes == "logged":
         return [(fam.generate_scene(family, seed), 1.0)]
-    outcomes = fam.MODULES[family].OUTCOMES
-    scenes = [fam.generate_scene(family, seed, outcome=o) for o in outcomes]
-    attempts = {s.metadata["attempt"] for s in scenes}
-    if len(attempts) != 1:  # both outcomes are validated on every attempt, so this means a bug
-        raise RuntimeError(f"outcomes of {family} {seed} were accepted on different attempts {sorted(attempts)}")
-    dec = scenes[0].metadata["decisions"][0]
-    return [(s, float(dec["probability"][o])) for s, o in zip(scenes, outcomes)]
+    scenes = fam.generate_scene_outcomes(family, seed)
+    probability = next(iter(scenes.values())).metadata["decisions"][0]["probability"]
+    return [(s, float(probability[o])) for o, s in scenes.items()]
 
 
 def _scene_clips(args) -> dict[str, np.ndarray]:

@@ -288,3 +288,20 @@ def test_test_hard_keeps_only_contested_scenes():
     for family, seed in hard:
         assert seed >= SEED_BASE["test-hard"]
         assert interactivity(generate_scene(family, seed)) >= HARD.min_score
+
+
+def test_generate_scene_outcomes_equals_forcing_each_outcome():
+    """The scenes of generate_scene_outcomes (the rest built unchecked at the accepted attempt) are the
+    ones generate_scene gives with each outcome forced and checked."""
+    from core.families import MODULES, generate_scene, generate_scene_outcomes
+
+    for family, seed in (("merge", 0), ("cut_in", 3)):
+        scenes = generate_scene_outcomes(family, seed)
+        assert tuple(scenes) == MODULES[family].OUTCOMES
+        for outcome, scene in scenes.items():
+            forced = generate_scene(family, seed, outcome=outcome)
+            assert scene.metadata == forced.metadata
+            np.testing.assert_array_equal(scene.ego.track.xy, forced.ego.track.xy)
+            for a, b in zip(scene.agents, forced.agents, strict=True):
+                assert a.id == b.id
+                np.testing.assert_array_equal(a.track.xy, b.track.xy)

@@ -1,6 +1,7 @@
 """Procedural scenario families with stochastic, outcome-labelled agent decisions.
 
     generate_scene(family, seed)   deterministic Scene (171 frames, start_frame 20) whose expert passes check_expert
+    generate_scene_outcomes(...)   that scene under each outcome of its decision
     split_items(split, n)          (family, seed) pairs of the train / val / test-hard splits
     classify_outcome(...)          which outcome of a decision a future agent track shows
     check_expert(scene)            problems with the logged expert (empty: good driving)
@@ -106,17 +107,7 @@ def generate_scene(
         raise ValueError(f"{family}: unknown outcome {outcome!r} (allowed: {', '.join(mod.OUTCOMES)})")
     last: list[str] = []
     for attempt in range(GENERATION.max_attempts):
-        rng = np.random.default_rng([FAMILIES.index(family), seed, attempt])
-        p = mod.sample(rng)
-        if params:
-            p = replace(p, **params)
-        u = float(rng.random())  # drawn after the parameters: the outcome does not shift them
-
-        def choose(prob: float, u=u) -> str:
-            return outcome or (mod.OUTCOMES[0] if u < prob else mod.OUTCOMES[1])
-
-        out = mod.build(p, choose, num_frames)
-        scene = _assemble(family, seed, attempt, out, mod.OUTCOMES)
+        scene, out = _build(family, seed, attempt, num_frames, outcome, params)
         last = out.problems + (check_expert(scene) if validate else [])
         if validate:
             for alt, (ego_track, agents, problems) in out.alternatives.items():
@@ -125,6 +116,33 @@ def generate_scene(
         if not last:
             return scene
     raise GenerationError(f"{family} seed {seed}: no valid scene in {GENERATION.max_attempts} attempts: {last}")
+
+
+def generate_scene_outcomes(family: str, seed: int, num_frames: int = 171) -> dict[str, Scene]:
+    """The scene of ``generate_scene(family, seed)`` under each outcome of its decision, in ``OUTCOMES``
+    order: the same parameters and attempt (every attempt is validated under all outcomes), so the
+    others are built at the accepted attempt without checking them again."""
+    outcomes = MODULES[family].OUTCOMES if family in MODULES else (None,)
+    first = generate_scene(family, seed, num_frames, outcome=outcomes[0])
+    attempt = first.metadata["attempt"]
+    rest = {o: _build(family, seed, attempt, num_frames, o, None)[0] for o in outcomes[1:]}
+    return {outcomes[0]: first, **rest}
+
+
+def _build(family: str, seed: int, attempt: int, num_frames: int, outcome: str | None, params: dict | None):
+    """One attempt's (Scene, FamilyOutput), unchecked."""
+    mod = MODULES[family]
+    rng = np.random.default_rng([FAMILIES.index(family), seed, attempt])
+    p = mod.sample(rng)
+    if params:
+        p = replace(p, **params)
+    u = float(rng.random())  # drawn after the parameters: the outcome does not shift them
+
+    def choose(prob: float) -> str:
+        return outcome or (mod.OUTCOMES[0] if u < prob else mod.OUTCOMES[1])
+
+    out = mod.build(p, choose, num_frames)
+    return _assemble(family, seed, attempt, out, mod.OUTCOMES), out
 
 
 def _assemble(family: str, seed: int, attempt: int, out: FamilyOutput, outcomes: tuple[str, ...] = ()) -> Scene:
@@ -167,6 +185,7 @@ __all__ = [
     "check_expert",
     "classify_outcome",
     "generate_scene",
+    "generate_scene_outcomes",
     "interactivity",
     "split_items",
 ]
