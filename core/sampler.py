@@ -210,11 +210,13 @@ def sample_ancestral(
         if i == S - 1:
             x_new = x0
         else:
+            # from level s = i (noisier) to t = i + 1: x_s = a_st x_t + noise of variance var_st, so
+            # q(x_t | x_s, x0) has mean (a_st s_t^2 x_s + a_t var_st x0) / s_s^2, variance var_st s_t^2 / s_s^2
             a_s, s_s, a_t, s_t = alphas[i], sigmas[i], alphas[i + 1], sigmas[i + 1]
-            a_ts = a_t / a_s
-            var_ts = s_t**2 - a_ts**2 * s_s**2
-            mean = (a_ts * s_t**2 / s_s**2) * x + (a_t * var_ts / s_s**2) * x0
-            std = (max(var_ts, 0.0) ** 0.5) * s_t / s_s
+            a_st = a_s / a_t
+            var_st = s_s**2 - a_st**2 * s_t**2
+            mean = (a_st * s_t**2 / s_s**2) * x + (a_t * var_st / s_s**2) * x0
+            std = (max(var_st, 0.0) ** 0.5) * s_t / s_s
             z = torch.randn(x.shape, generator=generator, dtype=x.dtype, device=x.device)
             x_new = mean + std * z
         if correct is not None:

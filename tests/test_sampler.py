@@ -158,3 +158,47 @@ def test_boundary_shift_moves_the_continuation_by_the_miss_at_tb(strategy):
     step = (out[:, :, tb, :2] * scale[tb] - out[:, :, tb - 1, :2] * scale[tb - 1]).numpy()
     own = (c[:, :, tb, :2] * scale[tb] - c[:, :, tb - 1, :2] * scale[tb - 1]).numpy()
     assert abs(step - own).max() < 1e-12
+
+
+def test_ancestral_step_is_the_ddpm_posterior_hand_computed():
+    """One step from level s (alpha 0.5) to t (alpha 0.9) with a denoiser that answers c: the DDPM posterior
+    q(x_t | x_s, x0 = c) has mean 0.5/0.9 * 0.19/0.75 x_s + 0.9 * v / 0.75 c, v = 0.75 - (0.5/0.9)^2 0.19,
+    and standard deviation sqrt(v * 0.19 / 0.75) (here alpha^2 + sigma^2 = 1)."""
+    a_s, a_t = 0.5, 0.9
+    s_s2, s_t2 = 1 - a_s**2, 1 - a_t**2
+
+    class Fixed(VPSchedule):  # alpha / sigma at the two grid points and a clean last point
+        def alpha(self, h):
+            return torch.where(h > 0.5, torch.full_like(h, a_s), torch.full_like(h, a_t))
+
+        def sigma(self, h):
+            return (1 - self.alpha(h) ** 2).sqrt()
+
+    c = torch.full((1, 1, 1, 1), 0.3, dtype=torch.float64)
+    x = torch.full((4000, 1, 1, 1), 2.0, dtype=torch.float64)
+    events = []
+    sample_ancestral(lambda xt, h: c.expand_as(xt), x, torch.tensor([0.9, 0.1], dtype=torch.float64), Fixed(),
+                     generator=torch.Generator().manual_seed(0), callback=events.append)  # fmt: skip
+    x_t = events[0]["x_t"].flatten()
+    var = s_s2 - (a_s / a_t) ** 2 * s_t2
+    mean = (a_s / a_t) * s_t2 / s_s2 * 2.0 + a_t * var / s_s2 * 0.3
+    assert float(x_t.mean()) == pytest.approx(mean, abs=0.01)
+    assert float(x_t.std()) == pytest.approx((var * s_t2 / s_s2) ** 0.5, rel=0.03)
+
+
+@pytest.mark.parametrize("sampler,steps", [(sample_dpmpp_2m, 10), (sample_ancestral, 200)])
+def test_samplers_reproduce_a_gaussian_with_its_exact_denoiser(sampler, steps):
+    """Data x0 ~ N(mu, sd^2) per element has the exact x0 estimate mu + alpha sd^2 / (alpha^2 sd^2 + sigma^2)
+    (x - alpha mu): both samplers must return that distribution (the ancestral one once its steps are small;
+    before 2026-12-18 its posterior had alpha_s / alpha_t inverted and it returned ~the mean)."""
+    mu, sd = 0.7, 0.4
+
+    def denoise(x, h):
+        a, s = SCHEDULE.alpha(h).view(-1, 1, 1, 1), SCHEDULE.sigma(h).view(-1, 1, 1, 1)
+        return mu + a * sd**2 / (a**2 * sd**2 + s**2) * (x - a * mu)
+
+    g = torch.Generator().manual_seed(0)
+    x = torch.randn((4000, 1, 1, 1), generator=g, dtype=torch.float64)
+    out = sampler(denoise, x, time_grid(SCHEDULE, steps, t_last=1e-3), SCHEDULE, None, g)
+    assert float(out.mean()) == pytest.approx(mu, abs=0.02)
+    assert float(out.std()) == pytest.approx(sd, rel=0.05)
