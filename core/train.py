@@ -32,6 +32,7 @@ import numpy as np
 import torch
 
 from .diffusion import VPSchedule, add_noise, sample_times, x0_loss
+from .errors import ConfigError
 from .families.common import GENERATOR_VERSION
 from .features import FeatureConfig, Features, build_training_clip
 from .model import MODEL_CONFIGS, TrajectoryDiT
@@ -50,6 +51,7 @@ HALF_KEYS = ("agents", "lanes", "route")  # stored as float16 (context only; tar
 
 CLIP_FRAME_SCHEMES = ("start", "uniform")
 OUTCOME_SCHEMES = ("logged", "both")
+TARGET_SCHEMES = ("drawn", "mixture")
 
 
 @dataclass(frozen=True)
@@ -110,6 +112,12 @@ class TrainConfig:
     # weight of the ego's off-road penalty on x0_hat beyond the logged future's (``offroad_penalty``)
     offroad_weight: float = 0.0
     collision_alpha_power: float = 2.0  # both penalties are weighted by alpha(h)^this (higher: lower noise only)
+    # x0 target: "drawn" = the clip's own future (every shipped generator so far); "mixture" (needs
+    # "both"-outcome data) = the exact posterior mean of x0 under the pair's two outcomes given the noisy
+    # state, E[x0 | x_h, obs] = w mu_drawn + (1 - w) mu_other (``mixture_target``): the same minimiser,
+    # without the coin flip of the drawn outcome in the target
+    target: str = "drawn"
+    known_sd: float = 0.05  # [model units] "mixture": how finely G_full's clean known frames tell the outcomes apart
     ckpt_every_min: float = 4.0  # [min]
     log_every: int = 50  # [steps]
     seed: int = 0
@@ -257,6 +265,72 @@ def batch_from_arrays(
     return feats, target, valid
 
 
+def same_observation_pairs(data: dict[str, np.ndarray], chunk: int = 4096) -> np.ndarray:
+    """(N / 2,) bool per clip pair of "both"-outcome data: are the two outcomes' features identical (the
+    observation does not yet reveal the outcome, so the pair is a two-point mixture for that observation)?"""
+    n = len(data["target"]) // 2
+    out = np.ones(n, bool)
+    for s in range(0, n, chunk):
+        sl = slice(2 * s, 2 * min(s + chunk, n))
+        for k in FEATURE_KEYS:
+            v = data[k][sl]
+            out[s : s + chunk] &= (v[0::2] == v[1::2]).reshape(len(v) // 2, -1).all(1)
+    return out
+
+
+@dataclass(frozen=True)
+class OtherOutcome:
+    """For each clip of a batch, its pair's other outcome: future (B, A, T, D), valid (B, A, T), the log
+    probabilities of the drawn and the other outcome (B,), and whether the pair shares its observation (B,)."""
+
+    target: torch.Tensor
+    valid: torch.Tensor
+    log_p: torch.Tensor
+    log_q: torch.Tensor
+    mixable: torch.Tensor
+
+    def cut(self, T: int) -> OtherOutcome:
+        return replace(self, target=self.target[:, :, :T], valid=self.valid[:, :, :T])
+
+
+def other_outcome(data: dict[str, np.ndarray], idx: np.ndarray, same_obs: np.ndarray, device="cpu") -> OtherOutcome:
+    other = idx ^ 1  # "both" data: the two outcomes of a clip are consecutive (see draw_clips)
+    p = torch.from_numpy(data["outcome_p"][idx]).double()
+    q = torch.from_numpy(data["outcome_p"][other]).double()
+    return OtherOutcome(
+        target=torch.from_numpy(data["target"][other]).to(device),
+        valid=torch.from_numpy(data["valid"][other]).to(device),
+        log_p=p.clamp_min(1e-12).log().float().to(device),
+        log_q=q.clamp_min(1e-12).log().float().to(device),
+        mixable=torch.from_numpy(same_obs[idx // 2] & (q.numpy() > 0)).to(device),
+    )
+
+
+@torch.no_grad()
+def mixture_target(x0, valid, other: OtherOutcome, x_t, alpha, sigma, known=None, known_sd: float = 0.05):
+    """E[x0 | x_t, obs] when the observation's future is one of two outcomes: the drawn x0 (B, A, T, D) with
+    log-probability log_p, or other.target with log_q (both deterministic given the outcome).
+
+    x_t (B, A, T, D) = alpha x0 + sigma eps on the unknown frames (alpha, sigma (B,)); known (B, T) bool marks
+    frames the model sees clean (G_full's condition channel): they weigh the outcomes with a Gaussian of
+    ``known_sd``. Elements that either outcome leaves invalid do not weigh and keep the drawn x0. Pairs that
+    are not ``mixable`` (their observations differ: the outcome is already visible) keep the drawn x0."""
+    both = (valid & other.valid).float()[..., None]  # (B, A, T, 1)
+    a, s = alpha.view(-1, 1, 1, 1), sigma.view(-1, 1, 1, 1)
+    if known is None:
+        known = torch.zeros(x0.shape[0], x0.shape[2], dtype=torch.bool, device=x0.device)
+    k = known[:, None, :, None].float()  # (B, 1, T, 1)
+
+    def log_lik(mu):  # (B,) log N(obs | mu), up to a constant shared by both outcomes
+        noisy = (x_t - a * mu).square() / (2.0 * s.square())  # (B, A, T, D)
+        clean = (x0 - mu).square() / (2.0 * known_sd**2)  # the drawn known frames, seen clean
+        return -((noisy * (1.0 - k) + clean * k) * both).sum((1, 2, 3))
+
+    logit = other.log_q + log_lik(other.target) - other.log_p - log_lik(x0)  # (B,) log odds other : drawn
+    w = torch.sigmoid(logit) * other.mixable.float()  # (B,) posterior weight of the other outcome
+    return x0 + w.view(-1, 1, 1, 1) * both * (other.target - x0)  # (B, A, T, D)
+
+
 # ----------------------------------------------------------------------------- losses
 
 
@@ -276,21 +350,26 @@ def _with_penalties(loss, x0_hat, x0, feats, valid, schedule: VPSchedule, h, cfg
 
 
 def shared_loss(model: TrajectoryDiT, schedule: VPSchedule, feats, target, valid, gen: torch.Generator,
-                cfg: TrainConfig | None = None):  # fmt: skip
-    """G_shared: x0 loss on the first ``horizon`` frames (6 s)."""
+                cfg: TrainConfig | None = None, other: OtherOutcome | None = None):  # fmt: skip
+    """G_shared: x0 loss on the first ``horizon`` frames (6 s); with ``other``, against ``mixture_target``."""
     T = model.cfg.horizon
     x0, w = target[:, :, :T], valid[:, :, :T].float()  # (B, A, T, D), (B, A, T)
     h = sample_times(schedule, x0.shape[0], gen).to(x0)  # (B,)
     noise = torch.randn(x0.shape, generator=gen).to(x0)
     x_t = add_noise(schedule, x0, h, noise)  # (B, A, T, D)
+    goal = x0
+    if other is not None:
+        goal = mixture_target(x0, valid[:, :, :T], other.cut(T), x_t, schedule.alpha(h), schedule.sigma(h))
     ctx = model.encode(feats)
     x0_hat = model.denoise(x_t, h, ctx, feats.gen_mask, schedule)  # (B, A, T, D)
-    loss = x0_loss(x0_hat, x0, w)
+    loss = x0_loss(x0_hat, goal, w)
     return loss if cfg is None else _with_penalties(loss, x0_hat, x0, feats, valid[:, :, :T], schedule, h, cfg)
 
 
-def full_loss(model: TrajectoryDiT, schedule: VPSchedule, feats, target, valid, gen: torch.Generator, cfg: TrainConfig):
-    """G_full: random pivot mask (or dropped), noise after t_b only when conditioned, x0 loss on [0, T]."""
+def full_loss(model: TrajectoryDiT, schedule: VPSchedule, feats, target, valid, gen: torch.Generator, cfg: TrainConfig,
+              other: OtherOutcome | None = None):  # fmt: skip
+    """G_full: random pivot mask (or dropped), noise after t_b only when conditioned, x0 loss on [0, T];
+    with ``other``, against ``mixture_target`` (the known frames are seen clean in the condition channel)."""
     x0, w = target, valid.float()  # (B, A, T, D), (B, A, T)
     B, A, T, D = x0.shape
     tb = torch.randint(cfg.tb_min, cfg.tb_max + 1, (B,), generator=gen)  # (B,)
@@ -302,9 +381,12 @@ def full_loss(model: TrajectoryDiT, schedule: VPSchedule, feats, target, valid, 
     x_t = add_noise(schedule, x0, h, noise)  # (B, A, T, D)
     clean = (torch.rand(B, generator=gen) >= cfg.p_noisy_known).to(x0.device)  # (B,)
     x_t = torch.where((known & clean[:, None])[:, None, :, None], x0, x_t)  # (B, A, T, D)
+    goal = x0
+    if other is not None:
+        goal = mixture_target(x0, valid, other, x_t, schedule.alpha(h), schedule.sigma(h), known, cfg.known_sd)
     ctx = model.encode(feats)
     x0_hat = model.denoise(x_t, h, ctx, feats.gen_mask, schedule, known.float(), x0)  # (B, A, T, D)
-    return _with_penalties(x0_loss(x0_hat, x0, w), x0_hat, x0, feats, valid, schedule, h, cfg)
+    return _with_penalties(x0_loss(x0_hat, goal, w), x0_hat, x0, feats, valid, schedule, h, cfg)
 
 
 class Objective(torch.nn.Module):
@@ -314,10 +396,10 @@ class Objective(torch.nn.Module):
         super().__init__()
         self.model, self.name, self.schedule, self.cfg = model, name, schedule, cfg
 
-    def forward(self, feats, target, valid, gen):
+    def forward(self, feats, target, valid, gen, other=None):
         if self.name == "G_shared":
-            return shared_loss(self.model, self.schedule, feats, target, valid, gen, self.cfg)
-        return full_loss(self.model, self.schedule, feats, target, valid, gen, self.cfg)
+            return shared_loss(self.model, self.schedule, feats, target, valid, gen, self.cfg, other)
+        return full_loss(self.model, self.schedule, feats, target, valid, gen, self.cfg, other)
 
 
 # ----------------------------------------------------------------------------- checkpoints
@@ -490,6 +572,13 @@ def train(
         ids = [device.index] if device.type == "cuda" else None
         objectives = {n: DDP(o, device_ids=ids) for n, o in objectives.items()}
     world = int(os.environ.get("WORLD_SIZE", "1"))
+    same_obs = None
+    if cfg.target == "mixture":
+        if "outcome_p" not in data:
+            raise ValueError("target 'mixture' needs clips stored under both outcomes (--outcomes both)")
+        same_obs = same_observation_pairs(data)
+        if rank == 0:
+            print(f"mixture target: {int(same_obs.sum())} of {len(same_obs)} clip pairs share their observation")
     rng = np.random.default_rng([cfg.seed, rank, step])
     gen = torch.Generator().manual_seed(cfg.seed * 1000 + rank * 17 + step)
     t0 = time.time()
@@ -516,11 +605,12 @@ def train(
         fac = lr_factor(progress_frac, step, cfg)
         idx = draw_clips(data, rng, cfg.batch // world)
         feats, tgt, val_mask = batch_from_arrays(data, idx, device)
+        other = None if same_obs is None else other_outcome(data, idx, same_obs, device)
         losses = {}
         for n, objective in objectives.items():
             for g in opts[n].param_groups:
                 g["lr"] = cfg.lr * fac
-            loss = objective(feats, tgt, val_mask, gen)
+            loss = objective(feats, tgt, val_mask, gen, other)
             if not torch.isfinite(loss):
                 raise FloatingPointError(f"non-finite {n} loss at step {step}")
             opts[n].zero_grad(set_to_none=True)
@@ -613,6 +703,13 @@ def add_train_args(parser: argparse.ArgumentParser) -> argparse.ArgumentParser:
         help="logged: each scene's clips show the outcome its seed drew (the shipped model); both: store every "
         "clip under both outcomes of its decision and draw one with its probability at each visit",
     )
+    parser.add_argument(
+        "--target",
+        choices=TARGET_SCHEMES,
+        default=t.target,
+        help="drawn: the x0 target is the clip's own future (the shipped model); mixture (needs --outcomes both): "
+        "the exact posterior mean of x0 under both outcomes of the clip's decision given the noisy state",
+    )
     return parser
 
 
@@ -626,6 +723,8 @@ def run_train(args: argparse.Namespace) -> dict:
         frames=args.clip_frames,
         outcomes=args.outcomes,
     )
+    if args.target == "mixture" and args.outcomes != "both":
+        raise ConfigError("--target: 'mixture' needs --outcomes both (the clips of both outcomes of each decision)")
     t0 = time.time()
     data = load_or_generate(spec, args.workers)
     val = load_or_generate(
@@ -640,6 +739,7 @@ def run_train(args: argparse.Namespace) -> dict:
         lr=args.lr,
         seed=args.seed,
         ckpt_every_min=args.ckpt_every_min,
+        target=args.target,
         **{field: getattr(args, field) for field in PENALTY_OPTIONS},
     )
     meta = {

@@ -53,6 +53,7 @@ def test_simulate_json_schema():
             "guidance: 20.0 is outside its valid range 0..10",
         ),
         (["evaluate-model", "--guidance", "-1", "--scenes", "2"], "--guidance: -1 is outside its valid range 0..10"),
+        (["train", "--target", "mixture", "--scenes", "2"], "--target: 'mixture' needs --outcomes both"),
         (
             ["evaluate-model", "--checkpoint", "nowhere", "--scenes", "2"],
             "G_shared.safetensors: checkpoint file not found",

@@ -315,3 +315,83 @@ def test_collision_weight_changes_the_loss_and_init_starts_from_a_checkpoint(tmp
     a, b = Generator.load(first), Generator.load(tuned)
     for m, n in ((a.full, b.full), (a.shared, b.shared)):
         assert all(torch.equal(v, n.state_dict()[k]) for k, v in m.state_dict().items())
+
+
+def _other(target, valid=None, p=0.3, mixable=True):
+    from core.train import OtherOutcome
+
+    return OtherOutcome(
+        target=target, valid=torch.ones(target.shape[:3], dtype=torch.bool) if valid is None else valid,
+        log_p=torch.tensor([float(np.log(p))]), log_q=torch.tensor([float(np.log(1 - p))]),
+        mixable=torch.tensor([mixable]),
+    )  # fmt: skip
+
+
+def test_mixture_target_is_the_two_point_posterior_mean_hand_computed():
+    """Drawn future 0 (p 0.3), other future 1 (0.7), x_t = (0.2, 0.5) at alpha 0.6, sigma 0.8: log odds
+    log(0.7 / 0.3) + [(0.2^2 + 0.5^2) - (0.4^2 + 0.1^2)] / (2 * 0.64) = 0.9411, so the target is
+    sigmoid(0.9411) = 0.7193 on both frames; frames the model sees clean decide; invalid elements do not weigh."""
+    import math
+
+    from core.train import mixture_target
+
+    x0, other = torch.zeros(1, 1, 2, 1), torch.ones(1, 1, 2, 1)
+    valid = torch.ones(1, 1, 2, dtype=torch.bool)
+    x_t = torch.tensor([0.2, 0.5]).view(1, 1, 2, 1)
+    a, s = torch.tensor([0.6]), torch.tensor([0.8])
+    logit = math.log(0.7 / 0.3) + ((0.2**2 + 0.5**2) - (0.4**2 + 0.1**2)) / (2 * 0.64)
+    w = 1 / (1 + math.exp(-logit))
+    assert w == pytest.approx(0.7193, abs=1e-4)
+    out = mixture_target(x0, valid, _other(other), x_t, a, s)
+    np.testing.assert_allclose(out.flatten().numpy(), [w, w], atol=1e-6)
+    # the observation already tells the outcomes apart: the drawn future, exactly
+    assert torch.equal(mixture_target(x0, valid, _other(other, mixable=False), x_t, a, s), x0)
+    # frame 0 seen clean (G_full's known frames) where the outcomes differ by 1 >> known_sd: the drawn future
+    known = torch.tensor([[True, False]])
+    assert float(mixture_target(x0, valid, _other(other), x_t, a, s, known, known_sd=0.05).abs().max()) < 1e-6
+    # ... and where they agree on frame 0, only frame 1 weighs: log odds log(0.7 / 0.3) + (0.25 - 0.01) / 1.28
+    same0 = torch.tensor([0.0, 1.0]).view(1, 1, 2, 1)
+    w1 = 1 / (1 + math.exp(-(math.log(0.7 / 0.3) + (0.25 - 0.01) / 1.28)))
+    out = mixture_target(x0, valid, _other(same0), x_t, a, s, known, known_sd=0.05)
+    np.testing.assert_allclose(out.flatten().numpy(), [0.0, w1], atol=1e-6)
+    # frame 1 invalid in the other outcome: it neither weighs nor moves (log odds from frame 0 alone)
+    ov = torch.tensor([[[True, False]]])
+    w0 = 1 / (1 + math.exp(-(math.log(0.7 / 0.3) + (0.04 - 0.16) / 1.28)))
+    out = mixture_target(x0, valid, _other(other, valid=ov), x_t, a, s)
+    np.testing.assert_allclose(out.flatten().numpy(), [w0, 0.0], atol=1e-6)
+
+
+def test_mixture_target_in_the_losses_and_the_pairs_that_share_an_observation(tmp_path, one_thread):
+    """The losses use the mixture target: with an identical other outcome it equals the plain loss (same
+    draws), with a different one it does not; ``same_observation_pairs`` compares every feature of a pair;
+    training with the mixture target refuses data without both outcomes."""
+    from core.train import batch_from_arrays, same_observation_pairs
+
+    data = _arrays()
+    feats, tgt, val = batch_from_arrays(data, np.arange(4))
+    model = TrajectoryDiT(MODEL_CONFIGS["G_full"])
+    torch.nn.init.normal_(model.final.linear.weight, std=0.5)
+    shared = TrajectoryDiT(MODEL_CONFIGS["G_shared"])
+    torch.nn.init.normal_(shared.final.linear.weight, std=0.5)
+    cfg, sched = TrainConfig(), VPSchedule()
+
+    def other(target):
+        from core.train import OtherOutcome
+
+        B = target.shape[0]
+        return OtherOutcome(
+            target, val, torch.full((B,), -0.7), torch.full((B,), -0.7), torch.ones(B, dtype=torch.bool)
+        )
+
+    for run in (lambda o: full_loss(model, sched, feats, tgt, val, torch.Generator().manual_seed(0), cfg, o),
+                lambda o: shared_loss(shared, sched, feats, tgt, val, torch.Generator().manual_seed(0), cfg, o)):  # fmt: skip
+        plain = float(run(None).detach())
+        assert float(run(other(tgt.clone())).detach()) == pytest.approx(plain, rel=1e-6)
+        assert float(run(other(tgt + 0.02)).detach()) != pytest.approx(plain, rel=1e-5)  # w ~ 0.5 at any h
+    pairs = {k: v.copy() for k, v in data.items()}  # clips (0, 1) and (2, 3) as pairs: scene 0's two frames differ
+    pairs["agents"][3] = pairs["agents"][2]
+    for k in FEATURE_KEYS:
+        pairs[k][3] = pairs[k][2]
+    assert same_observation_pairs(pairs).tolist() == [False, True]
+    with pytest.raises(ValueError, match="needs clips stored under both outcomes"):
+        train(data, None, TrainConfig(steps=1, batch=4, target="mixture"), tmp_path / "r", None, {}, progress=False)
