@@ -190,7 +190,7 @@ def test_ancestral_step_is_the_ddpm_posterior_hand_computed():
 def test_samplers_reproduce_a_gaussian_with_its_exact_denoiser(sampler, steps):
     """Data x0 ~ N(mu, sd^2) per element has the exact x0 estimate mu + alpha sd^2 / (alpha^2 sd^2 + sigma^2)
     (x - alpha mu): both samplers must return that distribution (the ancestral one once its steps are small;
-    before 2026-12-18 its posterior had alpha_s / alpha_t inverted and it returned ~the mean)."""
+    until 2026-12-17 its posterior had alpha_s / alpha_t inverted and it returned ~the mean)."""
     mu, sd = 0.7, 0.4
 
     def denoise(x, h):
