@@ -30,7 +30,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from core.families import FAMILIES
 from core.generator import CHECKPOINT_DIR, MODEL_NAMES, load_model
-from core.train import DataSpec, batch_from_arrays, load_or_generate
+from core.train import DataSpec, batch_from_arrays, load_or_generate, start_clips
 
 
 class Probe(torch.nn.Module):
@@ -50,8 +50,7 @@ class Probe(torch.nn.Module):
 
 def encode_start_frames(model, data, spec: DataSpec, batch: int = 500):
     """Context tokens (S, N, C) and mask (S, N) of every scene's start frame (its first clip, first outcome)."""
-    per_scene = 2 * spec.clips_per_scene  # "both" data: clips_per_scene frames x 2 outcomes, consecutive
-    idx = np.arange(spec.num_scenes) * per_scene
+    idx = start_clips(data, spec)
     toks, masks = [], []
     with torch.inference_mode():
         for s in range(0, len(idx), batch):
@@ -102,13 +101,12 @@ def main():
     torch.set_num_threads(a.threads)
     spec = DataSpec(num_scenes=a.scenes, clips_per_scene=a.clips_per_scene, outcomes="both")
     data = load_or_generate(spec)
-    if int(data["num_failed"][0]) or len(data["target"]) != 2 * a.clips_per_scene * a.scenes:
-        sys.exit(
-            f"{spec.key()}: some scenes failed to generate, so the clips' families are unknown; use other --scenes"
-        )
     model = load_model(a.checkpoint / f"{a.model}.safetensors", a.model)
     t0 = time.perf_counter()
-    tokens, mask, p = encode_start_frames(model, data, spec)
+    try:
+        tokens, mask, p = encode_start_frames(model, data, spec)
+    except ValueError as err:  # failed scenes: the clips' families are unknown
+        sys.exit(f"{err}; use other --scenes")
     family = np.arange(a.scenes) % len(FAMILIES)  # split_items interleaves the families
     train = np.arange(a.scenes) < a.scenes - a.scenes // 8
     drawn = (np.random.default_rng(1).random(a.scenes) < p).astype(np.float64)

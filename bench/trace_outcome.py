@@ -29,7 +29,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from core.families import FAMILIES
 from core.generator import CHECKPOINT_DIR, Generator
-from core.train import DataSpec, batch_from_arrays, load_or_generate
+from core.train import DataSpec, batch_from_arrays, load_or_generate, start_clips
 
 
 def trace(gen: Generator, data, first: np.ndarray, samples: int, steps: int, seed: int = 0):
@@ -70,7 +70,10 @@ def main():
     spec = DataSpec(num_scenes=16000, clips_per_scene=3, outcomes="both")
     data = load_or_generate(spec)
     scenes = np.arange(14000, 14000 + len(FAMILIES) * a.per_family)
-    first = scenes * 2 * spec.clips_per_scene  # each scene's start frame, first outcome (its pair follows)
+    try:
+        first = start_clips(data, spec, scenes)  # each scene's start frame, first outcome (its pair follows)
+    except ValueError as err:
+        sys.exit(str(err))
     p = data["outcome_p"][first].astype(np.float64)
     family = scenes % len(FAMILIES)
     for ck in a.checkpoint:

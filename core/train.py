@@ -265,6 +265,17 @@ def batch_from_arrays(
     return feats, target, valid
 
 
+def start_clips(data: dict[str, np.ndarray], spec: DataSpec, scenes: np.ndarray | None = None) -> np.ndarray:
+    """Clip index of each scene's start frame (its first clip; under "both" outcomes the first outcome's,
+    whose other outcome follows) for scene numbers ``scenes`` (default: all) of ``spec``'s split order.
+    Raises ValueError when failed scenes were skipped, since the clips' scenes are then unknown."""
+    per_scene = spec.clips_per_scene * (2 if spec.outcomes == "both" else 1)
+    if int(data["num_failed"][0]) or len(data["target"]) != per_scene * spec.num_scenes:
+        raise ValueError(f"{spec.key()}: some scenes failed to generate, so which clip is whose is unknown")
+    scenes = np.arange(spec.num_scenes) if scenes is None else np.asarray(scenes)
+    return scenes * per_scene
+
+
 def same_observation_pairs(data: dict[str, np.ndarray], chunk: int = 4096) -> np.ndarray:
     """(N / 2,) bool per clip pair of "both"-outcome data: are the two outcomes' features identical (the
     observation does not yet reveal the outcome, so the pair is a two-point mixture for that observation)?"""
@@ -295,14 +306,17 @@ class OtherOutcome:
 
 def other_outcome(data: dict[str, np.ndarray], idx: np.ndarray, same_obs: np.ndarray, device="cpu") -> OtherOutcome:
     other = idx ^ 1  # "both" data: the two outcomes of a clip are consecutive (see draw_clips)
-    p = torch.from_numpy(data["outcome_p"][idx]).double()
-    q = torch.from_numpy(data["outcome_p"][other]).double()
+    p, q = data["outcome_p"][idx].astype(np.float64), data["outcome_p"][other].astype(np.float64)
+
+    def log(v):
+        return torch.from_numpy(np.log(np.maximum(v, 1e-12))).float().to(device)
+
     return OtherOutcome(
         target=torch.from_numpy(data["target"][other]).to(device),
         valid=torch.from_numpy(data["valid"][other]).to(device),
-        log_p=p.clamp_min(1e-12).log().float().to(device),
-        log_q=q.clamp_min(1e-12).log().float().to(device),
-        mixable=torch.from_numpy(same_obs[idx // 2] & (q.numpy() > 0)).to(device),
+        log_p=log(p),
+        log_q=log(q),
+        mixable=torch.from_numpy(same_obs[idx // 2] & (q > 0)).to(device),
     )
 
 
