@@ -245,7 +245,11 @@ def _weights(job: Job) -> str | None:
 
 
 def _episode_key(mode: str, item: str, planner: str, knobs: dict, weights: str | None, scene: str | None) -> str:
-    """What determines an episode's result (the column label is only its name)."""
+    """What determines an episode's result (the column label is only its name). A model-based planner's
+    weights are named by their digest, not by the folder they were read from: the same weights copied
+    elsewhere (a candidate shipped to core/checkpoints) give the same episodes."""
+    if weights is not None:
+        knobs = {k: v for k, v in knobs.items() if k != "checkpoint"}
     return json.dumps([mode, item, scene, planner, sorted(knobs.items()), weights], default=str)
 
 

@@ -186,3 +186,41 @@ def test_benchmark_runs_the_longest_episodes_first():
     # coplanner with the refine knob costs what coplanner-refine costs: the two lead, in input order
     assert labels == ["direct"] * 4 + ["coplanner-refine"] * 4 + ["coplanner"] * 4 + ["idm"] * 4 + ["expert"] * 4
     assert [j.item + j.mode for j in ordered[:4]] == ["s0nr", "s1nr", "s0r", "s1r"]  # stable within a planner
+
+
+def test_benchmark_reuse_names_weights_by_digest_not_by_folder(tmp_path):
+    """Episodes of a model planner are reused for the same weights read from another folder (a candidate
+    copied to core/checkpoints) and rerun for other weights, whatever the folder is called."""
+    from coplanner_viz.benchmark import Job, _weights, load_done, scene_version
+
+    def checkpoint(name, payload):
+        folder = tmp_path / name
+        folder.mkdir()
+        for model in ("G_shared", "G_full"):
+            (folder / f"{model}.safetensors").write_bytes(payload + model.encode())
+        return str(folder)
+
+    first, copy, other = checkpoint("a", b"w1"), checkpoint("b", b"w1"), checkpoint("c", b"w2")
+    item = "merge:1000000"
+    recorded = Job(item, "coplanner", "r", (("checkpoint", first),), "coplanner")
+    episodes = tmp_path / "run" / "episodes"
+    episodes.mkdir(parents=True)
+    episode = {
+        "mode": "r",
+        "item": item,
+        "planner": "coplanner",
+        "base_planner": "coplanner",
+        "knobs": {"checkpoint": first},
+        "weights": _weights(recorded),
+        "scene_version": scene_version(item),
+        "score": 0.5,
+    }
+    (episodes / "coplanner__r__merge-1000000.json").write_text(json.dumps(episode))
+    jobs = [
+        Job(item, "coplanner", "r", (("checkpoint", copy),), "same-weights"),
+        Job(item, "coplanner", "r", (("checkpoint", other),), "other-weights"),
+        Job(item, "coplanner", "r", (("checkpoint", copy), ("strategy", "regular")), "other-knobs"),
+    ]
+    reused, todo = load_done([tmp_path / "run"], jobs)
+    assert [r["planner"] for r in reused] == ["same-weights"] and reused[0]["score"] == 0.5
+    assert [j.label for j in todo] == ["other-weights", "other-knobs"]
