@@ -118,6 +118,12 @@ class TrainConfig:
     # without the coin flip of the drawn outcome in the target
     target: str = "drawn"
     known_sd: float = 0.05  # [model units] "mixture": how finely G_full's clean known frames tell the outcomes apart
+    # x0 loss weight of the elements where a pair's two outcomes differ (the decision: the ego and the
+    # deciding agent after it), as 1 + this (``decision_weights``; needs target "mixture"); 0 = plain
+    # (every shipped generator up to the fourth). The weight is a function of the observation, so the
+    # loss's minimiser, E[x0 | x_h, obs], stays the same; only the share of the loss that says p grows
+    decision_weight: float = 0.0
+    decision_threshold: float = 0.1  # [model units] rms difference of a frame that counts as "differs"
     ckpt_every_min: float = 4.0  # [min]
     log_every: int = 50  # [steps]
     seed: int = 0
@@ -345,6 +351,17 @@ def mixture_target(x0, valid, other: OtherOutcome, x_t, alpha, sigma, known=None
     return x0 + w.view(-1, 1, 1, 1) * both * (other.target - x0)  # (B, A, T, D)
 
 
+def decision_weights(weight, x0, valid, other: OtherOutcome | None, cfg: TrainConfig | None):
+    """The x0 loss weights (B, A, T), times 1 + cfg.decision_weight where the pair's two outcomes differ:
+    both valid, rms over the coordinates above cfg.decision_threshold, and the pair shares its observation
+    (``other.mixable``). Unchanged without ``other`` or with decision_weight 0."""
+    if other is None or cfg is None or cfg.decision_weight <= 0:
+        return weight
+    diff = (other.target - x0).square().mean(-1)  # (B, A, T)
+    differs = (diff > cfg.decision_threshold**2) & valid & other.valid & other.mixable[:, None, None]
+    return weight * (1.0 + cfg.decision_weight * differs.float())
+
+
 # ----------------------------------------------------------------------------- losses
 
 
@@ -374,6 +391,7 @@ def shared_loss(model: TrajectoryDiT, schedule: VPSchedule, feats, target, valid
     goal = x0
     if other is not None:
         goal = mixture_target(x0, valid[:, :, :T], other.cut(T), x_t, schedule.alpha(h), schedule.sigma(h))
+        w = decision_weights(w, x0, valid[:, :, :T], other.cut(T), cfg)
     ctx = model.encode(feats)
     x0_hat = model.denoise(x_t, h, ctx, feats.gen_mask, schedule)  # (B, A, T, D)
     loss = x0_loss(x0_hat, goal, w)
@@ -398,6 +416,7 @@ def full_loss(model: TrajectoryDiT, schedule: VPSchedule, feats, target, valid, 
     goal = x0
     if other is not None:
         goal = mixture_target(x0, valid, other, x_t, schedule.alpha(h), schedule.sigma(h), known, cfg.known_sd)
+        w = decision_weights(w, x0, valid, other, cfg)
     ctx = model.encode(feats)
     x0_hat = model.denoise(x_t, h, ctx, feats.gen_mask, schedule, known.float(), x0)  # (B, A, T, D)
     return _with_penalties(x0_loss(x0_hat, goal, w), x0_hat, x0, feats, valid, schedule, h, cfg)
@@ -587,6 +606,8 @@ def train(
         objectives = {n: DDP(o, device_ids=ids) for n, o in objectives.items()}
     world = int(os.environ.get("WORLD_SIZE", "1"))
     same_obs = None
+    if cfg.decision_weight > 0 and cfg.target != "mixture":
+        raise ValueError("decision_weight needs target 'mixture' (it weighs where a pair's two outcomes differ)")
     if cfg.target == "mixture":
         if "outcome_p" not in data:
             raise ValueError("target 'mixture' needs clips stored under both outcomes (--outcomes both)")
@@ -676,6 +697,11 @@ PENALTY_OPTIONS = {  # the x0 penalties' TrainConfig fields -> their option's ty
     "collision_alpha_power": dict(
         type=float, help="both penalties are weighted by alpha(h)^this (higher: only the low-noise estimates pay)"
     ),
+    "decision_weight": dict(
+        type=float,
+        help="x0 loss weight 1 + this where the two outcomes of a clip's decision differ (needs --target "
+        "mixture; 0 = off)",
+    ),
 }
 
 
@@ -739,6 +765,10 @@ def run_train(args: argparse.Namespace) -> dict:
     )
     if args.target == "mixture" and args.outcomes != "both":
         raise ConfigError("--target: 'mixture' needs --outcomes both (the clips of both outcomes of each decision)")
+    if args.decision_weight < 0:
+        raise ConfigError(f"--decision-weight: {args.decision_weight} is negative (a loss weight is 1 + this)")
+    if args.decision_weight > 0 and args.target != "mixture":
+        raise ConfigError("--decision-weight: needs --target mixture (it weighs where a pair's two outcomes differ)")
     t0 = time.time()
     data = load_or_generate(spec, args.workers)
     val = load_or_generate(

@@ -54,6 +54,8 @@ def test_simulate_json_schema():
         ),
         (["evaluate-model", "--guidance", "-1", "--scenes", "2"], "--guidance: -1 is outside its valid range 0..10"),
         (["train", "--target", "mixture", "--scenes", "2"], "--target: 'mixture' needs --outcomes both"),
+        (["train", "--decision-weight", "-1", "--scenes", "2"], "--decision-weight: -1.0 is negative"),
+        (["train", "--decision-weight", "2", "--scenes", "2"], "--decision-weight: needs --target mixture"),
         (
             ["evaluate-model", "--checkpoint", "nowhere", "--scenes", "2"],
             "G_shared.safetensors: checkpoint file not found",

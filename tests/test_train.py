@@ -395,3 +395,62 @@ def test_mixture_target_in_the_losses_and_the_pairs_that_share_an_observation(tm
     assert same_observation_pairs(pairs).tolist() == [False, True]
     with pytest.raises(ValueError, match="needs clips stored under both outcomes"):
         train(data, None, TrainConfig(steps=1, batch=4, target="mixture"), tmp_path / "r", None, {}, progress=False)
+
+
+def test_decision_weights_raise_the_loss_where_the_two_outcomes_differ_hand_computed(tmp_path, one_thread):
+    """Frame rms differences 0, 0.05, 0.2, 0.3 (threshold 0.1) with weight 3: weights 1, 1, 4, 4 on a valid
+    mixable pair; an invalid frame keeps 0, a pair whose observations differ keeps 1; in the loss, a weighted
+    frame counts 4x: a squared error e on frames (0, 1, 2, 3) = (0, 0, 0, 1) gives 4 / 10 instead of 1 / 4."""
+    from core.train import OtherOutcome, decision_weights
+
+    x0 = torch.zeros(1, 1, 4, 4)
+    other_t = torch.tensor([0.0, 0.05, 0.2, 0.3]).view(1, 1, 4, 1).expand(1, 1, 4, 4).clone()
+    valid = torch.ones(1, 1, 4, dtype=torch.bool)
+    cfg = TrainConfig(decision_weight=3.0, decision_threshold=0.1, target="mixture")
+
+    def pair(mixable=True, ovalid=valid):
+        return OtherOutcome(other_t, ovalid, torch.zeros(1), torch.zeros(1), torch.tensor([mixable]))
+
+    w = valid.float()
+    assert decision_weights(w, x0, valid, pair(), cfg).flatten().tolist() == [1.0, 1.0, 4.0, 4.0]
+    assert decision_weights(w, x0, valid, pair(mixable=False), cfg).flatten().tolist() == [1.0] * 4
+    ov = torch.tensor([[[True, True, True, False]]])
+    assert decision_weights(w, x0, valid, pair(ovalid=ov), cfg).flatten().tolist() == [1.0, 1.0, 4.0, 1.0]
+    w_pad = torch.tensor([[[1.0, 1.0, 0.0, 1.0]]])  # a padded frame stays out of the loss
+    assert decision_weights(w_pad, x0, valid, pair(), cfg).flatten().tolist() == [1.0, 1.0, 0.0, 4.0]
+    assert torch.equal(decision_weights(w, x0, valid, pair(), TrainConfig()), w)  # off by default
+    assert torch.equal(decision_weights(w, x0, valid, None, cfg), w)
+    from core.diffusion import x0_loss
+
+    x0_hat = torch.zeros(1, 1, 4, 4)
+    x0_hat[0, 0, 3] = 1.0  # squared error 1 on frame 3 only
+    assert float(x0_loss(x0_hat, x0, decision_weights(w, x0, valid, pair(), cfg))) == pytest.approx(4 / 10)
+    assert float(x0_loss(x0_hat, x0, w)) == pytest.approx(1 / 4)
+    with pytest.raises(ValueError, match="decision_weight needs target 'mixture'"):
+        train(_arrays(), None, TrainConfig(steps=1, batch=4, decision_weight=1.0), tmp_path / "r", None, {},
+              progress=False)  # fmt: skip
+
+
+def test_decision_weights_in_the_losses(one_thread):
+    """With a decision weight, a pair whose other outcome differs for one agent gives another loss than
+    without (same draws); with an identical other outcome nothing differs, so the loss is the plain one."""
+    from core.train import OtherOutcome, batch_from_arrays
+
+    data = _arrays()
+    feats, tgt, val = batch_from_arrays(data, np.arange(4))
+    model = TrajectoryDiT(MODEL_CONFIGS["G_full"])
+    torch.nn.init.normal_(model.final.linear.weight, std=0.5)
+    sched = VPSchedule()
+    plain_cfg, cfg = TrainConfig(target="mixture"), TrainConfig(target="mixture", decision_weight=3.0)
+
+    def other(target):
+        B = target.shape[0]
+        return OtherOutcome(target, val, torch.full((B,), -0.7), torch.full((B,), -0.7), torch.ones(B, dtype=torch.bool))
+
+    def run(c, o):
+        return float(full_loss(model, sched, feats, tgt, val, torch.Generator().manual_seed(0), c, o).detach())
+
+    assert run(cfg, other(tgt.clone())) == pytest.approx(run(plain_cfg, other(tgt.clone())), rel=1e-6)
+    moved = tgt.clone()
+    moved[:, 0] += 0.5  # the ego's two outcomes differ, the agents' agree (a uniform weight would cancel out)
+    assert run(cfg, other(moved)) != pytest.approx(run(plain_cfg, other(moved)), rel=1e-4)
