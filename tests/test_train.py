@@ -445,7 +445,9 @@ def test_decision_weights_in_the_losses(one_thread):
 
     def other(target):
         B = target.shape[0]
-        return OtherOutcome(target, val, torch.full((B,), -0.7), torch.full((B,), -0.7), torch.ones(B, dtype=torch.bool))
+        return OtherOutcome(
+            target, val, torch.full((B,), -0.7), torch.full((B,), -0.7), torch.ones(B, dtype=torch.bool)
+        )
 
     def run(c, o):
         return float(full_loss(model, sched, feats, tgt, val, torch.Generator().manual_seed(0), c, o).detach())
