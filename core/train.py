@@ -390,8 +390,9 @@ def shared_loss(model: TrajectoryDiT, schedule: VPSchedule, feats, target, valid
     x_t = add_noise(schedule, x0, h, noise)  # (B, A, T, D)
     goal = x0
     if other is not None:
-        goal = mixture_target(x0, valid[:, :, :T], other.cut(T), x_t, schedule.alpha(h), schedule.sigma(h))
-        w = decision_weights(w, x0, valid[:, :, :T], other.cut(T), cfg)
+        other = other.cut(T)
+        goal = mixture_target(x0, valid[:, :, :T], other, x_t, schedule.alpha(h), schedule.sigma(h))
+        w = decision_weights(w, x0, valid[:, :, :T], other, cfg)
     ctx = model.encode(feats)
     x0_hat = model.denoise(x_t, h, ctx, feats.gen_mask, schedule)  # (B, A, T, D)
     loss = x0_loss(x0_hat, goal, w)
@@ -685,7 +686,7 @@ def train(
 # ----------------------------------------------------------------------------- CLI
 
 
-PENALTY_OPTIONS = {  # the x0 penalties' TrainConfig fields -> their option's type / choices and help
+LOSS_OPTIONS = {  # the loss terms' and weights' TrainConfig fields -> their option's type / choices and help
     "collision_weight": dict(type=float, help="weight of the ego-agent overlap penalty on the predicted x0 (0 = off)"),
     "collision_moves": dict(
         choices=("ego", "both"),
@@ -721,7 +722,7 @@ def add_train_args(parser: argparse.ArgumentParser) -> argparse.ArgumentParser:
     parser.add_argument(
         "--export", type=Path, default=REPO / "core" / "checkpoints", help="where the EMA weights are shipped"
     )
-    for field, kw in PENALTY_OPTIONS.items():  # TrainConfig fields, one option each
+    for field, kw in LOSS_OPTIONS.items():  # TrainConfig fields, one option each
         parser.add_argument("--" + field.replace("_", "-"), default=getattr(t, field), **kw)
     parser.add_argument(
         "--init", type=Path, default=None, help="start from this exported checkpoint folder's weights (fine-tune)"
@@ -784,7 +785,7 @@ def run_train(args: argparse.Namespace) -> dict:
         seed=args.seed,
         ckpt_every_min=args.ckpt_every_min,
         target=args.target,
-        **{field: getattr(args, field) for field in PENALTY_OPTIONS},
+        **{field: getattr(args, field) for field in LOSS_OPTIONS},
     )
     meta = {
         "argv": sys.argv,
