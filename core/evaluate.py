@@ -9,7 +9,9 @@ Per val scene, at its start frame (or, ``--frame pre-decision``, 0.5 s before it
 * off-road rate: share of samples whose ego box centre leaves the drivable area at any frame
   (beside the same rate of the logged future);
 * mode coverage: for scenes with a binary decision whose agent is generated, the share of samples
-  that ``classify_outcome`` assigns to the first outcome vs its true probability: MAE and Pearson
+  that ``classify_outcome`` assigns to the first outcome (``--outcome-vote``: at the frame where the two
+  outcomes are furthest apart, the default since 2026-12-18, or the earlier median over frames; see
+  ``core/families/outcomes.py`` and ``bench/classifier_floor.py``) vs its true probability: MAE and Pearson
   correlation per family, beside a scene-blind 50/50 answer and the sampling-noise floor of a perfect
   model (binomial draws with the true probabilities and the same number of classified samples);
 * leak check: Pearson r of the sampled share with the outcome the log took, beside r of the true
@@ -33,6 +35,7 @@ import torch
 from .collision import obb_intersect
 from .datatypes import StateIndex
 from .errors import ConfigError
+from .families.outcomes import VOTES
 from .features import build_training_clip
 from .generator import Generator
 from .geometry import rear_axle_to_center
@@ -95,7 +98,9 @@ def _offroad(ego_poses: np.ndarray, scene) -> np.ndarray:
     return ~inside.reshape(c.shape[:-1]).all(-1)
 
 
-def _mode_shares(scene, feats, poses: np.ndarray, frame: int, logged: np.ndarray | None = None) -> list[dict]:
+def _mode_shares(
+    scene, feats, poses: np.ndarray, frame: int, logged: np.ndarray | None = None, vote: str = "peak"
+) -> list[dict]:
     """Per binary decision whose agent is generated: share of samples showing the first outcome (and,
     given the logged future poses (A, T, 3), whether the log shows it: 1.0 / 0.0, None if unclassified)."""
     from .families import classify_outcome
@@ -105,14 +110,14 @@ def _mode_shares(scene, feats, poses: np.ndarray, frame: int, logged: np.ndarray
         if len(dec.get("outcomes", [])) != 2 or dec.get("agent_id") not in feats.gen_ids[0]:
             continue
         j = feats.gen_ids[0].index(dec["agent_id"])
-        labels = [classify_outcome(scene, dec, poses[s, j, :, :2], frame) for s in range(poses.shape[0])]
+        labels = [classify_outcome(scene, dec, poses[s, j, :, :2], frame, vote) for s in range(poses.shape[0])]
         first = sum(lab == dec["outcomes"][0] for lab in labels)
         known = sum(lab is not None for lab in labels)
         if known == 0:
             continue
         rec = {"p_true": float(dec["probability"][dec["outcomes"][0]]), "share": first / known, "classified": known}
         if logged is not None:
-            lab = classify_outcome(scene, dec, logged[j, :, :2], frame)
+            lab = classify_outcome(scene, dec, logged[j, :, :2], frame, vote)
             rec["logged_first"] = None if lab is None else float(lab == dec["outcomes"][0])
         out.append(rec)
     return out
@@ -158,7 +163,8 @@ def eval_frame(scene, where: str = "start") -> int:
 
 
 def evaluate(gen: Generator, items, samples: int = 64, steps: int = 10, tb_frames: int = 40, two_stage: bool = True,
-             seed: int = 0, progress: bool = True, where: str = "start", guidance: Guidance | None = None) -> dict:  # fmt: skip
+             seed: int = 0, progress: bool = True, where: str = "start", guidance: Guidance | None = None,
+             vote: str = "peak") -> dict:  # fmt: skip
     from tqdm import tqdm
 
     from .families import generate_scene
@@ -204,7 +210,7 @@ def evaluate(gen: Generator, items, samples: int = 64, steps: int = 10, tb_frame
                 a["agent_minFDE"].append(np.nanmean(fde[1:]))
             a["collision"].append(_collisions(poses, feats, gm, scene).mean())
             a["offroad"].append(_offroad(poses[:, 0], scene).mean())
-            for rec in _mode_shares(scene, feats, poses, frame, true):
+            for rec in _mode_shares(scene, feats, poses, frame, true, vote):
                 modes[strat][family].append(rec)
     report = _summarise(acc, modes, log_offroad, samples, seed)
     report["logged_future_collision"] = float(np.mean(log_collision)) if log_collision else float("nan")
@@ -284,7 +290,11 @@ def markdown(report: dict) -> str:
     rows["blind 50/50"] = report["reference"]["blind_50_50"]
     rows["perfect model, sampling floor"] = report["reference"]["sampling_floor"]
     fams = sorted({f for r in rows.values() for f in r})
-    lines.append("mode coverage (MAE / Pearson r of the sampled outcome share vs the true probability)\n")
+    vote = report.get("outcome_vote", "peak")
+    lines.append(
+        "mode coverage (MAE / Pearson r of the sampled outcome share vs the true probability; a sample's outcome "
+        f"read {'at the frame where the outcomes are furthest apart' if vote == 'peak' else 'by the median over frames'})\n"
+    )
     lines.append("| row | " + " | ".join(fams) + " |")
     lines.append("|---|" + "---|" * len(fams))
     for name, r in rows.items():
@@ -344,6 +354,13 @@ def add_evaluate_args(parser: argparse.ArgumentParser) -> argparse.ArgumentParse
         help="collision guidance of the solver's x0 estimates at this strength (core.plausibility.Guidance; "
         "1 = its default; 0 = off, the default)",
     )
+    parser.add_argument(
+        "--outcome-vote",
+        choices=VOTES,
+        default="peak",
+        help="how a sample's outcome is read: at the frame where the two outcomes are furthest apart (peak, "
+        "robust to a hidden decision time) or the median over frames (the reports before 2026-12-18)",
+    )
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--threads", type=int, default=0)
     parser.add_argument(
@@ -368,10 +385,10 @@ def run_evaluate(args: argparse.Namespace) -> dict:
     guidance = Guidance(strength=args.guidance) if args.guidance > 0 else None
     report = evaluate(
         gen, items, args.samples, args.steps, args.tb, not args.no_two_stage, args.seed, where=args.frame,
-        guidance=guidance,
+        guidance=guidance, vote=args.outcome_vote,
     )  # fmt: skip
     report.update(
-        split=args.split, frame=args.frame, scenes=len(items), checkpoint=str(args.checkpoint or "shipped"),
+        split=args.split, frame=args.frame, outcome_vote=args.outcome_vote, scenes=len(items), checkpoint=str(args.checkpoint or "shipped"),
         guidance=asdict(guidance) if guidance is not None else None,
         checkpoint_info={k: gen.info.get(k) for k in ("steps", "train_time_min", "git_commit", "seed")},
         eval_time_s=round(time.time() - t0, 1),

@@ -98,4 +98,34 @@ def test_evaluate_model_writes_json_and_markdown_beside_it(tmp_path):
     assert saved["scenes"] == 1 and saved["samples_per_scene"] == 4 and set(saved["strategies"]) == {"regular"}
     assert saved["strategies"]["regular"]["ego_minADE"] == pytest.approx(report["strategies"]["regular"]["ego_minADE"])
     assert (tmp_path / "r.md").read_text().startswith("| strategy | ego minADE")
+    assert saved["outcome_vote"] == "peak" and "furthest apart" in (tmp_path / "r.md").read_text()
     assert not (tmp_path / "r").exists()
+
+
+def test_mode_shares_read_each_sample_at_the_peak_separation_frame():
+    """Three lead_brake samples of the deciding agent: the log's brake, a brake 2 s later (same observation,
+    the decision time is hidden) and the keep outcome. The peak rule counts 2 of 3 as "brake", the earlier
+    median rule 1 of 3; the logged future is a brake under both."""
+    from types import SimpleNamespace
+
+    from core.evaluate import _mode_shares
+    from core.families import _build, generate_scene
+
+    sc = generate_scene("lead_brake", 0, outcome="brake")
+    d = sc.metadata["decisions"][0]
+    S, att = sc.start_frame, sc.metadata["attempt"]
+    later = _build(
+        "lead_brake", 0, att, 171, "brake", {"decision_delay_s": sc.metadata["params"]["decision_delay_s"] + 2}
+    )[0]
+    keep = _build("lead_brake", 0, att, 171, "keep", None)[0]
+    ids = [d["agent_id"]]
+    poses = np.zeros((3, 1, 80, 3))
+    for i, s in enumerate((sc, later, keep)):
+        poses[i, 0, :, :2] = s.agents[s.agent_index[d["agent_id"]]].track.xy[S + 1 : S + 81]
+    feats = SimpleNamespace(gen_ids=[ids])
+    (peak,) = _mode_shares(sc, feats, poses, S, poses[0])
+    (median,) = _mode_shares(sc, feats, poses, S, poses[0], vote="median")
+    assert peak["share"] == pytest.approx(2 / 3) and median["share"] == pytest.approx(1 / 3)
+    assert peak["classified"] == median["classified"] == 3
+    assert peak["logged_first"] == median["logged_first"] == 1.0
+    assert peak["p_true"] == d["probability"]["brake"]

@@ -191,6 +191,50 @@ def test_classification_tolerates_noisy_shifted_samples():
             assert classify_outcome(sc, d, fut, S) == o, (family, o)
 
 
+def test_classification_votes_at_the_frames_where_the_outcomes_are_furthest_apart_hand_computed():
+    # references 0, 2, 4, 8 m apart at frames 25, 30, 35, 40 (the first is too close to vote)
+    d = {
+        "outcomes": ["a", "b"],
+        "reference_frames": [25, 30, 35, 40],
+        "reference_xy": {"a": [[0.0, 0.0]] * 4, "b": [[0.0, 0.0], [2.0, 0.0], [4.0, 0.0], [8.0, 0.0]]},
+    }
+    fut = np.zeros((80, 2))  # frames 21..100 for frame = 20
+    # near "a" at frames 30 and 35 (projections 0.2, 0.2), past halfway at the peak frame 40 (5 / 8)
+    fut[9], fut[14], fut[19] = (0.4, 0.0), (0.8, 0.0), (5.0, 3.0)
+    assert classify_outcome(None, d, fut, 20) == "b"  # the peak frame's projection 0.625
+    assert classify_outcome(None, d, fut, 20, vote="median") == "a"  # median of 0.2, 0.2, 0.625
+    fut[19] = (3.9, -1.0)  # 0.4875 at the peak: below halfway
+    assert classify_outcome(None, d, fut, 20) == "a"
+    assert classify_outcome(None, d, fut[:15], 20) == "a"  # the future ends at frame 35: its peak is 35 (0.2)
+    fut[19] = np.nan  # no finite position at the peak frame: the highest frame it has decides
+    assert classify_outcome(None, d, fut, 20) == "a"
+    assert classify_outcome(None, d, fut[:5], 20) is None  # only frame 25, where they are 0 m apart
+    with pytest.raises(ValueError, match="unknown vote"):
+        classify_outcome(None, d, fut, 20, vote="mean")
+
+
+def test_a_brake_at_another_hidden_time_is_classified_as_a_brake():
+    """lead_brake's decision time is hidden at the start frame: rebuilt with the lead braking 2 s later, the
+    observation is the same but the future is another faithful "brake"; the median rule called it "keep"."""
+    from core.families import _build
+
+    for seed in range(40):
+        sc = scene("lead_brake", seed, "brake")
+        if sc.metadata["params"]["decision_delay_s"] < 1.0:
+            break
+    d, ag = decision_agent(sc)
+    S = sc.start_frame
+    later = {"decision_delay_s": sc.metadata["params"]["decision_delay_s"] + 2.0}
+    alt = _build("lead_brake", seed, sc.metadata["attempt"], 171, "brake", later)[0]
+    _, ag2 = decision_agent(alt)
+    np.testing.assert_array_equal(ag2.track.xy[: S + 1], ag.track.xy[: S + 1])
+    assert alt.metadata["decisions"][0]["probability"] == d["probability"]
+    assert alt.metadata["decisions"][0]["decision_frame"] == d["decision_frame"] + 20
+    fut = ag2.track.xy[S + 1 : S + 81]
+    assert classify_outcome(sc, d, fut, S) == "brake"
+    assert classify_outcome(sc, d, fut, S, vote="median") == "keep"
+
+
 def test_all_agent_types_occur():
     types = {a.type for f in FAMILIES for s in range(4) for a in scene(f, s).agents}
     assert types == set(AgentType)
