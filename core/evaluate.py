@@ -388,7 +388,8 @@ def run_evaluate(args: argparse.Namespace) -> dict:
         guidance=guidance, vote=args.outcome_vote,
     )  # fmt: skip
     report.update(
-        split=args.split, frame=args.frame, outcome_vote=args.outcome_vote, scenes=len(items), checkpoint=str(args.checkpoint or "shipped"),
+        split=args.split, frame=args.frame, outcome_vote=args.outcome_vote, scenes=len(items),
+        checkpoint=str(args.checkpoint or "shipped"),
         guidance=asdict(guidance) if guidance is not None else None,
         checkpoint_info={k: gen.info.get(k) for k in ("steps", "train_time_min", "git_commit", "seed")},
         eval_time_s=round(time.time() - t0, 1),
