@@ -40,7 +40,8 @@ TOL = 1e-6  # [m] positions closer than this count as the same
 
 
 def same_observation(a, b, frame: int) -> bool:
-    """a and b look identical up to ``frame``: tracks (and sizes), lights, map (centre lines, speed limits), route and the outcome's p."""
+    """a and b look identical up to ``frame``: tracks (and sizes), lights, map (centre lines, speed limits),
+    route and the outcome's p."""
     if a.route != b.route or len(a.agents) != len(b.agents) or a.map.lanes.keys() != b.map.lanes.keys():
         return False
     tracks = [(a.ego, b.ego)] + list(zip(a.agents, b.agents))

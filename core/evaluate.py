@@ -290,10 +290,10 @@ def markdown(report: dict) -> str:
     rows["blind 50/50"] = report["reference"]["blind_50_50"]
     rows["perfect model, sampling floor"] = report["reference"]["sampling_floor"]
     fams = sorted({f for r in rows.values() for f in r})
-    vote = report.get("outcome_vote", "peak")
+    rule = {"peak": "at the frame where the outcomes are furthest apart", "median": "by the median over frames"}
     lines.append(
         "mode coverage (MAE / Pearson r of the sampled outcome share vs the true probability; a sample's outcome "
-        f"read {'at the frame where the outcomes are furthest apart' if vote == 'peak' else 'by the median over frames'})\n"
+        f"read {rule[report.get('outcome_vote', 'median')]})\n"  # reports without the key predate the peak rule
     )
     lines.append("| row | " + " | ".join(fams) + " |")
     lines.append("|---|" + "---|" * len(fams))
