@@ -32,11 +32,11 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from core.evaluate import eval_frame
+from core.evaluate import EVAL_FRAMES, eval_frame
 from core.families import FAMILIES, MODULES, _build, classify_outcome, generate_scene, split_items
-from core.families.outcomes import VOTES
+from core.families.outcomes import VOTES, first_difference
 
-TOL = 1e-6  # [m] positions closer than this count as the same
+TOL = 1e-6  # [m] map points closer than this count as the same
 
 
 def same_observation(a, b, frame: int) -> bool:
@@ -48,7 +48,7 @@ def same_observation(a, b, frame: int) -> bool:
     for x, y in tracks:
         if x.id != y.id or (x.length, x.width) != (y.length, y.width):
             return False
-        if not np.allclose(x.track.xy[: frame + 1], y.track.xy[: frame + 1], atol=TOL, equal_nan=True):
+        if first_difference(x.track, y.track) <= frame:
             return False
     for k, la in a.map.lanes.items():
         lb = b.map.lanes[k]
@@ -66,7 +66,8 @@ def same_observation(a, b, frame: int) -> bool:
 
 def realisation(family: str, scene, outcome: str, override: dict):
     """The scene's parameters with ``override`` under ``outcome`` (same attempt, unchecked)."""
-    return _build(family, scene.metadata["seed"], scene.metadata["attempt"], 171, outcome, override)[0]
+    meta = scene.metadata
+    return _build(family, meta["seed"], meta["attempt"], scene.num_frames, outcome, override)[0]
 
 
 def hidden_fields(family: str, scenes: list, where: str) -> list[str]:
@@ -134,7 +135,7 @@ def main(argv=None) -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--per-family", type=int, default=50, help="val scenes per family (the model report's 50)")
     ap.add_argument("--draws", type=int, default=12, help="joint draws of the hidden fields per scene")
-    ap.add_argument("--frame", choices=("start", "pre-decision"), default="start")
+    ap.add_argument("--frame", choices=EVAL_FRAMES, default="start")
     ap.add_argument("--families", default=",".join(FAMILIES))
     args = ap.parse_args(argv)
     items = split_items("val", args.per_family * len(FAMILIES))
