@@ -404,6 +404,72 @@ def derived_agent_features(feats: Features, cfg: FeatureConfig = FeatureConfig()
     return out * valid[..., None]  # (B, Na, 9)
 
 
+STOP_LINE_DIM = 7  # see stop_line_features
+STOP_LINE_LATERAL = 2.0  # [m] a signalised lane's entry counts when it lies this close to an agent's heading line
+STOP_LINE_RANGE = 80.0  # [m] ... and at most this far ahead of its front bumper
+
+
+def stop_line_features(feats: Features, cfg: FeatureConfig = FeatureConfig(), num_agents: int | None = None):
+    """Per context agent, its next signalised stop line ahead (B, Na, 7): the cue a yellow light's stop-or-go
+    choice turns on, which attention over 2.5 m-spaced lane points reads only coarsely.
+
+    The stop line is the nearest point of a lane segment that carries a light state (green, yellow, red or
+    unknown) in front of the agent's front bumper, within ``STOP_LINE_LATERAL`` of its heading line and
+    ``STOP_LINE_RANGE`` ahead, on a lane whose direction agrees with the agent's (cos > 0.5). The nearest
+    such point is the entry of the signalised connector (later points of it lie further on).
+
+    0    1 if there is such a point, else 0 (then 1-6 are 0)
+    1    distance from the front bumper to it (m / 50)
+    2    time to it at the current speed (s / 5, clipped to 3; speeds below 0.5 m/s count as 0.5)
+    3    deceleration that stops the agent there, v^2 / (2 max(d, 1 m)) (m/s^2 / 5, clipped to 3)
+    4-6  that lane's light: green, yellow, red (all 0 for unknown)
+    """
+    na = feats.agents.shape[1] if num_agents is None else num_agents
+    cur = feats.agents[:, :na, -1]  # (B, Na, 7)
+    valid = feats.agents_mask[:, :na]
+    pos = cur[..., 0:2] * cfg.pos_scale  # (B, Na, 2) m
+    c, s = cur[..., 2], cur[..., 3]
+    vel = cur[..., 4:6] * cfg.vel_scale
+    v_lon = (vel[..., 0] * c + vel[..., 1] * s).clamp(min=0.0)  # (B, Na) m/s
+    half = feats.agents_attr[:, :na, 0] * cfg.size_scale / 2  # (B, Na) half length, m
+
+    lanes, attr = feats.lanes, feats.lanes_attr  # (B, L, P, 6), (B, L, 9)
+    B, L, P, _ = lanes.shape
+    light = attr[..., 5:8]  # (B, L, 3) green, yellow, red one-hot
+    signalised = (attr[..., 5:9].sum(-1) > 0.5) & feats.lanes_mask  # (B, L)
+    lp = lanes[..., 0:2].reshape(B, 1, L * P, 2) * cfg.pos_scale
+    lc, ls = lanes[..., 2].reshape(B, 1, L * P), lanes[..., 3].reshape(B, 1, L * P)
+    d = lp - pos[:, :, None, :]  # (B, Na, LP, 2)
+    lon = d[..., 0] * c[..., None] + d[..., 1] * s[..., None] - half[..., None]  # ahead of the front bumper
+    lat = -d[..., 0] * s[..., None] + d[..., 1] * c[..., None]
+    ok = (
+        signalised[:, None, :, None].expand(B, 1, L, P).reshape(B, 1, L * P)
+        & ((c[..., None] * lc + s[..., None] * ls) > 0.5)
+        & (lon >= 0.0)
+        & (lon <= STOP_LINE_RANGE)
+        & (lat.abs() <= STOP_LINE_LATERAL)
+    )  # (B, Na, LP)
+    dist = torch.where(ok, lon, torch.full_like(lon, 1e6))
+    best = dist.argmin(-1)  # (B, Na)
+    found = (dist.gather(-1, best[..., None])[..., 0] < 1e5) & valid  # (B, Na)
+    dd = dist.gather(-1, best[..., None])[..., 0].clamp(max=STOP_LINE_RANGE)  # (B, Na) m
+    lane_of = (best // P).clamp(max=L - 1)  # (B, Na)
+    lt = light.gather(1, lane_of[..., None].expand(B, na, 3))  # (B, Na, 3)
+    t = dd / v_lon.clamp(min=0.5)
+    decel = v_lon**2 / (2 * dd.clamp(min=1.0))
+    out = torch.cat(
+        [
+            torch.ones_like(dd)[..., None],
+            (dd / 50.0)[..., None],
+            (t / 5.0).clamp(max=3.0)[..., None],
+            (decel / 5.0).clamp(max=3.0)[..., None],
+            lt,
+        ],
+        -1,
+    )  # (B, Na, 7)
+    return out * found[..., None].to(out.dtype)
+
+
 # ----------------------------------------------------------------------------- model units <-> world
 
 

@@ -65,6 +65,7 @@ def _model_config_from_dict(d: dict) -> ModelConfig:
     d = dict(d)
     feats = FeatureConfig(**d.pop("features", {}))
     d.setdefault("derived_agent_features", False)  # checkpoints from before the derived agent cues
+    d.setdefault("stop_line_features", False)  # ... and from before the stop-line cues (2026-12-18)
     names = {f.name for f in fields(ModelConfig)}
     return ModelConfig(**{k: v for k, v in d.items() if k in names}, features=feats)
 

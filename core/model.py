@@ -24,9 +24,11 @@ from .features import (
     LANE_ATTR_DIM,
     LANE_POINT_DIM,
     ROUTE_POINT_DIM,
+    STOP_LINE_DIM,
     FeatureConfig,
     Features,
     derived_agent_features,
+    stop_line_features,
 )
 
 
@@ -40,6 +42,7 @@ class ModelConfig:
     dit_blocks: int = 2
     mlp_ratio: float = 2.0
     derived_agent_features: bool = True  # append features.derived_agent_features to each agent token
+    stop_line_features: bool = True  # append features.stop_line_features to each agent token
     features: FeatureConfig = FeatureConfig()
 
 
@@ -146,7 +149,9 @@ class ContextEncoder(nn.Module):
         super().__init__()
         f, d = cfg.features, cfg.d_model
         self.derived = cfg.derived_agent_features
-        d_agent = f.history_frames * AGENT_FRAME_DIM + AGENT_ATTR_DIM + (DERIVED_AGENT_DIM if self.derived else 0)
+        self.stop_lines = cfg.stop_line_features
+        d_agent = f.history_frames * AGENT_FRAME_DIM + AGENT_ATTR_DIM
+        d_agent += (DERIVED_AGENT_DIM if self.derived else 0) + (STOP_LINE_DIM if self.stop_lines else 0)
         self.agent_in = Mlp(d_agent, d, d)
         self.lane_in = Mlp(f.lane_points * LANE_POINT_DIM + LANE_ATTR_DIM, d, d)
         self.route_in = Mlp(f.route_points * ROUTE_POINT_DIM, d, d)
@@ -164,7 +169,9 @@ class ContextEncoder(nn.Module):
         a = [feats.agents[:, :na].flatten(2), feats.agents_attr[:, :na]]  # (B, Na, H*7), (B, Na, 7)
         if self.derived:
             a.append(derived_agent_features(feats, self.cfg_features, na))  # (B, Na, 9)
-        a = torch.cat(a, -1)  # (B, Na, H*7 + 7 [+ 9])
+        if self.stop_lines:
+            a.append(stop_line_features(feats, self.cfg_features, na))  # (B, Na, 7)
+        a = torch.cat(a, -1)  # (B, Na, H*7 + 7 [+ 9] [+ 7])
         la = torch.cat([feats.lanes[:, :nl].flatten(2), feats.lanes_attr[:, :nl]], -1)  # (B, L, P*6 + 9)
         ro = feats.route.flatten(2)  # (B, R, P*4)
         x = torch.cat(
