@@ -23,7 +23,18 @@ from dataclasses import dataclass, fields
 import numpy as np
 import torch
 
-from .datatypes import DT, FUTURE_FRAMES, HISTORY_FRAMES, AgentType, LightState, MapData, Observation, Scene, StateIndex
+from .datatypes import (
+    DT,
+    FUTURE_FRAMES,
+    HISTORY_FRAMES,
+    AgentType,
+    EgoSpec,
+    LightState,
+    MapData,
+    Observation,
+    Scene,
+    StateIndex,
+)
 from .geometry import project_to_polyline, to_local, wrap_angle
 from .observation import ego_states_from_log, observation_from_log
 
@@ -416,7 +427,9 @@ def stop_line_features(feats: Features, cfg: FeatureConfig = FeatureConfig(), nu
     The stop line is the nearest point of a lane segment that carries a light state (green, yellow, red or
     unknown) in front of the agent's front bumper, within ``STOP_LINE_LATERAL`` of its heading line and
     ``STOP_LINE_RANGE`` ahead, on a lane whose direction agrees with the agent's (cos > 0.5). The nearest
-    such point is the entry of the signalised connector (later points of it lie further on).
+    such point is the entry of the signalised connector (later points of it lie further on). The front
+    bumper is the box centre plus half the length; for the ego (slot 0, a rear-axle row) the default
+    ``EgoSpec``'s rear axle -> centre offset is added too.
 
     0    1 if there is such a point, else 0 (then 1-6 are 0)
     1    distance from the front bumper to it (m / 50)
@@ -431,7 +444,8 @@ def stop_line_features(feats: Features, cfg: FeatureConfig = FeatureConfig(), nu
     c, s = cur[..., 2], cur[..., 3]
     vel = cur[..., 4:6] * cfg.vel_scale
     v_lon = (vel[..., 0] * c + vel[..., 1] * s).clamp(min=0.0)  # (B, Na) m/s
-    half = feats.agents_attr[:, :na, 0] * cfg.size_scale / 2  # (B, Na) half length, m
+    half = feats.agents_attr[:, :na, 0] * cfg.size_scale / 2  # (B, Na) box centre -> front bumper, m
+    half = torch.cat([half[:, :1] + EgoSpec().rear_axle_to_center, half[:, 1:]], 1)  # slot 0: the rear axle
 
     lanes, attr = feats.lanes, feats.lanes_attr  # (B, L, P, 6), (B, L, 9)
     B, L, P, _ = lanes.shape

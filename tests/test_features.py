@@ -6,13 +6,14 @@ import numpy as np
 import pytest
 import torch
 
-from core.datatypes import Agent, AgentType, Lane, LightState, MapData, Scene, Track
+from core.datatypes import Agent, AgentType, EgoSpec, Lane, LightState, MapData, Scene, Track
 from core.features import (
     FeatureConfig,
     build_features,
     build_training_clip,
     derived_agent_features,
     from_world,
+    stop_line_features,
     to_world,
 )
 from core.observation import observation_from_log
@@ -157,6 +158,82 @@ def test_derived_agent_features_hand_computed():
     assert d[i2, 7].item() == 1.0 and d[0, 4].item() == pytest.approx(0.0, abs=1e-4)
     assert d[i2, 1].item() == pytest.approx((3.9 - 0.0) / 10.0, abs=1e-3)
     assert (d[~f.agents_mask[0]] == 0).all()  # padding slots stay zero
+
+
+def _signal_scene(light: LightState) -> Scene:
+    """Lane l0 along +x ends at x = 50 (the stop line), connector c0 (signalised) goes on to x = 80 with l1
+    after it; l2 runs the other way at y = 6. The ego (4.8 m long) drives at 10 m/s, a1 at 8 m/s 20 m ahead
+    of it, a2 at 5 m/s 3 m to the left of l0 (beyond the 2 m corridor), a3 the other way on l2."""
+    from tests.scene_builders import const_track
+
+    def lane(lid, x0, x1, y=0.0, **kw):
+        x = np.linspace(x0, x1, int(abs(x1 - x0) / 2.5) + 1)
+        c = np.stack([x, np.full_like(x, y)], -1)
+        return Lane(lid, c, c + [0.0, 1.75], c - [0.0, 1.75], speed_limit=15.0, **kw)
+
+    lanes = {
+        "l0": lane("l0", -100.0, 50.0, successors=("c0",)),
+        "c0": lane("c0", 50.0, 80.0, type="connector", predecessors=("l0",), successors=("l1",)),
+        "l1": lane("l1", 80.0, 200.0, predecessors=("c0",)),
+        "l2": lane("l2", 200.0, -100.0, y=6.0),
+    }
+    frames = 60
+    ego = Agent("ego", AgentType.VEHICLE, 4.8, 2.0, const_track(-30.0, 0.0, 10.0, frames))  # x = -10 at t = 0
+    agents = (
+        Agent("a1", AgentType.VEHICLE, 4.8, 2.0, const_track(-6.0, 0.0, 8.0, frames)),  # x = 10 at t = 0
+        Agent("a2", AgentType.VEHICLE, 4.8, 2.0, const_track(-10.0, 3.0, 5.0, frames)),
+        Agent("a3", AgentType.VEHICLE, 4.8, 2.0, const_track(40.0, 6.0, 5.0, frames, heading=np.pi)),
+    )
+    return Scene(
+        name="signal",
+        dt=0.1,
+        start_frame=20,
+        map=MapData(lanes=lanes),
+        route=("l0", "c0", "l1"),
+        ego=ego,
+        agents=agents,
+        traffic_lights={"c0": (light,) * frames},
+    )
+
+
+@pytest.mark.parametrize("light", [LightState.GREEN, LightState.YELLOW, LightState.RED])
+def test_stop_line_features_hand_computed(light):
+    f = build_features(observation_from_log(_signal_scene(light), 20))
+    d = stop_line_features(f)[0]  # (Na, 7)
+    ids = f.gen_ids[0]
+    i1, i2, i3 = (ids.index(a) for a in ("a1", "a2", "a3"))
+    onehot = [float(light == s) for s in (LightState.GREEN, LightState.YELLOW, LightState.RED)]
+    # a1: box centre x = 10, front bumper 12.4, the line at 50: 37.6 m, 4.7 s at 8 m/s, 64 / 75.2 m/s^2
+    assert d[i1].tolist() == pytest.approx([1.0, 37.6 / 50, 4.7 / 5, 64 / 75.2 / 5, *onehot], abs=2e-4)
+    # the ego's row is its rear axle, its size the EgoSpec's: centre x = -10, front bumper -10 + 5.176 / 2
+    de = 60.0 - EgoSpec().length / 2
+    assert d[0].tolist() == pytest.approx([1.0, de / 50, de / 10 / 5, 100 / (2 * de) / 5, *onehot], abs=2e-4)
+    assert (d[i2] == 0).all() and (d[i3] == 0).all()  # 3 m off the corridor; driving away from the line
+    assert (d[~f.agents_mask[0]] == 0).all()
+    # past the line (on the connector), the next point of the connector is the one just ahead
+    late = stop_line_features(build_features(observation_from_log(_signal_scene(light), 59)))[0]
+    x1 = -6.0 + 8.0 * 5.9 + 2.4  # a1's front bumper at frame 59: 43.6, still before the line
+    assert late[ids.index("a1"), 1].item() * 50 == pytest.approx(50.0 - x1, abs=2e-3)
+
+
+def test_stop_line_features_without_lights_are_zero():
+    scene = _signal_scene(LightState.GREEN)
+    scene = Scene(**{**scene.__dict__, "traffic_lights": {}})
+    f = build_features(observation_from_log(scene, 20))
+    assert (stop_line_features(f) == 0).all()
+
+
+def test_stop_line_features_give_the_signalised_familys_decision_cue():
+    """The cue signalised_intersection's p(go) is a function of: the lead's time to its stop line."""
+    from core.families import generate_scene
+
+    for seed in range(8):
+        scene = generate_scene("signalised_intersection", seed)
+        dec = scene.metadata["decisions"][0]
+        f = build_features(observation_from_log(scene, scene.start_frame))
+        lead = f.gen_ids[0].index(dec["agent_id"])
+        t = stop_line_features(f)[0, lead, 2].item() * 5.0
+        assert t == pytest.approx(dec["features"]["lead_time_to_line_s"], abs=0.01)
 
 
 @pytest.mark.parametrize("k", [1.0, 4.0])
