@@ -269,6 +269,8 @@ def _corr_logged(recs: list[dict], key: str) -> float:
 
 def markdown(report: dict) -> str:
     lines = []
+    if report.get("families"):
+        lines.append(f"families: {', '.join(report['families'])}\n")
     if report.get("guidance"):
         g = report["guidance"]
         lines.append("sampled with collision guidance: " + ", ".join(f"{k} {v:g}" for k, v in g.items()) + "\n")
@@ -335,6 +337,14 @@ def add_evaluate_args(parser: argparse.ArgumentParser) -> argparse.ArgumentParse
         help="scenes of the split, families interleaved (default 400 = 50 per family: seeds beyond the 13 per family "
         "of the closed-loop val benchmark are still held out from training, and 13 scenes are too few for a stable r)",
     )
+    parser.add_argument(
+        "--families",
+        default=None,
+        metavar="A,B",
+        help="only these families (comma-separated); --scenes then counts their scenes, seeds in split order "
+        "(e.g. --families unprotected_left --scenes 250: its deciding car is within the feature radius in ~1 of "
+        "5 scenes at the start frame)",
+    )
     parser.add_argument("--samples", type=int, default=64, help="full samples per scene and strategy")
     parser.add_argument("--steps", type=int, default=10)
     parser.add_argument("--tb", type=int, default=40, help="pivot [frames] for the two-stage pipeline")
@@ -372,15 +382,43 @@ def add_evaluate_args(parser: argparse.ArgumentParser) -> argparse.ArgumentParse
     return parser
 
 
-def run_evaluate(args: argparse.Namespace) -> dict:
-    from .families import split_items
+def parse_families(text: str | None) -> tuple[str, ...] | None:
+    """``--families a,b`` -> ("a", "b"), or None for every family; an unknown name is a ConfigError."""
+    from .families import FAMILIES
 
+    if text is None:
+        return None
+    names = tuple(dict.fromkeys(n.strip() for n in text.split(",") if n.strip()))
+    bad = [n for n in names if n not in FAMILIES]
+    if bad or not names:
+        raise ConfigError(
+            f"--families: {', '.join(map(repr, bad)) if bad else 'empty'} is not a family "
+            f"(allowed: {', '.join(FAMILIES)})"
+        )
+    return names
+
+
+def evaluation_items(split: str, scenes: int, families: tuple[str, ...] | None = None) -> list[tuple[str, int]]:
+    """The first ``scenes`` (family, seed) pairs of the split, families interleaved; with ``families``, the
+    first ``scenes`` of those families' pairs (the same seeds, in the same order, as without the filter)."""
+    from .families import FAMILIES, split_items
+
+    if scenes < 1:
+        raise ConfigError(f"--scenes: {scenes} (at least 1)")
+    if families is None:
+        return split_items(split, scenes)
+    per = -(-scenes // len(families))
+    return [it for it in split_items(split, per * len(FAMILIES)) if it[0] in families][:scenes]
+
+
+def run_evaluate(args: argparse.Namespace) -> dict:
     if not 0.0 <= args.guidance <= GUIDANCE_MAX:  # before the model loads: bad input fails at once
         raise ConfigError(f"--guidance: {args.guidance:g} is outside its valid range 0..{GUIDANCE_MAX:g} (0 = off)")
     if args.threads:
         torch.set_num_threads(args.threads)
+    families = parse_families(args.families)
     gen = Generator.load(args.checkpoint)
-    items = split_items(args.split, args.scenes)
+    items = evaluation_items(args.split, args.scenes, families)
     t0 = time.time()
     guidance = Guidance(strength=args.guidance) if args.guidance > 0 else None
     report = evaluate(
@@ -389,6 +427,7 @@ def run_evaluate(args: argparse.Namespace) -> dict:
     )  # fmt: skip
     report.update(
         split=args.split, frame=args.frame, outcome_vote=args.outcome_vote, scenes=len(items),
+        families=list(families) if families else None,
         checkpoint=str(args.checkpoint or "shipped"),
         guidance=asdict(guidance) if guidance is not None else None,
         checkpoint_info={k: gen.info.get(k) for k in ("steps", "train_time_min", "git_commit", "seed")},

@@ -129,3 +129,20 @@ def test_mode_shares_read_each_sample_at_the_peak_separation_frame():
     assert peak["classified"] == median["classified"] == 3
     assert peak["logged_first"] == median["logged_first"] == 1.0
     assert peak["p_true"] == d["probability"]["brake"]
+
+
+def test_evaluation_items_of_some_families_keep_the_splits_seeds_and_order():
+    from core.evaluate import evaluation_items, parse_families
+    from core.families import FAMILIES, split_items
+
+    assert parse_families(None) is None
+    assert parse_families(" unprotected_left, merge ,merge") == ("unprotected_left", "merge")
+    every = split_items("val", 80)
+    assert evaluation_items("val", 80) == every
+    some = evaluation_items("val", 7, ("unprotected_left", "merge"))
+    assert [f for f, _ in some] == [f for f, _ in every if f in ("merge", "unprotected_left")][:7]
+    assert some == [it for it in every if it[0] in ("merge", "unprotected_left")][:7]
+    one = evaluation_items("val", 25, ("narrow_passing",))
+    assert len(one) == 25 and {f for f, _ in one} == {"narrow_passing"} and len({s for _, s in one}) == 25
+    assert one[:13] == [it for it in split_items("val") if it[0] == "narrow_passing"]  # the benchmark's 13 first
+    assert len(FAMILIES) == 8
