@@ -369,6 +369,7 @@ def test_mixture_target_in_the_losses_and_the_pairs_that_share_an_observation(tm
 
     data = _arrays()
     feats, tgt, val = batch_from_arrays(data, np.arange(4))
+    torch.manual_seed(0)  # the same models whatever ran before (the check below compares two losses)
     model = TrajectoryDiT(MODEL_CONFIGS["G_full"])
     torch.nn.init.normal_(model.final.linear.weight, std=0.5)
     shared = TrajectoryDiT(MODEL_CONFIGS["G_shared"])
@@ -387,7 +388,8 @@ def test_mixture_target_in_the_losses_and_the_pairs_that_share_an_observation(tm
                 lambda o: shared_loss(shared, sched, feats, tgt, val, torch.Generator().manual_seed(0), cfg, o)):  # fmt: skip
         plain = float(run(None).detach())
         assert float(run(other(tgt.clone())).detach()) == pytest.approx(plain, rel=1e-6)
-        assert float(run(other(tgt + 0.02)).detach()) != pytest.approx(plain, rel=1e-5)  # w ~ 0.5 at any h
+        # w ~ 0.5 at any h, so the target moves by ~0.05; the loss (~30, these models' error) by 2-3e-4 of itself
+        assert float(run(other(tgt + 0.1)).detach()) != pytest.approx(plain, rel=2e-5)
     pairs = {k: v.copy() for k, v in data.items()}  # clips (0, 1) and (2, 3) as pairs: scene 0's two frames differ
     pairs["agents"][3] = pairs["agents"][2]
     for k in FEATURE_KEYS:
