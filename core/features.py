@@ -418,6 +418,7 @@ def derived_agent_features(feats: Features, cfg: FeatureConfig = FeatureConfig()
 STOP_LINE_DIM = 7  # see stop_line_features
 STOP_LINE_LATERAL = 2.0  # [m] a signalised lane's entry counts when it lies this close to an agent's heading line
 STOP_LINE_RANGE = 80.0  # [m] ... and at most this far ahead of its front bumper
+_EGO_REAR_AXLE_TO_CENTER = EgoSpec().rear_axle_to_center  # [m] the ego's feature row is its rear axle
 
 
 def stop_line_features(feats: Features, cfg: FeatureConfig = FeatureConfig(), num_agents: int | None = None):
@@ -445,7 +446,7 @@ def stop_line_features(feats: Features, cfg: FeatureConfig = FeatureConfig(), nu
     vel = cur[..., 4:6] * cfg.vel_scale
     v_lon = (vel[..., 0] * c + vel[..., 1] * s).clamp(min=0.0)  # (B, Na) m/s
     half = feats.agents_attr[:, :na, 0] * cfg.size_scale / 2  # (B, Na) box centre -> front bumper, m
-    half = torch.cat([half[:, :1] + EgoSpec().rear_axle_to_center, half[:, 1:]], 1)  # slot 0: the rear axle
+    half = torch.cat([half[:, :1] + _EGO_REAR_AXLE_TO_CENTER, half[:, 1:]], 1)  # slot 0: the rear axle
 
     lanes, attr = feats.lanes, feats.lanes_attr  # (B, L, P, 6), (B, L, 9)
     B, L, P, _ = lanes.shape
@@ -463,11 +464,10 @@ def stop_line_features(feats: Features, cfg: FeatureConfig = FeatureConfig(), nu
         & (lon <= STOP_LINE_RANGE)
         & (lat.abs() <= STOP_LINE_LATERAL)
     )  # (B, Na, LP)
-    dist = torch.where(ok, lon, torch.full_like(lon, 1e6))
-    best = dist.argmin(-1)  # (B, Na)
-    found = (dist.gather(-1, best[..., None])[..., 0] < 1e5) & valid  # (B, Na)
-    dd = dist.gather(-1, best[..., None])[..., 0].clamp(max=STOP_LINE_RANGE)  # (B, Na) m
-    lane_of = (best // P).clamp(max=L - 1)  # (B, Na)
+    dist, best = torch.where(ok, lon, torch.full_like(lon, 1e6)).min(-1)  # (B, Na) m, point index
+    found = (dist < 1e5) & valid  # (B, Na)
+    dd = dist.clamp(max=STOP_LINE_RANGE)
+    lane_of = best // P  # (B, Na)
     lt = light.gather(1, lane_of[..., None].expand(B, na, 3))  # (B, Na, 3)
     t = dd / v_lon.clamp(min=0.5)
     decel = v_lon**2 / (2 * dd.clamp(min=1.0))

@@ -166,16 +166,11 @@ def _signal_scene(light: LightState) -> Scene:
     of it, a2 at 5 m/s 3 m to the left of l0 (beyond the 2 m corridor), a3 the other way on l2."""
     from tests.scene_builders import const_track
 
-    def lane(lid, x0, x1, y=0.0, **kw):
-        x = np.linspace(x0, x1, int(abs(x1 - x0) / 2.5) + 1)
-        c = np.stack([x, np.full_like(x, y)], -1)
-        return Lane(lid, c, c + [0.0, 1.75], c - [0.0, 1.75], speed_limit=15.0, **kw)
-
     lanes = {
-        "l0": lane("l0", -100.0, 50.0, successors=("c0",)),
-        "c0": lane("c0", 50.0, 80.0, type="connector", predecessors=("l0",), successors=("l1",)),
-        "l1": lane("l1", 80.0, 200.0, predecessors=("c0",)),
-        "l2": lane("l2", 200.0, -100.0, y=6.0),
+        "l0": _lane("l0", 0.0, -100.0, 50.0, successors=("c0",)),
+        "c0": _lane("c0", 0.0, 50.0, 80.0, type="connector", predecessors=("l0",), successors=("l1",)),
+        "l1": _lane("l1", 0.0, 80.0, 200.0, predecessors=("c0",)),
+        "l2": _lane("l2", 6.0, 200.0, -100.0),
     }
     frames = 60
     ego = Agent("ego", AgentType.VEHICLE, 4.8, 2.0, const_track(-30.0, 0.0, 10.0, frames))  # x = -10 at t = 0
