@@ -211,7 +211,7 @@ def evaluate(gen: Generator, items, samples: int = 64, steps: int = 10, tb_frame
             a["collision"].append(_collisions(poses, feats, gm, scene).mean())
             a["offroad"].append(_offroad(poses[:, 0], scene).mean())
             for rec in _mode_shares(scene, feats, poses, frame, true, vote):
-                modes[strat][family].append(rec)
+                modes[strat][family].append({"seed": int(sd), **rec})
     report = _summarise(acc, modes, log_offroad, samples, seed)
     report["logged_future_collision"] = float(np.mean(log_collision)) if log_collision else float("nan")
     report["unscored_decisions"] = {f: dict(v) for f, v in sorted(unscored.items())}
@@ -234,6 +234,11 @@ def _summarise(acc, modes, log_offroad, samples, seed) -> dict:
                 "corr_logged": _corr_logged(recs, "share"),
             }
         row["mode_coverage"] = fams
+        # one row per scored decision, to see where a family's error comes from (bias, scatter, a few scenes)
+        row["mode_coverage_scenes"] = {
+            fam: [{k: r[k] for k in ("seed", "p_true", "share", "classified", "logged_first") if k in r} for r in recs]
+            for fam, recs in sorted(modes[strat].items())
+        }
         report["strategies"][strat] = row
     # references on the regular strategy's labelled scenes
     ref_blind, ref_floor, ref_prob = {}, {}, {}
@@ -314,6 +319,7 @@ def markdown(report: dict) -> str:
                 for f, u in unscored.items()
             )
         )
+    lines += _calibration_lines(report)
     leak = {f"model {s}": r["mode_coverage"] for s, r in report["strategies"].items()}
     leak["true probability"] = report["reference"].get("true_probability", {})
     lines.append(
@@ -325,6 +331,37 @@ def markdown(report: dict) -> str:
         cells = [f"{r[f].get('corr_logged', float('nan')):.2f}" if f in r else "-" for f in fams]
         lines.append(f"| {name} | " + " | ".join(cells) + " |")
     return "\n".join(lines)
+
+
+CALIBRATION_BINS = (0.0, 0.3, 0.7, 1.0)  # true-probability bins of the calibration table
+
+
+def _calibration_lines(report: dict) -> list[str]:
+    """Markdown: per family, the mean of (sampled share - true probability) within bins of the true
+    probability, for the first strategy's scored decisions: a model that shrinks its shares towards
+    the middle shows + in the low bin and - in the high one. Empty for reports without per-scene rows."""
+    strat, row = next(iter(report["strategies"].items()))
+    per_scene = row.get("mode_coverage_scenes")
+    if not per_scene:
+        return []
+    edges = CALIBRATION_BINS
+    names = [f"p in [{lo:.1f}, {hi:.1f}{']' if hi == edges[-1] else ')'}" for lo, hi in zip(edges, edges[1:])]
+    lines = [
+        f"\ncalibration, model {strat} (mean sampled share - true probability by bin of the true probability; n)\n",
+        "| family | " + " | ".join(names) + " |",
+        "|---|" + "---|" * len(names),
+    ]
+    for fam, recs in per_scene.items():
+        p = np.array([r["p_true"] for r in recs])
+        d = np.array([r["share"] for r in recs]) - p
+        cells = []
+        for i, (lo, hi) in enumerate(zip(edges, edges[1:])):
+            m = (p >= lo) & ((p <= hi) if i == len(edges) - 2 else (p < hi))
+            cells.append(
+                f"{round(float(d[m].mean()), 3) + 0.0:+.3f} (n={int(m.sum())})" if m.any() else "-"
+            )  # no -0.000
+        lines.append(f"| {fam} | " + " | ".join(cells) + " |")
+    return lines
 
 
 def add_evaluate_args(parser: argparse.ArgumentParser) -> argparse.ArgumentParser:

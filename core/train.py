@@ -35,7 +35,7 @@ from .diffusion import VPSchedule, add_noise, sample_times, x0_loss
 from .errors import ConfigError
 from .families.common import GENERATOR_VERSION
 from .features import FeatureConfig, Features, build_training_clip
-from .model import MODEL_CONFIGS, TrajectoryDiT
+from .model import MODEL_CONFIGS, ModelConfig, TrajectoryDiT
 from .observation import ego_states_from_log
 from .plausibility import collision_penalty, offroad_penalty
 
@@ -509,9 +509,9 @@ def export_checkpoint(out_dir: Path, emas: dict, meta: dict):
     for name, ema in emas.items():
         sd = {k: v.detach().cpu().contiguous() for k, v in ema.state_dict().items()}
         tmp = out_dir / f"{name}.safetensors.tmp"
-        save_file(sd, str(tmp), metadata={"model": name, "config": json.dumps(asdict(MODEL_CONFIGS[name]))})
+        save_file(sd, str(tmp), metadata={"model": name, "config": json.dumps(asdict(ema.cfg))})
         os.replace(tmp, out_dir / f"{name}.safetensors")
-    cfg = dict(meta, models={n: asdict(MODEL_CONFIGS[n]) for n in emas}, schedule=asdict(VPSchedule()))
+    cfg = dict(meta, models={n: asdict(e.cfg) for n, e in emas.items()}, schedule=asdict(VPSchedule()))
     (out_dir / "config.json").write_text(json.dumps(cfg, indent=2))
 
 
@@ -562,11 +562,13 @@ def train(
     progress: bool = True,
     model_names: tuple[str, ...] = ("G_shared", "G_full"),
     init: Path | None = None,
+    model_configs: dict[str, ModelConfig] | None = None,
 ) -> dict:
     """Train the models on clip arrays; returns a summary dict. Checkpoints land in run_dir.
 
     ``init``: an exported checkpoint folder whose weights start both the models and their EMA (a
-    fine-tune; ignored when resuming from run_dir's train state)."""
+    fine-tune; ignored when resuming from run_dir's train state). ``model_configs``: per model name, an
+    architecture other than ``MODEL_CONFIGS``' (the exported files record the one trained)."""
     import copy
 
     from tqdm import tqdm
@@ -580,22 +582,37 @@ def train(
     device = torch.device(f"cuda:{int(os.environ.get('LOCAL_RANK', '0'))}" if torch.cuda.is_available() else "cpu")
     torch.manual_seed(cfg.seed)
     schedule = VPSchedule()
-    models = {n: TrajectoryDiT(MODEL_CONFIGS[n]).to(device) for n in model_names}
+    archs = {n: (model_configs or {}).get(n, MODEL_CONFIGS[n]) for n in model_names}
+    models = {n: TrajectoryDiT(archs[n]).to(device) for n in model_names}
     emas = {n: copy.deepcopy(m).eval().requires_grad_(False) for n, m in models.items()}
     opts = {
         n: torch.optim.AdamW(m.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay, betas=(0.9, 0.99))
         for n, m in models.items()
     }
+    from safetensors import SafetensorError
+
     state_path = run_dir / "train_state.safetensors"
     step, elapsed0 = 0, 0.0
     if resume and state_path.exists():
-        step, elapsed0 = load_train_state(state_path, models, emas, opts)
+        try:
+            step, elapsed0 = load_train_state(state_path, models, emas, opts)
+        except (RuntimeError, KeyError, SafetensorError) as err:  # a missing tensor or a shape mismatch
+            raise ConfigError(
+                f"{state_path}: the saved train state does not fit the models to train (another architecture, "
+                f"e.g. --dit-blocks?); resume with the same options or pass --no-resume ({str(err).splitlines()[0]})"
+            ) from None
         print(f"resumed from {state_path} at step {step} ({elapsed0 / 60:.1f} min)", flush=True)
     elif init is not None:
         from .generator import load_model
 
         for n in model_names:
-            start = load_model(Path(init) / f"{n}.safetensors", n).state_dict()
+            start_model = load_model(Path(init) / f"{n}.safetensors", n)
+            if start_model.cfg != archs[n]:
+                raise ConfigError(
+                    f"--init: {Path(init) / f'{n}.safetensors'} has another architecture than the {n} trained "
+                    f"(dit_blocks {start_model.cfg.dit_blocks} vs {archs[n].dit_blocks}, or another field)"
+                )
+            start = start_model.state_dict()
             models[n].load_state_dict(start)
             emas[n].load_state_dict(start)
         print(f"initialised from {init}", flush=True)
@@ -727,6 +744,12 @@ def add_train_args(parser: argparse.ArgumentParser) -> argparse.ArgumentParser:
     parser.add_argument(
         "--init", type=Path, default=None, help="start from this exported checkpoint folder's weights (fine-tune)"
     )
+    parser.add_argument(
+        "--dit-blocks",
+        default=f"{MODEL_CONFIGS['G_shared'].dit_blocks},{MODEL_CONFIGS['G_full'].dit_blocks}",
+        metavar="SHARED,FULL",
+        help="DiT blocks of G_shared and G_full (default %(default)s)",
+    )
     parser.add_argument("--no-resume", action="store_true")
     parser.add_argument("--regenerate", action="store_true", help="rebuild the cached clips (e.g. new families)")
     parser.add_argument("--ckpt-every-min", type=float, default=t.ckpt_every_min)
@@ -754,6 +777,14 @@ def add_train_args(parser: argparse.ArgumentParser) -> argparse.ArgumentParser:
     return parser
 
 
+def parse_dit_blocks(text: str) -> dict[str, ModelConfig]:
+    """``--dit-blocks`` "SHARED,FULL" (e.g. "2,3") -> the two models' architectures."""
+    parts = [p.strip() for p in str(text).split(",")]
+    if len(parts) != 2 or not all(p.isdigit() and 1 <= int(p) <= 12 for p in parts):
+        raise ConfigError(f"--dit-blocks: {text!r} is not two block counts 1-12 as SHARED,FULL (e.g. 2,3)")
+    return {n: replace(MODEL_CONFIGS[n], dit_blocks=int(b)) for n, b in zip(("G_shared", "G_full"), parts, strict=True)}
+
+
 def run_train(args: argparse.Namespace) -> dict:
     if args.threads:
         torch.set_num_threads(args.threads)
@@ -770,6 +801,7 @@ def run_train(args: argparse.Namespace) -> dict:
         raise ConfigError(f"--decision-weight: {args.decision_weight} is negative (a loss weight is 1 + this)")
     if args.decision_weight > 0 and args.target != "mixture":
         raise ConfigError("--decision-weight: needs --target mixture (it weighs where a pair's two outcomes differ)")
+    archs = parse_dit_blocks(args.dit_blocks)
     t0 = time.time()
     data = load_or_generate(spec, args.workers)
     val = load_or_generate(
@@ -810,7 +842,7 @@ def run_train(args: argparse.Namespace) -> dict:
         }
     summary = train(
         data, val, cfg, Path(args.run_dir), Path(args.export) if args.export else None, meta,
-        resume=not args.no_resume, init=args.init,
+        resume=not args.no_resume, init=args.init, model_configs=archs,
     )  # fmt: skip
     print(json.dumps(summary, indent=2), flush=True)
     return summary

@@ -16,7 +16,10 @@ from core.evaluate import _corr_logged, _summarise, markdown
 def _recs():
     # p_true, share, logged outcome (1 = first outcome, None = log not classified)
     rows = [(0.2, 0.0, 0.0), (0.5, 0.9, 1.0), (0.8, 1.0, 1.0), (0.9, 0.7, None)]
-    return [{"p_true": p, "share": s, "classified": 64, "logged_first": lg} for p, s, lg in rows]
+    return [
+        {"seed": 1000000 + i, "p_true": p, "share": s, "classified": 64, "logged_first": lg}
+        for i, (p, s, lg) in enumerate(rows)
+    ]
 
 
 def test_corr_logged_uses_only_classified_logs():
@@ -40,6 +43,9 @@ def test_summary_rows_and_leak_table():
     assert cov["mae"] == pytest.approx((0.2 + 0.4 + 0.2 + 0.2) / 4)
     assert cov["corr"] == pytest.approx(np.corrcoef([0.0, 0.9, 1.0, 0.7], [0.2, 0.5, 0.8, 0.9])[0, 1])
     assert cov["corr_logged"] == pytest.approx(0.9958, abs=1e-4)
+    per_scene = row["mode_coverage_scenes"]["cut_in"]  # one row per scored decision, in evaluation order
+    assert [r["seed"] for r in per_scene] == [1000000, 1000001, 1000002, 1000003]
+    assert per_scene[1] == {"seed": 1000001, "p_true": 0.5, "share": 0.9, "classified": 64, "logged_first": 1.0}
     ref = rep["reference"]
     assert ref["blind_50_50"]["cut_in"]["mae"] == pytest.approx((0.3 + 0.0 + 0.3 + 0.4) / 4)
     assert ref["true_probability"]["cut_in"]["corr_logged"] == pytest.approx(
@@ -49,6 +55,8 @@ def test_summary_rows_and_leak_table():
     rep["logged_future_collision"] = 0.0
     text = markdown(rep)
     assert "leak check" in text and "| true probability | 0.87 |" in text and "| model regular | 1.00 |" in text
+    # calibration by bin of p: [0, 0.3) holds 0.2 -> 0.0; [0.3, 0.7) 0.5 -> 0.9; [0.7, 1] 0.8 -> 1.0, 0.9 -> 0.7
+    assert "| cut_in | -0.200 (n=1) | +0.400 (n=1) | +0.000 (n=2) |" in text
 
 
 def test_unscored_decisions_say_why():

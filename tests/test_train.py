@@ -2,11 +2,14 @@
 
 from __future__ import annotations
 
+import json
+
 import numpy as np
 import pytest
 import torch
 
 from core.diffusion import VPSchedule
+from core.errors import ConfigError
 from core.features import build_training_clip
 from core.generator import CheckpointError, Generator
 from core.model import MODEL_CONFIGS, ModelConfig, TrajectoryDiT
@@ -17,6 +20,7 @@ from core.train import (
     TrainConfig,
     export_checkpoint,
     full_loss,
+    parse_dit_blocks,
     shared_loss,
     train,
 )  # fmt: skip
@@ -94,6 +98,26 @@ def test_train_resumes_and_exports_loadable_checkpoint(tmp_path, one_thread):
     ema = load_file(str(out / "G_full.safetensors"))
     for k, v in gen.full.state_dict().items():
         assert torch.equal(v, ema[k])
+
+
+def test_dit_blocks_option_trains_exports_and_loads_that_architecture(tmp_path, one_thread):
+    archs = parse_dit_blocks("1, 3")
+    assert archs["G_shared"].dit_blocks == 1 and archs["G_full"].dit_blocks == 3
+    assert archs["G_full"].horizon == MODEL_CONFIGS["G_full"].horizon  # only the block count changes
+    for bad in ("3", "2,3,4", "0,2", "a,b", "2,13", ""):
+        with pytest.raises(ConfigError, match="--dit-blocks"):
+            parse_dit_blocks(bad)
+    out = tmp_path / "ckpt"
+    train(_arrays(), None, TrainConfig(steps=1, batch=4, warmup=1), tmp_path / "r", out, {"seed": 0},
+          progress=False, model_configs=archs)  # fmt: skip
+    gen = Generator.load(out)
+    assert len(gen.shared.blocks) == 1 and len(gen.full.blocks) == 3
+    cfg = json.loads((out / "config.json").read_text())
+    assert cfg["models"]["G_shared"]["dit_blocks"] == 1 and cfg["models"]["G_full"]["dit_blocks"] == 3
+    with pytest.raises(ConfigError, match=r"train_state.safetensors: the saved train state does not fit"):
+        train(_arrays(), None, TrainConfig(steps=2, batch=4), tmp_path / "r", None, {}, progress=False)  # 2,2 on 1,3
+    with pytest.raises(ConfigError, match=r"--init: .*G_shared.safetensors.*dit_blocks 1 vs 2"):
+        train(_arrays(), None, TrainConfig(steps=0, batch=4), tmp_path / "r2", None, {}, progress=False, init=out)
 
 
 def test_corrupt_or_mismatched_checkpoint_names_the_file(tmp_path):
