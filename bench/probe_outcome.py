@@ -11,7 +11,10 @@ cache) to predict the probability of the decision's first outcome, with binary c
 * ``redrawn``: an outcome drawn afresh at every visit (what ``train --outcomes both`` sees);
 
 and scored on the last 1/8 of the scenes, which it never saw, as mean |predicted - true probability| and
-Pearson r per family (the model report's mode-coverage figures, here for a direct prediction). The
+Pearson r per family (the model report's mode-coverage figures, here for a direct prediction): on every
+held-out scene, and on those whose deciding agent is generated (what the model report scores; in
+``unprotected_left`` and ``narrow_passing`` it is mostly beyond the feature radius). ``--labels soft``
+fits the soft labels only (~1 min). The
 encoder stays frozen; the probe's two runs share every other choice. 2 threads: ~2 min per label kind
 on 16,000 scenes, after the clips are cached.
 """
@@ -64,8 +67,33 @@ def encode_start_frames(model, data, spec: DataSpec, batch: int = 500):
     return tokens, mask, data["outcome_p"][idx].astype(np.float64)
 
 
-def fit_and_score(tokens, mask, family, label, p, train, steps: int, seed: int = 0, redraw: bool = False):
-    """Per family (MAE, r) of the probe's probability against p on the held-out scenes. label (S,) in [0, 1];
+def deciding_agent_generated(data, idx: np.ndarray, threshold: float = 0.1) -> np.ndarray:
+    """(S,) bool per start clip of "both"-outcome data: does a generated agent other than the ego (slot >= 1)
+    move differently under the two outcomes (rms over the coordinates above ``threshold`` model units at
+    some frame valid in both)? That is the deciding agent within the model's view; where it is beyond
+    the feature radius, p cannot be known from the observation (the model report leaves those out)."""
+    a, b = data["target"][idx][:, 1:], data["target"][idx ^ 1][:, 1:]  # (S, A-1, T, D)
+    both = data["valid"][idx][:, 1:] & data["valid"][idx ^ 1][:, 1:]  # (S, A-1, T)
+    differs = (np.square(a - b).mean(-1) > threshold**2) & both
+    return differs.reshape(len(idx), -1).any(1)
+
+
+def _scores(q, p, family, rows):
+    out = {}
+    for k, name in enumerate(FAMILIES):
+        s = rows & (family == k)
+        if s.sum() < 3:
+            out[name] = (float("nan"), float("nan"), int(s.sum()))
+            continue
+        r = float(np.corrcoef(q[s], p[s])[0, 1]) if q[s].std() > 0 and p[s].std() > 0 else float("nan")
+        out[name] = (float(np.abs(q[s] - p[s]).mean()), r, int(s.sum()))
+    return out
+
+
+def fit_and_score(tokens, mask, family, label, p, train, steps: int, seed: int = 0, redraw: bool = False,
+                  visible: np.ndarray | None = None):  # fmt: skip
+    """Per family (MAE, r, n) of the probe's probability against p on the held-out scenes, and (with
+    ``visible``, (S,) bool) on the held-out scenes whose deciding agent is generated. label (S,) in [0, 1];
     redraw: the label is a probability, and every visit draws a 0 / 1 outcome from it."""
     torch.manual_seed(seed)
     probe = Probe(tokens.shape[-1], len(FAMILIES))
@@ -79,14 +107,12 @@ def fit_and_score(tokens, mask, family, label, p, train, steps: int, seed: int =
         opt.zero_grad()
         loss.backward()
         opt.step()
-    test = torch.from_numpy(np.flatnonzero(~train))
+    test = np.flatnonzero(~train)
     with torch.inference_mode():
         q = torch.sigmoid(probe(tokens[test], mask[test], fam_t[test])).double().numpy()
-    out = {}
-    for k, name in enumerate(FAMILIES):
-        s = family[~train] == k
-        out[name] = (float(np.abs(q[s] - p[~train][s]).mean()), float(np.corrcoef(q[s], p[~train][s])[0, 1]))
-    return out
+    pt, ft = p[test], family[test]
+    every = _scores(q, pt, ft, np.ones(len(test), bool))
+    return every, (None if visible is None else _scores(q, pt, ft, visible[test]))
 
 
 def main():
@@ -97,7 +123,11 @@ def main():
     ap.add_argument("--clips-per-scene", type=int, default=3)
     ap.add_argument("--steps", type=int, default=3000, help="probe optimiser steps (batch 256)")
     ap.add_argument("--threads", type=int, default=2)
+    ap.add_argument("--labels", default="soft,drawn,redrawn", help="label kinds to fit (comma-separated)")
     a = ap.parse_args()
+    kinds = [k.strip() for k in a.labels.split(",") if k.strip()]
+    if not kinds or any(k not in ("soft", "drawn", "redrawn") for k in kinds):
+        sys.exit(f"--labels: {a.labels!r}: expected a comma-separated subset of soft, drawn, redrawn")
     torch.set_num_threads(a.threads)
     spec = DataSpec(num_scenes=a.scenes, clips_per_scene=a.clips_per_scene, outcomes="both")
     data = load_or_generate(spec)
@@ -108,22 +138,31 @@ def main():
     except ValueError as err:  # failed scenes: the clips' families are unknown
         sys.exit(f"{err}; use other --scenes")
     family = np.arange(a.scenes) % len(FAMILIES)  # split_items interleaves the families
+    visible = deciding_agent_generated(data, start_clips(data, spec))
     train = np.arange(a.scenes) < a.scenes - a.scenes // 8
     drawn = (np.random.default_rng(1).random(a.scenes) < p).astype(np.float64)
     print(f"{a.checkpoint} {a.model}: {a.scenes} start frames encoded in {time.perf_counter() - t0:.1f} s; "
           f"probe trained on {int(train.sum())}, scored on {int((~train).sum())}")  # fmt: skip
-    rows = {"constant (the family's mean)": {}}
-    for k, name in enumerate(FAMILIES):
-        s = family[~train] == k
-        rows["constant (the family's mean)"][name] = (float(np.abs(p[~train][s] - p[train][family[train] == k].mean()).mean()), float("nan"))  # fmt: skip
-    for kind, label, redraw in (("soft", p, False), ("drawn", drawn, False), ("redrawn", p, True)):
+    means = np.array([p[train][family[train] == k].mean() for k in range(len(FAMILIES))])
+    const = means[family[~train]]
+    rows = {"constant (the family's mean)": _scores(const, p[~train], family[~train], np.ones((~train).sum(), bool))}
+    seen = {"constant (the family's mean)": _scores(const, p[~train], family[~train], visible[~train])}
+    labels = {"soft": (p, False), "drawn": (drawn, False), "redrawn": (p, True)}
+    for kind in kinds:
         t0 = time.perf_counter()
-        rows[f"probe, {kind} labels"] = fit_and_score(tokens, mask, family, label, p, train, a.steps, redraw=redraw)
+        label, redraw = labels[kind]
+        name = f"probe, {kind} labels"
+        rows[name], seen[name] = fit_and_score(tokens, mask, family, label, p, train, a.steps, redraw=redraw,
+                                               visible=visible)  # fmt: skip
         print(f"  {kind}: {time.perf_counter() - t0:.0f} s")
-    print("\n| row | " + " | ".join(FAMILIES) + " |\n|---|" + "---|" * len(FAMILIES))
-    for row, vals in rows.items():
-        cells = [f"{m:.3f}" + ("" if np.isnan(r) else f" / {r:.2f}") for m, r in (vals[f] for f in FAMILIES)]
-        print(f"| {row} | " + " | ".join(cells) + " |")
+    for title, table in (("every held-out scene", rows), ("held-out scenes whose deciding agent is generated", seen)):
+        print(f"\n{title} (MAE / r, n)\n\n| row | " + " | ".join(FAMILIES) + " |\n|---|" + "---|" * len(FAMILIES))
+        for row, vals in table.items():
+            cells = [
+                "-" if np.isnan(m) else f"{m:.3f}" + ("" if np.isnan(r) else f" / {r:.2f}") + f" (n={n})"
+                for m, r, n in (vals[f] for f in FAMILIES)
+            ]
+            print(f"| {row} | " + " | ".join(cells) + " |")
 
 
 if __name__ == "__main__":
