@@ -484,6 +484,83 @@ def stop_line_features(feats: Features, cfg: FeatureConfig = FeatureConfig(), nu
     return out * found[..., None].to(out.dtype)
 
 
+BOTTLENECK_DIM = 6  # see bottleneck_features
+BOTTLENECK_MARGIN = 0.5  # [m] a stationary object counts when its box comes this close to the ego's width
+BOTTLENECK_RANGE = 80.0  # [m] ... at most this far ahead of the ego's front bumper
+BOTTLENECK_LATERAL = 10.0  # [m] an agent counts as passing it when it lies this close to the agent's heading line
+BOTTLENECK_STATIONARY = 0.5  # [m/s] speed under which an agent is a stationary object
+
+
+def bottleneck_features(feats: Features, cfg: FeatureConfig = FeatureConfig(), num_agents: int | None = None):
+    """Per context agent, its timing against the ego's bottleneck (B, Na, 6): who reaches the first stationary
+    object in the ego's path first, the ego or this agent (a parked car reaching into the ego lane that an
+    oncoming car must pass too; a stopped car ahead). Attention reads positions and speeds of single tokens
+    well, but this is a distance between two other tokens over a speed; computed in torch from the feature
+    tensors, like the other cues.
+
+    The bottleneck is the nearest stationary (speed < ``BOTTLENECK_STATIONARY``) context agent whose box,
+    taken as aligned with the ego, comes within ``BOTTLENECK_MARGIN`` of the ego's width laterally and lies
+    ahead of the ego's front bumper, at most ``BOTTLENECK_RANGE``. For each agent that is ahead of its own
+    front bumper and within ``BOTTLENECK_LATERAL`` of its heading line, moving (the ego always counts):
+
+    0    1 if there is a bottleneck and the agent approaches it this way, else 0 (then 1-5 are 0)
+    1    the agent's time to it: distance from its front bumper to the bottleneck's near end along its
+         heading over its speed (s / 5, clipped to 3; speeds below 0.5 m/s count as 0.5)
+    2    that time minus the ego's (s / 5, clipped to +-3): < 0 when the agent gets there first
+    3    that distance (m / 50)
+    4    the ego's time to it (s / 5, clipped to 3)
+    5    how far the bottleneck's box reaches into the ego's corridor: ego half-width + margin - its lateral
+         gap to the ego's heading line (m, clipped to [0, 3])
+    """
+    na = feats.agents.shape[1] if num_agents is None else num_agents
+    cur = feats.agents[:, :na, -1]  # (B, Na, 7)
+    valid = feats.agents_mask[:, :na]
+    pos = cur[..., 0:2] * cfg.pos_scale  # (B, Na, 2) m
+    c, s = cur[..., 2], cur[..., 3]
+    vel = cur[..., 4:6] * cfg.vel_scale
+    speed = vel.norm(dim=-1)  # (B, Na) m/s
+    v_lon = (vel[..., 0] * c + vel[..., 1] * s).clamp(min=0.0)
+    length = feats.agents_attr[:, :na, 0] * cfg.size_scale  # (B, Na) m
+    width = feats.agents_attr[:, :na, 1] * cfg.size_scale
+    front = torch.cat([length[:, :1] / 2 + _EGO_REAR_AXLE_TO_CENTER, length[:, 1:] / 2], 1)  # row -> front bumper
+
+    # the bottleneck: nearest stationary box ahead of the ego within its corridor
+    d0 = pos - pos[:, :1]  # (B, Na, 2) from the ego's row
+    c0, s0 = c[:, :1], s[:, :1]
+    lon0 = d0[..., 0] * c0 + d0[..., 1] * s0 - front[:, :1] - length / 2  # ego front bumper -> box near end
+    lat0 = -d0[..., 0] * s0 + d0[..., 1] * c0
+    reach = width[:, :1] / 2 + BOTTLENECK_MARGIN - (lat0.abs() - width / 2)  # > 0: it intrudes on the corridor
+    is_box = valid & (torch.arange(na, device=pos.device) > 0)[None] & (speed < BOTTLENECK_STATIONARY)
+    ok = is_box & (reach > 0) & (lon0 > 0) & (lon0 <= BOTTLENECK_RANGE)  # (B, Na)
+    dist0, j = torch.where(ok, lon0, torch.full_like(lon0, 1e6)).min(-1)  # (B,) m, its slot
+    has = dist0 < 1e5  # (B,)
+    pj = pos.gather(1, j[:, None, None].expand(-1, 1, 2))  # (B, 1, 2)
+    lj = length.gather(1, j[:, None])  # (B, 1)
+    reach_j = reach.gather(1, j[:, None])[:, 0]  # (B,)
+
+    # every agent's approach to it
+    d = pj - pos  # (B, Na, 2)
+    lon = d[..., 0] * c + d[..., 1] * s - front - lj / 2  # agent front bumper -> bottleneck near end
+    lat = -d[..., 0] * s + d[..., 1] * c
+    t = lon / v_lon.clamp(min=0.5)  # (B, Na) s
+    t_ego = t[:, :1]
+    found = valid & has[:, None] & (lon > 0) & (lat.abs() <= BOTTLENECK_LATERAL)
+    slot = torch.arange(na, device=pos.device)[None]
+    found = found & (slot != j[:, None]) & ((slot == 0) | (v_lon >= BOTTLENECK_STATIONARY))  # movers, and the ego
+    out = torch.stack(
+        [
+            torch.ones_like(t),
+            (t / 5.0).clamp(max=3.0),
+            ((t - t_ego) / 5.0).clamp(-3.0, 3.0),
+            lon.clamp(min=0.0) / 50.0,
+            (t_ego / 5.0).clamp(max=3.0).expand_as(t),
+            reach_j.clamp(0.0, 3.0)[:, None].expand_as(t),
+        ],
+        -1,
+    )  # (B, Na, 6)
+    return out * found[..., None].to(out.dtype)
+
+
 # ----------------------------------------------------------------------------- model units <-> world
 
 

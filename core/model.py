@@ -20,6 +20,7 @@ from .diffusion import VPSchedule
 from .features import (
     AGENT_ATTR_DIM,
     AGENT_FRAME_DIM,
+    BOTTLENECK_DIM,
     DERIVED_AGENT_DIM,
     LANE_ATTR_DIM,
     LANE_POINT_DIM,
@@ -27,6 +28,7 @@ from .features import (
     STOP_LINE_DIM,
     FeatureConfig,
     Features,
+    bottleneck_features,
     derived_agent_features,
     stop_line_features,
 )
@@ -43,6 +45,8 @@ class ModelConfig:
     mlp_ratio: float = 2.0
     derived_agent_features: bool = True  # append features.derived_agent_features to each agent token
     stop_line_features: bool = True  # append features.stop_line_features to each agent token
+    # append features.bottleneck_features (off in every shipped generator so far; train --bottleneck-features)
+    bottleneck_features: bool = False
     features: FeatureConfig = FeatureConfig()
 
 
@@ -150,8 +154,10 @@ class ContextEncoder(nn.Module):
         f, d = cfg.features, cfg.d_model
         self.derived = cfg.derived_agent_features
         self.stop_lines = cfg.stop_line_features
+        self.bottleneck = cfg.bottleneck_features
         d_agent = f.history_frames * AGENT_FRAME_DIM + AGENT_ATTR_DIM
         d_agent += (DERIVED_AGENT_DIM if self.derived else 0) + (STOP_LINE_DIM if self.stop_lines else 0)
+        d_agent += BOTTLENECK_DIM if self.bottleneck else 0
         self.agent_in = Mlp(d_agent, d, d)
         self.lane_in = Mlp(f.lane_points * LANE_POINT_DIM + LANE_ATTR_DIM, d, d)
         self.route_in = Mlp(f.route_points * ROUTE_POINT_DIM, d, d)
@@ -171,7 +177,9 @@ class ContextEncoder(nn.Module):
             a.append(derived_agent_features(feats, self.cfg_features, na))  # (B, Na, 9)
         if self.stop_lines:
             a.append(stop_line_features(feats, self.cfg_features, na))  # (B, Na, 7)
-        a = torch.cat(a, -1)  # (B, Na, H*7 + 7 [+ 9] [+ 7])
+        if self.bottleneck:
+            a.append(bottleneck_features(feats, self.cfg_features, na))  # (B, Na, 6)
+        a = torch.cat(a, -1)  # (B, Na, H*7 + 7 [+ 9] [+ 7] [+ 6])
         la = torch.cat([feats.lanes[:, :nl].flatten(2), feats.lanes_attr[:, :nl]], -1)  # (B, L, P*6 + 9)
         ro = feats.route.flatten(2)  # (B, R, P*4)
         x = torch.cat(

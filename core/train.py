@@ -750,6 +750,11 @@ def add_train_args(parser: argparse.ArgumentParser) -> argparse.ArgumentParser:
         metavar="SHARED,FULL",
         help="DiT blocks of G_shared and G_full (default %(default)s)",
     )
+    parser.add_argument(
+        "--bottleneck-features",
+        action="store_true",
+        help="append features.bottleneck_features to both models' agent tokens (untried in a shipped generator)",
+    )
     parser.add_argument("--no-resume", action="store_true")
     parser.add_argument("--regenerate", action="store_true", help="rebuild the cached clips (e.g. new families)")
     parser.add_argument("--ckpt-every-min", type=float, default=t.ckpt_every_min)
@@ -802,6 +807,8 @@ def run_train(args: argparse.Namespace) -> dict:
     if args.decision_weight > 0 and args.target != "mixture":
         raise ConfigError("--decision-weight: needs --target mixture (it weighs where a pair's two outcomes differ)")
     archs = parse_dit_blocks(args.dit_blocks)
+    if args.bottleneck_features:
+        archs = {n: replace(c, bottleneck_features=True) for n, c in archs.items()}
     t0 = time.time()
     data = load_or_generate(spec, args.workers)
     val = load_or_generate(

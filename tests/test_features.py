@@ -9,6 +9,7 @@ import torch
 from core.datatypes import Agent, AgentType, EgoSpec, Lane, LightState, MapData, Scene, Track
 from core.features import (
     FeatureConfig,
+    bottleneck_features,
     build_features,
     build_training_clip,
     derived_agent_features,
@@ -229,6 +230,74 @@ def test_stop_line_features_give_the_signalised_familys_decision_cue():
         lead = f.gen_ids[0].index(dec["agent_id"])
         t = stop_line_features(f)[0, lead, 2].item() * 5.0
         assert t == pytest.approx(dec["features"]["lead_time_to_line_s"], abs=0.01)
+
+
+def _bottleneck_scene(ego_speed: float = 10.0) -> Scene:
+    """A two-way street (l0 along +x at y = 0, l1 the other way at y = 3.4). At t = 0 (frame 20) the ego's
+    centre is at x = -10; p1 is parked at x = 30 reaching into the ego lane (centre y = -1.6, 4 x 1.8 m);
+    p2, nearer, is parked properly (y = -3.6); p3 stands behind the ego; a1 comes the other way at 8 m/s
+    from x = 70; a2 drives 16.6 m to the side of p1; a3, beyond p1, drives away from it."""
+    from tests.scene_builders import const_track
+
+    lanes = {"l0": _lane("l0", 0.0), "l1": _lane("l1", 3.4, 200.0, -100.0)}
+    frames = 40
+    ego = Agent("ego", AgentType.VEHICLE, 4.8, 2.0, const_track(-10.0 - 2.0 * ego_speed, 0.0, ego_speed, frames))
+    agents = (
+        Agent("p1", AgentType.VEHICLE, 4.0, 1.8, const_track(30.0, -1.6, 0.0, frames)),
+        Agent("p2", AgentType.VEHICLE, 4.0, 1.8, const_track(15.0, -3.6, 0.0, frames)),
+        Agent("p3", AgentType.VEHICLE, 4.0, 1.8, const_track(-30.0, 0.0, 0.0, frames)),
+        Agent("a1", AgentType.VEHICLE, 4.8, 2.0, const_track(86.0, 3.4, 8.0, frames, heading=np.pi)),
+        Agent("a2", AgentType.VEHICLE, 4.8, 2.0, const_track(60.0, 15.0, 5.0, frames, heading=np.pi)),
+        Agent("a3", AgentType.VEHICLE, 4.8, 2.0, const_track(40.0, 3.4, 5.0, frames)),  # x = 50 at t = 0
+    )
+    return Scene(name="bottleneck", dt=0.1, start_frame=20, map=MapData(lanes=lanes), route=("l0",), ego=ego,
+                 agents=agents)  # fmt: skip
+
+
+def test_bottleneck_features_hand_computed():
+    f = build_features(observation_from_log(_bottleneck_scene(), 20))
+    d = bottleneck_features(f)[0]  # (Na, 6)
+    ids = f.gen_ids[0]
+    spec = EgoSpec()
+    # the bottleneck is p1 (p2 is nearer but 2.7 m from the ego's heading line, beyond its half-width + 0.5;
+    # p3 is behind): from the ego's front bumper at -10 + 5.176 / 2 to p1's near end at 28: 35.588 m, 3.5588 s
+    d_ego = 28.0 - (-10.0 + spec.length / 2)
+    t_ego = d_ego / 10.0
+    reach = spec.width / 2 + 0.5 - (1.6 - 0.9)
+    assert d[0].tolist() == pytest.approx([1.0, t_ego / 5, 0.0, d_ego / 50, t_ego / 5, reach], abs=2e-4)
+    # a1: front bumper at 70 - 2.4 = 67.6 heading -x, p1's near end (for it) at 32: 35.6 m at 8 m/s
+    i1 = ids.index("a1")
+    assert d[i1].tolist() == pytest.approx([1.0, 4.45 / 5, (4.45 - t_ego) / 5, 35.6 / 50, t_ego / 5, reach], abs=2e-4)
+    for other in ("p1", "p2", "p3", "a2", "a3"):  # the bottleneck itself, stationary, off to the side, away
+        assert (d[ids.index(other)] == 0).all(), other
+    assert (d[~f.agents_mask[0]] == 0).all()
+
+
+def test_bottleneck_features_without_a_bottleneck_are_zero():
+    scene = _bottleneck_scene()
+    scene = Scene(**{**scene.__dict__, "agents": tuple(a for a in scene.agents if a.id != "p1")})
+    assert (bottleneck_features(build_features(observation_from_log(scene, 20))) == 0).all()  # p2 is off the path
+
+
+def test_bottleneck_features_give_the_narrow_passing_familys_decision_cues():
+    """narrow_passing's p(yield) turns on the oncoming car's and the ego's times to the parked car: the cue
+    reads both back where the oncoming car is observed (the report's scored scenes)."""
+    from core.families import generate_scene
+
+    checked = 0
+    for seed in range(1000000, 1000100):
+        scene = generate_scene("narrow_passing", seed)
+        dec = scene.metadata["decisions"][0]
+        f = build_features(observation_from_log(scene, scene.start_frame))
+        if dec["agent_id"] not in f.gen_ids[0]:
+            continue  # beyond the feature radius
+        d = bottleneck_features(f)[0]
+        k = f.gen_ids[0].index(dec["agent_id"])
+        assert d[k, 0].item() == 1.0
+        assert d[k, 1].item() * 5 == pytest.approx(dec["features"]["oncoming_time_s"], abs=0.06)
+        assert d[0, 4].item() * 5 == pytest.approx(dec["features"]["ego_time_s"], abs=0.02)
+        checked += 1
+    assert checked >= 8
 
 
 @pytest.mark.parametrize("k", [1.0, 4.0])

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import json
 
 import numpy as np
@@ -107,11 +108,15 @@ def test_dit_blocks_option_trains_exports_and_loads_that_architecture(tmp_path, 
     for bad in ("3", "2,3,4", "0,2", "a,b", "2,13", ""):
         with pytest.raises(ConfigError, match="--dit-blocks"):
             parse_dit_blocks(bad)
+    archs["G_full"] = dataclasses.replace(archs["G_full"], bottleneck_features=True)  # and an optional input
     out = tmp_path / "ckpt"
     train(_arrays(), None, TrainConfig(steps=1, batch=4, warmup=1), tmp_path / "r", out, {"seed": 0},
           progress=False, model_configs=archs)  # fmt: skip
     gen = Generator.load(out)
     assert len(gen.shared.blocks) == 1 and len(gen.full.blocks) == 3
+    assert gen.full.cfg.bottleneck_features and not gen.shared.cfg.bottleneck_features
+    d_in = gen.full.encoder.agent_in.fc1.in_features - gen.shared.encoder.agent_in.fc1.in_features
+    assert d_in == 6  # BOTTLENECK_DIM more inputs per agent token
     cfg = json.loads((out / "config.json").read_text())
     assert cfg["models"]["G_shared"]["dit_blocks"] == 1 and cfg["models"]["G_full"]["dit_blocks"] == 3
     with pytest.raises(ConfigError, match=r"train_state.safetensors: the saved train state does not fit"):
