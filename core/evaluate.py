@@ -357,9 +357,11 @@ def _calibration_lines(report: dict) -> list[str]:
         cells = []
         for i, (lo, hi) in enumerate(zip(edges, edges[1:])):
             m = (p >= lo) & ((p <= hi) if i == len(edges) - 2 else (p < hi))
-            cells.append(
-                f"{round(float(d[m].mean()), 3) + 0.0:+.3f} (n={int(m.sum())})" if m.any() else "-"
-            )  # no -0.000
+            if not m.any():
+                cells.append("-")
+                continue
+            mean = round(float(d[m].mean()), 3) + 0.0  # + 0.0 turns -0.0 into 0.0 (no "-0.000")
+            cells.append(f"{mean:+.3f} (n={int(m.sum())})")
         lines.append(f"| {fam} | " + " | ".join(cells) + " |")
     return lines
 
