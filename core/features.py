@@ -19,6 +19,7 @@ per-element affine map given the current state (conditioning is unaffected by it
 from __future__ import annotations
 
 from dataclasses import dataclass, fields
+from typing import NamedTuple
 
 import numpy as np
 import torch
@@ -421,6 +422,39 @@ STOP_LINE_RANGE = 80.0  # [m] ... and at most this far ahead of its front bumper
 _EGO_REAR_AXLE_TO_CENTER = EgoSpec().rear_axle_to_center  # [m] the ego's feature row is its rear axle
 
 
+class _AgentsNow(NamedTuple):
+    """The context agents' state at t = 0 in metres and m/s, ego frame (each (B, Na), pos (B, Na, 2))."""
+
+    valid: torch.Tensor
+    pos: torch.Tensor
+    c: torch.Tensor  # heading cos
+    s: torch.Tensor  # heading sin
+    speed: torch.Tensor
+    v_lon: torch.Tensor  # speed along the heading, >= 0
+    length: torch.Tensor
+    width: torch.Tensor
+    front: torch.Tensor  # feature row -> front bumper along the heading (the ego's row is its rear axle)
+
+
+def _agents_now(feats: Features, cfg: FeatureConfig, na: int) -> _AgentsNow:
+    cur = feats.agents[:, :na, -1]  # (B, Na, 7)
+    c, s = cur[..., 2], cur[..., 3]
+    vel = cur[..., 4:6] * cfg.vel_scale
+    length = feats.agents_attr[:, :na, 0] * cfg.size_scale
+    half = length / 2
+    return _AgentsNow(
+        valid=feats.agents_mask[:, :na],
+        pos=cur[..., 0:2] * cfg.pos_scale,
+        c=c,
+        s=s,
+        speed=vel.norm(dim=-1),
+        v_lon=(vel[..., 0] * c + vel[..., 1] * s).clamp(min=0.0),
+        length=length,
+        width=feats.agents_attr[:, :na, 1] * cfg.size_scale,
+        front=torch.cat([half[:, :1] + _EGO_REAR_AXLE_TO_CENTER, half[:, 1:]], 1),
+    )
+
+
 def stop_line_features(feats: Features, cfg: FeatureConfig = FeatureConfig(), num_agents: int | None = None):
     """Per context agent, its next signalised stop line ahead (B, Na, 7): the cue a yellow light's stop-or-go
     choice turns on, which attention over 2.5 m-spaced lane points reads only coarsely.
@@ -439,14 +473,8 @@ def stop_line_features(feats: Features, cfg: FeatureConfig = FeatureConfig(), nu
     4-6  that lane's light: green, yellow, red (all 0 for unknown)
     """
     na = feats.agents.shape[1] if num_agents is None else num_agents
-    cur = feats.agents[:, :na, -1]  # (B, Na, 7)
-    valid = feats.agents_mask[:, :na]
-    pos = cur[..., 0:2] * cfg.pos_scale  # (B, Na, 2) m
-    c, s = cur[..., 2], cur[..., 3]
-    vel = cur[..., 4:6] * cfg.vel_scale
-    v_lon = (vel[..., 0] * c + vel[..., 1] * s).clamp(min=0.0)  # (B, Na) m/s
-    half = feats.agents_attr[:, :na, 0] * cfg.size_scale / 2  # (B, Na) box centre -> front bumper, m
-    half = torch.cat([half[:, :1] + _EGO_REAR_AXLE_TO_CENTER, half[:, 1:]], 1)  # slot 0: the rear axle
+    now = _agents_now(feats, cfg, na)
+    valid, pos, c, s, v_lon, half = now.valid, now.pos, now.c, now.s, now.v_lon, now.front
 
     lanes, attr = feats.lanes, feats.lanes_attr  # (B, L, P, 6), (B, L, 9)
     B, L, P, _ = lanes.shape
@@ -513,16 +541,8 @@ def bottleneck_features(feats: Features, cfg: FeatureConfig = FeatureConfig(), n
          gap to the ego's heading line (m, clipped to [0, 3])
     """
     na = feats.agents.shape[1] if num_agents is None else num_agents
-    cur = feats.agents[:, :na, -1]  # (B, Na, 7)
-    valid = feats.agents_mask[:, :na]
-    pos = cur[..., 0:2] * cfg.pos_scale  # (B, Na, 2) m
-    c, s = cur[..., 2], cur[..., 3]
-    vel = cur[..., 4:6] * cfg.vel_scale
-    speed = vel.norm(dim=-1)  # (B, Na) m/s
-    v_lon = (vel[..., 0] * c + vel[..., 1] * s).clamp(min=0.0)
-    length = feats.agents_attr[:, :na, 0] * cfg.size_scale  # (B, Na) m
-    width = feats.agents_attr[:, :na, 1] * cfg.size_scale
-    front = torch.cat([length[:, :1] / 2 + _EGO_REAR_AXLE_TO_CENTER, length[:, 1:] / 2], 1)  # row -> front bumper
+    valid, pos, c, s, speed, v_lon, length, width, front = _agents_now(feats, cfg, na)
+    slot = torch.arange(na, device=pos.device)[None]  # (1, Na)
 
     # the bottleneck: nearest stationary box ahead of the ego within its corridor
     d0 = pos - pos[:, :1]  # (B, Na, 2) from the ego's row
@@ -530,7 +550,7 @@ def bottleneck_features(feats: Features, cfg: FeatureConfig = FeatureConfig(), n
     lon0 = d0[..., 0] * c0 + d0[..., 1] * s0 - front[:, :1] - length / 2  # ego front bumper -> box near end
     lat0 = -d0[..., 0] * s0 + d0[..., 1] * c0
     reach = width[:, :1] / 2 + BOTTLENECK_MARGIN - (lat0.abs() - width / 2)  # > 0: it intrudes on the corridor
-    is_box = valid & (torch.arange(na, device=pos.device) > 0)[None] & (speed < BOTTLENECK_STATIONARY)
+    is_box = valid & (slot > 0) & (speed < BOTTLENECK_STATIONARY)
     ok = is_box & (reach > 0) & (lon0 > 0) & (lon0 <= BOTTLENECK_RANGE)  # (B, Na)
     dist0, j = torch.where(ok, lon0, torch.full_like(lon0, 1e6)).min(-1)  # (B,) m, its slot
     has = dist0 < 1e5  # (B,)
@@ -545,7 +565,6 @@ def bottleneck_features(feats: Features, cfg: FeatureConfig = FeatureConfig(), n
     t = lon / v_lon.clamp(min=0.5)  # (B, Na) s
     t_ego = t[:, :1]
     found = valid & has[:, None] & (lon > 0) & (lat.abs() <= BOTTLENECK_LATERAL)
-    slot = torch.arange(na, device=pos.device)[None]
     found = found & (slot != j[:, None]) & ((slot == 0) | (v_lon >= BOTTLENECK_STATIONARY))  # movers, and the ego
     out = torch.stack(
         [
