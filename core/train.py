@@ -31,6 +31,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from .augment import PerturbConfig, perturb_ego
 from .diffusion import VPSchedule, add_noise, sample_times, x0_loss
 from .errors import ConfigError
 from .families.common import GENERATOR_VERSION
@@ -124,6 +125,9 @@ class TrainConfig:
     # loss's minimiser, E[x0 | x_h, obs], stays the same; only the share of the loss that says p grows
     decision_weight: float = 0.0
     decision_threshold: float = 0.1  # [model units] rms difference of a frame that counts as "differs"
+    # share of each batch's clips whose ego is moved off its logged path and shown the way back
+    # (``core.augment.perturb_ego``, closed-loop recovery); 0 = off (every shipped generator so far)
+    ego_perturb: float = 0.0
     ckpt_every_min: float = 4.0  # [min]
     log_every: int = 50  # [steps]
     seed: int = 0
@@ -659,6 +663,14 @@ def train(
         idx = draw_clips(data, rng, cfg.batch // world)
         feats, tgt, val_mask = batch_from_arrays(data, idx, device)
         other = None if same_obs is None else other_outcome(data, idx, same_obs, device)
+        if cfg.ego_perturb > 0:
+            aug_gen = torch.Generator().manual_seed(cfg.seed * 1000 + rank * 17 + step + 7919)
+            feats, tgt, other_tgt, _ = perturb_ego(
+                feats, tgt, val_mask, None if other is None else other.target, None if other is None else other.valid,
+                aug_gen, PerturbConfig(prob=cfg.ego_perturb),
+            )  # fmt: skip
+            if other is not None:
+                other = replace(other, target=other_tgt)
         losses = {}
         for n, objective in objectives.items():
             for g in opts[n].param_groups:
@@ -703,7 +715,7 @@ def train(
 # ----------------------------------------------------------------------------- CLI
 
 
-LOSS_OPTIONS = {  # the loss terms' and weights' TrainConfig fields -> their option's type / choices and help
+LOSS_OPTIONS = {  # TrainConfig fields of the loss and the batches -> their option's type / choices and help
     "collision_weight": dict(type=float, help="weight of the ego-agent overlap penalty on the predicted x0 (0 = off)"),
     "collision_moves": dict(
         choices=("ego", "both"),
@@ -719,6 +731,11 @@ LOSS_OPTIONS = {  # the loss terms' and weights' TrainConfig fields -> their opt
         type=float,
         help="x0 loss weight 1 + this where the two outcomes of a clip's decision differ (needs --target "
         "mixture; 0 = off)",
+    ),
+    "ego_perturb": dict(
+        type=float,
+        help="share of clips whose ego is moved up to 1 m / 0.08 rad off its logged path, its future rejoining "
+        "it over 2-4 s (core.augment; 0 = off)",
     ),
 }
 
@@ -804,6 +821,8 @@ def run_train(args: argparse.Namespace) -> dict:
         raise ConfigError("--target: 'mixture' needs --outcomes both (the clips of both outcomes of each decision)")
     if args.decision_weight < 0:
         raise ConfigError(f"--decision-weight: {args.decision_weight} is negative (a loss weight is 1 + this)")
+    if not 0.0 <= args.ego_perturb <= 1.0:
+        raise ConfigError(f"--ego-perturb: {args.ego_perturb} is not a share in [0, 1]")
     if args.decision_weight > 0 and args.target != "mixture":
         raise ConfigError("--decision-weight: needs --target mixture (it weighs where a pair's two outcomes differ)")
     archs = parse_dit_blocks(args.dit_blocks)

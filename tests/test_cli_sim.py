@@ -59,6 +59,7 @@ def test_simulate_json_schema():
         (["train", "--target", "mixture", "--scenes", "2"], "--target: 'mixture' needs --outcomes both"),
         (["train", "--decision-weight", "-1", "--scenes", "2"], "--decision-weight: -1.0 is negative"),
         (["train", "--decision-weight", "2", "--scenes", "2"], "--decision-weight: needs --target mixture"),
+        (["train", "--ego-perturb", "1.5", "--scenes", "2"], "--ego-perturb: 1.5 is not a share in [0, 1]"),
         (
             ["evaluate-model", "--checkpoint", "nowhere", "--scenes", "2"],
             "G_shared.safetensors: checkpoint file not found",

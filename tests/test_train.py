@@ -125,6 +125,30 @@ def test_dit_blocks_option_trains_exports_and_loads_that_architecture(tmp_path, 
         train(_arrays(), None, TrainConfig(steps=0, batch=4), tmp_path / "r2", None, {}, progress=False, init=out)
 
 
+def test_ego_perturb_moves_the_batches_egos_in_training(tmp_path, one_thread, monkeypatch):
+    """``TrainConfig.ego_perturb`` routes every batch through ``perturb_ego`` with that share, and the
+    perturbed batch is what the losses see."""
+    import core.train as train_mod
+
+    seen = []
+    real = train_mod.perturb_ego
+
+    def spy(feats, tgt, valid, other_t, other_v, gen, pcfg):
+        out = real(feats, tgt, valid, other_t, other_v, gen, pcfg)
+        seen.append((pcfg.prob, int(out[3].sum()), float((out[1] - tgt).abs().max())))
+        return out
+
+    monkeypatch.setattr(train_mod, "perturb_ego", spy)
+    data = _arrays()
+    s = train(data, None, TrainConfig(steps=3, batch=4, ego_perturb=1.0), tmp_path / "r", None, {}, progress=False)
+    assert s["steps"] == 3 and all(np.isfinite(v) for v in s["loss"].values())
+    assert len(seen) == 3 and all(p == 1.0 for p, _, _ in seen)
+    assert sum(n for _, n, _ in seen) > 0 and max(d for _, _, d in seen) > 0  # some egos moved, their targets too
+    seen.clear()
+    train(data, None, TrainConfig(steps=2, batch=4), tmp_path / "r0", None, {}, progress=False)
+    assert not seen  # off by default
+
+
 def test_corrupt_or_mismatched_checkpoint_names_the_file(tmp_path):
     models = {n: TrajectoryDiT(MODEL_CONFIGS[n]) for n in ("G_shared", "G_full")}
     export_checkpoint(tmp_path, models, {})
