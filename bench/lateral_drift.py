@@ -115,6 +115,9 @@ def main(argv: list[str] | None = None) -> int:
     import torch
 
     torch.set_num_threads(args.threads)
+    for ck in args.checkpoints.split(","):
+        if ck != "shipped" and not (Path(ck) / "G_full.safetensors").is_file():
+            ap.error(f"--checkpoints: {ck} has no G_full.safetensors (give checkpoint folders, or 'shipped')")
     items = [seed for family, seed in split_items("val") if family == args.family][: args.per_family]
     at = int(round(args.at * 10))
     for ck in args.checkpoints.split(","):

@@ -3,14 +3,16 @@ the way back.
 
 Why: in closed loop the ego's history is the tracker's, not the log's. A generator trained only on logged
 egos has never seen an ego a little off its lane's centre, and extrapolates such a drift instead of
-correcting it (``bench/lateral_drift.py``: the sixth generator's single-stage ego ends 0.7 m right of the
-logged path on average in ``cut_in`` and ``lead_brake``, and leaves the road in most of them). The
+correcting it (``bench/lateral_drift.py``: in closed loop the sixth generator's ego samples sit 0.7 m
+right of the logged path at 4 s on average in ``cut_in`` and ``lead_brake``, and the single-stage
+baseline leaves the road in most of those scenes). The
 remedy is the one of nuPlan's kinematic augmentor and Diffusion Planner's state perturbation, done here
 on the cached feature tensors (so the stored clips are unchanged) with a lateral offset ``e(s)`` along
 the logged ego path's arc length ``s``:
 
-* history: ``e`` rises from 0 at the first history frame to ``e0`` now, with slope ``de/ds = tan(psi0)``
-  now and 0 at the start (a cubic Hermite in s) - the drift of a closed-loop ego;
+* history: ``e`` goes from ``e_start = hold * e0`` (hold ~ U(0, 1)) at the first history frame to ``e0``
+  now, with slope ``de/ds = tan(psi0)`` now and 0 at the start (a cubic Hermite in s) - the drift of a
+  closed-loop ego, or (hold near 1) an ego that has been off the centre for a while;
 * future: ``e`` falls from ``e0`` (slope ``tan(psi0)``) back to 0 (slope 0) over a recovery distance of 2-4
   s at the current speed, and is 0 after it - the logged future, rejoined;
 * every pose moves by ``e`` along its logged normal, its heading turns by ``atan(de/ds)`` and its
@@ -35,10 +37,11 @@ from .features import FeatureConfig, Features, to_ego_frame
 @dataclass(frozen=True)
 class PerturbConfig:
     prob: float = 0.5  # share of a batch's clips perturbed
-    lateral_m: float = 1.0  # e0 ~ U(-lateral_m, lateral_m) [m], left positive
+    lateral_m: float = 1.5  # e0 ~ U(-lateral_m, lateral_m) [m], left positive
     heading_rad: float = 0.08  # psi0 ~ U(-heading_rad, heading_rad) against the logged path
     recover_s: tuple[float, float] = (2.0, 4.0)  # [s] recovery, times the current speed ...
     recover_min_m: float = 8.0  # ... but at least this many metres
+    hold: tuple[float, float] = (0.0, 1.0)  # e_start / e0 at the first history frame
     min_speed: float = 2.0  # [m/s]
     min_history_m: float = 4.0  # [m]
 
@@ -118,10 +121,11 @@ def perturb_ego(
     e0: torch.Tensor | None = None,
     psi0: torch.Tensor | None = None,
     recover_m: torch.Tensor | None = None,
+    e_start: torch.Tensor | None = None,
 ):
     """Perturb each clip's ego as the module says. target / other_target (B, A, T, 4) model units, valid /
-    other_valid (B, A, T). ``e0``, ``psi0``, ``recover_m`` (B,) fix the draw (tests); rows with e0 = psi0 = 0 are
-    unchanged. Returns (features, target, other_target, applied (B,) bool)."""
+    other_valid (B, A, T). ``e0``, ``psi0``, ``recover_m`` and optionally ``e_start`` (B,; default 0) fix the draw
+    (tests); rows with e0 = psi0 = 0 are unchanged. Returns (features, target, other_target, applied (B,) bool)."""
     B, dev = target.shape[0], target.device
     ps, vs = cfg.pos_scale, cfg.vel_scale
     hist = feats.agents[:, 0].double()  # (B, H, 7) ego rear axle
@@ -139,20 +143,25 @@ def perturb_ego(
         e0 = uniform(-pcfg.lateral_m, pcfg.lateral_m)
         psi0 = uniform(-pcfg.heading_rad, pcfg.heading_rad)
         recover_m = (speed_now * uniform(*pcfg.recover_s)).clamp(min=pcfg.recover_min_m)
+        e_start = e0 * uniform(*pcfg.hold)
         chosen = torch.rand(B, generator=gen).to(dev) < pcfg.prob
     else:
-        e0, psi0, recover_m = (torch.as_tensor(v, dtype=torch.float64, device=dev) for v in (e0, psi0, recover_m))
+        e_start = torch.zeros(B) if e_start is None else e_start
+        e0, psi0, recover_m, e_start = (
+            torch.as_tensor(v, dtype=torch.float64, device=dev) for v in (e0, psi0, recover_m, e_start)
+        )
         chosen = torch.ones(B, dtype=torch.bool, device=dev)
     applied = chosen & (speed_now >= pcfg.min_speed) & (hist_len >= pcfg.min_history_m) & h_ok.all(-1)
     applied = applied & ((e0 != 0) | (psi0 != 0))
     e0 = torch.where(applied, e0, torch.zeros_like(e0))
+    e_start = torch.where(applied, e_start, torch.zeros_like(e_start))
     m0 = torch.where(applied, torch.tan(psi0), torch.zeros_like(psi0))
     if not bool(applied.any()):
         return feats, target, other_target, applied
 
-    # history: from the logged path at its first frame to (e0, m0) now
+    # history: from (e_start, slope 0) at its first frame to (e0, m0) now
     u = ((s_hist - s_hist[:, :1]) / hist_len.clamp(min=1e-6)[:, None]).clamp(0, 1)
-    e_h, de_h = _hermite(u, 0.0, 0.0, e0[:, None], m0[:, None], hist_len.clamp(min=1e-6)[:, None])
+    e_h, de_h = _hermite(u, e_start[:, None], 0.0, e0[:, None], m0[:, None], hist_len.clamp(min=1e-6)[:, None])
     new_xy, new_head, n = _offset_poses(h_xy, h_head, e_h, de_h)
     speed_h = (h_vel * torch.stack([torch.cos(h_head), torch.sin(h_head)], -1)).sum(-1)
     new_vel = h_vel + (speed_h * de_h)[..., None] * n

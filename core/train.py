@@ -734,7 +734,7 @@ LOSS_OPTIONS = {  # TrainConfig fields of the loss and the batches -> their opti
     ),
     "ego_perturb": dict(
         type=float,
-        help="share of clips whose ego is moved up to 1 m / 0.08 rad off its logged path, its future rejoining "
+        help="share of clips whose ego is moved up to 1.5 m / 0.08 rad off its logged path, its future rejoining "
         "it over 2-4 s (core.augment; 0 = off)",
     ),
 }

@@ -104,6 +104,16 @@ def test_perturbed_ego_starts_off_the_path_and_rejoins_it(clip):
     assert np.abs(h_xy[0] - h_old[0]).max() < 1e-4
     assert np.linalg.norm(h_xy[-1] - h_old[-1]) == pytest.approx(e0, abs=1e-4)
 
+    # an ego that has been off the centre for a while: the history starts at e_start
+    held, _, _, _ = perturb_ego(
+        feats, target, valid, None, None, torch.Generator(), e0=[e0, e0], psi0=[0.0, 0.0], recover_m=[rec, rec],
+        e_start=[e0, 0.3],
+    )  # fmt: skip
+    h_held = held.agents[:, 0, :, :2].double().numpy() * CFG.pos_scale
+    first = [_to_old(h_held[i], 0.0, e0, 0.0)[0][0] for i in range(2)]
+    assert np.linalg.norm(first[0] - h_old[0]) == pytest.approx(e0, abs=1e-3)
+    assert np.linalg.norm(first[1] - h_old[0]) == pytest.approx(0.3, abs=1e-3)
+
     # the second row mirrors the first
     new2 = to_ego_frame(t2.double(), out)[1, 0].numpy()
     xy2, _ = _to_old(new2[:, :2], new2[:, 2], -e0, -psi0)
