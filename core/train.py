@@ -854,6 +854,7 @@ def run_train(args: argparse.Namespace) -> dict:
         "num_failed_scenes": int(data["num_failed"][0]) if "num_failed" in data else 0,
         "data_gen_min": round(data_min, 2),
         "train": asdict(cfg),
+        "ego_perturb": asdict(PerturbConfig(prob=cfg.ego_perturb)) if cfg.ego_perturb > 0 else None,
         "features": asdict(FeatureConfig()),
         "git_commit": _git_commit(),
         "generator_version": GENERATOR_VERSION,  # the procedural families that made the clips
