@@ -26,18 +26,15 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from core.augment import perturb_ego
 from core.families import generate_scene
-from core.features import Features, build_training_clip, collate, to_ego_frame
+from core.features import FeatureConfig, Features, build_training_clip, collate, to_ego_frame
 from core.generator import Generator
 
 SCENES = (("cut_in", 1000003), ("cut_in", 1000007), ("lead_brake", 1000001), ("merge", 1000002))
 AT = (19, 39, 79)  # future frames: 2, 4, 8 s
 
 
-def lane_offset(poses: np.ndarray, feats: Features, cfg=None) -> np.ndarray:
+def lane_offset(poses: np.ndarray, feats: Features, cfg: FeatureConfig = FeatureConfig()) -> np.ndarray:
     """Signed offset (left +) of poses (M, 3) from the nearest heading-compatible lane point of feats."""
-    from core.features import FeatureConfig
-
-    cfg = cfg or FeatureConfig()
     lanes = feats.lanes[0][feats.lanes_mask[0]].double().numpy()
     pts = lanes[..., :2].reshape(-1, 2) * cfg.pos_scale
     c, s = lanes[..., 2].reshape(-1), lanes[..., 3].reshape(-1)

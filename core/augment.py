@@ -31,7 +31,7 @@ from dataclasses import dataclass, replace
 
 import torch
 
-from .features import FeatureConfig, Features, to_ego_frame
+from .features import FeatureConfig, Features, from_ego_frame, to_ego_frame
 
 
 @dataclass(frozen=True)
@@ -62,50 +62,25 @@ def _arc(xy: torch.Tensor) -> torch.Tensor:
     return torch.cat([torch.zeros_like(step[..., :1]), step.cumsum(-1)], -1)
 
 
-def encode_ego_frame(poses: torch.Tensor, current: torch.Tensor, cfg: FeatureConfig = FeatureConfig()):
-    """Inverse of ``features.to_ego_frame`` for given current states: poses (B, A, T, 3) in the ego frame,
-    current (B, A, 5) [x, y, heading, v_lon, v_lat] -> model units (B, A, T, 4)."""
-    from .features import _traj_scale
-
-    tau_np, sc_np = _traj_scale(poses.shape[-2], cfg)
-    tau, sc = (torch.as_tensor(v, dtype=poses.dtype, device=poses.device) for v in (tau_np, sc_np))
-    cur = current.to(poses.dtype)[..., None, :]
-    ch, sh = torch.cos(cur[..., 2]), torch.sin(cur[..., 2])
-    rx, ry = poses[..., 0] - cur[..., 0], poses[..., 1] - cur[..., 1]
-    lx, ly = ch * rx + sh * ry, -sh * rx + ch * ry
-    dpsi = poses[..., 2] - cur[..., 2]
-    k = cfg.heading_scale
-    return torch.stack(
-        [
-            (lx - cur[..., 3] * tau) / sc,
-            (ly - cur[..., 4] * tau) / sc,
-            k * (torch.cos(dpsi) - 1.0),
-            k * torch.sin(dpsi),
-        ],
-        -1,
-    )
-
-
 def _offset_poses(xy, heading, e, de):
     """Move poses by e along their normals and turn them by atan(de)."""
     n = torch.stack([-torch.sin(heading), torch.cos(heading)], -1)
     return xy + e[..., None] * n, heading + torch.atan(de), n
 
 
-def _rigid(xy, cos, sin, origin, psi):
-    """Points and unit headings from the old ego frame into the frame at ``origin`` (B, 2) turned by psi (B,).
-    xy (B, ..., 2); cos, sin (B, ...)."""
-    shape = (xy.shape[0],) + (1,) * (xy.dim() - 2)
-    c, s = torch.cos(psi).view(shape), torch.sin(psi).view(shape)
-    d = xy - origin.view(shape + (2,))
-    new_xy = torch.stack([c * d[..., 0] + s * d[..., 1], -s * d[..., 0] + c * d[..., 1]], -1)
-    return new_xy, c * cos + s * sin, c * sin - s * cos
-
-
 def _rotate(v, psi):
+    """Vectors (B, ..., 2) into a frame turned by psi (B,)."""
     shape = (v.shape[0],) + (1,) * (v.dim() - 2)
     c, s = torch.cos(psi).view(shape), torch.sin(psi).view(shape)
     return torch.stack([c * v[..., 0] + s * v[..., 1], -s * v[..., 0] + c * v[..., 1]], -1)
+
+
+def _rigid(xy, cos, sin, origin, psi):
+    """Points and unit headings from the old ego frame into the frame at ``origin`` (B, 2) turned by psi (B,).
+    xy (B, ..., 2); cos, sin (B, ...)."""
+    new_xy = _rotate(xy - origin.view((xy.shape[0],) + (1,) * (xy.dim() - 2) + (2,)), psi)
+    head = _rotate(torch.stack([cos, sin], -1), psi)
+    return new_xy, head[..., 0], head[..., 1]
 
 
 @torch.no_grad()
@@ -212,7 +187,7 @@ def perturb_ego(
         fxy, fhead = fut
         pxy, pc, ps_ = _rigid(fxy, torch.cos(fhead), torch.sin(fhead), origin, psi)
         poses = torch.cat([pxy, torch.atan2(ps_, pc)[..., None]], -1)[:, None]  # (B, 1, T, 3)
-        ego = encode_ego_frame(poses, cur[:, :1], cfg)[:, 0].to(x.dtype)
+        ego = from_ego_frame(poses, cur[:, :1], cfg)[:, 0].to(x.dtype)
         ego = torch.where(ok[:, 0, :, None], ego, torch.zeros_like(ego))
         out = x.clone()
         out[:, 0] = torch.where(applied[:, None, None], ego, x[:, 0])

@@ -640,6 +640,28 @@ def to_ego_frame(x: torch.Tensor, feats: Features, cfg: FeatureConfig = FeatureC
     return torch.stack([cur[..., 0] + ch * lx - sh * ly, cur[..., 1] + sh * lx + ch * ly, cur[..., 2] + dpsi], -1)
 
 
+def from_ego_frame(poses: torch.Tensor, current: torch.Tensor, cfg: FeatureConfig = FeatureConfig()) -> torch.Tensor:
+    """Inverse of ``to_ego_frame`` (torch): poses (B, A, T, 3) in the ego frame at t = 0 and the agents'
+    current states (B, A, 5) [x, y, heading, v_lon, v_lat] -> model units (B, A, T, 4), same dtype."""
+    tau_np, sc_np = _traj_scale(poses.shape[-2], cfg)
+    tau, sc = (torch.as_tensor(v, dtype=poses.dtype, device=poses.device) for v in (tau_np, sc_np))
+    cur = current.to(poses.dtype)[..., None, :]
+    ch, sh = torch.cos(cur[..., 2]), torch.sin(cur[..., 2])
+    rx, ry = poses[..., 0] - cur[..., 0], poses[..., 1] - cur[..., 1]
+    lx, ly = ch * rx + sh * ry, -sh * rx + ch * ry
+    dpsi = poses[..., 2] - cur[..., 2]
+    k = cfg.heading_scale
+    return torch.stack(
+        [
+            (lx - cur[..., 3] * tau) / sc,
+            (ly - cur[..., 4] * tau) / sc,
+            k * (torch.cos(dpsi) - 1.0),
+            k * torch.sin(dpsi),
+        ],
+        -1,
+    )
+
+
 def from_world(poses, feats: Features, cfg: FeatureConfig = FeatureConfig()) -> np.ndarray:
     """Inverse of ``to_world``: world poses (..., A, T, 3) -> model units (..., A, T, D), float32."""
     p = _np(poses).astype(np.float64)

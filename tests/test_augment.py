@@ -8,9 +8,9 @@ import numpy as np
 import pytest
 import torch
 
-from core.augment import PerturbConfig, encode_ego_frame, perturb_ego
+from core.augment import PerturbConfig, perturb_ego
 from core.families import generate_scene
-from core.features import FeatureConfig, build_training_clip, collate, to_ego_frame
+from core.features import FeatureConfig, build_training_clip, collate, from_ego_frame, to_ego_frame
 
 CFG = FeatureConfig()
 
@@ -35,10 +35,10 @@ def _to_old(xy, heading, e0, psi0):
     return np.stack([x, y], -1), heading + psi0
 
 
-def test_encode_ego_frame_inverts_to_ego_frame(clip):
+def test_from_ego_frame_inverts_to_ego_frame(clip):
     feats, target, _ = _batch(clip, 1)
     poses = to_ego_frame(target.double(), feats)
-    back = encode_ego_frame(poses, feats.gen_current.double())
+    back = from_ego_frame(poses, feats.gen_current.double())
     ok = clip.valid[None]
     assert torch.allclose(back[ok].float(), target[ok], atol=1e-5)
 
