@@ -128,6 +128,10 @@ class TrainConfig:
     # share of each batch's clips whose ego is moved off its logged path and shown the way back
     # (``core.augment.perturb_ego``, closed-loop recovery); 0 = off (every shipped generator so far)
     ego_perturb: float = 0.0
+    # per family, how much more often its clips are drawn than a uniform draw would ("cut_in" -> 2.0:
+    # twice as often); families not named keep 1 (``family_clip_weights``); () = uniform (every shipped
+    # generator so far)
+    family_weights: tuple[tuple[str, float], ...] = ()
     ckpt_every_min: float = 4.0  # [min]
     log_every: int = 50  # [steps]
     seed: int = 0
@@ -202,13 +206,75 @@ def _scene_clips(args) -> dict[str, np.ndarray]:
     return {k: np.stack(v) for k, v in out.items()}
 
 
-def draw_clips(data: dict[str, np.ndarray], rng: np.random.Generator, n: int) -> np.ndarray:
+def draw_clips(
+    data: dict[str, np.ndarray], rng: np.random.Generator, n: int, weights: np.ndarray | None = None
+) -> np.ndarray:
     """n clip indices drawn uniformly; for "both"-outcome data (``outcome_p``, clips in consecutive pairs of
-    one scene and frame) a pair is drawn uniformly and then one of its outcomes with its probability."""
-    if "outcome_p" not in data:
-        return rng.integers(0, len(data["target"]), n)
-    pair = rng.integers(0, len(data["target"]) // 2, n)
-    return 2 * pair + (rng.random(n) >= data["outcome_p"][2 * pair])
+    one scene and frame) a pair is drawn uniformly and then one of its outcomes with its probability.
+
+    ``weights``: one sampling weight per stored clip (``family_clip_weights``; a pair is drawn with its first
+    clip's weight) instead of the uniform draw."""
+    both = "outcome_p" in data
+    units = len(data["target"]) // 2 if both else len(data["target"])
+    if weights is None:
+        unit = rng.integers(0, units, n)
+    else:
+        cdf = np.cumsum(weights[::2] if both else weights, dtype=np.float64)
+        unit = np.minimum(np.searchsorted(cdf, rng.random(n) * cdf[-1], side="right"), units - 1)
+    if not both:
+        return unit
+    return 2 * unit + (rng.random(n) >= data["outcome_p"][2 * unit])
+
+
+def clip_families(data: dict[str, np.ndarray], spec: DataSpec) -> np.ndarray:
+    """The family (its index in ``core.families.FAMILIES``) of every stored clip of a training cache.
+
+    Read from the cache's layout: ``split_items`` interleaves the families scene by scene, and each scene
+    stores ``clips_per_scene`` frames (times its two outcomes for "both" data) as consecutive rows. A cache
+    with skipped scenes has no such layout and is refused."""
+    from .families import FAMILIES, split_items
+
+    rows = spec.clips_per_scene * (2 if spec.outcomes == "both" else 1)
+    failed = int(data["num_failed"][0]) if "num_failed" in data else 0
+    if failed or len(data["target"]) != spec.num_scenes * rows:
+        raise ConfigError(
+            f"{spec.key()}: {len(data['target'])} clips where {spec.num_scenes} scenes x {rows} were expected "
+            f"({failed} scenes failed to generate), so the clips' families are unknown; drop --family-weights"
+        )
+    scene_family = np.array([FAMILIES.index(f) for f, _ in split_items(spec.split, spec.num_scenes)])
+    return np.repeat(scene_family, rows)
+
+
+def family_clip_weights(families: np.ndarray, weights: tuple[tuple[str, float], ...]) -> np.ndarray:
+    """Per clip, its family's weight in ``weights`` (1 for a family not named)."""
+    from .families import FAMILIES
+
+    table = np.ones(len(FAMILIES))
+    for name, w in weights:
+        table[FAMILIES.index(name)] = w
+    return table[families]
+
+
+def parse_family_weights(text: str) -> tuple[tuple[str, float], ...]:
+    """``--family-weights`` "cut_in=2,narrow_passing=1.5" -> (("cut_in", 2.0), ("narrow_passing", 1.5))."""
+    from .families import FAMILIES
+
+    out = []
+    for part in filter(None, (p.strip() for p in str(text).split(","))):
+        name, eq, value = part.partition("=")
+        name = name.strip()
+        try:
+            w = float(value) if eq else float("nan")
+        except ValueError:
+            w = float("nan")
+        if name not in FAMILIES:
+            raise ConfigError(f"--family-weights: {name!r} is not a family (one of {', '.join(FAMILIES)})")
+        if not (np.isfinite(w) and w > 0):
+            raise ConfigError(f"--family-weights: {part!r} needs a positive number after '=' (e.g. {name}=2)")
+        if any(n == name for n, _ in out):
+            raise ConfigError(f"--family-weights: {name!r} is named twice")
+        out.append((name, w))
+    return tuple(out)
 
 
 def generate_clips(spec: DataSpec, workers: int = 2, progress: bool = True) -> dict[str, np.ndarray]:
@@ -567,12 +633,14 @@ def train(
     model_names: tuple[str, ...] = ("G_shared", "G_full"),
     init: Path | None = None,
     model_configs: dict[str, ModelConfig] | None = None,
+    clip_weights: np.ndarray | None = None,
 ) -> dict:
     """Train the models on clip arrays; returns a summary dict. Checkpoints land in run_dir.
 
     ``init``: an exported checkpoint folder whose weights start both the models and their EMA (a
     fine-tune; ignored when resuming from run_dir's train state). ``model_configs``: per model name, an
-    architecture other than ``MODEL_CONFIGS``' (the exported files record the one trained)."""
+    architecture other than ``MODEL_CONFIGS``' (the exported files record the one trained). ``clip_weights``:
+    per stored clip, its sampling weight (``draw_clips``; None = uniform)."""
     import copy
 
     from tqdm import tqdm
@@ -660,7 +728,7 @@ def train(
         if progress_frac >= 1.0:
             break
         fac = lr_factor(progress_frac, step, cfg)
-        idx = draw_clips(data, rng, cfg.batch // world)
+        idx = draw_clips(data, rng, cfg.batch // world, clip_weights)
         feats, tgt, val_mask = batch_from_arrays(data, idx, device)
         other = None if same_obs is None else other_outcome(data, idx, same_obs, device)
         if cfg.ego_perturb > 0:
@@ -772,6 +840,13 @@ def add_train_args(parser: argparse.ArgumentParser) -> argparse.ArgumentParser:
         action="store_true",
         help="append features.bottleneck_features to both models' agent tokens (untried in a shipped generator)",
     )
+    parser.add_argument(
+        "--family-weights",
+        default="",
+        metavar="FAMILY=W,...",
+        help="draw these families' clips W times as often as a uniform draw (e.g. cut_in=2,narrow_passing=2; "
+        "the others keep 1; default uniform, as every shipped generator)",
+    )
     parser.add_argument("--no-resume", action="store_true")
     parser.add_argument("--regenerate", action="store_true", help="rebuild the cached clips (e.g. new families)")
     parser.add_argument("--ckpt-every-min", type=float, default=t.ckpt_every_min)
@@ -826,6 +901,7 @@ def run_train(args: argparse.Namespace) -> dict:
     if args.decision_weight > 0 and args.target != "mixture":
         raise ConfigError("--decision-weight: needs --target mixture (it weighs where a pair's two outcomes differ)")
     archs = parse_dit_blocks(args.dit_blocks)
+    family_weights = parse_family_weights(args.family_weights)
     if args.bottleneck_features:
         archs = {n: replace(c, bottleneck_features=True) for n, c in archs.items()}
     t0 = time.time()
@@ -843,8 +919,17 @@ def run_train(args: argparse.Namespace) -> dict:
         seed=args.seed,
         ckpt_every_min=args.ckpt_every_min,
         target=args.target,
+        family_weights=family_weights,
         **{field: getattr(args, field) for field in LOSS_OPTIONS},
     )
+    clip_weights = None
+    if family_weights:
+        from .families import FAMILIES
+
+        fams = clip_families(data, spec)
+        clip_weights = family_clip_weights(fams, family_weights)
+        share = {n: round(float(clip_weights[fams == i].sum() / clip_weights.sum()), 3) for i, n in enumerate(FAMILIES)}
+        print(f"family weights {dict(family_weights)}: clip shares {share}", flush=True)
     meta = {
         "argv": sys.argv,
         "seed": args.seed,
@@ -869,7 +954,7 @@ def run_train(args: argparse.Namespace) -> dict:
         }
     summary = train(
         data, val, cfg, Path(args.run_dir), Path(args.export) if args.export else None, meta,
-        resume=not args.no_resume, init=args.init, model_configs=archs,
+        resume=not args.no_resume, init=args.init, model_configs=archs, clip_weights=clip_weights,
     )  # fmt: skip
     print(json.dumps(summary, indent=2), flush=True)
     return summary

@@ -60,6 +60,10 @@ def test_simulate_json_schema():
         (["train", "--decision-weight", "-1", "--scenes", "2"], "--decision-weight: -1.0 is negative"),
         (["train", "--decision-weight", "2", "--scenes", "2"], "--decision-weight: needs --target mixture"),
         (["train", "--ego-perturb", "1.5", "--scenes", "2"], "--ego-perturb: 1.5 is not a share in [0, 1]"),
+        (["train", "--family-weights", "roundabout=2", "--scenes", "2"], "--family-weights: 'roundabout' is not a"),
+        (["train", "--family-weights", "cut_in=0", "--scenes", "2"], "--family-weights: 'cut_in=0' needs a positive"),
+        (["train", "--family-weights", "cut_in", "--scenes", "2"], "--family-weights: 'cut_in' needs a positive"),
+        (["train", "--family-weights", "merge=2,merge=3", "--scenes", "2"], "--family-weights: 'merge' is named twice"),
         (
             ["evaluate-model", "--checkpoint", "nowhere", "--scenes", "2"],
             "G_shared.safetensors: checkpoint file not found",

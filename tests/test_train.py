@@ -254,6 +254,36 @@ def _two_boxes(agent_xy=(1.461, 1.5), agent_size=(1.0, 1.0), T=8):
     return feats, torch.zeros(1, A, T, 4), valid
 
 
+def test_family_weights_draw_each_familys_clips_at_its_share(one_thread):
+    """``clip_families`` reads each stored clip's family from the cache's layout (the split's interleaved
+    families, each scene's frames x outcomes as consecutive rows), checked against a scene's own decision
+    probability; ``draw_clips`` with family weights draws each family at weight / total weight and still
+    draws a pair's outcomes with their probabilities; a cache with a skipped scene is refused."""
+    from core.families import FAMILIES, MODULES, generate_scene, split_items
+    from core.train import DataSpec, clip_families, draw_clips, family_clip_weights, generate_clips
+
+    spec = DataSpec(num_scenes=3, clips_per_scene=1, outcomes="both")
+    data = generate_clips(spec, workers=1, progress=False)
+    fams = clip_families(data, spec)
+    names = [FAMILIES[i] for i in fams]
+    assert names == ["merge", "merge", "unprotected_left", "unprotected_left", "cut_in", "cut_in"]
+    family, seed = split_items("train", 3)[2]
+    dec = generate_scene(family, seed).metadata["decisions"][0]
+    assert data["outcome_p"][4] == pytest.approx(dec["probability"][MODULES[family].OUTCOMES[0]], abs=1e-6)
+
+    w = family_clip_weights(fams, (("cut_in", 3.0), ("merge", 0.5)))
+    np.testing.assert_array_equal(w, [0.5, 0.5, 1.0, 1.0, 3.0, 3.0])
+    idx = draw_clips(data, np.random.default_rng(0), 90000, w)
+    share = np.bincount(fams[idx], minlength=len(FAMILIES))[[0, 1, 2]] / len(idx)
+    np.testing.assert_allclose(share, [0.5 / 4.5, 1 / 4.5, 3 / 4.5], atol=0.01)  # sd <= 0.002
+    cut_in = idx[fams[idx] == 2]
+    assert np.mean(cut_in == 4) == pytest.approx(data["outcome_p"][4], abs=0.01)
+    assert np.array_equal(np.unique(draw_clips(data, np.random.default_rng(1), 5000, np.ones(6))), np.arange(6))
+
+    with pytest.raises(ConfigError, match="families are unknown; drop --family-weights"):
+        clip_families(dict(data, num_failed=np.array([1])), spec)
+
+
 def test_collision_penalty_hand_computed():
     from core.plausibility import collision_penalty
 
