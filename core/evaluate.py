@@ -41,6 +41,7 @@ from .generator import Generator
 from .geometry import rear_axle_to_center
 from .observation import ego_states_from_log
 from .plausibility import GUIDANCE_MAX, Guidance
+from .sampler import SAMPLERS
 
 REPO = Path(__file__).resolve().parent.parent
 
@@ -276,6 +277,8 @@ def markdown(report: dict) -> str:
     lines = []
     if report.get("families"):
         lines.append(f"families: {', '.join(report['families'])}\n")
+    if report.get("sampler", "dpmpp_2m") != "dpmpp_2m":
+        lines.append(f"sampler: {report['sampler']}, {report.get('steps')} steps\n")
     if report.get("guidance"):
         g = report["guidance"]
         lines.append("sampled with collision guidance: " + ", ".join(f"{k} {v:g}" for k, v in g.items()) + "\n")
@@ -386,6 +389,12 @@ def add_evaluate_args(parser: argparse.ArgumentParser) -> argparse.ArgumentParse
     )
     parser.add_argument("--samples", type=int, default=64, help="full samples per scene and strategy")
     parser.add_argument("--steps", type=int, default=10)
+    parser.add_argument(
+        "--sampler",
+        choices=tuple(SAMPLERS),
+        default="dpmpp_2m",
+        help="the solver: DPM-Solver++(2M) (the planner's) or the ancestral sampler of Algorithm 1",
+    )
     parser.add_argument("--tb", type=int, default=40, help="pivot [frames] for the two-stage pipeline")
     parser.add_argument("--no-two-stage", action="store_true")
     parser.add_argument(
@@ -456,7 +465,7 @@ def run_evaluate(args: argparse.Namespace) -> dict:
     if args.threads:
         torch.set_num_threads(args.threads)
     families = parse_families(args.families)
-    gen = Generator.load(args.checkpoint)
+    gen = Generator.load(args.checkpoint, sampler=args.sampler)
     items = evaluation_items(args.split, args.scenes, families)
     t0 = time.time()
     guidance = Guidance(strength=args.guidance) if args.guidance > 0 else None
@@ -466,6 +475,7 @@ def run_evaluate(args: argparse.Namespace) -> dict:
     )  # fmt: skip
     report.update(
         split=args.split, frame=args.frame, outcome_vote=args.outcome_vote, scenes=len(items),
+        sampler=args.sampler, steps=args.steps,
         families=list(families) if families else None,
         checkpoint=str(args.checkpoint or "shipped"),
         guidance=asdict(guidance) if guidance is not None else None,

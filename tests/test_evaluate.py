@@ -108,6 +108,12 @@ def test_evaluate_model_writes_json_and_markdown_beside_it(tmp_path):
     assert (tmp_path / "r.md").read_text().startswith("| strategy | ego minADE")
     assert saved["outcome_vote"] == "peak" and "furthest apart" in (tmp_path / "r.md").read_text()
     assert not (tmp_path / "r").exists()
+    assert saved["sampler"] == "dpmpp_2m" and saved["steps"] == 2
+    # the ancestral sampler of Algorithm 1 on the same scene and seed: recorded, named, other samples
+    anc = main(["--scenes", "1", "--samples", "4", "--steps", "2", "--no-two-stage", "--sampler", "ancestral",
+                "--out", str(tmp_path / "a")])  # fmt: skip
+    assert anc["sampler"] == "ancestral" and (tmp_path / "a.md").read_text().startswith("sampler: ancestral, 2 steps")
+    assert anc["strategies"]["regular"]["ego_minADE"] != pytest.approx(report["strategies"]["regular"]["ego_minADE"])
 
 
 def test_mode_shares_read_each_sample_at_the_peak_separation_frame():
