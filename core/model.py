@@ -105,7 +105,8 @@ class Attention(nn.Module):
     def project_kv(self, ctx: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         B, N, C = ctx.shape
         kv = self.kv(ctx).view(B, N, 2, self.heads, C // self.heads).permute(2, 0, 3, 1, 4)  # (2, B, h, N, c)
-        return kv[0], kv[1]
+        k, v = kv.unbind(0)  # not kv[0], kv[1]: each index's backward zero-fills a full (2, B, h, N, c) buffer
+        return k, v
 
     def forward(self, x: torch.Tensor, kv: tuple[torch.Tensor, torch.Tensor], mask: torch.Tensor) -> torch.Tensor:
         """x (B, Q, C); kv (Bc, h, N, c) with Bc = B or 1 (shared context); mask (Bc, N) bool."""

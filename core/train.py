@@ -50,6 +50,30 @@ FEATURE_KEYS = (
 HALF_KEYS = ("agents", "lanes", "route")  # stored as float16 (context only; targets stay float32)
 
 
+M_TRIM_THRESHOLD, M_MMAP_THRESHOLD = -1, -3  # glibc mallopt parameters (malloc.h)
+
+
+def keep_freed_memory(mmap_threshold: int = 32 << 20, trim_threshold: int = 1 << 30) -> bool:
+    """Make glibc's malloc keep the memory a training step frees for the next step (Linux only; True if set).
+
+    By default glibc serves each allocation over its adaptive mmap threshold with a fresh mmap and
+    unmaps it on free, so every step's activations and gradients (1-8 MB tensors at batch 128) are
+    page-faulted in anew, and zero-filled or copied into at that cost. Serving them from the heap up to
+    ``mmap_threshold`` (glibc's maximum, 32 MB) and trimming the heap only past ``trim_threshold`` keeps
+    those pages mapped. Values and results are unchanged; ``bench/bench_train_step.py`` measures it."""
+    if not sys.platform.startswith("linux"):
+        return False
+    import ctypes
+    import ctypes.util
+
+    try:
+        mallopt = ctypes.CDLL(ctypes.util.find_library("c") or "libc.so.6").mallopt
+    except (OSError, AttributeError):  # not glibc (musl has no mallopt)
+        return False
+    mallopt.argtypes, mallopt.restype = [ctypes.c_int, ctypes.c_int], ctypes.c_int
+    return mallopt(M_MMAP_THRESHOLD, mmap_threshold) == 1 and mallopt(M_TRIM_THRESHOLD, trim_threshold) == 1
+
+
 CLIP_FRAME_SCHEMES = ("start", "uniform")
 OUTCOME_SCHEMES = ("logged", "both")
 TARGET_SCHEMES = ("drawn", "mixture")
@@ -885,6 +909,7 @@ def parse_dit_blocks(text: str) -> dict[str, ModelConfig]:
 def run_train(args: argparse.Namespace) -> dict:
     if args.threads:
         torch.set_num_threads(args.threads)
+    malloc_kept = keep_freed_memory()
     spec = DataSpec(
         num_scenes=args.scenes,
         clips_per_scene=args.clips_per_scene,
@@ -944,6 +969,7 @@ def run_train(args: argparse.Namespace) -> dict:
         "git_commit": _git_commit(),
         "generator_version": GENERATOR_VERSION,  # the procedural families that made the clips
         "torch": torch.__version__,
+        "keep_freed_memory": malloc_kept,
     }
     if args.init is not None:  # what the fine-tune started from (its steps and time add to this run's)
         init_cfg = Path(args.init) / "config.json"

@@ -189,3 +189,28 @@ def test_non_finite_output_raises(generator):
     anchors = gen.sample_shared(ctx, 1, 20, steps=2)
     with pytest.raises(NonFiniteOutputError):
         gen.sample_full(ctx, anchors, 2, 20, steps=2)
+
+
+def test_cross_attention_keys_and_values_as_views_keep_values_and_gradients():
+    """``project_kv`` unbinds the stacked projection (no zero-filled buffer per index in backward):
+    the same keys, values and parameter gradients as indexing it."""
+    from core.model import Attention
+
+    torch.manual_seed(0)
+    attn = Attention(32, 2)
+    ctx = torch.randn(3, 7, 32)
+
+    def grads(project):
+        attn.zero_grad(set_to_none=True)
+        k, v = project(ctx)
+        (k.square().sum() + (v * torch.arange(v.numel()).view(v.shape)).sum()).backward()
+        return k.detach(), v.detach(), attn.kv.weight.grad.clone(), attn.kv.bias.grad.clone()
+
+    def indexed(c):
+        kv = attn.kv(c).view(3, 7, 2, 2, 16).permute(2, 0, 3, 1, 4)
+        return kv[0], kv[1]
+
+    new, old = grads(attn.project_kv), grads(indexed)
+    assert new[0].shape == (3, 2, 7, 16)
+    for a, b in zip(new, old):
+        assert torch.equal(a, b)

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import sys
 
 import numpy as np
 import pytest
@@ -541,3 +542,41 @@ def test_decision_weights_in_the_losses(one_thread):
     moved = tgt.clone()
     moved[:, 0] += 0.5  # the ego's two outcomes differ, the agents' agree (a uniform weight would cancel out)
     assert run(cfg, other(moved)) != pytest.approx(run(plain_cfg, other(moved)), rel=1e-4)
+
+
+_MMAPPED_PROBE = """
+import ctypes, sys
+import core.train
+libc = ctypes.CDLL("libc.so.6")
+class Info(ctypes.Structure):
+    _fields_ = [(n, ctypes.c_size_t) for n in "arena ordblks smblks hblks hblkhd usmblks fsmblks uordblks fordblks keepcost".split()]
+libc.mallinfo2.restype, libc.malloc.restype = Info, ctypes.c_void_p
+libc.malloc.argtypes, libc.free.argtypes = [ctypes.c_size_t], [ctypes.c_void_p]
+if sys.argv[1] == "keep":
+    assert core.train.keep_freed_memory() is True
+out = []
+for size in (1 << 20, 8 << 20, 40 << 20):
+    before = libc.mallinfo2().hblkhd
+    p = libc.malloc(size)
+    out.append((libc.mallinfo2().hblkhd - before) >> 20)
+    libc.free(p)
+print(*out)
+"""
+
+
+@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="glibc's mallopt is Linux-only")
+def test_keep_freed_memory_serves_step_sized_tensors_from_the_heap():
+    """Each process starts with glibc's default: a 1 MB or 8 MB block is a fresh mmap (page-faulted in at
+    every step); after keep_freed_memory() it comes from the heap, and over 32 MB it is still mapped."""
+    import subprocess
+    from pathlib import Path
+
+    def mmapped_mb(mode):
+        run = subprocess.run(
+            [sys.executable, "-c", _MMAPPED_PROBE, mode], capture_output=True, text=True, check=True,
+            cwd=Path(__file__).resolve().parents[1],
+        )  # fmt: skip
+        return [int(v) for v in run.stdout.split()]
+
+    assert mmapped_mb("default") == [1, 8, 40]
+    assert mmapped_mb("keep") == [0, 0, 40]

@@ -1,0 +1,109 @@
+"""Figure: the wall time of one training step (G_shared + G_full, forward, backward, clip, AdamW, EMA).
+
+    .venv/bin/python bench/bench_train_step.py [--steps 30] [--rounds 3] [--threads 2] [--batch 128]
+
+The shipped recipe's loss (mixture target, decision weight 3) on real clips (a small "both"-outcome
+cache, made on first use under data_cache/). Each variant runs in its own process, the variants
+alternate for ``--rounds`` rounds (this VM's speed drifts by 10-25 % within minutes, so only ratios
+within one run compare), and each prints the median step after 5 warm-up steps:
+
+* ``index``: the cross-attention keys / values taken as ``kv[0], kv[1]`` (before 2026-12-21), glibc's
+  default malloc;
+* ``unbind``: ``kv.unbind(0)`` (``core.model.Attention.project_kv``; the same values and gradients);
+* ``unbind+keep``: and ``core.train.keep_freed_memory`` (what ``train`` runs with).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+REPO = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(REPO))
+
+VARIANTS = ("index", "unbind", "unbind+keep")
+
+
+def child(variant: str, steps: int, threads: int, batch: int) -> dict:
+    import copy
+
+    import numpy as np
+    import torch
+
+    from core import model as M
+    from core import train as T
+    from core.diffusion import VPSchedule
+
+    torch.set_num_threads(threads)
+    if variant == "index":
+
+        def project_kv(self, ctx):
+            B, N, C = ctx.shape
+            kv = self.kv(ctx).view(B, N, 2, self.heads, C // self.heads).permute(2, 0, 3, 1, 4)
+            return kv[0], kv[1]
+
+        M.Attention.project_kv = project_kv
+    kept = T.keep_freed_memory() if variant.endswith("+keep") else False
+    spec = T.DataSpec(num_scenes=160, clips_per_scene=2, seed=0, outcomes="both")
+    data = T.load_or_generate(spec, workers=2)
+    cfg = T.TrainConfig(steps=steps, batch=batch, target="mixture", decision_weight=3.0)
+    same_obs = T.same_observation_pairs(data)
+    torch.manual_seed(0)
+    schedule = VPSchedule()
+    models = {n: M.TrajectoryDiT(M.MODEL_CONFIGS[n]) for n in ("G_shared", "G_full")}
+    emas = {n: copy.deepcopy(m).requires_grad_(False) for n, m in models.items()}
+    opts = {
+        n: torch.optim.AdamW(m.parameters(), lr=1e-4, weight_decay=0.01, betas=(0.9, 0.99)) for n, m in models.items()
+    }
+    objectives = {n: T.Objective(m, n, schedule, cfg) for n, m in models.items()}
+    rng, gen = np.random.default_rng(0), torch.Generator().manual_seed(0)
+    times = []
+    for _ in range(steps + 5):
+        t0 = time.perf_counter()
+        idx = T.draw_clips(data, rng, batch)
+        feats, tgt, valid = T.batch_from_arrays(data, idx)
+        other = T.other_outcome(data, idx, same_obs)
+        for n, objective in objectives.items():
+            loss = objective(feats, tgt, valid, gen, other)
+            opts[n].zero_grad(set_to_none=True)
+            loss.backward()
+            torch.nn.utils.clip_grad_norm_(models[n].parameters(), 1.0)
+            opts[n].step()
+            T.ema_update(emas[n], models[n], 0.999)
+        times.append(time.perf_counter() - t0)
+    return {"variant": variant, "keep_freed_memory": kept, "median_s": float(np.median(times[5:]))}
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--steps", type=int, default=30)
+    ap.add_argument("--rounds", type=int, default=3)
+    ap.add_argument("--threads", type=int, default=2)
+    ap.add_argument("--batch", type=int, default=128)
+    ap.add_argument("--child", choices=VARIANTS, help=argparse.SUPPRESS)
+    args = ap.parse_args()
+    if args.child:
+        print(json.dumps(child(args.child, args.steps, args.threads, args.batch)))
+        return
+    child_args = ["--steps", str(args.steps), "--threads", str(args.threads), "--batch", str(args.batch)]
+    results: dict[str, list[float]] = {v: [] for v in VARIANTS}
+    for r in range(args.rounds):
+        for v in VARIANTS:
+            out = subprocess.run(
+                [sys.executable, __file__, "--child", v, *child_args], capture_output=True, text=True, check=True
+            ).stdout
+            res = json.loads(out.strip().splitlines()[-1])
+            results[v].append(res["median_s"])
+            print(f"round {r + 1} {v:12s} {1000 * res['median_s']:7.1f} ms a step", flush=True)
+    base = sorted(results["index"])[len(results["index"]) // 2]
+    for v, ts in results.items():
+        med = sorted(ts)[len(ts) // 2]
+        print(f"{v:12s} median {1000 * med:7.1f} ms a step ({60 / med:5.1f} steps/min), {med / base:.3f} x index")
+
+
+if __name__ == "__main__":
+    main()
