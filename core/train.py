@@ -156,6 +156,10 @@ class TrainConfig:
     # twice as often); families not named keep 1 (``family_clip_weights``); () = uniform (every shipped
     # generator so far)
     family_weights: tuple[tuple[str, float], ...] = ()
+    # per family, the extra factor on its pairs whose deciding agent is generated (``visible_decision_pairs``;
+    # "narrow_passing" -> 4.0: those pairs drawn 4x as often as the family's other pairs); () = off (every
+    # shipped generator so far)
+    visible_weights: tuple[tuple[str, float], ...] = ()
     ckpt_every_min: float = 4.0  # [min]
     log_every: int = 50  # [steps]
     seed: int = 0
@@ -263,24 +267,47 @@ def clip_families(data: dict[str, np.ndarray], spec: DataSpec) -> np.ndarray:
     if failed or len(data["target"]) != spec.num_scenes * rows:
         raise ConfigError(
             f"{spec.key()}: {len(data['target'])} clips where {spec.num_scenes} scenes x {rows} were expected "
-            f"({failed} scenes failed to generate), so the clips' families are unknown; drop --family-weights"
+            f"({failed} scenes failed to generate), so the clips' families are unknown; drop --family-weights and "
+            "--visible-weights"
         )
     scene_family = np.array([FAMILIES.index(f) for f, _ in split_items(spec.split, spec.num_scenes)])
     return np.repeat(scene_family, rows)
 
 
-def family_clip_weights(families: np.ndarray, weights: tuple[tuple[str, float], ...]) -> np.ndarray:
-    """Per clip, its family's weight in ``weights`` (1 for a family not named)."""
+def family_clip_weights(
+    families: np.ndarray, weights: tuple[tuple[str, float], ...], where: np.ndarray | None = None
+) -> np.ndarray:
+    """Per clip, its family's weight in ``weights`` (1 for a family not named); with ``where`` (bool per
+    clip), only on the clips where it is True (1 elsewhere)."""
     from .families import FAMILIES
 
     table = np.ones(len(FAMILIES))
     for name, w in weights:
         table[FAMILIES.index(name)] = w
-    return table[families]
+    out = table[families]
+    return out if where is None else np.where(where, out, 1.0)
 
 
-def parse_family_weights(text: str) -> tuple[tuple[str, float], ...]:
-    """``--family-weights`` "cut_in=2,narrow_passing=1.5" -> (("cut_in", 2.0), ("narrow_passing", 1.5))."""
+def visible_decision_pairs(data: dict[str, np.ndarray], threshold: float = 0.1, chunk: int = 4096) -> np.ndarray:
+    """Per stored clip of "both"-outcome data, whether its pair shows the deciding agent's two futures: some
+    generated agent other than the ego differs between the two stored outcomes by more than ``threshold``
+    model units rms over the frames valid in both. False where the deciding agent is not among the
+    generated ones (e.g. an oncoming car beyond the feature radius), so the pair teaches no agent's
+    decision. Both clips of a pair get the pair's flag."""
+    target, valid = data["target"], data["valid"]  # (2P, A, T, D), (2P, A, T)
+    out = np.zeros(len(target) // 2, dtype=bool)
+    for s in range(0, len(out), chunk):
+        a, b = target[2 * s : 2 * (s + chunk) : 2], target[2 * s + 1 : 2 * (s + chunk) : 2]
+        v = valid[2 * s : 2 * (s + chunk) : 2] & valid[2 * s + 1 : 2 * (s + chunk) : 2]  # (p, A, T)
+        sq = ((a.astype(np.float64) - b) ** 2).sum(-1) * v  # (p, A, T)
+        rms = np.sqrt(sq.sum(-1) / np.maximum(v.sum(-1), 1))  # (p, A)
+        out[s : s + chunk] = (rms[:, 1:] > threshold).any(1)
+    return np.repeat(out, 2)
+
+
+def parse_family_weights(text: str, option: str = "--family-weights") -> tuple[tuple[str, float], ...]:
+    """``--family-weights`` "cut_in=2,narrow_passing=1.5" -> (("cut_in", 2.0), ("narrow_passing", 1.5)); ``option``
+    names the option in the errors."""
     from .families import FAMILIES
 
     out = []
@@ -292,11 +319,11 @@ def parse_family_weights(text: str) -> tuple[tuple[str, float], ...]:
         except ValueError:
             w = float("nan")
         if name not in FAMILIES:
-            raise ConfigError(f"--family-weights: {name!r} is not a family (one of {', '.join(FAMILIES)})")
+            raise ConfigError(f"{option}: {name!r} is not a family (one of {', '.join(FAMILIES)})")
         if not (np.isfinite(w) and w > 0):
-            raise ConfigError(f"--family-weights: {part!r} needs a positive number after '=' (e.g. {name}=2)")
+            raise ConfigError(f"{option}: {part!r} needs a positive number after '=' (e.g. {name}=2)")
         if any(n == name for n, _ in out):
-            raise ConfigError(f"--family-weights: {name!r} is named twice")
+            raise ConfigError(f"{option}: {name!r} is named twice")
         out.append((name, w))
     return tuple(out)
 
@@ -869,7 +896,15 @@ def add_train_args(parser: argparse.ArgumentParser) -> argparse.ArgumentParser:
         default="",
         metavar="FAMILY=W,...",
         help="draw these families' clips W times as often as a uniform draw (e.g. cut_in=2,narrow_passing=2; "
-        "the others keep 1; default uniform, as every shipped generator)",
+        "the others keep 1; default uniform)",
+    )
+    parser.add_argument(
+        "--visible-weights",
+        default="",
+        metavar="FAMILY=W,...",
+        help="on top of --family-weights, draw these families' pairs whose deciding agent is generated W times "
+        "as often (core.train.visible_decision_pairs; needs --outcomes both; default off, as every shipped "
+        "generator)",
     )
     parser.add_argument("--no-resume", action="store_true")
     parser.add_argument("--regenerate", action="store_true", help="rebuild the cached clips (e.g. new families)")
@@ -927,6 +962,12 @@ def run_train(args: argparse.Namespace) -> dict:
         raise ConfigError("--decision-weight: needs --target mixture (it weighs where a pair's two outcomes differ)")
     archs = parse_dit_blocks(args.dit_blocks)
     family_weights = parse_family_weights(args.family_weights)
+    visible_weights = parse_family_weights(args.visible_weights, "--visible-weights")
+    if visible_weights and args.outcomes != "both":
+        raise ConfigError(
+            "--visible-weights: needs --outcomes both (a pair's two stored futures show whether its deciding "
+            "agent is generated)"
+        )
     if args.bottleneck_features:
         archs = {n: replace(c, bottleneck_features=True) for n, c in archs.items()}
     t0 = time.time()
@@ -945,16 +986,25 @@ def run_train(args: argparse.Namespace) -> dict:
         ckpt_every_min=args.ckpt_every_min,
         target=args.target,
         family_weights=family_weights,
+        visible_weights=visible_weights,
         **{field: getattr(args, field) for field in LOSS_OPTIONS},
     )
     clip_weights = None
-    if family_weights:
+    if family_weights or visible_weights:
         from .families import FAMILIES
 
         fams = clip_families(data, spec)
         clip_weights = family_clip_weights(fams, family_weights)
+        if visible_weights:
+            visible = visible_decision_pairs(data, cfg.decision_threshold)
+            clip_weights = clip_weights * family_clip_weights(fams, visible_weights, where=visible)
+            seen = {n: round(float(visible[fams == i].mean()), 3) for i, n in enumerate(FAMILIES)}
+            print(f"pairs whose deciding agent is generated, per family: {seen}", flush=True)
         share = {n: round(float(clip_weights[fams == i].sum() / clip_weights.sum()), 3) for i, n in enumerate(FAMILIES)}
-        print(f"family weights {dict(family_weights)}: clip shares {share}", flush=True)
+        print(
+            f"family weights {dict(family_weights)}, visible weights {dict(visible_weights)}: clip shares {share}",
+            flush=True,
+        )
     meta = {
         "argv": sys.argv,
         "seed": args.seed,

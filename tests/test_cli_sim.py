@@ -64,6 +64,11 @@ def test_simulate_json_schema():
         (["train", "--family-weights", "cut_in=0", "--scenes", "2"], "--family-weights: 'cut_in=0' needs a positive"),
         (["train", "--family-weights", "cut_in", "--scenes", "2"], "--family-weights: 'cut_in' needs a positive"),
         (["train", "--family-weights", "merge=2,merge=3", "--scenes", "2"], "--family-weights: 'merge' is named twice"),
+        (["train", "--visible-weights", "narrow=4", "--scenes", "2"], "--visible-weights: 'narrow' is not a family"),
+        (
+            ["train", "--visible-weights", "narrow_passing=4", "--scenes", "2"],
+            "--visible-weights: needs --outcomes both",
+        ),
         (
             ["evaluate-model", "--checkpoint", "nowhere", "--scenes", "2"],
             "G_shared.safetensors: checkpoint file not found",

@@ -281,8 +281,36 @@ def test_family_weights_draw_each_familys_clips_at_its_share(one_thread):
     assert np.mean(cut_in == 4) == pytest.approx(data["outcome_p"][4], abs=0.01)
     assert np.array_equal(np.unique(draw_clips(data, np.random.default_rng(1), 5000, np.ones(6))), np.arange(6))
 
+    from core.train import visible_decision_pairs
+
+    vis = visible_decision_pairs(data)  # merge's and cut_in's deciding cars are near at the start frame
+    assert vis[[0, 1, 4, 5]].all() and vis[2] == vis[3]
+
     with pytest.raises(ConfigError, match="families are unknown; drop --family-weights"):
         clip_families(dict(data, num_failed=np.array([1])), spec)
+
+
+def test_visible_decision_pairs_and_their_weights_hand_built():
+    """A pair shows its deciding agent when a generated agent other than the ego differs between its two
+    stored futures by more than the threshold (rms over the frames valid in both); ``--visible-weights``
+    multiplies only those pairs of the named families."""
+    from core.train import family_clip_weights, visible_decision_pairs
+
+    target = np.zeros((8, 3, 4, 4), dtype=np.float32)  # 4 pairs, ego + 2 agents, 4 frames
+    valid = np.ones((8, 3, 4), dtype=bool)
+    target[1, 1] += 0.5  # pair 0: agent 1's two futures differ by 0.5 rms per frame -> shown
+    target[3, 0] += 0.5  # pair 1: only the ego differs -> not shown
+    target[5, 2, :2] += 0.5  # pair 2: agent 2 differs, but only in frames one outcome does not cover
+    valid[4, 2, :2] = False
+    target[7, 1, 0, 0] = 0.3  # pair 3: rms over 4 frames = sqrt(0.09 / 4) = 0.15 > 0.1 -> shown
+    vis = visible_decision_pairs({"target": target, "valid": valid}, threshold=0.1, chunk=3)
+    np.testing.assert_array_equal(vis, [True, True, False, False, False, False, True, True])
+    assert not visible_decision_pairs({"target": target, "valid": valid}, threshold=0.2)[6]
+
+    fams = np.array([7, 7, 7, 7, 2, 2, 2, 2])  # narrow_passing, narrow_passing, cut_in, cut_in
+    w = family_clip_weights(fams, (("narrow_passing", 4.0),), where=vis)
+    np.testing.assert_array_equal(w, [4, 4, 1, 1, 1, 1, 1, 1])
+    np.testing.assert_array_equal(family_clip_weights(fams, (("cut_in", 2.0),), where=vis), [1, 1, 1, 1, 1, 1, 2, 2])
 
 
 def test_collision_penalty_hand_computed():
