@@ -154,7 +154,7 @@ class TrainConfig:
     ego_perturb: float = 0.0
     # per family, how much more often its clips are drawn than a uniform draw would ("cut_in" -> 2.0:
     # twice as often); families not named keep 1 (``family_clip_weights``); () = uniform (every shipped
-    # generator so far)
+    # generator before the seventh)
     family_weights: tuple[tuple[str, float], ...] = ()
     # per family, the extra factor on its pairs whose deciding agent is generated (``visible_decision_pairs``;
     # "narrow_passing" -> 4.0: those pairs drawn 4x as often as the family's other pairs); () = off (every
