@@ -67,13 +67,7 @@ def child(variant: str, steps: int, threads: int, batch: int) -> dict:
         idx = T.draw_clips(data, rng, batch)
         feats, tgt, valid = T.batch_from_arrays(data, idx)
         other = T.other_outcome(data, idx, same_obs)
-        for n, objective in objectives.items():
-            loss = objective(feats, tgt, valid, gen, other)
-            opts[n].zero_grad(set_to_none=True)
-            loss.backward()
-            torch.nn.utils.clip_grad_norm_(models[n].parameters(), 1.0)
-            opts[n].step()
-            T.ema_update(emas[n], models[n], 0.999)
+        T.optimiser_step(objectives, models, emas, opts, (feats, tgt, valid, other), gen, cfg, 1e-4, cfg.warmup + 1)
         times.append(time.perf_counter() - t0)
     return {"variant": variant, "keep_freed_memory": kept, "median_s": float(np.median(times[5:]))}
 

@@ -652,6 +652,26 @@ def ema_update(ema: torch.nn.Module, model: torch.nn.Module, decay: float):
         pe.lerp_(pm.detach(), 1.0 - decay)
 
 
+def optimiser_step(objectives, models, emas, opts, batch, gen: torch.Generator, cfg: TrainConfig, lr: float, step: int):
+    """One training step of every model on one batch ``(feats, target, valid, other)``: the loss, backward,
+    grad clip, AdamW at ``lr``, EMA (0.9 during warm-up). Returns each model's loss."""
+    feats, tgt, val_mask, other = batch
+    losses = {}
+    for n, objective in objectives.items():
+        for g in opts[n].param_groups:
+            g["lr"] = lr
+        loss = objective(feats, tgt, val_mask, gen, other)
+        if not torch.isfinite(loss):
+            raise FloatingPointError(f"non-finite {n} loss at step {step}")
+        opts[n].zero_grad(set_to_none=True)
+        loss.backward()
+        torch.nn.utils.clip_grad_norm_(models[n].parameters(), cfg.grad_clip)
+        opts[n].step()
+        ema_update(emas[n], models[n], cfg.ema if step > cfg.warmup else 0.9)
+        losses[n] = float(loss.detach())
+    return losses
+
+
 @torch.no_grad()
 def evaluate_loss(models, schedule, data, cfg: TrainConfig, device, n: int = 512) -> dict[str, float]:
     gen = torch.Generator().manual_seed(1234)
@@ -790,20 +810,11 @@ def train(
             )  # fmt: skip
             if other is not None:
                 other = replace(other, target=other_tgt)
-        losses = {}
-        for n, objective in objectives.items():
-            for g in opts[n].param_groups:
-                g["lr"] = cfg.lr * fac
-            loss = objective(feats, tgt, val_mask, gen, other)
-            if not torch.isfinite(loss):
-                raise FloatingPointError(f"non-finite {n} loss at step {step}")
-            opts[n].zero_grad(set_to_none=True)
-            loss.backward()
-            torch.nn.utils.clip_grad_norm_(models[n].parameters(), cfg.grad_clip)
-            opts[n].step()
-            ema_update(emas[n], models[n], cfg.ema if step > cfg.warmup else 0.9)
-            losses[n] = float(loss.detach())
-            ema_loss[n] = losses[n] if ema_loss[n] is None else 0.98 * ema_loss[n] + 0.02 * losses[n]
+        losses = optimiser_step(
+            objectives, models, emas, opts, (feats, tgt, val_mask, other), gen, cfg, cfg.lr * fac, step
+        )
+        for n, v in losses.items():
+            ema_loss[n] = v if ema_loss[n] is None else 0.98 * ema_loss[n] + 0.02 * v
         step += 1
         bar.update()
         if step % cfg.log_every == 0 and rank == 0:
