@@ -10,7 +10,9 @@ within one run compare), and each prints the median step after 5 warm-up steps:
 * ``index``: the cross-attention keys / values taken as ``kv[0], kv[1]`` (before 2026-12-21), glibc's
   default malloc;
 * ``unbind``: ``kv.unbind(0)`` (``core.model.Attention.project_kv``; the same values and gradients);
-* ``unbind+keep``: and ``core.train.keep_freed_memory`` (what ``train`` runs with).
+* ``unbind+keep``: and ``core.train.keep_freed_memory`` (what ``train`` runs with);
+* ``bf16``: and ``train --precision bf16`` (``core.train.autocast_context``: bfloat16 matmuls under
+  ``torch.autocast``, attention kept in fp32).
 """
 
 from __future__ import annotations
@@ -25,7 +27,7 @@ from pathlib import Path
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
-VARIANTS = ("index", "unbind", "unbind+keep")
+VARIANTS = ("index", "unbind", "unbind+keep", "bf16")
 
 
 def child(variant: str, steps: int, threads: int, batch: int) -> dict:
@@ -47,10 +49,11 @@ def child(variant: str, steps: int, threads: int, batch: int) -> dict:
             return kv[0], kv[1]
 
         M.Attention.project_kv = project_kv
-    kept = T.keep_freed_memory() if variant.endswith("+keep") else False
+    kept = T.keep_freed_memory() if variant in ("unbind+keep", "bf16") else False
     spec = T.DataSpec(num_scenes=160, clips_per_scene=2, seed=0, outcomes="both")
     data = T.load_or_generate(spec, workers=2)
-    cfg = T.TrainConfig(steps=steps, batch=batch, target="mixture", decision_weight=3.0)
+    precision = "bf16" if variant == "bf16" else "fp32"
+    cfg = T.TrainConfig(steps=steps, batch=batch, target="mixture", decision_weight=3.0, precision=precision)
     same_obs = T.same_observation_pairs(data)
     torch.manual_seed(0)
     schedule = VPSchedule()
@@ -78,25 +81,34 @@ def main() -> None:
     ap.add_argument("--rounds", type=int, default=3)
     ap.add_argument("--threads", type=int, default=2)
     ap.add_argument("--batch", type=int, default=128)
+    ap.add_argument(
+        "--variants", default=",".join(VARIANTS), help="comma-separated subset; ratios are to the first (default: all)"
+    )
     ap.add_argument("--child", choices=VARIANTS, help=argparse.SUPPRESS)
     args = ap.parse_args()
     if args.child:
         print(json.dumps(child(args.child, args.steps, args.threads, args.batch)))
         return
     child_args = ["--steps", str(args.steps), "--threads", str(args.threads), "--batch", str(args.batch)]
-    results: dict[str, list[float]] = {v: [] for v in VARIANTS}
+    variants = [v.strip() for v in args.variants.split(",") if v.strip()]
+    if not variants or not set(variants) <= set(VARIANTS):
+        ap.error(f"--variants: {args.variants!r} names none or others than {', '.join(VARIANTS)}")
+    results: dict[str, list[float]] = {v: [] for v in variants}
     for r in range(args.rounds):
-        for v in VARIANTS:
+        for v in variants:
             out = subprocess.run(
                 [sys.executable, __file__, "--child", v, *child_args], capture_output=True, text=True, check=True
             ).stdout
             res = json.loads(out.strip().splitlines()[-1])
             results[v].append(res["median_s"])
             print(f"round {r + 1} {v:12s} {1000 * res['median_s']:7.1f} ms a step", flush=True)
-    base = sorted(results["index"])[len(results["index"]) // 2]
-    for v, ts in results.items():
-        med = sorted(ts)[len(ts) // 2]
-        print(f"{v:12s} median {1000 * med:7.1f} ms a step ({60 / med:5.1f} steps/min), {med / base:.3f} x index")
+    medians = {v: sorted(ts)[len(ts) // 2] for v, ts in results.items()}
+    base_name = variants[0]
+    for v, med in medians.items():
+        print(
+            f"{v:12s} median {1000 * med:7.1f} ms a step ({60 / med:5.1f} steps/min), "
+            f"{med / medians[base_name]:.3f} x {base_name}"
+        )
 
 
 if __name__ == "__main__":

@@ -116,7 +116,12 @@ class Attention(nn.Module):
         q = self.q(x).view(B, Q, self.heads, C // self.heads).transpose(1, 2)  # (B, h, Q, c)
         if Bc == 1 and B > 1:  # one context for all samples: fold the samples into the queries
             q = q.transpose(0, 1).reshape(1, self.heads, B * Q, C // self.heads)  # (1, h, B*Q, c)
-        y = F.scaled_dot_product_attention(q, k, v, attn_mask=mask[:, None, None, :])  # (Bc, h, Q', c)
+        if q.dtype == torch.bfloat16 and q.device.type == "cpu":
+            # bf16 autocast (train --precision bf16): the CPU's bf16 attention backward is ~3x slower than fp32's
+            with torch.autocast("cpu", enabled=False):
+                y = F.scaled_dot_product_attention(q.float(), k.float(), v.float(), attn_mask=mask[:, None, None, :])
+        else:
+            y = F.scaled_dot_product_attention(q, k, v, attn_mask=mask[:, None, None, :])  # (Bc, h, Q', c)
         if Bc == 1 and B > 1:
             y = y.reshape(self.heads, B, Q, C // self.heads).transpose(0, 1)  # (B, h, Q, c)
         return self.out(y.transpose(1, 2).reshape(B, Q, C))  # (B, Q, C)
@@ -354,7 +359,7 @@ class TrajectoryDiT(nn.Module):
         *mods, final = self._conditioning(h)  # per block 9 x (B or 1, 1, C); final 2 x (B or 1, 1, C)
         for blk, kv, mod in zip(self.blocks, ctx.kv, mods):
             tok = blk(tok, mod, agent_mask, kv, ctx.mask)  # (B, A, C)
-        return self.final(tok, final).view(B, A, T, D)  # (B, A, T, D)
+        return self.final(tok, final).view(B, A, T, D).to(x.dtype)  # (B, A, T, D); fp32 under bf16 autocast
 
     def denoise(self, x, h, ctx, agent_mask, schedule: VPSchedule, known_mask=None, known_values=None):
         """x0 estimate (B, A, T, D) = c_skip(h) x + c_out(h) F(c_in(h) x, h)."""

@@ -17,6 +17,7 @@ kept noised to the current level (pivot inputs) or clean (direct assignment) wit
 from __future__ import annotations
 
 import argparse
+import contextlib
 import hashlib
 import json
 import math
@@ -77,6 +78,7 @@ def keep_freed_memory(mmap_threshold: int = 32 << 20, trim_threshold: int = 1 <<
 CLIP_FRAME_SCHEMES = ("start", "uniform")
 OUTCOME_SCHEMES = ("logged", "both")
 TARGET_SCHEMES = ("drawn", "mixture")
+PRECISIONS = ("fp32", "bf16")
 
 
 @dataclass(frozen=True)
@@ -160,6 +162,9 @@ class TrainConfig:
     # "narrow_passing" -> 4.0: those pairs drawn 4x as often as the family's other pairs); () = off (every
     # shipped generator so far)
     visible_weights: tuple[tuple[str, float], ...] = ()
+    # arithmetic of the forward pass: "fp32", or "bf16" = autocast's bfloat16 matmuls (fp32 weights, optimiser,
+    # attention and loss; ``autocast_context``); every shipped generator so far: fp32
+    precision: str = "fp32"
     ckpt_every_min: float = 4.0  # [min]
     log_every: int = 50  # [steps]
     seed: int = 0
@@ -652,6 +657,16 @@ def ema_update(ema: torch.nn.Module, model: torch.nn.Module, decay: float):
         pe.lerp_(pm.detach(), 1.0 - decay)
 
 
+def autocast_context(cfg: TrainConfig, device: torch.device):
+    """The forward pass's precision: ``cfg.precision`` "bf16" runs the linear layers' matmuls in bfloat16
+    (``torch.autocast``; on this CPU's AVX512-BF16 they are ~3.5x faster than fp32, and
+    ``core.model.Attention`` keeps attention in fp32); "fp32" changes nothing. The weights, their gradients,
+    AdamW and EMA stay fp32."""
+    if cfg.precision == "fp32":
+        return contextlib.nullcontext()
+    return torch.autocast(device.type, dtype=torch.bfloat16)
+
+
 def optimiser_step(objectives, models, emas, opts, batch, gen: torch.Generator, cfg: TrainConfig, lr: float, step: int):
     """One training step of every model on one batch ``(feats, target, valid, other)``: the loss, backward,
     grad clip, AdamW at ``lr``, EMA (0.9 during warm-up). Returns each model's loss."""
@@ -660,7 +675,8 @@ def optimiser_step(objectives, models, emas, opts, batch, gen: torch.Generator, 
     for n, objective in objectives.items():
         for g in opts[n].param_groups:
             g["lr"] = lr
-        loss = objective(feats, tgt, val_mask, gen, other)
+        with autocast_context(cfg, tgt.device):
+            loss = objective(feats, tgt, val_mask, gen, other)
         if not torch.isfinite(loss):
             raise FloatingPointError(f"non-finite {n} loss at step {step}")
         opts[n].zero_grad(set_to_none=True)
@@ -769,6 +785,8 @@ def train(
     same_obs = None
     if cfg.decision_weight > 0 and cfg.target != "mixture":
         raise ValueError("decision_weight needs target 'mixture' (it weighs where a pair's two outcomes differ)")
+    if cfg.precision not in PRECISIONS:
+        raise ValueError(f"precision {cfg.precision!r} is not one of {', '.join(PRECISIONS)}")
     if cfg.target == "mixture":
         if "outcome_p" not in data:
             raise ValueError("target 'mixture' needs clips stored under both outcomes (--outcomes both)")
@@ -845,7 +863,8 @@ def train(
 # ----------------------------------------------------------------------------- CLI
 
 
-LOSS_OPTIONS = {  # TrainConfig fields of the loss and the batches -> their option's type / choices and help
+# TrainConfig fields of the loss, the batches and the arithmetic -> their option's type / choices and help
+LOSS_OPTIONS = {
     "collision_weight": dict(type=float, help="weight of the ego-agent overlap penalty on the predicted x0 (0 = off)"),
     "collision_moves": dict(
         choices=("ego", "both"),
@@ -866,6 +885,11 @@ LOSS_OPTIONS = {  # TrainConfig fields of the loss and the batches -> their opti
         type=float,
         help="share of clips whose ego is moved up to 1.5 m / 0.08 rad off its logged path, its future rejoining "
         "it over 2-4 s (core.augment; 0 = off)",
+    ),
+    "precision": dict(
+        choices=PRECISIONS,
+        help="fp32, or bf16: the forward pass's matmuls in bfloat16 under torch.autocast (fp32 weights, optimiser, "
+        "attention and loss; ~0.6x the step time on an AVX512-BF16 CPU)",
     ),
 }
 

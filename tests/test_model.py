@@ -214,3 +214,43 @@ def test_cross_attention_keys_and_values_as_views_keep_values_and_gradients():
     assert new[0].shape == (3, 2, 7, 16)
     for a, b in zip(new, old):
         assert torch.equal(a, b)
+
+
+def test_bf16_autocast_keeps_attention_and_the_output_in_fp32_and_close_to_fp32():
+    """Under ``torch.autocast(bfloat16)`` (train --precision bf16) the linear layers run in bfloat16 but the
+    attention product stays fp32 (the CPU's bf16 attention backward is slower), the network output is
+    fp32, and it agrees with the fp32 forward to bfloat16's precision; gradients reach the fp32 weights."""
+    import torch.nn.functional as F
+
+    torch.manual_seed(0)
+    model = _perturb(TrajectoryDiT(MODEL_CONFIGS["G_full"]))  # adaLN-Zero starts at the identity
+    feats = collate([_feats(0), _feats(1)])
+    T, D = model.cfg.horizon, model.cfg.features.state_dim
+    x = torch.randn(2, feats.gen_mask.shape[1], T, D, generator=torch.Generator().manual_seed(1))
+    h = torch.tensor([0.3, 0.7])
+    feats2 = feats
+    seen = []
+    real_sdpa = F.scaled_dot_product_attention
+
+    def spy(q, k, v, **kw):
+        seen.append((q.dtype, k.dtype, v.dtype))
+        return real_sdpa(q, k, v, **kw)
+
+    ref = model(x, h, model.encode(feats2), feats2.gen_mask).detach()
+    F.scaled_dot_product_attention = spy
+    try:
+        with torch.autocast("cpu", dtype=torch.bfloat16):
+            ctx = model.encode(feats2)
+            out = model(x, h, ctx, feats2.gen_mask)
+            assert model.x_in(torch.zeros(1, model.x_in.in_features)).dtype == torch.bfloat16  # on for the linears
+    finally:
+        F.scaled_dot_product_attention = real_sdpa
+    assert len(seen) == model.cfg.encoder_layers + 2 * model.cfg.dit_blocks
+    assert all(d == (torch.float32,) * 3 for d in seen), seen
+    assert out.dtype == torch.float32 and torch.isfinite(out).all()
+    n = int(feats2.gen_mask.sum(1).max())
+    rel = (out[:, :n] - ref[:, :n]).norm() / ref[:, :n].norm()
+    assert 1e-5 < rel < 3e-2, float(rel)  # bfloat16 rounding (8-bit mantissa), not fp32 equality
+    out[:, :n].square().mean().backward()
+    g = model.x_in.weight.grad
+    assert g is not None and g.dtype == torch.float32 and torch.isfinite(g).all() and g.abs().sum() > 0

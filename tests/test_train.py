@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import json
 import sys
@@ -608,3 +609,40 @@ def test_keep_freed_memory_serves_step_sized_tensors_from_the_heap():
 
     assert mmapped_mb("default") == [1, 8, 40]
     assert mmapped_mb("keep") == [0, 0, 40]
+
+
+def test_bf16_precision_gives_the_fp32_loss_to_bfloat16_rounding_and_exports_fp32(tmp_path, one_thread):
+    """``precision="bf16"`` (train --precision bf16): on the same draws both models' losses agree with fp32's
+    to bfloat16 rounding (not exactly) and their gradients point the same way; ``train`` runs with it, exports
+    fp32 weights and refuses an unknown precision."""
+    from core.train import Objective, autocast_context, batch_from_arrays
+
+    data = _arrays()
+    feats, tgt, val = batch_from_arrays(data, np.arange(4))
+    tgt = tgt + 0.3 * torch.randn(tgt.shape, generator=torch.Generator().manual_seed(2))  # not constant velocity
+    for name in ("G_shared", "G_full"):
+        torch.manual_seed(0)
+        model = TrajectoryDiT(MODEL_CONFIGS[name])
+        with torch.no_grad():  # adaLN-Zero starts at the identity: give every layer a say
+            for p in model.parameters():
+                p.add_(0.05 * torch.randn(p.shape, generator=torch.Generator().manual_seed(p.numel())))
+        objective = Objective(model, name, VPSchedule(), TrainConfig())
+
+        def loss_and_grad(precision, model=model, objective=objective):
+            model.zero_grad(set_to_none=True)
+            with autocast_context(TrainConfig(precision=precision), tgt.device):
+                loss = objective(feats, tgt, val, torch.Generator().manual_seed(0))
+            loss.backward()
+            return float(loss), torch.cat([p.grad.flatten() for p in model.parameters()])
+
+        (l32, g32), (l16, g16) = loss_and_grad("fp32"), loss_and_grad("bf16")
+        assert l32 > 0.01 and 1e-6 < abs(l16 - l32) / l32 < 0.02, (name, l32, l16)
+        assert float(torch.nn.functional.cosine_similarity(g16, g32, dim=0)) > 0.99, name
+    summary = train(data, None, TrainConfig(steps=2, batch=4, warmup=1, precision="bf16"), tmp_path / "r",
+                    tmp_path / "out", {}, progress=False)  # fmt: skip
+    assert summary["steps"] == 2 and all(np.isfinite(v) for v in summary["loss"].values())
+    gen = Generator.load(tmp_path / "out")
+    assert all(p.dtype == torch.float32 for m in (gen.shared, gen.full) for p in m.parameters())
+    assert isinstance(autocast_context(TrainConfig(), torch.device("cpu")), contextlib.nullcontext)
+    with pytest.raises(ValueError, match="precision"):
+        train(data, None, TrainConfig(steps=1, batch=4, precision="fp16"), tmp_path / "x", None, {}, progress=False)
