@@ -633,7 +633,7 @@ def test_bf16_precision_gives_the_fp32_loss_to_bfloat16_rounding_and_exports_fp3
             with autocast_context(TrainConfig(precision=precision), tgt.device):
                 loss = objective(feats, tgt, val, torch.Generator().manual_seed(0))
             loss.backward()
-            return float(loss), torch.cat([p.grad.flatten() for p in model.parameters()])
+            return float(loss.detach()), torch.cat([p.grad.flatten() for p in model.parameters()])
 
         (l32, g32), (l16, g16) = loss_and_grad("fp32"), loss_and_grad("bf16")
         assert l32 > 0.01 and 1e-6 < abs(l16 - l32) / l32 < 0.02, (name, l32, l16)
