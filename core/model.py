@@ -117,7 +117,7 @@ class Attention(nn.Module):
         if Bc == 1 and B > 1:  # one context for all samples: fold the samples into the queries
             q = q.transpose(0, 1).reshape(1, self.heads, B * Q, C // self.heads)  # (1, h, B*Q, c)
         if q.dtype == torch.bfloat16 and q.device.type == "cpu":
-            # bf16 autocast (train --precision bf16): the CPU's bf16 attention backward is ~3x slower than fp32's
+            # bf16 autocast (train --precision bf16): the CPU's bf16 attention backward is ~2x slower than fp32's
             with torch.autocast("cpu", enabled=False):
                 y = F.scaled_dot_product_attention(q.float(), k.float(), v.float(), attn_mask=mask[:, None, None, :])
         else:
