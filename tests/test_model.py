@@ -228,7 +228,6 @@ def test_bf16_autocast_keeps_attention_and_the_output_in_fp32_and_close_to_fp32(
     T, D = model.cfg.horizon, model.cfg.features.state_dim
     x = torch.randn(2, feats.gen_mask.shape[1], T, D, generator=torch.Generator().manual_seed(1))
     h = torch.tensor([0.3, 0.7])
-    feats2 = feats
     seen = []
     real_sdpa = F.scaled_dot_product_attention
 
@@ -236,19 +235,19 @@ def test_bf16_autocast_keeps_attention_and_the_output_in_fp32_and_close_to_fp32(
         seen.append((q.dtype, k.dtype, v.dtype))
         return real_sdpa(q, k, v, **kw)
 
-    ref = model(x, h, model.encode(feats2), feats2.gen_mask).detach()
+    ref = model(x, h, model.encode(feats), feats.gen_mask).detach()
     F.scaled_dot_product_attention = spy
     try:
         with torch.autocast("cpu", dtype=torch.bfloat16):
-            ctx = model.encode(feats2)
-            out = model(x, h, ctx, feats2.gen_mask)
+            ctx = model.encode(feats)
+            out = model(x, h, ctx, feats.gen_mask)
             assert model.x_in(torch.zeros(1, model.x_in.in_features)).dtype == torch.bfloat16  # on for the linears
     finally:
         F.scaled_dot_product_attention = real_sdpa
     assert len(seen) == model.cfg.encoder_layers + 2 * model.cfg.dit_blocks
     assert all(d == (torch.float32,) * 3 for d in seen), seen
     assert out.dtype == torch.float32 and torch.isfinite(out).all()
-    n = int(feats2.gen_mask.sum(1).max())
+    n = int(feats.gen_mask.sum(1).max())
     rel = (out[:, :n] - ref[:, :n]).norm() / ref[:, :n].norm()
     assert 1e-5 < rel < 3e-2, float(rel)  # bfloat16 rounding (8-bit mantissa), not fp32 equality
     out[:, :n].square().mean().backward()

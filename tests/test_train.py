@@ -28,6 +28,7 @@ from core.train import (
     train,
 )  # fmt: skip
 from tests.test_features import tiny_scene
+from tests.test_model import _perturb
 
 
 def _arrays(n_scenes=2, frames=(25, 40)):
@@ -622,10 +623,7 @@ def test_bf16_precision_gives_the_fp32_loss_to_bfloat16_rounding_and_exports_fp3
     tgt = tgt + 0.3 * torch.randn(tgt.shape, generator=torch.Generator().manual_seed(2))  # not constant velocity
     for name in ("G_shared", "G_full"):
         torch.manual_seed(0)
-        model = TrajectoryDiT(MODEL_CONFIGS[name])
-        with torch.no_grad():  # adaLN-Zero starts at the identity: give every layer a say
-            for p in model.parameters():
-                p.add_(0.05 * torch.randn(p.shape, generator=torch.Generator().manual_seed(p.numel())))
+        model = _perturb(TrajectoryDiT(MODEL_CONFIGS[name]))  # adaLN-Zero starts at the identity
         objective = Objective(model, name, VPSchedule(), TrainConfig())
 
         def loss_and_grad(precision, model=model, objective=objective):
