@@ -12,7 +12,8 @@ within one run compare), and each prints the median step after 5 warm-up steps:
 * ``unbind``: ``kv.unbind(0)`` (``core.model.Attention.project_kv``; the same values and gradients);
 * ``unbind+keep``: and ``core.train.keep_freed_memory`` (what ``train`` runs with);
 * ``bf16``: and ``train --precision bf16`` (``core.train.autocast_context``: bfloat16 matmuls under
-  ``torch.autocast``, attention kept in fp32).
+  ``torch.autocast``, attention kept in fp32). ``train`` refuses bf16 on a CPU without AVX512-BF16 or
+  AMX (``core.train.bf16_matmul_is_native``); this variant still runs there, to measure what that saves.
 """
 
 from __future__ import annotations
@@ -93,6 +94,15 @@ def main() -> None:
     variants = [v.strip() for v in args.variants.split(",") if v.strip()]
     if not variants or not set(variants) <= set(VARIANTS):
         ap.error(f"--variants: {args.variants!r} names none or others than {', '.join(VARIANTS)}")
+    if "bf16" in variants:
+        import torch
+
+        from core.train import bf16_matmul_is_native
+
+        native = bf16_matmul_is_native(torch.device("cpu"))
+        print(
+            f"this CPU: {torch.backends.cpu.get_cpu_capability()}, bfloat16 matmuls {'native' if native else 'emulated'}"
+        )
     results: dict[str, list[float]] = {v: [] for v in variants}
     for r in range(args.rounds):
         for v in variants:

@@ -657,9 +657,30 @@ def ema_update(ema: torch.nn.Module, model: torch.nn.Module, decay: float):
         pe.lerp_(pm.detach(), 1.0 - decay)
 
 
+def bf16_matmul_is_native(device: torch.device) -> bool:
+    """Whether ``device`` multiplies bfloat16 in hardware: a CUDA GPU that supports it, or a CPU with
+    AVX512-BF16 or AMX. Elsewhere autocast emulates bfloat16 and the step is an order of magnitude slower
+    than fp32's (an AVX2-only EPYC: ~10 s against 0.87 s)."""
+    if device.type == "cuda":
+        return bool(torch.cuda.is_bf16_supported())
+    probes = ("_is_avx512_bf16_supported", "_is_amx_tile_supported")  # torch.cpu's (private) ISA probes
+    return any(bool(getattr(torch.cpu, name, lambda: False)()) for name in probes)
+
+
+def check_precision(precision: str, device: torch.device) -> None:
+    """Refuse an unknown precision (ValueError), and bf16 where ``device`` would only emulate it (ConfigError)."""
+    if precision not in PRECISIONS:
+        raise ValueError(f"precision {precision!r} is not one of {', '.join(PRECISIONS)}")
+    if precision == "bf16" and not bf16_matmul_is_native(device):
+        raise ConfigError(
+            f"--precision bf16: this {device.type} has no bfloat16 matmul unit (AVX512-BF16 or AMX), so autocast "
+            "would emulate it at ~11x the fp32 step time; use --precision fp32"
+        )
+
+
 def autocast_context(cfg: TrainConfig, device: torch.device):
     """The forward pass's precision: ``cfg.precision`` "bf16" runs the linear layers' matmuls in bfloat16
-    (``torch.autocast``; on this CPU's AVX512-BF16 they are ~3.5x faster than fp32, and
+    (``torch.autocast``; on an AVX512-BF16 CPU they are ~3.5x faster than fp32, and
     ``core.model.Attention`` keeps attention in fp32); "fp32" changes nothing. The weights, their gradients,
     AdamW and EMA stay fp32."""
     if cfg.precision == "fp32":
@@ -739,6 +760,7 @@ def train(
 
         dist.init_process_group("nccl" if torch.cuda.is_available() else "gloo")
     device = torch.device(f"cuda:{int(os.environ.get('LOCAL_RANK', '0'))}" if torch.cuda.is_available() else "cpu")
+    check_precision(cfg.precision, device)
     torch.manual_seed(cfg.seed)
     schedule = VPSchedule()
     archs = {n: (model_configs or {}).get(n, MODEL_CONFIGS[n]) for n in model_names}
@@ -785,8 +807,6 @@ def train(
     same_obs = None
     if cfg.decision_weight > 0 and cfg.target != "mixture":
         raise ValueError("decision_weight needs target 'mixture' (it weighs where a pair's two outcomes differ)")
-    if cfg.precision not in PRECISIONS:
-        raise ValueError(f"precision {cfg.precision!r} is not one of {', '.join(PRECISIONS)}")
     if cfg.target == "mixture":
         if "outcome_p" not in data:
             raise ValueError("target 'mixture' needs clips stored under both outcomes (--outcomes both)")
@@ -889,7 +909,7 @@ LOSS_OPTIONS = {
     "precision": dict(
         choices=PRECISIONS,
         help="fp32, or bf16: the forward pass's matmuls in bfloat16 under torch.autocast (fp32 weights, optimiser, "
-        "attention and loss; ~0.6x the step time on an AVX512-BF16 CPU)",
+        "attention and loss; ~0.6x the step time on an AVX512-BF16 CPU; refused on a CPU without AVX512-BF16 or AMX)",
     ),
 }
 
@@ -1005,6 +1025,7 @@ def run_train(args: argparse.Namespace) -> dict:
         )
     if args.bottleneck_features:
         archs = {n: replace(c, bottleneck_features=True) for n, c in archs.items()}
+    check_precision(args.precision, torch.device("cuda" if torch.cuda.is_available() else "cpu"))  # before the data
     t0 = time.time()
     data = load_or_generate(spec, args.workers)
     val = load_or_generate(

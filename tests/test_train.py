@@ -612,11 +612,15 @@ def test_keep_freed_memory_serves_step_sized_tensors_from_the_heap():
     assert mmapped_mb("keep") == [0, 0, 40]
 
 
-def test_bf16_precision_gives_the_fp32_loss_to_bfloat16_rounding_and_exports_fp32(tmp_path, one_thread):
+def test_bf16_precision_gives_the_fp32_loss_to_bfloat16_rounding_and_exports_fp32(tmp_path, one_thread, monkeypatch):
     """``precision="bf16"`` (train --precision bf16): on the same draws both models' losses agree with fp32's
     to bfloat16 rounding (not exactly) and their gradients point the same way; ``train`` runs with it, exports
-    fp32 weights and refuses an unknown precision."""
+    fp32 weights and refuses an unknown precision. (The CPU check is forced to pass: on a CPU without
+    AVX512-BF16 ``train`` refuses bf16, the next test.)"""
+    import core.train as core_train
     from core.train import Objective, autocast_context, batch_from_arrays
+
+    monkeypatch.setattr(core_train, "bf16_matmul_is_native", lambda device: True)
 
     data = _arrays()
     feats, tgt, val = batch_from_arrays(data, np.arange(4))
@@ -644,3 +648,23 @@ def test_bf16_precision_gives_the_fp32_loss_to_bfloat16_rounding_and_exports_fp3
     assert isinstance(autocast_context(TrainConfig(), torch.device("cpu")), contextlib.nullcontext)
     with pytest.raises(ValueError, match="precision"):
         train(data, None, TrainConfig(steps=1, batch=4, precision="fp16"), tmp_path / "x", None, {}, progress=False)
+
+
+def test_bf16_is_refused_where_the_device_would_emulate_it(tmp_path, monkeypatch, capsys):
+    """On a CPU without AVX512-BF16 or AMX autocast emulates bfloat16 (an AVX2 EPYC: ~10 s a step against
+    fp32's 0.87 s), so ``train`` and ``train --precision bf16`` refuse it, the command before generating any
+    data, with a one-line error and exit code 2; fp32 is unaffected."""
+    import core.train as core_train
+    from coplanner_viz.__main__ import main
+
+    monkeypatch.setattr(core_train, "bf16_matmul_is_native", lambda device: False)
+    with pytest.raises(ConfigError, match="bf16.*AVX512-BF16 or AMX.*--precision fp32"):
+        train(
+            _arrays(), None, TrainConfig(steps=1, batch=4, precision="bf16"), tmp_path / "r", None, {}, progress=False
+        )
+    assert not (tmp_path / "r").exists()
+    monkeypatch.setattr(core_train, "load_or_generate", lambda *a, **k: pytest.fail("data generated before the check"))
+    code = main(["train", "--scenes", "4", "--steps", "1", "--precision", "bf16", "--run-dir", str(tmp_path / "c")])
+    err = capsys.readouterr().err.strip()
+    assert code == 2 and err.startswith("error: --precision bf16:") and "\n" not in err, err
+    core_train.check_precision("fp32", torch.device("cpu"))  # no error
