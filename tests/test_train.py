@@ -6,6 +6,7 @@ import contextlib
 import dataclasses
 import json
 import sys
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -657,6 +658,11 @@ def test_bf16_is_refused_where_the_device_would_emulate_it(tmp_path, monkeypatch
     import core.train as core_train
     from coplanner_viz.__main__ import main
 
+    cpuinfo = Path("/proc/cpuinfo")
+    if cpuinfo.exists():  # the probe agrees with the kernel's CPU flags (torch's probes are private API)
+        flags = set(cpuinfo.read_text().split())
+        has_unit = bool({"avx512_bf16", "amx_tile"} & flags)
+        assert core_train.bf16_matmul_is_native(torch.device("cpu")) == has_unit, has_unit
     monkeypatch.setattr(core_train, "bf16_matmul_is_native", lambda device: False)
     with pytest.raises(ConfigError, match="bf16.*AVX512-BF16 or AMX.*--precision fp32"):
         train(
