@@ -651,10 +651,21 @@ def lr_factor(progress: float, step: int, cfg: TrainConfig) -> float:
     return cfg.lr_floor + (1 - cfg.lr_floor) * 0.5 * (1 + math.cos(math.pi * p))
 
 
+def projected_final_step(step0: int, step: int, seconds: float, elapsed_s: float, budget_s: float, steps: int) -> int:
+    """Where the schedule will end: ``steps``, or earlier if the wall-clock budget runs out first at the
+    rate this process has run so far (``step - step0`` steps in ``seconds``; ``elapsed_s`` of the budget's
+    ``budget_s`` used, resumed time included)."""
+    rate = (step - step0) / max(seconds, 1e-9)
+    return min(steps, int(step + rate * max(budget_s - elapsed_s, 0.0)))
+
+
 @torch.no_grad()
 def ema_update(ema: torch.nn.Module, model: torch.nn.Module, decay: float):
     for pe, pm in zip(ema.parameters(), model.parameters()):
         pe.lerp_(pm.detach(), 1.0 - decay)
+
+
+BUDGET_NOTICE_STEPS = 50  # after this many steps of a (re)started run, train says if --minutes will cut it short
 
 
 def bf16_matmul_is_native(device: torch.device) -> bool:
@@ -821,6 +832,7 @@ def train(
     run_dir.mkdir(parents=True, exist_ok=True)
     ema_loss = {n: None for n in models}
     bar = tqdm(total=cfg.steps, initial=step, desc="train", disable=not progress or rank != 0, mininterval=5.0)
+    step0 = step
 
     def checkpoint(final: bool = False):
         if rank != 0:
@@ -829,7 +841,8 @@ def train(
         info = dict(meta, train_time_min=round(el / 60, 2), steps=step)
         save_train_state(state_path, models, emas, opts, step, el, info)
         if export_dir is not None:
-            export_checkpoint(export_dir, emas, dict(info, final=final, last_loss=ema_loss))
+            ended = {"ended_by": "steps" if step >= cfg.steps else "budget"} if final else {}
+            export_checkpoint(export_dir, emas, dict(info, final=final, last_loss=ema_loss, **ended))
 
     while step < cfg.steps:
         elapsed = elapsed0 + time.time() - t0
@@ -855,6 +868,14 @@ def train(
             ema_loss[n] = v if ema_loss[n] is None else 0.98 * ema_loss[n] + 0.02 * v
         step += 1
         bar.update()
+        if step - step0 == BUDGET_NOTICE_STEPS and rank == 0:
+            now = elapsed0 + time.time() - t0
+            end = projected_final_step(step0, step, time.time() - t0, now, cfg.budget_min * 60, cfg.steps)
+            if end < cfg.steps:  # the wall-clock budget, not --steps, will end this run's lr schedule
+                bar.write(
+                    f"budget: at {60 * (step - step0) / (time.time() - t0):.0f} steps/min the {cfg.budget_min:g}-minute "
+                    f"budget (--minutes) ends the schedule near step {end:,} of {cfg.steps:,}"
+                )
         if step % cfg.log_every == 0 and rank == 0:
             rec = {"step": step, "min": round((elapsed0 + time.time() - t0) / 60, 2), "lr": cfg.lr * fac}
             rec.update({f"loss_{n}": round(v, 5) for n, v in ema_loss.items()})
@@ -870,7 +891,12 @@ def train(
             last_ckpt = time.time()
     bar.close()
     checkpoint(final=True)
-    summary = {"steps": step, "train_time_min": round((elapsed0 + time.time() - t0) / 60, 2), "loss": ema_loss}
+    summary = {
+        "steps": step,
+        "ended_by": "steps" if step >= cfg.steps else "budget",
+        "train_time_min": round((elapsed0 + time.time() - t0) / 60, 2),
+        "loss": ema_loss,
+    }
     if val is not None and rank == 0:
         summary["val"] = evaluate_loss(emas, schedule, val, cfg, device)
     if ddp:

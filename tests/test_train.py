@@ -674,3 +674,36 @@ def test_bf16_is_refused_where_the_device_would_emulate_it(tmp_path, monkeypatch
     err = capsys.readouterr().err.strip()
     assert code == 2 and err.startswith("error: --precision bf16:") and "\n" not in err, err
     core_train.check_precision("fp32", torch.device("cpu"))  # no error
+
+
+def test_projected_final_step_is_where_the_budget_or_the_steps_end_the_schedule():
+    """50 steps in 60 s (50 steps/min) with 10 of a 30-minute budget used: 20 minutes left -> 1,000 more
+    steps, so step 50 + 1,000 of 9,000; a budget that outlasts the steps gives the steps; a spent one, now."""
+    from core.train import projected_final_step
+
+    assert projected_final_step(0, 50, 60.0, 600.0, 1800.0, 9000) == 1050
+    assert projected_final_step(1000, 1050, 60.0, 600.0, 1800.0, 9000) == 2050  # resumed: the rate is this run's
+    assert projected_final_step(0, 50, 60.0, 600.0, 1800.0, 900) == 900
+    assert projected_final_step(0, 50, 60.0, 2000.0, 1800.0, 9000) == 50
+
+
+def test_a_run_the_wall_clock_budget_ends_says_so(tmp_path, one_thread, monkeypatch, capsys):
+    """When --minutes will end the schedule before --steps, ``train`` prints where after its first steps,
+    and the summary and the exported config.json record ``ended_by: budget``; a run that reaches its steps,
+    ``steps``."""
+    import core.train as core_train
+
+    monkeypatch.setattr(core_train, "BUDGET_NOTICE_STEPS", 2)
+    data = _arrays()
+    cfg = TrainConfig(steps=10_000, batch=4, warmup=1, budget_min=0.05)  # 3 s: far fewer than 10,000 steps
+    summary = train(data, None, cfg, tmp_path / "r", tmp_path / "out", {}, progress=False)
+    out = capsys.readouterr().out
+    assert 2 <= summary["steps"] < 10_000 and summary["ended_by"] == "budget", summary
+    assert "budget: at " in out and "0.05-minute budget (--minutes) ends the schedule near step" in out, out
+    assert "of 10,000" in out
+    assert json.loads((tmp_path / "out" / "config.json").read_text())["ended_by"] == "budget"
+    done = train(
+        data, None, TrainConfig(steps=3, batch=4, warmup=1), tmp_path / "s", tmp_path / "o2", {}, progress=False
+    )
+    assert done["ended_by"] == "steps" and "budget:" not in capsys.readouterr().out
+    assert json.loads((tmp_path / "o2" / "config.json").read_text())["ended_by"] == "steps"
