@@ -671,7 +671,7 @@ BUDGET_NOTICE_STEPS = 50  # after this many steps of a (re)started run, train sa
 def bf16_matmul_is_native(device: torch.device) -> bool:
     """Whether ``device`` multiplies bfloat16 in hardware: a CUDA GPU that supports it, or a CPU with
     AVX512-BF16 or AMX. Elsewhere autocast emulates bfloat16 and the step is an order of magnitude slower
-    than fp32's (an AVX2-only EPYC: ~10 s against 0.87 s)."""
+    than fp32's (an AVX2-only EPYC: 8.7 s against 0.69 s in ``bench/bench_train_step.py``, 12.5x)."""
     if device.type == "cuda":
         return bool(torch.cuda.is_bf16_supported())
     probes = ("_is_avx512_bf16_supported", "_is_amx_tile_supported")  # torch.cpu's (private) ISA probes
@@ -685,7 +685,7 @@ def check_precision(precision: str, device: torch.device) -> None:
     if precision == "bf16" and not bf16_matmul_is_native(device):
         raise ConfigError(
             f"--precision bf16: this {device.type} has no bfloat16 matmul unit (AVX512-BF16 or AMX), so autocast "
-            "would emulate it at ~11x the fp32 step time; use --precision fp32"
+            "would emulate it at ~12x the fp32 step time; use --precision fp32"
         )
 
 

@@ -652,8 +652,8 @@ def test_bf16_precision_gives_the_fp32_loss_to_bfloat16_rounding_and_exports_fp3
 
 
 def test_bf16_is_refused_where_the_device_would_emulate_it(tmp_path, monkeypatch, capsys):
-    """On a CPU without AVX512-BF16 or AMX autocast emulates bfloat16 (an AVX2 EPYC: ~10 s a step against
-    fp32's 0.87 s), so ``train`` and ``train --precision bf16`` refuse it, the command before generating any
+    """On a CPU without AVX512-BF16 or AMX autocast emulates bfloat16 (an AVX2 EPYC: 12.5x fp32's step in
+    bench/bench_train_step.py), so ``train`` and ``train --precision bf16`` refuse it, the command before generating any
     data, with a one-line error and exit code 2; fp32 is unaffected."""
     import core.train as core_train
     from coplanner_viz.__main__ import main
