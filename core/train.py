@@ -869,11 +869,11 @@ def train(
         step += 1
         bar.update()
         if step - step0 == BUDGET_NOTICE_STEPS and rank == 0:
-            now = elapsed0 + time.time() - t0
-            end = projected_final_step(step0, step, time.time() - t0, now, cfg.budget_min * 60, cfg.steps)
+            secs = time.time() - t0
+            end = projected_final_step(step0, step, secs, elapsed0 + secs, cfg.budget_min * 60, cfg.steps)
             if end < cfg.steps:  # the wall-clock budget, not --steps, will end this run's lr schedule
                 bar.write(
-                    f"budget: at {60 * (step - step0) / (time.time() - t0):.0f} steps/min the {cfg.budget_min:g}-minute "
+                    f"budget: at {60 * (step - step0) / secs:.0f} steps/min the {cfg.budget_min:g}-minute "
                     f"budget (--minutes) ends the schedule near step {end:,} of {cfg.steps:,}"
                 )
         if step % cfg.log_every == 0 and rank == 0:
