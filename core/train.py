@@ -954,7 +954,11 @@ def add_train_args(parser: argparse.ArgumentParser) -> argparse.ArgumentParser:
     parser.add_argument("--threads", type=int, default=0, help="torch threads (0 = torch default)")
     parser.add_argument("--run-dir", type=Path, default=RUNS_DIR / "generator")
     parser.add_argument(
-        "--export", type=Path, default=REPO / "core" / "checkpoints", help="where the EMA weights are shipped"
+        "--export",
+        type=Path,
+        default=None,
+        help="where the EMA weights are exported (default: RUN_DIR/export; core/checkpoints replaces the shipped "
+        "generator)",
     )
     for field, kw in LOSS_OPTIONS.items():  # TrainConfig fields, one option each
         parser.add_argument("--" + field.replace("_", "-"), default=getattr(t, field), **kw)
@@ -1020,6 +1024,12 @@ def parse_dit_blocks(text: str) -> dict[str, ModelConfig]:
     if len(parts) != 2 or not all(p.isdigit() and 1 <= int(p) <= 12 for p in parts):
         raise ConfigError(f"--dit-blocks: {text!r} is not two block counts 1-12 as SHARED,FULL (e.g. 2,3)")
     return {n: replace(MODEL_CONFIGS[n], dit_blocks=int(b)) for n, b in zip(("G_shared", "G_full"), parts, strict=True)}
+
+
+def export_dir_of(args: argparse.Namespace) -> Path:
+    """Where ``train`` exports: ``--export``, else the run dir's ``export/`` (never the shipped
+    ``core/checkpoints`` unless asked: a short trial run would replace the planner's default weights)."""
+    return Path(args.export) if args.export is not None else Path(args.run_dir) / "export"
 
 
 def run_train(args: argparse.Namespace) -> dict:
@@ -1111,7 +1121,7 @@ def run_train(args: argparse.Namespace) -> dict:
             **{k: start.get(k) for k in ("steps", "train_time_min", "git_commit", "seed")},
         }
     summary = train(
-        data, val, cfg, Path(args.run_dir), Path(args.export) if args.export else None, meta,
+        data, val, cfg, Path(args.run_dir), export_dir_of(args), meta,
         resume=not args.no_resume, init=args.init, model_configs=archs, clip_weights=clip_weights,
     )  # fmt: skip
     print(json.dumps(summary, indent=2), flush=True)

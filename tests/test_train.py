@@ -707,3 +707,17 @@ def test_a_run_the_wall_clock_budget_ends_says_so(tmp_path, one_thread, monkeypa
     )
     assert done["ended_by"] == "steps" and "budget:" not in capsys.readouterr().out
     assert json.loads((tmp_path / "o2" / "config.json").read_text())["ended_by"] == "steps"
+
+
+def test_train_exports_into_its_run_dir_unless_told_otherwise(tmp_path):
+    """``train`` without ``--export`` exports to RUN_DIR/export, never over the shipped core/checkpoints (a
+    122-step timing run did, 2026-12-22); ``--export DIR`` still exports where it says."""
+    import argparse
+
+    from core.train import REPO, add_train_args, export_dir_of
+
+    parser = add_train_args(argparse.ArgumentParser())
+    run = tmp_path / "run"
+    assert export_dir_of(parser.parse_args(["--run-dir", str(run)])) == run / "export"
+    shipped = REPO / "core" / "checkpoints"
+    assert export_dir_of(parser.parse_args(["--run-dir", str(run), "--export", str(shipped)])) == shipped
