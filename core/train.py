@@ -651,6 +651,9 @@ def lr_factor(progress: float, step: int, cfg: TrainConfig) -> float:
     return cfg.lr_floor + (1 - cfg.lr_floor) * 0.5 * (1 + math.cos(math.pi * p))
 
 
+BUDGET_NOTICE_STEPS = 50  # after this many steps of a (re)started run, train says if --minutes will cut it short
+
+
 def projected_final_step(step0: int, step: int, seconds: float, elapsed_s: float, budget_s: float, steps: int) -> int:
     """Where the schedule will end: ``steps``, or earlier if the wall-clock budget runs out first at the
     rate this process has run so far (``step - step0`` steps in ``seconds``; ``elapsed_s`` of the budget's
@@ -665,9 +668,6 @@ def ema_update(ema: torch.nn.Module, model: torch.nn.Module, decay: float):
         pe.lerp_(pm.detach(), 1.0 - decay)
 
 
-BUDGET_NOTICE_STEPS = 50  # after this many steps of a (re)started run, train says if --minutes will cut it short
-
-
 def bf16_matmul_is_native(device: torch.device) -> bool:
     """Whether ``device`` multiplies bfloat16 in hardware: a CUDA GPU that supports it, or a CPU with
     AVX512-BF16 or AMX. Elsewhere autocast emulates bfloat16 and the step is an order of magnitude slower
@@ -676,6 +676,11 @@ def bf16_matmul_is_native(device: torch.device) -> bool:
         return bool(torch.cuda.is_bf16_supported())
     probes = ("_is_avx512_bf16_supported", "_is_amx_tile_supported")  # torch.cpu's (private) ISA probes
     return any(bool(getattr(torch.cpu, name, lambda: False)()) for name in probes)
+
+
+def training_device() -> torch.device:
+    """The device ``train`` runs on: this rank's CUDA GPU (``LOCAL_RANK`` under torchrun), else the CPU."""
+    return torch.device(f"cuda:{int(os.environ.get('LOCAL_RANK', '0'))}" if torch.cuda.is_available() else "cpu")
 
 
 def check_precision(precision: str, device: torch.device) -> None:
@@ -770,7 +775,7 @@ def train(
         import torch.distributed as dist
 
         dist.init_process_group("nccl" if torch.cuda.is_available() else "gloo")
-    device = torch.device(f"cuda:{int(os.environ.get('LOCAL_RANK', '0'))}" if torch.cuda.is_available() else "cpu")
+    device = training_device()
     check_precision(cfg.precision, device)
     torch.manual_seed(cfg.seed)
     schedule = VPSchedule()
@@ -841,8 +846,11 @@ def train(
         info = dict(meta, train_time_min=round(el / 60, 2), steps=step)
         save_train_state(state_path, models, emas, opts, step, el, info)
         if export_dir is not None:
-            ended = {"ended_by": "steps" if step >= cfg.steps else "budget"} if final else {}
+            ended = {"ended_by": ended_by()} if final else {}
             export_checkpoint(export_dir, emas, dict(info, final=final, last_loss=ema_loss, **ended))
+
+    def ended_by() -> str:  # what ended the lr schedule: --steps, or the wall-clock budget (--minutes)
+        return "steps" if step >= cfg.steps else "budget"
 
     while step < cfg.steps:
         elapsed = elapsed0 + time.time() - t0
@@ -893,7 +901,7 @@ def train(
     checkpoint(final=True)
     summary = {
         "steps": step,
-        "ended_by": "steps" if step >= cfg.steps else "budget",
+        "ended_by": ended_by(),
         "train_time_min": round((elapsed0 + time.time() - t0) / 60, 2),
         "loss": ema_loss,
     }
@@ -1061,7 +1069,7 @@ def run_train(args: argparse.Namespace) -> dict:
         )
     if args.bottleneck_features:
         archs = {n: replace(c, bottleneck_features=True) for n, c in archs.items()}
-    check_precision(args.precision, torch.device("cuda" if torch.cuda.is_available() else "cpu"))  # before the data
+    check_precision(args.precision, training_device())  # before the data
     t0 = time.time()
     data = load_or_generate(spec, args.workers)
     val = load_or_generate(
