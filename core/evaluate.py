@@ -174,6 +174,7 @@ def evaluate(gen: Generator, items, samples: int = 64, steps: int = 10, tb_frame
     strategies = ["regular"] + (["two_stage"] if two_stage else [])
     acc = {s: defaultdict(list) for s in strategies}
     modes = {s: defaultdict(list) for s in strategies}
+    by_family = {s: defaultdict(lambda: defaultdict(list)) for s in strategies}  # family -> rate -> per scene
     log_offroad, log_collision = [], []
     unscored = defaultdict(lambda: {"decisions": 0, "beyond_radius": 0, "not_generated": 0})
     k = int(round(samples**0.5))
@@ -211,15 +212,20 @@ def evaluate(gen: Generator, items, samples: int = 64, steps: int = 10, tb_frame
                 a["agent_minFDE"].append(np.nanmean(fde[1:]))
             a["collision"].append(_collisions(poses, feats, gm, scene).mean())
             a["offroad"].append(_offroad(poses[:, 0], scene).mean())
+            for key in ("collision", "offroad"):
+                by_family[strat][family][key].append(a[key][-1])
             for rec in _mode_shares(scene, feats, poses, frame, true, vote):
                 modes[strat][family].append({"seed": int(sd), **rec})
-    report = _summarise(acc, modes, log_offroad, samples, seed)
+    report = _summarise(acc, modes, log_offroad, samples, seed, by_family)
     report["logged_future_collision"] = float(np.mean(log_collision)) if log_collision else float("nan")
     report["unscored_decisions"] = {f: dict(v) for f, v in sorted(unscored.items())}
     return report
 
 
-def _summarise(acc, modes, log_offroad, samples, seed) -> dict:
+def _summarise(acc, modes, log_offroad, samples, seed, by_family=None) -> dict:
+    """The report from the per-scene lists: ``acc[strategy][metric]`` (one value per scene), ``modes[strategy]
+    [family]`` (one record per scored decision) and, if given, ``by_family[strategy][family][metric]`` for
+    the collision and off-road rates per family (``per_family``: where the sample collisions come from)."""
     rng = np.random.default_rng(seed)
     report = {"samples_per_scene": samples, "strategies": {}, "reference": {}}
     for strat, a in acc.items():
@@ -235,6 +241,11 @@ def _summarise(acc, modes, log_offroad, samples, seed) -> dict:
                 "corr_logged": _corr_logged(recs, "share"),
             }
         row["mode_coverage"] = fams
+        if by_family is not None:
+            row["per_family"] = {
+                fam: {"scenes": len(r["collision"]), **{k: float(np.mean(v)) for k, v in r.items()}}
+                for fam, r in sorted(by_family[strat].items())
+            }
         # one row per scored decision, to see where a family's error comes from (bias, scatter, a few scenes)
         row["mode_coverage_scenes"] = {
             fam: [{k: r[k] for k in ("seed", "p_true", "share", "classified", "logged_first") if k in r} for r in recs]
@@ -322,6 +333,7 @@ def markdown(report: dict) -> str:
                 for f, u in unscored.items()
             )
         )
+    lines += _per_family_rate_lines(report)
     lines += _calibration_lines(report)
     leak = {f"model {s}": r["mode_coverage"] for s, r in report["strategies"].items()}
     leak["true probability"] = report["reference"].get("true_probability", {})
@@ -334,6 +346,25 @@ def markdown(report: dict) -> str:
         cells = [f"{r[f].get('corr_logged', float('nan')):.2f}" if f in r else "-" for f in fams]
         lines.append(f"| {name} | " + " | ".join(cells) + " |")
     return "\n".join(lines)
+
+
+def _per_family_rate_lines(report: dict) -> list[str]:
+    """Markdown: each strategy's sample collision and off-road rates per family (every evaluated scene of
+    the family, scored decision or not). Empty for reports written before these rates were kept."""
+    rows = {s: r["per_family"] for s, r in report["strategies"].items() if r.get("per_family")}
+    if not rows:
+        return []
+    fams = sorted({f for r in rows.values() for f in r})
+    lines = ["\nsample collision / off-road per family (share of samples; n scenes)\n"]
+    lines.append("| strategy | " + " | ".join(fams) + " |")
+    lines.append("|---|" + "---|" * len(fams))
+    for s, r in rows.items():
+        cells = [
+            f"{100 * r[f]['collision']:.1f} / {100 * r[f]['offroad']:.1f} % (n={r[f]['scenes']})" if f in r else "-"
+            for f in fams
+        ]
+        lines.append(f"| {s} | " + " | ".join(cells) + " |")
+    return lines
 
 
 CALIBRATION_BINS = (0.0, 0.3, 0.7, 1.0)  # true-probability bins of the calibration table

@@ -57,6 +57,27 @@ def test_summary_rows_and_leak_table():
     assert "leak check" in text and "| true probability | 0.87 |" in text and "| model regular | 1.00 |" in text
     # calibration by bin of p: [0, 0.3) holds 0.2 -> 0.0; [0.3, 0.7) 0.5 -> 0.9; [0.7, 1] 0.8 -> 1.0, 0.9 -> 0.7
     assert "| cut_in | -0.200 (n=1) | +0.400 (n=1) | +0.000 (n=2) |" in text
+    assert "per family" not in text  # no per-family rates given: no table
+
+
+def test_per_family_rates_add_up_to_the_strategy_rate():
+    """Collision and off-road per family are the means over each family's scenes, so their scene-weighted
+    mean is the strategy's rate; the markdown table shows them in percent."""
+    acc = {"regular": defaultdict(list, {"collision": [0.0, 0.5, 0.25], "offroad": [0.0, 0.0, 0.75]})}
+    by_family = {"regular": {"cut_in": {"collision": [0.0, 0.5], "offroad": [0.0, 0.0]},
+                             "merge": {"collision": [0.25], "offroad": [0.75]}}}  # fmt: skip
+    modes = {"regular": defaultdict(list, {"cut_in": _recs()})}
+    rep = _summarise(acc, modes, [False] * 3, samples=64, seed=0, by_family=by_family)
+    row = rep["strategies"]["regular"]
+    fam = row["per_family"]
+    assert fam == {"cut_in": {"scenes": 2, "collision": 0.25, "offroad": 0.0},
+                   "merge": {"scenes": 1, "collision": 0.25, "offroad": 0.75}}  # fmt: skip
+    for key in ("collision", "offroad"):
+        weighted = sum(f["scenes"] * f[key] for f in fam.values()) / sum(f["scenes"] for f in fam.values())
+        assert weighted == pytest.approx(row[key])
+    rep["logged_future_collision"] = 0.0
+    text = markdown(rep)
+    assert "| regular | 25.0 / 0.0 % (n=2) | 25.0 / 75.0 % (n=1) |" in text
 
 
 def test_unscored_decisions_say_why():
@@ -106,6 +127,8 @@ def test_evaluate_model_writes_json_and_markdown_beside_it(tmp_path):
     assert saved["scenes"] == 1 and saved["samples_per_scene"] == 4 and set(saved["strategies"]) == {"regular"}
     assert saved["strategies"]["regular"]["ego_minADE"] == pytest.approx(report["strategies"]["regular"]["ego_minADE"])
     assert (tmp_path / "r.md").read_text().startswith("| strategy | ego minADE")
+    (fam,) = saved["strategies"]["regular"]["per_family"].values()  # one scene, one family: the scene's rates
+    assert fam["scenes"] == 1 and fam["collision"] == pytest.approx(saved["strategies"]["regular"]["collision"])
     assert saved["outcome_vote"] == "peak" and "furthest apart" in (tmp_path / "r.md").read_text()
     assert not (tmp_path / "r").exists()
     assert saved["sampler"] == "dpmpp_2m" and saved["steps"] == 2
