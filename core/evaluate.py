@@ -69,10 +69,18 @@ def _errors(pred: np.ndarray, true: np.ndarray, valid: np.ndarray) -> tuple[np.n
 def _collisions(poses: np.ndarray, feats, gen_mask: np.ndarray, scene, valid: np.ndarray | None = None) -> np.ndarray:
     """(S,) bool: ego box overlaps any generated agent's box at any frame. poses (S, A, T, 3) world;
     valid (A, T) restricts the check to frames where both boxes exist (logged futures)."""
+    return (first_overlap_frames(poses, feats, gen_mask, scene, valid) >= 0).any(-1)
+
+
+def first_overlap_frames(
+    poses: np.ndarray, feats, gen_mask: np.ndarray, scene, valid: np.ndarray | None = None
+) -> np.ndarray:
+    """(S, A) int: the first future frame index at which the ego box overlaps generated agent j's box in
+    sample s, -1 where it never does (and for the ego's own column and agents not generated)."""
     spec = scene.ego_spec
     sizes = feats.gen_sizes[0].numpy()
     ego_c = rear_axle_to_center(poses[:, 0, :, :2], poses[:, 0, :, 2], spec.rear_axle_to_center)  # (S, T, 2)
-    hit = np.zeros(poses.shape[0], bool)
+    first = np.full(poses.shape[:2], -1, int)
     for j in np.nonzero(gen_mask)[0][1:]:
         ov = obb_intersect(
             ego_c,
@@ -86,8 +94,8 @@ def _collisions(poses: np.ndarray, feats, gen_mask: np.ndarray, scene, valid: np
         )  # (S, T)  fmt: skip
         if valid is not None:
             ov &= valid[0] & valid[j]
-        hit |= ov.any(-1)
-    return hit
+        first[:, j] = np.where(ov.any(-1), np.argmax(ov, axis=-1), -1)
+    return first
 
 
 def _offroad(ego_poses: np.ndarray, scene) -> np.ndarray:

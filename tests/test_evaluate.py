@@ -183,3 +183,25 @@ def test_evaluation_items_of_some_families_keep_the_splits_seeds_and_order():
     assert len(one) == 25 and {f for f, _ in one} == {"narrow_passing"} and len({s for _, s in one}) == 25
     assert one[:13] == [it for it in split_items("val") if it[0] == "narrow_passing"]  # the benchmark's 13 first
     assert len(FAMILIES) == 8
+
+
+def test_first_overlap_frames_hand_made():
+    """The ego box (centre 1 m ahead of the rear axle) against each generated agent's box, per sample:
+    the first overlapping frame, -1 where none, and nothing for an agent outside the generated mask."""
+    from types import SimpleNamespace
+
+    from core.evaluate import _collisions, first_overlap_frames
+
+    scene = SimpleNamespace(ego_spec=SimpleNamespace(length=5.0, width=2.0, rear_axle_to_center=1.0))
+    feats = SimpleNamespace(gen_sizes=torch.tensor([[[5.0, 2.0], [2.0, 2.0], [2.0, 2.0]]]))
+    poses = np.zeros((2, 3, 5, 3))  # (S, A, T, [x, y, heading]); the ego sits at the origin facing +x
+    poses[:, 1, :, 0] = 10.0
+    poses[0, 1, 3:, 0] = 4.2  # box 3.2..5.2 against the ego's -1.5..3.5 (it would miss a box at the axle)
+    poses[:, 2, :, 0] = 0.0  # on top of the ego in every frame, but not generated
+    gen_mask = np.array([True, True, False])
+    first = first_overlap_frames(poses, feats, gen_mask, scene)
+    assert first.tolist() == [[-1, 3, -1], [-1, -1, -1]]
+    assert _collisions(poses, feats, gen_mask, scene).tolist() == [True, False]
+    valid = np.ones((3, 5), bool)
+    valid[1, 3] = False  # the agent's box is absent at frame 3: the overlap starts at 4
+    assert first_overlap_frames(poses, feats, gen_mask, scene, valid)[0, 1] == 4

@@ -16,6 +16,7 @@ from core.families import (
     classify_outcome,
     generate_scene,
     interactivity,
+    outcome_position,
     split_items,
 )
 from core.families.splits import HARD, SEED_BASE
@@ -211,6 +212,13 @@ def test_classification_votes_at_the_frames_where_the_outcomes_are_furthest_apar
     assert classify_outcome(None, d, fut[:5], 20) is None  # only frame 25, where they are 0 m apart
     with pytest.raises(ValueError, match="unknown vote"):
         classify_outcome(None, d, fut, 20, vote="mean")
+    # the position itself, unclipped: 0 on "a", 1 on "b", a blend in between, beyond 1 past "b"
+    fut[19] = (5.0, 3.0)
+    assert outcome_position(d, fut, 20) == pytest.approx(0.625)
+    assert outcome_position(d, fut, 20, vote="median") == pytest.approx(0.2)
+    fut[19] = (12.0, 0.0)
+    assert outcome_position(d, fut, 20) == pytest.approx(1.5)
+    assert outcome_position(d, fut[:5], 20) is None
 
 
 def test_a_brake_at_another_hidden_time_is_classified_as_a_brake():

@@ -47,7 +47,7 @@ from . import (
 )
 from .checks import CheckConfig, check_expert
 from .common import GENERATOR_VERSION, LICENSE, START_FRAME, FamilyOutput, make_map, mission_route
-from .outcomes import classify_outcome
+from .outcomes import classify_outcome, outcome_position
 from .splits import interactivity, split_items
 
 FAMILIES: tuple[str, ...] = (
@@ -184,6 +184,7 @@ __all__ = [
     "GenerationError",
     "check_expert",
     "classify_outcome",
+    "outcome_position",
     "generate_scene",
     "generate_scene_outcomes",
     "interactivity",

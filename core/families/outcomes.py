@@ -74,6 +74,17 @@ def classify_outcome(scene: Scene, decision: dict, agent_xy: np.ndarray, frame: 
     None when the future does not reach a frame where the two outcomes are SEPARATION_MIN apart,
     or when it has no finite positions there.
     """
+    v = outcome_position(decision, agent_xy, frame, vote)
+    if v is None:
+        return None
+    outcomes = decision["outcomes"]
+    return outcomes[0] if v < 0.5 else outcomes[1]
+
+
+def outcome_position(decision: dict, agent_xy: np.ndarray, frame: int, vote: str = "peak") -> float | None:
+    """Where the future agent_xy lies between the decision's two outcomes, by ``classify_outcome``'s rule:
+    0 on the first outcome's reference track, 1 on the second's (unclipped; a blend of the two reads ~0.5).
+    None where ``classify_outcome`` gives None."""
     if vote not in VOTES:
         raise ValueError(f"unknown vote {vote!r} (allowed: {', '.join(VOTES)})")
     agent_xy = np.asarray(agent_xy, float).reshape(-1, 2)
@@ -93,5 +104,4 @@ def classify_outcome(scene: Scene, decision: dict, agent_xy: np.ndarray, frame: 
         seps.append(sep2)
     if not votes:
         return None
-    v = votes[int(np.argmax(seps))] if vote == "peak" else float(np.median(votes))
-    return outcomes[0] if v < 0.5 else outcomes[1]
+    return votes[int(np.argmax(seps))] if vote == "peak" else float(np.median(votes))
