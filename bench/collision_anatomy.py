@@ -9,7 +9,8 @@ report samples them), each sample is read twice:
 
 A joint sample is consistent when the two agree. The deciding agent's position between its two outcomes
 (``outcome_position``: 0 and 1 on the two reference tracks at the peak frame) tells a clean outcome
-from a blend of both. The script prints the collision rate within consistent
+from a blend of both; at the first overlap, the distance of each of the two from its logged track
+(under the outcome it shows) says whose deviation closes the gap. The script prints the collision rate within consistent
 and inconsistent samples, which agent each collision is with (the deciding agent or another), and when
 it starts. If the collisions sit in the inconsistent samples, they are mode mixing between the ego and
 the agent (e.g. the pedestrian crosses while the ego drives on as if it waited), not geometric slop.
@@ -48,10 +49,10 @@ def anatomy(gen: Generator, family: str, scenes: int, samples: int, seed: int = 
         scene = worlds[outcomes[0]]
         dec = scene.metadata["decisions"][0]
         frame = eval_frame(scene)
-        ego_logs = {}
+        logs = {}  # outcome -> (logged futures (A, T, 2), valid (A, T)) of the generated agents
         for o, sc in worlds.items():
             clip = build_training_clip(sc, frame, gen.feature_config, ego_states_from_log(sc))
-            ego_logs[o] = (gen.to_world(clip.target, clip.features)[0, :, :2], clip.valid.numpy()[0])
+            logs[o] = (gen.to_world(clip.target, clip.features)[..., :2], clip.valid.numpy())
         clip = build_training_clip(scene, frame, gen.feature_config, ego_states_from_log(scene))
         feats = clip.features
         if dec["agent_id"] not in feats.gen_ids[0]:
@@ -64,10 +65,20 @@ def anatomy(gen: Generator, family: str, scenes: int, samples: int, seed: int = 
             agent_out = classify_outcome(scene, dec, poses[s, j_dec, :, :2], frame)
             position = outcome_position(dec, poses[s, j_dec, :, :2], frame)
             dist = {}
-            for o, (xy, ok) in ego_logs.items():
-                dist[o] = float(np.linalg.norm(poses[s, 0, ok, :2] - xy[ok], axis=-1).mean())
+            for o, (xy, ok) in logs.items():
+                dist[o] = float(np.linalg.norm(poses[s, 0, ok[0], :2] - xy[0, ok[0]], axis=-1).mean())
             ego_out = min(dist, key=dist.get)
             hits = [(int(first[s, j]), j == j_dec) for j in np.nonzero(first[s] >= 0)[0]]
+            errors = (np.nan, np.nan)
+            if hits and agent_out is not None:  # at the first overlap, each one's distance from its own log
+                k = min(f for f, _ in hits)
+                j = next(int(j) for j in np.nonzero(first[s] >= 0)[0] if first[s, j] == k)
+                xy_e, _ = logs[ego_out]
+                xy_a, _ = logs[agent_out]
+                errors = (
+                    float(np.linalg.norm(poses[s, 0, k, :2] - xy_e[0, k])),
+                    float(np.linalg.norm(poses[s, j, k, :2] - xy_a[j, k])),
+                )
             rows.append(
                 {
                     "seed": sd,
@@ -78,6 +89,8 @@ def anatomy(gen: Generator, family: str, scenes: int, samples: int, seed: int = 
                     "collision": bool(hits),
                     "with_decider": any(d for _, d in hits),
                     "first_frame": min(f for f, _ in hits) if hits else -1,
+                    "ego_error_m": errors[0],
+                    "agent_error_m": errors[1],
                 }
             )
     return {"family": family, "outcomes": outcomes, "rows": rows}
@@ -119,6 +132,15 @@ def summary(result: dict) -> str:
             f"reference tracks): {100 * _share_between(coll):.0f} % of the colliding samples, "
             f"{100 * _share_between(rows):.0f} % of all"
         )
+        ee = np.array([r["ego_error_m"] for r in coll])
+        ae = np.array([r["agent_error_m"] for r in coll])
+        ok = np.isfinite(ee) & np.isfinite(ae)
+        if ok.any():
+            lines.append(
+                f"  at the first overlap, distance from the log of the outcome each shows: ego {np.median(ee[ok]):.2f} m, "
+                f"the other agent {np.median(ae[ok]):.2f} m (medians; the ego's is the larger in "
+                f"{100 * np.mean(ee[ok] > ae[ok]):.0f} %)"
+            )
         per_scene = Counter(r["seed"] for r in coll)
         top = per_scene.most_common(5)
         lines.append(f"  scenes with collisions: {len(per_scene)}; most: " + ", ".join(f"{s} ({k})" for s, k in top))
