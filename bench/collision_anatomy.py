@@ -41,6 +41,7 @@ from core.observation import ego_states_from_log  # noqa: E402
 def anatomy(gen: Generator, family: str, scenes: int, samples: int, seed: int = 0) -> dict:
     g = torch.Generator().manual_seed(seed)
     rows = []  # one per sample of a scene whose deciding agent is generated
+    outcomes: list[str] = []
     for fam, sd in evaluation_items("val", scenes, (family,)):
         worlds = generate_scene_outcomes(fam, sd)
         outcomes = list(worlds)
@@ -49,12 +50,12 @@ def anatomy(gen: Generator, family: str, scenes: int, samples: int, seed: int = 
         scene = worlds[outcomes[0]]
         dec = scene.metadata["decisions"][0]
         frame = eval_frame(scene)
-        logs = {}  # outcome -> (logged futures (A, T, 2), valid (A, T)) of the generated agents
-        for o, sc in worlds.items():
-            clip = build_training_clip(sc, frame, gen.feature_config, ego_states_from_log(sc))
-            logs[o] = (gen.to_world(clip.target, clip.features)[..., :2], clip.valid.numpy())
-        clip = build_training_clip(scene, frame, gen.feature_config, ego_states_from_log(scene))
-        feats = clip.features
+        clips = {
+            o: build_training_clip(sc, frame, gen.feature_config, ego_states_from_log(sc)) for o, sc in worlds.items()
+        }
+        # outcome -> logged futures (A, T, 2) and valid (A, T) of the generated agents
+        logs = {o: (gen.to_world(c.target, c.features)[..., :2], c.valid.numpy()) for o, c in clips.items()}
+        feats = clips[outcomes[0]].features  # the observation, the same under both outcomes
         if dec["agent_id"] not in feats.gen_ids[0]:
             continue
         j_dec = feats.gen_ids[0].index(dec["agent_id"])
@@ -68,11 +69,10 @@ def anatomy(gen: Generator, family: str, scenes: int, samples: int, seed: int = 
             for o, (xy, ok) in logs.items():
                 dist[o] = float(np.linalg.norm(poses[s, 0, ok[0], :2] - xy[0, ok[0]], axis=-1).mean())
             ego_out = min(dist, key=dist.get)
-            hits = [(int(first[s, j]), j == j_dec) for j in np.nonzero(first[s] >= 0)[0]]
+            hits = [(int(first[s, j]), int(j)) for j in np.nonzero(first[s] >= 0)[0]]  # (frame, agent)
             errors = (np.nan, np.nan)
             if hits and agent_out is not None:  # at the first overlap, each one's distance from its own log
-                k = min(f for f, _ in hits)
-                j = next(int(j) for j in np.nonzero(first[s] >= 0)[0] if first[s, j] == k)
+                k, j = min(hits)
                 xy_e, _ = logs[ego_out]
                 xy_a, _ = logs[agent_out]
                 errors = (
@@ -85,10 +85,9 @@ def anatomy(gen: Generator, family: str, scenes: int, samples: int, seed: int = 
                     "agent": agent_out,
                     "position": position,
                     "ego": ego_out,
-                    "ego_margin_m": abs(dist[outcomes[0]] - dist[outcomes[1]]),
                     "collision": bool(hits),
-                    "with_decider": any(d for _, d in hits),
-                    "first_frame": min(f for f, _ in hits) if hits else -1,
+                    "with_decider": any(j == j_dec for _, j in hits),
+                    "first_frame": min(hits)[0] if hits else -1,
                     "ego_error_m": errors[0],
                     "agent_error_m": errors[1],
                 }

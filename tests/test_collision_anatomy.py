@@ -15,7 +15,7 @@ from collision_anatomy import anatomy, summary  # noqa: E402
 
 def _row(seed, agent, ego, position, first_frame=-1, decider=False, errors=(np.nan, np.nan)):
     return {
-        "seed": seed, "agent": agent, "ego": ego, "ego_margin_m": 1.0, "position": position,
+        "seed": seed, "agent": agent, "ego": ego, "position": position,
         "collision": first_frame >= 0, "with_decider": decider, "first_frame": first_frame,
         "ego_error_m": errors[0], "agent_error_m": errors[1],
     }  # fmt: skip
