@@ -99,8 +99,20 @@ class DataSpec:
     # each, and training draws one of the two afresh at every visit (``draw_clips``), so a scene seen
     # E times over the run shows its outcomes at frequency ~p instead of one drawn label E times
     outcomes: str = "logged"
+    # "": every family, interleaved (``split_items``); a family name: that family's scenes only, seeds
+    # ``first_seed``, ``first_seed + 1``, ... of the split (``train --extra-scenes``: more scenes of one
+    # family than the interleaved split holds, with seeds after the main cache's)
+    family: str = ""
+    first_seed: int = 0
 
     def __post_init__(self):
+        if self.family:
+            from .families import FAMILIES
+
+            if self.family not in FAMILIES:
+                raise ValueError(f"family {self.family!r}: expected one of {', '.join(FAMILIES)}")
+        elif self.first_seed:
+            raise ValueError("first_seed needs a family (the interleaved split starts at seed 0)")
         if self.frames not in CLIP_FRAME_SCHEMES:
             raise ValueError(f"clip frames {self.frames!r}: expected one of {', '.join(CLIP_FRAME_SCHEMES)}")
         if self.outcomes not in OUTCOME_SCHEMES:
@@ -108,12 +120,22 @@ class DataSpec:
 
     def key(self) -> str:
         d = asdict(self)
-        for field, default in (("frames", "start"), ("outcomes", "logged")):
+        for field, default in (("frames", "start"), ("outcomes", "logged"), ("family", ""), ("first_seed", 0)):
             if d[field] == default:  # added later: the defaults keep the earlier caches' keys
                 d.pop(field)
         blob = json.dumps(d, sort_keys=True) + json.dumps(asdict(FeatureConfig()), sort_keys=True)
         blob += GENERATOR_VERSION  # scenes change with the families' version
-        return f"{self.split}-{self.num_scenes}x{self.clips_per_scene}-{hashlib.sha1(blob.encode()).hexdigest()[:8]}"
+        name = f"{self.split}-{self.family}" if self.family else self.split
+        return f"{name}-{self.num_scenes}x{self.clips_per_scene}-{hashlib.sha1(blob.encode()).hexdigest()[:8]}"
+
+    def items(self) -> list[tuple[str, int]]:
+        """The (family, seed) pairs whose clips this spec stores, in the cache's order."""
+        from .families import split_items
+        from .families.splits import SEED_BASE
+
+        if not self.family:
+            return split_items(self.split, self.num_scenes)
+        return [(self.family, SEED_BASE[self.split] + self.first_seed + i) for i in range(self.num_scenes)]
 
 
 @dataclass(frozen=True)
@@ -259,24 +281,27 @@ def draw_clips(
     return 2 * unit + (rng.random(n) >= data["outcome_p"][2 * unit])
 
 
-def clip_families(data: dict[str, np.ndarray], spec: DataSpec) -> np.ndarray:
+def clip_families(data: dict[str, np.ndarray], spec: DataSpec, extra: tuple[tuple[str, int], ...] = ()) -> np.ndarray:
     """The family (its index in ``core.families.FAMILIES``) of every stored clip of a training cache.
 
     Read from the cache's layout: ``split_items`` interleaves the families scene by scene, and each scene
-    stores ``clips_per_scene`` frames (times its two outcomes for "both" data) as consecutive rows. A cache
-    with skipped scenes has no such layout and is refused."""
+    stores ``clips_per_scene`` frames (times its two outcomes for "both" data) as consecutive rows. ``extra``:
+    (family, clips) blocks appended after the cache's rows (``append_extra_clips``), in order. A cache with
+    skipped scenes has no such layout and is refused."""
     from .families import FAMILIES, split_items
 
     rows = spec.clips_per_scene * (2 if spec.outcomes == "both" else 1)
     failed = int(data["num_failed"][0]) if "num_failed" in data else 0
-    if failed or len(data["target"]) != spec.num_scenes * rows:
+    main = len(data["target"]) - sum(n for _, n in extra)
+    if failed or main != spec.num_scenes * rows:
         raise ConfigError(
-            f"{spec.key()}: {len(data['target'])} clips where {spec.num_scenes} scenes x {rows} were expected "
+            f"{spec.key()}: {main} clips where {spec.num_scenes} scenes x {rows} were expected "
             f"({failed} scenes failed to generate), so the clips' families are unknown; drop --family-weights and "
             "--visible-weights"
         )
     scene_family = np.array([FAMILIES.index(f) for f, _ in split_items(spec.split, spec.num_scenes)])
-    return np.repeat(scene_family, rows)
+    blocks = [np.repeat(scene_family, rows)] + [np.full(n, FAMILIES.index(f), dtype=np.int64) for f, n in extra]
+    return np.concatenate(blocks)
 
 
 def family_clip_weights(
@@ -333,6 +358,54 @@ def parse_family_weights(text: str, option: str = "--family-weights") -> tuple[t
     return tuple(out)
 
 
+def parse_extra_scenes(text: str) -> tuple[tuple[str, int], ...]:
+    """``--extra-scenes`` "narrow_passing=16000" -> (("narrow_passing", 16000),)."""
+    from .families import FAMILIES
+
+    out = []
+    for part in filter(None, (p.strip() for p in str(text).split(","))):
+        name, eq, value = (x.strip() for x in part.partition("="))
+        if name not in FAMILIES:
+            raise ConfigError(f"--extra-scenes: {name!r} is not a family (one of {', '.join(FAMILIES)})")
+        if not (eq and value.isdigit() and int(value) > 0):
+            raise ConfigError(
+                f"--extra-scenes: {part!r} needs a positive whole number of scenes after '=' (e.g. {name}=8000)"
+            )
+        if any(n == name for n, _ in out):
+            raise ConfigError(f"--extra-scenes: {name!r} is named twice")
+        out.append((name, int(value)))
+    return tuple(out)
+
+
+def extra_spec(spec: DataSpec, family: str, num_scenes: int) -> DataSpec:
+    """The DataSpec of ``num_scenes`` more scenes of ``family`` for a main cache ``spec``: the same clip
+    scheme, the family's seeds after the ones the main cache's interleaved split used."""
+    from .families import FAMILIES
+
+    return replace(spec, num_scenes=num_scenes, family=family, first_seed=-(-spec.num_scenes // len(FAMILIES)))
+
+
+def append_extra_clips(
+    data: dict[str, np.ndarray], extra: dict[str, np.ndarray], pairs: str, threshold: float = 0.1
+) -> tuple[dict[str, np.ndarray], int]:
+    """``data`` with ``extra``'s clips (one family's scenes, ``extra_spec``) appended: all of them (``pairs``
+    "all") or only its pairs whose deciding agent is generated ("visible", ``visible_decision_pairs``; needs
+    "both"-outcome data, and keeps each pair whole). Returns the new arrays and the number of clips appended
+    (``clip_families``' ``extra``)."""
+    if pairs == "visible":
+        if "outcome_p" not in extra:
+            raise ConfigError(
+                "--extra-pairs visible: needs --outcomes both (a pair's two futures show its deciding agent)"
+            )
+        keep = np.flatnonzero(visible_decision_pairs(extra, threshold))
+    elif pairs == "all":
+        keep = np.arange(len(extra["target"]))
+    else:
+        raise ValueError(f"extra pairs {pairs!r}: expected 'visible' or 'all'")
+    out = {k: (v if k == "num_failed" else np.concatenate([v, extra[k][keep]])) for k, v in data.items()}
+    return out, int(len(keep))
+
+
 def generate_clips(spec: DataSpec, workers: int = 2, progress: bool = True) -> dict[str, np.ndarray]:
     """All clips of a DataSpec as arrays (N, ...); scene generation + features, ``workers`` processes."""
     from tqdm import tqdm
@@ -340,7 +413,7 @@ def generate_clips(spec: DataSpec, workers: int = 2, progress: bool = True) -> d
     fam = _families()
     if fam is None:
         raise RuntimeError("core.families is not available yet: cannot generate training clips")
-    items = [(f, s, spec) for f, s in fam.split_items(spec.split, spec.num_scenes)]
+    items = [(f, s, spec) for f, s in spec.items()]
     parts = []
     bar = tqdm(total=len(items), desc=f"clips {spec.split}", unit="scene", disable=not progress)
     if workers > 1:
@@ -999,6 +1072,21 @@ def add_train_args(parser: argparse.ArgumentParser) -> argparse.ArgumentParser:
         "as often (core.train.visible_decision_pairs; needs --outcomes both; default off, as every shipped "
         "generator)",
     )
+    parser.add_argument(
+        "--extra-scenes",
+        default="",
+        metavar="FAMILY=N,...",
+        help="add N more scenes of these families (their seeds after the main cache's; cached in data_cache/ "
+        "like it) to the training clips; --family-weights and --visible-weights apply to them as to the "
+        "family's other clips (default none, as every shipped generator)",
+    )
+    parser.add_argument(
+        "--extra-pairs",
+        choices=("visible", "all"),
+        default="visible",
+        help="of the --extra-scenes clips, keep only the pairs whose deciding agent is generated "
+        "(core.train.visible_decision_pairs; needs --outcomes both) or all of them (default %(default)s)",
+    )
     parser.add_argument("--no-resume", action="store_true")
     parser.add_argument("--regenerate", action="store_true", help="rebuild the cached clips (e.g. new families)")
     parser.add_argument("--ckpt-every-min", type=float, default=t.ckpt_every_min)
@@ -1069,9 +1157,29 @@ def run_train(args: argparse.Namespace) -> dict:
         )
     if args.bottleneck_features:
         archs = {n: replace(c, bottleneck_features=True) for n, c in archs.items()}
+    extras = parse_extra_scenes(args.extra_scenes)
+    if extras and args.extra_pairs == "visible" and args.outcomes != "both":
+        raise ConfigError("--extra-pairs visible: needs --outcomes both (a pair's two futures show its deciding agent)")
     check_precision(args.precision, training_device())  # before the data
     t0 = time.time()
     data = load_or_generate(spec, args.workers)
+    extra_meta, extra_blocks = [], []  # the --extra-scenes clips, appended after the main cache's
+    for family, n in extras:
+        espec = extra_spec(spec, family, n)
+        extra = load_or_generate(espec, args.workers)
+        data, kept = append_extra_clips(data, extra, args.extra_pairs)
+        first = espec.first_seed
+        print(
+            f"extra: {n} {family} scenes (seeds {first}-{first + n - 1}): {kept} of {len(extra['target'])} clips "
+            f"kept ({args.extra_pairs} pairs)",
+            flush=True,
+        )
+        extra_blocks.append((family, kept))
+        extra_meta.append(
+            {"family": family, "num_scenes": n, "first_seed": first, "data_key": espec.key(), "pairs": args.extra_pairs,
+             "clips_kept": kept}
+        )  # fmt: skip
+        del extra
     val = load_or_generate(
         DataSpec(split="val", num_scenes=args.val_scenes, clips_per_scene=2, seed=args.seed), args.workers
     )
@@ -1093,7 +1201,7 @@ def run_train(args: argparse.Namespace) -> dict:
     if family_weights or visible_weights:
         from .families import FAMILIES
 
-        fams = clip_families(data, spec)
+        fams = clip_families(data, spec, tuple(extra_blocks))
         clip_weights = family_clip_weights(fams, family_weights)
         if visible_weights:
             visible = visible_decision_pairs(data, cfg.decision_threshold)
@@ -1111,6 +1219,7 @@ def run_train(args: argparse.Namespace) -> dict:
         "data": asdict(spec),
         "data_key": spec.key(),
         "num_clips": int(len(data["target"])),
+        **({"extra_data": extra_meta} if extra_meta else {}),
         "num_failed_scenes": int(data["num_failed"][0]) if "num_failed" in data else 0,
         "data_gen_min": round(data_min, 2),
         "train": asdict(cfg),

@@ -69,6 +69,11 @@ def test_simulate_json_schema():
             ["train", "--visible-weights", "narrow_passing=4", "--scenes", "2"],
             "--visible-weights: needs --outcomes both",
         ),
+        (["train", "--extra-scenes", "narrow=40", "--scenes", "2"], "--extra-scenes: 'narrow' is not a family"),
+        (["train", "--extra-scenes", "merge=0", "--scenes", "2"], "--extra-scenes: 'merge=0' needs a positive whole"),
+        (["train", "--extra-scenes", "merge=2.5", "--scenes", "2"], "--extra-scenes: 'merge=2.5' needs a positive"),
+        (["train", "--extra-scenes", "merge=2,merge=3", "--scenes", "2"], "--extra-scenes: 'merge' is named twice"),
+        (["train", "--extra-scenes", "merge=2", "--scenes", "2"], "--extra-pairs visible: needs --outcomes both"),
         (
             ["evaluate-model", "--checkpoint", "nowhere", "--scenes", "2"],
             "G_shared.safetensors: checkpoint file not found",

@@ -293,6 +293,76 @@ def test_family_weights_draw_each_familys_clips_at_its_share(one_thread):
         clip_families(dict(data, num_failed=np.array([1])), spec)
 
 
+def test_extra_scenes_of_one_family_append_after_the_cache_with_their_family(one_thread):
+    """``--extra-scenes narrow_passing=N``: the family's seeds after the ones the main cache's interleaved split
+    used (16,000 scenes: 2,000 per family, so from seed 2,000), its own cache key (the main cache's is
+    unchanged), and only its pairs whose deciding agent is generated are appended (``--extra-pairs visible``),
+    each pair whole; ``clip_families`` reads the appended block as that family's."""
+    from core.families import FAMILIES, generate_scene
+    from core.train import (
+        DataSpec,
+        append_extra_clips,
+        clip_families,
+        extra_spec,
+        generate_clips,
+        visible_decision_pairs,
+    )  # fmt: skip
+
+    assert DataSpec(num_scenes=16000, clips_per_scene=3, outcomes="both").key() == "train-16000x3-05049cb3"
+    big = extra_spec(DataSpec(num_scenes=16000, clips_per_scene=3, outcomes="both"), "narrow_passing", 100)
+    assert big.first_seed == 2000 and big.items()[:2] == [("narrow_passing", 2000), ("narrow_passing", 2001)]
+    assert big.key().startswith("train-narrow_passing-100x3-")
+    with pytest.raises(ValueError, match="first_seed needs a family"):
+        DataSpec(first_seed=3)
+
+    spec = DataSpec(num_scenes=9, clips_per_scene=2, outcomes="both")  # seeds 0-1 per family (ceil 9 / 8)
+    espec = extra_spec(spec, "narrow_passing", 12)
+    assert espec.items() == [("narrow_passing", s) for s in range(2, 14)]
+    data, extra = generate_clips(spec, workers=1, progress=False), generate_clips(espec, workers=1, progress=False)
+    start = generate_scene("narrow_passing", 2).metadata["decisions"][0]["probability"]
+    assert extra["outcome_p"][0] == pytest.approx(next(iter(start.values())), abs=1e-6)
+    vis = visible_decision_pairs(extra)
+    assert 0 < vis.sum() < len(vis)  # some of the oncoming cars are within the radius at the start frame, not all
+    merged, kept = append_extra_clips(data, extra, "visible")
+    assert kept == vis.sum() and len(merged["target"]) == len(data["target"]) + kept
+    np.testing.assert_array_equal(merged["target"][len(data["target"]) :], extra["target"][vis])
+    np.testing.assert_array_equal(merged["outcome_p"][: len(data["target"])], data["outcome_p"])
+    pairs = merged["outcome_p"][len(data["target"]) :].reshape(-1, 2)
+    np.testing.assert_allclose(pairs.sum(1), 1.0, atol=1e-6)  # each kept pair whole: its two outcomes' p
+    fams = clip_families(merged, spec, (("narrow_passing", kept),))
+    assert [FAMILIES[i] for i in fams[:8]] == ["merge"] * 4 + ["unprotected_left"] * 4
+    assert (fams[len(data["target"]) :] == FAMILIES.index("narrow_passing")).all()
+    with pytest.raises(ConfigError, match="clips where 9 scenes x 4 were expected"):
+        clip_families(merged, spec)  # the appended block not declared: the layout does not add up
+    all_merged, n_all = append_extra_clips(data, extra, "all")
+    assert n_all == len(extra["target"]) and len(all_merged["target"]) == len(data["target"]) + n_all
+
+
+def test_train_with_extra_scenes_records_them(tmp_path, one_thread, monkeypatch, capsys):
+    """``train --extra-scenes``: the extra cache is made beside the main one, the kept clips are counted in the
+    log and the exported config.json (with the extra cache's key and seeds), and the clip shares include them."""
+    import core.train as core_train
+    from core.train import DataSpec, extra_spec, visible_decision_pairs
+
+    monkeypatch.setattr(core_train, "CACHE_DIR", tmp_path / "cache")
+    argv = ["--scenes", "9", "--clips-per-scene", "2", "--outcomes", "both", "--extra-scenes", "narrow_passing=12",
+            "--family-weights", "cut_in=2", "--visible-weights", "narrow_passing=2", "--steps", "2", "--batch", "4",
+            "--val-scenes", "2", "--workers", "1", "--run-dir", str(tmp_path / "r")]  # fmt: skip
+    summary = core_train.main(argv)
+    assert summary["steps"] == 2
+    espec = extra_spec(DataSpec(num_scenes=9, clips_per_scene=2, outcomes="both"), "narrow_passing", 12)
+    kept = int(visible_decision_pairs(core_train.load_or_generate(espec, 1)).sum())
+    out = capsys.readouterr().out
+    assert f"extra: 12 narrow_passing scenes (seeds 2-13): {kept} of 48 clips kept (visible pairs)" in out, out
+    assert "clip shares" in out
+    cfg = json.loads((tmp_path / "r" / "export" / "config.json").read_text())
+    assert cfg["extra_data"] == [
+        {"family": "narrow_passing", "num_scenes": 12, "first_seed": 2, "data_key": espec.key(), "pairs": "visible",
+         "clips_kept": kept}
+    ]  # fmt: skip
+    assert cfg["num_clips"] == 9 * 2 * 2 + kept and (tmp_path / "cache" / f"{espec.key()}.safetensors").exists()
+
+
 def test_visible_decision_pairs_and_their_weights_hand_built():
     """A pair shows its deciding agent when a generated agent other than the ego differs between its two
     stored futures by more than the threshold (rms over the frames valid in both); ``--visible-weights``
