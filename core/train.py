@@ -284,11 +284,11 @@ def draw_clips(
 def clip_families(data: dict[str, np.ndarray], spec: DataSpec, extra: tuple[tuple[str, int], ...] = ()) -> np.ndarray:
     """The family (its index in ``core.families.FAMILIES``) of every stored clip of a training cache.
 
-    Read from the cache's layout: ``split_items`` interleaves the families scene by scene, and each scene
+    Read from the cache's layout: ``DataSpec.items`` (the split's families interleaved scene by scene), and each scene
     stores ``clips_per_scene`` frames (times its two outcomes for "both" data) as consecutive rows. ``extra``:
     (family, clips) blocks appended after the cache's rows (``append_extra_clips``), in order. A cache with
     skipped scenes has no such layout and is refused."""
-    from .families import FAMILIES, split_items
+    from .families import FAMILIES
 
     rows = spec.clips_per_scene * (2 if spec.outcomes == "both" else 1)
     failed = int(data["num_failed"][0]) if "num_failed" in data else 0
@@ -299,7 +299,7 @@ def clip_families(data: dict[str, np.ndarray], spec: DataSpec, extra: tuple[tupl
             f"({failed} scenes failed to generate), so the clips' families are unknown; drop --family-weights and "
             "--visible-weights"
         )
-    scene_family = np.array([FAMILIES.index(f) for f, _ in split_items(spec.split, spec.num_scenes)])
+    scene_family = np.array([FAMILIES.index(f) for f, _ in spec.items()])
     blocks = [np.repeat(scene_family, rows)] + [np.full(n, FAMILIES.index(f), dtype=np.int64) for f, n in extra]
     return np.concatenate(blocks)
 
