@@ -11,6 +11,9 @@ within one run compare), and each prints the median step after 5 warm-up steps:
   default malloc;
 * ``unbind``: ``kv.unbind(0)`` (``core.model.Attention.project_kv``; the same values and gradients);
 * ``unbind+keep``: and ``core.train.keep_freed_memory`` (what ``train`` runs with);
+* ``chunked``: and the context encoder run on chunks of 32 clips sorted by token count, each cut to its
+  own fullest clip (``core.model.ContextEncoder.CHUNK_ROWS``, 2026-12-22; the earlier variants encode
+  the batch whole);
 * ``bf16``: and ``train --precision bf16`` (``core.train.autocast_context``: bfloat16 matmuls under
   ``torch.autocast``, attention kept in fp32). ``train`` refuses bf16 on a CPU without AVX512-BF16 or
   AMX (``core.train.bf16_matmul_is_native``); this variant still runs there, to measure what that saves.
@@ -28,7 +31,7 @@ from pathlib import Path
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
-VARIANTS = ("index", "unbind", "unbind+keep", "bf16")
+VARIANTS = ("index", "unbind", "unbind+keep", "chunked", "bf16")
 
 
 def child(variant: str, steps: int, threads: int, batch: int) -> dict:
@@ -50,7 +53,8 @@ def child(variant: str, steps: int, threads: int, batch: int) -> dict:
             return kv[0], kv[1]
 
         M.Attention.project_kv = project_kv
-    kept = T.keep_freed_memory() if variant in ("unbind+keep", "bf16") else False
+    kept = T.keep_freed_memory() if variant in ("unbind+keep", "chunked", "bf16") else False
+    M.ContextEncoder.CHUNK_ROWS = M.ContextEncoder.CHUNK_ROWS if variant in ("chunked", "bf16") else 0
     spec = T.DataSpec(num_scenes=160, clips_per_scene=2, seed=0, outcomes="both")
     data = T.load_or_generate(spec, workers=2)
     precision = "bf16" if variant == "bf16" else "fp32"

@@ -118,6 +118,11 @@ class Features:
     def to(self, device) -> Features:
         return Features(**{k: v.to(device) for k, v in self.tensors().items()}, gen_ids=self.gen_ids)
 
+    def select(self, idx: torch.Tensor) -> Features:
+        """The batch rows ``idx`` (a 1-D long tensor), in that order."""
+        ids = tuple(self.gen_ids[i] for i in idx.tolist()) if self.gen_ids else ()
+        return Features(**{k: v[idx] for k, v in self.tensors().items()}, gen_ids=ids)
+
 
 def collate(items: list[Features]) -> Features:
     """Concatenate along the batch dim."""

@@ -172,12 +172,46 @@ class ContextEncoder(nn.Module):
         self.layers = nn.ModuleList([EncoderLayer(d, cfg.heads, cfg.mlp_ratio) for _ in range(cfg.encoder_layers)])
         self.norm = nn.LayerNorm(d)
 
+    # Batches of at least 2 x CHUNK_ROWS scenes (training's) are encoded in chunks of this many scenes,
+    # sorted by their token count, each chunk cut to its own fullest scene: a random batch of 128 clips
+    # carries ~33 valid tokens a scene but pays for its fullest one's ~62 when encoded whole. The valid
+    # tokens, and so every output and gradient the models use, are the same either way (to float
+    # rounding); only the padding slots differ (zeros here). 0 = always encode the batch whole.
+    CHUNK_ROWS = 32
+
     def forward(self, feats: Features) -> tuple[torch.Tensor, torch.Tensor]:
+        """tokens (B, Na + L + R, C), mask (B, Na + L + R), with Na >= A and L >= 1 the batch's largest
+        valid agent and lane counts (valid tokens come first in every slot group, so the trailing
+        all-padding slots of the batch are cut: exactly the same result, far fewer tokens)."""
         B, A = feats.batch_size, feats.gen_mask.shape[1]
-        # Valid tokens come first in every slot group, so trailing all-padding slots of the batch are
-        # cut (exactly the same result, far fewer tokens: the families have few agents and lanes).
-        na = max(int(feats.agents_mask.sum(1).max()), A)
-        nl = max(int(feats.lanes_mask.sum(1).max()), 1)
+        n_agents = feats.agents_mask.sum(1).clamp(min=A)  # (B,)
+        n_lanes = feats.lanes_mask.sum(1).clamp(min=1)  # (B,)
+        na, nl = int(n_agents.max()), int(n_lanes.max())
+        rows = self.CHUNK_ROWS
+        if rows <= 0 or B < 2 * rows:
+            return self._encode(feats, na, nl)
+        order = torch.argsort(n_agents + n_lanes, stable=True)  # (B,) fewest tokens first
+        parts = []
+        for idx in order.split(rows):
+            ca, cl = int(n_agents[idx].max()), int(n_lanes[idx].max())
+            x, _ = self._encode(feats.select(idx), ca, cl)  # (b, ca + cl + R, C)
+            pad = x.new_zeros
+            b, C = x.shape[0], x.shape[2]
+            parts.append(
+                torch.cat([x[:, :ca], pad(b, na - ca, C), x[:, ca : ca + cl], pad(b, nl - cl, C), x[:, ca + cl :]], 1)
+            )  # (b, na + nl + R, C)
+        tokens = torch.cat(parts)[torch.argsort(order)]  # (B, na + nl + R, C), back in batch order
+        return tokens, self._mask(feats, na, nl)
+
+    @staticmethod
+    def _mask(feats: Features, na: int, nl: int) -> torch.Tensor:
+        mask = torch.cat([feats.agents_mask[:, :na], feats.lanes_mask[:, :nl], feats.route_mask], 1)  # (B, N)
+        mask[:, 0] = True  # the ego token always exists (no row attends to nothing)
+        return mask
+
+    def _encode(self, feats: Features, na: int, nl: int) -> tuple[torch.Tensor, torch.Tensor]:
+        """The encoder on the first ``na`` agent and ``nl`` lane slots of every scene of ``feats``."""
+        B = feats.batch_size
         a = [feats.agents[:, :na].flatten(2), feats.agents_attr[:, :na]]  # (B, Na, H*7), (B, Na, 7)
         if self.derived:
             a.append(derived_agent_features(feats, self.cfg_features, na))  # (B, Na, 9)
@@ -191,9 +225,7 @@ class ContextEncoder(nn.Module):
         x = torch.cat(
             [self.agent_in(a) + self.kind[0], self.lane_in(la) + self.kind[1], self.route_in(ro) + self.kind[2]], 1
         )  # (B, N, C)
-        mask = torch.cat([feats.agents_mask[:, :na], feats.lanes_mask[:, :nl], feats.route_mask], 1)  # (B, N)
-        mask = mask.clone()
-        mask[:, 0] = True  # the ego token always exists (no row attends to nothing)
+        mask = self._mask(feats, na, nl)  # (B, N)
         for layer in self.layers:
             x = layer(x, mask)  # (B, N, C)
         return self.norm(x), mask.view(B, -1)  # (B, N, C), (B, N)

@@ -82,6 +82,52 @@ def test_shared_context_batch_matches_per_sample_context():
     assert torch.allclose(one, many, atol=1e-5)
 
 
+def _uneven_batch(n: int = 9):
+    """``n`` copies of the tiny scene, row i keeping its first 1 + i % 5 context agents and 1 + i % 3 lanes
+    (valid slots first, as build_features lays them out), so the rows' token counts differ."""
+    f = _feats()
+    rows = []
+    for i in range(n):
+        am, lm = f.agents_mask.clone(), f.lanes_mask.clone()
+        am[:, 1 + i % 5 :] = False
+        lm[:, 1 + i % 3 :] = False
+        rows.append(type(f)(**dict(f.tensors(), agents_mask=am, lanes_mask=lm), gen_ids=f.gen_ids))
+    return collate(rows)
+
+
+def test_chunked_encoding_keeps_every_valid_token_and_gradient(monkeypatch):
+    from core.model import ContextEncoder
+
+    model = _perturb(TrajectoryDiT(SMALL))
+    f = _uneven_batch()
+    assert len(set(f.agents_mask.sum(1).tolist())) == 5 and len(set(f.lanes_mask.sum(1).tolist())) == 3
+    x = torch.randn(f.batch_size, 11, 80, 4, generator=torch.Generator().manual_seed(1))
+    h = torch.linspace(0.1, 0.9, f.batch_size)
+    out = {}
+    for rows in (0, 2):  # whole batch; chunks of 2 sorted rows (5 chunks, the last of 1)
+        monkeypatch.setattr(ContextEncoder, "CHUNK_ROWS", rows)
+        model.zero_grad(set_to_none=True)
+        tokens, mask = model.encoder(f)
+        y = model.denoise(x, h, model.encode(f), f.gen_mask, SCHEDULE)
+        (y.square() * f.gen_mask[:, :, None, None]).mean().backward()
+        grads = {k: p.grad.clone() for k, p in model.named_parameters() if p.grad is not None}
+        out[rows] = tokens.detach(), mask, y.detach(), grads
+    (t0, m0, y0, g0), (t1, m1, y1, g1) = out[0], out[2]
+    assert t0.shape == t1.shape and torch.equal(m0, m1)
+    assert torch.allclose(t0[m0], t1[m1], atol=1e-5)  # every valid token, each in its row and slot
+    assert (t1[~m1].abs().sum(-1) == 0).sum() > 0  # lane slots beyond a chunk's fullest row: not run
+    assert torch.allclose(y0, y1, atol=1e-5)
+    assert g0.keys() == g1.keys() and any(k.startswith("encoder.") for k in g0)
+    for k in g0:
+        assert torch.allclose(g0[k], g1[k], rtol=1e-4, atol=1e-7), k
+    monkeypatch.setattr(ContextEncoder, "CHUNK_ROWS", 2)
+    with torch.no_grad():  # each row as if encoded alone
+        for i in (0, 4, 8):
+            alone, m_alone = model.encoder(f.select(torch.tensor([i])))
+            n = int(m_alone.sum())
+            assert torch.allclose(alone[0][m_alone[0]], t1[i][m1[i]], atol=1e-5) and int(m1[i].sum()) == n
+
+
 def test_cached_time_conditioning_matches_and_follows_weight_updates():
     """At inference one time per batch is conditioned once and reused; the cache must give the uncached
     result and must not outlive an in-place weight update (EMA, optimiser steps, load_state_dict)."""
