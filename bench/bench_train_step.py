@@ -27,6 +27,7 @@ import subprocess
 import sys
 import time
 from pathlib import Path
+from types import SimpleNamespace
 
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
@@ -35,14 +36,11 @@ VARIANTS = ("index", "unbind", "unbind+keep", "chunked", "bf16")
 
 
 def child(variant: str, steps: int, threads: int, batch: int) -> dict:
-    import copy
-
     import numpy as np
     import torch
 
     from core import model as M
     from core import train as T
-    from core.diffusion import VPSchedule
 
     torch.set_num_threads(threads)
     if variant == "index":
@@ -54,10 +52,31 @@ def child(variant: str, steps: int, threads: int, batch: int) -> dict:
 
         M.Attention.project_kv = project_kv
     kept = T.keep_freed_memory() if variant in ("unbind+keep", "chunked", "bf16") else False
-    M.ContextEncoder.CHUNK_ROWS = M.ContextEncoder.CHUNK_ROWS if variant in ("chunked", "bf16") else 0
-    spec = T.DataSpec(num_scenes=160, clips_per_scene=2, seed=0, outcomes="both")
-    data = T.load_or_generate(spec, workers=2)
-    precision = "bf16" if variant == "bf16" else "fp32"
+    if variant not in ("chunked", "bf16"):
+        M.ContextEncoder.CHUNK_ROWS = 0
+    s = setup(steps, batch, "bf16" if variant == "bf16" else "fp32")
+    times = []
+    for _ in range(steps + 5):
+        t0 = time.perf_counter()
+        s.step(s.next_batch())
+        times.append(time.perf_counter() - t0)
+    return {"variant": variant, "keep_freed_memory": kept, "median_s": float(np.median(times[5:]))}
+
+
+def setup(steps: int, batch: int, precision: str = "fp32") -> SimpleNamespace:
+    """Both models, their EMA and AdamW, the shipped recipe's loss (mixture target, decision weight 3) on
+    the small "both"-outcome cache (made under data_cache/ on first use): ``next_batch()`` draws a batch,
+    ``step(batch, names)`` runs ``core.train.optimiser_step`` on it for those models (default both)."""
+    import copy
+
+    import numpy as np
+    import torch
+
+    from core import model as M
+    from core import train as T
+    from core.diffusion import VPSchedule
+
+    data = T.load_or_generate(T.DataSpec(num_scenes=160, clips_per_scene=2, seed=0, outcomes="both"), workers=2)
     cfg = T.TrainConfig(steps=steps, batch=batch, target="mixture", decision_weight=3.0, precision=precision)
     same_obs = T.same_observation_pairs(data)
     torch.manual_seed(0)
@@ -69,15 +88,16 @@ def child(variant: str, steps: int, threads: int, batch: int) -> dict:
     }
     objectives = {n: T.Objective(m, n, schedule, cfg) for n, m in models.items()}
     rng, gen = np.random.default_rng(0), torch.Generator().manual_seed(0)
-    times = []
-    for _ in range(steps + 5):
-        t0 = time.perf_counter()
+
+    def next_batch():
         idx = T.draw_clips(data, rng, batch)
         feats, tgt, valid = T.batch_from_arrays(data, idx)
-        other = T.other_outcome(data, idx, same_obs)
-        T.optimiser_step(objectives, models, emas, opts, (feats, tgt, valid, other), gen, cfg, 1e-4, cfg.warmup + 1)
-        times.append(time.perf_counter() - t0)
-    return {"variant": variant, "keep_freed_memory": kept, "median_s": float(np.median(times[5:]))}
+        return feats, tgt, valid, T.other_outcome(data, idx, same_obs)
+
+    def step(b, names=tuple(models)):
+        T.optimiser_step({n: objectives[n] for n in names}, models, emas, opts, b, gen, cfg, 1e-4, cfg.warmup + 1)
+
+    return SimpleNamespace(models=models, next_batch=next_batch, step=step)
 
 
 def main() -> None:

@@ -2,9 +2,8 @@
 
     .venv/bin/python bench/train_step_breakdown.py [--steps 20] [--threads 2] [--batch 128]
 
-For each of G_shared and G_full, on real clips (the small "both"-outcome cache of
-``bench_train_step.py``, made under data_cache/ on first use) and the shipped recipe's loss (mixture
-target, decision weight 3), alternating within one process so the VM's drift hits every figure alike:
+For each of G_shared and G_full, on real clips and the shipped recipe's loss (``bench_train_step.setup``:
+the small "both"-outcome cache, mixture target, decision weight 3), alternating within one process so the VM's drift hits every figure alike:
 
 * ``step``: one whole optimiser step of that model alone (``core.train.optimiser_step``: loss,
   backward, grad clip, AdamW, EMA);
@@ -21,14 +20,13 @@ It also prints how many context tokens the batches carry against the ones the en
 from __future__ import annotations
 
 import argparse
-import copy
 import statistics
 import sys
 import time
 from pathlib import Path
 
 REPO = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(REPO))
+sys.path[:0] = [str(REPO), str(REPO / "bench")]
 
 
 def main() -> None:
@@ -38,29 +36,17 @@ def main() -> None:
     ap.add_argument("--batch", type=int, default=128)
     args = ap.parse_args()
 
-    import numpy as np
     import torch
+    from bench_train_step import setup
 
     from core import model as M
     from core import train as T
-    from core.diffusion import VPSchedule
 
     torch.set_num_threads(args.threads)
     T.keep_freed_memory()
-    data = T.load_or_generate(T.DataSpec(num_scenes=160, clips_per_scene=2, seed=0, outcomes="both"), workers=2)
-    cfg = T.TrainConfig(steps=args.steps, batch=args.batch, target="mixture", decision_weight=3.0)
-    same_obs = T.same_observation_pairs(data)
-    torch.manual_seed(0)
-    schedule = VPSchedule()
-    names = ("G_shared", "G_full")
-    models = {n: M.TrajectoryDiT(M.MODEL_CONFIGS[n]) for n in names}
-    emas = {n: copy.deepcopy(m).requires_grad_(False) for n, m in models.items()}
-    opts = {
-        n: torch.optim.AdamW(m.parameters(), lr=1e-4, weight_decay=0.01, betas=(0.9, 0.99)) for n, m in models.items()
-    }
-    objectives = {n: T.Objective(m, n, schedule, cfg) for n, m in models.items()}
+    s = setup(args.steps, args.batch)
+    names = tuple(s.models)
     proj = torch.randn(M.MODEL_CONFIGS["G_full"].d_model, generator=torch.Generator().manual_seed(1))
-    rng, gen = np.random.default_rng(0), torch.Generator().manual_seed(0)
     kinds = ("step", "encoder", "encoder_whole")
     times: dict[tuple[str, str], list[float]] = {(n, k): [] for n in names for k in kinds}
     tokens_valid, tokens_whole, tokens_chunked = [], [], []
@@ -76,20 +62,21 @@ def main() -> None:
         return time.perf_counter() - t0
 
     for i in range(args.steps + 3):
-        idx = T.draw_clips(data, rng, args.batch)
-        feats, tgt, valid = T.batch_from_arrays(data, idx)
-        other = T.other_outcome(data, idx, same_obs)
-        am, lm, rm = feats.agents_mask, feats.lanes_mask, feats.route_mask
-        tokens_valid.append(float((am.sum(1) + lm.sum(1) + rm.sum(1)).float().mean()))
-        n_tok = am.sum(1).clamp(min=feats.gen_mask.shape[1]) + lm.sum(1).clamp(min=1)  # (B,) the encoder's
-        tokens_whole.append(float(n_tok.max()) + rm.shape[1])
-        chunks = torch.sort(n_tok).values.split(rows) if rows > 0 and args.batch >= 2 * rows else [n_tok]
-        tokens_chunked.append(sum(float(c.max()) * len(c) for c in chunks) / args.batch + rm.shape[1])
+        batch = s.next_batch()
+        feats = batch[0]
+        tokens_valid.append(
+            float((feats.agents_mask.sum(1) + feats.lanes_mask.sum(1) + feats.route_mask.sum(1)).float().mean())
+        )
+        (_, na, nl), *chunks = s.models["G_full"].encoder.chunk_plan(feats)  # what the encoder runs
+        route = feats.route_mask.shape[1]
+        tokens_whole.append(na + nl + route)
+        runs = [(len(idx), ca + cl) for idx, ca, cl in chunks] or [(feats.batch_size, na + nl)]
+        tokens_chunked.append(sum(b * n for b, n in runs) / feats.batch_size + route)
         for n in names:
             t0 = time.perf_counter()
-            T.optimiser_step({n: objectives[n]}, models, emas, opts, (feats, tgt, valid, other), gen, cfg, 1e-4, 400)
+            s.step(batch, (n,))
             t1 = time.perf_counter()
-            enc, whole = encoder_pass(models[n], feats, rows), encoder_pass(models[n], feats, 0)
+            enc, whole = encoder_pass(s.models[n], feats, rows), encoder_pass(s.models[n], feats, 0)
             if i >= 3:
                 times[(n, "step")].append(t1 - t0)
                 times[(n, "encoder")].append(enc)

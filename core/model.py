@@ -183,25 +183,31 @@ class ContextEncoder(nn.Module):
         """tokens (B, Na + L + R, C), mask (B, Na + L + R), with Na >= A and L >= 1 the batch's largest
         valid agent and lane counts (valid tokens come first in every slot group, so the trailing
         all-padding slots of the batch are cut: exactly the same result, far fewer tokens)."""
-        B, A = feats.batch_size, feats.gen_mask.shape[1]
-        n_agents = feats.agents_mask.sum(1).clamp(min=A)  # (B,)
-        n_lanes = feats.lanes_mask.sum(1).clamp(min=1)  # (B,)
-        na, nl = int(n_agents.max()), int(n_lanes.max())
-        rows = self.CHUNK_ROWS
-        if rows <= 0 or B < 2 * rows:
+        (_, na, nl), *chunks = self.chunk_plan(feats)
+        if not chunks:
             return self._encode(feats, na, nl)
-        order = torch.argsort(n_agents + n_lanes, stable=True)  # (B,) fewest tokens first
         parts = []
-        for idx in order.split(rows):
-            ca, cl = int(n_agents[idx].max()), int(n_lanes[idx].max())
+        for idx, ca, cl in chunks:
             x, _ = self._encode(feats.select(idx), ca, cl)  # (b, ca + cl + R, C)
-            pad = x.new_zeros
             b, C = x.shape[0], x.shape[2]
-            parts.append(
-                torch.cat([x[:, :ca], pad(b, na - ca, C), x[:, ca : ca + cl], pad(b, nl - cl, C), x[:, ca + cl :]], 1)
-            )  # (b, na + nl + R, C)
+            pad_a, pad_l = x.new_zeros(b, na - ca, C), x.new_zeros(b, nl - cl, C)
+            parts.append(torch.cat([x[:, :ca], pad_a, x[:, ca : ca + cl], pad_l, x[:, ca + cl :]], 1))  # (b, N, C)
+        order = torch.cat([idx for idx, _, _ in chunks])  # (B,) the rows in chunk order
         tokens = torch.cat(parts)[torch.argsort(order)]  # (B, na + nl + R, C), back in batch order
         return tokens, self._mask(feats, na, nl)
+
+    def chunk_plan(self, feats: Features) -> list[tuple[torch.Tensor, int, int]]:
+        """What ``forward`` encodes: first (all rows, Na, L) of the whole batch, then, for a batch of at least
+        2 x CHUNK_ROWS, each chunk as (its rows (b,), its Na, its L), the rows sorted by token count."""
+        A = feats.gen_mask.shape[1]
+        n_agents = feats.agents_mask.sum(1).clamp(min=A)  # (B,)
+        n_lanes = feats.lanes_mask.sum(1).clamp(min=1)  # (B,)
+        plan = [(torch.arange(feats.batch_size), int(n_agents.max()), int(n_lanes.max()))]
+        rows = self.CHUNK_ROWS
+        if rows <= 0 or feats.batch_size < 2 * rows:
+            return plan
+        order = torch.argsort(n_agents + n_lanes, stable=True)  # (B,) fewest tokens first
+        return plan + [(idx, int(n_agents[idx].max()), int(n_lanes[idx].max())) for idx in order.split(rows)]
 
     @staticmethod
     def _mask(feats: Features, na: int, nl: int) -> torch.Tensor:
