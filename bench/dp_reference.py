@@ -207,3 +207,27 @@ def one_sample(model: DiffusionPlannerLayout, inp: dict[str, torch.Tensor], gene
         return model.denoise(xt, h, ctx, inp["route"])
 
     return sample_dpmpp_2m(denoise, x, time_grid(sched, c.steps), sched, correct, generator)
+
+
+def self_check() -> None:
+    """The layout's published size, and a sample that keeps the current state (was tests/test_bench_reference.py;
+    tests do not import bench/)."""
+    model = build()
+    assert 5.8e6 < model.num_params() < 6.3e6, model.num_params()  # "6 M parameters" (issue 4)
+    assert model.cfg.context_tokens == 107
+    inp = model.inputs(1, torch.Generator().manual_seed(0))
+    assert model.encode(inp).shape == (1, 107, 192)
+    x = torch.randn(1, 11, 81, 4, generator=torch.Generator().manual_seed(1))
+    out = one_sample(model, inp, torch.Generator().manual_seed(1))
+    assert out.shape == (1, 11, 81, 4) and torch.isfinite(out).all()
+    torch.testing.assert_close(out[:, :, 0], x[:, :, 0])  # frame 0 (now) is re-imposed after every step
+    assert not torch.allclose(out[:, :, 1:], x[:, :, 1:])
+    print(f"dp_reference: {model.num_params() / 1e6:.2f} M parameters, {model.cfg.context_tokens} context tokens: ok")
+
+
+if __name__ == "__main__":
+    import sys
+    from pathlib import Path
+
+    sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+    self_check()

@@ -15,8 +15,8 @@ and inconsistent samples, which agent each collision is with (the deciding agent
 it starts. If the collisions sit in the inconsistent samples, they are mode mixing between the ego and
 the agent (e.g. the pedestrian crosses while the ego drives on as if it waited), not geometric slop.
 
-    python bench/collision_anatomy.py --family pedestrian_crossing --scenes 100
-    python bench/collision_anatomy.py --family signalised_intersection --checkpoint runs/X/export
+    python experiments/collision_anatomy.py --family pedestrian_crossing --scenes 100
+    python experiments/collision_anatomy.py --family signalised_intersection --checkpoint runs/X/export
 """
 
 from __future__ import annotations

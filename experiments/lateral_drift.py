@@ -1,7 +1,7 @@
 """Figure: how far the generated ego drifts sideways in closed loop, per scene, beside a second checkpoint.
 
-    .venv/bin/python bench/lateral_drift.py [--family cut_in] [--per-family 13] [--planner diffusion]
-        [--checkpoints shipped,core/checkpoints/candidates/generator7-decision] [--mode nr] [--at 4]
+    .venv/bin/python experiments/lateral_drift.py [--family cut_in] [--per-family 13] [--planner diffusion]
+        [--checkpoints shipped,OTHER_CHECKPOINT_DIR] [--mode nr] [--at 4]
 
 The model report scores samples at start frames; in closed loop the ego's own history comes from the
 tracker and the agents move on past the decision, and a small sideways bias of the generated ego then
@@ -105,7 +105,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--family", default="cut_in", choices=FAMILIES)
     ap.add_argument("--per-family", type=int, default=13, help="val scenes (the benchmark's split has 13)")
     ap.add_argument("--planner", default="diffusion", choices=("diffusion", "coplanner", "coplanner-refine"))
-    ap.add_argument("--checkpoints", default="shipped,core/checkpoints/candidates/generator7-decision")
+    ap.add_argument("--checkpoints", default="shipped", help="comma-separated: shipped and/or checkpoint folders")
     ap.add_argument("--mode", default="nr", choices=("nr", "r"))
     ap.add_argument("--at", type=float, default=4.0, help="[s] horizon of the sample offset")
     ap.add_argument("--shadow", action="store_true", help="the ego replays the log; the planner only watches")

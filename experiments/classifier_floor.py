@@ -1,6 +1,6 @@
 """Figure: the mode-coverage MAE a *perfect* timing-blind model would score under each outcome classifier.
 
-    .venv/bin/python bench/classifier_floor.py [--per-family 50] [--draws 12] [--frame start]
+    .venv/bin/python experiments/classifier_floor.py [--per-family 50] [--draws 12] [--frame start]
 
 The model report counts a sample as showing an outcome when ``classify_outcome`` says so, comparing it with
 the logged scene's two reference futures. Some of a scene's parameters are hidden at the observed frame:

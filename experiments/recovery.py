@@ -1,6 +1,6 @@
 """Figure: does the generator bring an ego that has been off its lane's centre back to it? (open loop)
 
-    .venv/bin/python bench/recovery.py [--checkpoints shipped,runs/ft-perturb2/export] [--offset 1.0]
+    .venv/bin/python experiments/recovery.py [--checkpoints shipped,runs/ft-perturb2/export] [--offset 1.0]
         [--samples 16] [--after 2]
 
 For a few val scenes (two ``cut_in``, one ``lead_brake``, one ``merge``), ``--after`` seconds past the
@@ -10,7 +10,7 @@ scene is re-expressed around it. G_full then samples ``--samples`` regular futur
 the median lateral offset of the generated ego from the nearest heading-compatible lane centre at 2,
 4 and 8 s. An expert returns to the centre (the perturbation's own target does within the recovery
 distance); a model that has only seen centred egos keeps the offset, and in closed loop the
-offset then grows (``bench/lateral_drift.py``).
+offset then grows (``experiments/lateral_drift.py``).
 """
 
 from __future__ import annotations

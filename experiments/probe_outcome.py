@@ -1,6 +1,6 @@
 """Figure: how well the decision's outcome probability can be read off a trained encoder, and off what labels.
 
-    .venv/bin/python bench/probe_outcome.py [--checkpoint core/checkpoints] [--model G_full] [--scenes 16000]
+    .venv/bin/python experiments/probe_outcome.py [--checkpoint core/checkpoints] [--model G_full] [--scenes 16000]
 
 A probe (4 learned queries per family attending over the frozen encoder's context tokens, then an MLP) is
 trained on the start frames of "both"-outcome training clips (``train --outcomes both`` builds the same

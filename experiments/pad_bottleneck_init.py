@@ -1,6 +1,6 @@
 """The shipped generator's weights in models with the bottleneck cue input, its new weights zero (same outputs).
 
-    .venv/bin/python bench/pad_bottleneck_init.py OUT   # then: train --init OUT --bottleneck-features ...
+    .venv/bin/python experiments/pad_bottleneck_init.py OUT   # then: train --init OUT --bottleneck-features ...
 
 The new input columns of each encoder's agent_in are zero, so the context tokens equal the shipped ones
 (checked on one family frame and printed). Used for the fine-tune in docs/model.md, "A deeper G_full, and

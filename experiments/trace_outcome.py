@@ -1,6 +1,6 @@
 """Figure: where a generator's samples lose the decision's probability, solver step by solver step.
 
-    .venv/bin/python bench/trace_outcome.py [--checkpoint core/checkpoints ...] [--per-family 40]
+    .venv/bin/python experiments/trace_outcome.py [--checkpoint core/checkpoints ...] [--per-family 40]
 
 On start frames of "both"-outcome training clips (``train --outcomes both`` builds the cache) whose two
 outcome futures differ, the difference d = mu_a - mu_b of the outcomes' futures (model units, elements
