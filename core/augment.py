@@ -3,7 +3,7 @@ the way back.
 
 Why: in closed loop the ego's history is the tracker's, not the log's. A generator trained only on logged
 egos has never seen an ego a little off its lane's centre, and extrapolates such a drift instead of
-correcting it (``bench/lateral_drift.py``: in closed loop the sixth generator's ego samples sit 0.7 m
+correcting it (``experiments/lateral_drift.py``: in closed loop the sixth generator's ego samples sit 0.7 m
 right of the logged path at 4 s on average in ``cut_in`` and ``lead_brake``, and the single-stage
 baseline leaves the road in most of those scenes). The
 remedy is the one of nuPlan's kinematic augmentor and Diffusion Planner's state perturbation, done here

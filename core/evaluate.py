@@ -11,7 +11,7 @@ Per val scene, at its start frame (or, ``--frame pre-decision``, 0.5 s before it
 * mode coverage: for scenes with a binary decision whose agent is generated, the share of samples
   that ``classify_outcome`` assigns to the first outcome (``--outcome-vote``: at the frame where the two
   outcomes are furthest apart, the default since 2026-12-18, or the earlier median over frames; see
-  ``core/families/outcomes.py`` and ``bench/classifier_floor.py``) vs its true probability: MAE and Pearson
+  ``core/families/outcomes.py`` and ``experiments/classifier_floor.py``) vs its true probability: MAE and Pearson
   correlation per family, beside a scene-blind 50/50 answer and the sampling-noise floor of a perfect
   model (binomial draws with the true probabilities and the same number of classified samples);
 * leak check: Pearson r of the sampled share with the outcome the log took, beside r of the true

@@ -9,7 +9,7 @@ Why the peak frame and not a vote over all frames where the references are apart
 2026-12-18, ``vote="median"``): when the decision's timing is hidden at the observed frame (lead_brake:
 the lead brakes 0.5-3 s after the start, nothing in the history says when), a faithful sample brakes at
 another time than the log. Early on it is still near "keep", so a median over all frames calls a later
-brake "keep"; at the peak frame it has braked too and sits near "brake". ``bench/classifier_floor.py``
+brake "keep"; at the peak frame it has braked too and sits near "brake". ``experiments/classifier_floor.py``
 measures it: a model that knows the probability exactly and draws the hidden fields (the lead_brake's
 brake time and strength) from the family's own distribution scores MAE 0.120 on lead_brake under the median
 rule and 0.017 under the peak rule (the other families: 0.000 under both; their decision time is either
