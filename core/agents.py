@@ -1,6 +1,6 @@
 """Other agents in closed loop: log replay (NR) and reactive IDM agents (R), after nuPlan's idm_agents.
 
-Reactive mode (pdm-and-cls.md §7): vehicles present at the start frame are snapped to the lane
+Reactive mode (docs/spec/pdm-and-cls.md §7): vehicles present at the start frame are snapped to the lane
 with the closest heading and follow lanes with IDM (delta = 4), extending their path through
 successors (never through a red connector, preferring the straightest), stopping behind the ego,
 other agents, open-loop objects and red lights. Pedestrians, cyclists and static objects replay

@@ -1,7 +1,7 @@
 """Oriented-box intersection (separating-axis test, numpy) and nuPlan's collision classification.
 
 Boxes are corner arrays (..., 4, 2) in nuPlan order FL, RL, RR, FR (``geometry.box_corners``).
-Touching counts as intersecting, as with shapely's ``intersects`` (spec §8).
+Touching counts as intersecting, as with shapely's ``intersects`` (docs/spec/pdm-and-cls.md §8).
 """
 
 from __future__ import annotations

@@ -1,4 +1,4 @@
-"""Savitzky-Golay comfort checks, in the PDM flavour (spec §2.3) and the nuPlan flavour (spec §4.2).
+"""Savitzky-Golay comfort checks, in the PDM flavour (docs/spec/pdm-and-cls.md §2.3) and the nuPlan flavour (spec §4.2).
 
 Signals are batched (B, n) at dt; every check must hold at every frame with strict inequalities;
 filters are ``scipy.signal.savgol_filter`` with mode "interp", results rounded to 8 decimals.

@@ -4,7 +4,7 @@ A ``Forecast`` holds A agents over F frames at DT starting now: box-centre poses
 [x, y, heading], speeds (A, F) [m/s], sizes (A, 2) [length, width] in m, types (A,) and a
 validity mask (A, F). Two sources, mixable per agent:
 
-* constant velocity (PDM's default, spec §1.3): a dynamic box is translated, never rotated, by
+* constant velocity (PDM's default, docs/spec/pdm-and-cls.md §1.3): a dynamic box is translated, never rotated, by
   speed * (cos psi, sin psi) * t, where psi is the box heading flipped by pi when the velocity
   points more than 90 deg away from it; static objects stay put. An optional zero-order hold
   (``hold_steps=2`` = PDM's 0.2 s occupancy maps) freezes the forecast over blocks of frames;

@@ -1,4 +1,4 @@
-"""nuPlan closed-loop score (CLS, spec §4) on a recorded run (``SimLog``), metric by metric.
+"""nuPlan closed-loop score (CLS, docs/spec/pdm-and-cls.md §4) on a recorded run (``SimLog``), metric by metric.
 
     S = prod(multipliers) * (5 EP + 5 TTC + 4 SL + 2 C) / 16,
     multipliers: no_ego_at_fault_collisions, drivable_area_compliance, ego_is_making_progress,

@@ -1,4 +1,4 @@
-"""PDM-Closed (spec §1): IDM proposals along the route centerline, tracked, scored, best one executed.
+"""PDM-Closed (docs/spec/pdm-and-cls.md §1): IDM proposals along the route centerline, tracked, scored, best one executed.
 
 One tick, as in tuplan_garage's planner (numbered like the spec):
 

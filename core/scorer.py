@@ -1,4 +1,4 @@
-"""PDM scorer (spec §2): every sub-score of C ego candidates against a forecast, over any horizon window.
+"""PDM scorer (docs/spec/pdm-and-cls.md §2): every sub-score of C ego candidates against a forecast, over any horizon window.
 
 Pure functions. Candidates are simulated rear-axle states (C, F, STATE_DIM) at DT from now (the
 output of ``tracking.simulate_plans``); a window ``w`` scores frames [0, w] only (PDM_tb: w = t_b / DT,

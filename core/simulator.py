@@ -1,6 +1,6 @@
 """nuPlan-style closed loop: 10 Hz ticks, planner -> LQR -> kinematic bicycle, NR or R agents.
 
-One tick (pdm-and-cls.md §6.3): build the observation (2 s history), ask the planner, track the
+One tick (docs/spec/pdm-and-cls.md §6.3): build the observation (2 s history), ask the planner, track the
 plan for one step, then move the agents: the log's next frame (NR) or IDM agents reacting to the
 ego of *this* tick (R). Observers see every step; ``Simulation`` also lets a UI step, re-plan the
 current tick and reset.
