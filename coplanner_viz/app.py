@@ -13,7 +13,6 @@ the recording is flushed and finalised in a ``finally``, so an interrupted run s
 from __future__ import annotations
 
 import argparse
-import subprocess
 import sys
 import time
 from pathlib import Path
@@ -86,7 +85,16 @@ def add_parser(subparsers) -> None:
         "until Ctrl-C. --headless only writes the recording and exits.",
         formatter_class=fmt,
     )
-    run.add_argument("scenario", help="scenario JSON file (e.g. scenarios/merge.json)")
+    run.add_argument(
+        "scenario",
+        nargs="?",
+        help="scenario JSON file (e.g. scenarios/merge.json), or an episode file written by 'benchmark' "
+        "(its episodes/*.json: replayed with its own planner, mode and knobs)",
+    )
+    run.add_argument("--split", default=None, help="with --scene: take the scene from this benchmark split")
+    run.add_argument(
+        "--scene", default=None, help="with --split: FAMILY:SEED (train / val / test-hard) or a file name of the split"
+    )
     g = run.add_argument_group("planner")
     g.add_argument("--planner", default="coplanner", choices=PLANNER_NAMES, help="planner to run")
     g.add_argument("--mode", default="nr", choices=("nr", "r"), help="agents: nr = log replay, r = reactive IDM")
@@ -164,6 +172,7 @@ def add_parser(subparsers) -> None:
         "--screenshot", type=Path, default=None, help="render headless to this PNG and exit (needs a Vulkan driver)"
     )
     op.add_argument("--window-size", default="1600x900", help="window size for --screenshot")
+    op.add_argument("--tick", type=int, default=None, help="show this tick (default: the end of the recording)")
     _add_server_options(op, panel=False)
     op.set_defaults(func=cmd_open)
 
@@ -293,15 +302,20 @@ def run_headless(
     stride: int = DEFAULT_DENOISE_STRIDE,
     observers=(),
     ego_stride: int = DEFAULT_DENOISE_EGO_STRIDE,
+    make_planner=None,
+    on_done=None,
 ) -> tuple[int, float]:
-    """Closed loop straight into a file; returns (ticks, seconds). The file is finalised even on Ctrl-C."""
+    """Closed loop straight into a file; returns (ticks, seconds). The file is finalised even on Ctrl-C.
+
+    make_planner: instead of ``_make_planner`` (an episode's exact knobs); on_done(session) runs after the run.
+    """
     from .panel import Session
 
     session = Session(
         scene,
         knobs,
         recording_factory(None, path, knobs.ticks),
-        make_planner=_make_planner,
+        make_planner=make_planner or _make_planner,
         denoise=denoise,
         denoise_stride=stride,
         denoise_ego_stride=ego_stride,
@@ -312,7 +326,76 @@ def run_headless(
         session.run_to_end()
     finally:
         session.close()  # flush + footer: an interrupted run still reads back
+    if on_done is not None:
+        on_done(session)
     return session.sim.tick, time.perf_counter() - t0
+
+
+def resolve_run(args):
+    """(scene, knobs, make_planner, spec) of ``run``: a scenario file, an episode file, or --split + --scene.
+
+    An episode (coplanner_viz.episode) brings its own planner, mode, ticks and every knob; its planner
+    is rebuilt with exactly those (the panel's changed knobs still apply on top after a reset).
+    """
+    from .episode import load_spec, spec_from_split
+    from .panel import Knobs
+
+    if args.split or args.scene:
+        if args.scenario is not None:
+            raise UserError("run: give a scenario or episode file, or --split with --scene, not both")
+        if not (args.split and args.scene):
+            raise UserError("run: --split and --scene go together (e.g. --split val --scene merge:1000000)")
+        knobs = knobs_from_args(args)
+        spec = spec_from_split(args.split, args.scene, knobs.planner, knobs.mode, {}, knobs.ticks)
+        return spec.load_scene(), knobs, _make_planner, spec
+    if args.scenario is None:
+        raise UserError("run: give a scenario file, an episode file, or --split and --scene")
+    spec = load_spec(args.scenario) if Path(args.scenario).is_file() else None
+    if spec is None:
+        return load(args.scenario), knobs_from_args(args), _make_planner, None
+    base = spec.planner_kwargs()
+    shown = ("K", "N", "tb", "steps", "strategy", "continuity", "guidance", "aggregator", "seed", "checkpoint")
+    shown += ("refine_centerline", "refine_observed")
+    knobs = Knobs(
+        planner=spec.planner,
+        mode=spec.mode,
+        ticks=args.ticks or spec.ticks,
+        record_denoising=not args.no_denoise,
+        **{k: base[k] for k in shown if k in base},
+    )
+    _check_weights(spec)
+
+    def make(name: str, **kw):
+        own = base if name == spec.planner else {k: v for k, v in base.items() if k not in ("refine", "two_stage")}
+        return _make_planner(name, **{**own, **kw})
+
+    return spec.load_scene(), knobs, make, spec
+
+
+def _check_weights(spec) -> None:
+    """Warn (one line) when the checkpoint's weights are not the ones the episode ran with."""
+    if not spec.weights:
+        return
+    from core.generator import checkpoint_digest
+
+    try:
+        now = checkpoint_digest(spec.knobs.get("checkpoint"))
+    except Exception as err:
+        raise UserError(f"episode checkpoint: {err}") from None
+    if now != spec.weights:
+        print(f"warning: the episode ran with weights {spec.weights}, the checkpoint has {now}", file=sys.stderr)
+
+
+def _report_outcome(obs, spec) -> None:
+    """After a run (its RerunObserver): its CLS (and the episode's recorded one), and the first failure."""
+    if obs.result is None:
+        return
+    line = f"CLS {obs.result.score:.4f}"
+    if spec is not None and spec.score is not None:
+        line += f" (episode recorded {spec.score:.4f})"
+    if obs.failure is not None:
+        line += f"; first failure at tick {obs.failure.tick}: {obs.failure.text}"
+    print(line, flush=True)
 
 
 # ------------------------------------------------------------------ commands
@@ -320,27 +403,35 @@ def cmd_run(args) -> int:
     import torch
 
     torch.set_num_threads(args.threads)
-    scene = load(args.scenario)
-    knobs = knobs_from_args(args)
+    scene, knobs, make, spec = resolve_run(args)
     denoise = not args.no_denoise
     if args.headless:
-        path = _prepare_save(args.save or RUNS_DIR / f"{Path(args.scenario).stem}.rrd")
+        stem = Path(args.scenario).stem if args.scenario else scene.name.replace(":", "-")
+        path = _prepare_save(args.save or RUNS_DIR / f"{stem}.rrd")
         ticks = 0
         try:
             ticks, secs = run_headless(
-                scene, knobs, path, denoise, args.denoise_stride, ego_stride=args.denoise_ego_stride
+                scene,
+                knobs,
+                path,
+                denoise,
+                args.denoise_stride,
+                ego_stride=args.denoise_ego_stride,
+                make_planner=make,
+                on_done=lambda s: _report_outcome(s.observer, spec),
             )
         except KeyboardInterrupt:
             print(f"interrupted; partial recording: {path}", file=sys.stderr)
             return 130
         print(f"{ticks} ticks in {secs:.1f} s; recording: {path}")
         return 0
-    return _serve_run(args, scene, knobs, denoise)
+    return _serve_run(args, scene, knobs, denoise, make, spec)
 
 
-def _serve_run(args, scene, knobs, denoise: bool) -> int:
+def _serve_run(args, scene, knobs, denoise: bool, make=None, spec=None) -> int:
     from core.scenario import load_scene
 
+    from .episode import jump_viewer
     from .panel import Panel, Session
     from .viewer import check_port_free, has_display, start_viewer, url_host
 
@@ -354,7 +445,7 @@ def _serve_run(args, scene, knobs, denoise: bool) -> int:
             scene,
             knobs,
             recording_factory(viewer.grpc_url, save, knobs.ticks),
-            make_planner=_make_planner,
+            make_planner=make or _make_planner,
             denoise=denoise,
             denoise_stride=args.denoise_stride,
             denoise_ego_stride=args.denoise_ego_stride,
@@ -362,13 +453,13 @@ def _serve_run(args, scene, knobs, denoise: bool) -> int:
         print(f"Rerun {'web ' if viewer.web else ''}viewer: {viewer.url}", flush=True)
         if not args.no_panel:
             server = _viser_server(args.host, args.panel_port)
-            folder = Path(args.scenario).parent
+            folder = Path(args.scenario).parent if args.scenario else Path("scenarios")
             panel = Panel(
                 server,
                 session,
                 scenarios=sorted(folder.glob("*.json")),
                 load_scene=load_scene,
-                current=Path(args.scenario),
+                current=Path(args.scenario) if args.scenario else None,
             )
             print(f"viser panel: http://{url_host(args.host)}:{server.get_port()}", flush=True)
             panel.submit(panel.act, "run")
@@ -377,7 +468,13 @@ def _serve_run(args, scene, knobs, denoise: bool) -> int:
         if save is not None:
             print(f"recording: {save}", flush=True)
         print("serving; press Ctrl-C to quit", flush=True)
+        first_run, reported = session.observer, False
         while viewer.proc.poll() is None:
+            if not reported and first_run.result is not None:  # the first run ended: open it at its failure
+                reported = True
+                _report_outcome(first_run, spec)
+                if first_run.failure is not None:
+                    jump_viewer(viewer.grpc_url, first_run.failure.tick)
             time.sleep(0.3)
         return 0
     except KeyboardInterrupt:
@@ -421,26 +518,33 @@ def check_rrd(path: Path) -> None:
 
 
 def cmd_open(args) -> int:
-    from .viewer import free_port, has_display, start_viewer, viewer_binary
+    from .viewer import has_display, start_viewer
 
     check_rrd(args.path)
     if args.screenshot is not None:
+        from .viewer import screenshot
+
         args.screenshot.parent.mkdir(parents=True, exist_ok=True)
-        cmd = [viewer_binary(), str(args.path), "--headless", "--screenshot-to", str(args.screenshot)]
-        cmd += ["--window-size", args.window_size, "--bind", args.host, "--port", str(free_port(args.host))]
-        res = subprocess.run(cmd, capture_output=True, text=True)
-        if res.returncode != 0 or not args.screenshot.exists():
-            last = (res.stderr.strip().splitlines() or ["no output"])[-1]
-            raise UserError(
-                f"screenshot failed (exit {res.returncode}; a Vulkan driver such as mesa-vulkan-drivers is needed): {last}"
-            )
-        print(f"screenshot: {args.screenshot}")
+        try:
+            where = screenshot(args.path, args.screenshot, args.window_size, args.host, at=args.tick)
+        except UserError as err:  # a viewer that cannot start headless says why; name the usual cause
+            if "exited with code" in str(err):
+                raise UserError(
+                    f"screenshot failed (a Vulkan driver such as mesa-vulkan-drivers is needed): {err}"
+                ) from None
+            raise
+        print(f"screenshot: {args.screenshot} ({where['timeline']} {where['time']})")
         return 0
     viewer = start_viewer(
         args.host, args.viewer_port, args.web_port, web=args.web or not has_display(), files=(str(args.path),)
     )
     try:
         print(f"Rerun {'web ' if viewer.web else ''}viewer: {viewer.url}", flush=True)
+        if args.tick is not None:
+            from .episode import jump_viewer
+
+            time.sleep(1.0)  # let the viewer load the file first
+            jump_viewer(viewer.grpc_url, args.tick)
         print("serving; press Ctrl-C to quit", flush=True)
         while viewer.proc.poll() is None:
             time.sleep(0.3)
@@ -493,7 +597,7 @@ def cmd_inspect(args) -> int:
                 recs.append(inspect_recording(s, viewer.grpc_url, None))
                 return s
 
-            folder = Path(args.scenario).parent
+            folder = Path(args.scenario).parent if args.scenario else Path("scenarios")
             panel = Panel(
                 server, None, scenarios=sorted(folder.glob("*.json")), inspect_fn=switch, current=Path(args.scenario)
             )

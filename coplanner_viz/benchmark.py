@@ -1,6 +1,7 @@
 """Closed-loop benchmark: planners x modes x scenarios, in parallel worker processes (or on Ray).
 
-Writes to the output folder: ``episodes/<planner>__<mode>__<scenario>.json`` per run, ``results.csv``,
+Writes to the output folder: ``episodes/<planner>__<mode>__<scenario>.json`` per run (with its whole spec
+under ``"episode"``: ``python -m coplanner_viz run`` replays the file, see ``episode``), ``results.csv``,
 ``table.md`` (CLS and sub-metrics per planner and mode, like the paper's Table I) and ``plot.png``.
 """
 
@@ -182,6 +183,8 @@ def run_job(job: Job) -> dict:
     from core.planners import make_planner
     from core.simulator import SimConfig, simulate
 
+    from .episode import spec_of
+
     t0 = time.perf_counter()
     try:
         scene = load_item(job.item)
@@ -192,6 +195,7 @@ def run_job(job: Job) -> dict:
         consistency = getattr(planner, "consistency", None)
         if callable(consistency):
             extra = consistency(log)
+        weights = _weights(job)
         return {
             "scenario": scene.name,
             "item": job.item,
@@ -199,7 +203,9 @@ def run_job(job: Job) -> dict:
             "mode": job.mode,
             "base_planner": job.planner,
             "knobs": dict(job.knobs),
-            "weights": _weights(job),
+            "weights": weights,
+            # the whole spec, for `python -m coplanner_viz run EPISODE.json` (coplanner_viz.episode)
+            "episode": spec_of(job.item, job.planner, job.mode, planner, weights, float(res.score)).to_dict(),
             "scene_version": scene_version(job.item),
             "score": float(res.score),
             "metrics": {k: float(v) for k, v in res.metrics.items()},

@@ -816,6 +816,7 @@ class RerunObserver(SimObserver):
         self.global_step = 0
         self.ticks_logged = 0
         self.max_k = 0
+        self.failure = None  # episode.Failure of the finished run, if any
         self._scene_logged = False
 
     def on_start(self, sim) -> None:
@@ -856,6 +857,21 @@ class RerunObserver(SimObserver):
         except Exception as err:  # a metric failure must not lose the recording
             set_tick(self.rec, sim.tick)
             self.rec.log(E.DECISIONS, rr.TextLog(f"metrics failed: {err}", level=rr.TextLogLevel.ERROR))
+            return
+        self.failure = log_failure(self.rec, self.result, sim.tick)
+
+
+def log_failure(rec: rr.RecordingStream, result: Any, ticks: int):
+    """Name the run's first failure (episode.first_failure) in the decision log at its tick; returns it or None."""
+    from .episode import first_failure
+
+    failure = first_failure(result)
+    if failure is not None:
+        tick = min(failure.tick, ticks)
+        set_tick(rec, tick)
+        line = f"tick {tick}: FIRST FAILURE: {failure.text} (CLS {float(result.score):.3f})"
+        rec.log(E.DECISIONS, rr.TextLog(line, level=rr.TextLogLevel.ERROR))
+    return failure
 
 
 # ------------------------------------------------------------------ the scenario inspector

@@ -157,3 +157,67 @@ def _drain(proc: subprocess.Popen) -> None:
             pass
 
     threading.Thread(target=pump, daemon=True).start()
+
+
+def screenshot(
+    rrd: str | Path,
+    png: str | Path,
+    window_size: str = "1600x900",
+    host: str = "127.0.0.1",
+    timeline: str | None = None,
+    at: int | None = None,
+    timeout: float = 60.0,
+    settle: float = 2.0,
+) -> dict:
+    """Render a recording headless (native viewer on a Vulkan driver) to a PNG, after checking it loaded.
+
+    The viewer's own ``--screenshot-to`` takes its picture before a file has loaded (the PNG then shows
+    "Failed to load File ... Data source finished without loading a recording" and it still exits 0), so
+    we drive it instead: load, wait until the recording has data, move the time cursor to ``at`` on
+    ``timeline`` (default: the end of the active timeline), then screenshot. Raises UserError (exit 2)
+    with the viewer's own error when the recording does not load. Returns where the cursor was.
+    """
+    import rerun as rr
+
+    port = free_port(host)
+    cmd = [viewer_binary(), str(rrd), "--headless", "--bind", host, "--port", str(port), "--window-size", window_size]
+    proc = subprocess.Popen(cmd, stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE,
+                            start_new_session=True)  # fmt: skip
+    viewer = Viewer(proc, f"rerun+http://{url_host(host)}:{port}/proxy", "", web=False)
+    try:
+        _wait_listening(host, port, proc, timeout)
+        t0 = time.monotonic()
+        client = rec = None
+        why = f"nothing loaded within {timeout:.0f} s"
+        while time.monotonic() - t0 < timeout and proc.poll() is None:
+            try:
+                client = client or rr.experimental.ViewerClient.connect(viewer.grpc_url)
+                state = client.get_state()
+                errors = [e.message for e in client.get_logs() if e.level == "ERROR"]
+            except Exception:
+                client = None
+                time.sleep(0.2)
+                continue
+            if errors:
+                why = errors[-1]
+                break
+            rec = next((r for r in state.recordings if r.timelines), None)
+            if rec is not None and not state.loading:
+                break
+            if state.recordings and not state.loading and time.monotonic() - t0 > 5:
+                why = "the recording holds no data on any timeline"
+                break
+            time.sleep(0.25)
+        if rec is None:
+            raise UserError(f"{rrd}: the viewer did not load the recording: {why}")
+        line = next((t for t in rec.timelines if t.name == (timeline or rec.current_timeline)), rec.timelines[0])
+        at = line.end if at is None else int(at)
+        if line.time_type in ("duration", "timestamp"):  # the state reports nanoseconds, set_time takes seconds
+            client.set_time(line.name, **{line.time_type: at * 1e-9}, play_state="paused")
+        else:
+            client.set_time(line.name, sequence=at, play_state="paused")
+        time.sleep(settle)
+        Path(png).write_bytes(client.take_screenshot())
+        return {"timeline": line.name, "time": at, "start": line.start, "end": line.end}
+    finally:
+        viewer.stop()
