@@ -7,11 +7,14 @@
 
 from __future__ import annotations
 
+import atexit
 import ipaddress
 import os
 import shutil
+import signal
 import socket
 import subprocess
+import threading
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -137,6 +140,9 @@ def start_viewer(
         env=env,
         start_new_session=True,  # Ctrl-C reaches us first; we flush, then end the viewer
     )
+    viewer = Viewer(proc, "", "", web)
+    atexit.register(viewer.stop)  # whatever ends us, the viewer goes too
+    end_on_signals()
     _wait_listening(host, grpc_port, proc, timeout)
     if web:
         _wait_listening(host, web_port, proc, timeout)
@@ -145,12 +151,26 @@ def start_viewer(
     url = f"http://{h}:{web_port}/?url={quote(grpc_url, safe='')}" if web else grpc_url
     if proc.stderr is not None:
         _drain(proc)
-    return Viewer(proc, grpc_url, url, web)
+    viewer.grpc_url, viewer.url = grpc_url, url
+    return viewer
+
+
+def end_on_signals() -> None:
+    """SIGTERM and SIGHUP end us like Ctrl-C: KeyboardInterrupt unwinds the ``finally`` blocks that flush the
+    recording and stop the viewer child (it runs in its own session, so no signal reaches it by itself)."""
+    if threading.current_thread() is not threading.main_thread():
+        return
+
+    def interrupt(signum, _frame):
+        raise KeyboardInterrupt(signal.Signals(signum).name)
+
+    for sig in (signal.SIGTERM, signal.SIGHUP):
+        if signal.getsignal(sig) in (signal.SIG_DFL, None):  # leave a handler someone else installed
+            signal.signal(sig, interrupt)
 
 
 def _drain(proc: subprocess.Popen) -> None:
     """Keep reading the viewer's stderr so a chatty viewer never blocks on a full pipe."""
-    import threading
 
     def pump():
         for _ in iter(proc.stderr.readline, b""):
