@@ -2,7 +2,8 @@
 
 Writes to the output folder: ``episodes/<planner>__<mode>__<scenario>.json`` per run (with its whole spec
 under ``"episode"``: ``python -m coplanner_viz run`` replays the file, see ``episode``), ``results.csv``,
-``table.md`` (CLS and sub-metrics per planner and mode, like the paper's Table I) and ``plot.png``.
+``table.md`` (CLS and sub-metrics per planner and mode, like the paper's Table I), ``plot.png`` and
+``report.html`` (a page to browse: histograms, scenes worst first, the command that opens each; ``report_html``).
 """
 
 from __future__ import annotations
@@ -457,6 +458,9 @@ def write_reports(results: list[dict], out: Path, labels: list[str], modes: list
     (out / "table.md").write_text("\n".join(lines) + "\n")
     (out / "summary.json").write_text(json.dumps({f"{k[0]}|{k[1]}": v for k, v in summary.items()} | meta, indent=1))
     _plot(summary, labels, modes, out / "plot.png")
+    from .report_html import write_html
+
+    write_html(results, out, labels, modes, meta)  # report.html: histograms, scenes worst first, open commands
 
 
 def _plot(summary: dict, labels: list[str], modes: list[str], path: Path) -> None:
