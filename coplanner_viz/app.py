@@ -95,6 +95,13 @@ def add_parser(subparsers) -> None:
     run.add_argument(
         "--scene", default=None, help="with --split: FAMILY:SEED (train / val / test-hard) or a file name of the split"
     )
+    run.add_argument(
+        "--compare",
+        default=None,
+        metavar="KNOB=V1,V2[,V3]",
+        help="run two or three values of one knob in lockstep from the same seed, bird's-eye views side by side "
+        "(e.g. strategy=pivot,direct)",
+    )
     g = run.add_argument_group("planner")
     g.add_argument("--planner", default="coplanner", choices=PLANNER_NAMES, help="planner to run")
     g.add_argument("--mode", default="nr", choices=("nr", "r"), help="agents: nr = log replay, r = reactive IDM")
@@ -404,6 +411,10 @@ def cmd_run(args) -> int:
 
     torch.set_num_threads(args.threads)
     scene, knobs, make, spec = resolve_run(args)
+    if args.compare:
+        from .compare import cmd_compare
+
+        return cmd_compare(args, scene, knobs, make)
     denoise = not args.no_denoise
     if args.headless:
         stem = Path(args.scenario).stem if args.scenario else scene.name.replace(":", "-")

@@ -2,7 +2,7 @@
 
 Debugger first screen: the bird's-eye view (with a denoising tab and the run's info beside it) on the
 left, showing ``world/**`` less the denoising states (so anchors, branches, candidates and the refine
-candidates); on the right the chosen plan's sub-scores over time, the candidate score table and the
+candidates), the colour legend under it; on the right the chosen plan's sub-scores over time, the candidate score table and the
 decision log. The time panel starts on the ``tick`` timeline.
 """
 
@@ -41,6 +41,28 @@ def _birds_eye(name: str, bounds, exclude_denoise: bool = True) -> rrb.Spatial2D
     return rrb.Spatial2DView(origin="/", contents=contents, name=name, visual_bounds=bounds, background=(25, 25, 30))
 
 
+def denoising_view(bounds) -> rrb.Spatial2DView:
+    """One tick's denoising under ``tick`` as opened: every step's x0 estimate and noisy state of the tick at
+    once (a zero-width visible range on ``tick`` shows all rows logged at the cursor's tick, not only the last),
+    over the map, ego and agents. Scrubbing ``denoise_global`` instead steps through them one by one."""
+    at_cursor = rrb.TimeRangeBoundary.cursor_relative(seq=0)
+    return rrb.Spatial2DView(
+        origin="/",
+        contents=["+ world/map/**", f"+ {E.DENOISE}/**", f"+ {E.EGO_BOX}", f"+ {E.AGENTS}"],
+        name="denoising",
+        visual_bounds=bounds,
+        background=(25, 25, 30),
+        time_ranges=[
+            rrb.VisibleTimeRange(E.TL_TICK, start=at_cursor, end=at_cursor),
+            rrb.VisibleTimeRange(
+                E.TL_SIM_TIME,
+                start=rrb.TimeRangeBoundary.cursor_relative(seconds=0.0),
+                end=rrb.TimeRangeBoundary.cursor_relative(seconds=0.0),
+            ),
+        ],  # fmt: skip
+    )
+
+
 def debugger_blueprint(focus_xy: np.ndarray | None = None, active_tab: int = 0) -> rrb.Blueprint:
     """Layout of a closed-loop run; focus_xy (M, 2) are world points the bird's-eye view should frame.
 
@@ -49,24 +71,18 @@ def debugger_blueprint(focus_xy: np.ndarray | None = None, active_tab: int = 0) 
     bounds = view_bounds(np.asarray(focus_xy, float)) if focus_xy is not None and len(focus_xy) else None
     world = rrb.Tabs(
         _birds_eye("bird's-eye", bounds),
-        rrb.Spatial2DView(
-            origin="/",
-            contents=["+ world/map/**", f"+ {E.DENOISE}/**", f"+ {E.EGO_BOX}", f"+ {E.AGENTS}"],
-            name="denoising",
-            visual_bounds=bounds,
-            background=(25, 25, 30),
-        ),
+        denoising_view(bounds),
         rrb.TextDocumentView(origin=E.INFO, name="scenario"),
         active_tab=active_tab,
     )
+    # the legend under the bird's-eye view: what anchors, branches, candidates and the plan look like
+    left = rrb.Vertical(world, rrb.TextDocumentView(origin=E.LEGEND, name="legend"), row_shares=[6.0, 1.0])
+    legend = rrb.PlotLegend(corner="LeftBottom")
     right = rrb.Vertical(
         rrb.Tabs(
-            rrb.TimeSeriesView(
-                origin=E.SERIES_PLAN, name="chosen plan sub-scores", axis_y=rrb.ScalarAxis(range=(-0.05, 1.05))
-            ),
-            rrb.TimeSeriesView(
-                origin=E.SERIES_PREFILTER, name="pre-filter per anchor", axis_y=rrb.ScalarAxis(range=(-0.05, 1.05))
-            ),
+            # auto range: sub-scores that sit at 1.0 stay visible below the frame and a dip fills the plot
+            rrb.TimeSeriesView(origin=E.SERIES_PLAN, name="chosen plan sub-scores", plot_legend=legend),
+            rrb.TimeSeriesView(origin=E.SERIES_PREFILTER, name="pre-filter per anchor", plot_legend=legend),
             rrb.TimeSeriesView(origin=E.SERIES_TIMING, name="timing [ms]"),
             rrb.TimeSeriesView(
                 origin="/",
@@ -76,12 +92,15 @@ def debugger_blueprint(focus_xy: np.ndarray | None = None, active_tab: int = 0) 
             rrb.TextDocumentView(origin=E.METRICS_SUMMARY, name="metrics"),
             active_tab=0,
         ),
-        rrb.TextDocumentView(origin=E.SCORES_TABLE, name="candidate scores"),
+        rrb.Tabs(
+            rrb.TextDocumentView(origin=E.SCORES_TABLE, name="candidate scores"),
+            rrb.TextDocumentView(origin=E.WHATIF_SCORES, name="what-if scores"),
+        ),
         rrb.TextLogView(origin=E.DECISIONS, name="decisions"),
         row_shares=[1.0, 1.3, 0.8],
     )
     return rrb.Blueprint(
-        rrb.Horizontal(world, right, column_shares=[1.6, 1.0]),
+        rrb.Horizontal(left, right, column_shares=[1.6, 1.0]),
         rrb.TimePanel(timeline=E.TL_TICK, state="collapsed"),
         rrb.SelectionPanel(state="collapsed"),
         rrb.BlueprintPanel(state="collapsed"),

@@ -26,6 +26,7 @@ from . import entities as E
 
 DEFAULT_DENOISE_STRIDE = 12  # [frames] 1.2 s between the logged points of an agent's denoising state (15 s < 50 MB)
 DEFAULT_DENOISE_EGO_STRIDE = 4  # [frames] the ego's denoising strips keep more detail than the agents'
+DEFAULT_BRANCH_STRIDE = 4  # [frames] agents' branch futures every 0.4 s (smooth; the ego's: every frame)
 DENOISE_STAGES = ("shared", "full", "regular")  # core.records.DenoiseStep.stage
 _PALETTE = np.array([E.anchor_color(k) for k in range(len(E.ANCHOR_PALETTE))], np.uint8)  # (8, 4) RGBA
 SCORE_COLUMNS = ("no_collision", "drivable", "direction", "progress", "ttc", "comfort", "total")
@@ -39,12 +40,19 @@ def make_recording(name: str, recording_id: str | None = None) -> rr.RecordingSt
     return rec
 
 
-def set_tick(rec: rr.RecordingStream, tick: int) -> None:
-    """Point ``tick`` and ``sim_time`` at a closed-loop tick and leave the denoising timelines."""
+def set_tick(rec: rr.RecordingStream, tick: int, global_step: int | None = None) -> None:
+    """Point ``tick`` and ``sim_time`` at a closed-loop tick and leave ``denoise_step``.
+
+    global_step: the run's running denoising index at this tick's first step. Per-tick data logged at it
+    too keeps every panel (scores, decisions, agents) on that tick while one scrubs ``denoise_global``.
+    """
     rec.set_time(E.TL_TICK, sequence=int(tick))
     rec.set_time(E.TL_SIM_TIME, duration=float(tick) * DT)
     rec.disable_timeline(E.TL_DENOISE_STEP)
-    rec.disable_timeline(E.TL_DENOISE_GLOBAL)
+    if global_step is None:
+        rec.disable_timeline(E.TL_DENOISE_GLOBAL)
+    else:
+        rec.set_time(E.TL_DENOISE_GLOBAL, sequence=int(global_step))
 
 
 # ------------------------------------------------------------------ geometry helpers
@@ -162,6 +170,22 @@ def log_scene(rec: rr.RecordingStream, scene: Scene, info: dict[str, Any] | None
     log_info(rec, scene, info or {})
     if series:
         log_series_styles(rec, int((info or {}).get("K", 3)))
+        rec.log(E.LEGEND, rr.TextDocument(legend_markdown(), media_type=rr.MediaType.MARKDOWN), static=True)
+
+
+def legend_markdown() -> str:
+    """What each colour of the bird's-eye view means (entities' colours by name)."""
+    anchors = ", ".join(f"k{k} {name}" for k, name in enumerate(E.ANCHOR_NAMES[:4]))
+    return "\n".join(
+        [
+            "**plan** thick gold (red: emergency brake) · **ego** blue box and driven path · **route** wide blue band",
+            f"**anchors** [0, t_b], one colour per anchor ({anchors}, ...), grey = dropped by the pre-filter; "
+            "**branches** the anchor's colour, darker = later branch n, thin = agents' futures",
+            "**candidates** tracked ego plans, red -> yellow -> green by aggregate score; **refine** cyan halo = "
+            "winner · **agents** light = vehicle, magenta = pedestrian, green = cyclist, dark = static; "
+            "long ids shortened to 6 characters (hover: full id) · **lights** lane colour = light state",
+        ]
+    )
 
 
 def route_polyline(scene: Scene) -> np.ndarray | None:
@@ -212,10 +236,12 @@ def _md(v: Any) -> str:
 
 def log_series_styles(rec: rr.RecordingStream, max_anchors: int = 3) -> None:
     """Names and colours of the time series (static, so every tick's Scalars inherit them)."""
-    palette = {"total": (255, 215, 0), "no_collision": (230, 60, 60), "drivable": (120, 120, 255)}
     for name in E.PLAN_SUB_SCORES:
+        width = 2.5 if name == "total" else 1.5
         rec.log(
-            E.plan_series_path(name), rr.SeriesLines(names=name, colors=palette.get(name, (180, 180, 180))), static=True
+            E.plan_series_path(name),
+            rr.SeriesLines(names=name, colors=E.SUB_SCORE_COLORS.get(name, (180, 180, 180)), widths=width),
+            static=True,
         )
     for k in range(max_anchors):
         rec.log(E.prefilter_series_path(k), rr.SeriesLines(names=f"anchor {k}", colors=E.anchor_color(k)), static=True)
@@ -259,21 +285,31 @@ def log_agents(
     keep = np.ones(len(ids), bool) if valid is None else np.asarray(valid, bool)
     if len(ids) == 0 or not keep.any():
         rec.log(E.AGENTS, rr.Clear(recursive=False))
+        rec.log(E.AGENT_LABELS, rr.Clear(recursive=False))
         return
     idx = np.flatnonzero(keep)
     tv = [getattr(types[i], "value", str(types[i])) for i in idx]
     strips = box_strips(xy[idx], heading[idx], sizes[idx, 0], sizes[idx, 1])
+    hover = rr.AnyValues(id=[ids[i] for i in idx], type=tv, speed=np.hypot(velocity[idx, 0], velocity[idx, 1]))
     rec.log(
         E.AGENTS,
         rr.LineStrips2D(
-            strips,
-            colors=[E.AGENT_COLORS.get(t, E.AGENT_COLORS["vehicle"]) for t in tv],
-            radii=0.1,
-            labels=[ids[i] for i in idx],
-            show_labels=True,
-            draw_order=11,
+            strips, colors=[E.AGENT_COLORS.get(t, E.AGENT_COLORS["vehicle"]) for t in tv], radii=0.1, draw_order=11
         ),
-        rr.AnyValues(id=[ids[i] for i in idx], type=tv, speed=np.hypot(velocity[idx, 0], velocity[idx, 1])),
+        hover,
+    )
+    # labels apart from the boxes: light text whatever the agent's colour, and short (a UUID covers the scene)
+    rec.log(
+        E.AGENT_LABELS,
+        rr.Points2D(
+            xy[idx],
+            radii=0.05,
+            colors=E.COLOR_LABEL,
+            labels=[E.short_label(ids[i]) for i in idx],
+            show_labels=True,
+            draw_order=11.5,
+        ),
+        hover,
     )
 
 
@@ -341,10 +377,30 @@ def log_anchors(rec: rr.RecordingStream, record: TickRecord) -> None:
     )
 
 
-def log_branches(rec: rr.RecordingStream, record: TickRecord, clear_up_to: int = 0) -> None:
+def _thinned_strips(poses: np.ndarray, use: np.ndarray, agent: np.ndarray, stride: int):
+    """Like _finite_strips, keeping every stride-th frame (and the last) of the agents' rows (agent > 0) and
+    every frame of the ego's; returns (one arrow array, index of each strip's row)."""
+    thin = _stride_index(poses.shape[1], stride)
+    pts, lengths, kept = [], [], []
+    for i in np.flatnonzero(use):
+        p = poses[i, :, :2] if agent[i] == 0 else poses[i, thin, :2]
+        p = p[np.isfinite(p).all(-1)]
+        if len(p) >= 2:
+            pts.append(p)
+            lengths.append(len(p))
+            kept.append(i)
+    if not kept:
+        return [], np.zeros(0, int)
+    return strips_array(np.concatenate(pts), np.array(lengths)), np.array(kept, int)
+
+
+def log_branches(
+    rec: rr.RecordingStream, record: TickRecord, clear_up_to: int = 0, branch_stride: int = DEFAULT_BRANCH_STRIDE
+) -> None:
     """Branches (K, N, A, T + 1, 3): one entity per anchor k holding its N x A strips (per-strip colours).
 
-    Anchors k >= K up to ``clear_up_to`` (left over from an earlier tick with more anchors) are cleared.
+    The agents' strips keep every branch_stride-th frame (and the last), the ego's every frame. Anchors
+    k >= K up to ``clear_up_to`` (left over from an earlier tick with more anchors) are cleared.
     """
     branches = np.asarray(record.branches, float) if record.branches is not None else np.zeros((0,))
     K = branches.shape[0] if branches.ndim == 5 else 0
@@ -352,8 +408,10 @@ def log_branches(rec: rr.RecordingStream, record: TickRecord, clear_up_to: int =
     for k in range(K):
         N, A = branches.shape[1:3]
         real = real_agents(record.agent_ids, A)
-        strips, kept_idx = _finite_strips(branches[k].reshape(N * A, *branches.shape[3:]), np.tile(real, N))
-        if not strips:
+        agent = np.tile(np.arange(A), N)
+        strips, kept_idx = _thinned_strips(branches[k].reshape(N * A, *branches.shape[3:]), np.tile(real, N), agent,
+                                           branch_stride)  # fmt: skip
+        if not len(kept_idx):
             rec.log(E.branch_path(k), rr.Clear(recursive=False))
             continue
         n_of, a_of = kept_idx // A, kept_idx % A
@@ -684,7 +742,7 @@ def log_tick_record(
             )
             i = j
         n = len(record.denoise)
-        set_tick(rec, tick)  # leave the denoising timelines
+        set_tick(rec, tick, global_start)  # leave the denoising timelines
         ran = {s.stage for s in record.denoise}
         for stage in DENOISE_STAGES:
             if stage not in ran:  # e.g. no full stage after an emergency brake: do not show the last tick's
@@ -702,7 +760,7 @@ def log_tick(
     **kw,
 ) -> int:
     """World state at a tick (lights, agents, ego, driven path), the plan, and the TickRecord if there is one."""
-    set_tick(rec, tick)
+    set_tick(rec, tick, kw.get("global_start"))
     log_lights(rec, scene, obs.traffic_lights)
     ag = obs.agents
     log_agents(rec, ag.ids, ag.types, ag.sizes, ag.xy[-1], ag.heading[-1], ag.velocity[-1], ag.valid[-1])
@@ -817,6 +875,7 @@ class RerunObserver(SimObserver):
         self.ticks_logged = 0
         self.max_k = 0
         self.failure = None  # episode.Failure of the finished run, if any
+        self.whatif_tick = None  # the tick a what-if re-plan was logged at (whatif.what_if)
         self._scene_logged = False
 
     def on_start(self, sim) -> None:
@@ -825,6 +884,11 @@ class RerunObserver(SimObserver):
             self._scene_logged = True
 
     def on_plan(self, sim, tick: int, obs: Observation, plan: PlanResult, wall_s: float) -> None:
+        if self.whatif_tick is not None and self.whatif_tick != tick:  # a what-if belongs to its own tick only
+            set_tick(self.rec, tick)
+            self.rec.log(E.WHATIF, rr.Clear(recursive=True))
+            self.rec.log(E.WHATIF_SCORES, rr.Clear(recursive=False))
+            self.whatif_tick = None
         driven = sim.ego_states()[:, :2]
         self.global_step += log_tick(
             self.rec,

@@ -7,7 +7,9 @@ worker thread, never on viser's event loop; the buttons are disabled while it wo
 
 Knob semantics: changed knobs are *pending* until "reset", which starts a new, separately named run
 (a new recording in the same application id, e.g. "merge · pivot K3 N3 seed0"). While the current
-run is still at tick 0 (nothing to lose) any button applies pending knobs first.
+run is still at tick 0 (nothing to lose) any button applies pending knobs first. After tick 0,
+"re-plan this tick" with pending knobs is a what-if (``whatif``): the current state planned with
+them, logged beside the tick's own plan; the run does not change.
 
 Refine: the "refine (hybrid PDM)" checkbox switches between the planners ``coplanner`` and
 ``coplanner-refine`` (it is disabled for every other planner, ``diffusion`` included); its two
@@ -442,7 +444,11 @@ class Panel:
             if action == "reset":
                 return
         if action == "replan":
-            if not s.sim.done:
+            if not s.sim.done and self.pending:  # changed knobs: a what-if beside this tick's plan
+                from .whatif import what_if
+
+                what_if(s, self.knobs())
+            elif not s.sim.done:
                 s.replan()
         elif action == "step":
             s.step()

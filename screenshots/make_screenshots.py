@@ -4,7 +4,8 @@
 
 Needs mesa-vulkan-drivers (the native viewer renders headless on lavapipe) and, for the panel,
 playwright + Debian's chromium. Writes screenshots/rerun_tick_*.png, rerun_denoising.png,
-rerun_inspect.png and viser_panel.png.
+rerun_denoising_step.png, rerun_inspect.png, viser_panel.png and, with --real NAME=FILE.json (an imported
+log, never committed), rerun_NAME.png.
 """
 
 from __future__ import annotations
@@ -103,11 +104,34 @@ def rerun_screenshots(rrd: Path, ticks: list[int], denoise_tick: int, steps: int
             client.set_time(E.TL_TICK, sequence=t, play_state="paused")
             _frame(client, focus_points(scene, start_tick=t, window=70), tab="bird's-eye")
             _shot(client, OUT / f"rerun_tick_{t:03d}.png")
-        # denoising: the denoising tab, denoise_global mid-way through one tick's full stage
+        # denoising as opened: the denoising tab on `tick` shows every step of that tick at once
+        client.set_time(E.TL_TICK, sequence=denoise_tick, play_state="paused")
+        _frame(client, focus_points(scene, start_tick=denoise_tick, window=40), tab="denoising")
+        _shot(client, OUT / "rerun_denoising.png", settle=2.5)
+        # ... and scrubbed on denoise_global, mid-way through that tick's full stage: the panels stay on it
         g = _mid_denoise_index(rrd, denoise_tick)
         client.set_time(E.TL_DENOISE_GLOBAL, sequence=g, play_state="paused")
-        _frame(client, focus_points(scene, start_tick=denoise_tick, window=70), tab="denoising")
-        _shot(client, OUT / "rerun_denoising.png", settle=2.5)
+        _shot(client, OUT / "rerun_denoising_step.png", settle=2.5)
+    finally:
+        proc.terminate()
+        proc.wait(10)
+
+
+def real_screenshot(scenario: Path, name: str, tmp: Path, ticks: int, checkpoint: str | None) -> None:
+    """CoPlanner on an imported real log (AV2, nuScenes): short agent labels, the default layout."""
+    from coplanner_viz.app import focus_points
+    from core.scenario import load_scene
+
+    rrd = tmp / f"{name}.rrd"
+    extra = ["--checkpoint", checkpoint] if checkpoint else []
+    _cli("run", str(scenario), "--headless", "--ticks", str(ticks), "--save", str(rrd), *extra)
+    proc, client, _ = _headless_viewer(rrd)
+    try:
+        time.sleep(6)
+        t = ticks - 1
+        client.set_time(E.TL_TICK, sequence=t, play_state="paused")
+        _frame(client, focus_points(load_scene(scenario), start_tick=max(0, t - 20), window=40), tab="bird's-eye")
+        _shot(client, OUT / f"rerun_{name}.png")
     finally:
         proc.terminate()
         proc.wait(10)
@@ -176,6 +200,15 @@ def main() -> int:
     ap.add_argument("--checkpoint", default=None, help="generator checkpoint folder (default: shipped)")
     ap.add_argument("--skip-panel", action="store_true")
     ap.add_argument("--rrd", type=Path, default=None, help="keep the merge recording here (reused when it exists)")
+    ap.add_argument(
+        "--real",
+        nargs="*",
+        default=[],
+        metavar="NAME=SCENARIO.json",
+        help="imported real logs to shoot as screenshots/rerun_NAME.png (import them into /tmp first: "
+        "python -m coplanner_viz import av2 ../shared/data/av2/sensor_log_adcf7d18 -o /tmp/av2.json)",
+    )
+    ap.add_argument("--only-real", action="store_true", help="only the --real screenshots")
     args = ap.parse_args()
     os.environ.setdefault("XDG_CONFIG_HOME", tempfile.mkdtemp())
     subprocess.run([viewer_binary(), "analytics", "disable"], capture_output=True)
@@ -184,6 +217,11 @@ def main() -> int:
     scene = load_scene(args.scenario)
     with tempfile.TemporaryDirectory() as d:
         tmp = Path(d)
+        for item in args.real:
+            name, _, path = item.partition("=")
+            real_screenshot(Path(path), name, tmp, 30, args.checkpoint)
+        if args.only_real:
+            return 0
         rrd = args.rrd or tmp / "merge.rrd"
         extra = ["--checkpoint", args.checkpoint] if args.checkpoint else []
         if not rrd.exists():

@@ -18,6 +18,7 @@ import pytest
 import rerun as rr
 
 from coplanner_viz import entities as E
+from coplanner_viz.logging import DEFAULT_BRANCH_STRIDE, _stride_index
 from core.datatypes import DT
 from core.scenario import save_scene
 from tests.test_viz_logging import REPO, checkpoint, read_rrd, small_scene, strips  # noqa: F401
@@ -140,11 +141,14 @@ def test_each_tick_has_K_anchors_and_K_x_N_branches_that_agree_up_to_tb(recordin
                 continue
             b_strips = strips(logged[t])
             assert len(b_strips) == N * A
-            assert all(s.shape == (81, 2) for s in b_strips)
+            thin = _stride_index(81, DEFAULT_BRANCH_STRIDE)  # agents' futures every 0.4 s, the ego's every frame
+            assert all(s.shape == ((81 if i % A == 0 else len(thin)), 2) for i, s in enumerate(b_strips))
             for n in range(N):
                 for a in range(A):
                     # pivot strategy: every branch equals its anchor on [0, t_b]
-                    np.testing.assert_allclose(b_strips[n * A + a][: tb_frames + 1], a_strips[k * A + a], atol=1e-3)
+                    idx = np.arange(81) if a == 0 else thin
+                    upto = idx <= tb_frames
+                    np.testing.assert_allclose(b_strips[n * A + a][upto], a_strips[k * A + a][idx[upto]], atol=1e-3)
 
 
 def test_sub_scores_lie_in_0_1(recording):

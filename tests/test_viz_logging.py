@@ -133,8 +133,8 @@ def test_idm_run_logs_map_static_and_world_per_tick(tmp_path):
     agents = r.at(E.AGENTS, "LineStrips2D:strips")
     assert sorted(agents) == [0, 1, 2, 3, 4]
     assert all(len(v) == 2 for v in agents.values())  # two agents, one closed box each
-    labels = r.at(E.AGENTS, "LineStrips2D:labels")
-    assert set(labels[0]) == {"a1", "a2"}
+    labels = r.at(E.AGENT_LABELS, "Points2D:labels")  # light labels apart from the boxes; hover: the full id
+    assert set(labels[0]) == {"a1", "a2"} and set(r.at(E.AGENTS, "id")[0]) == {"a1", "a2"}
     box = strips(agents[0])[0]
     assert len(box) == 7 and np.allclose(box[0], box[5])  # closed outline through the front-centre
     driven = {t: len(strips(v)[0]) for t, v in r.at(E.EGO_DRIVEN, "LineStrips2D:strips").items()}
@@ -423,3 +423,10 @@ def test_viewer_binary_is_started_bound_to_loopback(monkeypatch):
         viewer.start_viewer(grpc_port=viewer.free_port(), web_port=viewer.free_port(), web=True)
     cmd = seen["cmd"]
     assert cmd[cmd.index("--bind") + 1] == "127.0.0.1" and "--serve-web" in cmd
+
+
+def test_short_labels_keep_readable_ids_and_cut_uuids():
+    assert E.short_label("0a1e6f0a-1817-4a98-b02e-db8c9327d151") == "0a1e6f"  # AV2 track UUID
+    assert E.short_label("5c3b2e9f8a7d4c1b0e6f5a4b3c2d1e0f") == "5c3b2e"  # nuScenes token
+    assert E.short_label("main_behind1") == "main_behind1" and E.short_label("cross_E0") == "cross_E0"
+    assert E.short_label("a_very_long_agent_name") == "a_very_long_\u2026"

@@ -265,3 +265,30 @@ def test_knobs_guidance_reaches_the_planner_and_names_the_run():
     cfg = make_planner("coplanner", **k.planner_kwargs()).cfg
     assert cfg.guidance == 1.5 and cfg.sampling_guidance == Guidance(strength=1.5)
     assert k.run_name("merge") == "merge · pivot K3 N3 seed0 guided1.5"
+
+
+def test_replan_with_changed_knobs_is_a_what_if_beside_the_tick(server, folder, checkpoint):  # noqa: F811
+    """"re-plan this tick" with changed knobs plans the same state with them; the run itself does not change."""
+    panel, session, save = _panel(server, folder, Knobs(K=2, N=2, steps=2, ticks=4, checkpoint=checkpoint))
+    panel.gui_step.value = True
+    panel.wait(60)
+    assert session.sim.tick == 1
+    own = np.asarray(session.last.plan.trajectory).copy()
+    panel.gui_K.value = 3
+    panel.gui_strategy.value = "direct assignment"
+    panel.gui_replan.value = True
+    panel.wait(60)
+    assert session.sim.tick == 1 and session.knobs.K == 2 and len(session.runs) == 1  # the run is untouched
+    np.testing.assert_array_equal(np.asarray(session.last.plan.trajectory), own)
+    panel.gui_step.value = True  # the run goes on with its own knobs
+    panel.wait(60)
+    assert session.sim.tick == 2 and session.last.plan.info["record"].anchors.shape[0] == 2
+    panel.close()
+    session.close()
+    r = read_rrd(save)
+    whatif = r.at(E.WHATIF_PLAN, "LineStrips2D:strips")
+    assert list(whatif) == [1]  # at the tick it was asked for, beside the tick's own plan
+    assert 1 in r.at(E.PLAN, "LineStrips2D:strips")
+    lines = [str(row["TextLog:text"]) for row in r.rows["/" + E.DECISIONS] if row.get(E.TL_TICK) == 1]
+    assert any("WHAT-IF (K=3 strategy=direct)" in t and "chose group" in t for t in lines), lines
+    assert "direct" in str(r.at(E.WHATIF_SCORES, "TextDocument:text")[1])

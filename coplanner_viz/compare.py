@@ -1,0 +1,233 @@
+"""Compare mode: ``run SCENARIO --compare KNOB=V1,V2[,V3]`` runs two or three variants of one knob in lockstep.
+
+Every variant starts from the same scene, seed and other knobs; each tick all variants plan and step
+before the next tick, so the recording holds them on one shared ``tick`` timeline. Each variant logs
+the debugger's usual entities under its own root ``v{i}/`` (``v0/world/...``); the layout puts their
+bird's-eye views side by side (synchronised: one time cursor) next to ``compare/diff``, a per-tick
+table of what differs: the chosen anchor and branch, the chosen plan's sub-scores, and its shift from
+variant 0's plan [m]. Denoising steps are not logged here (three runs' worth would be large): open a
+variant alone with ``run`` for them.
+"""
+
+from __future__ import annotations
+
+from dataclasses import fields, replace
+from pathlib import Path
+
+import numpy as np
+import rerun as rr
+import rerun.blueprint as rrb
+
+from core.records import TickRecord
+from core.simulator import SimConfig, SimObserver, Simulation
+
+from . import entities as E
+from .errors import UserError
+from .logging import RerunObserver, group_sub_scores, make_recording, set_tick
+
+DIFF = "compare/diff"
+SERIES_TOTAL = "compare/total"  # compare/total/v{i}: the chosen plan's total (mean over its futures)
+SERIES_SHIFT = "compare/shift"  # compare/shift/v{i}: mean distance of the chosen plan from variant 0's [m]
+VARIANT_COLORS = ((255, 215, 0), (0, 200, 255), (255, 99, 200))
+
+
+def parse_compare(text: str, knobs) -> tuple[str, list]:
+    """ "strategy=pivot,direct" -> ("strategy", ["pivot", "direct"]), values typed like the knob in panel.Knobs."""
+    name, _, values = text.partition("=")
+    known = {f.name: f for f in fields(knobs) if f.name not in ("ticks", "record_denoising")}
+    if name not in known:
+        raise UserError(f"--compare: unknown knob {name!r} (allowed: {', '.join(known)})")
+    raw = [v.strip() for v in values.split(",") if v.strip()]
+    if not 2 <= len(raw) <= 3:
+        raise UserError(f"--compare {text}: give two or three values, e.g. {name}=a,b")
+    current = getattr(knobs, name)
+    out = []
+    for v in raw:
+        try:
+            if isinstance(current, bool):
+                if v.lower() not in ("true", "false", "on", "off", "1", "0"):
+                    raise ValueError
+                out.append(v.lower() in ("true", "on", "1"))
+            elif isinstance(current, int) or name in ("K", "N", "steps", "seed"):
+                out.append(int(v))
+            elif isinstance(current, float):
+                out.append(float(v))
+            else:
+                out.append(v)
+        except ValueError:
+            raise UserError(f"--compare: {name}={v!r} is not a valid value") from None
+    if len(set(out)) != len(out):
+        raise UserError(f"--compare {text}: the values must differ")
+    return name, out
+
+
+class _Prefixed:
+    """A RecordingStream whose entity paths sit under ``prefix/`` (one variant's root); the rest passes through."""
+
+    def __init__(self, rec: rr.RecordingStream, prefix: str):
+        self._rec, self._prefix = rec, prefix
+
+    def log(self, path, *args, **kw):
+        return self._rec.log(f"{self._prefix}/{str(path).lstrip('/')}", *args, **kw)
+
+    def send_columns(self, path, *args, **kw):
+        return self._rec.send_columns(f"{self._prefix}/{str(path).lstrip('/')}", *args, **kw)
+
+    def __getattr__(self, name):
+        return getattr(self._rec, name)
+
+
+class _Last(SimObserver):
+    def __init__(self):
+        self.plan = None
+
+    def on_plan(self, sim, tick, obs, plan, wall_s):
+        self.plan = plan
+
+
+def compare_blueprint(labels: list[str], focus_xy: np.ndarray | None) -> rrb.Blueprint:
+    from .blueprint import view_bounds
+
+    bounds = view_bounds(np.asarray(focus_xy, float), aspect=0.9) if focus_xy is not None and len(focus_xy) else None
+    views = [
+        rrb.Spatial2DView(
+            origin=f"/v{i}",
+            contents=["+ $origin/world/**", f"- $origin/{E.DENOISE}/**"],
+            name=label,
+            visual_bounds=bounds,
+            background=(25, 25, 30),
+        )
+        for i, label in enumerate(labels)
+    ]
+    right = rrb.Vertical(
+        rrb.TextDocumentView(origin=DIFF, name="what differs this tick"),
+        rrb.Tabs(
+            rrb.TimeSeriesView(origin=SERIES_TOTAL, name="chosen plan total"),
+            rrb.TimeSeriesView(origin=SERIES_SHIFT, name="plan shift from v0 [m]"),
+        ),
+        rrb.TextLogView(origin="/", contents=[f"+ /v{i}/{E.DECISIONS}" for i in range(len(labels))], name="decisions"),
+        row_shares=[1.4, 1.0, 1.0],
+    )
+    return rrb.Blueprint(
+        rrb.Horizontal(*views, right, column_shares=[1.0] * len(views) + [1.1]),
+        rrb.TimePanel(timeline=E.TL_TICK, state="collapsed"),
+        rrb.SelectionPanel(state="collapsed"),
+        rrb.BlueprintPanel(state="collapsed"),
+        collapse_panels=False,
+    )
+
+
+def _chosen(plan) -> dict:
+    """What the diff table shows of one variant's plan at a tick."""
+    rec = plan.info.get("record") if isinstance(plan.info, dict) else None
+    out = {"traj": np.asarray(plan.trajectory, float)[:, :2], "brake": bool(plan.emergency_brake)}
+    if isinstance(rec, TickRecord) and rec.chosen is not None:
+        k, n = (int(x) for x in rec.chosen)
+        out.update(anchor=k, branch=n, **group_sub_scores(rec).get((k, n), {}))
+    return out
+
+
+def diff_markdown(tick: int, labels: list[str], chosen: list[dict]) -> tuple[str, list[float]]:
+    """The per-tick table (markdown) and each variant's mean shift from variant 0's plan [m]."""
+    base = chosen[0]["traj"]
+    subs_all = ("no_collision", "drivable", "direction", "progress", "ttc", "comfort")
+    # the total, and the sub-scores where the variants differ (the others are listed below the table)
+    differ = [s for s in subs_all if len({round(c[s], 3) if s in c else None for c in chosen}) > 1]
+    cols = ("total", *differ)
+    lines = [f"**tick {tick}**: chosen plans of each variant (sub-scores: mean over the group's futures)", ""]
+    lines += ["| variant | anchor | branch | shift mean / max [m] | " + " | ".join(cols) + " | brake |"]
+    lines += ["|---" * (len(cols) + 5) + "|"]
+    shifts = []
+    for label, c in zip(labels, chosen):
+        n = min(len(base), len(c["traj"]))
+        d = np.linalg.norm(c["traj"][:n] - base[:n], axis=-1)
+        shifts.append(float(d.mean()))
+        subs = " | ".join(f"{c[s]:.2f}" if s in c else "-" for s in cols)
+        same = c.get("anchor") == chosen[0].get("anchor")
+        anchor = str(c.get("anchor", "-")) + ("" if same or c is chosen[0] else " *")
+        lines.append(
+            f"| {label} | {anchor} | {c.get('branch', '-')} | {d.mean():.2f} / {d.max():.2f} | {subs} | "
+            f"{'**yes**' if c['brake'] else 'no'} |"
+        )
+    same = [s for s in subs_all if s not in differ]
+    lines += ["", "`*`: another anchor than the first variant's" + (f"; equal: {', '.join(same)}" if same else "")]
+    return "\n".join(lines), shifts
+
+
+def run_compare(scene, knobs, spec: str, make_planner, sinks: list, focus_xy=None) -> list:
+    """Run the variants of ``spec`` ("KNOB=V1,V2[,V3]") in lockstep into one recording; returns their metrics."""
+    name, values = parse_compare(spec, knobs)
+    variants = [replace(knobs, **{name: v}) for v in values]
+    labels = [f"{name}={v}" for v in values]
+    rec = make_recording(f"{scene.name} · compare {name}={','.join(map(str, values))}")
+    rec.set_sinks(*sinks, default_blueprint=compare_blueprint(labels, focus_xy))
+    sims, lasts, observers = [], [], []
+    for i, (kn, label) in enumerate(zip(variants, labels)):
+        planner = make_planner(kn.planner, **kn.planner_kwargs())
+        obs = RerunObserver(_Prefixed(rec, f"v{i}"), info={"variant": label, "compared": name}, denoise=False)
+        last = _Last()
+        sims.append(Simulation(scene, planner, SimConfig(mode=kn.mode, ticks=kn.ticks), observers=[obs, last]))
+        lasts.append(last)
+        observers.append(obs)
+    for i, label in enumerate(labels):
+        color = VARIANT_COLORS[i % len(VARIANT_COLORS)]
+        rec.log(f"{SERIES_TOTAL}/v{i}", rr.SeriesLines(names=label, colors=color), static=True)
+        rec.log(f"{SERIES_SHIFT}/v{i}", rr.SeriesLines(names=label, colors=color), static=True)
+    try:
+        while not all(s.done for s in sims):
+            tick = sims[0].tick
+            for s in sims:
+                if not s.done:
+                    s.step()
+            chosen = [_chosen(last.plan) for last in lasts]
+            text, shifts = diff_markdown(tick, labels, chosen)
+            set_tick(rec, tick)
+            rec.log(DIFF, rr.TextDocument(text, media_type=rr.MediaType.MARKDOWN))
+            for i, (c, sh) in enumerate(zip(chosen, shifts)):
+                if "total" in c:
+                    rec.log(f"{SERIES_TOTAL}/v{i}", rr.Scalars(c["total"]))
+                rec.log(f"{SERIES_SHIFT}/v{i}", rr.Scalars(sh))
+    finally:
+        rec.flush()
+        rec.disconnect()
+    return [o.result for o in observers]
+
+
+def cmd_compare(args, scene, knobs, make_planner) -> int:
+    """``run --compare``: headless into --save (default runs/<scene>.compare.rrd), or streamed to the viewer."""
+    from .app import _prepare_save, focus_points
+    from .viewer import has_display, start_viewer
+
+    if args.compare and knobs.planner not in ("coplanner", "coplanner-refine", "diffusion"):
+        name = args.compare.partition("=")[0]
+        if name not in ("mode", "planner"):
+            raise UserError(f"--compare {name}: planner {knobs.planner} has no such knob (use coplanner)")
+    save = args.save
+    if args.headless:
+        stem = Path(args.scenario).stem if args.scenario else scene.name.replace(":", "-")
+        save = save or Path("runs") / f"{stem}.compare.rrd"
+    sinks = [rr.FileSink(str(_prepare_save(save)))] if save else []
+    viewer = None
+    if not args.headless:
+        viewer = start_viewer(args.host, args.viewer_port, args.web_port, web=args.web or not has_display())
+        sinks.append(rr.GrpcSink(viewer.grpc_url))
+        print(f"Rerun {'web ' if viewer.web else ''}viewer: {viewer.url}", flush=True)
+    try:
+        results = run_compare(scene, knobs, args.compare, make_planner, sinks, focus_points(scene, knobs.ticks))
+        name, values = parse_compare(args.compare, knobs)
+        for v, r in zip(values, results):
+            print(f"{name}={v}: CLS {r.score:.4f}" if r is not None else f"{name}={v}: no metrics")
+        if save:
+            print(f"recording: {save}", flush=True)
+        if viewer is not None:
+            import time
+
+            print("serving; press Ctrl-C to quit", flush=True)
+            while viewer.proc.poll() is None:
+                time.sleep(0.3)
+        return 0
+    except KeyboardInterrupt:
+        return 130 if viewer is None else 0
+    finally:
+        if viewer is not None:
+            viewer.stop()
