@@ -255,7 +255,7 @@ def recording_factory(grpc_url: str | None, save: Path | None, ticks: int | None
     from .logging import make_recording
 
     def make(name: str, index: int, scene) -> rr.RecordingStream:
-        rec = make_recording(name)
+        rec = make_recording(name, file_only=not grpc_url)
         sinks = []
         if grpc_url:
             sinks.append(rr.GrpcSink(grpc_url))

@@ -42,13 +42,15 @@ def _birds_eye(name: str, bounds, exclude_denoise: bool = True) -> rrb.Spatial2D
 
 
 def denoising_view(bounds) -> rrb.Spatial2DView:
-    """One tick's denoising under ``tick`` as opened: every step's x0 estimate and noisy state of the tick at
-    once (a zero-width visible range on ``tick`` shows all rows logged at the cursor's tick, not only the last),
-    over the map, ego and agents. Scrubbing ``denoise_global`` instead steps through them one by one."""
+    """One tick's denoising under ``tick`` as opened: every step's x0 estimate of the tick at once (a
+    zero-width visible range on ``tick`` shows all rows logged at the cursor's tick, not only the last): the
+    fan of estimates converging on the sampled futures, over the map, ego and agents. Scrubbing
+    ``denoise_global`` instead steps through them one by one. The noisy states x_t are in the recording
+    too; left out of this view, whose early steps they cover with noise (add ``world/denoise/**`` to see them)."""
     at_cursor = rrb.TimeRangeBoundary.cursor_relative(seq=0)
     return rrb.Spatial2DView(
         origin="/",
-        contents=["+ world/map/**", f"+ {E.DENOISE}/**", f"+ {E.EGO_BOX}", f"+ {E.AGENTS}"],
+        contents=["+ world/map/**", f"+ {E.DENOISE}/*/x0", f"+ {E.EGO_BOX}", f"+ {E.AGENTS}", f"+ {E.AGENT_LABELS}"],
         name="denoising",
         visual_bounds=bounds,
         background=(25, 25, 30),

@@ -33,9 +33,18 @@ SCORE_COLUMNS = ("no_collision", "drivable", "direction", "progress", "ttc", "co
 
 
 # ------------------------------------------------------------------ recording and time
-def make_recording(name: str, recording_id: str | None = None) -> rr.RecordingStream:
-    """A new explicit recording of the debugger's application id, named e.g. "merge · pivot K3 N3 seed0"."""
-    rec = rr.RecordingStream(E.APP_ID, recording_id=recording_id or str(uuid.uuid4()))
+# a recording that only goes to a file needs no low latency: fewer, larger chunks. Each chunk carries its own
+# schema (~1 kB), and the default 0.2 s flush makes ~5800 chunks of a 150-tick run (7 of its 43 MB)
+FILE_BATCHER = rr.ChunkBatcherConfig(flush_tick=3.0, flush_num_bytes=8 * 2**20)
+
+
+def make_recording(name: str, recording_id: str | None = None, file_only: bool = False) -> rr.RecordingStream:
+    """A new explicit recording of the debugger's application id, named e.g. "merge · pivot K3 N3 seed0".
+
+    file_only: nobody watches it live; batch into larger chunks (smaller file)."""
+    rec = rr.RecordingStream(
+        E.APP_ID, recording_id=recording_id or str(uuid.uuid4()), batcher_config=FILE_BATCHER if file_only else None
+    )
     rec.send_recording_name(name)
     return rec
 

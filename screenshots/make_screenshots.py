@@ -77,7 +77,7 @@ def _frame(client, xy, tab: str | None = None) -> None:
         c = v.get("ContainerBlueprint", {})
         if tab and c.get("container_kind") == "Tabs":
             for item in c.get("contents", []):
-                if names.get(item) == tab:
+                if names.get(item.lstrip("/")) == tab:  # a blueprint read back names them with or without "/"
                     c["active_tab"] = item
     client.set_blueprint(bp, of="recording")
 
