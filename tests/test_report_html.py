@@ -17,7 +17,8 @@ def _episode(planner: str, item: str, score: float, mode: str = "nr") -> dict:
         "item": item,
         "scenario": item.replace(":", "-"),
         "score": score,
-        "metrics": {m: (1.0 if score > 0.5 else 0.0) for m in METRIC_NAMES} | {"ego_progress_along_expert_route": score},
+        "metrics": {m: (1.0 if score > 0.5 else 0.0) for m in METRIC_NAMES}
+        | {"ego_progress_along_expert_route": score},
     }
 
 

@@ -268,7 +268,7 @@ def test_knobs_guidance_reaches_the_planner_and_names_the_run():
 
 
 def test_replan_with_changed_knobs_is_a_what_if_beside_the_tick(server, folder, checkpoint):  # noqa: F811
-    """"re-plan this tick" with changed knobs plans the same state with them; the run itself does not change."""
+    """ "re-plan this tick" with changed knobs plans the same state with them; the run itself does not change."""
     panel, session, save = _panel(server, folder, Knobs(K=2, N=2, steps=2, ticks=4, checkpoint=checkpoint))
     panel.gui_step.value = True
     panel.wait(60)
