@@ -393,8 +393,9 @@ def _check_weights(spec) -> None:
         print(f"warning: the episode ran with weights {spec.weights}, the checkpoint has {now}", file=sys.stderr)
 
 
-def _report_outcome(obs, spec) -> None:
-    """After a run (its RerunObserver): its CLS (and the episode's recorded one), and the first failure."""
+def _report_outcome(obs, spec, path: Path | None = None) -> None:
+    """After a run (its RerunObserver): its CLS (and the episode's recorded one), the first failure, and for a
+    recording file the command that opens it there."""
     if obs.result is None:
         return
     line = f"CLS {obs.result.score:.4f}"
@@ -402,11 +403,29 @@ def _report_outcome(obs, spec) -> None:
         line += f" (episode recorded {spec.score:.4f})"
     if obs.failure is not None:
         line += f"; first failure at tick {obs.failure.tick}: {obs.failure.text}"
+        if path is not None:
+            line += f"\nopen it there: python -m coplanner_viz open {path} --tick {obs.failure.tick}"
     print(line, flush=True)
 
 
 # ------------------------------------------------------------------ commands
 def cmd_run(args) -> int:
+    viewer = None
+    if not (args.headless or args.compare):  # the viewer comes up while torch, the scene and the planner load
+        from .viewer import check_port_free, has_display, start_viewer
+
+        if not args.no_panel:
+            check_port_free(args.host, args.panel_port, "--panel-port")  # before starting anything
+        web = args.web or not has_display()
+        viewer = start_viewer(args.host, args.viewer_port, args.web_port, web=web, wait=False)
+    try:
+        return _cmd_run(args, viewer)
+    finally:
+        if viewer is not None:
+            viewer.stop()
+
+
+def _cmd_run(args, viewer) -> int:
     import torch
 
     torch.set_num_threads(args.threads)
@@ -429,17 +448,17 @@ def cmd_run(args) -> int:
                 args.denoise_stride,
                 ego_stride=args.denoise_ego_stride,
                 make_planner=make,
-                on_done=lambda s: _report_outcome(s.observer, spec),
+                on_done=lambda s: _report_outcome(s.observer, spec, path),
             )
         except KeyboardInterrupt:
             print(f"interrupted; partial recording: {path}", file=sys.stderr)
             return 130
         print(f"{ticks} ticks in {secs:.1f} s; recording: {path}")
         return 0
-    return _serve_run(args, scene, knobs, denoise, make, spec)
+    return _serve_run(args, scene, knobs, denoise, make, spec, viewer.ready())
 
 
-def _serve_run(args, scene, knobs, denoise: bool, make=None, spec=None) -> int:
+def _serve_run(args, scene, knobs, denoise: bool, make=None, spec=None, viewer=None) -> int:
     from core.scenario import load_scene
 
     from .episode import jump_viewer
@@ -447,9 +466,10 @@ def _serve_run(args, scene, knobs, denoise: bool, make=None, spec=None) -> int:
     from .viewer import check_port_free, has_display, start_viewer, url_host
 
     save = _prepare_save(args.save) if args.save else None
-    if not args.no_panel:
-        check_port_free(args.host, args.panel_port, "--panel-port")  # before starting anything
-    viewer = start_viewer(args.host, args.viewer_port, args.web_port, web=args.web or not has_display())
+    if viewer is None:
+        if not args.no_panel:
+            check_port_free(args.host, args.panel_port, "--panel-port")  # before starting anything
+        viewer = start_viewer(args.host, args.viewer_port, args.web_port, web=args.web or not has_display())
     server = panel = session = None
     try:
         session = Session(

@@ -50,7 +50,13 @@ def denoising_view(bounds) -> rrb.Spatial2DView:
     at_cursor = rrb.TimeRangeBoundary.cursor_relative(seq=0)
     return rrb.Spatial2DView(
         origin="/",
-        contents=["+ world/map/**", f"+ {E.DENOISE}/*/x0", f"+ {E.EGO_BOX}", f"+ {E.AGENTS}", f"+ {E.AGENT_LABELS}"],
+        contents=[  # entity filters have no single-level wildcard: each stage's x0 by name
+            "+ world/map/**",
+            *(f"+ {E.denoise_path(stage, 'x0')}" for stage in ("shared", "full", "regular")),
+            f"+ {E.EGO_BOX}",
+            f"+ {E.AGENTS}",
+            f"+ {E.AGENT_LABELS}",
+        ],
         name="denoising",
         visual_bounds=bounds,
         background=(25, 25, 30),

@@ -892,6 +892,14 @@ class RerunObserver(SimObserver):
             log_scene(self.rec, sim.scene, self.info)
             self._scene_logged = True
 
+    def on_tick_start(self, sim, tick: int, obs: Observation) -> None:
+        if self.ticks_logged == 0:  # the first frame: the world before the first plan, so a viewer shows it now
+            set_tick(self.rec, tick, self.global_step)
+            ag = obs.agents
+            log_agents(self.rec, ag.ids, ag.types, ag.sizes, ag.xy[-1], ag.heading[-1], ag.velocity[-1], ag.valid[-1])
+            log_ego(self.rec, obs.ego_state, obs.ego_spec)
+            self.rec.flush()
+
     def on_plan(self, sim, tick: int, obs: Observation, plan: PlanResult, wall_s: float) -> None:
         if self.whatif_tick is not None and self.whatif_tick != tick:  # a what-if belongs to its own tick only
             set_tick(self.rec, tick)

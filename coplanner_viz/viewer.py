@@ -118,11 +118,13 @@ def start_viewer(
     web: bool | None = None,
     files: tuple[str, ...] = (),
     timeout: float = 20.0,
+    wait: bool = True,
 ) -> Viewer:
     """Start the native viewer (with a display) or the web viewer (``web`` or no display).
 
     Both host a gRPC proxy on host:grpc_port; the web viewer is served on host:web_port.
     files: .rrd files to load. Raises UserError for a busy port or a viewer that fails to start.
+    wait False: return at once (the viewer comes up while the caller loads); ``viewer.ready()`` waits.
     """
     web = (not has_display()) if web is None else web
     check_port_free(host, grpc_port, "--viewer-port")
@@ -140,19 +142,23 @@ def start_viewer(
         env=env,
         start_new_session=True,  # Ctrl-C reaches us first; we flush, then end the viewer
     )
-    viewer = Viewer(proc, "", "", web)
-    atexit.register(viewer.stop)  # whatever ends us, the viewer goes too
-    end_on_signals()
-    _wait_listening(host, grpc_port, proc, timeout)
-    if web:
-        _wait_listening(host, web_port, proc, timeout)
     h = url_host(host)
     grpc_url = f"rerun+http://{h}:{grpc_port}/proxy"
     url = f"http://{h}:{web_port}/?url={quote(grpc_url, safe='')}" if web else grpc_url
-    if proc.stderr is not None:
-        _drain(proc)
-    viewer.grpc_url, viewer.url = grpc_url, url
-    return viewer
+    viewer = Viewer(proc, grpc_url, url, web)
+    atexit.register(viewer.stop)  # whatever ends us, the viewer goes too
+    end_on_signals()
+
+    def ready() -> Viewer:
+        _wait_listening(host, grpc_port, proc, timeout)
+        if web:
+            _wait_listening(host, web_port, proc, timeout)
+        if proc.stderr is not None:
+            _drain(proc)
+        return viewer
+
+    viewer.ready = ready
+    return ready() if wait else viewer
 
 
 def end_on_signals() -> None:

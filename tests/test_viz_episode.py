@@ -120,8 +120,11 @@ def test_failure_is_logged_at_its_tick(tmp_path, monkeypatch):
     path.write_text(json.dumps(res))
     _, obs, rrd, _ = _replay(path, tmp_path)
     assert obs.failure.tick == 7
-    texts = read_rrd(rrd).at(E.DECISIONS, "TextLog:text")
-    assert any("FIRST FAILURE: off road" in str(t) for t in texts[7])
+    rows = read_rrd(rrd).rows["/" + E.DECISIONS]
+    failures = [
+        (row[E.TL_TICK], str(row["TextLog:text"])) for row in rows if "FIRST FAILURE" in str(row["TextLog:text"])
+    ]
+    assert len(failures) == 1 and failures[0][0] == 7 and "FIRST FAILURE: off road" in failures[0][1]
 
 
 def test_bad_episode_files_are_one_line_errors(tmp_path):
