@@ -461,9 +461,10 @@ def _cmd_run(args, viewer) -> int:
 def _serve_run(args, scene, knobs, denoise: bool, make=None, spec=None, viewer=None) -> int:
     from core.scenario import load_scene
 
+    from . import entities as E
     from .episode import jump_viewer
     from .panel import Panel, Session
-    from .viewer import check_port_free, has_display, start_viewer, url_host
+    from .viewer import check_port_free, has_display, start_viewer, url_at, url_host
 
     save = _prepare_save(args.save) if args.save else None
     if viewer is None:
@@ -504,8 +505,9 @@ def _serve_run(args, scene, knobs, denoise: bool, make=None, spec=None, viewer=N
             if not reported and first_run.result is not None:  # the first run ended: open it at its failure
                 reported = True
                 _report_outcome(first_run, spec)
-                if first_run.failure is not None:
-                    jump_viewer(viewer.grpc_url, first_run.failure.tick)
+                if first_run.failure is not None and not jump_viewer(viewer.grpc_url, first_run.failure.tick):
+                    # the web viewer takes no remote commands: a link that opens at the failure
+                    print(f"at the failure: {url_at(viewer, E.TL_TICK, first_run.failure.tick)}", flush=True)
             time.sleep(0.3)
         return 0
     except KeyboardInterrupt:
@@ -572,10 +574,13 @@ def cmd_open(args) -> int:
     try:
         print(f"Rerun {'web ' if viewer.web else ''}viewer: {viewer.url}", flush=True)
         if args.tick is not None:
+            from . import entities as E
             from .episode import jump_viewer
+            from .viewer import url_at
 
             time.sleep(1.0)  # let the viewer load the file first
-            jump_viewer(viewer.grpc_url, args.tick)
+            if not jump_viewer(viewer.grpc_url, args.tick):  # the web viewer: a link that opens there
+                print(f"at tick {args.tick}: {url_at(viewer, E.TL_TICK, args.tick)}", flush=True)
         print("serving; press Ctrl-C to quit", flush=True)
         while viewer.proc.poll() is None:
             time.sleep(0.3)

@@ -161,6 +161,14 @@ def start_viewer(
     return ready() if wait else viewer
 
 
+def url_at(viewer: Viewer, timeline: str, t: int) -> str:
+    """The viewer's address with the time cursor at ``t`` on ``timeline`` (a ``#when=`` fragment on the data URL)."""
+    at = f"{viewer.grpc_url}#when={timeline}@{int(t)}"
+    if not viewer.web:
+        return at
+    return viewer.url.split("?url=")[0] + "?url=" + quote(at, safe="")
+
+
 def end_on_signals() -> None:
     """SIGTERM and SIGHUP end us like Ctrl-C: KeyboardInterrupt unwinds the ``finally`` blocks that flush the
     recording and stop the viewer child (it runs in its own session, so no signal reaches it by itself)."""

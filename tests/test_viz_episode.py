@@ -150,3 +150,14 @@ def test_bad_episode_files_are_one_line_errors(tmp_path):
     assert res.returncode == 2 and res.stderr.strip().splitlines() == [
         "error: --scene merge:3: seed 3 belongs to split train, not val"
     ]
+
+
+def test_viewer_url_at_a_tick():
+    from coplanner_viz.viewer import Viewer, url_at
+
+    grpc = "rerun+http://127.0.0.1:9876/proxy"
+    web = Viewer(None, grpc, "http://127.0.0.1:9090/?url=rerun%2Bhttp%3A%2F%2F127.0.0.1%3A9876%2Fproxy", web=True)
+    assert url_at(web, "tick", 108) == (
+        "http://127.0.0.1:9090/?url=rerun%2Bhttp%3A%2F%2F127.0.0.1%3A9876%2Fproxy%23when%3Dtick%40108"
+    )
+    assert url_at(Viewer(None, grpc, grpc, web=False), "tick", 5) == grpc + "#when=tick@5"
