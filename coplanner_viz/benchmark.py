@@ -17,6 +17,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from .errors import UserError
+from .provenance import check_reuse, column_digests, command_line
 
 SPLITS = ("train", "val", "test-hard", "curated")
 PRESETS = {
@@ -366,6 +367,7 @@ def cmd_benchmark(args: argparse.Namespace) -> int:
         for d in folders[1:]:
             if not (d / "episodes").is_dir():
                 raise UserError(f"--reuse: {d} has no episodes/ folder")
+        check_reuse(folders[1:], set(column_digests(columns).values()))
         results, jobs = load_done(folders, jobs)
         print(f"resume: {len(results)} episodes reused from {', '.join(str(d) for d in folders)}, {len(jobs)} to run")
         for r in results:  # the relabelled copies belong to this output folder too
@@ -381,6 +383,7 @@ def cmd_benchmark(args: argparse.Namespace) -> int:
         (out / "episodes" / name).write_text(json.dumps(res, indent=1))
     wall = time.perf_counter() - t0
     meta = {"split": args.split, "wall_s": wall, "episodes_run": len(results) - reused, "episodes_reused": reused}
+    meta |= {"command": command_line(), "weights": column_digests(columns)}
     write_reports(results, out, [c[0] for c in columns], modes, meta=meta)
     errors = [r for r in results if "error" in r]
     print((out / "table.md").read_text())
@@ -393,13 +396,17 @@ def cmd_benchmark(args: argparse.Namespace) -> int:
 def write_reports(results: list[dict], out: Path, labels: list[str], modes: list[str], meta: dict) -> None:
     import numpy as np
 
+    from .stats import PAIR_HEAD, cell_text, pair_row, table_stats
+
     ok = [r for r in results if "error" not in r]
     metric_names = sorted({k for r in ok for k in r["metrics"]})
+    cells, pairs = table_stats(ok, labels, modes)  # CLS intervals over scenes, paired differences
     with open(out / "results.csv", "w", newline="") as f:
         w = csv.writer(f)
         extra = sorted({k for r in ok for k in r if k.startswith("consistency_")})
         w.writerow(
             ["planner", "mode", "scenario", "item", "score", *metric_names, *extra, "planner_ms_median", "wall_s"]
+            + ["cls_lo", "cls_hi", "weights"]  # the row's cell interval (x1, blank: n too small), generator
         )
         for r in sorted(ok, key=lambda r: (r["planner"], r["mode"], r["item"])):
             w.writerow(
@@ -413,11 +420,16 @@ def write_reports(results: list[dict], out: Path, labels: list[str], modes: list
                     *[f"{r.get(k, float('nan')):.4f}" for k in extra],
                     f"{r['planner_ms_median']:.2f}",
                     f"{r['wall_s']:.2f}",
+                    *_cell_bounds(cells[(r["planner"], r["mode"])]),
+                    r.get("weights") or "",
                 ]
             )
     lines = [
         f"Split `{meta['split']}`, {len({r['item'] for r in results})} scenarios, "
-        f"{time.strftime('%Y-%m-%d')}; scores x100 (mean over scenarios).",
+        f"{time.strftime('%Y-%m-%d')}; scores x100 (mean over scenarios; CLS with its 95 % bootstrap "
+        "interval over scenes).",
+        f"Command: `{meta.get('command', '')}`; generator: "
+        + (", ".join(f"{k} {v}" for k, v in meta.get("weights", {}).items()) or "none"),
         "",
     ]
     head = "| planner | mode | CLS | " + " | ".join(n for _, n in TABLE_METRICS) + " | ms/tick | n |"
@@ -433,10 +445,19 @@ def write_reports(results: list[dict], out: Path, labels: list[str], modes: list
             subs = [100 * np.mean([r["metrics"].get(m, np.nan) for r in rs]) for m, _ in TABLE_METRICS]
             ms = np.median([r["planner_ms_median"] for r in rs])
             lines.append(
-                f"| {label} | {mode.upper()} | {cls:.2f} | "
+                f"| {label} | {mode.upper()} | {cell_text(cells[(label, mode)])} | "
                 + " | ".join(f"{s:.2f}" for s in subs)
                 + f" | {ms:.1f} | {len(rs)} |"
             )
+    if pairs:
+        lines += [
+            "",
+            "Paired CLS differences over the scenes both planners ran (x100); an ordering holds "
+            "only where the 95 % interval excludes 0.",
+            "",
+            *PAIR_HEAD,
+        ]
+        lines += [pair_row(mode, a, b, p) for (mode, a, b), p in pairs.items()]
     cons = [r for r in ok if "consistency_shift_m" in r]
     if cons:
         lines += [
@@ -461,6 +482,10 @@ def write_reports(results: list[dict], out: Path, labels: list[str], modes: list
     from .report_html import write_html
 
     write_html(results, out, labels, modes, meta)  # report.html: histograms, scenes worst first, open commands
+
+
+def _cell_bounds(c) -> tuple[str, str]:
+    return (f"{c.lo:.4f}", f"{c.hi:.4f}") if c.valid else ("", "")
 
 
 def _plot(summary: dict, labels: list[str], modes: list[str], path: Path) -> None:

@@ -6,7 +6,7 @@
     3. Step B: N long-term branches per kept segment from G_full (pivot / direct / regular)
     4. Step C: the ego branches of a group are its candidates, tracked through LQR + bicycle;
        Stage 2: PDM over [0, T] of every candidate against every future of its group, aggregated
-    5. best candidate per group, then best group; output the tracked 8 s plan
+    5. the best candidate of the whole set (groups scored as one set, ``select``); output the tracked 8 s plan
 
 Strategies (Table II): *pivot* = Algorithm 1, *direct* = overwrite the known frames with the clean
 anchor, *regular* = K x N independent full samples with no shared segment: each sample is
@@ -113,6 +113,21 @@ def aggregate(scores: np.ndarray, how: str, alpha: float = 0.5) -> np.ndarray:
         k = max(1, int(np.ceil(alpha * scores.shape[-1])))
         return np.sort(scores, -1)[..., :k].mean(-1)
     raise ConfigError(f"aggregator: unknown value {how!r} (allowed: {', '.join(AGGREGATORS)})")
+
+
+def select(
+    scores: list[ScoreResult | None], ok: np.ndarray, how: str, alpha: float = 0.5
+) -> tuple[np.ndarray, tuple[int, int]]:
+    """Stage-2 choice: aggregate each group's (N, E) totals over its futures (``None``: a dropped group)
+    and take the argmax over the whole (K, N) set. ``scores`` must come from one ``score_groups`` call
+    (one progress scale). ok (K, N): candidates allowed to win. Returns (agg (K, N), (k, n))."""
+    agg = np.full(ok.shape, np.nan)
+    for k, res in enumerate(scores):
+        if res is not None:
+            agg[k] = np.where(ok[k], aggregate(res.total, how, alpha), -np.inf)
+    flat = np.where(np.isfinite(agg), agg, -np.inf)
+    k, n = np.unravel_index(int(np.argmax(flat)), flat.shape)
+    return agg, (int(k), int(n))
 
 
 def brake_poses(state: np.ndarray, decel: float, horizon: int = FUTURE_FRAMES, path=None) -> np.ndarray:
@@ -318,17 +333,13 @@ class CoPlanner:
         lap("track")
         window = int(round(cfg.score_window / DT))
         scores: list[ScoreResult | None] = [None] * cfg.K
-        agg = np.full((cfg.K, cfg.N), np.nan)
         futures = [[self._explicit_forecast(obs, branches[k, n], feats) for n in range(cfg.N)] for k in groups]
-        for k, res in zip(groups, score_groups(states[groups], futures, sctx, window=window)):  # (N cand, N fut)
-            scores[k] = res
-            a = aggregate(res.total, cfg.aggregator, cfg.cvar_alpha)
-            agg[k] = np.where(group_ok[k], a, -np.inf)
+        for k, res in zip(groups, score_groups(states[groups], futures, sctx, window=window)):  # one set
+            scores[k] = res  # (N cand, N fut)
         lap("score")
 
-        # 5. best candidate per group, then best group (ties: lowest index)
-        flat = np.where(np.isfinite(agg), agg, -np.inf)
-        k_best, n_best = np.unravel_index(int(np.argmax(flat)), flat.shape)
+        # 5. the best candidate of the whole set (one progress scale, so groups compare; ties: lowest index)
+        agg, (k_best, n_best) = select(scores, group_ok, cfg.aggregator, cfg.cvar_alpha)
         plan = states[k_best, n_best, :, :3].copy()
         refined = None
         if cfg.refine:

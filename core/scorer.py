@@ -5,7 +5,7 @@ output of ``tracking.simulate_plans``); a window ``w`` scores frames [0, w] only
 PDM_T: w = 80). Everything (collisions, TTC, area masks, DDC, progress end point, comfort) is
 evaluated on the window's ego frames only. Multiplicative metrics NC x DAC x DDC, weighted EP (5), TTC (5), C (2),
 progress normalised jointly over the candidate set (spec §2.4): scores are only comparable within
-one call.
+one call; ``score_groups`` scores anchor groups with their own futures as one set (one progress scale).
 
     ctx = ScoringContext.from_observation(obs, centerline)
     res = score_candidates(states, Forecast.constant_velocity(obs, 81), ctx, window=40)   # (C,)
@@ -429,7 +429,18 @@ def _collisions(ego: _Ego, fc: Forecast, collided: set, cfg: ScorerConfig) -> di
 # aggregation (spec §2.4)
 
 
-def _assemble(ego: _Ego, cols: list[dict], window: int, cfg: ScorerConfig, squeeze: bool) -> ScoreResult:
+def _multiplied_progress(ego: _Ego, cols: list[dict]) -> tuple[np.ndarray, np.ndarray]:
+    """(C, E) multiplier NC x DAC x DDC and multiplied progress raw x multiplier (spec §2.4)."""
+    nc = np.stack([col["no_collision"] for col in cols], 1)
+    multi = nc * (ego.drivable * ego.direction)[:, None]
+    return multi, ego.progress_raw[:, None] * multi
+
+
+def _assemble(
+    ego: _Ego, cols: list[dict], window: int, cfg: ScorerConfig, squeeze: bool, best: float | None = None
+) -> ScoreResult:
+    """Aggregate one candidate set's columns. best: the progress normaliser P of the whole set (one scale
+    for every column, ``score_groups``); None: P per future over these candidates (PDM, spec §2.4)."""
     e = len(cols)
     stack = {k: np.stack([col[k] for col in cols], 1) for k in cols[0]}  # (C, E)
     c = ego.corners.shape[0]
@@ -437,9 +448,8 @@ def _assemble(ego: _Ego, cols: list[dict], window: int, cfg: ScorerConfig, squee
     ddc = np.broadcast_to(ego.direction[:, None], (c, e))
     raw = np.broadcast_to(ego.progress_raw[:, None], (c, e))
     comfort = np.broadcast_to(is_comfortable(ego.checks).astype(float)[:, None], (c, e))
-    multi = stack["no_collision"] * dac * ddc
-    p = raw * multi
-    best = p.max(0, keepdims=True)  # (1, E): normalised per future over the candidate set
+    multi, p = _multiplied_progress(ego, cols)
+    best = p.max(0, keepdims=True) if best is None else np.full((1, e), best)  # (1, E)
     progress = np.where(best > cfg.progress_threshold, p / np.maximum(best, 1e-12), np.where(multi == 0, 0.0, 1.0))
     wsum = cfg.weight_progress + cfg.weight_ttc + cfg.weight_comfort
     total = multi * (cfg.weight_progress * progress + cfg.weight_ttc * stack["ttc"] + cfg.weight_comfort * comfort)
@@ -500,7 +510,7 @@ def score_against_futures(
     if len(forecasts) == 0:
         raise ValueError("score_against_futures: need at least one forecast")
     states, window = _check_states(states, window)  # the one-candidate-set messages
-    return score_groups(states[None], [forecasts], ctx, window, collided_ids, cfg)[0]
+    return _score_groups(states[None], [forecasts], ctx, window, collided_ids, cfg, one_scale=False)[0]
 
 
 def _ego_rows(ego: _Ego, rows: slice) -> _Ego:
@@ -525,11 +535,20 @@ def score_groups(
     collided_ids: Sequence[str] = (),
     cfg: ScorerConfig = ScorerConfig(),
 ) -> list[ScoreResult]:
-    """Score G groups of candidates (G, C, F, STATE_DIM), group g against its own futures ``forecasts[g]``.
+    """Score G groups of candidates (G, C, F, STATE_DIM), group g against its own futures ``forecasts[g]``,
+    as ONE candidate set (spec §2.4): result g is (C, E_g), and totals compare across groups.
 
-    Equals ``[score_against_futures(states[g], forecasts[g], ...) for g]`` (progress is normalised within
-    each group), with the forecast-independent ego part computed once for all G x C candidates.
+    Progress with per-group futures: future e of group g and future e of group h are different worlds, so
+    PDM's per-future normaliser has no counterpart across groups. One scale serves the whole set instead:
+    P = the largest multiplied progress (raw x NC x DAC x DDC) of any candidate against any future of its
+    own group, and EP = p / P everywhere (EP = 1, or 0 where the multiplier is 0, when P <= 0.1 m). With
+    one group and one future this is PDM's P; a group whose plans go twice as far (equally safe) gets twice
+    the EP. The forecast-independent ego part is computed once for all G x C candidates.
     """
+    return _score_groups(states, forecasts, ctx, window, collided_ids, cfg, one_scale=True)
+
+
+def _score_groups(states, forecasts, ctx, window, collided_ids, cfg, one_scale: bool) -> list[ScoreResult]:
     states = np.asarray(states, float)
     if states.ndim != 4 or len(forecasts) != states.shape[0]:
         raise ValueError(
@@ -544,11 +563,10 @@ def score_groups(
             _check_forecast(f, window + 1)
     ego = _ego(flat, ctx, cfg)
     collided = set(collided_ids)
-    out = []
-    for k, group in enumerate(forecasts):
-        sub = _ego_rows(ego, slice(k * c, (k + 1) * c))
-        out.append(_assemble(sub, [_collisions(sub, f, collided, cfg) for f in group], window, cfg, squeeze=False))
-    return out
+    subs = [_ego_rows(ego, slice(k * c, (k + 1) * c)) for k in range(g)]
+    cols = [[_collisions(sub, f, collided, cfg) for f in group] for sub, group in zip(subs, forecasts)]
+    best = max(float(_multiplied_progress(s, col)[1].max()) for s, col in zip(subs, cols)) if one_scale else None
+    return [_assemble(s, col, window, cfg, squeeze=False, best=best) for s, col in zip(subs, cols)]
 
 
 def window_frames(horizon_s: float) -> int:

@@ -110,6 +110,10 @@ def test_benchmark_writes_tables(tmp_path):
     assert {r["planner"] for r in rows} == {"expert", "constant-velocity"}
     table = (out / "table.md").read_text()
     assert "| expert | NR |" in table and "| constant-velocity | NR |" in table
+    assert "| NR | expert - constant-velocity |" in table and "/ 2 |" in table  # the paired difference
+    assert "Command: `python -m coplanner_viz benchmark --split curated" in table
+    assert {"cls_lo", "cls_hi", "weights"} <= set(rows[0])
+    assert json.loads((out / "summary.json").read_text())["command"].startswith("python -m coplanner_viz")
     assert len(list((out / "episodes").glob("*.json"))) == 4
     expert = [float(r["score"]) for r in rows if r["planner"] == "expert"]
     assert min(expert) >= 0.9

@@ -202,22 +202,59 @@ def test_explicit_forecast_with_a_given_cv_forecast_is_the_same():
         Forecast.with_explicit(obs, ["a"], poses, F, cv=Forecast.constant_velocity(obs, 30))
 
 
-def test_groups_match_per_group_calls():
+def test_groups_are_one_candidate_set():
+    """score_groups = per-group calls except progress, which has one scale P over every group and future."""
     agents = [("a", AgentType.VEHICLE, 30.0, 0.0, 0.0, 0.0), ("b", AgentType.VEHICLE, 25.0, 3.5, 0.0, 3.0)]
     obs, ctx, cv = setup(agents)
     shifted = Forecast.with_explicit(obs, ["a"], cv.poses[:1] + [60.0, 0.0, 0.0], F)
-    groups = np.stack(
-        [np.stack([const(10.0), const(6.0)]), np.stack([const(3.0, y=3.5), const(12.0)])]
-    )  # (G=2, C=2, F, D): progress is normalised within a group, so the groups must not mix
+    groups = np.stack([np.stack([const(10.0), const(6.0)]), np.stack([const(3.0, y=3.5), const(12.0)])])
     futures = [[cv, shifted], [shifted]]
     out = score_groups(groups, futures, ctx, window=30)
     assert [r.total.shape for r in out] == [(2, 2), (2, 1)]
+    p = [r.progress_raw * r.multiplier for r in out]
+    scale = max(float(x.max()) for x in p)
+    np.testing.assert_allclose(scale, 12.0 * 3.0)  # const(12) of group 1, safe against `shifted`: 12 m/s x 3 s
     for g in range(2):
         want = score_against_futures(groups[g], futures[g], ctx, window=30)
-        for name in ("total", "progress", "no_collision", "ttc", "drivable", "collision_step"):
+        for name in ("no_collision", "ttc", "drivable", "progress_raw", "collision_step", "multiplier"):
             np.testing.assert_array_equal(getattr(out[g], name), getattr(want, name), err_msg=name)
+        np.testing.assert_allclose(out[g].progress, p[g] / scale)
     with pytest.raises(ValueError, match="at least one forecast"):
         score_groups(groups, [[cv], []], ctx)
+
+
+def _two_groups(hazard_in_far_group: bool):
+    """Group 0 drives 5 / 4 m/s, group 1 twice as far (10 / 8 m/s); both free, each with two futures.
+    hazard: group 1's second future stops the car 'x' at x = 30 m in the ego lane."""
+    obs, ctx, cv = setup([("x", AgentType.VEHICLE, -60.0, 3.5, 0.0, 0.0)])  # parked behind in r1: harmless
+    blocked = Forecast.with_explicit(obs, ["x"], np.tile([30.0, 0.0, 0.0], (1, F, 1)), F)
+    groups = np.stack([np.stack([const(5.0), const(4.0)]), np.stack([const(10.0), const(8.0)])])
+    futures = [[cv, cv], [cv, blocked if hazard_in_far_group else cv]]
+    return score_groups(groups, futures, ctx, window=40)
+
+
+def test_across_groups_the_farther_equally_safe_group_wins():
+    from core.coplanner import select
+
+    out = _two_groups(hazard_in_far_group=False)
+    # P = 40 m (10 m/s x 4 s); EP 20/40, 16/40 in group 0, 1 and 32/40 in group 1; TTC 1, comfort 1
+    np.testing.assert_allclose(out[0].total, [[9.5 / 12] * 2, [9.0 / 12] * 2])
+    np.testing.assert_allclose(out[1].total, [[1.0] * 2, [11.0 / 12] * 2])
+    agg, chosen = select(out, np.ones((2, 2), bool), "mean")
+    assert chosen == (1, 0)  # per-group normalisation would tie both groups at 1 and keep group 0
+    np.testing.assert_allclose(agg, [[9.5 / 12, 9.0 / 12], [1.0, 11.0 / 12]])
+
+
+def test_across_groups_the_farther_group_unsafe_in_one_future_loses_under_min():
+    from core.coplanner import select
+
+    out = _two_groups(hazard_in_far_group=True)
+    # both group-1 plans reach the stopped car within 4 s in the second future: NC 0 -> total 0 there
+    assert (out[1].no_collision[:, 1] == 0).all() and (out[1].total[:, 1] == 0).all()
+    np.testing.assert_allclose(out[1].total[:, 0], [1.0, 11.0 / 12])  # P stays 40 m from the safe future
+    agg, chosen = select(out, np.ones((2, 2), bool), "min")
+    assert chosen == (0, 0)
+    np.testing.assert_allclose(agg, [[9.5 / 12, 9.0 / 12], [0.0, 0.0]])
 
 
 def test_scores_are_bounded_and_best_progress_is_one():

@@ -1,0 +1,136 @@
+"""Benchmark statistics: bootstrap intervals over scenes, and paired differences between planners.
+
+A benchmark table's cells are means over scenes of per-episode scores in [0, 1]. The scenes are the
+sampling unit: each cell gets a percentile-bootstrap 95 % interval of its mean over its scenes, and each
+pair of planners compared in one mode gets the paired difference over the scenes both ran (resampled
+jointly, so a scene hard for both cancels), its interval and the number of scenes whose scores differ.
+An ordering is "separated" only where the paired interval excludes 0. With fewer than 2 scenes no
+interval is given ("n too small"): a resample of one value is that value, not an interval.
+
+Pure numpy, vectorised and seeded (the same input gives the same intervals).
+
+    cell = interval(scores)                      # Interval(n, mean, lo, hi)
+    pair = paired(scores_a, scores_b)            # Paired(n, mean, lo, hi, differ)
+    rows, pairs = table_stats(episodes, labels, modes)
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from itertools import combinations
+
+import numpy as np
+
+LEVEL = 0.95
+RESAMPLES = 4000
+SEED = 0
+MIN_N = 2  # fewer scenes than this: "n too small"
+_CHUNK = 2_000_000  # resampled values per vectorised block (bounds memory for large n)
+_DIFFER = 1e-9  # |a - b| above this: the scene's scores differ
+
+
+@dataclass(frozen=True)
+class Interval:
+    n: int
+    mean: float
+    lo: float  # nan when n < MIN_N
+    hi: float
+
+    @property
+    def valid(self) -> bool:
+        return self.n >= MIN_N
+
+
+@dataclass(frozen=True)
+class Paired(Interval):
+    differ: int = 0  # scenes whose two scores differ
+
+    @property
+    def separated(self) -> bool:
+        """The interval of the mean difference excludes 0."""
+        return self.valid and (self.lo > 0.0 or self.hi < 0.0)
+
+
+def bootstrap_means(values: np.ndarray, resamples: int = RESAMPLES, seed: int = SEED) -> np.ndarray:
+    """(resamples,) means of ``values`` (n,) resampled with replacement, in blocks of at most _CHUNK values."""
+    values = np.asarray(values, float)
+    n = len(values)
+    rng = np.random.default_rng(seed)
+    out = np.empty(resamples)
+    step = max(1, _CHUNK // max(n, 1))
+    for i in range(0, resamples, step):
+        m = min(step, resamples - i)
+        out[i : i + m] = values[rng.integers(0, n, (m, n))].mean(1)
+    return out
+
+
+def interval(values, level: float = LEVEL, resamples: int = RESAMPLES, seed: int = SEED) -> Interval:
+    """Mean of ``values`` (one per scene) and its percentile-bootstrap interval."""
+    values = np.asarray(values, float)
+    if values.ndim != 1 or not np.isfinite(values).all():
+        raise ValueError(f"stats: need a 1-D array of finite scores, got shape {values.shape}")
+    n = len(values)
+    mean = float(values.mean()) if n else float("nan")
+    if n < MIN_N:
+        return Interval(n, mean, float("nan"), float("nan"))
+    q = 0.5 * (1.0 - level)
+    lo, hi = np.quantile(bootstrap_means(values, resamples, seed), [q, 1.0 - q])
+    return Interval(n, mean, float(lo), float(hi))
+
+
+def paired(a, b, level: float = LEVEL, resamples: int = RESAMPLES, seed: int = SEED) -> Paired:
+    """Mean of a - b over the same scenes (a[i], b[i]: scene i), its interval and the scenes that differ."""
+    a, b = np.asarray(a, float), np.asarray(b, float)
+    if a.shape != b.shape:
+        raise ValueError(f"stats: paired scores need the same scenes, got {a.shape} and {b.shape}")
+    d = a - b
+    base = interval(d, level, resamples, seed)
+    return Paired(base.n, base.mean, base.lo, base.hi, differ=int((np.abs(d) > _DIFFER).sum()))
+
+
+def table_stats(
+    episodes: list[dict], labels: list[str], modes: list[str], key: str = "score", **kw
+) -> tuple[dict, dict]:
+    """Per (label, mode): the Interval of ``key`` over its scenes; per (mode, a, b) for every pair of labels
+    in a mode (in ``labels`` order): the Paired difference a - b over the scenes both have. Episodes are
+    benchmark result dicts with "planner", "mode", "item" and ``key``."""
+    by: dict[tuple[str, str], dict[str, float]] = {}
+    for r in episodes:
+        by.setdefault((r["planner"], r["mode"]), {})[r["item"]] = float(r[key])
+    cells = {k: interval(np.fromiter(v.values(), float), **kw) for k, v in by.items()}
+    pairs = {}
+    for mode in modes:
+        present = [lab for lab in labels if (lab, mode) in by]
+        for x, y in combinations(present, 2):
+            common = sorted(by[(x, mode)].keys() & by[(y, mode)].keys())
+            a = np.array([by[(x, mode)][i] for i in common])
+            b = np.array([by[(y, mode)][i] for i in common])
+            pairs[(mode, x, y)] = paired(a, b, **kw)
+    return cells, pairs
+
+
+# ------------------------------------------------------------------ text (scores x100 in tables)
+
+
+def cell_text(c: Interval, scale: float = 100.0) -> str:
+    """'97.77 [96.10, 99.02]', or '97.77 (n too small)'."""
+    if not c.valid:
+        return f"{scale * c.mean:.2f} (n too small)"
+    return f"{scale * c.mean:.2f} [{scale * c.lo:.2f}, {scale * c.hi:.2f}]"
+
+
+def pair_row(mode: str, a: str, b: str, p: Paired, scale: float = 100.0) -> str:
+    """A markdown row: mode, a - b, the interval, scenes that differ, and the verdict."""
+    if not p.valid:
+        return f"| {mode.upper()} | {a} - {b} | {scale * p.mean:+.2f} | n too small | {p.differ} / {p.n} | - |"
+    verdict = (a if p.mean > 0 else b) + " higher" if p.separated else "not separated"
+    return (
+        f"| {mode.upper()} | {a} - {b} | {scale * p.mean:+.2f} | [{scale * p.lo:+.2f}, {scale * p.hi:+.2f}] "
+        f"| {p.differ} / {p.n} | {verdict} |"
+    )
+
+
+PAIR_HEAD = (
+    "| mode | pair (a - b) | mean diff | 95 % interval | scenes differ / n | verdict |",
+    "|---|---|---|---|---|---|",
+)
