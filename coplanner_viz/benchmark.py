@@ -19,7 +19,7 @@ from pathlib import Path
 from .errors import UserError
 from .provenance import check_reuse, column_digests, command_line
 
-SPLITS = ("train", "val", "test-hard", "curated")
+SPLITS = ("train", "val", "test-hard", "hard", "curated")
 PRESETS = {
     "table1": {"planners": "expert,idm,pdm-closed,diffusion,coplanner,coplanner-refine", "variants": []},
     "table2": {
@@ -59,7 +59,7 @@ def add_benchmark_args(p: argparse.ArgumentParser) -> None:
     p.add_argument(
         "--split",
         default="val",
-        help="val | test-hard | train (training seeds, with --limit or --per-family: tune knobs there, not on val) "
+        help="val | test-hard | hard (late pedestrian decisions, 8 s episodes) | train (training seeds, with --limit or --per-family: tune knobs there, not on val) "
         "| curated | a folder of scenario .json files",
     )
     p.add_argument("--limit", type=int, help="use only the first N scenarios of the split")
@@ -99,7 +99,7 @@ def add_benchmark_args(p: argparse.ArgumentParser) -> None:
 
 
 def split_items(split: str, limit: int | None, per_family: int | None = None) -> list[str]:
-    if split in ("train", "val", "test-hard"):
+    if split in ("train", "val", "test-hard", "hard"):
         from core.families import split_items as family_split
 
         if split == "train":  # unbounded: take what --limit / --per-family ask for
@@ -123,7 +123,7 @@ def split_items(split: str, limit: int | None, per_family: int | None = None) ->
     else:
         folder = Path(split)
         if not folder.is_dir():
-            raise UserError(f"--split: {split!r} is neither train, val, test-hard, curated nor a folder")
+            raise UserError(f"--split: {split!r} is neither train, val, test-hard, hard, curated nor a folder")
         items = sorted(str(p) for p in folder.glob("*.json"))
         if not items:
             raise UserError(f"--split: no .json scenarios in {folder}")

@@ -2,7 +2,7 @@
 
     generate_scene(family, seed)   deterministic Scene (171 frames, start_frame 20) whose expert passes check_expert
     generate_scene_outcomes(...)   that scene under each outcome of its decision
-    split_items(split, n)          (family, seed) pairs of the train / val / test-hard splits
+    split_items(split, n)          (family, seed) pairs of the train / val / test-hard / hard splits
     classify_outcome(...)          which outcome of a decision a future agent track shows
     check_expert(scene)            problems with the logged expert (empty: good driving)
 
@@ -37,6 +37,7 @@ import numpy as np
 from ..datatypes import DT, EgoSpec, Scene
 from . import (
     cut_in,
+    hesitant_crossing,
     lane_change,
     lead_brake,
     merge,
@@ -61,6 +62,9 @@ FAMILIES: tuple[str, ...] = (
     "narrow_passing",
 )
 
+# families of the `hard` split only (not in train / val / test-hard, whose seeds and order they leave alone)
+HARD_FAMILIES: tuple[str, ...] = ("hesitant_crossing",)
+
 MODULES: dict[str, ModuleType] = {
     "merge": merge,
     "unprotected_left": unprotected_left,
@@ -70,6 +74,7 @@ MODULES: dict[str, ModuleType] = {
     "lane_change": lane_change,
     "signalised_intersection": signalised_intersection,
     "narrow_passing": narrow_passing,
+    "hesitant_crossing": hesitant_crossing,
 }
 
 
@@ -88,13 +93,14 @@ class GenerationError(RuntimeError):
 def generate_scene(
     family: str,
     seed: int,
-    num_frames: int = 171,
+    num_frames: int | None = None,
     *,
     outcome: str | None = None,
     params: dict | None = None,
     validate: bool = True,
 ) -> Scene:
-    """Deterministic scene of ``family`` for ``seed`` (start_frame 20; 171 frames = 2 s + 15 s + 1).
+    """Deterministic scene of ``family`` for ``seed`` (start_frame 20; 171 frames = 2 s + 15 s + 1, or the
+    family's ``NUM_FRAMES``: the hard families' episodes are shorter).
 
     outcome forces the sampled decision's outcome, params overrides sampled parameters by name
     (both for the curated library and tests). Attempts are re-sampled from (family, seed, attempt)
@@ -103,6 +109,7 @@ def generate_scene(
     if family not in MODULES:
         raise ValueError(f"unknown family {family!r} (known: {', '.join(FAMILIES)})")
     mod = MODULES[family]
+    num_frames = num_frames or getattr(mod, "NUM_FRAMES", 171)
     if outcome is not None and outcome not in mod.OUTCOMES:
         raise ValueError(f"{family}: unknown outcome {outcome!r} (allowed: {', '.join(mod.OUTCOMES)})")
     last: list[str] = []
@@ -118,12 +125,13 @@ def generate_scene(
     raise GenerationError(f"{family} seed {seed}: no valid scene in {GENERATION.max_attempts} attempts: {last}")
 
 
-def generate_scene_outcomes(family: str, seed: int, num_frames: int = 171) -> dict[str, Scene]:
+def generate_scene_outcomes(family: str, seed: int, num_frames: int | None = None) -> dict[str, Scene]:
     """The scene of ``generate_scene(family, seed)`` under each outcome of its decision, in ``OUTCOMES``
     order: the same parameters and attempt (every attempt is validated under all outcomes), so the
     others are built at the accepted attempt without checking them again."""
     outcomes = MODULES[family].OUTCOMES if family in MODULES else (None,)
     first = generate_scene(family, seed, num_frames, outcome=outcomes[0])
+    num_frames = first.num_frames
     attempt = first.metadata["attempt"]
     rest = {o: _build(family, seed, attempt, num_frames, o, None)[0] for o in outcomes[1:]}
     return {outcomes[0]: first, **rest}
@@ -132,7 +140,7 @@ def generate_scene_outcomes(family: str, seed: int, num_frames: int = 171) -> di
 def _build(family: str, seed: int, attempt: int, num_frames: int, outcome: str | None, params: dict | None):
     """One attempt's (Scene, FamilyOutput), unchecked."""
     mod = MODULES[family]
-    rng = np.random.default_rng([FAMILIES.index(family), seed, attempt])
+    rng = np.random.default_rng([(FAMILIES + HARD_FAMILIES).index(family), seed, attempt])
     p = mod.sample(rng)
     if params:
         p = replace(p, **params)
@@ -179,6 +187,7 @@ def _assemble(family: str, seed: int, attempt: int, out: FamilyOutput, outcomes:
 
 __all__ = [
     "FAMILIES",
+    "HARD_FAMILIES",
     "MODULES",
     "CheckConfig",
     "GenerationError",

@@ -3,6 +3,8 @@
 train     seeds 0, 1, 2, ... per family, families interleaved (n required)
 val       seeds 1_000_000 + i, 13 per family by default (104), interleaved
 test-hard seeds from 2_000_000 on, keeping only scenes whose interactivity >= HARD.min_score
+hard      seeds 3_000_000 + i of the hard-only families (HARD_FAMILIES: late decisions that a
+          constant-velocity planner cannot hedge; 8 s episodes), 208 by default, interleaved
 """
 
 from __future__ import annotations
@@ -12,7 +14,8 @@ from functools import lru_cache
 
 from ..datatypes import Scene
 
-SEED_BASE = {"train": 0, "val": 1_000_000, "test-hard": 2_000_000}
+SEED_BASE = {"train": 0, "val": 1_000_000, "test-hard": 2_000_000, "hard": 3_000_000}
+HARD_SPLIT_SIZE = 208
 
 
 @dataclass(frozen=True)
@@ -44,11 +47,17 @@ def split_items(split: str, n: int | None = None) -> list[tuple[str, int]]:
     from . import FAMILIES
 
     if split not in SEED_BASE:
-        raise ValueError(f"unknown split {split!r} (allowed: train, val, test-hard)")
+        raise ValueError(f"unknown split {split!r} (allowed: train, val, test-hard, hard)")
     if split == "train":
         if n is None:
             raise ValueError("split 'train' needs n")
         return [(FAMILIES[i % len(FAMILIES)], SEED_BASE["train"] + i // len(FAMILIES)) for i in range(n)]
+    if split == "hard":
+        from . import HARD_FAMILIES
+
+        n = HARD_SPLIT_SIZE if n is None else n
+        k = len(HARD_FAMILIES)
+        return [(HARD_FAMILIES[i % k], SEED_BASE["hard"] + i // k) for i in range(n)]
     if split == "val":
         n = len(FAMILIES) * 13 if n is None else n
         return [(FAMILIES[i % len(FAMILIES)], SEED_BASE["val"] + i // len(FAMILIES)) for i in range(n)]
