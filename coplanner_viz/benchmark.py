@@ -463,10 +463,10 @@ def write_reports(results: list[dict], out: Path, labels: list[str], modes: list
         lines += [
             "",
             "Temporal consistency (mean over episodes): executed short-term segment shift between ticks, "
-            "and chosen-group switch rate.",
+            "and chosen-group switch rate beside its chance level (a random choice among the kept anchors).",
             "",
-            "| planner | mode | shift [m] | switch rate |",
-            "|---|---|---|---|",
+            "| planner | mode | shift [m] | switch rate | chance |",
+            "|---|---|---|---|---|",
         ]
         for label in labels:
             for mode in modes:
@@ -474,7 +474,8 @@ def write_reports(results: list[dict], out: Path, labels: list[str], modes: list
                 if rs:
                     lines.append(
                         f"| {label} | {mode.upper()} | {np.mean([r['consistency_shift_m'] for r in rs]):.3f} | "
-                        f"{np.mean([r['consistency_switch_rate'] for r in rs]):.3f} |"
+                        f"{np.mean([r['consistency_switch_rate'] for r in rs]):.3f} | "
+                        f"{np.mean([r.get('consistency_switch_chance', np.nan) for r in rs]):.3f} |"
                     )
     (out / "table.md").write_text("\n".join(lines) + "\n")
     (out / "summary.json").write_text(json.dumps({f"{k[0]}|{k[1]}": v for k, v in summary.items()} | meta, indent=1))

@@ -71,6 +71,9 @@ class CoPlannerConfig:
     # Weight of that observed-world score in the refine's aggregate: None = one future among the E + 1
     # (weight 1 / (E + 1), the mean); w in [0, 1] = w * observed + (1 - w) * aggregator(generated futures).
     refine_observed_weight: float | None = None
+    # pivot / direct: the previous tick's chosen anchor, one tick on, replaces one of the K fresh anchors and
+    # is scored with them (core/carry.py; issue 34's consistency variant, off unless measured better)
+    carry_anchor: bool = False
     seed: int = 0
     record_denoising: bool = False  # keep every denoising step in the TickRecord (the debugger)
     brake_decel: float = 4.0  # [m/s^2] emergency stop, just inside PDM's comfort bound 4.05
@@ -226,6 +229,28 @@ class CoPlanner:
             cv=self._cv(obs, poses.shape[1]),
         )
 
+    def _carried(self, obs: Observation, feats) -> torch.Tensor | None:
+        """The previous tick's chosen anchor one tick on, in model units (1, A, tb, D); None when the
+        previous tick chose none (a brake, the first tick)."""
+        from .carry import carried_anchor
+        from .features import from_world
+
+        prev = self._history[-1] if self._history else None
+        if prev is None or prev.chosen is None or len(prev.anchors) <= prev.chosen[0]:
+            return None
+        ids = feats.gen_ids[0]
+        index = {a: i for i, a in enumerate(obs.agents.ids)}
+        vel = np.zeros((len(ids), 2))
+        vel[0] = obs.ego_state[StateIndex.VX] * np.array([np.cos(obs.ego_state[2]), np.sin(obs.ego_state[2])])
+        for j, a in enumerate(ids[1:], start=1):
+            if a in index:
+                vel[j] = obs.agents.velocity[-1, index[a]]
+        world = carried_anchor(
+            prev.anchors[prev.chosen[0]], prev.agent_ids, ids, _current_poses(obs, feats), vel, self.cfg.tb_frames
+        )
+        x = from_world(world[:, 1:], feats, self.generator.feature_config)
+        return torch.from_numpy(x)[None]
+
     def _with_now(self, world: np.ndarray, obs: Observation, feats) -> np.ndarray:
         """Prepend the current poses (A, 1, 3) to world futures (..., A, T, 3) -> (..., A, T + 1, 3)."""
         now = _current_poses(obs, feats)
@@ -269,7 +294,11 @@ class CoPlanner:
                 anchors = full_world[:, :, : tb + 1]  # each sample is its own anchor
                 lap("sample")
             else:
-                anchors_x = gen.sample_shared(ctx, cfg.K, tb, cfg.steps, rng, callback, guide)  # (K, A, tb, D)
+                carried = self._carried(obs, feats) if cfg.carry_anchor else None  # (1, A, tb, D) or None
+                fresh = cfg.K - (carried is not None)
+                anchors_x = gen.sample_shared(ctx, fresh, tb, cfg.steps, rng, callback, guide) if fresh else None
+                if carried is not None:  # anchor 0: last tick's executed segment (K, A, tb, D)
+                    anchors_x = carried if anchors_x is None else torch.cat([carried, anchors_x])
                 anchors = self._with_now(gen.to_world(anchors_x, feats), obs, feats)  # (K, A, tb+1, 3)
                 lap("sample_shared")
             prefilter, kept = self._prefilter(obs, feats, sctx, anchors)
@@ -519,8 +548,10 @@ class CoPlanner:
 def temporal_consistency(records: list[TickRecord], tb_frames: int) -> dict:
     """From consecutive TickRecords: ``consistency_shift_m`` is the mean distance over [0, t_b] between the
     plan of tick t (advanced one tick) and the plan of tick t + 1; ``consistency_switch_rate`` the share of
-    ticks whose chosen anchor is not the anchor closest to the previous tick's chosen (advanced) segment."""
-    shifts, switches = [], []
+    ticks whose chosen anchor is not the anchor closest to the previous tick's chosen (advanced) segment;
+    ``consistency_switch_chance`` that share for a choice made at random among each tick's kept anchors
+    (mean of 1 - 1 / kept), the level a switch rate must beat to show consistency."""
+    shifts, switches, chance = [], [], []
     for prev, cur in zip(records[:-1], records[1:]):
         p, c = prev.plan[1 : tb_frames + 1, :2], cur.plan[:tb_frames, :2]
         m = min(len(p), len(c))
@@ -532,9 +563,11 @@ def temporal_consistency(records: list[TickRecord], tb_frames: int) -> dict:
         m = min(ref.shape[0], cand.shape[1])
         nearest = int(np.argmin(np.linalg.norm(cand[:, :m] - ref[None, :m], axis=-1).mean(-1)))
         switches.append(float(nearest != cur.chosen[0]))
+        chance.append(1.0 - 1.0 / max(int(np.sum(cur.kept)), 1))
     return {
         "consistency_shift_m": float(np.mean(shifts)) if shifts else 0.0,
         "consistency_switch_rate": float(np.mean(switches)) if switches else 0.0,
+        "consistency_switch_chance": float(np.mean(chance)) if chance else 0.0,
     }
 
 
