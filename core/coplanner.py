@@ -74,6 +74,10 @@ class CoPlannerConfig:
     # pivot / direct: the previous tick's chosen anchor, one tick on, replaces one of the K fresh anchors and
     # is scored with them (core/carry.py; issue 34's consistency variant, off unless measured better)
     carry_anchor: bool = False
+    # without refine, the plan output: "tracked" = the chosen candidate's LQR + bicycle rollout (which the
+    # simulator's tracker then tracks a second time), "reference" = the candidate's generated ego branch, whose
+    # rollout from the current state is what Stage 2 scored (as the refine outputs; issue 34, docs/design.md)
+    plan_output: str = "tracked"
     seed: int = 0
     record_denoising: bool = False  # keep every denoising step in the TickRecord (the debugger)
     brake_decel: float = 4.0  # [m/s^2] emergency stop, just inside PDM's comfort bound 4.05
@@ -91,6 +95,7 @@ class CoPlannerConfig:
         check("guidance", 0.0 <= float(self.guidance) <= GUIDANCE_MAX, f"0..{GUIDANCE_MAX:g} (0 = off)")
         check("strategy", self.strategy in STRATEGIES, "pivot | direct | regular")
         check("aggregator", self.aggregator in AGGREGATORS, "mean | min | cvar")
+        check("plan_output", self.plan_output in ("tracked", "reference"), "tracked | reference")
         check("cvar_alpha", 0.0 < float(self.cvar_alpha) <= 1.0, "(0, 1]")
         check("score_window", 1.0 <= float(self.score_window) <= FUTURE_FRAMES * DT, "1..8 s")
         check("brake_decel", 0.5 <= float(self.brake_decel) <= 10.0, "0.5..10 m/s^2")
@@ -371,6 +376,8 @@ class CoPlanner:
         agg, (k_best, n_best) = select(scores, group_ok, cfg.aggregator, cfg.cvar_alpha)
         plan = states[k_best, n_best, :, :3].copy()
         refined = None
+        if not cfg.refine and cfg.plan_output == "reference":
+            plan = branches[k_best, n_best, 0].copy()  # the simulator's tracking reproduces the scored rollout
         if cfg.refine:
             best_futures = futures[int(np.flatnonzero(groups == k_best)[0])]  # built for Stage 2 already
             plan, refined = self._refine(obs, sctx, plan, best_futures, feats, window)
@@ -416,6 +423,8 @@ class CoPlanner:
         lap("score")
         best = res.best
         plan = states[best, :, :3].copy()
+        if not cfg.refine and cfg.plan_output == "reference":
+            plan = world[best, 0].copy()
         refined = None
         if cfg.refine:
             plan, refined = self._refine(obs, sctx, plan, None, feats, window)
