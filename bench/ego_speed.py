@@ -83,7 +83,9 @@ def main() -> None:
                 )
             sim.step()
     print(f"\ndistance over the first {args.horizon:g} s, mean over scenes and ticks {ticks}:")
-    print("| family | n | gen / own expert | chosen / own expert | gen / mix | gen below both outcomes | pos (median) |")
+    print(
+        "| family | n | gen / own expert | chosen / own expert | gen / mix | gen below both outcomes | pos (median) |"
+    )
     print("|---|---|---|---|---|---|---|")
     for family, r in rows.items():
         a = np.array(r, float)

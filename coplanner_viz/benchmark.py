@@ -17,7 +17,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from .errors import UserError
-from .provenance import check_reuse, column_digests, command_line
+from .provenance import MODEL_PLANNERS, check_reuse, column_digests, command_line
 
 SPLITS = ("train", "val", "test-hard", "hard", "curated")
 PRESETS = {
@@ -226,7 +226,6 @@ def run_job(job: Job) -> dict:
         }
 
 
-MODEL_PLANNERS = ("diffusion", "coplanner", "coplanner-refine")
 # relative wall time of one episode (this machine, 2026-12-15), only used to order the jobs
 EPISODE_COST = {"coplanner-refine": 12.0, "coplanner": 9.0, "diffusion": 6.0, "pdm-closed": 2.0, "idm": 0.6}
 
