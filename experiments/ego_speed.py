@@ -1,6 +1,6 @@
 """Figure: is the generated ego slow, and is it the mean of a scene's outcomes? (issue 34, item 6)
 
-    .venv/bin/python bench/ego_speed.py [--split train] [--per-family 4] [--ticks 0,20] [--horizon 4]
+    .venv/bin/python experiments/ego_speed.py [--split train] [--per-family 4] [--ticks 0,20] [--horizon 4]
 
 On the expert's own log (NR replay, so every observation is the logged state), at the given ticks, one
 CoPlanner tick (no refine) is planned and the distance each plan covers in the next ``--horizon`` seconds
