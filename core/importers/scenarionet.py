@@ -3,7 +3,7 @@
 A ScenarioNet scenario is a pickled dict: ``tracks`` (id -> type + per-frame ``state`` arrays),
 ``map_features`` (id -> typed polylines / polygons), ``dynamic_map_states`` (traffic lights) and
 ``metadata`` (``sdc_id``, ``ts``, ``dataset``). Pickles can run code when loaded, so they are read
-only through ``SafeUnpickler``, which admits plain containers and numpy arrays and nothing else.
+only through ``safe_pickle.safe_load``: plain containers and numpy arrays, with bounded memory.
 
 Source quirks handled here (see /work/shared/data/NOTICE.md): nuScenes files swap the ego box's
 length and width; their 100 km/h lane speed limits are converter placeholders, not data; their
@@ -13,7 +13,6 @@ connectors no polygon.
 
 from __future__ import annotations
 
-import io
 import pickle
 from dataclasses import dataclass, replace
 from pathlib import Path
@@ -34,6 +33,7 @@ from .common import (
     resample_n,
     width_from_polygon,
 )
+from .safe_pickle import DEFAULT_MAX_MEMORY, safe_load
 
 LICENSES = {
     "nuscenes": "CC BY-NC-SA 4.0, nuScenes (Motional), via ScenarioNet (Apache-2.0)",
@@ -59,73 +59,8 @@ class ScenarioNetConfig:
     rear_axle_datasets: tuple[str, ...] = ("nuscenes",)  # sdc pose is the rear axle, not the box centre
     no_speed_limit_datasets: tuple[str, ...] = ("nuscenes",)  # their speed_limit_kmh is a placeholder
     polygonless_connector_datasets: tuple[str, ...] = ("nuscenes",)  # lanes without polygon are connectors
+    max_memory: int = DEFAULT_MAX_MEMORY  # [bytes] unpickling never allocates more (nor 64x the file size)
     common: ImportConfig = DEFAULT_CONFIG
-
-
-# ------------------------------------------------------------------- restricted unpickling
-
-
-def _numpy_globals() -> dict[tuple[str, str], object]:
-    """The only globals a scenario pickle may name, resolved here rather than imported by name."""
-    try:
-        from numpy._core import multiarray, numeric  # numpy >= 2
-    except ImportError:  # pragma: no cover - numpy 1.x
-        from numpy.core import multiarray, numeric
-    allowed = {}
-    for pkg in ("numpy.core", "numpy._core"):
-        allowed[(f"{pkg}.multiarray", "_reconstruct")] = multiarray._reconstruct
-        allowed[(f"{pkg}.multiarray", "scalar")] = multiarray.scalar
-        allowed[(f"{pkg}.numeric", "_frombuffer")] = numeric._frombuffer  # protocol-5 arrays
-    allowed[("numpy", "ndarray")] = np.ndarray
-    allowed[("numpy", "dtype")] = np.dtype
-    for name in ("bool_", "int8", "int16", "int32", "int64", "uint8", "uint16", "uint32", "uint64"):
-        allowed[("numpy", name)] = getattr(np, name)
-    for name in ("float16", "float32", "float64", "str_", "bytes_"):
-        allowed[("numpy", name)] = getattr(np, name)
-    for name in ("Float64DType", "Float32DType", "Int64DType", "Int32DType", "BoolDType", "StrDType", "UInt8DType"):
-        if hasattr(np, "dtypes") and hasattr(np.dtypes, name):  # numpy 2 pickles dtypes by class
-            allowed[("numpy.dtypes", name)] = getattr(np.dtypes, name)
-    for name, obj in (("set", set), ("frozenset", frozenset), ("complex", complex)):
-        allowed[("builtins", name)] = allowed[("__builtin__", name)] = obj  # protocol 2 writes py2 names
-    import codecs
-    from collections import OrderedDict
-
-    allowed[("_codecs", "encode")] = codecs.encode  # protocol-2 pickles build bytes with it (str -> bytes only)
-
-    allowed[("collections", "OrderedDict")] = OrderedDict
-    return allowed
-
-
-class SafeUnpickler(pickle.Unpickler):
-    """Unpickler that admits plain containers and numpy arrays and refuses every other global."""
-
-    allowed = _numpy_globals()
-
-    def __init__(self, file, source: str | Path):
-        super().__init__(file)
-        self.source = source
-
-    def find_class(self, module: str, name: str):
-        obj = self.allowed.get((module, name))
-        if obj is None:
-            raise ImporterError(self.source, f"refused to unpickle global {module}.{name} (only containers and numpy)")
-        return obj
-
-
-def safe_load(path: str | Path):
-    """Load a pickle through ``SafeUnpickler``; any problem is one-line ImporterError."""
-    path = Path(path)
-    if not path.exists():
-        raise ImporterError(path, "file not found")
-    if path.is_dir():
-        raise ImporterError(path, "is a folder, expected a ScenarioNet .pkl file")
-    try:
-        data = path.read_bytes()
-        return SafeUnpickler(io.BytesIO(data), path).load()
-    except ImporterError:
-        raise
-    except (pickle.UnpicklingError, EOFError, ValueError, TypeError, AttributeError, IndexError, OSError) as err:
-        raise ImporterError(path, f"truncated or corrupt pickle ({type(err).__name__}: {err})") from None
 
 
 # ------------------------------------------------------------------- import
@@ -134,7 +69,7 @@ def safe_load(path: str | Path):
 def import_scenarionet(path: str | Path, cfg: ScenarioNetConfig = ScenarioNetConfig()) -> Scene:
     """Import one ScenarioNet scenario pickle as a ``Scene`` (the SDC track is the ego)."""
     path = Path(path)
-    raw = safe_load(path)
+    raw = safe_load(path, cfg.max_memory)
     c = cfg.common
     if not isinstance(raw, dict) or not all(k in raw for k in ("tracks", "map_features", "metadata")):
         raise ImporterError(path, "not a ScenarioNet scenario: expected a dict with tracks, map_features, metadata")
