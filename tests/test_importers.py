@@ -461,3 +461,117 @@ def test_scenarionet_pickle_of_an_unknown_class_is_refused(tmp_path):
     with pytest.raises(ImporterError) as err:
         import_scenarionet(path)
     assert "datetime.date" in _one_line(err, "odd.pkl")
+
+
+# ------------------------------------------------------------------- real-data pitfalls (issue 35 / 39)
+
+
+def _with_ego_cuboid(src: Path, dst: Path) -> Path:
+    """A copy of an AV2 sensor log whose annotations also hold the recording car's own cuboid per sweep,
+    as scenario-mining files do: centred 1.4 m ahead of the rear axle, 4.9 m x 2.0 m."""
+    import pyarrow as pa
+    import pyarrow.feather as feather
+
+    shutil.copytree(src, dst)
+    table = feather.read_table(src / "annotations.feather")
+    sweeps = np.unique(table.column("timestamp_ns").to_numpy())
+    n = len(sweeps)
+    ego_rows = {
+        "timestamp_ns": sweeps,
+        "track_uuid": ["ego-cuboid-0000"] * n,
+        "category": ["EGO_VEHICLE"] * n,
+        "length_m": np.full(n, 4.9),
+        "width_m": np.full(n, 2.0),
+        "height_m": np.full(n, 1.6),
+        "qw": np.ones(n),
+        "qx": np.zeros(n),
+        "qy": np.zeros(n),
+        "qz": np.zeros(n),
+        "tx_m": np.full(n, 1.4),
+        "ty_m": np.zeros(n),
+        "tz_m": np.zeros(n),
+        "num_interior_pts": np.zeros(n, np.int64),
+    }
+    extra = pa.table({k: pa.array(v, type=table.schema.field(k).type) for k, v in ego_rows.items()})
+    feather.write_feather(pa.concat_tables([table.replace_schema_metadata(None), extra]), dst / "annotations.feather")
+    return dst
+
+
+def test_the_egos_own_cuboid_is_not_an_agent(tmp_path):
+    folder = _write_sensor_log(tmp_path / "plain")
+    plain = import_av2(folder)
+    mined = import_av2(_with_ego_cuboid(folder, tmp_path / "mined"))
+    assert [a.id for a in mined.agents] == [a.id for a in plain.agents] == ["car-1"]
+    assert mined.metadata["dropped"] == {"EGO_VEHICLE": 1}
+    assert mined.metadata["overlaps_at_start"] == []
+
+
+@needs_data
+def test_the_egos_own_cuboid_is_dropped_from_a_real_log(tmp_path):
+    from core.metrics import compute_metrics
+    from core.planners import make_planner
+    from core.simulator import SimConfig, simulate
+
+    scene = import_av2(_with_ego_cuboid(SENSOR, tmp_path / "mined"))
+    assert len(scene.agents) == 146 and "ego-cuboid-0000" not in scene.agent_index
+    assert scene.metadata["overlaps_at_start"] == [] and scene.metadata["overlaps_in_log"] == []
+    res = compute_metrics(simulate(scene, make_planner("expert"), SimConfig(mode="nr", ticks=30)))
+    assert res.metrics["no_ego_at_fault_collisions"] == 1.0 and res.metrics["time_to_collision_within_bound"] == 1.0
+
+
+def test_a_waymo_style_scenarionet_file_with_defaultdicts_imports(tmp_path):
+    from collections import OrderedDict, defaultdict
+
+    raw = _scenarionet_dict(dt=0.1)
+    tracks = defaultdict(dict)  # as ScenarioNet's Waymo converter builds them
+    for k, v in raw["tracks"].items():
+        tracks[k] = dict(v, metadata=defaultdict(list, {"object_id": [k]}))
+    raw["tracks"] = tracks
+    raw["map_features"] = defaultdict(dict, raw["map_features"])
+    raw["dynamic_map_states"] = defaultdict(dict)
+    raw["metadata"] = OrderedDict(raw["metadata"])
+    raw["metadata"]["number_summary"] = defaultdict(int, {"num_objects": 2})
+    path = tmp_path / "waymo.pkl"
+    path.write_bytes(pickle.dumps(raw, protocol=4))
+    scene = _roundtrip(import_scenarionet(path))
+    assert scene.metadata["dataset"] == "scenarionet-waymo" and [a.id for a in scene.agents] == ["ped"]
+    assert scene.map.lanes["L1"].speed_limit == pytest.approx(10.0)
+
+
+@pytest.mark.parametrize("value", [float("nan"), 1e308])
+def test_absurd_map_coordinates_are_refused_naming_the_feature(tmp_path, value):
+    raw = _scenarionet_dict(dt=0.1)
+    raw["map_features"]["L1"]["polyline"][3, 1] = value
+    path = tmp_path / "bad.pkl"
+    path.write_bytes(pickle.dumps(raw, protocol=4))
+    with pytest.raises(ImporterError) as err:
+        import_scenarionet(path)
+    assert "map_features['L1'].polyline[3]" in _one_line(err, "bad.pkl")
+    folder = _write_sensor_log(tmp_path / "av2")
+    archive = next((folder / "map").glob("*.json"))
+    text = archive.read_text().replace('"y": 40.0', '"y": NaN' if value != value else '"y": 1e308', 1)
+    archive.write_text(text)
+    with pytest.raises(ImporterError) as err:
+        import_av2(folder)
+    assert "not finite or beyond 1e6" in _one_line(err, archive.name)
+
+
+def test_damaged_annotation_files_are_one_line_errors(tmp_path):
+    """Seeded byte flips in annotations.feather: each imports or is an ImporterError (pyarrow errors and
+    crashes on damaged offsets included: the table is validated before it is read)."""
+    folder = _write_sensor_log(tmp_path / "base")
+    data = (folder / "annotations.feather").read_bytes()
+    rng = np.random.default_rng(0)
+    outcomes = {"ok": 0, "refused": 0}
+    for _ in range(40):
+        b = bytearray(data)
+        for pos in rng.integers(0, len(b), rng.integers(1, 9)):
+            b[pos] = int(rng.integers(256))
+        (folder / "annotations.feather").write_bytes(bytes(b))
+        try:
+            import_av2(folder)
+            outcomes["ok"] += 1
+        except ImporterError as err:
+            assert "\n" not in str(err)
+            outcomes["refused"] += 1
+    assert outcomes["refused"] > 0

@@ -33,6 +33,8 @@ from .common import (
 )
 
 LICENSE = "CC BY-NC-SA 4.0, Argoverse 2, Argo AI"
+MAX_COORD = 1e6  # [m] any number in a table or map beyond this is damage, not a city (scenarios/FORMAT.md)
+EGO_CATEGORY = "EGO_VEHICLE"  # scenario-mining annotations also hold a cuboid of the recording car
 
 # AV2 sensor cuboid categories -> our agent types (anything unlisted is static)
 SENSOR_TYPES = {
@@ -107,12 +109,21 @@ def _read_table(file: Path, columns: tuple[str, ...]) -> dict[str, np.ndarray]:
             import pyarrow.feather as feather
 
             table = feather.read_table(file)
+        table.validate(full=True)  # damaged offsets would otherwise crash the process when read
     except (pa.ArrowException, OSError, ValueError) as err:
         raise ImporterError(file, f"unreadable {file.suffix[1:]} file ({type(err).__name__}: {err})") from None
     missing = [c for c in columns if c not in table.column_names]
     if missing:
         raise ImporterError(file, f"missing columns {', '.join(missing)}")
-    return {c: table.column(c).to_numpy(zero_copy_only=False) for c in columns}
+    try:  # decoding a damaged column fails here, not at read_table
+        out = {c: table.column(c).to_numpy(zero_copy_only=False) for c in columns}
+    except (pa.ArrowException, OSError, ValueError, TypeError) as err:
+        raise ImporterError(file, f"unreadable {file.suffix[1:]} column ({type(err).__name__}: {err})") from None
+    for c, v in out.items():  # NaN or absurd numbers would pass through and break the saved scene
+        if v.dtype.kind == "f" and not (np.isfinite(v).all() and (np.abs(v) <= MAX_COORD).all()):
+            bad = int(np.flatnonzero(~(np.isfinite(v) & (np.abs(v) <= MAX_COORD)))[0])
+            raise ImporterError(file, f"column {c}: row {bad} holds {v[bad]!r} (expected a finite value within 1e6)")
+    return out
 
 
 def _find_map(folder: Path) -> Path:
@@ -123,7 +134,12 @@ def _find_map(folder: Path) -> Path:
 
 
 def _xy(points: list[dict]) -> np.ndarray:
-    return np.array([[p["x"], p["y"]] for p in points], float).reshape(-1, 2)
+    xy = np.array([[p["x"], p["y"]] for p in points], float).reshape(-1, 2)
+    if not (np.isfinite(xy).all() and (np.abs(xy) <= MAX_COORD).all()):
+        raise ValueError(
+            f"a point {xy[~np.isfinite(xy).all(1) | (np.abs(xy) > MAX_COORD).any(1)][0]} is not finite or beyond 1e6 m"
+        )
+    return xy
 
 
 def read_map(file: Path, cfg: Av2Config = Av2Config()) -> MapData:
@@ -276,8 +292,10 @@ def _import_sensor(folder: Path, cfg: Av2Config):
     ego_center = rear_axle_to_center(trans[:, :2], ego_heading, spec.rear_axle_to_center)
 
     # 3. Boxes: ego frame -> city frame with the ego pose of the same timestamp, then snapped.
+    #    The ego's own cuboid (scenario-mining files) is the ego, not an agent: dropped.
     frame = grid_index((ts - t0) * 1e-9, 0.0, c.snap_tolerance)
-    ok = (frame >= 0) & (frame < num_frames) & (ts >= ego_start) & (ts <= ego_end)
+    is_ego = ann["category"].astype(str) == EGO_CATEGORY
+    ok = (frame >= 0) & (frame < num_frames) & (ts >= ego_start) & (ts <= ego_end) & ~is_ego
     r_ego, t_ego = _ego_poses_at(ts[ok], ego, ego_file)
     box_t = np.stack([ann[k][ok] for k in ("tx_m", "ty_m", "tz_m")], -1)  # (M, 3)
     world_xy = (np.einsum("mij,mj->mi", r_ego, box_t) + t_ego)[:, :2]
@@ -308,6 +326,7 @@ def _import_sensor(folder: Path, cfg: Av2Config):
         "missing": ["traffic_lights", "speed_limits", "stop_lines", "route"],
         "defaults": _defaults(c, sizes=False),
         "derived": ["centerlines (boundary midlines)", "route (lanes along the logged ego path)", "velocities"],
+        "dropped": {EGO_CATEGORY: int(len(np.unique(ann["track_uuid"][is_ego].astype(str))))} if is_ego.any() else {},
     }
     return assemble_scene(ann_file.parent, map_data, ego_center, ego_heading, agents, meta, spec=spec, cfg=c)
 

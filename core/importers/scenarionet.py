@@ -187,8 +187,29 @@ def _state(track: dict, ts: np.ndarray, grid: np.ndarray, on_grid: bool) -> dict
     return {"xy": xy, "heading": heading, "velocity": vel, "valid": valid, "length": length, "width": width}
 
 
+MAX_COORD = 1e6  # [m] beyond this a coordinate is damage, not a map (scenarios/FORMAT.md)
+
+
 def _xy(points) -> np.ndarray:
     return np.asarray(points, float).reshape(len(points), -1)[:, :2]
+
+
+def _check_points(path: Path, fid: str, f: dict) -> None:
+    """NaN or absurd map coordinates are refused here, naming the feature, not at the save step."""
+    for key in ("polyline", "polygon", "left_boundary", "right_boundary"):
+        if f.get(key) is None:
+            continue
+        try:
+            xy = _xy(f[key])
+        except (TypeError, ValueError) as err:
+            raise ImporterError(path, f"map_features[{fid!r}].{key}: not a list of points ({err})") from None
+        bad = ~(np.isfinite(xy) & (np.abs(xy) <= MAX_COORD)).all(1)
+        if bad.any():
+            raise ImporterError(
+                path,
+                f"map_features[{fid!r}].{key}[{int(np.flatnonzero(bad)[0])}]: {xy[bad][0].tolist()} "
+                "is not finite or beyond 1e6 m",
+            )
 
 
 def _read_map(path: Path, features: dict, dataset: str, cfg: ScenarioNetConfig) -> tuple[MapData, dict]:
@@ -203,6 +224,7 @@ def _read_map(path: Path, features: dict, dataset: str, cfg: ScenarioNetConfig) 
     derived_bounds = 0
     for fid, f in features.items():
         fid, kind = str(fid), str(f.get("type", ""))
+        _check_points(path, fid, f)
         if kind.startswith("LANE") and kind != "LANE_BIKE_LANE":
             centre = _xy(f["polyline"])
             if len(centre) < 2:
