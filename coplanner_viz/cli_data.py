@@ -13,6 +13,13 @@ def add_parser(sub) -> None:
     p.add_argument("source", help="av2 (Argoverse 2 sensor log or motion-forecasting folder) | scenarionet (.pkl)")
     p.add_argument("path", help="input folder or file")
     p.add_argument("-o", "--output", required=True, help="output scenario .json (written atomically)")
+    p.add_argument(
+        "--max-memory",
+        type=float,
+        default=2.0,
+        metavar="GIB",
+        help="scenarionet: unpickling never allocates more than this (nor 64x the file size); default 2 GiB",
+    )
     p.set_defaults(func=cmd_import)
 
     # train / evaluate-model keep their options next to their code (core.train, core.evaluate); they are
@@ -50,11 +57,29 @@ def cmd_import(args: argparse.Namespace) -> int:
         raise UserError(f"import: unknown source {args.source!r} (allowed: av2, scenarionet)")
     if not args.output.endswith(".json"):
         raise UserError(f"--output: {args.output!r} must end in .json")
+    if not args.max_memory > 0:
+        raise UserError(f"--max-memory: {args.max_memory} must be a positive number of GiB")
     t0 = time.perf_counter()
-    scene = importers[args.source](args.path)
+    if args.source == "scenarionet":
+        from core.importers.scenarionet import ScenarioNetConfig
+
+        scene = import_scenarionet(args.path, ScenarioNetConfig(max_memory=int(args.max_memory * (1 << 30))))
+    else:
+        scene = import_av2(args.path)
     save_scene(scene, args.output)
     print(
         f"imported {scene.name}: {scene.num_frames} frames, {len(scene.agents)} agents, {len(scene.map.lanes)} lanes "
         f"-> {args.output} ({time.perf_counter() - t0:.2f} s)"
     )
+    print(import_report(scene.metadata))
     return 0
+
+
+def import_report(meta: dict) -> str:
+    """The short report ``import`` prints: what was assumed for missing pieces, then the warnings."""
+    lines = [f"  assumed {k}: {v}" for k, v in meta.get("assumed", {}).items()]
+    warns = meta.get("import_warnings", [])
+    lines += [f"  warning (frame {w['frame']}): {w['text']}" for w in warns]
+    if not warns:
+        lines.append("  no warnings: the logged drive stays on the drivable area and its route, no overlaps")
+    return "\n".join(lines)

@@ -1,6 +1,10 @@
-"""Imported real logs are first-class scenes: the expert scores >= 0.85 CLS-NR, planners run in NR and R."""
+"""Imported real logs are first-class scenes: the expert scores >= 0.90 CLS-NR, planners run in NR and R.
 
-from pathlib import Path
+Every fixture of ../shared/data is named in tests/real_data.py (extra/ included). One log falls short of
+0.90 because of the recording itself, and the test says how: nuScenes scene-0061's driver passes static
+objects 1.4 m to the side at 4.4 m/s (TTC 0.8 s < 0.95 s), and its 2 Hz keyframes, linearly interpolated
+to 10 Hz by the converter, give the tracked replay a longitudinal jerk above nuPlan's bound.
+"""
 
 import pytest
 
@@ -8,31 +12,24 @@ from core.metrics import compute_metrics
 from core.planners import make_planner
 from core.scenario import scene_from_dict, scene_to_dict
 from core.simulator import SimConfig, simulate
+from tests.real_data import FIXTURES, import_fixture
 
-DATA = Path(__file__).resolve().parents[1].parent / "shared" / "data"
-FIXTURES = {
-    "av2-sensor": ("av2", DATA / "av2" / "sensor_log_adcf7d18"),
-    "av2-forecasting": ("av2", DATA / "av2" / "forecasting_0a1e6f0a"),
-    "nuscenes-0553": ("scenarionet", DATA / "scenarionet" / "sd_nuscenes_v1.0-mini_scene-0553.pkl"),
-    "nuscenes-1100": ("scenarionet", DATA / "scenarionet" / "sd_nuscenes_v1.0-mini_scene-1100.pkl"),
-}
+DATA_LIMITED = {"nuscenes-0061": {"time_to_collision_within_bound", "ego_is_comfortable"}}
 
 
 def _scene(name):
-    kind, path = FIXTURES[name]
-    if not path.exists():
-        pytest.skip(f"real-data fixture {path} is absent (see ../shared/data/NOTICE.md)")
-    from core.importers import import_av2, import_scenarionet
-
-    scene = (import_av2 if kind == "av2" else import_scenarionet)(path)
-    return scene_from_dict(scene_to_dict(scene))  # through the file format, as a user would
+    return scene_from_dict(scene_to_dict(import_fixture(name)))  # through the file format, as a user would
 
 
 @pytest.mark.parametrize("name", sorted(FIXTURES))
 def test_expert_scores_well_on_real_logs(name):
-    scene = _scene(name)
-    res = compute_metrics(simulate(scene, make_planner("expert"), SimConfig(mode="nr")))
-    assert res.score >= 0.85, res.metrics
+    res = compute_metrics(simulate(_scene(name), make_planner("expert"), SimConfig(mode="nr")))
+    failing = {k for k, v in res.metrics.items() if v < 1.0 and k != "ego_progress_along_expert_route"}
+    if name in DATA_LIMITED:
+        assert failing == DATA_LIMITED[name], res.metrics  # the recording's, not the importer's
+        assert res.metrics["drivable_area_compliance"] == 1.0 and res.metrics["no_ego_at_fault_collisions"] == 1.0
+    else:
+        assert res.score >= 0.90, res.metrics
 
 
 @pytest.mark.parametrize("name", sorted(FIXTURES))

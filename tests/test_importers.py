@@ -21,11 +21,10 @@ from core.importers import ImporterError, export_scenarionet, import_av2, import
 from core.importers.common import ego_inside_fraction, midline, route_coverage
 from core.importers.scenarionet import safe_load
 from core.scenario import scene_from_dict, scene_to_dict
+from tests.real_data import DATA, FIXTURES, fixture, import_fixture
 
-DATA = Path(__file__).resolve().parents[1].parent / "shared" / "data"
-SENSOR = DATA / "av2" / "sensor_log_adcf7d18"
-FORECAST = DATA / "av2" / "forecasting_0a1e6f0a"
-NUSCENES = sorted((DATA / "scenarionet").glob("*.pkl")) if DATA.exists() else []
+SENSOR = DATA / FIXTURES["av2-sensor-adcf7d18"][1]
+FORECAST = DATA / FIXTURES["av2-forecasting-0a1e6f0a"][1]
 
 needs_data = pytest.mark.skipif(
     not DATA.exists(), reason=f"real-data fixtures not found at {DATA} (see shared/data/NOTICE.md)"
@@ -271,68 +270,95 @@ def test_a_truncated_pickle_is_refused(tmp_path):
 # ------------------------------------------------------------------- real fixtures
 
 
-@needs_data
-def test_av2_sensor_log_fixture():
-    scene = _roundtrip(import_av2(SENSOR))
+def _valid_as_saved(scene) -> None:
+    """Every drivable area of the scene read back from JSON is a valid polygon (GEOS would raise later)."""
+    import shapely
+
+    bad = [d.id for d in scene.map.drivable_areas if not shapely.Polygon(d.polygon).is_valid]
+    assert not bad, bad
+    shapely.union_all([shapely.Polygon(d.polygon) for d in scene.map.drivable_areas])  # what the metric does
+
+
+@pytest.mark.parametrize(
+    "name, agents, lanes, crosswalks",
+    [("av2-sensor-adcf7d18", 146, 180, 11), ("av2-sensor-7fab2350", 114, 163, 11)],  # the 7fab log: 199 less bikes
+)
+def test_av2_sensor_log_fixtures(name, agents, lanes, crosswalks):
+    scene = _roundtrip(import_fixture(name))
     assert scene.num_frames == 156 and scene.start_frame == 20 and scene.num_ticks == 135
-    assert len(scene.agents) == 146  # track uuids; the log has no row for the ego
-    assert len(scene.map.lanes) == 180  # 199 segments less 19 bike lanes
+    assert (len(scene.agents), len(scene.map.lanes), len(scene.map.crosswalks)) == (agents, lanes, crosswalks)
     assert sum(lane.is_connector for lane in scene.map.lanes.values()) > 0
-    assert len(scene.map.drivable_areas) == 8 and len(scene.map.crosswalks) == 11
-    assert scene.metadata["source"] == "argoverse2-sensor:adcf7d18-0510-35b0-a2fa-b4cea13a6d76"
+    assert scene.map.drivable_areas and scene.metadata["dropped"] == {}  # these logs hold no ego cuboid
+    _valid_as_saved(scene)
+    assert (
+        scene.metadata["source"]
+        == "argoverse2-sensor:"
+        + fixture(name).name.split("_")[-1]
+        + {
+            "av2-sensor-adcf7d18": "-0510-35b0-a2fa-b4cea13a6d76",
+            "av2-sensor-7fab2350": "-7eaf-3b7e-a39d-6937a4c1bede",
+        }[name]
+    )
     assert scene.metadata["license"] == "CC BY-NC-SA 4.0, Argoverse 2, Argo AI"
     assert {"traffic_lights", "speed_limits", "stop_lines"} <= set(scene.metadata["missing"])
+    assert {"traffic_lights", "speed_limits", "stop_lines", "route"} <= set(scene.metadata["assumed"])
 
 
-@needs_data
 def test_av2_forecasting_fixture():
-    scene = _roundtrip(import_av2(FORECAST))
+    scene = _roundtrip(import_fixture("av2-forecasting-0a1e6f0a"))
     assert scene.num_frames == 110 and scene.start_frame == 20
     assert len(scene.agents) == 57 and "AV" not in scene.agent_index
     assert len(scene.map.lanes) == 34  # VEHICLE/BUS lanes of 71 segments
     car = next(a for a in scene.agents if a.type.value == "vehicle")
     assert (car.length, car.width) == (4.6, 1.9)  # documented default: the file has no sizes
-    assert "box_sizes" in scene.metadata["missing"]
+    assert "box_sizes" in scene.metadata["missing"] and "box_sizes" in scene.metadata["assumed"]
 
 
-@needs_data
-@pytest.mark.parametrize("index, agents, lanes, frames", [(0, 56, 421, 201), (1, 32, 153, 196)])
-def test_scenarionet_fixtures(index, agents, lanes, frames):
-    scene = _roundtrip(import_scenarionet(NUSCENES[index]))
+@pytest.mark.parametrize(
+    "name, agents, lanes, frames",
+    [
+        ("nuscenes-0553", 56, 421, 201),
+        ("nuscenes-1100", 32, 153, 196),
+        ("nuscenes-0061", 225, 460, 191),
+        ("nuscenes-0103", 121, 358, 196),
+        ("nuscenes-0757", 29, 151, 201),
+        ("nuscenes-0796", 51, 276, 196),
+    ],
+)
+def test_scenarionet_fixtures(name, agents, lanes, frames):
+    scene = _roundtrip(import_fixture(name))
     assert (len(scene.agents), len(scene.map.lanes), scene.num_frames) == (agents, lanes, frames)
     assert scene.num_ticks == 150
     assert "ego length/width swapped in the source" in scene.metadata["fixed"]
     assert scene.metadata["source_ego_size_m"] == [4.08, 1.73]
-    assert all(lane.speed_limit == 15.0 or lane.speed_limit == 11.0 for lane in scene.map.lanes.values())
+    # no limits in nuScenes: the defaults, raised to the recorded driver's top speed (+0.5, rounded up)
+    top = float(scene.ego.track.speed[scene.start_frame :].max())
+    expect = {15.0, 11.0} | {float(np.ceil(top + 0.5))}
+    assert {lane.speed_limit for lane in scene.map.lanes.values()} <= expect
+    assert all(lane.speed_limit >= top for lane in scene.map.lanes.values())
     assert sum(len(lane.successors) > 0 for lane in scene.map.lanes.values()) > lanes // 2  # derived links
+    assert any("closed road outlines" in d for d in scene.metadata["derived"])  # nuScenes' boundary_N lines
+    assert "lane_connectivity" in scene.metadata["assumed"] and "speed_limits" in scene.metadata["assumed"]
+    _valid_as_saved(scene)
 
 
-def _all_fixtures():
-    if not DATA.exists():
-        return []
-    return [("av2-sensor", SENSOR), ("av2-forecasting", FORECAST)] + [(p.stem[-10:], p) for p in NUSCENES]
-
-
-@needs_data
-@pytest.mark.parametrize("name, path", _all_fixtures())
-def test_ego_stays_in_drivable_space_and_on_its_route(name, path):
-    scene = import_av2(path) if "av2" in name else import_scenarionet(path)
+@pytest.mark.parametrize("name", sorted(FIXTURES))
+def test_ego_stays_in_drivable_space_and_on_its_route(name):
+    scene = import_fixture(name)
     sim = slice(scene.start_frame, None)
     inside = ego_inside_fraction(scene.map, scene.ego, sim)
     covered = route_coverage(scene.map, scene.route, scene.ego, sim)
-    print(
-        f"{name}: ego corners inside {inside:.3f}, route covers {covered:.3f}, overlaps {scene.metadata['overlaps_at_start']}"
-    )
-    assert inside >= 0.95 and covered >= 0.95
-    assert isinstance(scene.metadata["overlaps_at_start"], list)
+    print(f"{name}: ego corners inside {inside:.3f}, route covers {covered:.3f}")
+    assert inside == 1.0 and covered >= 0.95  # every logged frame: the drivable area is the source's road
+    assert scene.metadata["overlaps_at_start"] == []
+    assert not any("drivable area" in w["text"] for w in scene.metadata["import_warnings"])
     route = scene.route
     linked = [b in scene.map.lanes[a].successors for a, b in zip(route, route[1:])]
     assert all(linked) or "av2" not in name, route  # AV2 routes follow the map's connectivity
 
 
-@needs_data
 def test_scenarionet_export_import_round_trip_preserves_tracks(tmp_path):
-    scene = import_scenarionet(NUSCENES[1])
+    scene = import_fixture("nuscenes-1100")
     lane = scene.route[0]
     lights = {lane: tuple([LightState.RED] * 50 + [LightState.GREEN] * (scene.num_frames - 50))}
     scene = replace(scene, traffic_lights=lights)
@@ -380,9 +406,8 @@ def test_a_forecasting_scenario_without_the_av_track_is_refused(tmp_path):
     assert "ego is missing" in _one_line(err, src.name)
 
 
-@needs_data
 def test_a_scenarionet_file_without_its_sdc_track_is_refused(tmp_path):
-    raw = safe_load(NUSCENES[1])
+    raw = safe_load(fixture("nuscenes-1100"))
     del raw["tracks"][raw["metadata"]["sdc_id"]]
     (tmp_path / "noego.pkl").write_bytes(pickle.dumps(raw, protocol=4))
     with pytest.raises(ImporterError) as err:

@@ -31,6 +31,7 @@ from .common import (
     midline,
     resample_n,
 )
+from .drivable import repair, saved_rings
 
 LICENSE = "CC BY-NC-SA 4.0, Argoverse 2, Argo AI"
 MAX_COORD = 1e6  # [m] any number in a table or map beyond this is damage, not a city (scenarios/FORMAT.md)
@@ -184,11 +185,16 @@ def read_map(file: Path, cfg: Av2Config = Av2Config()) -> MapData:
             )
             for k, ln in lanes.items()
         }
-        areas = tuple(
-            DrivableArea(str(k), _xy(a["area_boundary"]))
-            for k, a in (raw.get("drivable_areas") or {}).items()
+        # the map's drivable areas and every lane strip, repaired into rings valid as saved
+        import shapely
+
+        polys = [
+            repair(shapely.Polygon(_xy(a["area_boundary"])))
+            for a in (raw.get("drivable_areas") or {}).values()
             if len(a["area_boundary"]) >= 3
-        )
+        ]
+        region = shapely.union_all(polys + [ln.polygon for ln in lanes.values()])
+        areas = tuple(DrivableArea(f"drivable:{i}", r) for i, r in enumerate(saved_rings(region)))
         # a crossing is two parallel edges in the same direction: close the ring via the reversed second
         walks = tuple(
             Crosswalk(str(k), np.concatenate([_xy(w["edge1"]), _xy(w["edge2"])[::-1]]))

@@ -301,12 +301,22 @@ def ego_corners(ego: Agent) -> np.ndarray:
 
 def ego_inside_fraction(map_data: MapData, ego: Agent, frames: slice | None = None) -> float:
     """Fraction of frames whose four ego corners all lie in the union of lanes and drivable areas."""
-    import shapely
 
     corners = ego_corners(ego)[frames or slice(None)]
-    union = map_data.drivable_union.buffer(0.01)  # 1 cm for polygons that meet edge to edge
-    inside = shapely.contains_xy(union, corners[..., 0], corners[..., 1])  # (F, 4)
-    return float(inside.all(-1).mean())
+    return float(corners_inside(map_data.drivable_union, corners, 0.01).all(-1).mean())
+
+
+def corners_inside(union, corners: np.ndarray, tol: float) -> np.ndarray:
+    """(F, 4) bool: corner within ``tol`` of the union (slack for polygons that meet edge to edge).
+    Distances only for the points outside: buffering a whole city's union costs far more."""
+    import shapely
+
+    inside = shapely.contains_xy(union, corners[..., 0], corners[..., 1])
+    out = np.flatnonzero(~inside.reshape(-1))
+    if len(out):
+        pts = shapely.points(corners.reshape(-1, 2)[out])
+        inside.reshape(-1)[out] = shapely.distance(union, pts) <= tol
+    return inside
 
 
 def route_coverage(map_data: MapData, route: tuple[str, ...], ego: Agent, frames: slice | None = None) -> float:
@@ -383,8 +393,16 @@ def assemble_scene(
     if not map_data.lanes:
         raise ImporterError(source, "the map has no lanes")
     check_length(len(ego_heading), source)
+    from dataclasses import replace
+
+    from .validate import assumptions, import_warnings, raise_missing_speed_limits
+
     ego = ego_agent(ego_center, ego_heading, spec, cfg, ego_velocity)
     sim = slice(START_FRAME, None)
+    limit = None
+    if "speed_limits" in metadata.get("missing", []):
+        lanes, limit = raise_missing_speed_limits(map_data.lanes, ego.track.speed[sim], cfg.connector_speed_limit)
+        map_data = replace(map_data, lanes=lanes)
     route = route_from_path(map_data, ego.track.xy[sim], ego.track.heading[sim], cfg)
     agents_t = tuple(agents)
     meta = dict(metadata)
@@ -392,7 +410,8 @@ def assemble_scene(
     meta["ego_inside_drivable_fraction"] = round(ego_inside_fraction(map_data, ego, sim), 4)
     meta["overlaps_at_start"] = overlaps_at(ego, agents_t, START_FRAME)
     meta["overlaps_in_log"] = overlaps_in_log(ego, agents_t, sim)
-    return Scene(
+    meta["assumed"] = assumptions(meta, limit)
+    scene = Scene(
         name=meta["name"],
         dt=DT,
         start_frame=START_FRAME,
@@ -404,3 +423,5 @@ def assemble_scene(
         ego_spec=spec,
         metadata=meta,
     )
+    meta["import_warnings"] = import_warnings(scene)  # the dict is the scene's own: filled in place
+    return scene

@@ -33,12 +33,14 @@ from .common import (
     resample_n,
     width_from_polygon,
 )
+from .drivable import edge_cells, even_odd, is_closed, repair, saved_rings
 from .safe_pickle import DEFAULT_MAX_MEMORY, safe_load
 
 LICENSES = {
     "nuscenes": "CC BY-NC-SA 4.0, nuScenes (Motional), via ScenarioNet (Apache-2.0)",
     "waymo": "Waymo Open Dataset License Agreement (non-commercial), via ScenarioNet (Apache-2.0)",
 }
+SURFACE_TYPES = ("DRIVEWAY", "DRIVABLE_AREA", "PARKING_LOT", "CARPARK_AREA")  # drivable polygons
 TRACK_TYPES = {"VEHICLE": AgentType.VEHICLE, "PEDESTRIAN": AgentType.PEDESTRIAN, "CYCLIST": AgentType.CYCLIST}
 EXPORT_TYPES = {AgentType.VEHICLE: "VEHICLE", AgentType.PEDESTRIAN: "PEDESTRIAN", AgentType.CYCLIST: "CYCLIST"}
 LIGHT_WORDS = (
@@ -218,7 +220,7 @@ def _read_map(path: Path, features: dict, dataset: str, cfg: ScenarioNetConfig) 
 
     c = cfg.common
     lanes: dict[str, Lane] = {}
-    crosswalks, areas, edges = [], [], []
+    crosswalks, areas, edges, rings = [], [], [], []
     dropped: dict[str, int] = {}
     has_links = False
     derived_bounds = 0
@@ -256,13 +258,14 @@ def _read_map(path: Path, features: dict, dataset: str, cfg: ScenarioNetConfig) 
                 fid, centre, left, right, tuple(links[0]), tuple(links[1]), speed, "connector" if connector else "lane"
             )
             if polygon is not None:  # the surveyed lane surface is drivable even where our strip is narrower
-                areas.append(DrivableArea(f"lane_surface:{fid}", polygon))
+                areas.append(polygon)
         elif kind == "CROSSWALK" and f.get("polygon") is not None:
             crosswalks.append(Crosswalk(fid, _xy(f["polygon"])))
-        elif kind in ("DRIVEWAY", "DRIVABLE_AREA") and f.get("polygon") is not None:
-            areas.append(DrivableArea(fid, _xy(f["polygon"])))
-        elif kind.startswith("ROAD_EDGE"):
-            edges.append(_xy(f["polyline"]))
+        elif kind in SURFACE_TYPES and f.get("polygon") is not None and len(f["polygon"]) >= 3:
+            areas.append(_xy(f["polygon"]))
+        elif kind.startswith("ROAD_EDGE") or (kind.startswith("ROAD_LINE") and fid.startswith("boundary_")):
+            line = _xy(f["polyline"])  # nuScenes: the drivable-area outline as closed lines boundary_N
+            (rings if is_closed(line) else edges).append(line)
         else:
             dropped[kind] = dropped.get(kind, 0) + 1  # road lines, stop signs, speed bumps: not in MapData
     if not lanes:
@@ -287,16 +290,21 @@ def _read_map(path: Path, features: dict, dataset: str, cfg: ScenarioNetConfig) 
         f.get("speed_limit_kmh") or f.get("speed_limit_mph") for f in features.values()
     ):
         missing.append("speed_limits")
-    if edges:  # closed rings of road edges bound drivable areas; keep the ones lanes run through
-        lane_union = shapely.union_all([ln.centerline_geom for ln in lanes.values()])
-        for i, poly in enumerate(shapely.get_parts(shapely.polygonize([shapely.LineString(e) for e in edges]))):
-            if poly.intersects(lane_union):
-                areas.append(DrivableArea(f"road_edges:{i}", np.asarray(poly.exterior.coords)[:-1]))
-        derived.append("drivable areas from road edges")
-    elif not areas:
+    # drivable area: the source's surfaces, its outline rings (even-odd) and open edges, and every lane
+    lane_union = shapely.union_all([ln.polygon for ln in lanes.values()])
+    region = shapely.union_all([lane_union, *(repair(shapely.Polygon(a)) for a in areas)])
+    if rings:
+        region = shapely.union_all([region, even_odd(rings)])
+        derived.append(f"drivable area from {len(rings)} closed road outlines")
+    if edges:
+        region = shapely.union_all([region, edge_cells(lane_union, edges)])
+        derived.append(f"drivable area up to {len(edges)} open road edges")
+    if not (rings or edges or areas):
         missing.append("drivable_areas")
+        derived.append("drivable area = the lanes")
+    drivable = tuple(DrivableArea(f"drivable:{i}", r) for i, r in enumerate(saved_rings(region)))
     notes = {"derived": derived, "missing": missing, "dropped": dropped}
-    return MapData(lanes=lanes, crosswalks=tuple(crosswalks), drivable_areas=tuple(areas)), notes
+    return MapData(lanes=lanes, crosswalks=tuple(crosswalks), drivable_areas=drivable), notes
 
 
 def _light_state(value) -> LightState:
