@@ -1008,7 +1008,14 @@ def log_inspection(rec: rr.RecordingStream, scene: Scene, warnings: Sequence[str
     rec.set_time(E.TL_FRAME, sequence=0)  # on the inspector's timeline, so the log view lists them
     for w in warnings:
         rec.log(E.VALIDATION, rr.TextLog(w, level=rr.TextLogLevel.WARN))
-    if not warnings:
+    for k, v in scene.metadata.get("assumed", {}).items():  # imported logs: what the source lacked
+        rec.log(E.VALIDATION, rr.TextLog(f"assumed {k}: {v}", level=rr.TextLogLevel.INFO))
+    imported = scene.metadata.get("import_warnings", [])
+    for w in imported:  # at the frame where each starts (core.importers.validate)
+        rec.set_time(E.TL_FRAME, sequence=int(w["frame"]))
+        rec.log(E.VALIDATION, rr.TextLog(f"frame {w['frame']}: {w['text']}", level=rr.TextLogLevel.WARN))
+    rec.set_time(E.TL_FRAME, sequence=0)
+    if not warnings and not imported:
         rec.log(E.VALIDATION, rr.TextLog("no validation warnings", level=rr.TextLogLevel.INFO))
     ids = tuple(a.id for a in scene.agents)
     types = tuple(a.type for a in scene.agents)
