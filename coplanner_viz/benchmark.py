@@ -19,7 +19,7 @@ from pathlib import Path
 from .errors import UserError
 from .provenance import MODEL_PLANNERS, check_reuse, column_digests, command_line
 
-SPLITS = ("train", "val", "test-hard", "hard", "curated")
+SPLITS = ("train", "val", "test-hard", "hard", "curated", "real")
 PRESETS = {
     "table1": {"planners": "expert,idm,pdm-closed,diffusion,coplanner,coplanner-refine", "variants": []},
     "table2": {
@@ -60,8 +60,9 @@ def add_benchmark_args(p: argparse.ArgumentParser) -> None:
         "--split",
         default="val",
         help="val | test-hard | hard (late pedestrian decisions, 8 s episodes) | train (training seeds, with --limit or --per-family: tune knobs there, not on val) "
-        "| curated | a folder of scenario .json files",
+        "| curated | real (every real log under ../shared/data, imported and cached) | a folder of scenario .json files",
     )
+    p.add_argument("--scenes", help="glob of scenario .json files to run instead of --split (e.g. 'mylogs/*.json')")
     p.add_argument("--limit", type=int, help="use only the first N scenarios of the split")
     p.add_argument("--per-family", type=int, help="procedural splits: use only the first N scenes of each family")
     p.add_argument("--planners", default="expert,idm,pdm-closed", help="comma-separated planner names")
@@ -118,6 +119,10 @@ def split_items(split: str, limit: int | None, per_family: int | None = None) ->
                     kept.append((family, seed))
             pairs = kept
         items = [f"{family}:{seed}" for family, seed in pairs]
+    elif split == "real":
+        from .real_logs import real_items
+
+        items = real_items()
     elif split == "curated":
         items = sorted(str(p) for p in Path(__file__).resolve().parents[1].joinpath("scenarios").glob("*.json"))
     else:
@@ -346,8 +351,14 @@ def cmd_benchmark(args: argparse.Namespace) -> int:
         raise UserError(f"--backend: unknown value {args.backend!r} (allowed: pool, ray)")
     base = knobs_from_args(args)
     columns = [(p, p, base) for p in planners] + [_parse_variant(v, base) for v in args.variant]
-    items = split_items(args.split, args.limit, args.per_family)
-    out = Path(args.out or f"runs/benchmark-{Path(args.split).name}-{time.strftime('%Y%m%d-%H%M%S')}")
+    if args.scenes:  # the user's own logs
+        from .real_logs import scene_items
+
+        args.split = args.scenes
+        items = scene_items(args.scenes)[: args.limit] if args.limit else scene_items(args.scenes)
+    else:
+        items = split_items(args.split, args.limit, args.per_family)
+    out = Path(args.out or f"runs/benchmark-{Path(args.split).name.replace('*', 'x')}-{time.strftime('%Y%m%d-%H%M%S')}")
     (out / "episodes").mkdir(parents=True, exist_ok=True)
     jobs = [
         Job(item, planner, mode, tuple(sorted(knobs.items())), label)
