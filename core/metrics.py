@@ -292,6 +292,9 @@ def driving_direction_compliance(run: _Run) -> tuple[float, dict]:
     return score, {"worst_backwards_progress_m": worst, "worst_frame": int(np.argmin(window))}
 
 
+PATH_SPACING = 0.5  # [m] expert path points closer than this to the previous kept one are dropped
+
+
 def _expert_ratio(run: _Run) -> tuple[float, dict]:
     """(ratio, details): min(1, max(E, 2) / max(X, 2)) along the expert's driven path, 0 if E < -2."""
     log, thr = run.log, run.cfg.progress_threshold
@@ -301,7 +304,13 @@ def _expert_ratio(run: _Run) -> tuple[float, dict]:
     xy = xy[valid & np.isfinite(xy).all(-1)]
     if len(xy) < 2:
         return 1.0, {"ego_progress_m": np.nan, "expert_progress_m": 0.0}
-    keep = np.concatenate([[True], np.linalg.norm(np.diff(xy, axis=0), axis=-1) > 1e-3])
+    # points at least PATH_SPACING apart: the jitter of a stopped car's localisation (real logs, ~1 cm)
+    # must not set the direction that the extended end segment projects along
+    keep, last = [0], xy[0]
+    for i in range(1, len(xy)):
+        if np.hypot(*(xy[i] - last)) >= PATH_SPACING:
+            keep.append(i)
+            last = xy[i]
     path = xy[keep]
     if len(path) < 2:  # the expert stood still: no route to compare with (ratio 1)
         return 1.0, {"ego_progress_m": np.nan, "expert_progress_m": 0.0}

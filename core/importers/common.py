@@ -50,6 +50,10 @@ class ImportConfig:
     connect_heading: float = 0.8  # [rad] heading jump that still makes two lanes connected
     route_heading: float = 1.2  # [rad] a lane counts for the route only if roughly aligned
     route_search_depth: int = 4  # lanes inserted at most to connect two route lanes
+    # the route goes on past the logged path (a stationary or short log would end it under the ego): along
+    # the straightest successors until this much road lies ahead of the last logged pose, as a mission would
+    route_ahead_m: float = 120.0
+    route_extension_lanes: int = 30  # at most this many lanes are added
     type_sizes: Mapping[str, tuple[float, float]] = field(
         default_factory=lambda: MappingProxyType(
             {
@@ -288,7 +292,28 @@ def route_from_path(map_data: MapData, xy: np.ndarray, heading: np.ndarray, cfg:
         path = _path(map_data, route[-1], b, cfg.route_search_depth)
         route.extend(path if path else [b])
     # a lane can appear twice only through noise; keep first occurrences to stay a simple path
-    return tuple(dict.fromkeys(route))
+    return extend_route(map_data, tuple(dict.fromkeys(route)), xy[-1], cfg)
+
+
+def extend_route(map_data: MapData, route: tuple[str, ...], last_xy: np.ndarray, cfg: ImportConfig):
+    """Route lanes plus the straightest successors until ``route_ahead_m`` of road lies past ``last_xy``."""
+    from ..geometry import project_to_polyline
+
+    lanes = map_data.lanes
+    last = lanes[route[-1]].centerline
+    s, _ = project_to_polyline(np.asarray(last_xy, float)[None], last)
+    ahead = float(arc_length(last)[-1] - s[0])
+    out = list(route)
+    while ahead < cfg.route_ahead_m and len(out) - len(route) < cfg.route_extension_lanes:
+        cur = lanes[out[-1]].centerline
+        h_end = polyline_headings(cur)[-2 if len(cur) > 1 else 0]
+        nxt = [n for n in lanes[out[-1]].successors if n not in out]
+        if not nxt:
+            break
+        best = min(nxt, key=lambda n: abs(wrap_angle(polyline_headings(lanes[n].centerline)[0] - h_end)))
+        out.append(best)
+        ahead += float(arc_length(lanes[best].centerline)[-1])
+    return tuple(out)
 
 
 # ------------------------------------------------------------------- reports
