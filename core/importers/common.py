@@ -223,7 +223,9 @@ def derive_connectivity(lanes: dict[str, Lane], cfg: ImportConfig) -> dict[str, 
 
 
 def _aligned_lanes(map_data: MapData, xy: np.ndarray, heading: float, cfg: ImportConfig) -> list[tuple[float, str]]:
-    """(|lateral offset|, lane id) of lanes whose polygon holds xy and whose direction matches."""
+    """(cost, lane id) of lanes whose polygon holds xy and whose direction matches; cost = |lateral
+    offset| [m] + 2 m per radian of heading error, so that of overlapping connectors the one the car
+    follows is cheapest."""
     import shapely
 
     from ..geometry import project_to_polyline
@@ -237,8 +239,9 @@ def _aligned_lanes(map_data: MapData, xy: np.ndarray, heading: float, cfg: Impor
         cum = arc_length(lane.centerline)
         seg = int(np.clip(np.searchsorted(cum, s[0]) - 1, 0, len(cum) - 2))
         lane_h = polyline_headings(lane.centerline)[seg]
-        if abs(wrap_angle(heading - lane_h)) < cfg.route_heading:
-            out.append((abs(float(d[0])), lane.id))
+        dh = abs(wrap_angle(heading - lane_h))
+        if dh < cfg.route_heading:
+            out.append((abs(float(d[0])) + 2.0 * dh, lane.id))
     return sorted(out)
 
 
@@ -262,26 +265,45 @@ def _path(map_data: MapData, a: str, b: str, depth: int) -> list[str] | None:
 def route_from_path(map_data: MapData, xy: np.ndarray, heading: np.ndarray, cfg: ImportConfig) -> tuple[str, ...]:
     """Lanes the ego centre passes through (xy (F, 2), heading (F,)), in order and connected.
 
-    Sticky: the current lane is kept while the centre is inside it, so overlapping connectors do
-    not flicker; on leaving, a successor is preferred. Gaps between consecutive lanes are filled
-    with the shortest successor chain; lane changes (no chain) stay as a direct step.
+    The lane sequence is the cheapest over the whole path (Viterbi): per frame the candidates' cost
+    (``_aligned_lanes``), per step 0 to stay, 0.5 to a successor, 10 to any other lane (a lane change,
+    or a connector that crosses ours). Judging one frame at a time picked crossing connectors inside
+    intersections (scene-0103: two 17-25 m jumps). Gaps left between consecutive lanes are filled with
+    the shortest successor chain; lane changes (no chain) stay as a direct step.
     """
+    per_frame = [c for c in (_aligned_lanes(map_data, p, float(h), cfg) for p, h in zip(xy, heading)) if c]
+    cands = [[name for _, name in c] for c in per_frame]
+    costs = [np.array([cost for cost, _ in c]) for c in per_frame]
     seq: list[str] = []
-    for p, h in zip(xy, heading):
-        cands = _aligned_lanes(map_data, p, float(h), cfg)
-        if not cands:
-            continue
-        names = [c[1] for c in cands]
-        if seq and seq[-1] in names:
-            continue
-        if seq:
-            succ = [n for n in names if n in map_data.lanes[seq[-1]].successors]
-            if succ:
-                seq.append(succ[0])
-                continue
-        if seq and names[0] in seq:  # re-entering an earlier lane (noise at a boundary)
-            continue
-        seq.append(names[0])
+    if cands:
+        total, back = costs[0], []
+        for t in range(1, len(cands)):
+            prev, cur = cands[t - 1], cands[t]
+            step = np.array(
+                [[0.0 if p == q else 0.5 if q in map_data.lanes[p].successors else 10.0 for q in cur] for p in prev]
+            )  # (P, Q)
+            acc = total[:, None] + step
+            back.append(acc.argmin(0))
+            total = acc.min(0) + costs[t]
+        k = int(total.argmin())
+        picks = [cands[-1][k]]
+        for t in range(len(cands) - 2, -1, -1):
+            k = int(back[t][k])
+            picks.append(cands[t][k])
+        picks = picks[::-1]
+        # an unlinked step a -> b where b also holds every pose a was picked for is overlap, not a lane
+        # change (crossing connectors under a stopped car): those poses go to b
+        changed = True
+        while changed:
+            changed = False
+            runs = list(dict.fromkeys(picks))
+            for a, b in zip(runs, runs[1:]):
+                at = [t for t, name in enumerate(picks) if name == a]
+                if b not in map_data.lanes[a].successors and all(b in cands[t] for t in at):
+                    picks = [b if name == a else name for name in picks]
+                    changed = True
+                    break
+        seq = list(dict.fromkeys(picks))
     if not seq:  # the ego is off every lane: take the lane nearest to its first pose
         import shapely
 
