@@ -600,3 +600,35 @@ def test_damaged_annotation_files_are_one_line_errors(tmp_path):
             assert "\n" not in str(err)
             outcomes["refused"] += 1
     assert outcomes["refused"] > 0
+
+
+def test_the_route_goes_on_past_the_logged_path_along_the_straightest_successor():
+    from core.datatypes import Lane, MapData
+    from core.importers.common import DEFAULT_CONFIG, extend_route
+    from tests.scene_builders import straight_lane
+
+    theta = np.linspace(0, np.pi / 2, 20)  # a left turn leaving at x = 50
+    turn_c = np.stack([50 + 20 * np.sin(theta), 20 - 20 * np.cos(theta)], -1)
+    lanes = {
+        "A": straight_lane("A", 0.0, 0.0, 50.0, successors=("T", "S")),
+        "S": straight_lane("S", 0.0, 50.0, 100.0, successors=("S2",)),
+        "S2": straight_lane("S2", 0.0, 100.0, 200.0),
+        "T": Lane("T", turn_c, turn_c, turn_c),
+    }
+    m = MapData(lanes=lanes)
+    # the logged ego stopped at x = 10: 40 m of A are left, so S (50 m) and S2 (100 m) follow
+    assert extend_route(m, ("A",), np.array([10.0, 0.0]), DEFAULT_CONFIG) == ("A", "S", "S2")
+    # 120 m of road already ahead: nothing is added
+    assert extend_route(m, ("S2",), np.array([100.0, 0.0]), DEFAULT_CONFIG) == ("S2",)
+
+
+@pytest.mark.parametrize("name", sorted(FIXTURES))
+def test_real_routes_follow_successor_links(name):
+    """Crossing connectors inside intersections must not enter the route (scene-0103 had two 17-25 m
+    jumps). nuScenes-0757 keeps one: its derived connectivity has no link where the car drove."""
+    scene = import_fixture(name)
+    r = scene.route
+    unlinked = [(a, b) for a, b in zip(r, r[1:]) if b not in scene.map.lanes[a].successors]
+    assert len(unlinked) == (1 if name == "nuscenes-0757" else 0), unlinked
+    if unlinked:
+        assert any("without a successor link" in w["text"] for w in scene.metadata["import_warnings"])

@@ -245,6 +245,8 @@ def safe_loads(data: bytes, source: str | Path, max_memory: int = DEFAULT_MAX_ME
         raise ImporterError(source, f"out of memory while unpickling (cap {budget} bytes)") from None
     except RecursionError:
         raise ImporterError(source, "nested too deeply to unpickle") from None
+    except KeyError as err:  # the pure-Python unpickler's opcode table: this byte is no opcode
+        raise ImporterError(source, f"not a pickle or corrupt (no opcode {err.args[0]!r})") from None
     except Exception as err:  # noqa: BLE001 - any other failure of a hostile or damaged stream
         raise ImporterError(source, f"truncated or corrupt pickle ({type(err).__name__}: {err})") from None
 

@@ -99,7 +99,10 @@ def assumptions(meta: dict, limit: float | None) -> dict:
     if "stop_lines" in missing:
         out["stop_lines"] = "none: no stop is required anywhere"
     if "route" in missing:
-        out["route"] = "the lanes the logged ego drove through, joined by successor links where they exist"
+        out["route"] = (
+            "the lanes the logged ego drove through, joined by successor links where they exist, then on "
+            "along the straightest successors until 120 m of road lies past the last logged pose"
+        )
     if "box_sizes" in missing:
         out["box_sizes"] = "per-category defaults (defaults.sizes_m)"
     if "drivable_areas" in missing:
