@@ -1,6 +1,7 @@
-"""Import time per real-data fixture: median over 5 runs (budget: <= 5 s per fixture).
+"""Import time per real-data fixture: median over 5 runs (budget: <= 3 s for a 20 s log).
 
-Usage: python bench/bench_import.py [--runs 5]. Reads ../shared/data (see shared/data/NOTICE.md);
+Usage: python bench/bench_import.py [--runs 5]. Reads every log under ../shared/data, extra/ included
+(see shared/data/NOTICE.md, and coplanner_viz/real_logs.py for the discovery);
 prints one line per fixture with frames, agents, lanes, route length, the ego-inside-drivable
 fraction and the import time.
 """
@@ -19,13 +20,14 @@ sys.path.insert(0, str(ROOT))
 from core.importers import import_av2, import_scenarionet  # noqa: E402
 
 DATA = ROOT.parent / "shared" / "data"
-BUDGET_S = 5.0  # [s] per fixture
+BUDGET_S = 3.0  # [s] per 20 s log (issue 35)
 
 
 def fixtures() -> list[tuple[str, Path, object]]:
-    out = [(f"av2/{p.name}", p, import_av2) for p in sorted((DATA / "av2").glob("*")) if p.is_dir()]
-    out += [(f"scenarionet/{p.stem}", p, import_scenarionet) for p in sorted((DATA / "scenarionet").glob("*.pkl"))]
-    return out
+    from coplanner_viz.real_logs import find_sources
+
+    fns = {"av2": import_av2, "scenarionet": import_scenarionet}
+    return [(str(p.relative_to(DATA)), p, fns[kind]) for kind, p in find_sources(DATA)]
 
 
 def main() -> int:
@@ -36,6 +38,7 @@ def main() -> int:
         print(f"skipped: no fixtures at {DATA}")
         return 0
     worst = 0.0
+    fixtures()[0][2](fixtures()[0][1])  # warm-up: numba's compiled-cache load is once per process
     for name, path, fn in fixtures():
         times = []
         for _ in range(args.runs):
@@ -46,7 +49,7 @@ def main() -> int:
         worst = max(worst, med)
         m = scene.metadata
         print(
-            f"{name:48s} median {med:6.3f} s  frames {scene.num_frames:3d}  ticks {scene.num_ticks:3d}  "
+            f"{name[-48:]:48s} median {med:6.3f} s  frames {scene.num_frames:3d}  ticks {scene.num_ticks:3d}  "
             f"agents {len(scene.agents):3d}  lanes {len(scene.map.lanes):3d}  route {len(scene.route):2d}  "
             f"ego-inside {m['ego_inside_drivable_fraction']:.3f}  route-cover {m['route_coverage']:.3f}  "
             f"overlaps@t0 {len(m['overlaps_at_start'])}  overlapping-in-log {len(m['overlaps_in_log'])}"

@@ -45,7 +45,7 @@ def _global(module: str, name: str) -> bytes:
 def test_a_binbytes8_longer_than_the_file_is_refused_before_allocating():
     data = pickle.PROTO + b"\x04" + pickle.BINBYTES8 + struct.pack("<Q", 16 * GIB) + pickle.STOP
     assert len(data) == 12  # 12 bytes asking for 16 GiB
-    _refused(data, "declares 17179869184 bytes", "left in the file")
+    _refused(data, "declares a bytes of 17179869184 bytes")
 
 
 def test_a_bytearray8_longer_than_the_file_is_refused():
@@ -55,12 +55,12 @@ def test_a_bytearray8_longer_than_the_file_is_refused():
 
 def test_a_frame_longer_than_the_file_is_refused():
     data = pickle.PROTO + b"\x04" + pickle.FRAME + struct.pack("<Q", 1 << 40) + pickle.NONE + pickle.STOP
-    _refused(data, "declares 1099511627776 bytes")
+    _refused(data, "declares a frame of 1099511627776 bytes")
 
 
 def test_a_binunicode8_longer_than_the_file_is_refused():
     data = pickle.PROTO + b"\x04" + pickle.BINUNICODE8 + struct.pack("<Q", 1 << 36) + b"abc" + pickle.STOP
-    _refused(data, "declares 68719476736 bytes")
+    _refused(data, "declares a string of 68719476736 bytes")
 
 
 # ------------------------------------------------------------------- calls that allocate

@@ -11,7 +11,7 @@ opcodes replaced:
   ``_reconstruct`` builds) but never called, and NEWOBJ is refused (it calls ``cls.__new__``);
 * ``collections.defaultdict`` is admitted with a plain factory (list, dict, set, int, ...) and
   loaded as a plain ``dict``, so a missing key stays a KeyError and never calls the factory;
-* sizes: every declared length must fit in the bytes left in the file; arrays, dtypes and
+* sizes: every declared length (bytes, strings, frames, longs) must fit in the file; arrays, dtypes and
   container copies are charged to a budget of ``min(64 x file size, max_memory)``; object arrays
   must bring exactly one element per slot. MemoryError and RecursionError become one-line errors.
 
@@ -100,30 +100,6 @@ def _build_tables() -> tuple[dict, set]:
 ALLOWED, _CALLABLE = _build_tables()
 
 
-class _BoundedFile:
-    """The file's bytes; a read of more than what is left is refused before anything is allocated."""
-
-    def __init__(self, data: bytes):
-        self.buf = io.BytesIO(data)
-        self.size = len(data)
-
-    def left(self) -> int:
-        return self.size - self.buf.tell()
-
-    def read(self, n: int = -1) -> bytes:
-        if n > self.left():
-            raise PickleRefused(f"declares {n} bytes where only {self.left()} are left in the file")
-        return self.buf.read(n)
-
-    def readinto(self, b) -> int:
-        if len(b) > self.left():
-            raise PickleRefused(f"declares {len(b)} bytes where only {self.left()} are left in the file")
-        return self.buf.readinto(b)
-
-    def readline(self) -> bytes:
-        return self.buf.readline()
-
-
 def _charge_args(args) -> int:
     """Bytes a call may copy from its arguments: pointers per element, bytes of strings."""
     total = 0
@@ -143,10 +119,17 @@ class BoundedUnpickler(pickle._Unpickler):
     dispatch = dict(pickle._Unpickler.dispatch)
 
     def __init__(self, data: bytes, budget: int):
-        self._bounded = _BoundedFile(data)
-        super().__init__(self._bounded)
+        super().__init__(io.BytesIO(data))
+        self.size = len(data)
         self.budget = budget
         self.spent = 0
+
+    def declared(self, fmt: str, what: str) -> int:
+        """Read a length field; a length beyond the file is refused before anything is read or allocated."""
+        (n,) = struct.unpack(fmt, self.read(struct.calcsize(fmt)))
+        if n < 0 or n > self.size:
+            raise PickleRefused(f"declares a {what} of {n} bytes in a file of {self.size}")
+        return n
 
     def charge(self, nbytes: int, what: str) -> None:
         self.spent += int(nbytes)
@@ -219,19 +202,41 @@ class BoundedUnpickler(pickle._Unpickler):
             self.charge(len(data), "an array")
 
     def load_bytearray8(self):
-        (n,) = struct.unpack("<Q", self.read(8))
-        if n > self._bounded.size:
-            raise PickleRefused(f"declares a bytearray of {n} bytes in a file of {self._bounded.size}")
+        n = self.declared("<Q", "bytearray")
         self.charge(n, "a bytearray")
         b = bytearray(n)
         self.readinto(b)
         self.append(b)
+
+    def load_frame(self):
+        self._unframer.load_frame(self.declared("<Q", "frame"))
+
+    def _bytes(fmt, what, decode=None):  # noqa: N805 - builds the length-checked readers below
+        def load(self):
+            data = self.read(self.declared(fmt, what))
+            self.append(decode(self, data) if decode else data)
+
+        return load
+
+    load_binbytes8 = _bytes("<Q", "bytes")
+    load_binbytes = _bytes("<I", "bytes")
+    load_binunicode8 = _bytes("<Q", "string", lambda self, d: str(d, "utf-8", "surrogatepass"))
+    load_binunicode = _bytes("<I", "string", lambda self, d: str(d, "utf-8", "surrogatepass"))
+    load_long4 = _bytes("<i", "long", lambda self, d: pickle.decode_long(d))
+    load_binstring = _bytes("<i", "string", lambda self, d: self._decode_string(d))
 
     dispatch[pickle.REDUCE[0]] = load_reduce
     dispatch[pickle.NEWOBJ[0]] = load_newobj
     dispatch[pickle.NEWOBJ_EX[0]] = load_newobj
     dispatch[pickle.BUILD[0]] = load_build
     dispatch[pickle.BYTEARRAY8[0]] = load_bytearray8
+    dispatch[pickle.FRAME[0]] = load_frame
+    dispatch[pickle.BINBYTES8[0]] = load_binbytes8
+    dispatch[pickle.BINBYTES[0]] = load_binbytes
+    dispatch[pickle.BINUNICODE8[0]] = load_binunicode8
+    dispatch[pickle.BINUNICODE[0]] = load_binunicode
+    dispatch[pickle.LONG4[0]] = load_long4
+    dispatch[pickle.BINSTRING[0]] = load_binstring
 
 
 def safe_loads(data: bytes, source: str | Path, max_memory: int = DEFAULT_MAX_MEMORY):

@@ -291,12 +291,15 @@ def _read_map(path: Path, features: dict, dataset: str, cfg: ScenarioNetConfig) 
     ):
         missing.append("speed_limits")
     # drivable area: the source's surfaces, its outline rings (even-odd) and open edges, and every lane
-    lane_union = shapely.union_all([ln.polygon for ln in lanes.values()])
-    region = shapely.union_all([lane_union, *(repair(shapely.Polygon(a)) for a in areas)])
+    # (only the pieces an outline does not already cover enter the union: it is the slow step)
+    outline = even_odd(rings) if rings else shapely.Polygon()
+    shapely.prepare(outline)
+    pieces = [ln.polygon for ln in lanes.values()] + [repair(shapely.Polygon(a)) for a in areas]
+    region = shapely.union_all([outline] + [p for p in pieces if not outline.covers(p)])
     if rings:
-        region = shapely.union_all([region, even_odd(rings)])
         derived.append(f"drivable area from {len(rings)} closed road outlines")
     if edges:
+        lane_union = shapely.union_all([ln.polygon for ln in lanes.values()])
         region = shapely.union_all([region, edge_cells(lane_union, edges)])
         derived.append(f"drivable area up to {len(edges)} open road edges")
     if not (rings or edges or areas):
