@@ -8,37 +8,23 @@ ego's front to its rear divided by the ego speed (s), dv = its speed minus the e
 
 from __future__ import annotations
 
-from dataclasses import asdict, dataclass
+from dataclasses import dataclass
 
 import numpy as np
 
 from ..datatypes import AgentType
-from .common import (
-    EGO,
-    START_FRAME,
-    Chooser,
-    FamilyOutput,
-    agent,
-    build_road,
-    shoulder_cyclists,
-    speed_at,
-    truncate,
-    vehicle_size,
-)
-from .expert import EgoTask, plan_expert
+from .common import EGO, START_FRAME, Chooser, FamilyOutput, agent, shoulder_cyclists, speed_at, vehicle_size
+from .expert import plan_expert
 from .motion import LateralMove, integrate, lateral_profile, smoothstep, speed_profile, track_on_ref
 from .outcomes import make_decision, sigmoid
-from .roads import make_ref
+from .scaffold import KeyAgent, RoadParams, bent_road, decision_frame, ego_start, ego_tasks, outcome_fields, road_draws
 
 KIND = "cut_in_or_stay"
 OUTCOMES = ("cut_in", "stay")
 
 
 @dataclass(frozen=True)
-class Params:
-    lane_width: float  # [m]
-    curvature: float  # [1/m]
-    speed_limit: float  # [m/s]
+class Params(RoadParams):
     v_ego: float  # [m/s] at frame 0
     dv: float  # [m/s] cutter speed - ego speed
     gap_s: float  # [s] nominal bumper gap ahead of the ego / ego speed at the start frame
@@ -54,9 +40,7 @@ class Params:
 def sample(rng: np.random.Generator) -> Params:
     limit = float(rng.choice([13.4, 15.6, 17.9, 20.1]))
     return Params(
-        lane_width=float(rng.uniform(3.4, 3.8)),
-        curvature=float(rng.choice([0.0, 1.0]) * rng.uniform(-1 / 300, 1 / 300)),
-        speed_limit=limit,
+        **road_draws(rng, limit, (3.4, 3.8), 1 / 300),
         v_ego=float(rng.uniform(8.0, limit - 1.0)),
         dv=float(rng.uniform(0.0, 3.0)),
         gap_s=float(rng.uniform(1.1, 2.6)),
@@ -78,13 +62,13 @@ def build(p: Params, choose: Chooser, num_frames: int) -> FamilyOutput:
     rng = np.random.default_rng(p.bg_seed)
     F, S = num_frames, START_FRAME
     w = p.lane_width
-    ref = make_ref((0.0, 0.0), float(rng.uniform(-np.pi, np.pi)), [(100, 0.0), (250, p.curvature), (300, 0.0)])
-    road = build_road(ref, 2, w, [210, 210, 230], p.speed_limit)
-    size = vehicle_size(rng, 0.1)
-    s_ego_start = 60.0 + p.v_ego * S * 0.1
+    ref, road = bent_road(rng, p, (100, 250, 300), 2, [210, 210, 230])
+    cutter = KeyAgent("cutter", AgentType.VEHICLE, vehicle_size(rng, 0.1))
+    size = cutter.size
+    s_ego_start, s0 = ego_start(p.v_ego)
     v_c = min(p.v_ego + p.dv, p.speed_limit - 0.3)
     s_c = s_ego_start + EGO.length / 2 + p.gap_s * p.v_ego + size[0] / 2
-    dec = S + max(int(round(p.decision_delay_s * 10)), 5)
+    dec = decision_frame(p.decision_delay_s)
     s_track = integrate(np.full(F, v_c), S, s_c)
     hist = w - p.drift_m * smoothstep(np.arange(F) / S)
     tracks = {}
@@ -110,16 +94,7 @@ def build(p: Params, choose: Chooser, num_frames: int) -> FamilyOutput:
         agents.append(agent(f"adj{j}", AgentType.VEHICLE, vehicle_size(rng, 0.15), track))
     agents += shoulder_cyclists(rng, ref, p.n_cyclists, -w / 2 - 0.9, s_ego_start, F)
     limit = np.full_like(ref.s, p.speed_limit)
-    s0 = s_ego_start - p.v_ego * S * 0.1
-
-    cache: dict = {}
-
-    def task(track, n):
-        ags = [agent("cutter", AgentType.VEHICLE, size, track)] + agents
-        return EgoTask(
-            ref, s0, p.v_ego, limit, truncate(ags, n), EGO.length, EGO.width, num_frames=n, cruise=p.v_ego, cache=cache
-        )
-
+    task = ego_tasks(ref, s0, p.v_ego, limit, cutter, agents, cruise=p.v_ego)
     pre = plan_expert(task(tracks["stay"], S + 1))
     v_e = float(pre.v[S])
     feats = {
@@ -132,19 +107,14 @@ def build(p: Params, choose: Chooser, num_frames: int) -> FamilyOutput:
     prob = probability(feats)
     outcome = choose(prob)
     egos = {o: plan_expert(task(tracks[o], F)).track for o in OUTCOMES}
-    cutter = {o: agent("cutter", AgentType.VEHICLE, size, tracks[o]) for o in OUTCOMES}
     decision = make_decision("cutter", KIND, OUTCOMES, prob, outcome, tracks, feats)
     return FamilyOutput(
         lanes=road.lanes,
-        ego=egos[outcome],
-        agents=[cutter[outcome]] + agents,
         route_hint=tuple(road.lane_id(k, 0) for k in range(3)),
         description=(
             f"Two-lane road ({p.speed_limit:.1f} m/s limit): a car {feats['gap_m']:.0f} m ahead in the left lane, "
             f"drifting {feats['drift_m']:.2f} m towards the ego lane, "
             f"{'cuts in front of the ego' if outcome == 'cut_in' else 'stays in its lane'} (p(cut_in) = {prob:.2f})."
         ),
-        decisions=[decision],
-        params=asdict(p),
-        alternatives={o: (egos[o], [cutter[o]] + agents, []) for o in OUTCOMES if o != outcome},
+        **outcome_fields(p, cutter, tracks, agents, egos, outcome, decision),
     )
