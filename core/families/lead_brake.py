@@ -7,37 +7,23 @@ the last second of history (brake lights are on; m/s^2) and thw the ego's time h
 
 from __future__ import annotations
 
-from dataclasses import asdict, dataclass
+from dataclasses import dataclass
 
 import numpy as np
 
 from ..datatypes import AgentType
-from .common import (
-    EGO,
-    START_FRAME,
-    Chooser,
-    FamilyOutput,
-    agent,
-    build_road,
-    shoulder_cyclists,
-    speed_at,
-    truncate,
-    vehicle_size,
-)
-from .expert import EgoTask, plan_expert
+from .common import EGO, START_FRAME, Chooser, FamilyOutput, agent, shoulder_cyclists, speed_at, vehicle_size
+from .expert import plan_expert
 from .motion import SpeedChange, integrate, speed_profile, track_on_ref
 from .outcomes import make_decision, sigmoid
-from .roads import make_ref
+from .scaffold import KeyAgent, RoadParams, bent_road, decision_frame, ego_start, ego_tasks, outcome_fields, road_draws
 
 KIND = "brake_or_not"
 OUTCOMES = ("brake", "keep")
 
 
 @dataclass(frozen=True)
-class Params:
-    lane_width: float  # [m]
-    curvature: float  # [1/m] of the middle section
-    speed_limit: float  # [m/s]
+class Params(RoadParams):
     v_lead: float  # [m/s] lead speed at the start frame
     v_ego: float  # [m/s] ego speed at frame 0
     gap_s: float  # [s] nominal bumper gap / ego speed at the start frame
@@ -56,9 +42,7 @@ def sample(rng: np.random.Generator) -> Params:
     limit = float(rng.choice([13.4, 15.6, 17.9]))
     v_lead = float(rng.uniform(8.0, limit - 1.5))
     return Params(
-        lane_width=float(rng.uniform(3.4, 3.8)),
-        curvature=float(rng.choice([0.0, 1.0]) * rng.uniform(-1 / 250, 1 / 250)),
-        speed_limit=limit,
+        **road_draws(rng, limit, (3.4, 3.8), 1 / 250),
         v_lead=v_lead,
         v_ego=float(min(v_lead + rng.uniform(-0.5, 1.0), limit - 0.6)),
         gap_s=float(rng.uniform(1.7, 3.2)),
@@ -82,13 +66,13 @@ def build(p: Params, choose: Chooser, num_frames: int) -> FamilyOutput:
     rng = np.random.default_rng(p.bg_seed)
     F, S = num_frames, START_FRAME
     w = p.lane_width
-    ref = make_ref((0.0, 0.0), float(rng.uniform(-np.pi, np.pi)), [(120, 0.0), (200, p.curvature), (260, 0.0)])
-    road = build_road(ref, 2, w, [190, 190, 200], p.speed_limit)
-    ego_len, ego_wid = EGO.length, EGO.width
-    lead_size = vehicle_size(rng, 1.0 if p.lead_truck else 0.0)
-    s_ego_start = 60.0 + p.v_ego * S * 0.1
+    ref, road = bent_road(rng, p, (120, 200, 260), 2, [190, 190, 200])
+    ego_len = EGO.length
+    lead = KeyAgent("lead", AgentType.VEHICLE, vehicle_size(rng, 1.0 if p.lead_truck else 0.0))
+    lead_size = lead.size
+    s_ego_start, s0 = ego_start(p.v_ego)
     s_lead = s_ego_start + p.gap_s * p.v_ego + (ego_len + lead_size[0]) / 2
-    dec = S + max(int(round(p.decision_delay_s * 10)), 5)
+    dec = decision_frame(p.decision_delay_s)
     tracks = {}
     for o in OUTCOMES:
         changes = (SpeedChange(dec, p.brake_to, p.brake_decel),) if o == "brake" else ()
@@ -119,16 +103,7 @@ def build(p: Params, choose: Chooser, num_frames: int) -> FamilyOutput:
         )
     agents += shoulder_cyclists(rng, ref, p.n_cyclists, -w / 2 - 0.9, s_ego_start, F)
     limit = np.full_like(ref.s, p.speed_limit)
-    s0 = s_ego_start - p.v_ego * S * 0.1
-
-    cache: dict = {}
-
-    def task(lead_track, n):
-        ags = [agent("lead", AgentType.VEHICLE, lead_size, lead_track)] + agents
-        return EgoTask(
-            ref, s0, p.v_ego, limit, truncate(ags, n), ego_len, ego_wid, num_frames=n, cruise=p.v_ego, cache=cache
-        )
-
+    task = ego_tasks(ref, s0, p.v_ego, limit, lead, agents, cruise=p.v_ego)
     pre = plan_expert(task(tracks["keep"], S + 1))
     lead_keep = tracks["keep"]
     gap = s_lead - float(pre.s[S]) - (ego_len + lead_size[0]) / 2
@@ -143,19 +118,14 @@ def build(p: Params, choose: Chooser, num_frames: int) -> FamilyOutput:
     prob = probability(feats)
     outcome = choose(prob)
     egos = {o: plan_expert(task(tracks[o], F)).track for o in OUTCOMES}
-    lead = {o: agent("lead", AgentType.VEHICLE, lead_size, tracks[o]) for o in OUTCOMES}
     decision = make_decision("lead", KIND, OUTCOMES, prob, outcome, tracks, feats)
     return FamilyOutput(
         lanes=road.lanes,
-        ego=egos[outcome],
-        agents=[lead[outcome]] + agents,
         route_hint=(road.lane_id(0, 0), road.lane_id(1, 0), road.lane_id(2, 0)),
         description=(
             f"Ego follows a {'truck' if p.lead_truck else 'car'} at {feats['thw_s']:.1f} s headway on a two-lane road "
             f"({p.speed_limit:.1f} m/s limit); {decision['decision_frame'] - S} frames after the start the lead "
             f"{'brakes hard' if outcome == 'brake' else 'keeps its speed'} (p(brake) = {prob:.2f})."
         ),
-        decisions=[decision],
-        params=asdict(p),
-        alternatives={o: (egos[o], [lead[o]] + agents, []) for o in OUTCOMES if o != outcome},
+        **outcome_fields(p, lead, tracks, agents, egos, outcome, decision),
     )
