@@ -9,37 +9,23 @@ bumper (m) and dv = its speed minus the ego's (m/s), both at the start frame.
 
 from __future__ import annotations
 
-from dataclasses import asdict, dataclass
+from dataclasses import dataclass
 
 import numpy as np
 
 from ..datatypes import AgentType
-from .common import (
-    EGO,
-    FULL_LOG_FRAMES,
-    START_FRAME,
-    Chooser,
-    FamilyOutput,
-    agent,
-    build_road,
-    speed_at,
-    truncate,
-    vehicle_size,
-)
-from .expert import EgoTask, LaneChange, plan_expert
+from .common import EGO, FULL_LOG_FRAMES, START_FRAME, Chooser, FamilyOutput, agent, speed_at, vehicle_size
+from .expert import LaneChange, plan_expert
 from .motion import SpeedChange, integrate, speed_profile, track_on_ref
 from .outcomes import make_decision, sigmoid
-from .roads import make_ref
+from .scaffold import KeyAgent, RoadParams, bent_road, decision_frame, ego_start, ego_tasks, outcome_fields, road_draws
 
 KIND = "yield_or_go"
 OUTCOMES = ("yield", "go")
 
 
 @dataclass(frozen=True)
-class Params:
-    lane_width: float  # [m]
-    curvature: float  # [1/m]
-    speed_limit: float  # [m/s]
+class Params(RoadParams):
     v_ego: float  # [m/s] cruise speed
     slow_dv: float  # [m/s] how much slower the leader is
     slow_gap: float  # [m] bumper gap to the slow leader at the start frame
@@ -57,9 +43,7 @@ def sample(rng: np.random.Generator) -> Params:
     limit = float(rng.choice([13.4, 15.6, 17.9, 20.1]))
     v = float(rng.uniform(10.0, limit - 1.0))
     return Params(
-        lane_width=float(rng.uniform(3.4, 3.8)),
-        curvature=float(rng.choice([0.0, 1.0]) * rng.uniform(-1 / 300, 1 / 300)),
-        speed_limit=limit,
+        **road_draws(rng, limit, (3.4, 3.8), 1 / 300),
         v_ego=v,
         slow_dv=float(rng.uniform(2.5, 5.0)),
         slow_gap=float(rng.uniform(40.0, 60.0)),
@@ -82,19 +66,19 @@ def build(p: Params, choose: Chooser, num_frames: int) -> FamilyOutput:
     rng = np.random.default_rng(p.bg_seed)
     F, S = num_frames, START_FRAME
     w = p.lane_width
-    ref = make_ref((0.0, 0.0), float(rng.uniform(-np.pi, np.pi)), [(100, 0.0), (250, p.curvature), (300, 0.0)])
-    road = build_road(ref, 2, w, [210, 210, 230], p.speed_limit)
-    s_ego_start = 60.0 + p.v_ego * S * 0.1
+    ref, road = bent_road(rng, p, (100, 250, 300), 2, [210, 210, 230])
+    s_ego_start, s0 = ego_start(p.v_ego)
     slow_size = vehicle_size(rng, 0.35)
     v_slow = p.v_ego - p.slow_dv
     s_slow = s_ego_start + EGO.length / 2 + p.slow_gap + slow_size[0] / 2
     slow = agent(
         "slow", AgentType.VEHICLE, slow_size, track_on_ref(ref, integrate(np.full(F, v_slow), S, s_slow), np.zeros(F))
     )
-    rear_size = vehicle_size(rng, 0.1)
+    rear = KeyAgent("rear", AgentType.VEHICLE, vehicle_size(rng, 0.1))
+    rear_size = rear.size
     v_rear = p.v_ego + p.rear_dv
     s_rear = s_ego_start - EGO.length / 2 - p.rear_gap - rear_size[0] / 2
-    dec = S + max(int(round(p.decision_delay_s * 10)), 5)
+    dec = decision_frame(p.decision_delay_s)
     tracks = {}
     for o in OUTCOMES:
         # yielding: fall back to the slow lane's speed, opening a gap; going: pull clearly ahead
@@ -129,27 +113,10 @@ def build(p: Params, choose: Chooser, num_frames: int) -> FamilyOutput:
         )
     )
     limit = np.full_like(ref.s, p.speed_limit)
-    s0 = s_ego_start - p.v_ego * S * 0.1
     # the ego starts its lane change only once the deciding car has shown its choice
     s_reveal = s_ego_start + p.v_ego * ((dec - S) * 0.1 + 0.5)
     lc = LaneChange(offset=w, s_min=s_reveal, duration_s=p.lc_duration_s, lane_half_width=w / 2, need_slow_leader=True)
-    cache: dict = {}
-
-    def task(track, n):
-        ags = [agent("rear", AgentType.VEHICLE, rear_size, track)] + others
-        return EgoTask(
-            ref,
-            s0,
-            p.v_ego,
-            limit,
-            truncate(ags, n),
-            EGO.length,
-            EGO.width,
-            lane_change=lc,
-            num_frames=n,
-            cruise=p.v_ego,
-            cache=cache,
-        )
+    task = ego_tasks(ref, s0, p.v_ego, limit, rear, others, lane_change=lc, cruise=p.v_ego)
 
     pre = plan_expert(task(tracks["go"], S + 1))
     v_e = float(pre.v[S])
@@ -162,7 +129,6 @@ def build(p: Params, choose: Chooser, num_frames: int) -> FamilyOutput:
     prob = probability(feats)
     outcome = choose(prob)
     runs = {o: plan_expert(task(tracks[o], F)) for o in OUTCOMES}
-    rear = {o: agent("rear", AgentType.VEHICLE, rear_size, tracks[o]) for o in OUTCOMES}
     decision = make_decision("rear", KIND, OUTCOMES, prob, outcome, tracks, feats)
     # a full-length log must show the manoeuvre (shorter logs may end before it)
     done = {o: runs[o].lane_change_frame is not None or num_frames < FULL_LOG_FRAMES for o in OUTCOMES}
@@ -177,8 +143,6 @@ def build(p: Params, choose: Chooser, num_frames: int) -> FamilyOutput:
     )
     return FamilyOutput(
         lanes=road.lanes,
-        ego=runs[outcome].track,
-        agents=[rear[outcome]] + others,
         route_hint=hint,
         description=(
             f"Two-lane road ({p.speed_limit:.1f} m/s limit): the ego changes lanes to pass a leader "
@@ -186,8 +150,5 @@ def build(p: Params, choose: Chooser, num_frames: int) -> FamilyOutput:
             f"{'slows and lets it in' if outcome == 'yield' else 'speeds up, so the ego merges behind it'} "
             f"(p(yield) = {prob:.2f})."
         ),
-        decisions=[decision],
-        params=asdict(p),
-        problems=problems[outcome],
-        alternatives={o: (runs[o].track, [rear[o]] + others, problems[o]) for o in OUTCOMES if o != outcome},
+        **outcome_fields(p, rear, tracks, others, {o: runs[o].track for o in OUTCOMES}, outcome, decision, problems),
     )

@@ -8,7 +8,7 @@ car's and the ego's times to reach the parked car at the start frame (s) and the
 
 from __future__ import annotations
 
-from dataclasses import asdict, dataclass
+from dataclasses import dataclass
 
 import numpy as np
 
@@ -20,26 +20,22 @@ from .common import (
     Chooser,
     FamilyOutput,
     agent,
-    build_road,
     sidewalk_pedestrians,
     speed_at,
-    truncate,
     vehicle_size,
 )
-from .expert import EgoTask, plan_expert
+from .expert import plan_expert
 from .motion import SpeedChange, integrate, quintic, speed_profile, static_track, track_on_ref
 from .outcomes import make_decision, sigmoid
-from .roads import make_ref, strip_polygon
+from .roads import strip_polygon
+from .scaffold import KeyAgent, RoadParams, bent_road, decision_frame, ego_start, ego_tasks, outcome_fields, road_draws
 
 KIND = "yield_or_go"
 OUTCOMES = ("yield", "go")
 
 
 @dataclass(frozen=True)
-class Params:
-    lane_width: float  # [m]
-    curvature: float  # [1/m]
-    speed_limit: float  # [m/s]
+class Params(RoadParams):
     v_ego: float  # [m/s] cruise speed
     t_ego: float  # [s] nominal ego time to the parked car at the start frame
     protrusion: float  # [m] how far the parked car reaches into the ego lane
@@ -57,9 +53,7 @@ class Params:
 def sample(rng: np.random.Generator) -> Params:
     limit = float(rng.choice([8.9, 11.2, 13.4]))
     return Params(
-        lane_width=float(rng.uniform(3.2, 3.6)),
-        curvature=float(rng.choice([0.0, 1.0]) * rng.uniform(-1 / 400, 1 / 400)),
-        speed_limit=limit,
+        **road_draws(rng, limit, (3.2, 3.6), 1 / 400),
         v_ego=float(rng.uniform(6.0, limit - 0.6)),
         t_ego=float(rng.uniform(3.5, 5.5)),
         protrusion=float(rng.uniform(0.5, 1.3)),
@@ -83,10 +77,9 @@ def build(p: Params, choose: Chooser, num_frames: int) -> FamilyOutput:
     rng = np.random.default_rng(p.bg_seed)
     F, S = num_frames, START_FRAME
     w = p.lane_width
-    ref = make_ref((0.0, 0.0), float(rng.uniform(-np.pi, np.pi)), [(80, 0.0), (160, p.curvature), (200, 0.0)])
-    road = build_road(ref, 1, w, [150, 140, 150], p.speed_limit, n_oncoming=1)
+    ref, road = bent_road(rng, p, (80, 160, 200), 1, [150, 140, 150], n_oncoming=1)
     strip = DrivableArea("parking_strip", strip_polygon(ref, 0.0, ref.length, -w / 2 - p.strip_width, -w / 2 + 0.05))
-    s_ego_start = 60.0 + p.v_ego * S * 0.1
+    s_ego_start, s0 = ego_start(p.v_ego)
     park_size = vehicle_size(rng)
     s_park = s_ego_start + EGO.length / 2 + park_size[0] / 2 + p.t_ego * p.v_ego
     d_park = -w / 2 + p.protrusion - park_size[1] / 2
@@ -114,8 +107,9 @@ def build(p: Params, choose: Chooser, num_frames: int) -> FamilyOutput:
     a0, a1 = s_park - park_size[0] / 2 - EGO.length / 2 - 1.0, s_park + park_size[0] / 2 + EGO.length / 2 + 1.0
     nudge = nudge_d * (quintic((ref.s - (a0 - ramp)) / ramp) - quintic((ref.s - a1) / ramp))
     # oncoming car (drives against the reference in the oncoming lane)
-    onc_size = vehicle_size(rng, 0.1)
-    dec = S + max(int(round(p.decision_delay_s * 10)), 5)
+    onc = KeyAgent("oncoming", AgentType.VEHICLE, vehicle_size(rng, 0.1))
+    onc_size = onc.size
+    dec = decision_frame(p.decision_delay_s)
     s_stop = a1 + ramp + onc_size[0] / 2 + 4.0  # a yielding car stops before the narrow section
     room = 0.75 * p.v_onc**2 / p.yield_decel  # cubic ease to a stop: distance = 0.75 v^2 / mean decel
     s_onc = s_stop + room + p.v_onc * ((dec - S) * 0.1 + p.onc_slack_s)
@@ -128,25 +122,8 @@ def build(p: Params, choose: Chooser, num_frames: int) -> FamilyOutput:
         tracks[o] = track_on_ref(ref, s, np.full(F, d_onc), -1)
     others += sidewalk_pedestrians(rng, ref, p.n_sidewalk, -w / 2 - p.strip_width - 1.5, s_ego_start, F)
     limit = np.full_like(ref.s, p.speed_limit)
-    s0 = s_ego_start - p.v_ego * S * 0.1
-
-    cache: dict = {}
-
-    def task(track, n):
-        ags = [agent("oncoming", AgentType.VEHICLE, onc_size, track), parked] + others
-        return EgoTask(
-            ref,
-            s0,
-            p.v_ego,
-            limit,
-            truncate(ags, n),
-            EGO.length,
-            EGO.width,
-            nudge=nudge,
-            num_frames=n,
-            cruise=p.v_ego,
-            cache=cache,
-        )
+    others = [parked] + others
+    task = ego_tasks(ref, s0, p.v_ego, limit, onc, others, nudge=nudge, cruise=p.v_ego)
 
     pre = plan_expert(task(tracks["go"], S + 1))
     v_e = float(pre.v[S])
@@ -161,15 +138,12 @@ def build(p: Params, choose: Chooser, num_frames: int) -> FamilyOutput:
     prob = probability(feats)
     outcome = choose(prob)
     runs = {o: plan_expert(task(tracks[o], F)) for o in OUTCOMES}
-    onc = {o: agent("oncoming", AgentType.VEHICLE, onc_size, tracks[o]) for o in OUTCOMES}
     decision = make_decision("oncoming", KIND, OUTCOMES, prob, outcome, tracks, feats)
     # the ego must at least reach the parked car within the log (it may still be waiting there)
     reached = {o: runs[o].s[-1] > a0 - ramp or num_frames < FULL_LOG_FRAMES for o in OUTCOMES}
     problems = {o: [] if reached[o] else ["ego never reached the parked car"] for o in OUTCOMES}
     return FamilyOutput(
         lanes=road.lanes,
-        ego=runs[outcome].track,
-        agents=[onc[outcome], parked] + others,
         route_hint=tuple(road.lane_id(k, 0) for k in range(3)),
         drivable_areas=(strip,),
         description=(
@@ -178,8 +152,5 @@ def build(p: Params, choose: Chooser, num_frames: int) -> FamilyOutput:
             f"{'stops to let the ego pass' if outcome == 'yield' else 'drives on and the ego gives way'} "
             f"(p(yield) = {prob:.2f})."
         ),
-        decisions=[decision],
-        params=asdict(p),
-        problems=problems[outcome],
-        alternatives={o: (runs[o].track, [onc[o], parked] + others, problems[o]) for o in OUTCOMES if o != outcome},
+        **outcome_fields(p, onc, tracks, others, {o: runs[o].track for o in OUTCOMES}, outcome, decision, problems),
     )
