@@ -21,27 +21,17 @@ the first ~5 s, and shorter episodes keep the split's benchmark cheap.
 
 from __future__ import annotations
 
-from dataclasses import asdict, dataclass, replace
+from dataclasses import dataclass, replace
 
 import numpy as np
 
-from ..datatypes import AgentType
-from .common import (
-    EGO,
-    SIZES,
-    START_FRAME,
-    Chooser,
-    FamilyOutput,
-    agent,
-    build_road,
-    lane_vehicles,
-    sidewalk_pedestrians,
-    truncate,
-)
-from .expert import EgoTask, ExpertConfig, plan_expert
+from .common import EGO, START_FRAME, Chooser, FamilyOutput, build_road
+from .expert import ExpertConfig, plan_expert
 from .motion import SpeedChange, integrate, speed_profile, track_from_xy
 from .outcomes import make_decision, sigmoid
-from .roads import crosswalk_on_ref, make_ref
+from .pedestrian_crossing import pedestrian, street_life
+from .roads import make_ref
+from .scaffold import ego_start, ego_tasks, outcome_fields
 
 KIND = "cross_or_wait"
 OUTCOMES = ("cross", "wait")
@@ -96,49 +86,28 @@ def build(p: Params, choose: Chooser, num_frames: int) -> FamilyOutput:
     w = p.lane_width
     ref = make_ref((0.0, 0.0), float(rng.uniform(-np.pi, np.pi)), [(520, 0.0)])
     road = build_road(ref, 1, w, [170, 170, 180], p.speed_limit, n_oncoming=1)
-    s_ego_start = 60.0 + p.v_ego * S * 0.1
+    s_ego_start, s0 = ego_start(p.v_ego)
     slow = (p.v_ego**2 - p.v_caution**2) / (2 * HEDGE.anticipation_decel)  # [m] the expert's slowing
     s_near = s_ego_start + EGO.length / 2 + p.v_ego * p.lead_s + slow + ZONE_BEFORE  # the crossing's near edge
     # the decision: an ego holding its speed from the start frame is t_reveal from the crossing
     dec = S + int(round(10 * ((s_near - s_ego_start - EGO.length / 2) / p.v_ego - p.t_reveal)))
     s_cw = s_near + p.crosswalk_width / 2
-    crosswalk = crosswalk_on_ref(ref, "crosswalk", s_cw, p.crosswalk_width, -w / 2 - 0.5, 1.5 * w + 0.5)
     kerb = -w / 2 - p.kerb_gap  # the pedestrian's centre while it stands at the kerb
     v_cross = p.v_cross * (0.8 if p.child else 1.0)
     d_far = 1.5 * w + 1.5
     s_ped = s_cw + float(rng.uniform(-0.25, 0.25)) * p.crosswalk_width
-    size = (0.45, 0.45) if p.child else (float(rng.uniform(*SIZES.pedestrian_size)),) * 2
+    ped = pedestrian(rng, p.child)
     tracks = {}
     for o in OUTCOMES:
         changes = (SpeedChange(dec, v_cross, 1.5),) if o == "cross" else ()
         d = np.minimum(integrate(speed_profile(F, S, 0.0, 0.0, changes), S, kerb), d_far)
         tracks[o] = track_from_xy(ref.to_world(np.full(F, s_ped), d), ref.heading_at(s_ped) + np.pi / 2)
-    agents = lane_vehicles(
-        rng,
-        ref,
-        "onc",
-        p.n_oncoming,
-        road.offset(-1),
-        s_cw - 15,
-        (-40, -10),
-        (p.speed_limit - 3, p.speed_limit - 0.5),
-        F,
-        -1,
-    )
-    agents += sidewalk_pedestrians(rng, ref, p.n_sidewalk, 1.5 * w + 2.5, s_ego_start, F, "walker")
+    crosswalk, agents = street_life(rng, ref, road, p, s_cw, s_ego_start, F)
     # the expert's hedge: a caution speed from CAUTION_REACH before the crossing to its far edge
     limit = np.full_like(ref.s, p.speed_limit)
     zone = (ref.s >= s_near - ZONE_BEFORE) & (ref.s <= s_cw + p.crosswalk_width / 2 + EGO.length)
     limit[zone] = p.v_caution
-    s0 = s_ego_start - p.v_ego * S * 0.1
-    kind = AgentType.PEDESTRIAN
-    cache: dict = {}
-
-    def task(track, n):
-        ags = [agent("pedestrian", kind, size, track)] + agents
-        return EgoTask(
-            ref, s0, p.v_ego, limit, truncate(ags, n), EGO.length, EGO.width, num_frames=n, cruise=p.v_ego, cache=cache
-        )
+    task = ego_tasks(ref, s0, p.v_ego, limit, ped, agents, cruise=p.v_ego)
 
     pre = plan_expert(task(tracks["wait"], S + 1), HEDGE)
     v_e = float(pre.v[S])
@@ -153,12 +122,9 @@ def build(p: Params, choose: Chooser, num_frames: int) -> FamilyOutput:
     prob = probability(feats)
     outcome = choose(prob)
     egos = {o: plan_expert(task(tracks[o], F), HEDGE).track for o in OUTCOMES}
-    ped = {o: agent("pedestrian", kind, size, tracks[o]) for o in OUTCOMES}
     decision = make_decision("pedestrian", KIND, OUTCOMES, prob, outcome, tracks, feats)
     return FamilyOutput(
         lanes=road.lanes,
-        ego=egos[outcome],
-        agents=[ped[outcome]] + agents,
         route_hint=tuple(road.lane_id(k, 0) for k in range(3)),
         crosswalks=(crosswalk,),
         description=(
@@ -168,7 +134,5 @@ def build(p: Params, choose: Chooser, num_frames: int) -> FamilyOutput:
             f"would be {p.t_reveal:.1f} s away (p(cross) = {prob:.2f}); the expert slows to "
             f"{p.v_caution:.1f} m/s near the crossing."
         ),
-        decisions=[decision],
-        params=asdict(p),
-        alternatives={o: (egos[o], [ped[o]] + agents, []) for o in OUTCOMES if o != outcome},
+        **outcome_fields(p, ped, tracks, agents, egos, outcome, decision),
     )

@@ -8,37 +8,24 @@ The ego yields when the pedestrian's constant-velocity prediction enters its pat
 
 from __future__ import annotations
 
-from dataclasses import asdict, dataclass
+from dataclasses import dataclass
 
 import numpy as np
 
-from ..datatypes import AgentType
-from .common import (
-    EGO,
-    SIZES,
-    START_FRAME,
-    Chooser,
-    FamilyOutput,
-    agent,
-    build_road,
-    lane_vehicles,
-    sidewalk_pedestrians,
-    truncate,
-)
-from .expert import EgoTask, plan_expert
+from ..datatypes import Agent, AgentType, Crosswalk
+from .common import EGO, SIZES, START_FRAME, Chooser, FamilyOutput, Road, lane_vehicles, sidewalk_pedestrians
+from .expert import plan_expert
 from .motion import SpeedChange, integrate, speed_profile, track_from_xy
 from .outcomes import make_decision, sigmoid
-from .roads import crosswalk_on_ref, make_ref
+from .roads import RoadRef, crosswalk_on_ref
+from .scaffold import KeyAgent, RoadParams, bent_road, decision_frame, ego_start, ego_tasks, outcome_fields, road_draws
 
 KIND = "cross_or_wait"
 OUTCOMES = ("cross", "wait")
 
 
 @dataclass(frozen=True)
-class Params:
-    lane_width: float  # [m]
-    curvature: float  # [1/m]
-    speed_limit: float  # [m/s]
+class Params(RoadParams):
     v_ego: float  # [m/s] cruise speed
     t_ego: float  # [s] nominal ego time to the crossing at the decision frame (stopping stays comfortable)
     crosswalk_width: float  # [m]
@@ -54,9 +41,7 @@ class Params:
 def sample(rng: np.random.Generator) -> Params:
     limit = float(rng.choice([11.2, 13.4, 15.6]))
     return Params(
-        lane_width=float(rng.uniform(3.3, 3.7)),
-        curvature=float(rng.choice([0.0, 1.0]) * rng.uniform(-1 / 300, 1 / 300)),
-        speed_limit=limit,
+        **road_draws(rng, limit, (3.3, 3.7), 1 / 300),
         v_ego=float(rng.uniform(7.0, limit - 0.8)),
         t_ego=float(rng.uniform(3.2, 8.0)),
         crosswalk_width=float(rng.uniform(3.0, 5.0)),
@@ -74,53 +59,51 @@ def probability(f: dict) -> float:
     return sigmoid(0.8 * (f["ego_time_to_crossing_s"] - 7.0) + 2.0 * (f["ped_approach_speed_mps"] - 0.5))
 
 
+def pedestrian(rng: np.random.Generator, child: bool) -> KeyAgent:
+    """The deciding pedestrian (a child is smaller)."""
+    size = (0.45, 0.45) if child else (float(rng.uniform(*SIZES.pedestrian_size)),) * 2
+    return KeyAgent("pedestrian", AgentType.PEDESTRIAN, size)
+
+
+def street_life(
+    rng: np.random.Generator, ref: RoadRef, road: Road, p, s_cw: float, s_ego_start: float, num_frames: int
+) -> tuple[Crosswalk, list[Agent]]:
+    """The zebra crossing at s_cw on the two-way street, the oncoming cars already past it and the
+    walkers on the far sidewalk (also used by hesitant_crossing)."""
+    w = p.lane_width
+    crosswalk = crosswalk_on_ref(ref, "crosswalk", s_cw, p.crosswalk_width, -w / 2 - 0.5, 1.5 * w + 0.5)
+    onc_speed = (p.speed_limit - 3, p.speed_limit - 0.5)
+    agents = lane_vehicles(
+        rng, ref, "onc", p.n_oncoming, road.offset(-1), s_cw - 15, (-40, -10), onc_speed, num_frames, -1
+    )
+    agents += sidewalk_pedestrians(rng, ref, p.n_sidewalk, 1.5 * w + 2.5, s_ego_start, num_frames, "walker")
+    return crosswalk, agents
+
+
 def build(p: Params, choose: Chooser, num_frames: int) -> FamilyOutput:
     rng = np.random.default_rng(p.bg_seed)
     F, S = num_frames, START_FRAME
     w = p.lane_width
-    ref = make_ref((0.0, 0.0), float(rng.uniform(-np.pi, np.pi)), [(80, 0.0), (200, p.curvature), (240, 0.0)])
-    road = build_road(ref, 1, w, [170, 170, 180], p.speed_limit, n_oncoming=1)
-    s_ego_start = 60.0 + p.v_ego * S * 0.1
-    dec = S + max(int(round(p.decision_delay_s * 10)), 5)
+    ref, road = bent_road(rng, p, (80, 200, 240), 1, [170, 170, 180], n_oncoming=1)
+    s_ego_start, s0 = ego_start(p.v_ego)
+    dec = decision_frame(p.decision_delay_s)
     s_cw = s_ego_start + EGO.length / 2 + p.crosswalk_width / 2 + (p.t_ego + (dec - S) * 0.1) * p.v_ego
-    crosswalk = crosswalk_on_ref(ref, "crosswalk", s_cw, p.crosswalk_width, -w / 2 - 0.5, 1.5 * w + 0.5)
     kerb = -w / 2 - 0.6  # the pedestrian's centre never passes this while waiting
     v_app = p.v_approach * (0.7 if p.child else 1.0)
     d_dec = kerb - 0.5 * v_app - 0.2  # where it is at the decision frame (it stops within ~0.5 v m)
     d_start = d_dec - v_app * (dec - S) * 0.1
     d_far = 1.5 * w + 1.5
     s_ped = s_cw + float(rng.uniform(-0.3, 0.3)) * p.crosswalk_width
-    size = (0.45, 0.45) if p.child else (float(rng.uniform(*SIZES.pedestrian_size)),) * 2
+    ped = pedestrian(rng, p.child)
     tracks = {}
     for o in OUTCOMES:
         ch = SpeedChange(dec, p.v_cross, 1.0) if o == "cross" else SpeedChange(dec, 0.0, max(1.5 * v_app, 0.3))
         d = np.minimum(integrate(speed_profile(F, S, v_app, 0.0, (ch,)), S, d_start), d_far)
         xy = ref.to_world(np.full(F, s_ped), d)
         tracks[o] = track_from_xy(xy, ref.heading_at(s_ped) + np.pi / 2)
-    agents = lane_vehicles(
-        rng,
-        ref,
-        "onc",
-        p.n_oncoming,
-        road.offset(-1),
-        s_cw - 15,
-        (-40, -10),
-        (p.speed_limit - 3, p.speed_limit - 0.5),
-        F,
-        -1,
-    )
-    agents += sidewalk_pedestrians(rng, ref, p.n_sidewalk, 1.5 * w + 2.5, s_ego_start, F, "walker")
+    crosswalk, agents = street_life(rng, ref, road, p, s_cw, s_ego_start, F)
     limit = np.full_like(ref.s, p.speed_limit)
-    s0 = s_ego_start - p.v_ego * S * 0.1
-    kind = AgentType.PEDESTRIAN
-
-    cache: dict = {}
-
-    def task(track, n):
-        ags = [agent("pedestrian", kind, size, track)] + agents
-        return EgoTask(
-            ref, s0, p.v_ego, limit, truncate(ags, n), EGO.length, EGO.width, num_frames=n, cruise=p.v_ego, cache=cache
-        )
+    task = ego_tasks(ref, s0, p.v_ego, limit, ped, agents, cruise=p.v_ego)
 
     pre = plan_expert(task(tracks["wait"], S + 1))
     v_e = float(pre.v[S])
@@ -134,12 +117,9 @@ def build(p: Params, choose: Chooser, num_frames: int) -> FamilyOutput:
     prob = probability(feats)
     outcome = choose(prob)
     egos = {o: plan_expert(task(tracks[o], F)).track for o in OUTCOMES}
-    ped = {o: agent("pedestrian", kind, size, tracks[o]) for o in OUTCOMES}
     decision = make_decision("pedestrian", KIND, OUTCOMES, prob, outcome, tracks, feats)
     return FamilyOutput(
         lanes=road.lanes,
-        ego=egos[outcome],
-        agents=[ped[outcome]] + agents,
         route_hint=tuple(road.lane_id(k, 0) for k in range(3)),
         crosswalks=(crosswalk,),
         description=(
@@ -148,7 +128,5 @@ def build(p: Params, choose: Chooser, num_frames: int) -> FamilyOutput:
             f"{'crosses, and the ego stops for it' if outcome == 'cross' else 'waits at the kerb'} "
             f"(p(cross) = {prob:.2f})."
         ),
-        decisions=[decision],
-        params=asdict(p),
-        alternatives={o: (egos[o], [ped[o]] + agents, []) for o in OUTCOMES if o != outcome},
+        **outcome_fields(p, ped, tracks, agents, egos, outcome, decision),
     )
