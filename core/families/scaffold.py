@@ -15,7 +15,7 @@ import numpy as np
 from ..datatypes import Agent, AgentType, Track
 from .common import EGO, START_FRAME, Road, agent, build_road, truncate
 from .expert import EgoTask
-from .roads import RoadRef, make_ref
+from .roads import Intersection, IntersectionSpec, RoadRef, make_ref
 
 MIN_DECISION_FRAMES = 5  # [frames] a decision is revealed at least 0.5 s after the start frame
 
@@ -132,4 +132,19 @@ def outcome_fields(
         "params": asdict(p),
         "problems": problems[outcome],
         "alternatives": {o: (egos[o], agents[o], problems[o]) for o in tracks if o != outcome},
+    }
+
+
+def crossroads_spec(p: CrossroadsParams) -> IntersectionSpec:
+    return IntersectionSpec(p.half_size, 120.0, p.lane_width, p.speed_limit, None)
+
+
+def crossroads_map(inter: Intersection) -> dict:
+    """The FamilyOutput map fields of an intersection (its prebuilt MapData keeps the polygon caches)."""
+    return {
+        "lanes": inter.lanes,
+        "crosswalks": inter.crosswalks,
+        "drivable_areas": inter.drivable_areas,
+        "stop_lines": inter.stop_lines,
+        "map_data": inter.map_data,
     }

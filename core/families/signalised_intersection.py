@@ -9,18 +9,28 @@ p(go) = sigmoid(2.5 (3.7 - t_lead)) with t_lead the lead car's time to its stop 
 
 from __future__ import annotations
 
-from dataclasses import asdict, dataclass
+from dataclasses import dataclass
 from functools import lru_cache
 
 import numpy as np
 
 from ..datatypes import AgentType, LightState
-from .common import EGO, START_FRAME, Chooser, FamilyOutput, agent, speed_at, truncate, vehicle_size
-from .expert import EgoTask, StopPoint, plan_expert
+from .common import EGO, START_FRAME, Chooser, FamilyOutput, agent, speed_at, vehicle_size
+from .expert import StopPoint, plan_expert
 from .motion import SpeedChange, integrate, speed_profile, track_on_ref
 from .outcomes import make_decision, sigmoid
 from .pedestrians import corner_pedestrians
 from .roads import ARMS, IntersectionSpec, build_intersection, path_through
+from .scaffold import (
+    CrossroadsParams,
+    KeyAgent,
+    crossroads_draws,
+    crossroads_map,
+    crossroads_spec,
+    decision_frame,
+    ego_tasks,
+    outcome_fields,
+)
 
 KIND = "stop_or_go"
 OUTCOMES = ("go", "stop")
@@ -29,10 +39,7 @@ B_YELLOW_FRAMES = 25  # [frames] yellow of the cross phase (2.5 s)
 
 
 @dataclass(frozen=True)
-class Params:
-    half_size: float  # [m]
-    lane_width: float  # [m]
-    speed_limit: float  # [m/s]
+class Params(CrossroadsParams):
     v_lead: float  # [m/s]
     t_lead: float  # [s] lead time to its stop line at the yellow onset
     headway_s: float  # [s] ego bumper gap behind the lead / speed
@@ -49,9 +56,7 @@ class Params:
 def sample(rng: np.random.Generator) -> Params:
     limit = float(rng.choice([11.2, 13.4]))
     return Params(
-        half_size=round(float(rng.uniform(9.0, 13.0)) * 2) / 2,  # 0.5 m grid: cached maps
-        lane_width=round(float(rng.uniform(3.3, 3.7)), 1),
-        speed_limit=limit,
+        **crossroads_draws(rng, limit, (9.0, 13.0)),
         v_lead=float(rng.uniform(8.0, limit - 0.8)),
         t_lead=float(rng.uniform(2.0, 3.0)),
         headway_s=float(rng.uniform(1.6, 2.6)),
@@ -100,16 +105,17 @@ def _geometry(spec: IntersectionSpec, crosswalk_width: float):
 def build(p: Params, choose: Chooser, num_frames: int) -> FamilyOutput:
     rng = np.random.default_rng(p.bg_seed)
     F, S = num_frames, START_FRAME
-    spec = IntersectionSpec(p.half_size, 120.0, p.lane_width, p.speed_limit, None)
+    spec = crossroads_spec(p)
     inter, path, cross_paths = _geometry(spec, float(rng.choice([3.0, 3.5, 4.0])))
     s_line = spec.arm_length
-    dec = S + max(int(round(p.decision_delay_s * 10)), 5)
+    dec = decision_frame(p.decision_delay_s)
     ph = _phases(p, dec, F)
     lights = {}
     for lane_id, lane in inter.lanes.items():
         if lane.is_connector:
             lights[lane_id] = ph["A"] if lane_id[0] in "SN" else ph["B"]
-    lead_size = vehicle_size(rng, 0.1)
+    lead = KeyAgent("lead", AgentType.VEHICLE, vehicle_size(rng, 0.1))
+    lead_size = lead.size
     # lead front bumper reaches the line t_lead after the yellow onset
     s_lead = s_line - lead_size[0] / 2 - p.v_lead * (p.t_lead + (dec - S) * 0.1)
     tracks = {}
@@ -142,24 +148,7 @@ def build(p: Params, choose: Chooser, num_frames: int) -> FamilyOutput:
     s_ego_start = s_lead - p.v_lead * (dec - S) * 0.1 * 0 - (lead_size[0] + EGO.length) / 2 - p.headway_s * v_e
     s0 = s_ego_start - v_e * S * 0.1
     stops = (StopPoint(s_line, ph["A"]),)
-    cache: dict = {}
-
-    def task(track, n):
-        ags = [agent("lead", AgentType.VEHICLE, lead_size, track)] + others
-        return EgoTask(
-            path,
-            s0,
-            v_e,
-            limit,
-            truncate(ags, n),
-            EGO.length,
-            EGO.width,
-            stops=stops,
-            num_frames=n,
-            cruise=v_e + 0.3,
-            path_frame_prediction=False,
-            cache=cache,
-        )
+    task = ego_tasks(path, s0, v_e, limit, lead, others, stops=stops, cruise=v_e + 0.3, path_frame_prediction=False)
 
     pre = plan_expert(task(tracks["go"], S + 1))
     lead_front = s_lead + lead_size[0] / 2
@@ -171,17 +160,10 @@ def build(p: Params, choose: Chooser, num_frames: int) -> FamilyOutput:
     prob = probability(feats)
     outcome = choose(prob)
     runs = {o: plan_expert(task(tracks[o], F)) for o in OUTCOMES}
-    lead = {o: agent("lead", AgentType.VEHICLE, lead_size, tracks[o]) for o in OUTCOMES}
     decision = make_decision("lead", KIND, OUTCOMES, prob, outcome, tracks, feats)
     return FamilyOutput(
-        lanes=inter.lanes,
-        ego=runs[outcome].track,
-        agents=[lead[outcome]] + others,
+        **crossroads_map(inter),
         route_hint=EGO_ROUTE,
-        crosswalks=inter.crosswalks,
-        drivable_areas=inter.drivable_areas,
-        stop_lines=inter.stop_lines,
-        map_data=inter.map_data,
         lights=lights,
         description=(
             f"Signalised crossroads: the ego follows a car towards a green light that turns yellow "
@@ -189,7 +171,5 @@ def build(p: Params, choose: Chooser, num_frames: int) -> FamilyOutput:
             f"{'drives through on yellow' if outcome == 'go' else 'stops at the line'} (p(go) = {prob:.2f}); "
             f"the ego stops for the red, cross traffic goes, then the ego's light turns green again."
         ),
-        decisions=[decision],
-        params=asdict(p),
-        alternatives={o: (runs[o].track, [lead[o]] + others, []) for o in OUTCOMES if o != outcome},
+        **outcome_fields(p, lead, tracks, others, {o: runs[o].track for o in OUTCOMES}, outcome, decision),
     )

@@ -9,18 +9,28 @@ the ego's times to the crossing point of their paths at the start frame (s), v_o
 
 from __future__ import annotations
 
-from dataclasses import asdict, dataclass
+from dataclasses import dataclass
 from functools import lru_cache
 
 import numpy as np
 
 from ..datatypes import AgentType
-from .common import EGO, START_FRAME, Chooser, FamilyOutput, agent, speed_at, truncate, vehicle_size
-from .expert import EgoTask, plan_expert
+from .common import EGO, START_FRAME, Chooser, FamilyOutput, speed_at, vehicle_size
+from .expert import plan_expert
 from .motion import SpeedChange, integrate, speed_profile, track_on_ref
 from .outcomes import make_decision, sigmoid
 from .pedestrians import corner_pedestrians
 from .roads import IntersectionSpec, build_intersection, crossing_point, path_through
+from .scaffold import (
+    CrossroadsParams,
+    KeyAgent,
+    crossroads_draws,
+    crossroads_map,
+    crossroads_spec,
+    decision_frame,
+    ego_tasks,
+    outcome_fields,
+)
 
 KIND = "yield_or_go"
 OUTCOMES = ("yield", "go")
@@ -29,10 +39,7 @@ ONC_ROUTE = ("N_in", "N_S", "S_out")
 
 
 @dataclass(frozen=True)
-class Params:
-    half_size: float  # [m] centre to stop line
-    lane_width: float  # [m]
-    speed_limit: float  # [m/s]
+class Params(CrossroadsParams):
     v_ego: float  # [m/s] approach speed
     t_ego: float  # [s] nominal ego time to its stop line at the start frame
     v_onc: float  # [m/s]
@@ -47,9 +54,7 @@ class Params:
 def sample(rng: np.random.Generator) -> Params:
     limit = float(rng.choice([11.2, 13.4]))
     return Params(
-        half_size=round(float(rng.uniform(9.0, 14.0)) * 2) / 2,  # 0.5 m grid: cached maps
-        lane_width=round(float(rng.uniform(3.3, 3.7)), 1),
-        speed_limit=limit,
+        **crossroads_draws(rng, limit, (9.0, 14.0)),
         v_ego=float(rng.uniform(6.0, limit - 1.5)),
         t_ego=float(rng.uniform(2.0, 4.5)),
         v_onc=float(rng.uniform(7.0, limit - 0.5)),
@@ -77,12 +82,13 @@ def _geometry(spec: IntersectionSpec, crosswalk_width: float):
 def build(p: Params, choose: Chooser, num_frames: int) -> FamilyOutput:
     rng = np.random.default_rng(p.bg_seed)
     F, S = num_frames, START_FRAME
-    spec = IntersectionSpec(p.half_size, 120.0, p.lane_width, p.speed_limit, None)
+    spec = crossroads_spec(p)
     inter, path, onc_path, (s_ego_x, s_onc_x) = _geometry(spec, float(rng.choice([3.0, 3.5, 4.0])))
     s_line = spec.arm_length  # both in-lanes end at their stop line
     s_ego_start = s_line - EGO.length / 2 - p.t_ego * p.v_ego
-    dec = S + max(int(round(p.decision_delay_s * 10)), 5)
-    onc_size = vehicle_size(rng, 0.1)
+    dec = decision_frame(p.decision_delay_s)
+    onc = KeyAgent("oncoming", AgentType.VEHICLE, vehicle_size(rng, 0.1))
+    onc_size = onc.size
     stop_at = s_line - onc_size[0] / 2 - 1.0
     room = 0.75 * p.v_onc**2 / p.yield_decel  # cubic ease to a stop: distance = 0.75 v^2 / mean decel
     s_onc = stop_at - room - p.v_onc * p.onc_slack_s - p.v_onc * (dec - S) * 0.1
@@ -99,23 +105,7 @@ def build(p: Params, choose: Chooser, num_frames: int) -> FamilyOutput:
     others = corner_pedestrians(rng, p.n_pedestrians, spec, F)
     limit = np.full_like(path.s, p.speed_limit)
     s0 = s_ego_start - p.v_ego * S * 0.1
-    cache: dict = {}
-
-    def task(track, n):
-        ags = [agent("oncoming", AgentType.VEHICLE, onc_size, track)] + others
-        return EgoTask(
-            path,
-            s0,
-            p.v_ego,
-            limit,
-            truncate(ags, n),
-            EGO.length,
-            EGO.width,
-            num_frames=n,
-            cruise=p.v_ego,
-            path_frame_prediction=False,
-            cache=cache,
-        )
+    task = ego_tasks(path, s0, p.v_ego, limit, onc, others, cruise=p.v_ego, path_frame_prediction=False)
 
     pre = plan_expert(task(tracks["go"], S + 1))
     feats = {
@@ -127,23 +117,14 @@ def build(p: Params, choose: Chooser, num_frames: int) -> FamilyOutput:
     prob = probability(feats)
     outcome = choose(prob)
     runs = {o: plan_expert(task(tracks[o], F)) for o in OUTCOMES}
-    onc = {o: agent("oncoming", AgentType.VEHICLE, onc_size, tracks[o]) for o in OUTCOMES}
     decision = make_decision("oncoming", KIND, OUTCOMES, prob, outcome, tracks, feats)
     return FamilyOutput(
-        lanes=inter.lanes,
-        ego=runs[outcome].track,
-        agents=[onc[outcome]] + others,
+        **crossroads_map(inter),
         route_hint=EGO_ROUTE,
-        crosswalks=inter.crosswalks,
-        drivable_areas=inter.drivable_areas,
-        stop_lines=inter.stop_lines,
-        map_data=inter.map_data,
         description=(
             f"Unprotected left turn at a {2 * p.half_size:.0f} m crossroads without signals; the oncoming car "
             f"({p.v_onc:.1f} m/s) {'stops and lets the ego turn' if outcome == 'yield' else 'goes first while the ego waits'} "
             f"(p(yield) = {prob:.2f})."
         ),
-        decisions=[decision],
-        params=asdict(p),
-        alternatives={o: (runs[o].track, [onc[o]] + others, []) for o in OUTCOMES if o != outcome},
+        **outcome_fields(p, onc, tracks, others, {o: runs[o].track for o in OUTCOMES}, outcome, decision),
     )
