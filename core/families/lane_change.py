@@ -14,11 +14,21 @@ from dataclasses import dataclass
 import numpy as np
 
 from ..datatypes import AgentType
-from .common import EGO, FULL_LOG_FRAMES, START_FRAME, Chooser, FamilyOutput, agent, speed_at, vehicle_size
+from .common import EGO, START_FRAME, Chooser, FamilyOutput, agent, speed_at, vehicle_size
 from .expert import LaneChange, plan_expert
 from .motion import SpeedChange, integrate, speed_profile, track_on_ref
 from .outcomes import make_decision, sigmoid
-from .scaffold import KeyAgent, RoadParams, bent_road, decision_frame, ego_start, ego_tasks, outcome_fields, road_draws
+from .scaffold import (
+    KeyAgent,
+    RoadParams,
+    bent_road,
+    decision_frame,
+    ego_start,
+    ego_tasks,
+    outcome_fields,
+    road_draws,
+    unfinished,
+)
 
 KIND = "yield_or_go"
 OUTCOMES = ("yield", "go")
@@ -130,9 +140,7 @@ def build(p: Params, choose: Chooser, num_frames: int) -> FamilyOutput:
     outcome = choose(prob)
     runs = {o: plan_expert(task(tracks[o], F)) for o in OUTCOMES}
     decision = make_decision("rear", KIND, OUTCOMES, prob, outcome, tracks, feats)
-    # a full-length log must show the manoeuvre (shorter logs may end before it)
-    done = {o: runs[o].lane_change_frame is not None or num_frames < FULL_LOG_FRAMES for o in OUTCOMES}
-    problems = {o: [] if done[o] else ["ego never changed lanes"] for o in OUTCOMES}
+    problems = unfinished(runs, num_frames, "ego never changed lanes")
     hint = (
         road.lane_id(0, 0),
         road.lane_id(0, 1),

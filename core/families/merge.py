@@ -10,27 +10,25 @@ road at the start frame (m; negative: behind) and dv = the ego's speed minus its
 
 from __future__ import annotations
 
-from dataclasses import asdict, dataclass
+from dataclasses import dataclass
 
 import numpy as np
 
 from ..datatypes import AgentType
 from .common import (
-    EGO,
-    FULL_LOG_FRAMES,
     START_FRAME,
     Chooser,
     FamilyOutput,
     agent,
     build_road,
     speed_at,
-    truncate,
     vehicle_size,
 )
-from .expert import EgoTask, LaneChange, StopPoint, plan_expert
+from .expert import LaneChange, StopPoint, plan_expert
 from .motion import SpeedChange, integrate, speed_profile, track_on_ref
 from .outcomes import make_decision, sigmoid
 from .roads import bezier, lane_from_centerline, lane_on_ref, link, make_ref, ref_from_polyline
+from .scaffold import KeyAgent, decision_frame, ego_tasks, outcome_fields, unfinished
 
 KIND = "yield_or_go"
 OUTCOMES = ("yield", "go")
@@ -111,12 +109,13 @@ def build(p: Params, choose: Chooser, num_frames: int) -> FamilyOutput:
     path = ref_from_polyline(np.concatenate([ramp_c, ref.polyline(s_a0, ref.length, -w, 1.0)[1:]]))
     L_ramp = ramp_ref.length
     v_e = p.main_speed + p.ego_dv
-    dec = S + max(int(round(p.decision_delay_s * 10)), 5)
+    dec = decision_frame(p.decision_delay_s)
     # ego at the start frame: it reaches the acceleration lane reach_s after the decision
     to_aux = v_e * ((dec - S) * 0.1 + p.reach_s)
     s_ego_path = L_ramp - to_aux  # path s at the start frame
     s_equiv = s_a0 - to_aux  # the same point measured along the main road
-    key_size = vehicle_size(rng, 0.1)
+    key = KeyAgent("key", AgentType.VEHICLE, vehicle_size(rng, 0.1))
+    key_size = key.size
     s_key = s_equiv - p.lead_m
     v_m = p.main_speed
     tracks = {}
@@ -167,25 +166,9 @@ def build(p: Params, choose: Chooser, num_frames: int) -> FamilyOutput:
     lc = LaneChange(offset=w, s_min=L_ramp + 8.0, duration_s=4.0, lane_half_width=w / 2)
     stops = (StopPoint(L_ramp + p.aux_length - 3.0, until_lane_change=True),)
     speed_limit = np.full_like(path.s, limit)
-    cache: dict = {}
-
-    def task(track, n):
-        ags = [agent("key", AgentType.VEHICLE, key_size, track)] + others
-        return EgoTask(
-            path,
-            s0,
-            v_e,
-            speed_limit,
-            truncate(ags, n),
-            EGO.length,
-            EGO.width,
-            stops=stops,
-            lane_change=lc,
-            num_frames=n,
-            cruise=v_m + 0.5,
-            cache=cache,
-            anticipate_cut_ins=False,
-        )
+    task = ego_tasks(
+        path, s0, v_e, speed_limit, key, others, stops=stops, lane_change=lc, cruise=v_m + 0.5, anticipate_cut_ins=False
+    )
 
     pre = plan_expert(task(tracks["go"], S + 1))
     ego_equiv = s_a0 - (L_ramp - float(pre.s[S]))
@@ -199,15 +182,10 @@ def build(p: Params, choose: Chooser, num_frames: int) -> FamilyOutput:
     prob = probability(feats)
     outcome = choose(prob)
     runs = {o: plan_expert(task(tracks[o], F)) for o in OUTCOMES}
-    key = {o: agent("key", AgentType.VEHICLE, key_size, tracks[o]) for o in OUTCOMES}
     decision = make_decision("key", KIND, OUTCOMES, prob, outcome, tracks, feats)
-    # a full-length log must show the manoeuvre (shorter logs may end before it)
-    done = {o: runs[o].lane_change_frame is not None or num_frames < FULL_LOG_FRAMES for o in OUTCOMES}
-    problems = {o: [] if done[o] else ["ego never merged"] for o in OUTCOMES}
+    problems = unfinished(runs, num_frames, "ego never merged")
     return FamilyOutput(
         lanes=lanes,
-        ego=runs[outcome].track,
-        agents=[key[outcome]] + others,
         route_hint=("ramp", "Baux", "B0", "C0"),
         description=(
             f"On-ramp merge ({np.degrees(p.ramp_angle):.0f} deg ramp, {p.aux_length:.0f} m acceleration lane) into "
@@ -215,8 +193,5 @@ def build(p: Params, choose: Chooser, num_frames: int) -> FamilyOutput:
             f"{'slows down and lets it in' if outcome == 'yield' else 'keeps going, so the ego merges behind it'} "
             f"(p(yield) = {prob:.2f})."
         ),
-        decisions=[decision],
-        params=asdict(p),
-        problems=problems[outcome],
-        alternatives={o: (runs[o].track, [key[o]] + others, problems[o]) for o in OUTCOMES if o != outcome},
+        **outcome_fields(p, key, tracks, others, {o: runs[o].track for o in OUTCOMES}, outcome, decision, problems),
     )

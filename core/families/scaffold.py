@@ -13,8 +13,8 @@ from dataclasses import asdict, dataclass
 import numpy as np
 
 from ..datatypes import Agent, AgentType, Track
-from .common import EGO, START_FRAME, Road, agent, build_road, truncate
-from .expert import EgoTask
+from .common import EGO, FULL_LOG_FRAMES, START_FRAME, Road, agent, build_road, truncate
+from .expert import EgoTask, ExpertResult
 from .roads import Intersection, IntersectionSpec, RoadRef, make_ref
 
 MIN_DECISION_FRAMES = 5  # [frames] a decision is revealed at least 0.5 s after the start frame
@@ -148,3 +148,10 @@ def crossroads_map(inter: Intersection) -> dict:
         "stop_lines": inter.stop_lines,
         "map_data": inter.map_data,
     }
+
+
+def unfinished(runs: dict[str, ExpertResult], num_frames: int, problem: str) -> dict[str, list[str]]:
+    """Per outcome, ``problem`` where a full-length log does not show the ego's lane change (shorter logs
+    may end before it)."""
+    done = {o: r.lane_change_frame is not None or num_frames < FULL_LOG_FRAMES for o, r in runs.items()}
+    return {o: [] if done[o] else [problem] for o in runs}
