@@ -17,7 +17,17 @@ from .common import EGO, START_FRAME, Chooser, FamilyOutput, agent, shoulder_cyc
 from .expert import plan_expert
 from .motion import LateralMove, integrate, lateral_profile, smoothstep, speed_profile, track_on_ref
 from .outcomes import make_decision, sigmoid
-from .scaffold import KeyAgent, RoadParams, bent_road, decision_frame, ego_start, ego_tasks, outcome_fields, road_draws
+from .scaffold import (
+    KeyAgent,
+    RoadParams,
+    background,
+    bent_road,
+    decision_frame,
+    ego_start,
+    ego_tasks,
+    outcome_fields,
+    road_draws,
+)
 
 KIND = "cut_in_or_stay"
 OUTCOMES = ("cut_in", "stay")
@@ -50,7 +60,7 @@ def sample(rng: np.random.Generator) -> Params:
         far_leader=bool(rng.random() < 0.5),
         n_behind=int(rng.integers(0, 3)),
         n_cyclists=int(rng.random() < 0.3),
-        bg_seed=int(rng.integers(2**31)),
+        **background(rng),
     )
 
 

@@ -31,7 +31,7 @@ from .motion import SpeedChange, integrate, speed_profile, track_from_xy
 from .outcomes import make_decision, sigmoid
 from .pedestrian_crossing import pedestrian, street_life
 from .roads import make_ref
-from .scaffold import ego_start, ego_tasks, outcome_fields
+from .scaffold import background, ego_start, ego_tasks, outcome_fields
 
 KIND = "cross_or_wait"
 OUTCOMES = ("cross", "wait")
@@ -70,9 +70,7 @@ def sample(rng: np.random.Generator) -> Params:
         crosswalk_width=float(rng.uniform(3.0, 4.5)),
         v_cross=float(rng.uniform(1.1, 1.5)),
         child=bool(rng.random() < 0.15),
-        n_oncoming=int(rng.integers(0, 3)),
-        n_sidewalk=int(rng.integers(0, 3)),
-        bg_seed=int(rng.integers(2**31)),
+        **background(rng, n_oncoming=(0, 3), n_sidewalk=(0, 3)),
     )
 
 

@@ -21,6 +21,7 @@ from .outcomes import make_decision, sigmoid
 from .scaffold import (
     KeyAgent,
     RoadParams,
+    background,
     bent_road,
     decision_frame,
     ego_start,
@@ -63,8 +64,7 @@ def sample(rng: np.random.Generator) -> Params:
         go_dv=float(rng.uniform(2.0, 3.5)),
         decision_delay_s=float(rng.uniform(0.5, 2.0)),
         lc_duration_s=float(rng.uniform(4.0, 5.0)),
-        n_ahead=int(rng.integers(0, 3)),
-        bg_seed=int(rng.integers(2**31)),
+        **background(rng, n_ahead=(0, 3)),
     )
 
 

@@ -16,7 +16,17 @@ from .common import EGO, START_FRAME, Chooser, FamilyOutput, agent, shoulder_cyc
 from .expert import plan_expert
 from .motion import SpeedChange, integrate, speed_profile, track_on_ref
 from .outcomes import make_decision, sigmoid
-from .scaffold import KeyAgent, RoadParams, bent_road, decision_frame, ego_start, ego_tasks, outcome_fields, road_draws
+from .scaffold import (
+    KeyAgent,
+    RoadParams,
+    background,
+    bent_road,
+    decision_frame,
+    ego_start,
+    ego_tasks,
+    outcome_fields,
+    road_draws,
+)
 
 KIND = "brake_or_not"
 OUTCOMES = ("brake", "keep")
@@ -54,7 +64,7 @@ def sample(rng: np.random.Generator) -> Params:
         n_adjacent=int(rng.integers(0, 4)),
         n_pedestrians=int(rng.integers(0, 3)),
         n_cyclists=int(rng.random() < 0.3),
-        bg_seed=int(rng.integers(2**31)),
+        **background(rng),
     )
 
 

@@ -28,7 +28,7 @@ from .expert import LaneChange, StopPoint, plan_expert
 from .motion import SpeedChange, integrate, speed_profile, track_on_ref
 from .outcomes import make_decision, sigmoid
 from .roads import bezier, lane_from_centerline, lane_on_ref, link, make_ref, ref_from_polyline
-from .scaffold import KeyAgent, decision_frame, ego_tasks, outcome_fields, unfinished
+from .scaffold import KeyAgent, background, decision_frame, ego_tasks, outcome_fields, unfinished
 
 KIND = "yield_or_go"
 OUTCOMES = ("yield", "go")
@@ -74,8 +74,7 @@ def sample(rng: np.random.Generator) -> Params:
         platoon_gap_s=(1.2, 2.2),
         yield_dv=float(rng.uniform(2.5, 4.0)),
         decision_delay_s=float(rng.uniform(0.5, 2.0)),
-        n_left=int(rng.integers(0, 4)),
-        bg_seed=int(rng.integers(2**31)),
+        **background(rng, n_left=(0, 4)),
     )
 
 

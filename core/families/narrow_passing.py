@@ -28,7 +28,17 @@ from .expert import plan_expert
 from .motion import SpeedChange, integrate, quintic, speed_profile, static_track, track_on_ref
 from .outcomes import make_decision, sigmoid
 from .roads import strip_polygon
-from .scaffold import KeyAgent, RoadParams, bent_road, decision_frame, ego_start, ego_tasks, outcome_fields, road_draws
+from .scaffold import (
+    KeyAgent,
+    RoadParams,
+    background,
+    bent_road,
+    decision_frame,
+    ego_start,
+    ego_tasks,
+    outcome_fields,
+    road_draws,
+)
 
 KIND = "yield_or_go"
 OUTCOMES = ("yield", "go")
@@ -63,9 +73,7 @@ def sample(rng: np.random.Generator) -> Params:
         decision_delay_s=float(rng.uniform(0.5, 2.0)),
         strip_width=float(rng.uniform(2.2, 2.6)),
         clearance=float(rng.uniform(0.5, 0.7)),
-        n_parked=int(rng.integers(0, 4)),
-        n_sidewalk=int(rng.integers(0, 3)),
-        bg_seed=int(rng.integers(2**31)),
+        **background(rng, n_parked=(0, 4), n_sidewalk=(0, 3)),
     )
 
 

@@ -18,7 +18,17 @@ from .expert import plan_expert
 from .motion import SpeedChange, integrate, speed_profile, track_from_xy
 from .outcomes import make_decision, sigmoid
 from .roads import RoadRef, crosswalk_on_ref
-from .scaffold import KeyAgent, RoadParams, bent_road, decision_frame, ego_start, ego_tasks, outcome_fields, road_draws
+from .scaffold import (
+    KeyAgent,
+    RoadParams,
+    background,
+    bent_road,
+    decision_frame,
+    ego_start,
+    ego_tasks,
+    outcome_fields,
+    road_draws,
+)
 
 KIND = "cross_or_wait"
 OUTCOMES = ("cross", "wait")
@@ -49,9 +59,7 @@ def sample(rng: np.random.Generator) -> Params:
         v_cross=float(rng.uniform(1.0, 1.6)),
         decision_delay_s=float(rng.uniform(0.5, 2.0)),
         child=bool(rng.random() < 0.15),
-        n_oncoming=int(rng.integers(0, 3)),
-        n_sidewalk=int(rng.integers(0, 3)),
-        bg_seed=int(rng.integers(2**31)),
+        **background(rng, n_oncoming=(0, 3), n_sidewalk=(0, 3)),
     )
 
 

@@ -155,3 +155,12 @@ def unfinished(runs: dict[str, ExpertResult], num_frames: int, problem: str) -> 
     may end before it)."""
     done = {o: r.lane_change_frame is not None or num_frames < FULL_LOG_FRAMES for o, r in runs.items()}
     return {o: [] if done[o] else [problem] for o in runs}
+
+
+def background(rng: np.random.Generator, **counts: tuple[int, int]) -> dict:
+    """The last Params draws: background agent counts (integers in [lo, hi), in the order given), then
+    the seed of the stream that places the background (its own stream: the agents never shift the
+    parameters)."""
+    out = {name: int(rng.integers(*bounds)) for name, bounds in counts.items()}
+    out["bg_seed"] = int(rng.integers(2**31))
+    return out

@@ -24,6 +24,7 @@ from .roads import ARMS, IntersectionSpec, build_intersection, path_through
 from .scaffold import (
     CrossroadsParams,
     KeyAgent,
+    background,
     crossroads_draws,
     crossroads_map,
     crossroads_spec,
@@ -65,9 +66,7 @@ def sample(rng: np.random.Generator) -> Params:
         all_red_s=float(rng.uniform(1.5, 2.0)),
         cross_green_s=float(rng.uniform(3.0, 4.0)),
         lead_decel=float(rng.uniform(3.5, 4.5)),
-        n_cross=int(rng.integers(0, 3)),
-        n_pedestrians=int(rng.integers(0, 4)),
-        bg_seed=int(rng.integers(2**31)),
+        **background(rng, n_cross=(0, 3), n_pedestrians=(0, 4)),
     )
 
 

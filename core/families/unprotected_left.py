@@ -24,6 +24,7 @@ from .roads import IntersectionSpec, build_intersection, crossing_point, path_th
 from .scaffold import (
     CrossroadsParams,
     KeyAgent,
+    background,
     crossroads_draws,
     crossroads_map,
     crossroads_spec,
@@ -62,8 +63,7 @@ def sample(rng: np.random.Generator) -> Params:
         yield_decel=float(rng.uniform(1.6, 2.5)),
         decision_delay_s=float(rng.uniform(0.5, 2.0)),
         hold_s=float(rng.uniform(7.0, 10.0)),
-        n_pedestrians=int(rng.integers(0, 4)),
-        bg_seed=int(rng.integers(2**31)),
+        **background(rng, n_pedestrians=(0, 4)),
     )
 
 
