@@ -13,28 +13,18 @@ from dataclasses import dataclass
 import numpy as np
 
 from ..datatypes import AgentType
+from . import scaffold
 from .common import EGO, START_FRAME, Chooser, FamilyOutput, agent, shoulder_cyclists, speed_at, vehicle_size
 from .expert import plan_expert
 from .motion import LateralMove, integrate, lateral_profile, smoothstep, speed_profile, track_on_ref
 from .outcomes import make_decision, sigmoid
-from .scaffold import (
-    KeyAgent,
-    RoadParams,
-    background,
-    bent_road,
-    decision_frame,
-    ego_start,
-    ego_tasks,
-    outcome_fields,
-    road_draws,
-)
 
 KIND = "cut_in_or_stay"
 OUTCOMES = ("cut_in", "stay")
 
 
 @dataclass(frozen=True)
-class Params(RoadParams):
+class Params(scaffold.RoadParams):
     v_ego: float  # [m/s] at frame 0
     dv: float  # [m/s] cutter speed - ego speed
     gap_s: float  # [s] nominal bumper gap ahead of the ego / ego speed at the start frame
@@ -50,7 +40,7 @@ class Params(RoadParams):
 def sample(rng: np.random.Generator) -> Params:
     limit = float(rng.choice([13.4, 15.6, 17.9, 20.1]))
     return Params(
-        **road_draws(rng, limit, (3.4, 3.8), 1 / 300),
+        **scaffold.road_draws(rng, limit, (3.4, 3.8), 1 / 300),
         v_ego=float(rng.uniform(8.0, limit - 1.0)),
         dv=float(rng.uniform(0.0, 3.0)),
         gap_s=float(rng.uniform(1.1, 2.6)),
@@ -60,7 +50,7 @@ def sample(rng: np.random.Generator) -> Params:
         far_leader=bool(rng.random() < 0.5),
         n_behind=int(rng.integers(0, 3)),
         n_cyclists=int(rng.random() < 0.3),
-        **background(rng),
+        **scaffold.background(rng),
     )
 
 
@@ -72,13 +62,13 @@ def build(p: Params, choose: Chooser, num_frames: int) -> FamilyOutput:
     rng = np.random.default_rng(p.bg_seed)
     F, S = num_frames, START_FRAME
     w = p.lane_width
-    ref, road = bent_road(rng, p, (100, 250, 300), 2, [210, 210, 230])
-    cutter = KeyAgent("cutter", AgentType.VEHICLE, vehicle_size(rng, 0.1))
+    ref, road = scaffold.bent_road(rng, p, (100, 250, 300), 2, [210, 210, 230])
+    cutter = scaffold.KeyAgent("cutter", AgentType.VEHICLE, vehicle_size(rng, 0.1))
     size = cutter.size
-    s_ego_start, s0 = ego_start(p.v_ego)
+    s_ego_start, s0 = scaffold.ego_start(p.v_ego)
     v_c = min(p.v_ego + p.dv, p.speed_limit - 0.3)
     s_c = s_ego_start + EGO.length / 2 + p.gap_s * p.v_ego + size[0] / 2
-    dec = decision_frame(p.decision_delay_s)
+    dec = scaffold.decision_frame(p.decision_delay_s)
     s_track = integrate(np.full(F, v_c), S, s_c)
     hist = w - p.drift_m * smoothstep(np.arange(F) / S)
     tracks = {}
@@ -104,7 +94,7 @@ def build(p: Params, choose: Chooser, num_frames: int) -> FamilyOutput:
         agents.append(agent(f"adj{j}", AgentType.VEHICLE, vehicle_size(rng, 0.15), track))
     agents += shoulder_cyclists(rng, ref, p.n_cyclists, -w / 2 - 0.9, s_ego_start, F)
     limit = np.full_like(ref.s, p.speed_limit)
-    task = ego_tasks(ref, s0, p.v_ego, limit, cutter, agents, cruise=p.v_ego)
+    task = scaffold.ego_tasks(ref, s0, p.v_ego, limit, cutter, agents, cruise=p.v_ego)
     pre = plan_expert(task(tracks["stay"], S + 1))
     v_e = float(pre.v[S])
     feats = {
@@ -126,5 +116,5 @@ def build(p: Params, choose: Chooser, num_frames: int) -> FamilyOutput:
             f"drifting {feats['drift_m']:.2f} m towards the ego lane, "
             f"{'cuts in front of the ego' if outcome == 'cut_in' else 'stays in its lane'} (p(cut_in) = {prob:.2f})."
         ),
-        **outcome_fields(p, cutter, tracks, agents, egos, outcome, decision),
+        **scaffold.outcome_fields(p, cutter, tracks, agents, egos, outcome, decision),
     )

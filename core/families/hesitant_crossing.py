@@ -25,13 +25,13 @@ from dataclasses import dataclass, replace
 
 import numpy as np
 
+from . import scaffold
 from .common import EGO, START_FRAME, Chooser, FamilyOutput, build_road
 from .expert import ExpertConfig, plan_expert
 from .motion import SpeedChange, integrate, speed_profile, track_from_xy
 from .outcomes import make_decision, sigmoid
 from .pedestrian_crossing import pedestrian, street_life
 from .roads import make_ref
-from .scaffold import background, ego_start, ego_tasks, outcome_fields
 
 KIND = "cross_or_wait"
 OUTCOMES = ("cross", "wait")
@@ -70,7 +70,7 @@ def sample(rng: np.random.Generator) -> Params:
         crosswalk_width=float(rng.uniform(3.0, 4.5)),
         v_cross=float(rng.uniform(1.1, 1.5)),
         child=bool(rng.random() < 0.15),
-        **background(rng, n_oncoming=(0, 3), n_sidewalk=(0, 3)),
+        **scaffold.background(rng, n_oncoming=(0, 3), n_sidewalk=(0, 3)),
     )
 
 
@@ -84,7 +84,7 @@ def build(p: Params, choose: Chooser, num_frames: int) -> FamilyOutput:
     w = p.lane_width
     ref = make_ref((0.0, 0.0), float(rng.uniform(-np.pi, np.pi)), [(520, 0.0)])
     road = build_road(ref, 1, w, [170, 170, 180], p.speed_limit, n_oncoming=1)
-    s_ego_start, s0 = ego_start(p.v_ego)
+    s_ego_start, s0 = scaffold.ego_start(p.v_ego)
     slow = (p.v_ego**2 - p.v_caution**2) / (2 * HEDGE.anticipation_decel)  # [m] the expert's slowing
     s_near = s_ego_start + EGO.length / 2 + p.v_ego * p.lead_s + slow + ZONE_BEFORE  # the crossing's near edge
     # the decision: an ego holding its speed from the start frame is t_reveal from the crossing
@@ -105,7 +105,7 @@ def build(p: Params, choose: Chooser, num_frames: int) -> FamilyOutput:
     limit = np.full_like(ref.s, p.speed_limit)
     zone = (ref.s >= s_near - ZONE_BEFORE) & (ref.s <= s_cw + p.crosswalk_width / 2 + EGO.length)
     limit[zone] = p.v_caution
-    task = ego_tasks(ref, s0, p.v_ego, limit, ped, agents, cruise=p.v_ego)
+    task = scaffold.ego_tasks(ref, s0, p.v_ego, limit, ped, agents, cruise=p.v_ego)
 
     pre = plan_expert(task(tracks["wait"], S + 1), HEDGE)
     v_e = float(pre.v[S])
@@ -132,5 +132,5 @@ def build(p: Params, choose: Chooser, num_frames: int) -> FamilyOutput:
             f"would be {p.t_reveal:.1f} s away (p(cross) = {prob:.2f}); the expert slows to "
             f"{p.v_caution:.1f} m/s near the crossing."
         ),
-        **outcome_fields(p, ped, tracks, agents, egos, outcome, decision),
+        **scaffold.outcome_fields(p, ped, tracks, agents, egos, outcome, decision),
     )

@@ -14,29 +14,18 @@ from dataclasses import dataclass
 import numpy as np
 
 from ..datatypes import AgentType
+from . import scaffold
 from .common import EGO, START_FRAME, Chooser, FamilyOutput, agent, speed_at, vehicle_size
 from .expert import LaneChange, plan_expert
 from .motion import SpeedChange, integrate, speed_profile, track_on_ref
 from .outcomes import make_decision, sigmoid
-from .scaffold import (
-    KeyAgent,
-    RoadParams,
-    background,
-    bent_road,
-    decision_frame,
-    ego_start,
-    ego_tasks,
-    outcome_fields,
-    road_draws,
-    unfinished,
-)
 
 KIND = "yield_or_go"
 OUTCOMES = ("yield", "go")
 
 
 @dataclass(frozen=True)
-class Params(RoadParams):
+class Params(scaffold.RoadParams):
     v_ego: float  # [m/s] cruise speed
     slow_dv: float  # [m/s] how much slower the leader is
     slow_gap: float  # [m] bumper gap to the slow leader at the start frame
@@ -54,7 +43,7 @@ def sample(rng: np.random.Generator) -> Params:
     limit = float(rng.choice([13.4, 15.6, 17.9, 20.1]))
     v = float(rng.uniform(10.0, limit - 1.0))
     return Params(
-        **road_draws(rng, limit, (3.4, 3.8), 1 / 300),
+        **scaffold.road_draws(rng, limit, (3.4, 3.8), 1 / 300),
         v_ego=v,
         slow_dv=float(rng.uniform(2.5, 5.0)),
         slow_gap=float(rng.uniform(40.0, 60.0)),
@@ -64,7 +53,7 @@ def sample(rng: np.random.Generator) -> Params:
         go_dv=float(rng.uniform(2.0, 3.5)),
         decision_delay_s=float(rng.uniform(0.5, 2.0)),
         lc_duration_s=float(rng.uniform(4.0, 5.0)),
-        **background(rng, n_ahead=(0, 3)),
+        **scaffold.background(rng, n_ahead=(0, 3)),
     )
 
 
@@ -76,19 +65,19 @@ def build(p: Params, choose: Chooser, num_frames: int) -> FamilyOutput:
     rng = np.random.default_rng(p.bg_seed)
     F, S = num_frames, START_FRAME
     w = p.lane_width
-    ref, road = bent_road(rng, p, (100, 250, 300), 2, [210, 210, 230])
-    s_ego_start, s0 = ego_start(p.v_ego)
+    ref, road = scaffold.bent_road(rng, p, (100, 250, 300), 2, [210, 210, 230])
+    s_ego_start, s0 = scaffold.ego_start(p.v_ego)
     slow_size = vehicle_size(rng, 0.35)
     v_slow = p.v_ego - p.slow_dv
     s_slow = s_ego_start + EGO.length / 2 + p.slow_gap + slow_size[0] / 2
     slow = agent(
         "slow", AgentType.VEHICLE, slow_size, track_on_ref(ref, integrate(np.full(F, v_slow), S, s_slow), np.zeros(F))
     )
-    rear = KeyAgent("rear", AgentType.VEHICLE, vehicle_size(rng, 0.1))
+    rear = scaffold.KeyAgent("rear", AgentType.VEHICLE, vehicle_size(rng, 0.1))
     rear_size = rear.size
     v_rear = p.v_ego + p.rear_dv
     s_rear = s_ego_start - EGO.length / 2 - p.rear_gap - rear_size[0] / 2
-    dec = decision_frame(p.decision_delay_s)
+    dec = scaffold.decision_frame(p.decision_delay_s)
     tracks = {}
     for o in OUTCOMES:
         # yielding: fall back to the slow lane's speed, opening a gap; going: pull clearly ahead
@@ -126,7 +115,7 @@ def build(p: Params, choose: Chooser, num_frames: int) -> FamilyOutput:
     # the ego starts its lane change only once the deciding car has shown its choice
     s_reveal = s_ego_start + p.v_ego * ((dec - S) * 0.1 + 0.5)
     lc = LaneChange(offset=w, s_min=s_reveal, duration_s=p.lc_duration_s, lane_half_width=w / 2, need_slow_leader=True)
-    task = ego_tasks(ref, s0, p.v_ego, limit, rear, others, lane_change=lc, cruise=p.v_ego)
+    task = scaffold.ego_tasks(ref, s0, p.v_ego, limit, rear, others, lane_change=lc, cruise=p.v_ego)
 
     pre = plan_expert(task(tracks["go"], S + 1))
     v_e = float(pre.v[S])
@@ -140,7 +129,7 @@ def build(p: Params, choose: Chooser, num_frames: int) -> FamilyOutput:
     outcome = choose(prob)
     runs = {o: plan_expert(task(tracks[o], F)) for o in OUTCOMES}
     decision = make_decision("rear", KIND, OUTCOMES, prob, outcome, tracks, feats)
-    problems = unfinished(runs, num_frames, "ego never changed lanes")
+    problems = scaffold.unfinished(runs, num_frames, "ego never changed lanes")
     hint = (
         road.lane_id(0, 0),
         road.lane_id(0, 1),
@@ -158,5 +147,7 @@ def build(p: Params, choose: Chooser, num_frames: int) -> FamilyOutput:
             f"{'slows and lets it in' if outcome == 'yield' else 'speeds up, so the ego merges behind it'} "
             f"(p(yield) = {prob:.2f})."
         ),
-        **outcome_fields(p, rear, tracks, others, {o: runs[o].track for o in OUTCOMES}, outcome, decision, problems),
+        **scaffold.outcome_fields(
+            p, rear, tracks, others, {o: runs[o].track for o in OUTCOMES}, outcome, decision, problems
+        ),
     )

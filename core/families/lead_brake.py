@@ -12,28 +12,18 @@ from dataclasses import dataclass
 import numpy as np
 
 from ..datatypes import AgentType
+from . import scaffold
 from .common import EGO, START_FRAME, Chooser, FamilyOutput, agent, shoulder_cyclists, speed_at, vehicle_size
 from .expert import plan_expert
 from .motion import SpeedChange, integrate, speed_profile, track_on_ref
 from .outcomes import make_decision, sigmoid
-from .scaffold import (
-    KeyAgent,
-    RoadParams,
-    background,
-    bent_road,
-    decision_frame,
-    ego_start,
-    ego_tasks,
-    outcome_fields,
-    road_draws,
-)
 
 KIND = "brake_or_not"
 OUTCOMES = ("brake", "keep")
 
 
 @dataclass(frozen=True)
-class Params(RoadParams):
+class Params(scaffold.RoadParams):
     v_lead: float  # [m/s] lead speed at the start frame
     v_ego: float  # [m/s] ego speed at frame 0
     gap_s: float  # [s] nominal bumper gap / ego speed at the start frame
@@ -52,7 +42,7 @@ def sample(rng: np.random.Generator) -> Params:
     limit = float(rng.choice([13.4, 15.6, 17.9]))
     v_lead = float(rng.uniform(8.0, limit - 1.5))
     return Params(
-        **road_draws(rng, limit, (3.4, 3.8), 1 / 250),
+        **scaffold.road_draws(rng, limit, (3.4, 3.8), 1 / 250),
         v_lead=v_lead,
         v_ego=float(min(v_lead + rng.uniform(-0.5, 1.0), limit - 0.6)),
         gap_s=float(rng.uniform(1.7, 3.2)),
@@ -64,7 +54,7 @@ def sample(rng: np.random.Generator) -> Params:
         n_adjacent=int(rng.integers(0, 4)),
         n_pedestrians=int(rng.integers(0, 3)),
         n_cyclists=int(rng.random() < 0.3),
-        **background(rng),
+        **scaffold.background(rng),
     )
 
 
@@ -76,13 +66,13 @@ def build(p: Params, choose: Chooser, num_frames: int) -> FamilyOutput:
     rng = np.random.default_rng(p.bg_seed)
     F, S = num_frames, START_FRAME
     w = p.lane_width
-    ref, road = bent_road(rng, p, (120, 200, 260), 2, [190, 190, 200])
+    ref, road = scaffold.bent_road(rng, p, (120, 200, 260), 2, [190, 190, 200])
     ego_len = EGO.length
-    lead = KeyAgent("lead", AgentType.VEHICLE, vehicle_size(rng, 1.0 if p.lead_truck else 0.0))
+    lead = scaffold.KeyAgent("lead", AgentType.VEHICLE, vehicle_size(rng, 1.0 if p.lead_truck else 0.0))
     lead_size = lead.size
-    s_ego_start, s0 = ego_start(p.v_ego)
+    s_ego_start, s0 = scaffold.ego_start(p.v_ego)
     s_lead = s_ego_start + p.gap_s * p.v_ego + (ego_len + lead_size[0]) / 2
-    dec = decision_frame(p.decision_delay_s)
+    dec = scaffold.decision_frame(p.decision_delay_s)
     tracks = {}
     for o in OUTCOMES:
         changes = (SpeedChange(dec, p.brake_to, p.brake_decel),) if o == "brake" else ()
@@ -113,7 +103,7 @@ def build(p: Params, choose: Chooser, num_frames: int) -> FamilyOutput:
         )
     agents += shoulder_cyclists(rng, ref, p.n_cyclists, -w / 2 - 0.9, s_ego_start, F)
     limit = np.full_like(ref.s, p.speed_limit)
-    task = ego_tasks(ref, s0, p.v_ego, limit, lead, agents, cruise=p.v_ego)
+    task = scaffold.ego_tasks(ref, s0, p.v_ego, limit, lead, agents, cruise=p.v_ego)
     pre = plan_expert(task(tracks["keep"], S + 1))
     lead_keep = tracks["keep"]
     gap = s_lead - float(pre.s[S]) - (ego_len + lead_size[0]) / 2
@@ -137,5 +127,5 @@ def build(p: Params, choose: Chooser, num_frames: int) -> FamilyOutput:
             f"({p.speed_limit:.1f} m/s limit); {decision['decision_frame'] - S} frames after the start the lead "
             f"{'brakes hard' if outcome == 'brake' else 'keeps its speed'} (p(brake) = {prob:.2f})."
         ),
-        **outcome_fields(p, lead, tracks, agents, egos, outcome, decision),
+        **scaffold.outcome_fields(p, lead, tracks, agents, egos, outcome, decision),
     )

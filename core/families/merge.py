@@ -15,6 +15,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from ..datatypes import AgentType
+from . import scaffold
 from .common import (
     START_FRAME,
     Chooser,
@@ -28,7 +29,6 @@ from .expert import LaneChange, StopPoint, plan_expert
 from .motion import SpeedChange, integrate, speed_profile, track_on_ref
 from .outcomes import make_decision, sigmoid
 from .roads import bezier, lane_from_centerline, lane_on_ref, link, make_ref, ref_from_polyline
-from .scaffold import KeyAgent, background, decision_frame, ego_tasks, outcome_fields, unfinished
 
 KIND = "yield_or_go"
 OUTCOMES = ("yield", "go")
@@ -74,7 +74,7 @@ def sample(rng: np.random.Generator) -> Params:
         platoon_gap_s=(1.2, 2.2),
         yield_dv=float(rng.uniform(2.5, 4.0)),
         decision_delay_s=float(rng.uniform(0.5, 2.0)),
-        **background(rng, n_left=(0, 4)),
+        **scaffold.background(rng, n_left=(0, 4)),
     )
 
 
@@ -108,12 +108,12 @@ def build(p: Params, choose: Chooser, num_frames: int) -> FamilyOutput:
     path = ref_from_polyline(np.concatenate([ramp_c, ref.polyline(s_a0, ref.length, -w, 1.0)[1:]]))
     L_ramp = ramp_ref.length
     v_e = p.main_speed + p.ego_dv
-    dec = decision_frame(p.decision_delay_s)
+    dec = scaffold.decision_frame(p.decision_delay_s)
     # ego at the start frame: it reaches the acceleration lane reach_s after the decision
     to_aux = v_e * ((dec - S) * 0.1 + p.reach_s)
     s_ego_path = L_ramp - to_aux  # path s at the start frame
     s_equiv = s_a0 - to_aux  # the same point measured along the main road
-    key = KeyAgent("key", AgentType.VEHICLE, vehicle_size(rng, 0.1))
+    key = scaffold.KeyAgent("key", AgentType.VEHICLE, vehicle_size(rng, 0.1))
     key_size = key.size
     s_key = s_equiv - p.lead_m
     v_m = p.main_speed
@@ -165,7 +165,7 @@ def build(p: Params, choose: Chooser, num_frames: int) -> FamilyOutput:
     lc = LaneChange(offset=w, s_min=L_ramp + 8.0, duration_s=4.0, lane_half_width=w / 2)
     stops = (StopPoint(L_ramp + p.aux_length - 3.0, until_lane_change=True),)
     speed_limit = np.full_like(path.s, limit)
-    task = ego_tasks(
+    task = scaffold.ego_tasks(
         path, s0, v_e, speed_limit, key, others, stops=stops, lane_change=lc, cruise=v_m + 0.5, anticipate_cut_ins=False
     )
 
@@ -182,7 +182,7 @@ def build(p: Params, choose: Chooser, num_frames: int) -> FamilyOutput:
     outcome = choose(prob)
     runs = {o: plan_expert(task(tracks[o], F)) for o in OUTCOMES}
     decision = make_decision("key", KIND, OUTCOMES, prob, outcome, tracks, feats)
-    problems = unfinished(runs, num_frames, "ego never merged")
+    problems = scaffold.unfinished(runs, num_frames, "ego never merged")
     return FamilyOutput(
         lanes=lanes,
         route_hint=("ramp", "Baux", "B0", "C0"),
@@ -192,5 +192,7 @@ def build(p: Params, choose: Chooser, num_frames: int) -> FamilyOutput:
             f"{'slows down and lets it in' if outcome == 'yield' else 'keeps going, so the ego merges behind it'} "
             f"(p(yield) = {prob:.2f})."
         ),
-        **outcome_fields(p, key, tracks, others, {o: runs[o].track for o in OUTCOMES}, outcome, decision, problems),
+        **scaffold.outcome_fields(
+            p, key, tracks, others, {o: runs[o].track for o in OUTCOMES}, outcome, decision, problems
+        ),
     )

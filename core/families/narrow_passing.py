@@ -13,6 +13,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from ..datatypes import AgentType, DrivableArea
+from . import scaffold
 from .common import (
     EGO,
     FULL_LOG_FRAMES,
@@ -28,24 +29,13 @@ from .expert import plan_expert
 from .motion import SpeedChange, integrate, quintic, speed_profile, static_track, track_on_ref
 from .outcomes import make_decision, sigmoid
 from .roads import strip_polygon
-from .scaffold import (
-    KeyAgent,
-    RoadParams,
-    background,
-    bent_road,
-    decision_frame,
-    ego_start,
-    ego_tasks,
-    outcome_fields,
-    road_draws,
-)
 
 KIND = "yield_or_go"
 OUTCOMES = ("yield", "go")
 
 
 @dataclass(frozen=True)
-class Params(RoadParams):
+class Params(scaffold.RoadParams):
     v_ego: float  # [m/s] cruise speed
     t_ego: float  # [s] nominal ego time to the parked car at the start frame
     protrusion: float  # [m] how far the parked car reaches into the ego lane
@@ -63,7 +53,7 @@ class Params(RoadParams):
 def sample(rng: np.random.Generator) -> Params:
     limit = float(rng.choice([8.9, 11.2, 13.4]))
     return Params(
-        **road_draws(rng, limit, (3.2, 3.6), 1 / 400),
+        **scaffold.road_draws(rng, limit, (3.2, 3.6), 1 / 400),
         v_ego=float(rng.uniform(6.0, limit - 0.6)),
         t_ego=float(rng.uniform(3.5, 5.5)),
         protrusion=float(rng.uniform(0.5, 1.3)),
@@ -73,7 +63,7 @@ def sample(rng: np.random.Generator) -> Params:
         decision_delay_s=float(rng.uniform(0.5, 2.0)),
         strip_width=float(rng.uniform(2.2, 2.6)),
         clearance=float(rng.uniform(0.5, 0.7)),
-        **background(rng, n_parked=(0, 4), n_sidewalk=(0, 3)),
+        **scaffold.background(rng, n_parked=(0, 4), n_sidewalk=(0, 3)),
     )
 
 
@@ -85,9 +75,9 @@ def build(p: Params, choose: Chooser, num_frames: int) -> FamilyOutput:
     rng = np.random.default_rng(p.bg_seed)
     F, S = num_frames, START_FRAME
     w = p.lane_width
-    ref, road = bent_road(rng, p, (80, 160, 200), 1, [150, 140, 150], n_oncoming=1)
+    ref, road = scaffold.bent_road(rng, p, (80, 160, 200), 1, [150, 140, 150], n_oncoming=1)
     strip = DrivableArea("parking_strip", strip_polygon(ref, 0.0, ref.length, -w / 2 - p.strip_width, -w / 2 + 0.05))
-    s_ego_start, s0 = ego_start(p.v_ego)
+    s_ego_start, s0 = scaffold.ego_start(p.v_ego)
     park_size = vehicle_size(rng)
     s_park = s_ego_start + EGO.length / 2 + park_size[0] / 2 + p.t_ego * p.v_ego
     d_park = -w / 2 + p.protrusion - park_size[1] / 2
@@ -115,9 +105,9 @@ def build(p: Params, choose: Chooser, num_frames: int) -> FamilyOutput:
     a0, a1 = s_park - park_size[0] / 2 - EGO.length / 2 - 1.0, s_park + park_size[0] / 2 + EGO.length / 2 + 1.0
     nudge = nudge_d * (quintic((ref.s - (a0 - ramp)) / ramp) - quintic((ref.s - a1) / ramp))
     # oncoming car (drives against the reference in the oncoming lane)
-    onc = KeyAgent("oncoming", AgentType.VEHICLE, vehicle_size(rng, 0.1))
+    onc = scaffold.KeyAgent("oncoming", AgentType.VEHICLE, vehicle_size(rng, 0.1))
     onc_size = onc.size
-    dec = decision_frame(p.decision_delay_s)
+    dec = scaffold.decision_frame(p.decision_delay_s)
     s_stop = a1 + ramp + onc_size[0] / 2 + 4.0  # a yielding car stops before the narrow section
     room = 0.75 * p.v_onc**2 / p.yield_decel  # cubic ease to a stop: distance = 0.75 v^2 / mean decel
     s_onc = s_stop + room + p.v_onc * ((dec - S) * 0.1 + p.onc_slack_s)
@@ -131,7 +121,7 @@ def build(p: Params, choose: Chooser, num_frames: int) -> FamilyOutput:
     others += sidewalk_pedestrians(rng, ref, p.n_sidewalk, -w / 2 - p.strip_width - 1.5, s_ego_start, F)
     limit = np.full_like(ref.s, p.speed_limit)
     others = [parked] + others
-    task = ego_tasks(ref, s0, p.v_ego, limit, onc, others, nudge=nudge, cruise=p.v_ego)
+    task = scaffold.ego_tasks(ref, s0, p.v_ego, limit, onc, others, nudge=nudge, cruise=p.v_ego)
 
     pre = plan_expert(task(tracks["go"], S + 1))
     v_e = float(pre.v[S])
@@ -160,5 +150,7 @@ def build(p: Params, choose: Chooser, num_frames: int) -> FamilyOutput:
             f"{'stops to let the ego pass' if outcome == 'yield' else 'drives on and the ego gives way'} "
             f"(p(yield) = {prob:.2f})."
         ),
-        **outcome_fields(p, onc, tracks, others, {o: runs[o].track for o in OUTCOMES}, outcome, decision, problems),
+        **scaffold.outcome_fields(
+            p, onc, tracks, others, {o: runs[o].track for o in OUTCOMES}, outcome, decision, problems
+        ),
     )

@@ -13,29 +13,19 @@ from dataclasses import dataclass
 import numpy as np
 
 from ..datatypes import Agent, AgentType, Crosswalk
+from . import scaffold
 from .common import EGO, SIZES, START_FRAME, Chooser, FamilyOutput, Road, lane_vehicles, sidewalk_pedestrians
 from .expert import plan_expert
 from .motion import SpeedChange, integrate, speed_profile, track_from_xy
 from .outcomes import make_decision, sigmoid
 from .roads import RoadRef, crosswalk_on_ref
-from .scaffold import (
-    KeyAgent,
-    RoadParams,
-    background,
-    bent_road,
-    decision_frame,
-    ego_start,
-    ego_tasks,
-    outcome_fields,
-    road_draws,
-)
 
 KIND = "cross_or_wait"
 OUTCOMES = ("cross", "wait")
 
 
 @dataclass(frozen=True)
-class Params(RoadParams):
+class Params(scaffold.RoadParams):
     v_ego: float  # [m/s] cruise speed
     t_ego: float  # [s] nominal ego time to the crossing at the decision frame (stopping stays comfortable)
     crosswalk_width: float  # [m]
@@ -51,7 +41,7 @@ class Params(RoadParams):
 def sample(rng: np.random.Generator) -> Params:
     limit = float(rng.choice([11.2, 13.4, 15.6]))
     return Params(
-        **road_draws(rng, limit, (3.3, 3.7), 1 / 300),
+        **scaffold.road_draws(rng, limit, (3.3, 3.7), 1 / 300),
         v_ego=float(rng.uniform(7.0, limit - 0.8)),
         t_ego=float(rng.uniform(3.2, 8.0)),
         crosswalk_width=float(rng.uniform(3.0, 5.0)),
@@ -59,7 +49,7 @@ def sample(rng: np.random.Generator) -> Params:
         v_cross=float(rng.uniform(1.0, 1.6)),
         decision_delay_s=float(rng.uniform(0.5, 2.0)),
         child=bool(rng.random() < 0.15),
-        **background(rng, n_oncoming=(0, 3), n_sidewalk=(0, 3)),
+        **scaffold.background(rng, n_oncoming=(0, 3), n_sidewalk=(0, 3)),
     )
 
 
@@ -67,10 +57,10 @@ def probability(f: dict) -> float:
     return sigmoid(0.8 * (f["ego_time_to_crossing_s"] - 7.0) + 2.0 * (f["ped_approach_speed_mps"] - 0.5))
 
 
-def pedestrian(rng: np.random.Generator, child: bool) -> KeyAgent:
+def pedestrian(rng: np.random.Generator, child: bool) -> scaffold.KeyAgent:
     """The deciding pedestrian (a child is smaller)."""
     size = (0.45, 0.45) if child else (float(rng.uniform(*SIZES.pedestrian_size)),) * 2
-    return KeyAgent("pedestrian", AgentType.PEDESTRIAN, size)
+    return scaffold.KeyAgent("pedestrian", AgentType.PEDESTRIAN, size)
 
 
 def street_life(
@@ -92,9 +82,9 @@ def build(p: Params, choose: Chooser, num_frames: int) -> FamilyOutput:
     rng = np.random.default_rng(p.bg_seed)
     F, S = num_frames, START_FRAME
     w = p.lane_width
-    ref, road = bent_road(rng, p, (80, 200, 240), 1, [170, 170, 180], n_oncoming=1)
-    s_ego_start, s0 = ego_start(p.v_ego)
-    dec = decision_frame(p.decision_delay_s)
+    ref, road = scaffold.bent_road(rng, p, (80, 200, 240), 1, [170, 170, 180], n_oncoming=1)
+    s_ego_start, s0 = scaffold.ego_start(p.v_ego)
+    dec = scaffold.decision_frame(p.decision_delay_s)
     s_cw = s_ego_start + EGO.length / 2 + p.crosswalk_width / 2 + (p.t_ego + (dec - S) * 0.1) * p.v_ego
     kerb = -w / 2 - 0.6  # the pedestrian's centre never passes this while waiting
     v_app = p.v_approach * (0.7 if p.child else 1.0)
@@ -111,7 +101,7 @@ def build(p: Params, choose: Chooser, num_frames: int) -> FamilyOutput:
         tracks[o] = track_from_xy(xy, ref.heading_at(s_ped) + np.pi / 2)
     crosswalk, agents = street_life(rng, ref, road, p, s_cw, s_ego_start, F)
     limit = np.full_like(ref.s, p.speed_limit)
-    task = ego_tasks(ref, s0, p.v_ego, limit, ped, agents, cruise=p.v_ego)
+    task = scaffold.ego_tasks(ref, s0, p.v_ego, limit, ped, agents, cruise=p.v_ego)
 
     pre = plan_expert(task(tracks["wait"], S + 1))
     v_e = float(pre.v[S])
@@ -136,5 +126,5 @@ def build(p: Params, choose: Chooser, num_frames: int) -> FamilyOutput:
             f"{'crosses, and the ego stops for it' if outcome == 'cross' else 'waits at the kerb'} "
             f"(p(cross) = {prob:.2f})."
         ),
-        **outcome_fields(p, ped, tracks, agents, egos, outcome, decision),
+        **scaffold.outcome_fields(p, ped, tracks, agents, egos, outcome, decision),
     )

@@ -15,23 +15,13 @@ from functools import lru_cache
 import numpy as np
 
 from ..datatypes import AgentType, LightState
+from . import scaffold
 from .common import EGO, START_FRAME, Chooser, FamilyOutput, agent, speed_at, vehicle_size
 from .expert import StopPoint, plan_expert
 from .motion import SpeedChange, integrate, speed_profile, track_on_ref
 from .outcomes import make_decision, sigmoid
 from .pedestrians import corner_pedestrians
 from .roads import ARMS, IntersectionSpec, build_intersection, path_through
-from .scaffold import (
-    CrossroadsParams,
-    KeyAgent,
-    background,
-    crossroads_draws,
-    crossroads_map,
-    crossroads_spec,
-    decision_frame,
-    ego_tasks,
-    outcome_fields,
-)
 
 KIND = "stop_or_go"
 OUTCOMES = ("go", "stop")
@@ -40,7 +30,7 @@ B_YELLOW_FRAMES = 25  # [frames] yellow of the cross phase (2.5 s)
 
 
 @dataclass(frozen=True)
-class Params(CrossroadsParams):
+class Params(scaffold.CrossroadsParams):
     v_lead: float  # [m/s]
     t_lead: float  # [s] lead time to its stop line at the yellow onset
     headway_s: float  # [s] ego bumper gap behind the lead / speed
@@ -57,7 +47,7 @@ class Params(CrossroadsParams):
 def sample(rng: np.random.Generator) -> Params:
     limit = float(rng.choice([11.2, 13.4]))
     return Params(
-        **crossroads_draws(rng, limit, (9.0, 13.0)),
+        **scaffold.crossroads_draws(rng, limit, (9.0, 13.0)),
         v_lead=float(rng.uniform(8.0, limit - 0.8)),
         t_lead=float(rng.uniform(2.0, 3.0)),
         headway_s=float(rng.uniform(1.6, 2.6)),
@@ -66,7 +56,7 @@ def sample(rng: np.random.Generator) -> Params:
         all_red_s=float(rng.uniform(1.5, 2.0)),
         cross_green_s=float(rng.uniform(3.0, 4.0)),
         lead_decel=float(rng.uniform(3.5, 4.5)),
-        **background(rng, n_cross=(0, 3), n_pedestrians=(0, 4)),
+        **scaffold.background(rng, n_cross=(0, 3), n_pedestrians=(0, 4)),
     )
 
 
@@ -104,16 +94,16 @@ def _geometry(spec: IntersectionSpec, crosswalk_width: float):
 def build(p: Params, choose: Chooser, num_frames: int) -> FamilyOutput:
     rng = np.random.default_rng(p.bg_seed)
     F, S = num_frames, START_FRAME
-    spec = crossroads_spec(p)
+    spec = scaffold.crossroads_spec(p)
     inter, path, cross_paths = _geometry(spec, float(rng.choice([3.0, 3.5, 4.0])))
     s_line = spec.arm_length
-    dec = decision_frame(p.decision_delay_s)
+    dec = scaffold.decision_frame(p.decision_delay_s)
     ph = _phases(p, dec, F)
     lights = {}
     for lane_id, lane in inter.lanes.items():
         if lane.is_connector:
             lights[lane_id] = ph["A"] if lane_id[0] in "SN" else ph["B"]
-    lead = KeyAgent("lead", AgentType.VEHICLE, vehicle_size(rng, 0.1))
+    lead = scaffold.KeyAgent("lead", AgentType.VEHICLE, vehicle_size(rng, 0.1))
     lead_size = lead.size
     # lead front bumper reaches the line t_lead after the yellow onset
     s_lead = s_line - lead_size[0] / 2 - p.v_lead * (p.t_lead + (dec - S) * 0.1)
@@ -147,7 +137,9 @@ def build(p: Params, choose: Chooser, num_frames: int) -> FamilyOutput:
     s_ego_start = s_lead - p.v_lead * (dec - S) * 0.1 * 0 - (lead_size[0] + EGO.length) / 2 - p.headway_s * v_e
     s0 = s_ego_start - v_e * S * 0.1
     stops = (StopPoint(s_line, ph["A"]),)
-    task = ego_tasks(path, s0, v_e, limit, lead, others, stops=stops, cruise=v_e + 0.3, path_frame_prediction=False)
+    task = scaffold.ego_tasks(
+        path, s0, v_e, limit, lead, others, stops=stops, cruise=v_e + 0.3, path_frame_prediction=False
+    )
 
     pre = plan_expert(task(tracks["go"], S + 1))
     lead_front = s_lead + lead_size[0] / 2
@@ -161,7 +153,7 @@ def build(p: Params, choose: Chooser, num_frames: int) -> FamilyOutput:
     runs = {o: plan_expert(task(tracks[o], F)) for o in OUTCOMES}
     decision = make_decision("lead", KIND, OUTCOMES, prob, outcome, tracks, feats)
     return FamilyOutput(
-        **crossroads_map(inter),
+        **scaffold.crossroads_map(inter),
         route_hint=EGO_ROUTE,
         lights=lights,
         description=(
@@ -170,5 +162,5 @@ def build(p: Params, choose: Chooser, num_frames: int) -> FamilyOutput:
             f"{'drives through on yellow' if outcome == 'go' else 'stops at the line'} (p(go) = {prob:.2f}); "
             f"the ego stops for the red, cross traffic goes, then the ego's light turns green again."
         ),
-        **outcome_fields(p, lead, tracks, others, {o: runs[o].track for o in OUTCOMES}, outcome, decision),
+        **scaffold.outcome_fields(p, lead, tracks, others, {o: runs[o].track for o in OUTCOMES}, outcome, decision),
     )

@@ -15,23 +15,13 @@ from functools import lru_cache
 import numpy as np
 
 from ..datatypes import AgentType
+from . import scaffold
 from .common import EGO, START_FRAME, Chooser, FamilyOutput, speed_at, vehicle_size
 from .expert import plan_expert
 from .motion import SpeedChange, integrate, speed_profile, track_on_ref
 from .outcomes import make_decision, sigmoid
 from .pedestrians import corner_pedestrians
 from .roads import IntersectionSpec, build_intersection, crossing_point, path_through
-from .scaffold import (
-    CrossroadsParams,
-    KeyAgent,
-    background,
-    crossroads_draws,
-    crossroads_map,
-    crossroads_spec,
-    decision_frame,
-    ego_tasks,
-    outcome_fields,
-)
 
 KIND = "yield_or_go"
 OUTCOMES = ("yield", "go")
@@ -40,7 +30,7 @@ ONC_ROUTE = ("N_in", "N_S", "S_out")
 
 
 @dataclass(frozen=True)
-class Params(CrossroadsParams):
+class Params(scaffold.CrossroadsParams):
     v_ego: float  # [m/s] approach speed
     t_ego: float  # [s] nominal ego time to its stop line at the start frame
     v_onc: float  # [m/s]
@@ -55,7 +45,7 @@ class Params(CrossroadsParams):
 def sample(rng: np.random.Generator) -> Params:
     limit = float(rng.choice([11.2, 13.4]))
     return Params(
-        **crossroads_draws(rng, limit, (9.0, 14.0)),
+        **scaffold.crossroads_draws(rng, limit, (9.0, 14.0)),
         v_ego=float(rng.uniform(6.0, limit - 1.5)),
         t_ego=float(rng.uniform(2.0, 4.5)),
         v_onc=float(rng.uniform(7.0, limit - 0.5)),
@@ -63,7 +53,7 @@ def sample(rng: np.random.Generator) -> Params:
         yield_decel=float(rng.uniform(1.6, 2.5)),
         decision_delay_s=float(rng.uniform(0.5, 2.0)),
         hold_s=float(rng.uniform(7.0, 10.0)),
-        **background(rng, n_pedestrians=(0, 4)),
+        **scaffold.background(rng, n_pedestrians=(0, 4)),
     )
 
 
@@ -82,12 +72,12 @@ def _geometry(spec: IntersectionSpec, crosswalk_width: float):
 def build(p: Params, choose: Chooser, num_frames: int) -> FamilyOutput:
     rng = np.random.default_rng(p.bg_seed)
     F, S = num_frames, START_FRAME
-    spec = crossroads_spec(p)
+    spec = scaffold.crossroads_spec(p)
     inter, path, onc_path, (s_ego_x, s_onc_x) = _geometry(spec, float(rng.choice([3.0, 3.5, 4.0])))
     s_line = spec.arm_length  # both in-lanes end at their stop line
     s_ego_start = s_line - EGO.length / 2 - p.t_ego * p.v_ego
-    dec = decision_frame(p.decision_delay_s)
-    onc = KeyAgent("oncoming", AgentType.VEHICLE, vehicle_size(rng, 0.1))
+    dec = scaffold.decision_frame(p.decision_delay_s)
+    onc = scaffold.KeyAgent("oncoming", AgentType.VEHICLE, vehicle_size(rng, 0.1))
     onc_size = onc.size
     stop_at = s_line - onc_size[0] / 2 - 1.0
     room = 0.75 * p.v_onc**2 / p.yield_decel  # cubic ease to a stop: distance = 0.75 v^2 / mean decel
@@ -105,7 +95,7 @@ def build(p: Params, choose: Chooser, num_frames: int) -> FamilyOutput:
     others = corner_pedestrians(rng, p.n_pedestrians, spec, F)
     limit = np.full_like(path.s, p.speed_limit)
     s0 = s_ego_start - p.v_ego * S * 0.1
-    task = ego_tasks(path, s0, p.v_ego, limit, onc, others, cruise=p.v_ego, path_frame_prediction=False)
+    task = scaffold.ego_tasks(path, s0, p.v_ego, limit, onc, others, cruise=p.v_ego, path_frame_prediction=False)
 
     pre = plan_expert(task(tracks["go"], S + 1))
     feats = {
@@ -119,12 +109,12 @@ def build(p: Params, choose: Chooser, num_frames: int) -> FamilyOutput:
     runs = {o: plan_expert(task(tracks[o], F)) for o in OUTCOMES}
     decision = make_decision("oncoming", KIND, OUTCOMES, prob, outcome, tracks, feats)
     return FamilyOutput(
-        **crossroads_map(inter),
+        **scaffold.crossroads_map(inter),
         route_hint=EGO_ROUTE,
         description=(
             f"Unprotected left turn at a {2 * p.half_size:.0f} m crossroads without signals; the oncoming car "
             f"({p.v_onc:.1f} m/s) {'stops and lets the ego turn' if outcome == 'yield' else 'goes first while the ego waits'} "
             f"(p(yield) = {prob:.2f})."
         ),
-        **outcome_fields(p, onc, tracks, others, {o: runs[o].track for o in OUTCOMES}, outcome, decision),
+        **scaffold.outcome_fields(p, onc, tracks, others, {o: runs[o].track for o in OUTCOMES}, outcome, decision),
     )
