@@ -17,7 +17,7 @@ from . import scaffold
 from .common import EGO, START_FRAME, Chooser, FamilyOutput, agent, shoulder_cyclists, speed_at, vehicle_size
 from .expert import plan_expert
 from .motion import LateralMove, integrate, lateral_profile, smoothstep, speed_profile, track_on_ref
-from .outcomes import make_decision, sigmoid
+from .outcomes import sigmoid
 
 KIND = "cut_in_or_stay"
 OUTCOMES = ("cut_in", "stay")
@@ -105,9 +105,8 @@ def build(p: Params, choose: Chooser, num_frames: int) -> FamilyOutput:
         "ego_speed_mps": v_e,
     }
     prob = probability(feats)
-    outcome = choose(prob)
+    outcome, decision = scaffold.decide(choose, prob, KIND, cutter, tracks, feats)
     egos = {o: plan_expert(task(tracks[o], F)).track for o in OUTCOMES}
-    decision = make_decision("cutter", KIND, OUTCOMES, prob, outcome, tracks, feats)
     return FamilyOutput(
         lanes=road.lanes,
         route_hint=tuple(road.lane_id(k, 0) for k in range(3)),

@@ -29,7 +29,7 @@ from . import scaffold
 from .common import EGO, START_FRAME, Chooser, FamilyOutput, build_road
 from .expert import ExpertConfig, plan_expert
 from .motion import SpeedChange, integrate, speed_profile, track_from_xy
-from .outcomes import make_decision, sigmoid
+from .outcomes import sigmoid
 from .pedestrian_crossing import pedestrian, street_life
 from .roads import make_ref
 
@@ -118,9 +118,8 @@ def build(p: Params, choose: Chooser, num_frames: int) -> FamilyOutput:
         "hesitate_s": (dec - S) * 0.1,
     }
     prob = probability(feats)
-    outcome = choose(prob)
+    outcome, decision = scaffold.decide(choose, prob, KIND, ped, tracks, feats)
     egos = {o: plan_expert(task(tracks[o], F), HEDGE).track for o in OUTCOMES}
-    decision = make_decision("pedestrian", KIND, OUTCOMES, prob, outcome, tracks, feats)
     return FamilyOutput(
         lanes=road.lanes,
         route_hint=tuple(road.lane_id(k, 0) for k in range(3)),

@@ -18,7 +18,7 @@ from . import scaffold
 from .common import EGO, START_FRAME, Chooser, FamilyOutput, agent, speed_at, vehicle_size
 from .expert import LaneChange, plan_expert
 from .motion import SpeedChange, integrate, speed_profile, track_on_ref
-from .outcomes import make_decision, sigmoid
+from .outcomes import sigmoid
 
 KIND = "yield_or_go"
 OUTCOMES = ("yield", "go")
@@ -126,9 +126,8 @@ def build(p: Params, choose: Chooser, num_frames: int) -> FamilyOutput:
         "ego_speed_mps": v_e,
     }
     prob = probability(feats)
-    outcome = choose(prob)
+    outcome, decision = scaffold.decide(choose, prob, KIND, rear, tracks, feats)
     runs = {o: plan_expert(task(tracks[o], F)) for o in OUTCOMES}
-    decision = make_decision("rear", KIND, OUTCOMES, prob, outcome, tracks, feats)
     problems = scaffold.unfinished(runs, num_frames, "ego never changed lanes")
     hint = (
         road.lane_id(0, 0),

@@ -16,7 +16,7 @@ from . import scaffold
 from .common import EGO, START_FRAME, Chooser, FamilyOutput, agent, shoulder_cyclists, speed_at, vehicle_size
 from .expert import plan_expert
 from .motion import SpeedChange, integrate, speed_profile, track_on_ref
-from .outcomes import make_decision, sigmoid
+from .outcomes import sigmoid
 
 KIND = "brake_or_not"
 OUTCOMES = ("brake", "keep")
@@ -116,9 +116,8 @@ def build(p: Params, choose: Chooser, num_frames: int) -> FamilyOutput:
         "thw_s": gap / max(v_e, 0.1),
     }
     prob = probability(feats)
-    outcome = choose(prob)
+    outcome, decision = scaffold.decide(choose, prob, KIND, lead, tracks, feats)
     egos = {o: plan_expert(task(tracks[o], F)).track for o in OUTCOMES}
-    decision = make_decision("lead", KIND, OUTCOMES, prob, outcome, tracks, feats)
     return FamilyOutput(
         lanes=road.lanes,
         route_hint=(road.lane_id(0, 0), road.lane_id(1, 0), road.lane_id(2, 0)),

@@ -27,7 +27,7 @@ from .common import (
 )
 from .expert import LaneChange, StopPoint, plan_expert
 from .motion import SpeedChange, integrate, speed_profile, track_on_ref
-from .outcomes import make_decision, sigmoid
+from .outcomes import sigmoid
 from .roads import bezier, lane_from_centerline, lane_on_ref, link, make_ref, ref_from_polyline
 
 KIND = "yield_or_go"
@@ -179,9 +179,8 @@ def build(p: Params, choose: Chooser, num_frames: int) -> FamilyOutput:
         "rear_gap_s": p.rear_gap_s,
     }
     prob = probability(feats)
-    outcome = choose(prob)
+    outcome, decision = scaffold.decide(choose, prob, KIND, key, tracks, feats)
     runs = {o: plan_expert(task(tracks[o], F)) for o in OUTCOMES}
-    decision = make_decision("key", KIND, OUTCOMES, prob, outcome, tracks, feats)
     problems = scaffold.unfinished(runs, num_frames, "ego never merged")
     return FamilyOutput(
         lanes=lanes,

@@ -27,7 +27,7 @@ from .common import (
 )
 from .expert import plan_expert
 from .motion import SpeedChange, integrate, quintic, speed_profile, static_track, track_on_ref
-from .outcomes import make_decision, sigmoid
+from .outcomes import sigmoid
 from .roads import strip_polygon
 
 KIND = "yield_or_go"
@@ -134,9 +134,8 @@ def build(p: Params, choose: Chooser, num_frames: int) -> FamilyOutput:
         "ego_speed_mps": v_e,
     }
     prob = probability(feats)
-    outcome = choose(prob)
+    outcome, decision = scaffold.decide(choose, prob, KIND, onc, tracks, feats)
     runs = {o: plan_expert(task(tracks[o], F)) for o in OUTCOMES}
-    decision = make_decision("oncoming", KIND, OUTCOMES, prob, outcome, tracks, feats)
     # the ego must at least reach the parked car within the log (it may still be waiting there)
     reached = {o: runs[o].s[-1] > a0 - ramp or num_frames < FULL_LOG_FRAMES for o in OUTCOMES}
     problems = {o: [] if reached[o] else ["ego never reached the parked car"] for o in OUTCOMES}

@@ -17,7 +17,7 @@ from . import scaffold
 from .common import EGO, SIZES, START_FRAME, Chooser, FamilyOutput, Road, lane_vehicles, sidewalk_pedestrians
 from .expert import plan_expert
 from .motion import SpeedChange, integrate, speed_profile, track_from_xy
-from .outcomes import make_decision, sigmoid
+from .outcomes import sigmoid
 from .roads import RoadRef, crosswalk_on_ref
 
 KIND = "cross_or_wait"
@@ -113,9 +113,8 @@ def build(p: Params, choose: Chooser, num_frames: int) -> FamilyOutput:
         "ped_to_kerb_m": float(kerb - d_start),  # d_start is where it is at the start frame
     }
     prob = probability(feats)
-    outcome = choose(prob)
+    outcome, decision = scaffold.decide(choose, prob, KIND, ped, tracks, feats)
     egos = {o: plan_expert(task(tracks[o], F)).track for o in OUTCOMES}
-    decision = make_decision("pedestrian", KIND, OUTCOMES, prob, outcome, tracks, feats)
     return FamilyOutput(
         lanes=road.lanes,
         route_hint=tuple(road.lane_id(k, 0) for k in range(3)),

@@ -13,8 +13,9 @@ from dataclasses import asdict, dataclass
 import numpy as np
 
 from ..datatypes import Agent, AgentType, Track
-from .common import EGO, FULL_LOG_FRAMES, START_FRAME, Road, agent, build_road, truncate
+from .common import EGO, FULL_LOG_FRAMES, START_FRAME, Chooser, Road, agent, build_road, truncate
 from .expert import EgoTask, ExpertResult
+from .outcomes import make_decision
 from .roads import Intersection, IntersectionSpec, RoadRef, make_ref
 
 MIN_DECISION_FRAMES = 5  # [frames] a decision is revealed at least 0.5 s after the start frame
@@ -164,3 +165,9 @@ def background(rng: np.random.Generator, **counts: tuple[int, int]) -> dict:
     out = {name: int(rng.integers(*bounds)) for name, bounds in counts.items()}
     out["bg_seed"] = int(rng.integers(2**31))
     return out
+
+
+def decide(choose: Chooser, prob: float, kind: str, key: KeyAgent, tracks: dict[str, Track], feats: dict):
+    """(outcome, the decision's metadata record) for p(first outcome) = prob; tracks in OUTCOMES order."""
+    outcome = choose(prob)
+    return outcome, make_decision(key.id, kind, tuple(tracks), prob, outcome, tracks, feats)

@@ -19,7 +19,7 @@ from . import scaffold
 from .common import EGO, START_FRAME, Chooser, FamilyOutput, agent, speed_at, vehicle_size
 from .expert import StopPoint, plan_expert
 from .motion import SpeedChange, integrate, speed_profile, track_on_ref
-from .outcomes import make_decision, sigmoid
+from .outcomes import sigmoid
 from .pedestrians import corner_pedestrians
 from .roads import ARMS, IntersectionSpec, build_intersection, path_through
 
@@ -149,9 +149,8 @@ def build(p: Params, choose: Chooser, num_frames: int) -> FamilyOutput:
         "ego_headway_s": (s_lead - lead_size[0] / 2 - float(pre.s[S]) - EGO.length / 2) / max(float(pre.v[S]), 0.1),
     }
     prob = probability(feats)
-    outcome = choose(prob)
+    outcome, decision = scaffold.decide(choose, prob, KIND, lead, tracks, feats)
     runs = {o: plan_expert(task(tracks[o], F)) for o in OUTCOMES}
-    decision = make_decision("lead", KIND, OUTCOMES, prob, outcome, tracks, feats)
     return FamilyOutput(
         **scaffold.crossroads_map(inter),
         route_hint=EGO_ROUTE,

@@ -19,7 +19,7 @@ from . import scaffold
 from .common import EGO, START_FRAME, Chooser, FamilyOutput, speed_at, vehicle_size
 from .expert import plan_expert
 from .motion import SpeedChange, integrate, speed_profile, track_on_ref
-from .outcomes import make_decision, sigmoid
+from .outcomes import sigmoid
 from .pedestrians import corner_pedestrians
 from .roads import IntersectionSpec, build_intersection, crossing_point, path_through
 
@@ -105,9 +105,8 @@ def build(p: Params, choose: Chooser, num_frames: int) -> FamilyOutput:
         "ego_speed_mps": float(pre.v[S]),
     }
     prob = probability(feats)
-    outcome = choose(prob)
+    outcome, decision = scaffold.decide(choose, prob, KIND, onc, tracks, feats)
     runs = {o: plan_expert(task(tracks[o], F)) for o in OUTCOMES}
-    decision = make_decision("oncoming", KIND, OUTCOMES, prob, outcome, tracks, feats)
     return FamilyOutput(
         **scaffold.crossroads_map(inter),
         route_hint=EGO_ROUTE,
