@@ -7,7 +7,8 @@
     check_expert(scene)            problems with the logged expert (empty: good driving)
 
 Each family lives in its own module with ``Params``, ``sample(rng)``, ``probability(features)``
-and ``build(params, choose, num_frames)``. One agent per scene takes a binary decision, revealed
+and ``build(params, choose, num_frames)``; the frame they share (common Params fields and
+draws, the expert's tasks, the decision record) is ``scaffold.py``. One agent per scene takes a binary decision, revealed
 0.5-3 s after the start frame, with a probability that is a logistic function of quantities
 observable at the start frame (``decision["features"]``; t = time, thw = time headway):
 
