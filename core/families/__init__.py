@@ -8,9 +8,9 @@
 
 Each family lives in its own module with ``Params``, ``sample(rng)``, ``probability(features)``
 and ``build(params, choose, num_frames)``; the frame they share (common Params fields and
-draws, the expert's tasks, the decision record) is ``scaffold.py``. One agent per scene takes a binary decision, revealed
-0.5-3 s after the start frame, with a probability that is a logistic function of quantities
-observable at the start frame (``decision["features"]``; t = time, thw = time headway):
+draws, the expert's tasks, the decision record) is ``scaffold.py``. One agent per scene takes a
+binary decision, revealed 0.5-3 s after the start frame, with a probability that is a logistic
+function of quantities observable at the start frame (``decision["features"]``; t = time, thw = time headway):
 
     merge                    p(yield)   = sigmoid(0.2 (ego lead over the key car - 1 m) + 0.5 dv)
     unprotected_left         p(yield)   = sigmoid(t_onc - t_ego - 3.3 - 0.15 (v_onc - 9))
