@@ -86,6 +86,10 @@ class Road:
         """Lateral offset [m] of lane i's centre (oncoming i = -1 is the first lane left of the ego side)."""
         return i * self.width if i >= 0 else (self.n_lanes - 1 - i) * self.width
 
+    def lane_chain(self, i: int = 0) -> tuple[str, ...]:
+        """Lane i of every segment, in driving order (a route that keeps to one lane)."""
+        return tuple(self.lane_id(k, i) for k in range(len(self.bounds)))
+
     def seg_of(self, s: float) -> int:
         for k, (_, s1) in enumerate(self.bounds):
             if s < s1:

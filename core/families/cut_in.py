@@ -109,7 +109,7 @@ def build(p: Params, choose: Chooser, num_frames: int) -> FamilyOutput:
     egos = {o: plan_expert(task(tracks[o], F)).track for o in OUTCOMES}
     return FamilyOutput(
         lanes=road.lanes,
-        route_hint=tuple(road.lane_id(k, 0) for k in range(3)),
+        route_hint=road.lane_chain(),
         description=(
             f"Two-lane road ({p.speed_limit:.1f} m/s limit): a car {feats['gap_m']:.0f} m ahead in the left lane, "
             f"drifting {feats['drift_m']:.2f} m towards the ego lane, "

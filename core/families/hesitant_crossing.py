@@ -122,7 +122,7 @@ def build(p: Params, choose: Chooser, num_frames: int) -> FamilyOutput:
     egos = {o: plan_expert(task(tracks[o], F), HEDGE).track for o in OUTCOMES}
     return FamilyOutput(
         lanes=road.lanes,
-        route_hint=tuple(road.lane_id(k, 0) for k in range(3)),
+        route_hint=road.lane_chain(),
         crosswalks=(crosswalk,),
         description=(
             f"Two-way street ({p.speed_limit:.1f} m/s limit), zebra crossing {dist:.0f} m ahead; a "

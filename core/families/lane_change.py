@@ -146,7 +146,5 @@ def build(p: Params, choose: Chooser, num_frames: int) -> FamilyOutput:
             f"{'slows and lets it in' if outcome == 'yield' else 'speeds up, so the ego merges behind it'} "
             f"(p(yield) = {prob:.2f})."
         ),
-        **scaffold.outcome_fields(
-            p, rear, tracks, others, {o: runs[o].track for o in OUTCOMES}, outcome, decision, problems
-        ),
+        **scaffold.outcome_fields(p, rear, tracks, others, runs, outcome, decision, problems),
     )

@@ -120,7 +120,7 @@ def build(p: Params, choose: Chooser, num_frames: int) -> FamilyOutput:
     egos = {o: plan_expert(task(tracks[o], F)).track for o in OUTCOMES}
     return FamilyOutput(
         lanes=road.lanes,
-        route_hint=(road.lane_id(0, 0), road.lane_id(1, 0), road.lane_id(2, 0)),
+        route_hint=road.lane_chain(),
         description=(
             f"Ego follows a {'truck' if p.lead_truck else 'car'} at {feats['thw_s']:.1f} s headway on a two-lane road "
             f"({p.speed_limit:.1f} m/s limit); {decision['decision_frame'] - S} frames after the start the lead "

@@ -191,7 +191,5 @@ def build(p: Params, choose: Chooser, num_frames: int) -> FamilyOutput:
             f"{'slows down and lets it in' if outcome == 'yield' else 'keeps going, so the ego merges behind it'} "
             f"(p(yield) = {prob:.2f})."
         ),
-        **scaffold.outcome_fields(
-            p, key, tracks, others, {o: runs[o].track for o in OUTCOMES}, outcome, decision, problems
-        ),
+        **scaffold.outcome_fields(p, key, tracks, others, runs, outcome, decision, problems),
     )

@@ -141,7 +141,7 @@ def build(p: Params, choose: Chooser, num_frames: int) -> FamilyOutput:
     problems = {o: [] if reached[o] else ["ego never reached the parked car"] for o in OUTCOMES}
     return FamilyOutput(
         lanes=road.lanes,
-        route_hint=tuple(road.lane_id(k, 0) for k in range(3)),
+        route_hint=road.lane_chain(),
         drivable_areas=(strip,),
         description=(
             f"Narrow two-way street ({p.speed_limit:.1f} m/s limit): a car parked {p.protrusion:.1f} m into the ego "
@@ -149,7 +149,5 @@ def build(p: Params, choose: Chooser, num_frames: int) -> FamilyOutput:
             f"{'stops to let the ego pass' if outcome == 'yield' else 'drives on and the ego gives way'} "
             f"(p(yield) = {prob:.2f})."
         ),
-        **scaffold.outcome_fields(
-            p, onc, tracks, others, {o: runs[o].track for o in OUTCOMES}, outcome, decision, problems
-        ),
+        **scaffold.outcome_fields(p, onc, tracks, others, runs, outcome, decision, problems),
     )

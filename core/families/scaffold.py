@@ -117,7 +117,7 @@ def outcome_fields(
     key: KeyAgent,
     tracks: dict[str, Track],
     others: list[Agent],
-    egos: dict[str, Track],
+    egos: dict[str, Track | ExpertResult],
     outcome: str,
     decision: dict,
     problems: dict[str, list[str]] | None = None,
@@ -125,6 +125,7 @@ def outcome_fields(
     """The FamilyOutput fields that follow the decision: the chosen outcome's ego and agents, the others
     as alternatives (every outcome's expert is validated), the decision and the parameters."""
     problems = problems or {o: [] for o in tracks}
+    egos = {o: e.track if isinstance(e, ExpertResult) else e for o, e in egos.items()}
     agents = {o: [key.on(tracks[o])] + others for o in tracks}
     return {
         "ego": egos[outcome],

@@ -161,5 +161,5 @@ def build(p: Params, choose: Chooser, num_frames: int) -> FamilyOutput:
             f"{'drives through on yellow' if outcome == 'go' else 'stops at the line'} (p(go) = {prob:.2f}); "
             f"the ego stops for the red, cross traffic goes, then the ego's light turns green again."
         ),
-        **scaffold.outcome_fields(p, lead, tracks, others, {o: runs[o].track for o in OUTCOMES}, outcome, decision),
+        **scaffold.outcome_fields(p, lead, tracks, others, runs, outcome, decision),
     )

@@ -115,5 +115,5 @@ def build(p: Params, choose: Chooser, num_frames: int) -> FamilyOutput:
             f"({p.v_onc:.1f} m/s) {'stops and lets the ego turn' if outcome == 'yield' else 'goes first while the ego waits'} "
             f"(p(yield) = {prob:.2f})."
         ),
-        **scaffold.outcome_fields(p, onc, tracks, others, {o: runs[o].track for o in OUTCOMES}, outcome, decision),
+        **scaffold.outcome_fields(p, onc, tracks, others, runs, outcome, decision),
     )
