@@ -35,6 +35,7 @@ class IDMAgentsConfig:
     radius: float = 100.0  # [m] agents farther from the ego are removed
     path_spacing: float = 1.0  # [m]
     max_lookahead: float = 80.0  # [m] leader search range
+    max_extend_lanes: int = 64  # lanes appended per extension at most: a cycle of tiny lanes cannot loop forever
 
 
 @dataclass(frozen=True)
@@ -213,7 +214,9 @@ class IDMAgents:
         need = agent.s + self.cfg.min_path_length + agent.v_target * self.cfg.idm.headway
         lanes = self.scene.map.lanes
         agent.dead_end = False
-        while arc_length(agent.path)[-1] < need:
+        for _ in range(self.cfg.max_extend_lanes):
+            if arc_length(agent.path)[-1] >= need:
+                break
             succ = list(lanes[agent.lanes[-1]].successors)
             ok = [x for x in succ if lights.get(x, LightState.UNKNOWN) is not LightState.RED]
             if not ok:

@@ -253,7 +253,7 @@ def drivable_area_compliance(run: _Run) -> tuple[float, dict]:
     """0 if a corner is ever >= 0.3 m away from both the centre's lane and every drivable area (spec §4.2)."""
     m, tol = run.map, run.cfg.drivable_tolerance
     in_lane = run.contains[..., :4].any(0)  # (F, 4)
-    areas = [shapely.Polygon(d.polygon) for d in m.drivable_areas]
+    areas = [shapely.make_valid(shapely.Polygon(d.polygon)) for d in m.drivable_areas]  # a bow-tie made valid
     if areas:
         union = shapely.union_all(areas)
         pts = run.corners.reshape(-1, 2)

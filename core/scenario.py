@@ -31,6 +31,20 @@ from .datatypes import (
 
 FORMAT_VERSION = 1
 MIN_FUTURE_FRAMES = 10  # a log must support at least 1 s of closed loop
+MAX_FILE_BYTES = 512 * 2**20  # larger than any real log; bounds the parse
+MAX_DEPTH = 32  # the format nests ~7 levels (metadata.decisions[i].reference_xy.<outcome>[j][k])
+
+# Physical bounds (scenarios/FORMAT.md "Valid ranges"): a value outside them is a mistake or an attack,
+# and accepting it lets the run overflow or loop later (a 1e300 m/s speed limit, a 1e308 m lane point).
+COORD_M = 1e6  # |x|, |y| of every point and pose
+HEADING_RAD = 1e3  # |heading|; unwrapped headings are allowed
+SPEED_MPS = 100.0  # |(vx, vy)| of every track frame
+SPEED_LIMIT_MPS = (0.0, 70.0)  # exclusive, inclusive
+SIZE_M = (0.1, 30.0)  # length, width, wheelbase of the ego and every agent
+TIME_S = 1e6  # |timestamps_s|
+MAX_FRAMES = 36_000  # one hour at 10 Hz
+MAX_ITEMS = 100_000  # lanes, agents, crosswalks, drivable areas, stop lines, points of one polyline
+MIN_POLYLINE_M = 1e-3  # a lane centerline or stop line shorter than this has no direction
 
 
 class ScenarioError(ValueError):
@@ -60,9 +74,13 @@ class _Reader:
         if kind is float:
             if isinstance(value, bool) or not isinstance(value, (int, float)):
                 self.fail(path, f"expected a number, got {type(value).__name__}")
+            try:
+                value = float(value)
+            except OverflowError:
+                self.fail(path, "number too large for a float")
             if not math.isfinite(value):
                 self.fail(path, "must be finite (NaN or infinity given)")
-            return float(value)
+            return value
         if kind is int:
             if isinstance(value, bool) or not isinstance(value, int):
                 self.fail(path, f"expected an integer, got {type(value).__name__}")
@@ -78,6 +96,8 @@ class _Reader:
         if kind is list:
             if not isinstance(value, list):
                 self.fail(path, f"expected a list, got {type(value).__name__}")
+            if len(value) > MAX_ITEMS:
+                self.fail(path, f"more than {MAX_ITEMS} entries")
             return value
         if kind is dict:
             if not isinstance(value, dict):
@@ -85,12 +105,30 @@ class _Reader:
             return value
         raise TypeError(kind)
 
-    def numbers(self, value, path: str, length: int | None = None) -> np.ndarray:
+    def within(self, value: float, path: str, lo: float, hi: float, unit: str, lo_open: bool = False) -> float:
+        """value, or a failure naming the valid range [lo, hi] (lo excluded if lo_open)."""
+        if value < lo or value > hi or (lo_open and value == lo):
+            self.fail(path, f"{value:g} is outside the valid range {'(' if lo_open else '['}{lo:g}, {hi:g}] {unit}")
+        return value
+
+    def number(self, obj: dict, key: str, path: str, lo: float, hi: float, unit: str, **kw) -> float | None:
+        """A float field checked against its physical range (None if optional and absent)."""
+        lo_open = kw.pop("lo_open", False)
+        value = self.get(obj, key, path, float, **kw)
+        if value is None:
+            return None
+        return self.within(value, f"{path}.{key}" if path else key, lo, hi, unit, lo_open)
+
+    def numbers(
+        self, value, path: str, length: int | None = None, bound: float | None = None, unit: str = ""
+    ) -> np.ndarray:
         self.check(value, path, list)
         if length is not None and len(value) != length:
             self.fail(path, f"expected {length} values, got {len(value)}")
         for i, v in enumerate(value):
-            self.check(v, f"{path}[{i}]", float)
+            v = self.check(v, f"{path}[{i}]", float)
+            if bound is not None:
+                self.within(v, f"{path}[{i}]", -bound, bound, unit)
         return np.asarray(value, dtype=float)
 
     def points(self, value, path: str, min_points: int = 2) -> np.ndarray:
@@ -100,9 +138,36 @@ class _Reader:
         for i, p in enumerate(value):
             if not isinstance(p, list) or len(p) != 2:
                 self.fail(f"{path}[{i}]", "expected a point [x, y]")
-            self.check(p[0], f"{path}[{i}][0]", float)
-            self.check(p[1], f"{path}[{i}][1]", float)
+            for j in (0, 1):
+                self.within(self.check(p[j], f"{path}[{i}][{j}]", float), f"{path}[{i}][{j}]", -COORD_M, COORD_M, "m")
         return np.asarray(value, dtype=float)
+
+    def polyline(self, value, path: str) -> np.ndarray:
+        """Points with a direction: at least 2 and a length > MIN_POLYLINE_M (repeated points are dropped)."""
+        pts = self.points(value, path)
+        keep = np.r_[True, np.any(np.diff(pts, axis=0) != 0.0, axis=1)]
+        pts = pts[keep]
+        if len(pts) < 2 or np.linalg.norm(np.diff(pts, axis=0), axis=1).sum() < MIN_POLYLINE_M:
+            self.fail(path, f"zero length: its points are all (nearly) the same, need >= {MIN_POLYLINE_M} m")
+        return pts
+
+    def polygons(self, value, path: str) -> list[np.ndarray]:
+        """One polygon ring (>= 3 points), repaired if it self-intersects: the valid pieces, one ring each.
+
+        shapely.make_valid splits a bow-tie into its two triangles; holes are dropped (a drivable area or
+        crosswalk is its outline). A ring with no area is an error.
+        """
+        import shapely
+
+        pts = self.points(value, path, 3)
+        poly = shapely.Polygon(pts)
+        if poly.is_valid and poly.area > 0:
+            return [pts]
+        fixed = shapely.make_valid(poly)
+        parts = [g for g in getattr(fixed, "geoms", [fixed]) if isinstance(g, shapely.Polygon) and g.area > 0]
+        if not parts:
+            self.fail(path, "polygon has no area (its points are collinear or repeated)")
+        return [np.asarray(g.exterior.coords[:-1], float) for g in parts]
 
     def enum(self, value, path: str, enum_cls):
         self.check(value, path, str)
@@ -113,27 +178,75 @@ class _Reader:
             self.fail(path, f"unknown value {value!r} (allowed: {allowed})")
 
 
-def _reject_constant(name: str):
-    raise ValueError(f"{name} is not valid JSON")
+class _Invalid:
+    """A token strict JSON forbids (NaN, Infinity, a number beyond float range), kept until ``_scan`` can
+    report it with its field path."""
+
+    def __init__(self, reason: str):
+        self.reason = reason
+
+
+def _parse_constant(name: str) -> _Invalid:
+    return _Invalid(f"{name} is not valid JSON")
+
+
+def _parse_float(text: str) -> float | _Invalid:
+    value = float(text)
+    return value if math.isfinite(value) else _Invalid(f"number {text[:20]} is beyond the float range")
+
+
+def _parse_int(text: str) -> int | _Invalid:
+    if len(text) > 309:  # |value| > 1e308 cannot be a float (and int() refuses > 4300 digits)
+        return _Invalid(f"integer literal of {len(text)} digits is beyond the float range")
+    return int(text)
+
+
+def _field(path: str, key) -> str:
+    return f"{path}[{key}]" if isinstance(key, int) else (f"{path}.{key}" if path else key)
+
+
+def _scan(tree: Any, source: str) -> None:
+    """Fail on the first forbidden token or container nested deeper than MAX_DEPTH (iterative: no recursion)."""
+    stack = [(tree, "", 1)]
+    while stack:
+        node, path, depth = stack.pop()
+        if depth > MAX_DEPTH:
+            raise ScenarioError(f"{source}: {path}: nested deeper than {MAX_DEPTH} levels (the format needs ~7)")
+        items = node.items() if isinstance(node, dict) else enumerate(node)
+        for key, value in items:
+            if isinstance(value, (dict, list)):
+                stack.append((value, _field(path, key), depth + 1))
+            elif isinstance(value, _Invalid):
+                raise ScenarioError(f"{source}: {_field(path, key)}: {value.reason}")
 
 
 def read_json(path: str | Path) -> Any:
-    """Parse a JSON file strictly (NaN/Infinity rejected), raising ScenarioError."""
+    """Parse a JSON file strictly (NaN/Infinity, out-of-range numbers and deep nesting rejected with the
+    field named), raising ScenarioError."""
     path = Path(path)
     if not path.exists():
         raise ScenarioError(f"{path}: file not found")
     if path.is_dir():
         raise ScenarioError(f"{path}: is a folder, expected a scenario .json file")
     try:
+        if path.stat().st_size > MAX_FILE_BYTES:
+            raise ScenarioError(f"{path}: larger than {MAX_FILE_BYTES >> 20} MiB, not a scenario file")
         text = path.read_text(encoding="utf-8")
     except (OSError, UnicodeDecodeError) as err:
         raise ScenarioError(f"{path}: cannot read: {err}") from None
     try:
-        return json.loads(text, parse_constant=_reject_constant)
+        data = json.loads(text, parse_constant=_parse_constant, parse_float=_parse_float, parse_int=_parse_int)
     except json.JSONDecodeError as err:
         raise ScenarioError(f"{path}: malformed JSON at line {err.lineno} column {err.colno}: {err.msg}") from None
-    except ValueError as err:
-        raise ScenarioError(f"{path}: <json>: {err}") from None
+    except RecursionError:
+        raise ScenarioError(f"{path}: nested deeper than {MAX_DEPTH} levels (the format needs ~7)") from None
+    except (ValueError, MemoryError) as err:
+        raise ScenarioError(f"{path}: cannot parse: {err}") from None
+    if isinstance(data, _Invalid):
+        raise ScenarioError(f"{path}: <root>: {data.reason}")
+    if isinstance(data, (dict, list)):
+        _scan(data, str(path))
+    return data
 
 
 def load_scene(path: str | Path) -> Scene:
@@ -150,8 +263,10 @@ def scene_from_dict(data: Any, source: str = "<scenario>") -> Scene:
     dt = r.get(data, "dt", "", float)
     if abs(dt - DT) > 1e-9:
         r.fail("dt", f"must be {DT} (10 Hz), got {dt}")
-    times = r.numbers(r.get(data, "timestamps_s", "", list), "timestamps_s")
+    times = r.numbers(r.get(data, "timestamps_s", "", list), "timestamps_s", bound=TIME_S, unit="s")
     num_frames = len(times)
+    if num_frames > MAX_FRAMES:
+        r.fail("timestamps_s", f"{num_frames} frames, at most {MAX_FRAMES} (1 h at 10 Hz)")
     steps = np.diff(times)
     if num_frames >= 2 and np.any(steps <= 0):
         i = int(np.argmax(steps <= 0)) + 1
@@ -190,15 +305,22 @@ def scene_from_dict(data: Any, source: str = "<scenario>") -> Scene:
         lights[lane_id] = tuple(r.enum(s, f"{path}.states[{j}]", LightState) for j, s in enumerate(states))
 
     ego_raw = r.get(data, "ego", "", dict)
+    length = r.number(ego_raw, "length", "ego", *SIZE_M, "m")
     spec = EgoSpec(
-        length=r.get(ego_raw, "length", "ego", float),
-        width=r.get(ego_raw, "width", "ego", float),
-        rear_axle_to_center=r.get(ego_raw, "rear_axle_to_center", "ego", float, optional=True, default=1.461),
-        wheelbase=r.get(ego_raw, "wheelbase", "ego", float, optional=True, default=3.089),
+        length=length,
+        width=r.number(ego_raw, "width", "ego", *SIZE_M, "m"),
+        rear_axle_to_center=r.number(
+            ego_raw,
+            "rear_axle_to_center",
+            "ego",
+            -length / 2,
+            length / 2,
+            "m (within the box)",
+            optional=True,
+            default=1.461,
+        ),
+        wheelbase=r.number(ego_raw, "wheelbase", "ego", *SIZE_M, "m", optional=True, default=3.089),
     )
-    for name in ("length", "width", "wheelbase"):
-        if getattr(spec, name) <= 0:
-            r.fail(f"ego.{name}", "must be positive")
     ego_track = _read_track(r, r.get(ego_raw, "track", "ego", dict), "ego.track", num_frames)
     if not ego_track.valid.all():
         r.fail("ego.track.valid", "the ego must be valid in every frame")
@@ -213,10 +335,8 @@ def scene_from_dict(data: Any, source: str = "<scenario>") -> Scene:
             r.fail(f"{path}.id", f"duplicate or reserved id {agent_id!r}")
         seen.add(agent_id)
         kind = r.enum(r.get(a, "type", path, str), f"{path}.type", AgentType)
-        length = r.get(a, "length", path, float)
-        width = r.get(a, "width", path, float)
-        if length <= 0 or width <= 0:
-            r.fail(f"{path}.length", "length and width must be positive")
+        length = r.number(a, "length", path, *SIZE_M, "m")
+        width = r.number(a, "width", path, *SIZE_M, "m")
         agents.append(
             Agent(
                 agent_id,
@@ -243,11 +363,18 @@ def scene_from_dict(data: Any, source: str = "<scenario>") -> Scene:
 
 def _read_track(r: _Reader, raw: dict, path: str, num_frames: int) -> Track:
     cols = {}
-    for key in ("x", "y", "heading", "vx", "vy"):
+    bounds = {"x": COORD_M, "y": COORD_M, "heading": HEADING_RAD, "vx": SPEED_MPS, "vy": SPEED_MPS}
+    for key, bound in bounds.items():
         values = r.get(raw, key, path, list)
         if len(values) < num_frames:
             r.fail(f"{path}.{key}", f"track shorter than the scene: {len(values)} of {num_frames} frames")
-        cols[key] = r.numbers(values, f"{path}.{key}", num_frames)
+        cols[key] = r.numbers(values, f"{path}.{key}", num_frames, bound, "rad" if key == "heading" else "m or m/s")
+    speed = np.hypot(cols["vx"], cols["vy"])
+    if np.any(speed > SPEED_MPS):
+        j = int(np.argmax(speed > SPEED_MPS))
+        r.fail(
+            f"{path}.vx[{j}]", f"speed {speed[j]:g} m/s (from vx, vy) is outside the valid range [0, {SPEED_MPS:g}] m/s"
+        )
     valid_raw = r.get(raw, "valid", path, list, optional=True)
     if valid_raw is None:
         valid = np.ones(num_frames, bool)
@@ -276,12 +403,10 @@ def _read_map(r: _Reader, raw: dict) -> MapData:
         kind = r.get(ln, "type", path, str, optional=True, default="lane")
         if kind not in ("lane", "connector"):
             r.fail(f"{path}.type", f"unknown lane type {kind!r} (allowed: lane, connector)")
-        speed = r.get(ln, "speed_limit", path, float, optional=True)
-        if speed is not None and speed <= 0:
-            r.fail(f"{path}.speed_limit", "must be positive (m/s) or null")
+        speed = r.number(ln, "speed_limit", path, *SPEED_LIMIT_MPS, "m/s (or null)", optional=True, lo_open=True)
         lanes[lane_id] = Lane(
             id=lane_id,
-            centerline=r.points(r.get(ln, "centerline", path, list), f"{path}.centerline"),
+            centerline=r.polyline(r.get(ln, "centerline", path, list), f"{path}.centerline"),
             left_boundary=r.points(r.get(ln, "left_boundary", path, list), f"{path}.left_boundary"),
             right_boundary=r.points(r.get(ln, "right_boundary", path, list), f"{path}.right_boundary"),
             successors=tuple(
@@ -299,20 +424,8 @@ def _read_map(r: _Reader, raw: dict) -> MapData:
             for j, other in enumerate(getattr(lane, key)):
                 if other not in lanes:
                     r.fail(f"map.lanes[{i}].{key}[{j}]", f"unknown lane id {other!r}")
-    crosswalks = tuple(
-        Crosswalk(
-            r.get(c, "id", f"map.crosswalks[{i}]", str),
-            r.points(r.get(c, "polygon", f"map.crosswalks[{i}]", list), f"map.crosswalks[{i}].polygon", 3),
-        )
-        for i, c in enumerate(r.get(raw, "crosswalks", "map", list, True, []))
-    )
-    areas = tuple(
-        DrivableArea(
-            r.get(c, "id", f"map.drivable_areas[{i}]", str),
-            r.points(r.get(c, "polygon", f"map.drivable_areas[{i}]", list), f"map.drivable_areas[{i}].polygon", 3),
-        )
-        for i, c in enumerate(r.get(raw, "drivable_areas", "map", list, True, []))
-    )
+    crosswalks = tuple(Crosswalk(*item) for item in _read_polygons(r, raw, "crosswalks"))
+    areas = tuple(DrivableArea(*item) for item in _read_polygons(r, raw, "drivable_areas"))
     stops = []
     for i, s in enumerate(r.get(raw, "stop_lines", "map", list, True, [])):
         path = f"map.stop_lines[{i}]"
@@ -320,9 +433,20 @@ def _read_map(r: _Reader, raw: dict) -> MapData:
         if lane_id not in lanes:
             r.fail(f"{path}.lane_id", f"unknown lane id {lane_id!r}")
         stops.append(
-            StopLine(r.get(s, "id", path, str), lane_id, r.points(r.get(s, "points", path, list), f"{path}.points"))
+            StopLine(r.get(s, "id", path, str), lane_id, r.polyline(r.get(s, "points", path, list), f"{path}.points"))
         )
     return MapData(lanes=lanes, crosswalks=crosswalks, drivable_areas=areas, stop_lines=tuple(stops))
+
+
+def _read_polygons(r: _Reader, raw: dict, key: str) -> list[tuple[str, np.ndarray]]:
+    """(id, ring) per valid piece; a self-intersecting polygon "a" repaired into two pieces is "a#0", "a#1"."""
+    out = []
+    for i, c in enumerate(r.get(raw, key, "map", list, True, [])):
+        path = f"map.{key}[{i}]"
+        item_id = r.get(c, "id", path, str)
+        rings = r.polygons(r.get(c, "polygon", path, list), f"{path}.polygon")
+        out += [(item_id if len(rings) == 1 else f"{item_id}#{k}", ring) for k, ring in enumerate(rings)]
+    return out
 
 
 # --------------------------------------------------------------------------- writing
