@@ -70,6 +70,12 @@ def add_benchmark_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--ticks", type=int, help="ticks per episode (default: the whole log)")
     p.add_argument("--workers", type=int, default=os.cpu_count() or 1, help="parallel worker processes")
     p.add_argument("--backend", default="pool", help="pool (multiprocessing, default) or ray (needs `pip install ray`)")
+    p.add_argument(
+        "--episode-timeout",
+        type=float,
+        help="wall-clock limit of one episode in seconds; one past it is recorded as failed and the benchmark "
+        "goes on (default: 10x the median of the same planner's episodes)",
+    )
     p.add_argument("--out", default=None, help="output folder (default runs/benchmark-<split>-<time>)")
     p.add_argument(
         "--resume",
@@ -294,24 +300,34 @@ def load_done(folders: list[Path], jobs: list[Job]) -> tuple[list[dict], list[Jo
     return reused, todo
 
 
-def _run_pool(jobs: list[Job], workers: int):
+def _run_pool(jobs: list[Job], workers: int, limits=None):
     from multiprocessing import get_context
 
     from tqdm import tqdm
 
+    from .watchdog import install, run_limited
+
     os.environ.setdefault("OMP_NUM_THREADS", "1")
+    state = limits.state() if limits is not None else None
     if workers <= 1:
-        for job in tqdm(jobs, desc="episodes", unit="ep"):
-            yield run_job(job)
+        install(state)
+        try:
+            for job in tqdm(jobs, desc="episodes", unit="ep"):
+                yield run_limited(job)
+        finally:
+            install(None)
         return
-    with get_context("spawn").Pool(workers, initializer=_worker_init) as pool:
-        yield from tqdm(pool.imap_unordered(run_job, jobs), total=len(jobs), desc="episodes", unit="ep")
+    with get_context("spawn").Pool(workers, initializer=_worker_init, initargs=(state,)) as pool:
+        yield from tqdm(pool.imap_unordered(run_limited, jobs), total=len(jobs), desc="episodes", unit="ep")
 
 
-def _worker_init() -> None:
+def _worker_init(limits_state=None) -> None:
     import torch
 
+    from .watchdog import install
+
     torch.set_num_threads(1)  # one process per core
+    install(limits_state)  # per-episode wall-clock limits (coplanner_viz/watchdog.py)
 
 
 def _run_ray(jobs: list[Job]):
@@ -385,9 +401,17 @@ def cmd_benchmark(args: argparse.Namespace) -> int:
             if not (out / "episodes" / name).exists():
                 (out / "episodes" / name).write_text(json.dumps(r, indent=1))
     reused = len(results)
+    from .watchdog import EpisodeLimits
+
+    if args.episode_timeout is not None and not args.episode_timeout > 0:
+        raise UserError(f"--episode-timeout: must be > 0 seconds, got {args.episode_timeout}")
+    limits = EpisodeLimits([c[0] for c in columns], args.episode_timeout)
+    for r in results:
+        limits.observe(r)
     t0 = time.perf_counter()
-    stream = _run_ray(jobs) if args.backend == "ray" else _run_pool(jobs, args.workers)
+    stream = _run_ray(jobs) if args.backend == "ray" else _run_pool(jobs, args.workers, limits)
     for res in stream:
+        limits.observe(res)
         results.append(res)
         name = f"{res['planner']}__{res['mode']}__{Path(res['item']).stem.replace(':', '-')}.json"
         (out / "episodes" / name).write_text(json.dumps(res, indent=1))
