@@ -263,7 +263,10 @@ def recording_factory(grpc_url: str | None, save: Path | None, ticks: int | None
             sinks.append(rr.FileSink(str(run_path(save, index))))
         if not sinks:
             raise ValueError("recording_factory: needs a viewer URL or a file")
-        rec.set_sinks(*sinks, default_blueprint=debugger_blueprint(focus_points(scene, ticks)))
+        try:
+            rec.set_sinks(*sinks, default_blueprint=debugger_blueprint(focus_points(scene, ticks)))
+        except RuntimeError as err:  # the file cannot be created or written (e.g. a full disk)
+            raise UserError(f"{run_path(save, index) if save else grpc_url}: cannot record: {err}") from None
         return rec
 
     return make
@@ -294,10 +297,9 @@ def _make_planner(name: str, **kw):
 def _prepare_save(path: Path) -> Path:
     if path.suffix != ".rrd":
         raise UserError(f"--save {path}: the recording file must end in .rrd")
-    try:
-        path.parent.mkdir(parents=True, exist_ok=True)
-    except OSError as err:
-        raise UserError(f"--save {path}: cannot create its folder: {err.strerror}") from None
+    from core.atomic import check_writable
+
+    check_writable(path)  # a folder, an unwritable folder: one OutputError line before the run starts
     return path
 
 
@@ -332,7 +334,11 @@ def run_headless(
     try:
         session.run_to_end()
     finally:
-        session.close()  # flush + footer: an interrupted run still reads back
+        try:
+            session.close()  # flush + footer: an interrupted run still reads back
+        except RuntimeError as err:  # the file writer failed (a full disk): no truncated recording is left
+            path.unlink(missing_ok=True)
+            raise UserError(f"{path}: cannot write the recording (disk full or unwritable?): {err}") from None
     if on_done is not None:
         on_done(session)
     return session.sim.tick, time.perf_counter() - t0

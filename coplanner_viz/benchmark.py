@@ -375,7 +375,9 @@ def cmd_benchmark(args: argparse.Namespace) -> int:
     else:
         items = split_items(args.split, args.limit, args.per_family)
     out = Path(args.out or f"runs/benchmark-{Path(args.split).name.replace('*', 'x')}-{time.strftime('%Y%m%d-%H%M%S')}")
-    (out / "episodes").mkdir(parents=True, exist_ok=True)
+    from core.atomic import atomic_write, check_writable
+
+    check_writable(out / "episodes" / "probe")  # --out onto a file, unwritable: one line before any episode runs
     jobs = [
         Job(item, planner, mode, tuple(sorted(knobs.items())), label)
         for label, planner, knobs in columns
@@ -399,7 +401,7 @@ def cmd_benchmark(args: argparse.Namespace) -> int:
         for r in results:  # the relabelled copies belong to this output folder too
             name = f"{r['planner']}__{r['mode']}__{Path(r['item']).stem.replace(':', '-')}.json"
             if not (out / "episodes" / name).exists():
-                (out / "episodes" / name).write_text(json.dumps(r, indent=1))
+                atomic_write(out / "episodes" / name, json.dumps(r, indent=1))
     reused = len(results)
     from .watchdog import EpisodeLimits
 
@@ -414,7 +416,7 @@ def cmd_benchmark(args: argparse.Namespace) -> int:
         limits.observe(res)
         results.append(res)
         name = f"{res['planner']}__{res['mode']}__{Path(res['item']).stem.replace(':', '-')}.json"
-        (out / "episodes" / name).write_text(json.dumps(res, indent=1))
+        atomic_write(out / "episodes" / name, json.dumps(res, indent=1))
     wall = time.perf_counter() - t0
     meta = {"split": args.split, "wall_s": wall, "episodes_run": len(results) - reused, "episodes_reused": reused}
     meta |= {"command": command_line(), "weights": column_digests(columns)}
@@ -428,14 +430,18 @@ def cmd_benchmark(args: argparse.Namespace) -> int:
 
 
 def write_reports(results: list[dict], out: Path, labels: list[str], modes: list[str], meta: dict) -> None:
+    import io
+
     import numpy as np
+
+    from core.atomic import atomic_write
 
     from .stats import PAIR_HEAD, cell_text, pair_row, table_stats
 
     ok = [r for r in results if "error" not in r]
     metric_names = sorted({k for r in ok for k in r["metrics"]})
     cells, pairs = table_stats(ok, labels, modes)  # CLS intervals over scenes, paired differences
-    with open(out / "results.csv", "w", newline="") as f:
+    with io.StringIO(newline="") as f:
         w = csv.writer(f)
         extra = sorted({k for r in ok for k in r if k.startswith("consistency_")})
         w.writerow(
@@ -458,6 +464,7 @@ def write_reports(results: list[dict], out: Path, labels: list[str], modes: list
                     r.get("weights") or "",
                 ]
             )
+        atomic_write(out / "results.csv", f.getvalue())
     lines = [
         f"Split `{meta['split']}`, {len({r['item'] for r in results})} scenarios, "
         f"{time.strftime('%Y-%m-%d')}; scores x100 (mean over scenarios; CLS with its 95 % bootstrap "
@@ -511,8 +518,8 @@ def write_reports(results: list[dict], out: Path, labels: list[str], modes: list
                         f"{np.mean([r['consistency_switch_rate'] for r in rs]):.3f} | "
                         f"{np.mean([r.get('consistency_switch_chance', np.nan) for r in rs]):.3f} |"
                     )
-    (out / "table.md").write_text("\n".join(lines) + "\n")
-    (out / "summary.json").write_text(json.dumps({f"{k[0]}|{k[1]}": v for k, v in summary.items()} | meta, indent=1))
+    atomic_write(out / "table.md", "\n".join(lines) + "\n")
+    atomic_write(out / "summary.json", json.dumps({f"{k[0]}|{k[1]}": v for k, v in summary.items()} | meta, indent=1))
     _plot(summary, labels, modes, out / "plot.png")
     from .report_html import write_html
 
@@ -548,5 +555,8 @@ def _plot(summary: dict, labels: list[str], modes: list[str], path: Path) -> Non
     ax.legend(loc="lower right", bbox_to_anchor=(1.0, 1.0), ncol=len(modes), frameon=False, fontsize=8)
     ax.set_title("CLS per planner and mode", loc="left")
     fig.tight_layout()
-    fig.savefig(path, dpi=110)
+    from core.atomic import atomic_path
+
+    with atomic_path(path) as tmp:
+        fig.savefig(tmp, dpi=110, format="png")
     plt.close(fig)

@@ -18,9 +18,9 @@ def user_error_types() -> tuple[type[BaseException], ...]:
     except ImportError:
         pass
     try:
-        from core.errors import CheckpointError, ConfigError
+        from core.errors import CheckpointError, ConfigError, OutputError
 
-        types += [ConfigError, CheckpointError]
+        types += [ConfigError, CheckpointError, OutputError]
     except ImportError:
         pass
     return tuple(types)

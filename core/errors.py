@@ -9,3 +9,7 @@ class ConfigError(ValueError):
 
 class CheckpointError(RuntimeError):
     """A checkpoint file is missing, corrupt or does not match the model code; the message names the file."""
+
+
+class OutputError(OSError):
+    """An output path cannot be written (a folder, read-only, disk full); the message names the path."""

@@ -524,9 +524,10 @@ def run_evaluate(args: argparse.Namespace) -> dict:
     text = markdown(report)
     print(text)
     out = args.out if args.out.suffix == ".json" else args.out.with_name(args.out.name + ".json")
-    out.parent.mkdir(parents=True, exist_ok=True)
-    out.write_text(json.dumps(report, indent=2))
-    out.with_suffix(".md").write_text(text + "\n")
+    from .atomic import atomic_write  # creates the folder; a path problem is one OutputError line
+
+    atomic_write(out, json.dumps(report, indent=2))
+    atomic_write(out.with_suffix(".md"), text + "\n")
     print(f"\nwrote {out} and {out.with_suffix('.md').name}")
     return report
 

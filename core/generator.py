@@ -70,9 +70,14 @@ def _model_config_from_dict(d: dict) -> ModelConfig:
     return ModelConfig(**{k: v for k, v in d.items() if k in names}, features=feats)
 
 
-def load_model(file: Path, name: str) -> TrajectoryDiT:
-    """Build ``name`` from the config stored in ``file`` and load its weights (safetensors only)."""
+def load_model(file: Path, name: str, info: dict | None = None) -> TrajectoryDiT:
+    """Build ``name`` from the config stored in ``file`` and load its weights (safetensors only).
+
+    info: the folder's config.json, whose ``models.<name>`` the metadata must agree with. Non-finite
+    weights and metadata outside its schema are refused (``core.checkpoint_integrity``)."""
     from safetensors import SafetensorError, safe_open
+
+    from .checkpoint_integrity import check_finite, check_model_config
 
     if not file.is_file():
         raise CheckpointError(f"{file}: checkpoint file not found")
@@ -83,7 +88,10 @@ def load_model(file: Path, name: str) -> TrajectoryDiT:
     except (SafetensorError, OSError, ValueError, RuntimeError) as err:
         raise CheckpointError(f"{file}: corrupt or not a safetensors file ({err})") from None
     try:
-        cfg = _model_config_from_dict(json.loads(meta["config"])) if "config" in meta else MODEL_CONFIGS[name]
+        raw = json.loads(meta["config"]) if "config" in meta else None
+        if raw is not None:
+            check_model_config(file, name, raw, info or {})
+        cfg = _model_config_from_dict(raw) if raw is not None else MODEL_CONFIGS[name]
     except (KeyError, TypeError, ValueError) as err:
         raise CheckpointError(f"{file}: unreadable model config in metadata ({err})") from None
     if cfg.features != FeatureConfig():
@@ -108,6 +116,7 @@ def load_model(file: Path, name: str) -> TrajectoryDiT:
             if s
         )
         raise CheckpointError(f"{file}: does not match model {name} ({detail})")
+    check_finite(file, state)
     model.load_state_dict(state)
     return model.eval().requires_grad_(False)
 
@@ -138,15 +147,20 @@ class Generator:
         folder = Path(path) if path is not None else CHECKPOINT_DIR
         if folder.is_file():
             folder = folder.parent
+        from .checkpoint_integrity import check_schedule, verify_digests
+
         info: dict = {}
         cfg_file = folder / "config.json"
         if cfg_file.is_file():
             try:
                 info = json.loads(cfg_file.read_text())
-            except ValueError as err:
+            except (ValueError, RecursionError) as err:
                 raise CheckpointError(f"{cfg_file}: malformed JSON ({err})") from None
-        schedule = VPSchedule(**info["schedule"]) if "schedule" in info else VPSchedule()
-        models = {n: load_model(folder / f"{n}.safetensors", n) for n in MODEL_NAMES}
+            if not isinstance(info, dict):
+                raise CheckpointError(f"{cfg_file}: expected a JSON object, got {type(info).__name__}")
+        schedule = VPSchedule(**check_schedule(cfg_file, info["schedule"])) if "schedule" in info else VPSchedule()
+        verify_digests(folder, info, MODEL_NAMES)
+        models = {n: load_model(folder / f"{n}.safetensors", n, info) for n in MODEL_NAMES}
         if models["G_full"].cfg.conditional is False or models["G_shared"].cfg.conditional:
             raise CheckpointError(f"{folder}: G_full must be conditional and G_shared unconditional")
         return cls(models["G_shared"], models["G_full"], schedule, sampler, info=info)
@@ -199,17 +213,30 @@ class Generator:
              frozen=None):  # fmt: skip
         agent_mask = feats.gen_mask
         prepared = None if guidance is None else guidance.prepare(feats, x.shape[2], self.feature_config)
+        calls = [0]
+
+        def finite(x0, what):
+            # every element counts: one NaN in a padded slot or an overwritten known frame can vanish from
+            # the final sample, and the plan would then rest on a model that has failed
+            bad = int((~torch.isfinite(x0)).sum())
+            if bad:
+                raise NonFiniteOutputError(
+                    f"{stage}: {bad} of {x0.numel()} elements of {what} {calls[0]} are non-finite"
+                )
+            return x0
 
         def denoise(xt, h):
+            calls[0] += 1
             if model.cfg.conditional:
                 km, kv = extra
                 x0 = model.denoise(xt, h, enc, agent_mask, self.schedule, km, kv)  # (B, A, T, D)
             else:
                 x0 = model.denoise(xt, h, enc, agent_mask, self.schedule)  # (B, A, T, D)
+            finite(x0, "model output")
             if guidance is None:
                 return x0
             alpha = float(self.schedule.alpha(h[:1].double()))
-            return guidance(x0, feats, alpha, frozen, self.feature_config, scene=prepared)
+            return finite(guidance(x0, feats, alpha, frozen, self.feature_config, scene=prepared), "guided output")
 
         cb = None if callback is None else (lambda ev: callback(dict(ev, stage=stage)))
         out = SAMPLERS[self.sampler](denoise, x, self._times(steps), self.schedule, known, generator, cb)

@@ -234,6 +234,10 @@ def read_json(path: str | Path) -> Any:
         text = path.read_text(encoding="utf-8")
     except (OSError, UnicodeDecodeError) as err:
         raise ScenarioError(f"{path}: cannot read: {err}") from None
+    return _parse(text, path)
+
+
+def _parse(text: str, path: Path) -> Any:
     try:
         data = json.loads(text, parse_constant=_parse_constant, parse_float=_parse_float, parse_int=_parse_int)
     except json.JSONDecodeError as err:
@@ -453,7 +457,9 @@ def _read_polygons(r: _Reader, raw: dict, key: str) -> list[tuple[str, np.ndarra
 
 
 def _r(a: np.ndarray, nd: int = 3) -> list:
-    return np.round(np.asarray(a, float), nd).tolist()
+    a = np.asarray(a, float)
+    with np.errstate(all="ignore"):  # rounding 1e308 overflows: keep such values for the check to name
+        return np.where(np.abs(a) < 1e15, np.round(a, nd), a).tolist()
 
 
 def _track_dict(track: Track) -> dict:
@@ -513,9 +519,12 @@ def scene_to_dict(scene: Scene) -> dict:
 
 
 def save_scene(scene: Scene, path: str | Path) -> None:
-    """Write a scene atomically (a temporary file renamed into place: no partial output)."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_suffix(path.suffix + ".tmp")
-    tmp.write_text(json.dumps(scene_to_dict(scene), separators=(",", ":"), allow_nan=False))
-    tmp.replace(path)
+    """Write a scene atomically (``core.atomic``: no partial output, OutputError naming the path).
+
+    Raises ScenarioError, naming the field, if the scene holds a value the loader would refuse (NaN, a
+    coordinate beyond 1e6 m, ...)."""
+    from .atomic import atomic_write
+
+    text = json.dumps(scene_to_dict(scene), separators=(",", ":"))  # a NaN is named by the check below
+    scene_from_dict(_parse(text, Path(path)), source=str(path))  # never write a file the loader would refuse
+    atomic_write(path, text)

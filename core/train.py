@@ -704,14 +704,16 @@ def export_checkpoint(out_dir: Path, emas: dict, meta: dict):
     """Shipped files: <name>.safetensors (EMA weights) per model + config.json."""
     from safetensors.torch import save_file
 
-    out_dir.mkdir(parents=True, exist_ok=True)
+    from .atomic import atomic_path, atomic_write
+    from .checkpoint_integrity import add_digests
+
     for name, ema in emas.items():
         sd = {k: v.detach().cpu().contiguous() for k, v in ema.state_dict().items()}
-        tmp = out_dir / f"{name}.safetensors.tmp"
-        save_file(sd, str(tmp), metadata={"model": name, "config": json.dumps(asdict(ema.cfg))})
-        os.replace(tmp, out_dir / f"{name}.safetensors")
+        with atomic_path(out_dir / f"{name}.safetensors") as tmp:
+            save_file(sd, str(tmp), metadata={"model": name, "config": json.dumps(asdict(ema.cfg))})
     cfg = dict(meta, models={n: asdict(e.cfg) for n, e in emas.items()}, schedule=asdict(VPSchedule()))
-    (out_dir / "config.json").write_text(json.dumps(cfg, indent=2))
+    cfg = add_digests(cfg, out_dir, emas)  # sha256 per tensor file, checked by Generator.load
+    atomic_write(out_dir / "config.json", json.dumps(cfg, indent=2))
 
 
 # ----------------------------------------------------------------------------- loop
