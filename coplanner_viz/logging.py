@@ -653,8 +653,7 @@ def decision_line(tick: int, record: TickRecord) -> str:
         parts.append(f"EMERGENCY BRAKE: {record.reason or 'no reason given'}")
     elif record.reason:
         parts.append(record.reason)
-    if record.timings_ms:
-        parts.append(f"{sum(record.timings_ms.values()):.0f} ms")
+    # no wall time here: it lives on series/timing/* only, so that one seed gives one recording
     return "; ".join(parts)
 
 

@@ -448,10 +448,10 @@ def load_or_generate(spec: DataSpec, workers: int = 2, regenerate: bool = False)
     if path.exists() and not regenerate:
         return load_file(str(path))
     data = generate_clips(spec, workers)
-    CACHE_DIR.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_suffix(".tmp")
-    save_file({k: np.ascontiguousarray(v) for k, v in data.items()}, str(tmp))
-    os.replace(tmp, path)
+    from .atomic import atomic_path
+
+    with atomic_path(path) as tmp:
+        save_file({k: np.ascontiguousarray(v) for k, v in data.items()}, str(tmp))
     return data
 
 
@@ -673,10 +673,10 @@ def save_train_state(path: Path, models, emas, opts, step: int, elapsed: float, 
                     else v.detach().cpu().contiguous()
                 )
     info = dict(meta, step=step, elapsed_s=elapsed)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_suffix(".tmp")
-    save_file(tensors, str(tmp), metadata={"info": json.dumps(info)})
-    os.replace(tmp, path)
+    from .atomic import atomic_path
+
+    with atomic_path(path) as tmp:
+        save_file(tensors, str(tmp), metadata={"info": json.dumps(info)})
 
 
 def load_train_state(path: Path, models, emas, opts) -> tuple[int, float]:

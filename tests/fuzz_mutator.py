@@ -71,11 +71,20 @@ class _Sparse(dict):
     """A list seen through a few of its indices (so paths keep real indices)."""
 
 
+def _lanes(data) -> list[dict]:
+    """The lane objects still in the (possibly already damaged) tree."""
+    m = data.get("map") if isinstance(data, dict) else None
+    lanes = m.get("lanes") if isinstance(m, dict) else None
+    return [ln for ln in lanes if isinstance(ln, dict)] if isinstance(lanes, list) else []
+
+
 def _polygons(data):
-    m = data.get("map", {}) if isinstance(data, dict) else {}
+    m = data.get("map") if isinstance(data, dict) else None
+    m = m if isinstance(m, dict) else {}
     out = []
     for key, field in (("drivable_areas", "polygon"), ("crosswalks", "polygon"), ("lanes", "left_boundary")):
-        for i, item in enumerate(m.get(key, []) or []):
+        items = m.get(key)
+        for i, item in enumerate(items if isinstance(items, list) else []):
             if isinstance(item, dict) and isinstance(item.get(field), list) and len(item[field]) >= 3:
                 out.append(("map", key, i, field))
     return out
@@ -118,7 +127,7 @@ def mutate(rng: random.Random, base: dict) -> tuple[str, str]:
                 else:
                     _set(data, path, value)
             if rng.random() < 0.3:  # the reactive-mode hang: speed limit far beyond reason on a lane
-                lanes = data.get("map", {}).get("lanes", [])
+                lanes = _lanes(data)
                 if lanes:
                     rng.choice(lanes)["speed_limit"] = rng.choice((1e300, 1e30, 1e6))
         elif k == "deep":
@@ -133,13 +142,14 @@ def mutate(rng: random.Random, base: dict) -> tuple[str, str]:
                 a, b = sorted(rng.sample(range(len(pts)), 2))
                 pts[a], pts[b] = pts[b], pts[a]
         elif k == "cycle":
-            lanes = [ln for ln in data.get("map", {}).get("lanes", []) if isinstance(ln, dict)]
+            lanes = _lanes(data)
             if lanes:
                 ln = rng.choice(lanes)
                 other = rng.choice(lanes)
-                ln.setdefault("successors", []).append(other.get("id"))
-                other.setdefault("successors", []).append(ln.get("id"))
-                ln["successors"].append(ln.get("id"))
+                for a, b in ((ln, other), (other, ln), (ln, ln)):
+                    if not isinstance(a.get("successors"), list):
+                        a["successors"] = []
+                    a["successors"].append(b.get("id"))
                 ln["speed_limit"] = rng.choice((1e300, 50.0, 1e-9))
         elif k == "nan":
             path = _pick(rng, data, lambda p, v: isinstance(v, float))
