@@ -38,6 +38,7 @@ from .datatypes import DT, FUTURE_FRAMES, EgoSpec, MapData, Observation, PlanRes
 from .forecast import Forecast, ForecastConfig
 from .geometry import arc_length, box_corners, project_to_polyline, resample_polyline
 from .idm import PDM_IDM, IDMConfig, idm_accel, idm_accel_compiled
+from .route import MAX_CHAIN_LANES
 from .scorer import ScorerConfig, ScoreResult, ScoringContext, score_against_futures, score_candidates
 from .tracking import simulate_plans
 
@@ -105,7 +106,7 @@ def route_centerline(map: MapData, route: Sequence[str], state: np.ndarray, spec
         raise ValueError("pdm_closed: the map has no lanes to build a centerline from")
     blocks = {map.lanes[i].roadblock for i in route if i in map.lanes}
     chain, pts, length = [start], [map.lanes[start].centerline], float(arc_length(map.lanes[start].centerline)[-1])
-    while length < max_length:
+    while length < max_length and len(chain) < MAX_CHAIN_LANES:  # bounded on a map of tiny lanes
         succ = [s for s in map.lanes[chain[-1]].successors if s in map.lanes and s not in chain]
         if not succ:
             break

@@ -24,6 +24,9 @@ class RoutePathConfig:
     extension_m: float = 150.0  # [m] follow successors past the route end by this much
 
 
+MAX_CHAIN_LANES = 1000  # a chain of lanes followed through successors stops here: bounded work on hostile maps
+
+
 def _chains(map_data: MapData, route: tuple[str, ...]) -> list[list[str]]:
     chains: list[list[str]] = [[route[0]]]
     for a, b in zip(route[:-1], route[1:]):
@@ -50,7 +53,7 @@ def extend_lanes(
     successor taken is the first listed (straight on), or the one with the smallest ``prefer(id)``."""
     out = list(chain)
     added = 0.0
-    while added < length and out and out[-1] in lanes:
+    while added < length and out and out[-1] in lanes and len(out) < MAX_CHAIN_LANES:
         succ = [s for s in lanes[out[-1]].successors if s in lanes and s not in out]
         if not succ:
             break

@@ -43,7 +43,9 @@ SPEED_LIMIT_MPS = (0.0, 70.0)  # exclusive, inclusive
 SIZE_M = (0.1, 30.0)  # length, width, wheelbase of the ego and every agent
 TIME_S = 1e6  # |timestamps_s|
 MAX_FRAMES = 36_000  # one hour at 10 Hz
-MAX_ITEMS = 100_000  # lanes, agents, crosswalks, drivable areas, stop lines, points of one polyline
+MAX_ITEMS = 100_000  # entries of any list (points of one polyline, crosswalks, ...)
+MAX_LANES = 10_000  # real maps hold a few hundred to ~2,000; every tick's lane search scales with this
+MAX_AGENTS = 5_000  # real logs hold up to a few hundred
 MIN_POLYLINE_M = 1e-3  # a lane centerline or stop line shorter than this has no direction
 
 
@@ -332,7 +334,10 @@ def scene_from_dict(data: Any, source: str = "<scenario>") -> Scene:
 
     agents = []
     seen = set()
-    for i, a in enumerate(r.get(data, "agents", "", list)):
+    raw_agents = r.get(data, "agents", "", list)
+    if len(raw_agents) > MAX_AGENTS:
+        r.fail("agents", f"{len(raw_agents)} agents, at most {MAX_AGENTS}")
+    for i, a in enumerate(raw_agents):
         path = f"agents[{i}]"
         agent_id = r.get(a, "id", path, str)
         if agent_id in seen or agent_id == "ego":
@@ -399,6 +404,8 @@ def _read_map(r: _Reader, raw: dict) -> MapData:
     raw_lanes = r.get(raw, "lanes", "map", list)
     if not raw_lanes:
         r.fail("map.lanes", "the map has no lanes")
+    if len(raw_lanes) > MAX_LANES:
+        r.fail("map.lanes", f"{len(raw_lanes)} lanes, at most {MAX_LANES}")
     for i, ln in enumerate(raw_lanes):
         path = f"map.lanes[{i}]"
         lane_id = r.get(ln, "id", path, str)

@@ -80,6 +80,13 @@ BOUNDS = [
         lambda d: d["map"]["lanes"][0].__setitem__("centerline", [[1.0, 2.0]] * 5),
         "map.lanes[0].centerline: zero length",
     ),
+    ("too many lanes", lambda d: d["map"].__setitem__("lanes", [0] * 10_001), "map.lanes: 10001 lanes, at most 10000"),
+    ("too many agents", lambda d: d.__setitem__("agents", [0] * 5_001), "agents: 5001 agents, at most 5000"),
+    (
+        "long list",
+        lambda d: d["map"].__setitem__("crosswalks", [0] * 100_001),
+        "map.crosswalks: more than 100000 entries",
+    ),
     (
         "collinear polygon",
         lambda d: d["map"].__setitem__("drivable_areas", [{"id": "a", "polygon": [[0, 0], [1, 1], [2, 2]]}]),
