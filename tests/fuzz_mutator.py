@@ -20,6 +20,18 @@ from pathlib import Path
 
 SCENARIOS = Path(__file__).resolve().parents[1] / "scenarios"
 
+# in-range extremes by field name (scenarios/FORMAT.md "Valid ranges"): accepted, so they test the run
+EDGE = {
+    "x": (1e6, -1e6, 0.0),
+    "y": (1e6, -1e6, 0.0),
+    "heading": (1e3, -1e3, 3.14159),
+    "vx": (100.0, -100.0, 0.0),
+    "vy": (100.0, -100.0, 0.0),
+    "speed_limit": (70.0, 1e-6),
+    "length": (0.1, 30.0),
+    "width": (0.1, 30.0),
+    "wheelbase": (0.1, 30.0),
+}
 HUGE = (1e200, 1e300, 1e308, -1e308, 1e6 + 1, -1e7, 1e-300, -1.0, 0.0, 10**400, 2**64)
 WRONG = ("text", True, None, [], {}, [1, 2], {"x": 1})
 _DEEP = "__FUZZ_DEEP__"
@@ -38,6 +50,11 @@ def _nodes(tree, path=()):
     elif isinstance(tree, list):
         for i, v in enumerate(tree):
             yield from _nodes(v, (*path, i))
+
+
+def _column(path) -> str | None:
+    """The field name of a per-frame value (``...track.vx[12]`` -> "vx")."""
+    return path[-2] if len(path) >= 2 and isinstance(path[-1], int) and isinstance(path[-2], str) else None
 
 
 def _set(tree, path, value):
@@ -95,12 +112,13 @@ def mutate(rng: random.Random, base: dict) -> tuple[str, str]:
     data = copy.deepcopy(base)
     kind = rng.choice(
         ["delete", "wrong_type", "huge", "huge", "deep", "bowtie", "cycle", "nan", "truncate", "empty", "several"]
+        + ["edge", "edge"]
     )
     n = rng.randint(2, 5) if kind == "several" else 1
     text = None
     for _ in range(n):
         k = (
-            rng.choice(["delete", "wrong_type", "huge", "huge", "bowtie", "cycle", "empty"])
+            rng.choice(["delete", "wrong_type", "huge", "huge", "bowtie", "cycle", "empty", "edge"])
             if kind == "several"
             else kind
         )
@@ -130,6 +148,18 @@ def mutate(rng: random.Random, base: dict) -> tuple[str, str]:
                 lanes = _lanes(data)
                 if lanes:
                     rng.choice(lanes)["speed_limit"] = rng.choice((1e300, 1e30, 1e6))
+        elif k == "edge":
+            path = _pick(rng, data, lambda p, v: (isinstance(p[-1], str) and p[-1] in EDGE) or _column(p) in EDGE)
+            if path:
+                key = path[-1] if isinstance(path[-1], str) else _column(path)
+                value = rng.choice(EDGE[key])
+                parent = data
+                for k2 in path[:-1]:
+                    parent = parent[k2]
+                if isinstance(parent, list) and rng.random() < 0.5:  # a whole track column
+                    parent[:] = [value] * len(parent)
+                else:
+                    _set(data, path, value)
         elif k == "deep":
             path = _pick(rng, data)
             if path:
