@@ -5,6 +5,9 @@ per-case time limit. Prints the counts accepted / rejected-cleanly / tracebacks 
 the peak RSS; exits 1 if any case ended in a traceback or a hang.
 
     python bench/fuzz.py --cases 5000 --seed 0
+    python bench/fuzz.py --cases 5000 --shard 0/2 & python bench/fuzz.py --cases 5000 --shard 1/2   # in parallel
+
+Case i is drawn from its own generator (seed, i), so shards split one run exactly.
 """
 
 from __future__ import annotations
@@ -30,15 +33,17 @@ def main() -> int:
     ap.add_argument("--ticks", type=int, default=3)
     ap.add_argument("--limit-s", type=float, default=10.0, help="a case past this is a hang")
     ap.add_argument("--keep", help="folder to copy the files of failing cases into")
+    ap.add_argument("--shard", default="0/1", help="K/N: run only the cases i with i %% N == K")
     args = ap.parse_args()
 
-    rng = random.Random(args.seed)
+    shard, shards = (int(v) for v in args.shard.split("/"))
     bases = curated()
     counts, kinds, failures = Counter(), Counter(), []
     slowest = (0.0, -1, "")
     t_all = time.perf_counter()
     with tempfile.TemporaryDirectory() as tmp:
-        for i in range(args.cases):
+        for i in range(shard, args.cases, shards):
+            rng = random.Random(f"{args.seed}-{i}")
             text, kind = mutate(rng, rng.choice(bases))
             path = Path(tmp) / f"case{i:05d}.json"
             path.write_text(text)
@@ -48,7 +53,7 @@ def main() -> int:
             dt = time.perf_counter() - t0
             counts[outcome] += 1
             kinds[kind, outcome] += 1
-            if dt > slowest[0] and i > 0:  # case 0 pays the JIT compile
+            if dt > slowest[0] and i > shard:  # the first case pays the JIT compile
                 slowest = (dt, i, kind)
             if outcome in ("traceback", "hang"):
                 failures.append((i, kind, mode, planner, detail))
@@ -56,11 +61,12 @@ def main() -> int:
                     Path(args.keep).mkdir(parents=True, exist_ok=True)
                     (Path(args.keep) / path.name).write_text(text)
             path.unlink()
-            if (i + 1) % 500 == 0:
-                print(f"  {i + 1} cases: {dict(counts)}", flush=True)
+            if sum(counts.values()) % 250 == 0:
+                print(f"  {sum(counts.values())} cases (up to case {i}): {dict(counts)}", flush=True)
     wall = time.perf_counter() - t_all
     rss_gib = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 2**20  # ru_maxrss is KiB on Linux
-    print(f"fuzz: {args.cases} cases (seed {args.seed}, {args.ticks} ticks each) in {wall:.0f} s")
+    n = sum(counts.values())
+    print(f"fuzz: {n} cases (seed {args.seed}, shard {args.shard}, {args.ticks} ticks each) in {wall:.0f} s")
     print(
         f"  accepted {counts['accepted']} / rejected cleanly {counts['rejected']} / "
         f"tracebacks {counts['traceback']} / hangs {counts['hang']}"
