@@ -169,6 +169,11 @@ def test_corrupt_or_mismatched_checkpoint_names_the_file(tmp_path):
 
     sd = {k: v.contiguous() for k, v in models["G_shared"].state_dict().items()}  # G_shared weights, G_full config
     save_file(sd, str(bad))
+    with pytest.raises(CheckpointError, match=r"G_full.safetensors: sha256 .* differs"):  # config.json's digest
+        Generator.load(tmp_path)
+    cfg = json.loads((tmp_path / "config.json").read_text())
+    del cfg["sha256"]  # a checkpoint exported before the digests: the shapes catch it
+    (tmp_path / "config.json").write_text(json.dumps(cfg))
     with pytest.raises(CheckpointError, match="G_full.safetensors.*does not match"):
         Generator.load(tmp_path)
     bad.unlink()
