@@ -88,7 +88,7 @@ def episode_limit(label: str):
         age = time.perf_counter() - start
         if age > limit:
             how = "--episode-timeout" if fixed_s is not None else f"{FACTOR:g}x the median of its planner's episodes"
-            raise EpisodeTimeout(f"ran {age:.1f} s, past the episode limit of {limit:.1f} s ({how})")
+            raise EpisodeTimeout(f"ran {age:.1f} s, past the episode limit of {limit:.3g} s ({how})")
 
     old = signal.signal(signal.SIGALRM, check)
     signal.setitimer(signal.ITIMER_REAL, CHECK_EVERY_S, CHECK_EVERY_S)
