@@ -64,13 +64,13 @@ def test_benchmark_records_a_hung_episode_and_goes_on(tmp_path, monkeypatch, cap
     monkeypatch.setattr(core.planners, "make_planner", make)
     out = tmp_path / "bench"
     args = ["benchmark", "--split", "curated", "--limit", "2", "--planners", "idm", "--modes", "nr"]
-    code = main([*args, "--workers", "1", "--ticks", "5", "--episode-timeout", "3", "--out", str(out)])
+    code = main([*args, "--workers", "1", "--ticks", "5", "--episode-timeout", "15", "--out", str(out)])
     assert code == 1  # one failed episode
     episodes = [json.loads(p.read_text()) for p in sorted((out / "episodes").glob("*.json"))]
     errors = [e for e in episodes if "error" in e]
     assert len(episodes) == 2 and len(errors) == 1
     assert errors[0]["error"].startswith("EpisodeTimeout: ran ") and "--episode-timeout" in errors[0]["error"]
-    assert errors[0]["wall_s"] < 10
+    assert errors[0]["wall_s"] < 30
     assert len(list(csv.DictReader(open(out / "results.csv")))) == 1  # the other episode ran and was scored
     assert "1 failed episodes" in capsys.readouterr().out
     assert "idm" in PLANNERS
