@@ -69,6 +69,7 @@ def install(state: tuple | None) -> None:
         import core.metrics  # noqa: F401
         import core.pdm_closed  # noqa: F401
         import core.planners  # noqa: F401
+        import core.refine  # noqa: F401
         import core.simulator  # noqa: F401
     _WORKER = state
 

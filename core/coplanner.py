@@ -193,7 +193,7 @@ class CoPlanner:
             raise ConfigError(
                 f"tb: {self.cfg.tb} s is beyond what G_shared was trained for ({self.generator.max_tb_frames * DT:.0f} s)"
             )
-        from .pdm_closed import Path
+        from .route import Path
 
         self._centerline = route_path(scene.map, scene.route)
         self._brake_path = Path.from_polyline(self._centerline, 0.5) if len(self._centerline) >= 2 else None
@@ -204,7 +204,8 @@ class CoPlanner:
 
     def _refine_pdm(self):
         """The per-episode PDM-Closed whose centreline paths and collided tokens the hybrid refine uses."""
-        from .pdm_closed import PDMClosedConfig, PDMClosedPlanner, ProposalConfig
+        from .pdm_closed import PDMClosedConfig, PDMClosedPlanner
+        from .proposals import ProposalConfig
 
         offsets = tuple(float(x) for x in self.cfg.refine_centerline_offsets)
         return PDMClosedPlanner(PDMClosedConfig(proposals=ProposalConfig(lateral_offsets=offsets)))
@@ -450,7 +451,8 @@ class CoPlanner:
         default, PDM-Closed's centreline proposals), scored against the group's futures (and the
         observed world). futures: the group's Forecasts (None: single stage). ``brake``: the plan is the
         emergency stop and only the observed world scores."""
-        from .pdm_closed import ProposalConfig, RefineConfig, refine
+        from .proposals import ProposalConfig
+        from .refine import RefineConfig, refine
 
         cfg = self.cfg
         observed = None

@@ -1,19 +1,24 @@
-"""Route paths: one smooth reference polyline through the route's lanes.
+"""Route paths: reference polylines through the route's lanes, the lane under a point, and ``Path``.
 
-A route is a list of lane ids in driving order. Consecutive lanes are either successors
-(concatenate their centerlines) or lateral neighbours (a lane change: blend from one centerline
-to the other over ``change_length_m`` with a smoothstep weight).
+A route is a list of lane ids in driving order. ``route_path``: consecutive lanes are either
+successors (concatenate their centerlines) or lateral neighbours (a lane change: blend from one
+centerline to the other over ``change_length_m`` with a smoothstep weight). ``route_centerline``:
+PDM-Closed's chain of centerlines from the lane under the ego, which never changes lane.
+``Path``: a discretised path (poses, arc length) that IDM proposals are unrolled along.
 """
 
 from __future__ import annotations
 
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass
+from functools import cached_property
 from typing import Any
 
 import numpy as np
+import shapely
+from scipy.spatial import cKDTree
 
-from .datatypes import Lane, MapData
+from .datatypes import EgoSpec, Lane, MapData, StateIndex
 from .geometry import arc_length, project_to_polyline, resample_polyline
 
 
@@ -101,8 +106,6 @@ def route_path(map_data: MapData, route: tuple[str, ...], cfg: RoutePathConfig =
 
 def lane_at(map_data: MapData, xy: np.ndarray, heading: float | None = None, candidates=None) -> str | None:
     """Id of the lane containing point xy (2,), preferring the smallest heading error; None if off-lane."""
-    import shapely
-
     idx = map_data.lane_tree.query(shapely.Point(xy), predicate="intersects")
     ids = [map_data.lane_ids[i] for i in idx]
     if candidates is not None:
@@ -120,3 +123,110 @@ def lane_at(map_data: MapData, xy: np.ndarray, heading: float | None = None, can
         return abs(np.angle(np.exp(1j * (np.arctan2(d[1], d[0]) - heading))))
 
     return min(ids, key=err)
+
+
+def lane_under(map: MapData, xy: np.ndarray, heading: float, prefer: Sequence[str] = ()) -> str | None:
+    """Lane containing xy (2,) with the smallest heading error, preferring ids in ``prefer``; else the nearest."""
+    lane = lane_at(map, xy, heading, prefer)
+    if lane is not None:
+        return lane
+    d = shapely.distance(shapely.Point(xy), [map.lanes[i].polygon for i in map.lane_ids])
+    return map.lane_ids[int(np.argmin(d))] if len(d) else None
+
+
+def speed_limit_at(map: MapData, lane_id: str | None, fallback: float) -> float:
+    lane = map.lanes.get(lane_id) if lane_id else None
+    return float(lane.speed_limit) if lane is not None and lane.speed_limit else fallback
+
+
+def route_centerline(map: MapData, route: Sequence[str], state: np.ndarray, spec: EgoSpec, max_length: float = 400.0):
+    """(centerline (P, 2), lane ids): chained centerlines from the lane under the ego's rear axle.
+
+    Successors on the route are preferred, then successors in a route roadblock, then the first one;
+    the chain never changes lane (spec §1.1 step 4) and stops at max_length [m] or a dead end.
+    """
+    start = lane_under(map, state[:2], state[StateIndex.HEADING], route)
+    if start is None:
+        raise ValueError("pdm_closed: the map has no lanes to build a centerline from")
+    blocks = {map.lanes[i].roadblock for i in route if i in map.lanes}
+    chain, pts, length = [start], [map.lanes[start].centerline], float(arc_length(map.lanes[start].centerline)[-1])
+    while length < max_length and len(chain) < MAX_CHAIN_LANES:  # bounded on a map of tiny lanes
+        succ = [s for s in map.lanes[chain[-1]].successors if s in map.lanes and s not in chain]
+        if not succ:
+            break
+        nxt = next((s for s in succ if s in route), None) or next(
+            (s for s in succ if map.lanes[s].roadblock in blocks), succ[0]
+        )
+        chain.append(nxt)
+        c = map.lanes[nxt].centerline
+        pts.append(c[1:] if np.allclose(c[0], pts[-1][-1]) else c)
+        length += float(arc_length(c)[-1])
+    line = np.concatenate(pts)
+    keep = np.concatenate([[True], np.linalg.norm(np.diff(line, axis=0), axis=-1) > 1e-6])
+    return line[keep], tuple(chain)
+
+
+@dataclass(frozen=True)
+class Path:
+    """A discretised path: poses (P, 3) [x, y, unwrapped heading], arc length (P,), its shapely line."""
+
+    poses: np.ndarray
+    s: np.ndarray
+    line: object
+
+    @staticmethod
+    def from_polyline(xy: np.ndarray, spacing: float) -> Path:
+        xy = resample_polyline(np.asarray(xy, float), spacing)
+        d = np.gradient(xy, axis=0)
+        heading = np.unwrap(np.arctan2(d[:, 1], d[:, 0]))
+        return Path(np.concatenate([xy, heading[:, None]], 1), arc_length(xy), shapely.LineString(xy))
+
+    @property
+    def length(self) -> float:
+        return float(self.s[-1])
+
+    def interpolate(self, s: np.ndarray) -> np.ndarray:
+        """Poses (..., 3) at arc lengths s (...), clipped to [1e-5, length] (spec §1.2), linear in x, y, heading."""
+        s = np.clip(s, 1e-5, self.length)
+        return np.stack([np.interp(s, self.s, self.poses[:, k]) for k in range(3)], -1)
+
+    @cached_property
+    def _tree(self):
+        return cKDTree(self.poses[:, :2])
+
+    def project(self, xy: np.ndarray) -> np.ndarray:
+        """(M,) arc length of the nearest path point to points (M, 2), in [0, length].
+
+        Nearest vertex by KD-tree, then the better of its two adjacent segments (the path is densely
+        resampled, so this equals shapely's ``project`` up to points near sharp kinks)."""
+        xy = np.asarray(xy, float).reshape(-1, 2)
+        i = self._tree.query(xy)[1]
+        pts = self.poses[:, :2]
+        best_s, best_d = self.s[i].copy(), np.full(len(xy), np.inf)
+        for lo in (i - 1, i):
+            lo = np.clip(lo, 0, len(pts) - 2)
+            a, ab = pts[lo], pts[lo + 1] - pts[lo]
+            u = np.clip(((xy - a) * ab).sum(-1) / np.maximum((ab**2).sum(-1), 1e-12), 0.0, 1.0)
+            d = np.hypot(*(a + u[:, None] * ab - xy).T)
+            better = d < best_d
+            best_d = np.where(better, d, best_d)
+            best_s = np.where(better, self.s[lo] + u * (self.s[lo + 1] - self.s[lo]), best_s)
+        return best_s
+
+    def offset(self, lateral: float, spacing: float) -> Path:
+        """Parallel copy shifted along the left normal of each pose (heading unchanged, spec §1.1 step 4)."""
+        if lateral == 0.0:
+            return self
+        h = self.poses[:, 2]
+        xy = self.poses[:, :2] + lateral * np.stack([-np.sin(h), np.cos(h)], -1)
+        return Path.from_polyline(xy, spacing)
+
+
+def extend_straight(xy: np.ndarray, heading: float, length: float) -> np.ndarray:
+    """Append a straight segment of ``length`` [m] along the last direction (or ``heading`` if degenerate)."""
+    xy = np.asarray(xy, float)
+    d = np.diff(xy, axis=0)
+    moving = np.flatnonzero(np.linalg.norm(d, axis=-1) > 1e-3)
+    h = np.arctan2(d[moving[-1], 1], d[moving[-1], 0]) if len(moving) else heading
+    keep = np.concatenate([[True], np.linalg.norm(d, axis=-1) > 1e-3])
+    return np.concatenate([xy[keep], xy[-1] + length * np.array([[np.cos(h), np.sin(h)]])])

@@ -157,7 +157,7 @@ def test_non_finite_model_output_brakes_instead_of_crashing(gen, monkeypatch):
 def test_emergency_stop_follows_a_curved_route_centreline():
     from core.coplanner import BRAKE_PATH_HEADING, brake_poses
     from core.datatypes import STATE_DIM, StateIndex
-    from core.pdm_closed import Path
+    from core.route import Path
 
     radius = 40.0
     phi = np.linspace(0.0, np.pi / 2, 400)

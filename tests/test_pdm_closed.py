@@ -8,7 +8,9 @@ import pytest
 from core.datatypes import AgentType, LightState, MapData, StateIndex
 from core.forecast import Forecast
 from core.geometry import box_corners
-from core.pdm_closed import PDMClosedPlanner, emergency_brake_poses, refine, route_centerline
+from core.pdm_closed import PDMClosedPlanner, emergency_brake_poses
+from core.refine import refine
+from core.route import route_centerline
 from core.scorer import ScoringContext
 from core.tracking import simulate_plans
 from tests.roads import centerline, ego_state, observation, straight_lane, two_lane_road
@@ -188,7 +190,7 @@ def test_touching_agents_are_ignored_from_then_on():
 def test_rect_distance_matches_shapely():
     import shapely
 
-    from core.pdm_closed import _rect_distance
+    from core.proposals import _rect_distance
 
     rng = np.random.default_rng(1)
     n = 500
@@ -200,7 +202,7 @@ def test_rect_distance_matches_shapely():
 
 
 def test_leader_kernel_distance_matches_the_numpy_rectangle_distance():
-    from core.pdm_closed import _box_distance, _rect_distance
+    from core.proposals import _box_distance, _rect_distance
 
     rng = np.random.default_rng(5)
     n = 400
@@ -217,7 +219,7 @@ def test_box_to_polygon_kernel_distance_matches_shapely():
     polygons, a polygon with a hole, a multi-polygon, a polygon inside the box and the box inside one."""
     import shapely
 
-    from core.pdm_closed import _box_polygon_distance, _polygon_rings
+    from core.proposals import _box_polygon_distance, _polygon_rings
 
     ring = np.array([[0, 0], [10, 0], [10, 10], [6, 10], [6, 3], [4, 3], [4, 10], [0, 10]], float)  # a U
     polys = [
