@@ -600,7 +600,8 @@ def cmd_open(args) -> int:
 def inspect_recording(scene, grpc_url: str | None, save: Path | None) -> rr.RecordingStream:
     """Log one scenario for inspection into a new recording (viewer and/or file); returns it, finalised if file-only."""
     from .blueprint import inspector_blueprint
-    from .logging import log_inspection, make_recording, scene_warnings
+    from .inspector import log_inspection, scene_warnings
+    from .logging import make_recording
 
     rec = make_recording(f"{scene.name} · inspect")
     sinks = ([rr.GrpcSink(grpc_url)] if grpc_url else []) + ([rr.FileSink(str(save))] if save else [])

@@ -23,7 +23,8 @@ from core.simulator import SimConfig, SimObserver, Simulation
 
 from . import entities as E
 from .errors import UserError
-from .logging import RerunObserver, group_sub_scores, make_recording, set_tick
+from .logging import RerunObserver, make_recording, set_tick
+from .report import group_sub_scores
 
 DIFF = "compare/diff"
 SERIES_TOTAL = "compare/total"  # compare/total/v{i}: the chosen plan's total (mean over its futures)

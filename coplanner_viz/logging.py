@@ -4,6 +4,7 @@ One ``log_*`` function per entity family (paths and colours: ``entities``). Shap
 legend of ``core.datatypes``; all poses are world-frame [x, y, heading] in metres / radians.
 ``RerunObserver`` subscribes to a ``core.simulator.Simulation`` and logs it tick by tick.
 Library code never touches Rerun's global recording: every function takes ``rec``.
+The markdown the recording shows is built in ``report``; the scenario inspector is ``inspector``.
 """
 
 from __future__ import annotations
@@ -23,13 +24,22 @@ from core.records import DenoiseStep, TickRecord
 from core.simulator import SimObserver
 
 from . import entities as E
+from .report import (
+    SCORE_COLUMNS,
+    _md,
+    _score_fields,
+    decision_line,
+    group_sub_scores,
+    legend_markdown,
+    refine_summary,
+    scores_markdown,
+)
 
 DEFAULT_DENOISE_STRIDE = 12  # [frames] 1.2 s between the logged points of an agent's denoising state (15 s < 50 MB)
 DEFAULT_DENOISE_EGO_STRIDE = 4  # [frames] the ego's denoising strips keep more detail than the agents'
 DEFAULT_BRANCH_STRIDE = 4  # [frames] agents' branch futures every 0.4 s (smooth; the ego's: every frame)
 DENOISE_STAGES = ("shared", "full", "regular")  # core.records.DenoiseStep.stage
 _PALETTE = np.array([E.anchor_color(k) for k in range(len(E.ANCHOR_PALETTE))], np.uint8)  # (8, 4) RGBA
-SCORE_COLUMNS = ("no_collision", "drivable", "direction", "progress", "ttc", "comfort", "total")
 
 
 # ------------------------------------------------------------------ recording and time
@@ -123,14 +133,6 @@ def _stride_index(n: int, stride: int) -> np.ndarray:
     return idx if idx[-1] == n - 1 else np.append(idx, n - 1)
 
 
-def _score_fields(res: Any) -> dict[str, np.ndarray]:
-    """Sub-score arrays of a core.scorer.ScoreResult (or any object with as_dict / attributes)."""
-    if res is None:
-        return {}
-    d = res.as_dict() if hasattr(res, "as_dict") else dict(vars(res))
-    return {k: np.asarray(d[k], float) for k in SCORE_COLUMNS if k in d}
-
-
 # ------------------------------------------------------------------ static: map, route, series styles
 def log_scene(rec: rr.RecordingStream, scene: Scene, info: dict[str, Any] | None = None, series: bool = True) -> None:
     """Map (lanes, boundaries, crosswalks, drivable areas, stop lines), route, metadata: all static."""
@@ -182,21 +184,6 @@ def log_scene(rec: rr.RecordingStream, scene: Scene, info: dict[str, Any] | None
         rec.log(E.LEGEND, rr.TextDocument(legend_markdown(), media_type=rr.MediaType.MARKDOWN), static=True)
 
 
-def legend_markdown() -> str:
-    """What each colour of the bird's-eye view means (entities' colours by name)."""
-    anchors = ", ".join(f"k{k} {name}" for k, name in enumerate(E.ANCHOR_NAMES[:4]))
-    return "\n".join(
-        [
-            "**plan** thick gold (red: emergency brake) · **ego** blue box and driven path · **route** wide blue band",
-            f"**anchors** [0, t_b], one colour per anchor ({anchors}, ...), grey = dropped by the pre-filter; "
-            "**branches** the anchor's colour, darker = later branch n, thin = agents' futures",
-            "**candidates** tracked ego plans, red -> yellow -> green by aggregate score; **refine** cyan halo = "
-            "winner · **agents** light = vehicle, magenta = pedestrian, green = cyclist, dark = static; "
-            "long ids shortened to 6 characters (hover: full id) · **lights** lane colour = light state",
-        ]
-    )
-
-
 def route_polyline(scene: Scene) -> np.ndarray | None:
     """(P, 2) the route's reference path (core.route), or the concatenated route centerlines."""
     try:
@@ -236,11 +223,6 @@ def log_info(rec: rr.RecordingStream, scene: Scene, info: dict[str, Any]) -> Non
         else:
             lines.append(_md(short(v)))
     rec.log(E.INFO, rr.TextDocument("\n".join(lines), media_type=rr.MediaType.MARKDOWN), static=True)
-
-
-def _md(v: Any) -> str:
-    s = str(v).replace("|", "/").replace("\n", " ")
-    return s if len(s) <= 400 else s[:397] + "..."
 
 
 def log_series_styles(rec: rr.RecordingStream, max_anchors: int = 3) -> None:
@@ -444,18 +426,6 @@ def log_branches(
         rec.log(E.branch_path(k), rr.Clear(recursive=False))
 
 
-def group_sub_scores(record: TickRecord) -> dict[tuple[int, int], dict[str, float]]:
-    """(k, n) -> mean over the group's futures of each sub-score of candidate n of kept group k."""
-    out = {}
-    for k, res in enumerate(record.scores or ()):
-        f = _score_fields(res)
-        if not f:
-            continue
-        for n in range(f["total"].shape[0]):
-            out[(k, n)] = {name: float(np.mean(v[n])) for name, v in f.items()}
-    return out
-
-
 def log_candidates(rec: rr.RecordingStream, record: TickRecord) -> None:
     """The K x N tracked ego candidates (K, N, T + 1, STATE_DIM), coloured by aggregate score, hover = sub-scores."""
     cand = np.asarray(record.candidates, float) if record.candidates is not None else np.zeros((0,))
@@ -480,37 +450,8 @@ def log_candidates(rec: rr.RecordingStream, record: TickRecord) -> None:
     )
 
 
-def refine_summary(refined: Any) -> dict[str, np.ndarray] | None:
-    """Per-candidate numbers of a core.pdm_closed.RefineResult: label, aggregate, and where present
-    mean_total (mean over the group's generated futures) and observed_total (against the observed world)."""
-    if refined is None:
-        return None
-    agg = np.asarray(refined.aggregate, float).reshape(-1)
-    C = len(agg)
-    labels = [str(x) for x in (getattr(refined, "labels", None) or ())]
-    if len(labels) != C:
-        labels = [f"candidate {i}" for i in range(C)]
-    out = {"label": np.array(labels, dtype=object), "aggregate": agg}
-    futures = _score_fields(getattr(refined, "scores", None)).get("total")
-    if futures is not None:
-        out["mean_total"] = futures.reshape(C, -1).mean(1)
-    observed = _score_fields(getattr(refined, "observed_scores", None)).get("total")
-    if observed is not None:
-        out["observed_total"] = observed.reshape(C, -1).mean(1)
-    return out
-
-
-def refine_outcome(refined: Any) -> str:
-    """e.g. "kept the plan" or "'centerline offset +0 m, 0.8 x limit' (aggregate 0.91 vs plan 0.84)"."""
-    s = refine_summary(refined)
-    chosen = int(refined.chosen)
-    if chosen == 0:
-        return f"kept the plan (aggregate {s['aggregate'][0]:.2f})"
-    return f"'{s['label'][chosen]}' (aggregate {s['aggregate'][chosen]:.2f} vs plan {s['aggregate'][0]:.2f})"
-
-
 def log_refine(rec: rr.RecordingStream, refined: Any) -> None:
-    """The refine stage (core.pdm_closed.RefineResult or None): C tracked candidates (xy of ``states``) in
+    """The refine stage (core.refine.RefineResult or None): C tracked candidates (xy of ``states``) in
     one entity, the winner thick and coloured, the others faint; hover = label, aggregate and scores.
 
     Also series/refine/improved (1 when the winner is not the original plan). No result: the entity is
@@ -544,83 +485,6 @@ def log_refine(rec: rr.RecordingStream, refined: Any) -> None:
     )
 
 
-def refine_markdown(refined: Any) -> list[str]:
-    """Markdown lines of the refine stage: outcome, then one row per candidate (winner in bold)."""
-    s = refine_summary(refined)
-    if s is None:
-        return []
-    chosen = int(refined.chosen)
-    cols = [c for c in ("mean_total", "observed_total") if c in s]
-    heads = {"mean_total": "mean total (futures)", "observed_total": "observed total"}
-    lines = [f"**refine**: {refine_outcome(refined)}", ""]
-    lines += [
-        "| # | candidate | " + "".join(f"{heads[c]} | " for c in cols) + "aggregate |",
-        "|---" * (len(cols) + 3) + "|",
-    ]
-    for i in range(len(s["aggregate"])):
-        cells = "".join(f"{s[c][i]:.2f} | " for c in cols)
-        a = f"**{s['aggregate'][i]:.3f} chosen**" if i == chosen else f"{s['aggregate'][i]:.3f}"
-        lines.append(f"| {i} | {_md(s['label'][i])} | {cells}{a} |")
-    return lines + [""]
-
-
-def scores_markdown(record: TickRecord) -> str:
-    """Markdown: a compact candidate summary, the pre-filter per anchor, then every candidate x future sub-score."""
-    cfg = record.config or {}
-    agg_name = cfg.get("aggregator", "agg")
-    lines = [
-        f"**strategy** {cfg.get('strategy', '?')} · **aggregator** {agg_name} · "
-        f"K={cfg.get('K', '?')} N={cfg.get('N', '?')} t_b={cfg.get('tb', '?')} s · steps={cfg.get('steps', '?')}",
-        "",
-    ]
-    if record.emergency_brake:
-        lines += [f"**EMERGENCY BRAKE**: {record.reason or 'no reason given'}", ""]
-    pre = _score_fields(record.prefilter)
-    kept = np.asarray(record.kept, bool) if record.kept is not None else None
-    agg = np.asarray(record.aggregate, float) if record.aggregate is not None else None
-    groups = [(k, _score_fields(res), res) for k, res in enumerate(record.scores or ())]
-    groups = [(k, f, res) for k, f, res in groups if f]
-    if groups:
-        E_ = max(f["total"].shape[1] for _, f, _ in groups)
-        lines += [f"**candidates**: total on each future -> {agg_name}", ""]
-        lines += [
-            "| k | cand | " + " | ".join(f"future {m}" for m in range(E_)) + f" | {agg_name} |",
-            "|---" * (E_ + 3) + "|",
-        ]
-        for k, f, _ in groups:
-            for n in range(f["total"].shape[0]):
-                a = agg[k, n] if agg is not None and agg.ndim == 2 else np.nan
-                chosen = record.chosen is not None and tuple(record.chosen) == (k, n)
-                cells = " | ".join(f"{v:.2f}" for v in f["total"][n])
-                mark = f"**{a:.3f} chosen**" if chosen else f"{a:.3f}"
-                lines.append(f"| {k} | {n} | {cells} | {mark} |")
-        lines.append("")
-    lines += refine_markdown(getattr(record, "refined", None))
-    if pre:
-        lines += ["**pre-filter** over [0, t_b]", "", "| anchor | kept | " + " | ".join(SCORE_COLUMNS) + " |"]
-        lines += ["|---" * (len(SCORE_COLUMNS) + 2) + "|"]
-        for k in range(len(pre["total"])):
-            vals = " | ".join(f"{pre[c][k]:.2f}" for c in SCORE_COLUMNS if c in pre)
-            lines.append(f"| {k} | {'yes' if kept is not None and kept[k] else 'no'} | {vals} |")
-        lines.append("")
-    lines += ["**sub-scores**: candidates x futures over [0, T]", ""]
-    lines += [
-        "| k | cand | future | " + " | ".join(SCORE_COLUMNS) + " | first collision |",
-        "|---" * (len(SCORE_COLUMNS) + 4) + "|",
-    ]
-    for k, f, res in groups:
-        d = res.as_dict() if hasattr(res, "as_dict") else {}
-        step, agent = d.get("collision_step"), d.get("collision_agent")
-        for n in range(f["total"].shape[0]):
-            for m in range(f["total"].shape[1]):
-                vals = " | ".join(f"{f[c][n, m]:.2f}" for c in SCORE_COLUMNS if c in f)
-                hit = ""
-                if step is not None and np.ndim(step) == 2 and int(step[n, m]) >= 0:
-                    hit = f"{agent[n, m]} @ {int(step[n, m]) * DT:.1f} s"
-                lines.append(f"| {k} | {n} | {m} | {vals} | {hit} |")
-    return "\n".join(lines)
-
-
 def log_scores(rec: rr.RecordingStream, record: TickRecord) -> None:
     """Pre-filter scores (series + hover), the candidate table, and the chosen candidate's sub-scores as series."""
     pre = _score_fields(record.prefilter)
@@ -637,24 +501,6 @@ def log_scores(rec: rr.RecordingStream, record: TickRecord) -> None:
                 rec.log(E.plan_series_path(name), rr.Scalars(chosen[name]))
     for stage, ms in (record.timings_ms or {}).items():
         rec.log(E.timing_path(stage), rr.Scalars(float(ms)))
-
-
-def decision_line(tick: int, record: TickRecord) -> str:
-    """One line for the decision log, e.g. "tick 12: kept anchors 0,2; chose group 2 candidate 1 (0.93)"."""
-    kept = [str(k) for k in np.flatnonzero(np.asarray(record.kept, bool))] if record.kept is not None else []
-    parts = [f"tick {tick}: kept anchors {','.join(kept) or 'none'}"]
-    if record.chosen is not None:
-        k, n = record.chosen
-        agg = np.asarray(record.aggregate, float)
-        parts.append(f"chose group {k} candidate {n} ({agg[k, n]:.2f})")
-    if getattr(record, "refined", None) is not None:
-        parts.append(f"refine: {refine_outcome(record.refined)}")
-    if record.emergency_brake:
-        parts.append(f"EMERGENCY BRAKE: {record.reason or 'no reason given'}")
-    elif record.reason:
-        parts.append(record.reason)
-    # no wall time here: it lives on series/timing/* only, so that one seed gives one recording
-    return "; ".join(parts)
 
 
 def log_denoise_steps(
@@ -952,93 +798,3 @@ def log_failure(rec: rr.RecordingStream, result: Any, ticks: int):
         line = f"tick {tick}: FIRST FAILURE: {failure.text} (CLS {float(result.score):.3f})"
         rec.log(E.DECISIONS, rr.TextLog(line, level=rr.TextLogLevel.ERROR))
     return failure
-
-
-# ------------------------------------------------------------------ the scenario inspector
-def scene_warnings(scene: Scene) -> list[str]:
-    """Cheap plausibility checks of a loaded scenario (the loader already rejected invalid files)."""
-    import shapely
-
-    out = []
-    start = scene.start_frame
-    if scene.num_ticks < 150:
-        out.append(f"log supports {scene.num_ticks} ticks (< 150 = 15 s)")
-    drivable = scene.map.drivable_union
-    ego0 = scene.ego.track.xy[start]
-    if not drivable.contains(shapely.Point(*ego0)):
-        out.append(f"ego starts off the drivable area at ({ego0[0]:.1f}, {ego0[1]:.1f})")
-    route_union = shapely.union_all([scene.map.lanes[i].polygon for i in scene.route])
-    if route_union.distance(shapely.Point(*ego0)) > 2.0:
-        out.append("ego starts more than 2 m away from its route lanes")
-    for a in scene.agents:
-        tr = a.track
-        if not tr.valid[start]:
-            continue
-        if a.type.is_dynamic and a.type is AgentType.VEHICLE and not drivable.contains(shapely.Point(*tr.xy[start])):
-            out.append(f"agent {a.id}: vehicle starts off the drivable area")
-        ok = tr.valid[1:] & tr.valid[:-1]
-        if ok.any():
-            implied = np.hypot(*np.diff(tr.xy, axis=0).T) / scene.dt
-            jump = np.abs(implied - tr.speed[1:])[ok]
-            if jump.max() > 5.0:
-                out.append(f"agent {a.id}: positions and velocities disagree by {jump.max():.1f} m/s")
-        if tr.valid.sum() < 0.5 * tr.num_frames:
-            out.append(f"agent {a.id}: valid in only {tr.valid.sum()} of {tr.num_frames} frames")
-    return out
-
-
-def log_inspection(rec: rr.RecordingStream, scene: Scene, warnings: Sequence[str] = ()) -> None:
-    """A scenario without planning: static map and tracks, every object per ``frame``, metadata, warnings."""
-    log_scene(rec, scene, {"start_frame": scene.start_frame}, series=False)
-    everyone = [scene.ego, *scene.agents]
-    strips = [a.track.xy[a.track.valid] for a in everyone]
-    keep = [i for i, s in enumerate(strips) if len(s) >= 2]
-    rec.log(
-        E.TRACKS,
-        rr.LineStrips2D(
-            [strips[i] for i in keep],
-            colors=[E.COLOR_EGO if i == 0 else E.COLOR_TRACK for i in keep],
-            radii=0.1,
-            draw_order=1.5,
-        ),
-        rr.AnyValues(id=[everyone[i].id for i in keep], type=[everyone[i].type.value for i in keep]),
-        static=True,
-    )
-    rec.set_time(E.TL_FRAME, sequence=0)  # on the inspector's timeline, so the log view lists them
-    for w in warnings:
-        rec.log(E.VALIDATION, rr.TextLog(w, level=rr.TextLogLevel.WARN))
-    for k, v in scene.metadata.get("assumed", {}).items():  # imported logs: what the source lacked
-        rec.log(E.VALIDATION, rr.TextLog(f"assumed {k}: {v}", level=rr.TextLogLevel.INFO))
-    imported = scene.metadata.get("import_warnings", [])
-    for w in imported:  # at the frame where each starts (core.importers.validate)
-        rec.set_time(E.TL_FRAME, sequence=int(w["frame"]))
-        rec.log(E.VALIDATION, rr.TextLog(f"frame {w['frame']}: {w['text']}", level=rr.TextLogLevel.WARN))
-    rec.set_time(E.TL_FRAME, sequence=0)
-    if not warnings and not imported:
-        rec.log(E.VALIDATION, rr.TextLog("no validation warnings", level=rr.TextLogLevel.INFO))
-    ids = tuple(a.id for a in scene.agents)
-    types = tuple(a.type for a in scene.agents)
-    sizes = np.array([[a.length, a.width] for a in scene.agents]).reshape(-1, 2)
-    spec = scene.ego_spec
-    for f in range(scene.num_frames):
-        rec.set_time(E.TL_FRAME, sequence=f)
-        log_lights(rec, scene, scene.light_states(f))
-        if ids:
-            log_agents(
-                rec,
-                ids,
-                types,
-                sizes,
-                np.stack([a.track.xy[f] for a in scene.agents]),
-                np.array([a.track.heading[f] for a in scene.agents]),
-                np.stack([a.track.velocity[f] for a in scene.agents]),
-                np.array([a.track.valid[f] for a in scene.agents]),
-            )
-        e = scene.ego.track
-        rec.log(
-            E.EGO_BOX,
-            rr.LineStrips2D(
-                box_strips(e.xy[f][None], e.heading[f : f + 1], spec.length, spec.width), colors=E.COLOR_EGO, radii=0.15
-            ),
-        )
-    rec.disable_timeline(E.TL_FRAME)

@@ -492,7 +492,7 @@ class Panel:
         if plan is not None:
             rec = plan.info.get("record") if isinstance(plan.info, dict) else None
             if isinstance(rec, TickRecord):
-                from .logging import decision_line
+                from .report import decision_line
 
                 lines.append(decision_line(s.last.obs.tick, rec))
             elif plan.emergency_brake:

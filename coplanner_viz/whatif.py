@@ -19,7 +19,8 @@ from core.datatypes import PlanResult
 from core.records import TickRecord
 
 from . import entities as E
-from .logging import scores_markdown, set_tick
+from .logging import set_tick
+from .report import scores_markdown
 
 
 def knob_diff(base, new) -> str:

@@ -16,14 +16,8 @@ import pytest
 import rerun as rr
 
 from coplanner_viz import entities as E
-from coplanner_viz.logging import (
-    RerunObserver,
-    decision_line,
-    log_tick_record,
-    make_recording,
-    scores_markdown,
-    set_tick,
-)
+from coplanner_viz.logging import RerunObserver, log_tick_record, make_recording, set_tick
+from coplanner_viz.report import decision_line, scores_markdown
 from core.records import TickRecord
 from core.scenario import save_scene
 from core.simulator import SimConfig, SimObserver, Simulation
@@ -190,7 +184,7 @@ def _fake_refine(chosen: int = 2, observed: bool = True):
     """A RefineResult of 3 candidates (plan, a slower variant, a centreline proposal) against E = 2 futures."""
     from dataclasses import fields as dc_fields
 
-    from core.pdm_closed import RefineResult
+    from core.refine import RefineResult
     from core.scorer import ScoreResult
 
     def scores(total: np.ndarray) -> ScoreResult:
