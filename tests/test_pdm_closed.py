@@ -270,3 +270,23 @@ def test_compiled_idm_unroll_equals_the_reference(monkeypatch):
     }
     closed_loop(MapData(lanes=lanes), ego_state(v=8.0), [], 40, route=("a", "c", "b"), lights={"c": LightState.RED})
     assert calls["all"] == 120 and calls["obstacles"] == 40
+
+
+def test_lane_under_is_lane_at_on_a_lane_and_the_nearest_lane_off_it():
+    """lane_under reuses route.lane_at (route ids preferred, then the smaller heading error) and, off
+    every lane, falls back to the nearest lane instead of None."""
+    from core.route import lane_at, lane_under
+
+    lanes = {  # r0 along +x at y = 0, o0 against it on the same strip, r1 along +x at y = 3.5
+        "r0": straight_lane("r0", 0.0, -50.0, 300.0),
+        "o0": straight_lane("o0", 0.0, 300.0, -50.0),
+        "r1": straight_lane("r1", 3.5, -50.0, 300.0),
+    }
+    m = MapData(lanes=lanes)
+    on = np.array([10.0, 0.2])
+    assert lane_under(m, on, 0.0) == lane_at(m, on, 0.0) == "r0"  # smaller heading error
+    assert lane_under(m, on, np.pi) == lane_at(m, on, np.pi) == "o0"
+    assert lane_under(m, on, np.pi, prefer=("r0",)) == "r0"  # a route lane wins over the heading
+    assert lane_at(m, np.array([10.0, 9.0]), 0.0) is None
+    assert lane_under(m, np.array([10.0, 9.0]), 0.0) == "r1"  # 3.5 m beyond r1's edge: the nearest lane
+    assert lane_under(m, np.array([10.0, -6.0]), 0.0) in ("r0", "o0")  # below the shared strip
