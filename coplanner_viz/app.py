@@ -20,8 +20,18 @@ from pathlib import Path
 import numpy as np
 import rerun as rr
 
+from .cli_knobs import (
+    HelpFormatter,
+    add_knob_options,
+    add_planner_option,
+    add_threads_option,
+    apply_threads,
+    knobs_from_args,
+)
 from .errors import UserError
 from .logging import DEFAULT_DENOISE_EGO_STRIDE, DEFAULT_DENOISE_STRIDE
+from .progress import TickProgress
+from .session import Knobs, Session
 
 DEFAULT_VIEWER_PORT = 9876
 DEFAULT_WEB_PORT = 9090
@@ -51,9 +61,6 @@ def _positive_int(name: str):
 
 
 _port = _bounded(int, "port", 0, 65535, what="an integer")
-_tb = _bounded(float, "tb", 1.0, 6.0, what="a number of seconds")
-# 10 = core.plausibility.GUIDANCE_MAX (not imported here: it would import torch at start-up)
-_guidance = _bounded(float, "guidance", 0.0, 10.0, what="a strength")
 
 
 def _add_server_options(p: argparse.ArgumentParser, panel: bool = True) -> None:
@@ -74,9 +81,7 @@ def _add_server_options(p: argparse.ArgumentParser, panel: bool = True) -> None:
 
 
 def add_parser(subparsers) -> None:
-    from core.planners import PLANNER_NAMES
-
-    fmt = argparse.ArgumentDefaultsHelpFormatter
+    fmt = HelpFormatter
     run = subparsers.add_parser(
         "run",
         help="run a planner closed-loop on a scenario and show it (Rerun + viser panel)",
@@ -103,46 +108,13 @@ def add_parser(subparsers) -> None:
         "(e.g. strategy=pivot,direct)",
     )
     g = run.add_argument_group("planner")
-    g.add_argument("--planner", default="coplanner", choices=PLANNER_NAMES, help="planner to run")
+    add_planner_option(run, g)
     g.add_argument("--mode", default="nr", choices=("nr", "r"), help="agents: nr = log replay, r = reactive IDM")
-    g.add_argument(
-        "-K", "--K", dest="K", type=_positive_int("K"), default=3, help="anchors (shared short-term segments)"
-    )
-    g.add_argument("-N", "--N", dest="N", type=_positive_int("N"), default=3, help="branches per anchor")
-    g.add_argument("--tb", type=_tb, default=4.0, help="branching time t_b [s]")
-    g.add_argument(
-        "--steps", type=_positive_int("steps"), default=None, help="diffusion solver steps (default: the planner's)"
-    )
-    g.add_argument(
-        "--strategy", default="pivot", choices=("pivot", "direct", "regular"), help="branch sampling strategy"
-    )
-    g.add_argument(
-        "--continuity",
-        action="store_true",
-        help="pivot / direct: move each branch after t_b to continue from its anchor's last frame",
-    )
-    g.add_argument(
-        "--guidance",
-        type=_guidance,
-        default=0.0,
-        help="collision guidance of the sampler's x0 estimates at this strength (0..10, 1 = default strength; "
-        "default 0 = off)",
-    )
-    g.add_argument("--aggregator", default="mean", choices=("mean", "min", "cvar"), help="aggregation over futures")
-    g.add_argument("--seed", type=int, default=0, help="sampling seed")
     g.add_argument(
         "--ticks", type=_positive_int("ticks"), default=None, help="closed-loop ticks (default: the whole log, <= 150)"
     )
-    g.add_argument(
-        "--checkpoint", default=None, help="generator checkpoint folder (default: the shipped core/checkpoints)"
-    )
-    g.add_argument(
-        "--threads",
-        type=_positive_int("threads"),
-        default=1,
-        help="torch threads (default 1: the model is small, and more threads than free cores slow it down "
-        "by an order of magnitude)",
-    )
+    add_threads_option(run, g)
+    add_knob_options(run)
     g = run.add_argument_group("recording")
     g.add_argument(
         "--save", type=Path, default=None, help="write the recording to this .rrd (panel re-runs: PATH.runN.rrd)"
@@ -213,24 +185,14 @@ def load(path: str | Path):
     return load_scene(p)
 
 
-def knobs_from_args(args):
-    from .panel import Knobs
-
+def run_knobs(args) -> Knobs:
+    """The run's Knobs: planner, mode, ticks and the knobs given on the command line (checked)."""
     return Knobs(
         planner=args.planner,
         mode=args.mode,
-        K=args.K,
-        N=args.N,
-        tb=args.tb,
-        steps=args.steps,
-        strategy=args.strategy,
-        continuity=args.continuity,
-        guidance=args.guidance,
-        aggregator=args.aggregator,
-        seed=args.seed,
         ticks=args.ticks,
         record_denoising=not args.no_denoise,
-        checkpoint=args.checkpoint,
+        **knobs_from_args(args),
     )
 
 
@@ -318,8 +280,6 @@ def run_headless(
 
     make_planner: instead of ``_make_planner`` (an episode's exact knobs); on_done(session) runs after the run.
     """
-    from .panel import Session
-
     session = Session(
         scene,
         knobs,
@@ -351,21 +311,20 @@ def resolve_run(args):
     is rebuilt with exactly those (the panel's changed knobs still apply on top after a reset).
     """
     from .episode import load_spec, spec_from_split
-    from .panel import Knobs
 
     if args.split or args.scene:
         if args.scenario is not None:
             raise UserError("run: give a scenario or episode file, or --split with --scene, not both")
         if not (args.split and args.scene):
             raise UserError("run: --split and --scene go together (e.g. --split val --scene merge:1000000)")
-        knobs = knobs_from_args(args)
+        knobs = run_knobs(args)
         spec = spec_from_split(args.split, args.scene, knobs.planner, knobs.mode, {}, knobs.ticks)
         return spec.load_scene(), knobs, _make_planner, spec
     if args.scenario is None:
         raise UserError("run: give a scenario file, an episode file, or --split and --scene")
     spec = load_spec(args.scenario) if Path(args.scenario).is_file() else None
     if spec is None:
-        return load(args.scenario), knobs_from_args(args), _make_planner, None
+        return load(args.scenario), run_knobs(args), _make_planner, None
     base = spec.planner_kwargs()
     shown = ("K", "N", "tb", "steps", "strategy", "continuity", "guidance", "aggregator", "seed", "checkpoint")
     shown += ("refine_centerline", "refine_observed")
@@ -432,9 +391,7 @@ def cmd_run(args) -> int:
 
 
 def _cmd_run(args, viewer) -> int:
-    import torch
-
-    torch.set_num_threads(args.threads)
+    apply_threads(args.threads)
     scene, knobs, make, spec = resolve_run(args)
     if args.compare:
         from .compare import cmd_compare
@@ -446,16 +403,18 @@ def _cmd_run(args, viewer) -> int:
         path = _prepare_save(args.save or RUNS_DIR / f"{stem}.rrd")
         ticks = 0
         try:
-            ticks, secs = run_headless(
-                scene,
-                knobs,
-                path,
-                denoise,
-                args.denoise_stride,
-                ego_stride=args.denoise_ego_stride,
-                make_planner=make,
-                on_done=lambda s: _report_outcome(s.observer, spec, path),
-            )
+            with TickProgress(True, scene.name) as bar:  # a bar on a terminal only
+                ticks, secs = run_headless(
+                    scene,
+                    knobs,
+                    path,
+                    denoise,
+                    args.denoise_stride,
+                    bar.observers(),
+                    args.denoise_ego_stride,
+                    make_planner=make,
+                    on_done=lambda s: _report_outcome(s.observer, spec, path),
+                )
         except KeyboardInterrupt:
             print(f"interrupted; partial recording: {path}", file=sys.stderr)
             return 130
@@ -469,7 +428,7 @@ def _serve_run(args, scene, knobs, denoise: bool, make=None, spec=None, viewer=N
 
     from . import entities as E
     from .episode import jump_viewer
-    from .panel import Panel, Session
+    from .panel import Panel
     from .viewer import check_port_free, has_display, start_viewer, url_at, url_host
 
     save = _prepare_save(args.save) if args.save else None

@@ -16,6 +16,8 @@ import time
 from dataclasses import dataclass
 from pathlib import Path
 
+from core.planners import MODEL_PLANNERS
+
 from .errors import UserError
 from .provenance import MODEL_PLANNERS, check_reuse, column_digests, command_line
 
@@ -350,7 +352,7 @@ def _run_ray(jobs: list[Job]):
 def cmd_benchmark(args: argparse.Namespace) -> int:
     from core.planners import PLANNER_NAMES
 
-    from .cli_sim import knobs_from_args
+    from .cli_knobs import knobs_from_args
 
     if args.preset:
         args.planners = PRESETS[args.preset]["planners"]
@@ -365,7 +367,7 @@ def cmd_benchmark(args: argparse.Namespace) -> int:
             raise UserError(f"--modes: unknown mode {m!r} (allowed: nr, r)")
     if args.backend not in ("pool", "ray"):
         raise UserError(f"--backend: unknown value {args.backend!r} (allowed: pool, ray)")
-    base = knobs_from_args(args)
+    base = knobs_from_args(args, planners)
     columns = [(p, p, base) for p in planners] + [_parse_variant(v, base) for v in args.variant]
     if args.scenes:  # the user's own logs
         from .real_logs import scene_items

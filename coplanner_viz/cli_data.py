@@ -7,20 +7,49 @@ import time
 
 from .errors import UserError
 
+# import sources: the module whose docstring is the source's --help, and a one-line summary
+SOURCES = {
+    "av2": ("core/importers/av2.py", "Argoverse 2 sensor log or motion-forecasting folder"),
+    "scenarionet": ("core/importers/scenarionet.py", "ScenarioNet scenario pickle (.pkl)"),
+}
+
+
+def _docstring(path: str) -> str:
+    """A module's docstring, read without importing it (the importers pull in pandas / pyarrow)."""
+    import ast
+    from pathlib import Path
+
+    try:
+        return ast.get_docstring(ast.parse((Path(__file__).resolve().parents[1] / path).read_text())) or ""
+    except (OSError, SyntaxError):
+        return ""
+
 
 def add_parser(sub) -> None:
-    p = sub.add_parser("import", help="convert a real driving log into a scenario .json")
-    p.add_argument("source", help="av2 (Argoverse 2 sensor log or motion-forecasting folder) | scenarionet (.pkl)")
-    p.add_argument("path", help="input folder or file")
-    p.add_argument("-o", "--output", required=True, help="output scenario .json (written atomically)")
-    p.add_argument(
-        "--max-memory",
-        type=float,
-        default=2.0,
-        metavar="GIB",
-        help="scenarionet: unpickling never allocates more than this (nor 64x the file size); default 2 GiB",
+    p = sub.add_parser(
+        "import",
+        help="convert a real driving log into a scenario .json",
+        description="Convert a real driving log into a scenario .json. `import SOURCE --help` describes a source.",
     )
-    p.set_defaults(func=cmd_import)
+    sources = p.add_subparsers(dest="source", metavar="SOURCE", required=True)
+    for source, (module, what) in SOURCES.items():
+        q = sources.add_parser(
+            source,
+            help=what,
+            description=_docstring(module),
+            formatter_class=argparse.RawDescriptionHelpFormatter,
+        )
+        q.add_argument("path", help="input folder or file")
+        q.add_argument("-o", "--output", required=True, help="output scenario .json (written atomically)")
+        if source == "scenarionet":
+            q.add_argument(
+                "--max-memory",
+                type=float,
+                default=2.0,
+                metavar="GIB",
+                help="unpickling never allocates more than this (nor 64x the file size); default 2 GiB",
+            )
+        q.set_defaults(func=cmd_import)
 
     # train / evaluate-model keep their options next to their code (core.train, core.evaluate); they are
     # parsed there so that `--help` here does not import torch.
@@ -52,12 +81,9 @@ def cmd_import(args: argparse.Namespace) -> int:
     from core.importers import import_av2, import_scenarionet
     from core.scenario import save_scene
 
-    importers = {"av2": import_av2, "scenarionet": import_scenarionet}
-    if args.source not in importers:
-        raise UserError(f"import: unknown source {args.source!r} (allowed: av2, scenarionet)")
     if not args.output.endswith(".json"):
         raise UserError(f"--output: {args.output!r} must end in .json")
-    if not args.max_memory > 0:
+    if args.source == "scenarionet" and not args.max_memory > 0:
         raise UserError(f"--max-memory: {args.max_memory} must be a positive number of GiB")
     t0 = time.perf_counter()
     if args.source == "scenarionet":

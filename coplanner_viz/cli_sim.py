@@ -8,78 +8,55 @@ import sys
 import time
 from pathlib import Path
 
+from .cli_knobs import (
+    HelpFormatter,
+    add_knob_options,
+    add_planner_option,
+    add_threads_option,
+    apply_threads,
+    knobs_from_args,
+)
 from .errors import UserError
-
-KNOB_HELP = {
-    "K": "number of short-term anchors (CoPlanner), 1..16",
-    "N": "branches per anchor (CoPlanner), 1..16",
-    "tb": "branching time t_b in seconds, 1..6",
-    "steps": "denoising solver steps, 1..100",
-    "strategy": "branch sampling strategy: pivot | direct | regular",
-    "continuity": "pivot / direct: move each branch after t_b to continue from its anchor's last frame (default off)",
-    "guidance": "collision guidance of the sampler's x0 estimates at this strength, 0..10 (1 = the default "
-    "Guidance; default 0 = off, as in Tables I and II)",
-    "aggregator": "score aggregation over futures: mean | min | cvar",
-    "cvar_alpha": "CVaR level (share of worst futures averaged), (0, 1]",
-    "seed": "random seed of the sampler",
-    "score_window": "Stage-2 PDM window T in seconds, 1..8",
-    "refine_centerline": "refine (coplanner-refine): PDM-Closed's centreline proposals compete too (default on)",
-    "refine_observed": "refine: also score against the observed world, CV forecast over 4 s (default on)",
-    "refine_observed_weight": "refine: weight w of the observed-world score, w * observed + (1 - w) * aggregate "
-    "of the generated futures, 0..1 (default: one future among E + 1)",
-}
-
-
-def add_planner_knobs(p: argparse.ArgumentParser) -> None:
-    """The CoPlanner knobs as CLI options (defaults come from CoPlannerConfig)."""
-    g = p.add_argument_group("planner knobs (CoPlanner and the diffusion baseline)")
-    g.add_argument("--K", type=int, help=KNOB_HELP["K"])
-    g.add_argument("--N", type=int, help=KNOB_HELP["N"])
-    g.add_argument("--tb", type=float, help=KNOB_HELP["tb"])
-    g.add_argument("--steps", type=int, help=KNOB_HELP["steps"])
-    g.add_argument("--strategy", help=KNOB_HELP["strategy"])
-    g.add_argument("--guidance", type=float, help=KNOB_HELP["guidance"])
-    g.add_argument("--aggregator", help=KNOB_HELP["aggregator"])
-    g.add_argument("--cvar-alpha", dest="cvar_alpha", type=float, help=KNOB_HELP["cvar_alpha"])
-    g.add_argument("--seed", type=int, help=KNOB_HELP["seed"])
-    g.add_argument("--score-window", dest="score_window", type=float, help=KNOB_HELP["score_window"])
-    for name in ("continuity", "refine_centerline", "refine_observed"):
-        g.add_argument(
-            "--" + name.replace("_", "-"), dest=name, action=argparse.BooleanOptionalAction, help=KNOB_HELP[name]
-        )
-    g.add_argument(
-        "--refine-observed-weight", dest="refine_observed_weight", type=float, help=KNOB_HELP["refine_observed_weight"]
-    )
-    g.add_argument("--checkpoint", help="generator checkpoint folder (default: the shipped one)")
-
-
-def knobs_from_args(args: argparse.Namespace) -> dict:
-    keys = ("K", "N", "tb", "steps", "strategy", "guidance", "continuity", "aggregator", "cvar_alpha", "seed")
-    keys += ("score_window",)
-    keys += ("refine_centerline", "refine_observed", "refine_observed_weight", "checkpoint")
-    return {k: getattr(args, k) for k in keys if getattr(args, k, None) is not None}
+from .progress import TickProgress
 
 
 def add_parser(sub) -> None:
-    from core.planners import PLANNER_NAMES
-
-    p = sub.add_parser("simulate", help="run one closed-loop episode and print its closed-loop score")
+    p = sub.add_parser(
+        "simulate",
+        help="run one closed-loop episode and print its closed-loop score",
+        formatter_class=HelpFormatter,
+        description="Run one closed-loop episode and print its closed-loop score and sub-metrics.",
+    )
     p.add_argument("scenario", help="scenario .json file")
-    p.add_argument("--planner", default="idm", help=f"one of: {', '.join(PLANNER_NAMES)} (default idm)")
+    add_planner_option(p)
     p.add_argument("--mode", default="nr", help="nr (log-replay agents) or r (reactive IDM agents)")
     p.add_argument("--ticks", type=int, help="number of 0.1 s ticks (default: the whole log, up to 150)")
-    p.add_argument("--json", action="store_true", help="print one JSON object instead of a table")
-    add_planner_knobs(p)
+    p.add_argument(
+        "--json",
+        action="store_true",
+        help="print one JSON object (score, metrics, ticks, wall time, planner median ms a tick) instead of a "
+        "table; no progress bar",
+    )
+    add_threads_option(p)
+    add_knob_options(p)
     p.set_defaults(func=cmd_simulate)
 
-    b = sub.add_parser("benchmark", help="closed-loop benchmark of planners over a split, in parallel")
+    b = sub.add_parser(
+        "benchmark",
+        help="closed-loop benchmark of planners over a split, in parallel",
+        formatter_class=HelpFormatter,
+        description="Closed-loop benchmark: planners x modes x scenarios in parallel worker processes (one torch "
+        "thread each). The knobs go to every planner that reads them.",
+    )
     from .benchmark import add_benchmark_args
 
     add_benchmark_args(b)
-    add_planner_knobs(b)
+    add_knob_options(b)
 
 
-def run_episode(scenario: str, planner: str, mode: str, ticks: int | None = None, knobs: dict | None = None) -> dict:
+def run_episode(
+    scenario: str, planner: str, mode: str, ticks: int | None = None, knobs: dict | None = None, progress: bool = False
+) -> dict:
     """Simulate one episode and score it: the JSON-ready result of ``simulate``."""
     from core.planners import make_planner
     from core.scenario import load_scene
@@ -92,7 +69,9 @@ def run_episode(scenario: str, planner: str, mode: str, ticks: int | None = None
     scene = load_scene(scenario)
     plan = make_planner(planner, **(knobs or {}))
     t0 = time.perf_counter()
-    log = simulate(scene, plan, SimConfig(mode=mode, ticks=ticks))
+    config = SimConfig(mode=mode, ticks=ticks)
+    with TickProgress(progress, scene.name) as bar:
+        log = simulate(scene, plan, config, observers=bar.observers())
     wall = time.perf_counter() - t0
     from core.metrics import compute_metrics
 
@@ -116,10 +95,15 @@ def _median(x) -> float:
     return float(np.median(x)) if len(x) else 0.0
 
 
+JSON_FIELDS = ("scenario", "planner", "mode", "score", "metrics", "ticks", "wall_s", "planner_ms_median")
+
+
 def cmd_simulate(args: argparse.Namespace) -> int:
-    out = run_episode(args.scenario, args.planner, args.mode, args.ticks, knobs_from_args(args))
+    knobs = knobs_from_args(args)  # bad knobs fail before the scene loads
+    apply_threads(args.threads)
+    out = run_episode(args.scenario, args.planner, args.mode, args.ticks, knobs, progress=not args.json)
     if args.json:
-        print(json.dumps({k: out[k] for k in ("scenario", "planner", "mode", "score", "metrics")}))
+        print(json.dumps({k: out[k] for k in JSON_FIELDS}))
         return 0
     print(f"scenario  {out['scenario']}  ({Path(args.scenario).name})")
     print(

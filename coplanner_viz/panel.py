@@ -1,7 +1,8 @@
-"""The viser panel: planner knobs and run controls that drive a ``Session`` and re-log to Rerun.
+"""The viser panel: planner knobs and run controls that drive a ``Session`` (coplanner_viz.session) and
+re-log to Rerun.
 
-``Session`` is the panel-free core of the debugger (scene + knobs -> Simulation + recording); the
-headless CLI uses it too. ``Panel`` puts a viser GUI on top: knobs, scenario list, buttons, and a
+``Panel`` puts a viser GUI on top of the session: knobs (one control per knob of
+core.coplanner_config.KNOBS that names a panel label, with the CLI's range), scenario list, buttons, and a
 3D view of the current tick (map, agents, ego, anchors, branches, plan). Planning runs on one
 worker thread, never on viser's event loop; the buttons are disabled while it works.
 
@@ -22,205 +23,23 @@ import threading
 import traceback
 from collections.abc import Callable
 from concurrent.futures import Future, ThreadPoolExecutor
-from dataclasses import asdict, dataclass, replace
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
-import rerun as rr
 
-from core.datatypes import Observation, PlanResult, Scene, StateIndex
+from core.coplanner_config import KNOBS
+from core.datatypes import Scene, StateIndex
 from core.geometry import rear_axle_to_center
+from core.knobs import Knob
 from core.records import TickRecord
-from core.simulator import SimConfig, SimObserver, Simulation
 
 from . import entities as E
-from .logging import DEFAULT_DENOISE_EGO_STRIDE, DEFAULT_DENOISE_STRIDE, RerunObserver, box_strips, route_polyline
+from .logging import box_strips, route_polyline
+from .session import REFINE_PLANNERS, Knobs, RecordingFactory, Session  # noqa: F401 (re-exported)
 
-STRATEGIES = {"pivot": "pivot", "direct assignment": "direct", "regular": "regular"}
-AGGREGATORS = ("mean", "min", "cvar")
+STRATEGY_LABELS = {"direct": "direct assignment"}  # the strategy dropdown's labels (others: the value)
 MODES = {"NR (log replay)": "nr", "R (reactive IDM)": "r"}
-COPLANNERS = ("coplanner", "coplanner-refine", "diffusion")
-REFINE_PLANNERS = {False: "coplanner", True: "coplanner-refine"}  # the panel's refine switch
-
-
-@dataclass(frozen=True)
-class Knobs:
-    """Everything that names a run. steps None: the planner's own default."""
-
-    planner: str = "coplanner"
-    mode: str = "nr"
-    K: int = 3
-    N: int = 3
-    tb: float = 4.0  # [s]
-    steps: int | None = None
-    strategy: str = "pivot"
-    continuity: bool = False  # pivot / direct: branches continue from the anchor's last frame
-    guidance: float = 0.0  # collision guidance strength of the sampler (0 = off)
-    aggregator: str = "mean"
-    seed: int = 0
-    ticks: int | None = None
-    record_denoising: bool = True
-    checkpoint: str | None = None  # generator checkpoint folder; None: the shipped one
-    # the hybrid refine's knobs (they act only when refine is on, i.e. coplanner-refine); the defaults
-    # are CoPlannerConfig's (core.coplanner is not imported here: it pulls in torch)
-    refine_centerline: bool = True  # PDM-Closed's route-centreline proposals compete too
-    refine_observed: bool = True  # candidates are also scored against the observed world (CV forecast)
-
-    @property
-    def refine(self) -> bool:
-        """Whether the planner runs the refine stage: the planner is ``coplanner-refine``."""
-        return self.planner == REFINE_PLANNERS[True]
-
-    def with_refine(self, on: bool) -> Knobs:
-        """Switch refine: coplanner <-> coplanner-refine; every other planner is returned unchanged."""
-        if self.planner not in REFINE_PLANNERS.values():
-            return self
-        return replace(self, planner=REFINE_PLANNERS[bool(on)])
-
-    def planner_kwargs(self) -> dict:
-        if self.planner not in COPLANNERS:
-            return {}
-        kw = dict(K=self.K, N=self.N, tb=self.tb, strategy=self.strategy, aggregator=self.aggregator, seed=self.seed)
-        kw["record_denoising"] = self.record_denoising
-        if self.continuity:
-            kw["continuity"] = True
-        if self.guidance:
-            kw["guidance"] = float(self.guidance)
-        kw["refine_centerline"], kw["refine_observed"] = self.refine_centerline, self.refine_observed
-        if self.steps is not None:
-            kw["steps"] = self.steps
-        if self.checkpoint is not None:
-            kw["checkpoint"] = self.checkpoint
-        return kw
-
-    def run_name(self, scene_name: str) -> str:
-        """e.g. "merge · pivot K3 N3 seed0" (plus t_b / steps / mode where they differ from the defaults)."""
-        if self.planner not in COPLANNERS:
-            return f"{scene_name} · {self.planner} {self.mode}"
-        extra = "" if self.planner == "coplanner" else f"{self.planner} "
-        name = f"{scene_name} · {extra}{self.strategy} K{self.K} N{self.N} seed{self.seed}"
-        if self.tb != 4.0:
-            name += f" tb{self.tb:g}"
-        if self.steps is not None:
-            name += f" S{self.steps}"
-        if self.continuity:
-            name += " continuity"
-        if self.guidance:
-            name += f" guided{self.guidance:g}"
-        if self.aggregator != "mean":
-            name += f" {self.aggregator}"
-        if self.refine and not self.refine_centerline:
-            name += " no-centreline"
-        if self.refine and not self.refine_observed:
-            name += " no-observed"
-        if self.mode != "nr":
-            name += f" {self.mode.upper()}"
-        return name
-
-
-# factory(run_name, run_index, scene) -> a RecordingStream with its sinks (viewer, file) set
-RecordingFactory = Callable[[str, int, Scene], rr.RecordingStream]
-
-
-class _LastTick(SimObserver):
-    """Remembers the latest observation and plan for the panel's own 3D view."""
-
-    def __init__(self):
-        self.obs: Observation | None = None
-        self.plan: PlanResult | None = None
-
-    def on_plan(self, sim, tick, obs, plan, wall_s):
-        self.obs, self.plan = obs, plan
-
-
-class Session:
-    """One scene, a current run (Simulation + RecordingStream) and the runs made so far."""
-
-    def __init__(
-        self,
-        scene: Scene,
-        knobs: Knobs,
-        factory: RecordingFactory,
-        make_planner: Callable | None = None,
-        denoise: bool = True,
-        denoise_stride: int = DEFAULT_DENOISE_STRIDE,
-        denoise_ego_stride: int = DEFAULT_DENOISE_EGO_STRIDE,
-    ):
-        from core.planners import make_planner as core_make_planner
-
-        self.scene = scene
-        self.knobs = knobs
-        self.factory = factory
-        self.make_planner = make_planner or core_make_planner
-        self.denoise = denoise
-        self.denoise_stride, self.denoise_ego_stride = denoise_stride, denoise_ego_stride
-        self.lock = threading.RLock()  # one planner call at a time; the panel reads under it too
-        self.runs: list[str] = []
-        self.rec: rr.RecordingStream | None = None
-        self.sim: Simulation | None = None
-        self.last = _LastTick()
-        self.new_run(knobs)
-
-    # ------------------------------------------------------------------ runs
-    def new_run(self, knobs: Knobs | None = None, scene: Scene | None = None) -> str:
-        """Close the current recording and start a new run (a new recording) with these knobs."""
-        with self.lock:
-            knobs = knobs or self.knobs
-            planner = self.make_planner(knobs.planner, **knobs.planner_kwargs())  # may raise: keep the old run
-            self.close()
-            self.knobs, self.scene = knobs, scene or self.scene
-            name = knobs.run_name(self.scene.name)
-            if name in self.runs:  # same knobs again: still a separate run
-                name = f"{name} #{sum(r.startswith(name) for r in self.runs) + 1}"
-            self.runs.append(name)
-            self.rec = self.factory(name, len(self.runs) - 1, self.scene)
-            info = {"run": name, **{k: v for k, v in asdict(knobs).items() if v is not None}}
-            self.observer = RerunObserver(
-                self.rec,
-                info=info,
-                denoise=self.denoise,
-                denoise_stride=self.denoise_stride,
-                denoise_ego_stride=self.denoise_ego_stride,
-            )
-            self.last = _LastTick()
-            self.sim = Simulation(
-                self.scene, planner, SimConfig(mode=knobs.mode, ticks=knobs.ticks), observers=[self.observer, self.last]
-            )
-            return name
-
-    @property
-    def name(self) -> str:
-        return self.runs[-1]
-
-    def replan(self) -> PlanResult:
-        with self.lock:
-            return self.sim.plan()
-
-    def step(self) -> PlanResult | None:
-        with self.lock:
-            return None if self.sim.done else self.sim.step()
-
-    def run_to_end(
-        self, should_stop: Callable[[], bool] = lambda: False, on_tick: Callable[[], None] | None = None
-    ) -> int:
-        """Step until the end (or should_stop()); returns the ticks run. The lock is released between ticks."""
-        n = 0
-        while True:
-            with self.lock:
-                if self.sim.done or should_stop():
-                    break
-                self.sim.step()
-            n += 1
-            if on_tick is not None:
-                on_tick()
-        return n
-
-    def close(self) -> None:
-        """Flush and finalise the current recording (a file is complete only after disconnect)."""
-        if self.rec is not None:
-            self.rec.flush()
-            self.rec.disconnect()
-            self.rec = None
 
 
 # ------------------------------------------------------------------ the panel's 3D drawing helpers
@@ -291,31 +110,19 @@ class Panel:
             return
         k = self.session.knobs
         with gui.add_folder("Planner knobs"):
-            self.gui_K = gui.add_slider("K anchors", min=1, max=8, step=1, initial_value=k.K)
-            self.gui_N = gui.add_slider("N branches", min=1, max=8, step=1, initial_value=k.N)
-            self.gui_tb = gui.add_slider("t_b [s]", min=1.0, max=6.0, step=0.5, initial_value=k.tb)
-            self.gui_steps = gui.add_slider("solver steps", min=1, max=50, step=1, initial_value=k.steps or 10)
-            self.gui_seed = gui.add_slider("seed", min=0, max=99, step=1, initial_value=k.seed)
-            inv = {v: lbl for lbl, v in STRATEGIES.items()}
-            self.gui_strategy = gui.add_dropdown(
-                "strategy", list(STRATEGIES), initial_value=inv.get(k.strategy, "pivot")
-            )
-            self.gui_continuity = gui.add_checkbox(
-                "continuity at t_b",
-                initial_value=k.continuity,
-                hint="pivot / direct: move each branch after t_b to continue from its anchor's last frame",
-            )
-            self.gui_guidance = gui.add_slider(
-                "collision guidance",
-                min=0.0,
-                max=3.0,
-                step=0.25,
-                initial_value=float(k.guidance),
-                hint="strength of the sampler's collision guidance of every step's x0 estimate (0 = off)",
-            )
-            self.gui_aggregator = gui.add_dropdown("aggregator", list(AGGREGATORS), initial_value=k.aggregator)
+            # one control per panel knob, in the table's order; a knob that is None in the run's Knobs (the
+            # planner's default) stays None until its control is touched
+            self.gui_knobs = {}
+            self._touched: set[str] = set()
+            for name, spec in KNOBS.items():
+                if spec.panel and name in Knobs.__dataclass_fields__:
+                    handle = _control(gui, spec, getattr(k, name))
+                    self.gui_knobs[name] = handle
+                    setattr(self, f"gui_{name}", handle)
+                    handle.on_update(lambda _, n=name: self._on_knob(n))
             minv = {v: lbl for lbl, v in MODES.items()}
             self.gui_mode = gui.add_dropdown("mode", list(MODES), initial_value=minv[k.mode])
+            self.gui_mode.on_update(lambda _: self._refresh_status())
             self._refinable = k.planner in REFINE_PLANNERS.values()
             self.gui_refine = gui.add_checkbox(
                 "refine (hybrid PDM)",
@@ -325,28 +132,8 @@ class Panel:
                 if self._refinable
                 else f"only for coplanner / coplanner-refine (this run: {k.planner})",
             )
-            self.gui_refine_centerline = gui.add_checkbox(
-                "refine: centreline proposals", initial_value=k.refine_centerline, disabled=not k.refine
-            )
-            self.gui_refine_observed = gui.add_checkbox(
-                "refine: score vs observed world", initial_value=k.refine_observed, disabled=not k.refine
-            )
-            self._steps_touched = k.steps is not None
-            for h in (
-                self.gui_K,
-                self.gui_N,
-                self.gui_tb,
-                self.gui_seed,
-                self.gui_strategy,
-                self.gui_continuity,
-                self.gui_guidance,
-                self.gui_aggregator,
-                self.gui_mode,
-                self.gui_refine_centerline,
-                self.gui_refine_observed,
-            ):
-                h.on_update(lambda _: self._refresh_status())
-            self.gui_steps.on_update(self._on_steps)
+            for name in self._refine_knobs:
+                self.gui_knobs[name].disabled = not k.refine
             self.gui_refine.on_update(self._on_refine)
         with gui.add_folder("Run"):
             self.gui_replan = gui.add_button("re-plan this tick", icon=None)
@@ -362,39 +149,34 @@ class Panel:
         self.buttons = [self.gui_replan, self.gui_step, self.gui_run, self.gui_reset]
         self._refresh_status()
 
-    def _on_steps(self, _) -> None:
-        self._steps_touched = True
+    @property
+    def _refine_knobs(self) -> list[str]:
+        """The panel's refine sub-knobs: they count only while refine is on."""
+        return [n for n in self.gui_knobs if KNOBS[n].concern == "refine"]
+
+    def _on_knob(self, name: str) -> None:
+        self._touched.add(name)
         self._refresh_status()
 
     def _on_refine(self, _) -> None:
         on = self._refinable and bool(self.gui_refine.value)
-        self.gui_refine_centerline.disabled = self.gui_refine_observed.disabled = not on
+        for name in self._refine_knobs:
+            self.gui_knobs[name].disabled = not on
         self._refresh_status()
 
     def knobs(self) -> Knobs:
         """The knobs as the GUI shows them now."""
         base = self.session.knobs
-        knobs = replace(
-            base,
-            K=int(self.gui_K.value),
-            N=int(self.gui_N.value),
-            tb=float(self.gui_tb.value),
-            steps=int(self.gui_steps.value) if self._steps_touched else base.steps,
-            seed=int(self.gui_seed.value),
-            strategy=STRATEGIES[self.gui_strategy.value],
-            continuity=bool(self.gui_continuity.value),
-            guidance=float(self.gui_guidance.value),
-            aggregator=self.gui_aggregator.value,
-            mode=MODES[self.gui_mode.value],
-        )
+        values = {}
+        for name, handle in self.gui_knobs.items():
+            if KNOBS[name].concern == "refine" or (getattr(base, name) is None and name not in self._touched):
+                continue
+            values[name] = _value(KNOBS[name], handle.value)
+        knobs = replace(base, mode=MODES[self.gui_mode.value], **values)
         if self._refinable:
             knobs = knobs.with_refine(bool(self.gui_refine.value))
             if knobs.refine:  # the sub-knobs count only while refine is on
-                knobs = replace(
-                    knobs,
-                    refine_centerline=bool(self.gui_refine_centerline.value),
-                    refine_observed=bool(self.gui_refine_observed.value),
-                )
+                knobs = replace(knobs, **{n: _value(KNOBS[n], self.gui_knobs[n].value) for n in self._refine_knobs})
         return knobs
 
     @property
@@ -602,3 +384,35 @@ class Panel:
     def close(self) -> None:
         self._stop.set()
         self._pool.shutdown(wait=True, cancel_futures=True)
+
+
+# ------------------------------------------------------------------ knob controls from the knob table
+def _control(gui, spec: Knob, value):
+    """The viser control of one knob: a slider over its range, a number (no upper bound), a dropdown of its
+    choices or a checkbox; value None shows the knob's default."""
+    value = spec.default if value is None else value
+    hint = f"{spec.help} ({spec.range})"
+    if spec.choices:
+        labels = [STRATEGY_LABELS.get(c, c) for c in spec.choices]
+        return gui.add_dropdown(spec.panel, labels, initial_value=STRATEGY_LABELS.get(value, value), hint=hint)
+    if spec.kind is bool:
+        return gui.add_checkbox(spec.panel, initial_value=bool(value), hint=hint)
+    lo, hi = panel_range(spec)
+    if hi is None:
+        return gui.add_number(spec.panel, initial_value=spec.kind(value), step=spec.step, hint=hint)
+    return gui.add_slider(spec.panel, min=lo, max=hi, step=spec.step, initial_value=spec.kind(value), hint=hint)
+
+
+def panel_range(spec: Knob) -> tuple:
+    """(min, max) of a knob's slider: the knob's range (an open lower end starts one step above it)."""
+    if spec.lo is None:
+        return None, spec.hi
+    return (spec.lo + spec.step if spec.lo_open else spec.lo), spec.hi
+
+
+def _value(spec: Knob, shown):
+    """A control's value as the knob's kind (a dropdown's label as its choice)."""
+    if spec.choices:
+        inv = {lbl: c for c, lbl in STRATEGY_LABELS.items()}
+        return inv.get(shown, shown)
+    return spec.kind(shown)

@@ -33,7 +33,7 @@ import numpy as np
 import torch
 
 from .collision import obb_intersect
-from .datatypes import StateIndex
+from .datatypes import DT, StateIndex
 from .errors import ConfigError
 from .families.outcomes import VOTES
 from .features import build_training_clip
@@ -434,7 +434,9 @@ def add_evaluate_args(parser: argparse.ArgumentParser) -> argparse.ArgumentParse
         default="dpmpp_2m",
         help="the solver: DPM-Solver++(2M) (the planner's) or the ancestral sampler of Algorithm 1",
     )
-    parser.add_argument("--tb", type=int, default=40, help="pivot [frames] for the two-stage pipeline")
+    parser.add_argument(
+        "--tb", type=float, default=4.0, help="branching time t_b [s] of the two-stage pipeline (1..6, default 4)"
+    )
     parser.add_argument("--no-two-stage", action="store_true")
     parser.add_argument(
         "--frame",
@@ -459,7 +461,7 @@ def add_evaluate_args(parser: argparse.ArgumentParser) -> argparse.ArgumentParse
         "robust to a hidden decision time) or the median over frames (the reports before 2026-12-18)",
     )
     parser.add_argument("--seed", type=int, default=0)
-    parser.add_argument("--threads", type=int, default=0)
+    parser.add_argument("--threads", type=int, default=1, help="torch threads (default 1; 0 = torch's default)")
     parser.add_argument(
         "--out",
         type=Path,
@@ -501,6 +503,8 @@ def evaluation_items(split: str, scenes: int, families: tuple[str, ...] | None =
 def run_evaluate(args: argparse.Namespace) -> dict:
     if not 0.0 <= args.guidance <= GUIDANCE_MAX:  # before the model loads: bad input fails at once
         raise ConfigError(f"--guidance: {args.guidance:g} is outside its valid range 0..{GUIDANCE_MAX:g} (0 = off)")
+    if not 1.0 <= args.tb <= 6.0:
+        raise ConfigError(f"--tb: {args.tb:g} is outside its valid range 1..6 s")
     if args.threads:
         torch.set_num_threads(args.threads)
     families = parse_families(args.families)
@@ -509,7 +513,7 @@ def run_evaluate(args: argparse.Namespace) -> dict:
     t0 = time.time()
     guidance = Guidance(strength=args.guidance) if args.guidance > 0 else None
     report = evaluate(
-        gen, items, args.samples, args.steps, args.tb, not args.no_two_stage, args.seed, where=args.frame,
+        gen, items, args.samples, args.steps, int(round(args.tb / DT)), not args.no_two_stage, args.seed, where=args.frame,
         guidance=guidance, vote=args.outcome_vote,
     )  # fmt: skip
     report.update(

@@ -21,8 +21,10 @@ def test_simulate_json_schema():
     proc = _run("simulate", "scenarios/lead_brake.json", "--planner", "idm", "--mode", "r", "--ticks", "20", "--json")
     assert proc.returncode == 0, proc.stderr
     out = json.loads(proc.stdout)
-    assert set(out) == {"scenario", "planner", "mode", "score", "metrics"}
-    assert out["planner"] == "idm" and out["mode"] == "r"
+    assert set(out) == {"scenario", "planner", "mode", "score", "metrics", "ticks", "wall_s", "planner_ms_median"}
+    assert out["planner"] == "idm" and out["mode"] == "r" and out["ticks"] == 20
+    assert out["wall_s"] > 0 and 0 < out["planner_ms_median"] < 1e3 * out["wall_s"]
+    assert proc.stderr == ""  # --json: no progress bar
     assert 0.0 <= out["score"] <= 1.0
     assert set(out["metrics"]) >= {"no_ego_at_fault_collisions", "drivable_area_compliance", "ego_is_comfortable"}
 

@@ -186,11 +186,11 @@ def test_emergency_stop_follows_a_curved_route_centreline():
 def test_refine_replaces_the_brake_when_a_proposal_is_executable(gen, monkeypatch):
     # force Step A to reject every anchor on a clear road: without refine the ego brakes; with refine,
     # PDM-Closed's proposals scored against the observed world compete with the brake and win
-    def reject_all(self, obs, feats, sctx, anchors):
+    def reject_all(self, t, anchors):
         res = score_against_futures(
-            np.repeat(obs.ego_state[None, None], anchors.shape[2], 1),
-            [self._explicit_forecast(obs, anchors[0], feats)],
-            sctx,
+            np.repeat(t.obs.ego_state[None, None], anchors.shape[2], 1),
+            [self._explicit_forecast(t.obs, anchors[0], t.feats)],
+            t.sctx,
         )
         return res, np.zeros(len(anchors), bool)
 

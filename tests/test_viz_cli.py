@@ -255,9 +255,9 @@ def test_threads_option_defaults_to_one_and_rejects_zero():
 def test_continuity_flag_reaches_the_knobs():
     import argparse
 
-    from coplanner_viz.app import add_parser, knobs_from_args
+    from coplanner_viz.app import add_parser, run_knobs
 
     parser = argparse.ArgumentParser()
     add_parser(parser.add_subparsers(dest="cmd"))
-    assert knobs_from_args(parser.parse_args(["run", "scenarios/merge.json"])).continuity is False
-    assert knobs_from_args(parser.parse_args(["run", "scenarios/merge.json", "--continuity"])).continuity is True
+    assert run_knobs(parser.parse_args(["run", "scenarios/merge.json"])).continuity is False
+    assert run_knobs(parser.parse_args(["run", "scenarios/merge.json", "--continuity"])).continuity is True

@@ -1,0 +1,125 @@
+"""CoPlannerConfig: every CoPlanner knob with its help, unit and range (core.knobs), grouped by the
+stage that reads it: sampling (Steps A / B), scoring (pre-filter, Stage 2, selection), refine.
+
+The CLI options of run / simulate / benchmark and the viser panel's controls are generated from
+``KNOBS``; ``__post_init__`` checks the same ranges. Torch-free, so ``--help`` loads no model.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, fields
+
+from .datatypes import DT
+from .knobs import Knob, knob, knobs_of
+
+STRATEGIES = ("pivot", "direct", "regular")
+AGGREGATORS = ("mean", "min", "cvar")
+GUIDANCE_MAX = 10.0  # = core.plausibility.GUIDANCE_MAX (tests/test_knobs.py checks it; that module imports torch)
+SAMPLING, SCORING, REFINE, RUN = "sampling", "scoring", "refine", "run"
+
+
+@dataclass(frozen=True)
+class CoPlannerConfig:
+    # ---- sampling (Steps A and B)
+    K: int = knob(3, "short-term anchors", lo=1, hi=16, concern=SAMPLING, panel="K anchors", step=1)
+    N: int = knob(3, "branches per anchor", lo=1, hi=16, concern=SAMPLING, panel="N branches", step=1)
+    tb: float = knob(
+        4.0, "branching time t_b", unit="s", lo=1.0, hi=6.0, note="(and below the 8 s horizon)",
+        concern=SAMPLING, panel="t_b [s]", step=0.5,
+    )  # fmt: skip
+    steps: int = knob(
+        10, "denoising solver steps per stage", lo=1, hi=100, concern=SAMPLING, panel="solver steps", step=1
+    )
+    strategy: str = knob(
+        "pivot", "branch sampling strategy (Table II): pivot = Algorithm 1, direct = overwrite the known frames "
+        "with the clean anchor, regular = K x N independent samples", choices=STRATEGIES, concern=SAMPLING,
+        panel="strategy",
+    )  # fmt: skip
+    # pivot / direct: move each branch after t_b so that it continues from its anchor's last frame
+    # (G_full's continuation follows its own estimate of the anchor, ~0.2 m off at t_b); see docs/design.md
+    continuity: bool = knob(
+        False, "pivot / direct: move each branch after t_b to continue from its anchor's last frame",
+        concern=SAMPLING, panel="continuity at t_b",
+    )  # fmt: skip
+    # collision guidance of every solver step's x0 estimate (core.plausibility.Guidance) at this strength;
+    # 0 = off (the paper's sampler; Tables I and II ran without it)
+    guidance: float = knob(
+        0.0, "collision guidance of the sampler's x0 estimates at this strength (1 = the default Guidance; "
+        "0 = off, as in Tables I and II)", lo=0.0, hi=GUIDANCE_MAX, note="(0 = off)", concern=SAMPLING,
+        panel="collision guidance", step=0.25,
+    )  # fmt: skip
+    # ---- scoring (pre-filter, Stage 2, selection)
+    aggregator: str = knob(
+        "mean", "score aggregation over a group's futures (mean = the paper)", choices=AGGREGATORS,
+        concern=SCORING, panel="aggregator",
+    )  # fmt: skip
+    cvar_alpha: float = knob(
+        0.5, "CVaR level: mean of the worst ceil(alpha * N) futures", lo=0.0, hi=1.0, lo_open=True,
+        concern=SCORING, panel="CVaR alpha", step=0.05,
+    )  # fmt: skip
+    score_window: float = knob(
+        8.0, "Stage-2 PDM window T (ablation: 4 s)", unit="s", lo=1.0, hi=8.0, concern=SCORING,
+        panel="score window T [s]", step=0.5,
+    )  # fmt: skip
+    two_stage: bool = True  # False: single-stage diffusion baseline (no anchors, CV forecasts); the planner's name
+    # ---- refine (PDM-Closed-style refinement of the chosen plan)
+    refine: bool = False  # on for coplanner-refine (the planner's name)
+    # [m] lateral offsets of the refine variants around the plan's own path. Offsets relative to the plan
+    # accumulate tick after tick (the ego drifts off the lane), so by default only speed variants compete.
+    refine_offsets: tuple[float, ...] = (0.0,)
+    # Hybrid refine (PDM-Hybrid style): PDM-Closed's 15 route-centreline IDM proposals compete too ...
+    refine_centerline: bool = knob(
+        True, "refine: PDM-Closed's route-centreline proposals compete too", concern=REFINE,
+        panel="refine: centreline proposals",
+    )  # fmt: skip
+    # [m] lateral offsets of those centreline paths (PDM-Closed's are 0, -1, +1 m)
+    refine_centerline_offsets: tuple[float, ...] = (0.0, -1.0, 1.0)
+    # ... and every candidate is also scored against the observed world (CV forecast, PDM-Closed's 4 s
+    # window) as one more future beside the group's generated futures.
+    refine_observed: bool = knob(
+        True, "refine: also score against the observed world (CV forecast over 4 s)", concern=REFINE,
+        panel="refine: score vs observed world",
+    )  # fmt: skip
+    # Weight of that observed-world score in the refine's aggregate: None = one future among the E + 1
+    # (weight 1 / (E + 1), the mean); w in [0, 1] = w * observed + (1 - w) * aggregator(generated futures).
+    refine_observed_weight: float | None = knob(
+        None, "refine: weight w of the observed-world score, w * observed + (1 - w) * aggregate of the "
+        "generated futures (unset: one future among E + 1)", kind=float, lo=0.0, hi=1.0, optional=True,
+        note="(or None: one future of E + 1)", concern=REFINE,
+    )  # fmt: skip
+    # ---- the run
+    seed: int = knob(0, "random seed of the sampler", concern=RUN, panel="seed", step=1)
+    record_denoising: bool = False  # keep every denoising step in the TickRecord (the debugger)
+    brake_decel: float = knob(
+        4.0, "emergency stop deceleration, just inside PDM's comfort bound 4.05", unit="m/s^2", lo=0.5, hi=10.0,
+        concern=RUN, panel="brake deceleration [m/s^2]", step=0.5,
+    )  # fmt: skip
+    checkpoint: str | None = knob(
+        None, "generator checkpoint folder (unset: the shipped one)", kind=str, optional=True, concern=RUN
+    )
+
+    def __post_init__(self):
+        for k in KNOBS.values():
+            k.check(getattr(self, k.name))
+
+    @property
+    def tb_frames(self) -> int:
+        return int(round(self.tb / DT))
+
+    @property
+    def sampling_guidance(self):
+        """The sampler's core.plausibility.Guidance, or None when guidance is off."""
+        if self.guidance <= 0:
+            return None
+        from .plausibility import Guidance  # torch: loaded only when a planner samples
+
+        return Guidance(strength=float(self.guidance))
+
+    @property
+    def score_frames(self) -> int:
+        """The Stage-2 window T in frames."""
+        return int(round(self.score_window / DT))
+
+
+KNOBS: dict[str, Knob] = knobs_of(CoPlannerConfig)
+FIELDS = tuple(f.name for f in fields(CoPlannerConfig))

@@ -1,0 +1,84 @@
+"""The branch sampling strategies of Table II: how Step A draws the K short-term anchors and Step B the N
+long-term branches of each kept anchor.
+
+- *pivot*: Algorithm 1 (core.sampler), G_full's branches pivot on the anchor's known frames;
+- *direct*: the branches' known frames are overwritten with the clean anchor at every step;
+- *regular*: K x N independent full samples, no shared segment. Each sample is its own anchor (its
+  [0, t_b] prefix is pre-filtered on its own) and the samples are grouped K x N by index, so Stage 2
+  scores each candidate against N futures exactly as for the other strategies.
+
+A strategy reads the tick's sampling state (``tick``: generator, context, rng, denoising callback,
+guidance, timer, and ``world(x)`` = the samples in world poses with the current frame prepended).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+
+@dataclass(frozen=True)
+class Anchors:
+    """Step A's output. world (K', A, tb + 1, 3) with frame 0 = now (K' = K, or K x N for regular);
+    latent: the anchors in G_shared's sample space (pivot / direct); full: regular's whole samples."""
+
+    world: np.ndarray
+    latent: object = None
+    full: np.ndarray | None = None
+
+
+class SharedAnchors:
+    """pivot / direct: K anchors from G_shared, then N branches of each kept anchor from G_full."""
+
+    def __init__(self, name: str):
+        self.name = name
+
+    def sample_anchors(self, tick) -> Anchors:
+        cfg, gen = tick.cfg, tick.gen
+        with tick.timer("sample_shared"):
+            x = gen.sample_shared(tick.ctx, cfg.K, cfg.tb_frames, cfg.steps, tick.rng, tick.callback, tick.guidance)
+            return Anchors(tick.world(x), latent=x)  # (K, A, tb, D) -> (K, A, tb + 1, 3)
+
+    def branches(self, tick, anchors: Anchors, kept: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(K, N, A, T + 1, 3) branches (NaN for dropped anchors) and (K, N) which candidates compete."""
+        cfg, gen = tick.cfg, tick.gen
+        with tick.timer("sample_full"):
+            keep = np.flatnonzero(kept)
+            x = gen.sample_full(
+                tick.ctx, anchors.latent[keep], cfg.N, cfg.tb_frames, cfg.steps, self.name, tick.rng, tick.callback,
+                cfg.continuity, guidance=tick.guidance,
+            )  # fmt: skip
+            world = tick.world(x)  # (K', N, A, T + 1, 3)
+            branches = np.full((cfg.K, cfg.N, *world.shape[2:]), np.nan)
+            branches[keep] = world
+            return branches, np.repeat(kept[:, None], cfg.N, 1)
+
+
+class Regular:
+    """K x N independent full samples; each is its own anchor, grouped K x N by index."""
+
+    name = "regular"
+
+    def sample_anchors(self, tick) -> Anchors:
+        cfg, gen = tick.cfg, tick.gen
+        with tick.timer("sample"):
+            x = gen.sample_full(
+                tick.ctx, None, cfg.K * cfg.N, cfg.tb_frames, cfg.steps, "regular", tick.rng, tick.callback,
+                guidance=tick.guidance,
+            )[0]  # fmt: skip
+            full = tick.world(x)  # (KN, A, T + 1, 3)
+            return Anchors(full[:, :, : cfg.tb_frames + 1], full=full)
+
+    def branches(self, tick, anchors: Anchors, kept: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        cfg = tick.cfg
+        groups = anchors.full.reshape(cfg.K, cfg.N, *anchors.full.shape[1:])  # groups of N samples
+        return groups, kept.reshape(cfg.K, cfg.N)  # candidates that passed their own pre-filter
+
+
+_BY_NAME = {"pivot": SharedAnchors("pivot"), "direct": SharedAnchors("direct"), "regular": Regular()}
+
+
+def strategy_named(name: str):
+    """The strategy object of a CoPlannerConfig.strategy name (validated by the config)."""
+    return _BY_NAME[name]
