@@ -1,19 +1,18 @@
 """CoPlanner: contingency-aware diffusion planning (paper Sec. IV), one tick as a numbered pipeline.
 
-    1. features, context encoded once
-    2. Step A: K joint short-term segments from G_shared; PDM over [0, t_b] of each ego segment
-       against that segment's agents; keep score > 0, else emergency brake
-    3. Step B: N long-term branches per kept segment from G_full (pivot / direct / regular)
-    4. Step C: the ego branches of a group are its candidates, tracked through LQR + bicycle;
-       Stage 2: PDM over [0, T] of every candidate against every future of its group, aggregated
-    5. the best candidate of the whole set (groups scored as one set, ``select``); output the tracked 8 s plan
+    1. features, context encoded once (``_begin``)
+    2. Step A: K joint short-term segments from G_shared (``strategy.sample_anchors``); PDM over
+       [0, t_b] of each ego segment against that segment's agents; keep score > 0, else emergency brake
+    3. Step B: N long-term branches per kept segment from G_full (``strategy.branches``)
+    4. Step C: the ego branches of a group are its candidates, tracked through LQR + bicycle (``_track``);
+       Stage 2: PDM over [0, T] of every candidate against every future of its group, aggregated (``_score``)
+    5. best candidate per group, then best group (``select``); output the tracked 8 s plan
+    6. with refine: PDM-Closed-style refinement of the chosen plan (``_refine``)
 
-Strategies (Table II): *pivot* = Algorithm 1, *direct* = overwrite the known frames with the clean
-anchor, *regular* = K x N independent full samples with no shared segment: each sample is
-pre-filtered on its own [0, t_b] (each is its own anchor) and the samples are grouped K x N by
-index, so Stage 2 scores each candidate against N futures exactly as for the other strategies.
-The single-stage ``diffusion`` baseline (Diffusion Planner style) samples K x N full futures and
-picks the best ego sample by PDM against constant-velocity forecasts.
+The strategies of Table II (pivot / direct / regular) are objects in core.strategies. The single-stage
+``diffusion`` baseline (Diffusion Planner style) samples K x N full futures and picks the best ego
+sample by PDM against constant-velocity forecasts. The knobs are core.coplanner_config's; each stage
+reads its concern (``self.sampling``, ``self.scoring``, ``self.refining``).
 """
 
 from __future__ import annotations
@@ -26,7 +25,7 @@ from dataclasses import asdict, dataclass, field, replace
 import numpy as np
 import torch
 
-from .coplanner_config import AGGREGATORS, CoPlannerConfig
+from .coplanner_config import AGGREGATORS, CoPlannerConfig, SamplingConfig
 from .datatypes import DT, FUTURE_FRAMES, Observation, PlanResult, Scene, SimLog, StateIndex
 from .errors import ConfigError
 from .forecast import Forecast
@@ -97,18 +96,18 @@ class Timer:
 
 @dataclass
 class Tick:
-    """One tick's state, shared by its stages: the observation, features, encoded context, scoring context,
-    the sampler's rng / denoising callback / guidance, the stage timer and the recorded denoising steps."""
+    """One tick's state, shared by its stages: the observation, the sampling knobs, features, encoded
+    context, scoring context, the sampler's rng and denoising callback, the stage timer and the recorded
+    denoising steps."""
 
     obs: Observation
-    cfg: CoPlannerConfig
+    sampling: SamplingConfig
     gen: object  # core.generator.Generator
     feats: object
     ctx: object
     sctx: ScoringContext
     rng: torch.Generator
     callback: Callable | None
-    guidance: object  # core.plausibility.Guidance | None
     timer: Timer = field(default_factory=Timer)
     denoise: list[DenoiseStep] = field(default_factory=list)
 
@@ -135,6 +134,8 @@ class CoPlanner:
         self._gen = generator
         self.name = name or ("coplanner" if cfg.two_stage else "diffusion") + ("-refine" if cfg.refine else "")
         self.strategy = strategy_named(cfg.strategy)  # Table II: how Steps A and B sample
+        # the knobs by concern, as each stage reads them
+        self.sampling, self.scoring, self.refining = cfg.sampling, cfg.scoring, cfg.refining
         self._history: list[TickRecord] = []
         self._cv_memo: tuple[Observation, dict[int, Forecast]] | None = None  # see _cv
         # per episode (reset): the route centreline, the brake's path along it, the refine's PDM-Closed
@@ -166,7 +167,7 @@ class CoPlanner:
         self._brake_path = Path.from_polyline(self._centerline, 0.5) if len(self._centerline) >= 2 else None
         self._history = []
         self._pdm = None
-        if self.cfg.refine and self.cfg.refine_centerline:
+        if self.refining.enabled and self.refining.centerline:
             self._pdm = self._refine_pdm()
 
     def _refine_pdm(self):
@@ -174,7 +175,7 @@ class CoPlanner:
         from .pdm_closed import PDMClosedConfig, PDMClosedPlanner
         from .proposals import ProposalConfig
 
-        offsets = tuple(float(x) for x in self.cfg.refine_centerline_offsets)
+        offsets = self.refining.centerline_offsets
         return PDMClosedPlanner(PDMClosedConfig(proposals=ProposalConfig(lateral_offsets=offsets)))
 
     # ------------------------------------------------------------------ helpers
@@ -204,9 +205,8 @@ class CoPlanner:
 
     # ------------------------------------------------------------------ the tick (Sec. IV)
     def plan(self, obs: Observation) -> PlanResult:
-        cfg = self.cfg
         t = self._begin(obs)  # 1. features, context encoded once
-        if not cfg.two_stage:
+        if not self.scoring.two_stage:
             return self._single_stage(t)
         try:
             anchors = self.strategy.sample_anchors(t)  # 2. Step A: K short-term joint segments
@@ -216,14 +216,14 @@ class CoPlanner:
                 return self._brake(t, reason, anchors.world, prefilter, kept)
             branches, competes = self.strategy.branches(t, anchors, kept)  # 3. Step B: N branches per anchor
         except NonFiniteOutputError as err:
-            return self._brake(t, f"non-finite model output ({err})", kept=np.zeros(cfg.K, bool))
+            return self._brake(t, f"non-finite model output ({err})", kept=np.zeros(self.sampling.K, bool))
         groups = np.flatnonzero(competes.any(1))
         states = self._track(t, branches, groups)  # 4. Step C: the ego branches tracked (LQR + bicycle)
         futures, scores, agg = self._score(t, branches, states, groups, competes)  # Stage 2 vs the futures
         chosen = select(agg)  # 5. best candidate per group, then best group
         plan = states[chosen][:, :3].copy()
         refined = None
-        if cfg.refine:  # 6. refine the chosen plan
+        if self.refining.enabled:  # 6. refine the chosen plan
             group_futures = futures[int(np.flatnonzero(groups == chosen[0])[0])]  # built for Stage 2 already
             with t.timer("refine"):
                 plan, refined = self._refine(t, plan, group_futures)
@@ -244,7 +244,7 @@ class CoPlanner:
             ctx = gen.encode(feats)
         denoise: list[DenoiseStep] = []
         callback = self._recorder(denoise, feats) if cfg.record_denoising else None
-        return Tick(obs, cfg, gen, feats, ctx, sctx, rng, callback, cfg.sampling_guidance, timer, denoise)
+        return Tick(obs, self.sampling, gen, feats, ctx, sctx, rng, callback, timer, denoise)
 
     def _prefilter(self, t: Tick, anchors: np.ndarray) -> tuple[ScoreResult, np.ndarray]:
         """PDM_tb of every ego segment against its own segment's agents (the diagonal of a (K, K) scoring)."""
@@ -258,7 +258,7 @@ class CoPlanner:
 
     def _track(self, t: Tick, branches: np.ndarray, groups: np.ndarray) -> np.ndarray:
         """(K, N, T + 1, STATE_DIM) the competing groups' ego branches tracked through LQR + bicycle (NaN else)."""
-        cfg, ego = self.cfg, t.obs.ego_state
+        cfg, ego = self.sampling, t.obs.ego_state
         with t.timer("track"):
             poses = branches[groups, :, 0]  # (G, N, T+1, 3)
             states = np.full((cfg.K, cfg.N, FUTURE_FRAMES + 1, ego.shape[0]), np.nan)
@@ -270,35 +270,35 @@ class CoPlanner:
         """Stage 2: PDM over [0, T] of every candidate against every future of its group, aggregated.
         Returns the groups' futures (Forecasts), the (N cand, N fut) results per group and the (K, N)
         aggregate (NaN for dropped groups, -inf for candidates that do not compete)."""
-        cfg = self.cfg
+        (K, N), sc = (self.sampling.K, self.sampling.N), self.scoring
         with t.timer("score"):
-            scores: list[ScoreResult | None] = [None] * cfg.K
-            agg = np.full((cfg.K, cfg.N), np.nan)
-            futures = [[self._explicit_forecast(t.obs, branches[k, n], t.feats) for n in range(cfg.N)] for k in groups]
-            for k, res in zip(groups, score_groups(states[groups], futures, t.sctx, window=cfg.score_frames)):
+            scores: list[ScoreResult | None] = [None] * K
+            agg = np.full((K, N), np.nan)
+            futures = [[self._explicit_forecast(t.obs, branches[k, n], t.feats) for n in range(N)] for k in groups]
+            for k, res in zip(groups, score_groups(states[groups], futures, t.sctx, window=sc.window)):
                 scores[k] = res
-                agg[k] = np.where(competes[k], aggregate(res.total, cfg.aggregator, cfg.cvar_alpha), -np.inf)
+                agg[k] = np.where(competes[k], aggregate(res.total, sc.aggregator, sc.cvar_alpha), -np.inf)
             return futures, scores, agg
 
     def _single_stage(self, t: Tick) -> PlanResult:
         """The diffusion baseline: K x N full samples, the best ego sample by PDM against CV forecasts."""
-        cfg, gen = self.cfg, self.generator
+        cfg, gen = self.sampling, self.generator
         with t.timer("sample"):
             samples = gen.sample_full(
                 t.ctx, None, cfg.K * cfg.N, cfg.tb_frames, cfg.steps, "regular", t.rng, t.callback,
-                guidance=t.guidance,
+                guidance=cfg.guidance,
             )[0]  # fmt: skip
             world = t.world(samples)  # (M, A, T+1, 3)
         with t.timer("track"):
             states = simulate_plans(t.obs.ego_state, world[:, 0])  # (M, T+1, STATE_DIM)
         with t.timer("score"):
-            res = score_candidates(states, self._cv(t.obs, FUTURE_FRAMES + 1), t.sctx, window=cfg.score_frames)
+            res = score_candidates(states, self._cv(t.obs, FUTURE_FRAMES + 1), t.sctx, window=self.scoring.window)
         best = res.best
         plan = states[best, :, :3].copy()
         if not cfg.refine and cfg.plan_output == "reference":
             plan = world[best, 0].copy()
         refined = None
-        if cfg.refine:
+        if self.refining.enabled:
             with t.timer("refine"):
                 plan, refined = self._refine(t, plan, None)
         return self._finish(
@@ -315,7 +315,7 @@ class CoPlanner:
         from .proposals import ProposalConfig
         from .refine import RefineConfig, refine
 
-        cfg, obs = self.cfg, t.obs
+        rc, sc, obs = self.refining, self.scoring, t.obs
         observed = None
         if brake:  # no executable generated future: PDM-Closed's view of the world decides
             forecasts, observed = [], self._cv(obs, FUTURE_FRAMES + 1)
@@ -323,10 +323,10 @@ class CoPlanner:
             forecasts = [self._cv(obs, FUTURE_FRAMES + 1)]
         else:
             forecasts = list(futures)
-            if cfg.refine_observed:
+            if rc.observed:
                 observed = self._cv(obs, FUTURE_FRAMES + 1)
         paths, names, collided = [], (), ()
-        if cfg.refine_centerline:
+        if rc.centerline:
             if self._pdm is None:
                 self._pdm = self._refine_pdm()
             paths, names = self._pdm.refine_paths(obs)
@@ -336,15 +336,15 @@ class CoPlanner:
             plan,
             forecasts,
             t.sctx,
-            window=cfg.score_frames,
-            aggregator=lambda s: aggregate(s, cfg.aggregator, cfg.cvar_alpha),
-            cfg=RefineConfig(proposals=ProposalConfig(lateral_offsets=tuple(cfg.refine_offsets))),
+            window=sc.window,
+            aggregator=lambda s: aggregate(s, sc.aggregator, sc.cvar_alpha),
+            cfg=RefineConfig(proposals=ProposalConfig(lateral_offsets=rc.offsets)),
             collided_ids=collided,
             extra_paths=paths,
             extra_names=names,
             observed=observed,
             plan_label="emergency brake" if brake else "plan",
-            observed_weight=None if cfg.refine_observed_weight is None else float(cfg.refine_observed_weight),
+            observed_weight=rc.observed_weight,
         )
         return result.candidates[result.chosen].copy(), result
 
@@ -353,11 +353,11 @@ class CoPlanner:
         the refine stage post-processes the brake as any plan: PDM-Closed's proposals scored against the
         observed world compete with it, and one that beats it replaces it (the tick is then not an
         emergency brake)."""
-        cfg = self.cfg
-        plan = brake_poses(t.obs.ego_state, cfg.brake_decel, path=self._brake_path)
+        cfg = self.sampling
+        plan = brake_poses(t.obs.ego_state, self.cfg.brake_decel, path=self._brake_path)
         a = self.generator.num_agents
         refined, braking = None, True
-        if cfg.refine and cfg.refine_observed:
+        if self.refining.enabled and self.refining.observed:
             with t.timer("refine"):
                 plan, refined = self._refine(t, plan, None, brake=True)
             if refined.chosen != 0:

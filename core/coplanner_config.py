@@ -1,6 +1,10 @@
 """CoPlannerConfig: every CoPlanner knob with its help, unit and range (core.knobs), grouped by the
 stage that reads it: sampling (Steps A / B), scoring (pre-filter, Stage 2, selection), refine.
 
+Callers build it flat (``CoPlannerConfig(K=5, refine=True)``: the CLI, the panel and the benchmark's
+variants name knobs flat); each stage reads its own concern's view, ``cfg.sampling``, ``cfg.scoring``,
+``cfg.refining``.
+
 The CLI options of run / simulate / benchmark and the viser panel's controls are generated from
 ``KNOBS``; ``__post_init__`` checks the same ranges. Torch-free, so ``--help`` loads no model.
 """
@@ -16,6 +20,41 @@ STRATEGIES = ("pivot", "direct", "regular")
 AGGREGATORS = ("mean", "min", "cvar")
 GUIDANCE_MAX = 10.0  # = core.plausibility.GUIDANCE_MAX (tests/test_knobs.py checks it; that module imports torch)
 SAMPLING, SCORING, REFINE, RUN = "sampling", "scoring", "refine", "run"
+
+
+@dataclass(frozen=True)
+class SamplingConfig:
+    """What Steps A and B read."""
+
+    K: int
+    N: int
+    tb_frames: int
+    steps: int
+    strategy: str
+    continuity: bool
+    guidance: object  # core.plausibility.Guidance | None
+
+
+@dataclass(frozen=True)
+class ScoringConfig:
+    """What the pre-filter, Stage 2 and the selection read."""
+
+    aggregator: str
+    cvar_alpha: float
+    window: int  # [frames] Stage-2 PDM window T
+    two_stage: bool
+
+
+@dataclass(frozen=True)
+class RefiningConfig:
+    """What the refine stage reads (``enabled``: coplanner-refine)."""
+
+    enabled: bool
+    offsets: tuple[float, ...]
+    centerline: bool
+    centerline_offsets: tuple[float, ...]
+    observed: bool
+    observed_weight: float | None
 
 
 @dataclass(frozen=True)
@@ -101,6 +140,29 @@ class CoPlannerConfig:
     def __post_init__(self):
         for k in KNOBS.values():
             k.check(getattr(self, k.name))
+
+    # ---- the views by concern
+    @property
+    def sampling(self) -> SamplingConfig:
+        return SamplingConfig(
+            self.K, self.N, self.tb_frames, self.steps, self.strategy, self.continuity, self.sampling_guidance
+        )
+
+    @property
+    def scoring(self) -> ScoringConfig:
+        return ScoringConfig(self.aggregator, float(self.cvar_alpha), self.score_frames, self.two_stage)
+
+    @property
+    def refining(self) -> RefiningConfig:
+        weight = None if self.refine_observed_weight is None else float(self.refine_observed_weight)
+        return RefiningConfig(
+            self.refine,
+            tuple(self.refine_offsets),
+            self.refine_centerline,
+            tuple(float(x) for x in self.refine_centerline_offsets),
+            self.refine_observed,
+            weight,
+        )
 
     @property
     def tb_frames(self) -> int:

@@ -7,8 +7,9 @@ long-term branches of each kept anchor.
   [0, t_b] prefix is pre-filtered on its own) and the samples are grouped K x N by index, so Stage 2
   scores each candidate against N futures exactly as for the other strategies.
 
-A strategy reads the tick's sampling state (``tick``: generator, context, rng, denoising callback,
-guidance, timer, and ``world(x)`` = the samples in world poses with the current frame prepended).
+A strategy reads the tick's sampling state (``tick``: its knobs ``sampling`` (CoPlannerConfig.sampling),
+generator, context, rng, denoising callback, timer, and ``world(x)`` = the samples in world poses with
+the current frame prepended).
 """
 
 from __future__ import annotations
@@ -35,19 +36,19 @@ class SharedAnchors:
         self.name = name
 
     def sample_anchors(self, tick) -> Anchors:
-        cfg, gen = tick.cfg, tick.gen
+        cfg, gen = tick.sampling, tick.gen
         with tick.timer("sample_shared"):
-            x = gen.sample_shared(tick.ctx, cfg.K, cfg.tb_frames, cfg.steps, tick.rng, tick.callback, tick.guidance)
+            x = gen.sample_shared(tick.ctx, cfg.K, cfg.tb_frames, cfg.steps, tick.rng, tick.callback, cfg.guidance)
             return Anchors(tick.world(x), latent=x)  # (K, A, tb, D) -> (K, A, tb + 1, 3)
 
     def branches(self, tick, anchors: Anchors, kept: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """(K, N, A, T + 1, 3) branches (NaN for dropped anchors) and (K, N) which candidates compete."""
-        cfg, gen = tick.cfg, tick.gen
+        cfg, gen = tick.sampling, tick.gen
         with tick.timer("sample_full"):
             keep = np.flatnonzero(kept)
             x = gen.sample_full(
                 tick.ctx, anchors.latent[keep], cfg.N, cfg.tb_frames, cfg.steps, self.name, tick.rng, tick.callback,
-                cfg.continuity, guidance=tick.guidance,
+                cfg.continuity, guidance=cfg.guidance,
             )  # fmt: skip
             world = tick.world(x)  # (K', N, A, T + 1, 3)
             branches = np.full((cfg.K, cfg.N, *world.shape[2:]), np.nan)
@@ -61,17 +62,17 @@ class Regular:
     name = "regular"
 
     def sample_anchors(self, tick) -> Anchors:
-        cfg, gen = tick.cfg, tick.gen
+        cfg, gen = tick.sampling, tick.gen
         with tick.timer("sample"):
             x = gen.sample_full(
                 tick.ctx, None, cfg.K * cfg.N, cfg.tb_frames, cfg.steps, "regular", tick.rng, tick.callback,
-                guidance=tick.guidance,
+                guidance=cfg.guidance,
             )[0]  # fmt: skip
             full = tick.world(x)  # (KN, A, T + 1, 3)
             return Anchors(full[:, :, : cfg.tb_frames + 1], full=full)
 
     def branches(self, tick, anchors: Anchors, kept: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        cfg = tick.cfg
+        cfg = tick.sampling
         groups = anchors.full.reshape(cfg.K, cfg.N, *anchors.full.shape[1:])  # groups of N samples
         return groups, kept.reshape(cfg.K, cfg.N)  # candidates that passed their own pre-filter
 
