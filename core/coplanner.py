@@ -6,7 +6,7 @@
     3. Step B: N long-term branches per kept segment from G_full (``strategy.branches``)
     4. Step C: the ego branches of a group are its candidates, tracked through LQR + bicycle (``_track``);
        Stage 2: PDM over [0, T] of every candidate against every future of its group, aggregated (``_score``)
-    5. best candidate per group, then best group (``select``); output the tracked 8 s plan
+    5. the best candidate of the (K, N) set by its aggregate (``select``); output the tracked 8 s plan
     6. with refine: PDM-Closed-style refinement of the chosen plan (``_refine``)
 
 The strategies of Table II (pivot / direct / regular) are objects in core.strategies. The single-stage
@@ -118,12 +118,19 @@ class Tick:
         return np.concatenate([np.broadcast_to(now[:, None], (*world.shape[:-2], 1, 3)), world], -2)
 
 
-def select(agg: np.ndarray) -> tuple[int, int]:
-    """(k, n) of the best candidate of the best group by aggregate (K, N); NaN (dropped) never wins, ties
-    go to the lowest index."""
+def select(
+    scores: list[ScoreResult | None], ok: np.ndarray, how: str, alpha: float = 0.5
+) -> tuple[np.ndarray, tuple[int, int]]:
+    """Stage-2 choice: aggregate each group's (N, E) totals over its futures (``None``: a dropped group)
+    and take the argmax over the whole (K, N) set (ties: lowest index). ok (K, N): candidates allowed to
+    win. Returns (agg (K, N), (k, n))."""
+    agg = np.full(ok.shape, np.nan)
+    for k, res in enumerate(scores):
+        if res is not None:
+            agg[k] = np.where(ok[k], aggregate(res.total, how, alpha), -np.inf)
     flat = np.where(np.isfinite(agg), agg, -np.inf)
     k, n = np.unravel_index(int(np.argmax(flat)), flat.shape)
-    return int(k), int(n)
+    return agg, (int(k), int(n))
 
 
 class CoPlanner:
@@ -219,8 +226,8 @@ class CoPlanner:
             return self._brake(t, f"non-finite model output ({err})", kept=np.zeros(self.sampling.K, bool))
         groups = np.flatnonzero(competes.any(1))
         states = self._track(t, branches, groups)  # 4. Step C: the ego branches tracked (LQR + bicycle)
-        futures, scores, agg = self._score(t, branches, states, groups, competes)  # Stage 2 vs the futures
-        chosen = select(agg)  # 5. best candidate per group, then best group
+        futures, scores = self._score(t, branches, states, groups)  # Stage 2 against every future
+        agg, chosen = select(scores, competes, self.scoring.aggregator, self.scoring.cvar_alpha)  # 5. the best
         plan = states[chosen][:, :3].copy()
         refined = None
         if self.refining.enabled:  # 6. refine the chosen plan
@@ -266,19 +273,16 @@ class CoPlanner:
             states[groups] = tracked.reshape(len(groups), cfg.N, FUTURE_FRAMES + 1, -1)
             return states
 
-    def _score(self, t: Tick, branches, states, groups, competes):
-        """Stage 2: PDM over [0, T] of every candidate against every future of its group, aggregated.
-        Returns the groups' futures (Forecasts), the (N cand, N fut) results per group and the (K, N)
-        aggregate (NaN for dropped groups, -inf for candidates that do not compete)."""
+    def _score(self, t: Tick, branches, states, groups) -> tuple[list, list[ScoreResult | None]]:
+        """Stage 2: PDM over [0, T] of every candidate against every future of its group. Returns the
+        groups' futures (Forecasts) and, per group k, its (N cand, N fut) result (None: dropped)."""
         (K, N), sc = (self.sampling.K, self.sampling.N), self.scoring
         with t.timer("score"):
             scores: list[ScoreResult | None] = [None] * K
-            agg = np.full((K, N), np.nan)
             futures = [[self._explicit_forecast(t.obs, branches[k, n], t.feats) for n in range(N)] for k in groups]
             for k, res in zip(groups, score_groups(states[groups], futures, t.sctx, window=sc.window)):
                 scores[k] = res
-                agg[k] = np.where(competes[k], aggregate(res.total, sc.aggregator, sc.cvar_alpha), -np.inf)
-            return futures, scores, agg
+            return futures, scores
 
     def _single_stage(self, t: Tick) -> PlanResult:
         """The diffusion baseline: K x N full samples, the best ego sample by PDM against CV forecasts."""
