@@ -26,7 +26,7 @@ COMMANDS = {
 }
 
 
-# commands whose options are parsed by their own module (core.train, core.evaluate)
+# commands whose options are parsed by their own module (coplanner_viz.cli_train, cli_evaluate)
 DELEGATED = ("train", "evaluate-model")
 
 

@@ -51,11 +51,15 @@ def add_parser(sub) -> None:
             )
         q.set_defaults(func=cmd_import)
 
-    # train / evaluate-model keep their options next to their code (core.train, core.evaluate); they are
+    # train / evaluate-model keep their options in their own modules (coplanner_viz.cli_train, cli_evaluate); they are
     # parsed there so that `--help` here does not import torch.
     for name, module, text in (
-        ("train", "core.train", "generate procedural training data and train G_shared and G_full"),
-        ("evaluate-model", "core.evaluate", "model report: minADE/minFDE, collisions, off-road, mode coverage"),
+        ("train", "coplanner_viz.cli_train", "generate procedural training data and train G_shared and G_full"),
+        (
+            "evaluate-model",
+            "coplanner_viz.cli_evaluate",
+            "model report: minADE/minFDE, collisions, off-road, mode coverage",
+        ),
     ):
         q = sub.add_parser(name, help=text, add_help=False)
         q.add_argument("rest", nargs=argparse.REMAINDER)

@@ -119,7 +119,7 @@ def test_unscored_decisions_say_why():
 
 def test_evaluate_model_writes_json_and_markdown_beside_it(tmp_path):
     """--out without a suffix gets .json (it used to be written without one), the table goes beside it."""
-    from core.evaluate import main
+    from coplanner_viz.cli_evaluate import main
 
     torch.set_num_threads(1)
     report = main(["--scenes", "1", "--samples", "4", "--steps", "2", "--no-two-stage", "--out", str(tmp_path / "r")])

@@ -12,6 +12,7 @@ import numpy as np
 import pytest
 import torch
 
+from coplanner_viz.cli_train import parse_dit_blocks
 from core.diffusion import VPSchedule
 from core.errors import ConfigError
 from core.features import build_training_clip
@@ -24,7 +25,6 @@ from core.train import (
     TrainConfig,
     export_checkpoint,
     full_loss,
-    parse_dit_blocks,
     shared_loss,
     train,
 )  # fmt: skip
@@ -132,7 +132,7 @@ def test_dit_blocks_option_trains_exports_and_loads_that_architecture(tmp_path, 
 def test_ego_perturb_moves_the_batches_egos_in_training(tmp_path, one_thread, monkeypatch):
     """``TrainConfig.ego_perturb`` routes every batch through ``perturb_ego`` with that share, and the
     perturbed batch is what the losses see."""
-    import core.train as train_mod
+    import core.train.loop as train_mod  # where the loop looks perturb_ego up
 
     seen = []
     real = train_mod.perturb_ego
@@ -346,17 +346,18 @@ def test_extra_scenes_of_one_family_append_after_the_cache_with_their_family(one
 def test_train_with_extra_scenes_records_them(tmp_path, one_thread, monkeypatch, capsys):
     """``train --extra-scenes``: the extra cache is made beside the main one, the kept clips are counted in the
     log and the exported config.json (with the extra cache's key and seeds), and the clip shares include them."""
-    import core.train as core_train
-    from core.train import DataSpec, extra_spec, visible_decision_pairs
+    import core.train.data
+    from coplanner_viz.cli_train import main
+    from core.train import DataSpec, extra_spec, load_or_generate, visible_decision_pairs
 
-    monkeypatch.setattr(core_train, "CACHE_DIR", tmp_path / "cache")
+    monkeypatch.setattr(core.train.data, "CACHE_DIR", tmp_path / "cache")
     argv = ["--scenes", "9", "--clips-per-scene", "2", "--outcomes", "both", "--extra-scenes", "narrow_passing=12",
             "--family-weights", "cut_in=2", "--visible-weights", "narrow_passing=2", "--steps", "2", "--batch", "4",
             "--val-scenes", "2", "--workers", "1", "--run-dir", str(tmp_path / "r")]  # fmt: skip
-    summary = core_train.main(argv)
+    summary = main(argv)
     assert summary["steps"] == 2
     espec = extra_spec(DataSpec(num_scenes=9, clips_per_scene=2, outcomes="both"), "narrow_passing", 12)
-    kept = int(visible_decision_pairs(core_train.load_or_generate(espec, 1)).sum())
+    kept = int(visible_decision_pairs(load_or_generate(espec, 1)).sum())
     out = capsys.readouterr().out
     assert f"extra: 12 narrow_passing scenes (seeds 2-13): {kept} of 48 clips kept (visible pairs)" in out, out
     assert "clip shares" in out
@@ -693,10 +694,10 @@ def test_bf16_precision_gives_the_fp32_loss_to_bfloat16_rounding_and_exports_fp3
     to bfloat16 rounding (not exactly) and their gradients point the same way; ``train`` runs with it, exports
     fp32 weights and refuses an unknown precision. (The CPU check is forced to pass: on a CPU without
     AVX512-BF16 ``train`` refuses bf16, the next test.)"""
-    import core.train as core_train
+    import core.train.loop
     from core.train import Objective, autocast_context, batch_from_arrays
 
-    monkeypatch.setattr(core_train, "bf16_matmul_is_native", lambda device: True)
+    monkeypatch.setattr(core.train.loop, "bf16_matmul_is_native", lambda device: True)
 
     data = _arrays()
     feats, tgt, val = batch_from_arrays(data, np.arange(4))
@@ -730,7 +731,9 @@ def test_bf16_is_refused_where_the_device_would_emulate_it(tmp_path, monkeypatch
     """On a CPU without AVX512-BF16 or AMX autocast emulates bfloat16 (an AVX2 EPYC: 12.5x fp32's step in
     bench/bench_train_step.py), so ``train`` and ``train --precision bf16`` refuse it, the command before generating any
     data, with a one-line error and exit code 2; fp32 is unaffected."""
+    import coplanner_viz.cli_train
     import core.train as core_train
+    import core.train.loop
     from coplanner_viz.__main__ import main
 
     cpuinfo = Path("/proc/cpuinfo")
@@ -738,13 +741,15 @@ def test_bf16_is_refused_where_the_device_would_emulate_it(tmp_path, monkeypatch
         flags = set(cpuinfo.read_text().split())
         has_unit = bool({"avx512_bf16", "amx_tile"} & flags)
         assert core_train.bf16_matmul_is_native(torch.device("cpu")) == has_unit, has_unit
-    monkeypatch.setattr(core_train, "bf16_matmul_is_native", lambda device: False)
+    monkeypatch.setattr(core.train.loop, "bf16_matmul_is_native", lambda device: False)
     with pytest.raises(ConfigError, match="bf16.*AVX512-BF16 or AMX.*--precision fp32"):
         train(
             _arrays(), None, TrainConfig(steps=1, batch=4, precision="bf16"), tmp_path / "r", None, {}, progress=False
         )
     assert not (tmp_path / "r").exists()
-    monkeypatch.setattr(core_train, "load_or_generate", lambda *a, **k: pytest.fail("data generated before the check"))
+    monkeypatch.setattr(
+        coplanner_viz.cli_train, "load_or_generate", lambda *a, **k: pytest.fail("data generated before the check")
+    )
     code = main(["train", "--scenes", "4", "--steps", "1", "--precision", "bf16", "--run-dir", str(tmp_path / "c")])
     err = capsys.readouterr().err.strip()
     assert code == 2 and err.startswith("error: --precision bf16:") and "\n" not in err, err
@@ -766,9 +771,9 @@ def test_a_run_the_wall_clock_budget_ends_says_so(tmp_path, one_thread, monkeypa
     """When --minutes will end the schedule before --steps, ``train`` prints where after its first steps,
     and the summary and the exported config.json record ``ended_by: budget``; a run that reaches its steps,
     ``steps``."""
-    import core.train as core_train
+    import core.train.loop
 
-    monkeypatch.setattr(core_train, "BUDGET_NOTICE_STEPS", 2)
+    monkeypatch.setattr(core.train.loop, "BUDGET_NOTICE_STEPS", 2)
     data = _arrays()
     cfg = TrainConfig(steps=10_000, batch=4, warmup=1, budget_min=0.05)  # 3 s: far fewer than 10,000 steps
     summary = train(data, None, cfg, tmp_path / "r", tmp_path / "out", {}, progress=False)
@@ -789,7 +794,8 @@ def test_train_exports_into_its_run_dir_unless_told_otherwise(tmp_path):
     122-step timing run did, 2026-12-22); ``--export DIR`` still exports where it says."""
     import argparse
 
-    from core.train import REPO, add_train_args, export_dir_of
+    from coplanner_viz.cli_train import add_train_args, export_dir_of
+    from core.train import REPO
 
     parser = add_train_args(argparse.ArgumentParser())
     run = tmp_path / "run"
