@@ -10,6 +10,7 @@ from pathlib import Path
 
 import torch
 
+from core.coplanner_config import KNOBS
 from core.datatypes import DT
 from core.errors import ConfigError
 from core.evaluate import EVAL_FRAMES, REPO, evaluate, evaluation_items, markdown, parse_families
@@ -17,6 +18,8 @@ from core.families.outcomes import VOTES
 from core.generator import Generator
 from core.plausibility import GUIDANCE_MAX, Guidance
 from core.sampler import SAMPLERS
+
+TB = KNOBS["tb"]
 
 
 def add_evaluate_args(parser: argparse.ArgumentParser) -> argparse.ArgumentParser:
@@ -46,7 +49,10 @@ def add_evaluate_args(parser: argparse.ArgumentParser) -> argparse.ArgumentParse
         help="the solver: DPM-Solver++(2M) (the planner's) or the ancestral sampler of Algorithm 1",
     )
     parser.add_argument(
-        "--tb", type=float, default=4.0, help="branching time t_b [s] of the two-stage pipeline (1..6, default 4)"
+        "--tb",
+        type=float,
+        default=TB.default,
+        help=f"branching time t_b of the two-stage pipeline, {TB.range} (default: {TB.default:g})",
     )
     parser.add_argument("--no-two-stage", action="store_true")
     parser.add_argument(
@@ -85,8 +91,7 @@ def add_evaluate_args(parser: argparse.ArgumentParser) -> argparse.ArgumentParse
 def run_evaluate(args: argparse.Namespace) -> dict:
     if not 0.0 <= args.guidance <= GUIDANCE_MAX:  # before the model loads: bad input fails at once
         raise ConfigError(f"--guidance: {args.guidance:g} is outside its valid range 0..{GUIDANCE_MAX:g} (0 = off)")
-    if not 1.0 <= args.tb <= 6.0:
-        raise ConfigError(f"--tb: {args.tb:g} is outside its valid range 1..6 s")
+    TB.check(args.tb)  # the planners' t_b knob and range
     if args.threads:
         torch.set_num_threads(args.threads)
     families = parse_families(args.families)
