@@ -83,7 +83,7 @@ def add_train_args(parser: argparse.ArgumentParser) -> argparse.ArgumentParser:
     parser.add_argument("--lr", type=float, default=t.lr)
     parser.add_argument("--seed", type=int, default=t.seed)
     parser.add_argument("--workers", type=int, default=2, help="processes for clip generation")
-    parser.add_argument("--threads", type=int, default=0, help="torch threads (0 = torch default)")
+    parser.add_argument("--threads", type=int, default=1, help="torch threads (default 1; 0 = torch's default)")
     parser.add_argument("--run-dir", type=Path, default=RUNS_DIR / "generator")
     parser.add_argument(
         "--export",
