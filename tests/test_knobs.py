@@ -140,7 +140,7 @@ def test_panel_has_every_knob_with_the_cli_range(panel):
     assert (panel.gui_K.max, panel.gui_N.max, panel.gui_guidance.max, panel.gui_steps.max) == (16, 16, 10.0, 100)
 
 
-def test_panel_untouched_knobs_keep_the_runs_values(panel):
+def test_panel_untouched_knobs_keep_the_runs_values(panel):  # runs last: it moves controls
     assert panel.knobs() == panel.session.knobs and not panel.pending
     panel.gui_cvar_alpha.value = 0.25
     assert panel.knobs().cvar_alpha == 0.25 and panel.pending
