@@ -18,6 +18,8 @@ import numpy as np
 import rerun as rr
 import rerun.blueprint as rrb
 
+from core.coplanner_config import KNOBS
+from core.planners import MODEL_PLANNERS
 from core.records import TickRecord
 from core.simulator import SimConfig, SimObserver, Simulation
 
@@ -42,16 +44,17 @@ def parse_compare(text: str, knobs) -> tuple[str, list]:
     if not 2 <= len(raw) <= 3:
         raise UserError(f"--compare {text}: give two or three values, e.g. {name}=a,b")
     current = getattr(knobs, name)
+    kind = KNOBS[name].kind if name in KNOBS else type(current)  # the knob table's type (None: the planner's)
     out = []
     for v in raw:
         try:
-            if isinstance(current, bool):
+            if kind is bool:
                 if v.lower() not in ("true", "false", "on", "off", "1", "0"):
                     raise ValueError
                 out.append(v.lower() in ("true", "on", "1"))
-            elif isinstance(current, int) or name in ("K", "N", "steps", "seed"):
+            elif kind is int:
                 out.append(int(v))
-            elif isinstance(current, float):
+            elif kind is float:
                 out.append(float(v))
             else:
                 out.append(v)
@@ -199,7 +202,7 @@ def cmd_compare(args, scene, knobs, make_planner) -> int:
     from .app import _prepare_save, focus_points
     from .viewer import has_display, start_viewer
 
-    if args.compare and knobs.planner not in ("coplanner", "coplanner-refine", "diffusion"):
+    if args.compare and knobs.planner not in MODEL_PLANNERS:
         name = args.compare.partition("=")[0]
         if name not in ("mode", "planner"):
             raise UserError(f"--compare {name}: planner {knobs.planner} has no such knob (use coplanner)")

@@ -23,10 +23,11 @@ from dataclasses import asdict, dataclass, field, fields, is_dataclass
 from pathlib import Path
 from typing import Any
 
+from core.planners import MODEL_PLANNERS
+
 from .errors import UserError
 
 FORMAT = "coplanner-episode/1"
-MODEL_PLANNERS = ("diffusion", "coplanner", "coplanner-refine")
 # config fields that describe the debugger's logging, not the plan
 NOT_KNOBS = ("record_denoising",)
 PROCEDURAL_SPLITS = ("train", "val", "test-hard")

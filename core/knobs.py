@@ -60,6 +60,8 @@ class Knob:
             return False
         if self.kind is str:
             return isinstance(value, str)
+        if isinstance(value, str):
+            return False  # a number given as text (parse it first)
         try:
             v = float(value)
         except (TypeError, ValueError):
