@@ -16,8 +16,6 @@ import time
 from dataclasses import dataclass
 from pathlib import Path
 
-from core.planners import MODEL_PLANNERS
-
 from .errors import UserError
 from .provenance import MODEL_PLANNERS, check_reuse, column_digests, command_line
 

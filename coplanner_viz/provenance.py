@@ -11,9 +11,9 @@ import shlex
 import sys
 from pathlib import Path
 
-from .errors import UserError
+from core.planners import MODEL_PLANNERS
 
-MODEL_PLANNERS = ("diffusion", "coplanner", "coplanner-refine")
+from .errors import UserError
 
 
 def command_line(argv: list[str] | None = None) -> str:

@@ -55,6 +55,8 @@ class Knobs:
     score_window: float | None = None
     refine_observed_weight: float | None = None
     brake_decel: float | None = None
+    carry_anchor: bool | None = None
+    plan_output: str | None = None
 
     @property
     def refine(self) -> bool:
@@ -77,7 +79,8 @@ class Knobs:
         if self.guidance:
             kw["guidance"] = float(self.guidance)
         kw["refine_centerline"], kw["refine_observed"] = self.refine_centerline, self.refine_observed
-        for name in ("steps", "checkpoint", "cvar_alpha", "score_window", "refine_observed_weight", "brake_decel"):
+        for name in ("steps", "checkpoint", "cvar_alpha", "score_window", "refine_observed_weight", "brake_decel",
+                     "carry_anchor", "plan_output"):  # fmt: skip
             if getattr(self, name) is not None:
                 kw[name] = getattr(self, name)
         return kw

@@ -110,6 +110,7 @@ class Tick:
     callback: Callable | None
     timer: Timer = field(default_factory=Timer)
     denoise: list[DenoiseStep] = field(default_factory=list)
+    carried: Callable = lambda: None  # () -> the previous tick's chosen anchor one tick on (carry_anchor), or None
 
     def world(self, x) -> np.ndarray:
         """Samples (..., A, T, D) -> world poses (..., A, T + 1, 3) with the current poses as frame 0."""
@@ -131,6 +132,12 @@ def select(
     flat = np.where(np.isfinite(agg), agg, -np.inf)
     k, n = np.unravel_index(int(np.argmax(flat)), flat.shape)
     return agg, (int(k), int(n))
+
+
+def output_plan(tracked: np.ndarray, reference: np.ndarray, how: str, refine: bool) -> np.ndarray:
+    """The chosen candidate's plan (T + 1, 3): its tracked rollout, or (plan_output "reference", without refine)
+    its generated ego branch, whose rollout from the current state is what Stage 2 scored."""
+    return (reference if how == "reference" and not refine else tracked[:, :3]).copy()
 
 
 class CoPlanner:
@@ -210,6 +217,28 @@ class CoPlanner:
             cv=self._cv(obs, poses.shape[1]),
         )
 
+    def _carried(self, obs: Observation, feats) -> torch.Tensor | None:
+        """The previous tick's chosen anchor one tick on, in model units (1, A, tb, D); None when the
+        previous tick chose none (a brake, the first tick)."""
+        from .carry import carried_anchor
+        from .features import from_world
+
+        prev = self._history[-1] if self._history else None
+        if prev is None or prev.chosen is None or len(prev.anchors) <= prev.chosen[0]:
+            return None
+        ids = feats.gen_ids[0]
+        index = {a: i for i, a in enumerate(obs.agents.ids)}
+        vel = np.zeros((len(ids), 2))
+        vel[0] = obs.ego_state[StateIndex.VX] * np.array([np.cos(obs.ego_state[2]), np.sin(obs.ego_state[2])])
+        for j, a in enumerate(ids[1:], start=1):
+            if a in index:
+                vel[j] = obs.agents.velocity[-1, index[a]]
+        world = carried_anchor(
+            prev.anchors[prev.chosen[0]], prev.agent_ids, ids, _current_poses(obs, feats), vel, self.cfg.tb_frames
+        )
+        x = from_world(world[:, 1:], feats, self.generator.feature_config)
+        return torch.from_numpy(x)[None]
+
     # ------------------------------------------------------------------ the tick (Sec. IV)
     def plan(self, obs: Observation) -> PlanResult:
         t = self._begin(obs)  # 1. features, context encoded once
@@ -228,7 +257,7 @@ class CoPlanner:
         states = self._track(t, branches, groups)  # 4. Step C: the ego branches tracked (LQR + bicycle)
         futures, scores = self._score(t, branches, states, groups)  # Stage 2 against every future
         agg, chosen = select(scores, competes, self.scoring.aggregator, self.scoring.cvar_alpha)  # 5. the best
-        plan = states[chosen][:, :3].copy()
+        plan = output_plan(states[chosen], branches[chosen][0], self.scoring.plan_output, self.refining.enabled)
         refined = None
         if self.refining.enabled:  # 6. refine the chosen plan
             group_futures = futures[int(np.flatnonzero(groups == chosen[0])[0])]  # built for Stage 2 already
@@ -251,7 +280,9 @@ class CoPlanner:
             ctx = gen.encode(feats)
         denoise: list[DenoiseStep] = []
         callback = self._recorder(denoise, feats) if cfg.record_denoising else None
-        return Tick(obs, self.sampling, gen, feats, ctx, sctx, rng, callback, timer, denoise)
+        return Tick(
+            obs, self.sampling, gen, feats, ctx, sctx, rng, callback, timer, denoise, lambda: self._carried(obs, feats)
+        )  # fmt: skip
 
     def _prefilter(self, t: Tick, anchors: np.ndarray) -> tuple[ScoreResult, np.ndarray]:
         """PDM_tb of every ego segment against its own segment's agents (the diagonal of a (K, K) scoring)."""
@@ -298,9 +329,7 @@ class CoPlanner:
         with t.timer("score"):
             res = score_candidates(states, self._cv(t.obs, FUTURE_FRAMES + 1), t.sctx, window=self.scoring.window)
         best = res.best
-        plan = states[best, :, :3].copy()
-        if not cfg.refine and cfg.plan_output == "reference":
-            plan = world[best, 0].copy()
+        plan = output_plan(states[best], world[best, 0], self.scoring.plan_output, self.refining.enabled)
         refined = None
         if self.refining.enabled:
             with t.timer("refine"):

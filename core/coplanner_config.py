@@ -18,6 +18,7 @@ from .knobs import Knob, knob, knobs_of
 
 STRATEGIES = ("pivot", "direct", "regular")
 AGGREGATORS = ("mean", "min", "cvar")
+PLAN_OUTPUTS = ("tracked", "reference")
 GUIDANCE_MAX = 10.0  # = core.plausibility.GUIDANCE_MAX (tests/test_knobs.py checks it; that module imports torch)
 SAMPLING, SCORING, REFINE, RUN = "sampling", "scoring", "refine", "run"
 
@@ -33,6 +34,7 @@ class SamplingConfig:
     strategy: str
     continuity: bool
     guidance: object  # core.plausibility.Guidance | None
+    carry_anchor: bool
 
 
 @dataclass(frozen=True)
@@ -43,6 +45,7 @@ class ScoringConfig:
     cvar_alpha: float
     window: int  # [frames] Stage-2 PDM window T
     two_stage: bool
+    plan_output: str  # without refine: tracked | reference
 
 
 @dataclass(frozen=True)
@@ -126,6 +129,19 @@ class CoPlannerConfig:
         "generated futures (unset: one future among E + 1)", kind=float, lo=0.0, hi=1.0, optional=True,
         note="(or None: one future of E + 1)", concern=REFINE,
     )  # fmt: skip
+    # pivot / direct: the previous tick's chosen anchor, one tick on, replaces one of the K fresh anchors and
+    # is scored with them (core/carry.py; issue 34's consistency variant, off unless measured better)
+    carry_anchor: bool = knob(
+        False, "pivot / direct: the previous tick's chosen anchor, one tick on, replaces one fresh anchor",
+        concern=SAMPLING, panel="carry last tick's anchor",
+    )  # fmt: skip
+    # without refine, the plan output: "tracked" = the chosen candidate's LQR + bicycle rollout (which the
+    # simulator's tracker then tracks a second time), "reference" = the candidate's generated ego branch, whose
+    # rollout from the current state is what Stage 2 scored (as the refine outputs; issue 34, docs/design.md)
+    plan_output: str = knob(
+        "tracked", "without refine, the plan output: the chosen candidate's rollout (tracked) or its generated "
+        "ego branch (reference)", choices=PLAN_OUTPUTS, concern=SCORING, panel="plan output",
+    )  # fmt: skip
     # ---- the run
     seed: int = knob(0, "random seed of the sampler", concern=RUN, panel="seed", step=1)
     record_denoising: bool = False  # keep every denoising step in the TickRecord (the debugger)
@@ -145,12 +161,15 @@ class CoPlannerConfig:
     @property
     def sampling(self) -> SamplingConfig:
         return SamplingConfig(
-            self.K, self.N, self.tb_frames, self.steps, self.strategy, self.continuity, self.sampling_guidance
-        )
+            self.K, self.N, self.tb_frames, self.steps, self.strategy, self.continuity, self.sampling_guidance,
+            self.carry_anchor,
+        )  # fmt: skip
 
     @property
     def scoring(self) -> ScoringConfig:
-        return ScoringConfig(self.aggregator, float(self.cvar_alpha), self.score_frames, self.two_stage)
+        return ScoringConfig(
+            self.aggregator, float(self.cvar_alpha), self.score_frames, self.two_stage, self.plan_output
+        )
 
     @property
     def refining(self) -> RefiningConfig:

@@ -32,7 +32,7 @@ _REFINE = tuple(k for k, v in KNOBS.items() if v.concern == "refine")
 _COPLANNER = tuple(k for k in _ALL if k not in _REFINE)
 # the single-stage baseline samples K x N full futures and scores them against CV forecasts: no
 # branching strategy, no continuity at t_b, no aggregation over futures (its refine aggregates over one)
-_DIFFUSION = tuple(k for k in _ALL if k not in ("strategy", "continuity", "aggregator", "cvar_alpha"))
+_DIFFUSION = tuple(k for k in _ALL if k not in ("strategy", "continuity", "aggregator", "cvar_alpha", "carry_anchor"))
 
 PLANNERS: dict[str, PlannerSpec] = {
     s.name: s

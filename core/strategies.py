@@ -17,6 +17,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
+import torch
 
 
 @dataclass(frozen=True)
@@ -38,7 +39,13 @@ class SharedAnchors:
     def sample_anchors(self, tick) -> Anchors:
         cfg, gen = tick.sampling, tick.gen
         with tick.timer("sample_shared"):
-            x = gen.sample_shared(tick.ctx, cfg.K, cfg.tb_frames, cfg.steps, tick.rng, tick.callback, cfg.guidance)
+            carried = tick.carried() if cfg.carry_anchor else None  # (1, A, tb, D): last tick's, one tick on
+            fresh = cfg.K - (carried is not None)
+            x = None
+            if fresh:
+                x = gen.sample_shared(tick.ctx, fresh, cfg.tb_frames, cfg.steps, tick.rng, tick.callback, cfg.guidance)
+            if carried is not None:  # anchor 0: last tick's executed segment
+                x = carried if x is None else torch.cat([carried, x])
             return Anchors(tick.world(x), latent=x)  # (K, A, tb, D) -> (K, A, tb + 1, 3)
 
     def branches(self, tick, anchors: Anchors, kept: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
