@@ -1,18 +1,23 @@
-"""Speed figures relative to a same-run yardstick, so that figures from different days compare.
+"""Speed as same-run ratios to one sample of the public Diffusion Planner's network (``dp_reference.py``).
 
-    .venv/bin/python bench/bench_reference.py [--rounds 20] [--ticks 60] [--threads 1] [--guidance 1]
+    .venv/bin/python bench/bench_reference.py [--rounds 15] [--ticks 4] [--threads 1,2] [--scenario scenarios/merge.json]
 
-The VMs this project is measured on differ by up to ~2.5x in speed from day to day (the same code's
-sampling round took 29-37 ms on 2026-12-15 and 63-87 ms on 2026-12-17). Issue 4 states its target
-against the public Diffusion Planner on the machine it was filed on: ~115 ms for one sample end to
-end (encoder ~31 ms). This script times that network's layout (``dp_reference.py``, random weights)
-interleaved with our sampling round and our CoPlanner tick, all in one process and one thread, and
-prints each of ours at the reference machine's speed. The yardstick is the reference's decoder part
-(one sample minus its encoder: 115 - 31 = 84 ms there): the DiT's cost does not depend on the scene,
-whereas the published encoder skips padded agents and lanes, so its 31 ms depends on how many the
-scene had (ours times all 107 valid and is slower). Targets there: round <= 60 ms, tick <= 100 ms.
-``--guidance S`` also times the round and the tick with the sampler's collision guidance at strength S,
-interleaved with the rest.
+Machines and their loads differ from day to day and from thread count to thread count, so no figure
+here is scaled to another machine: every contender is timed interleaved with the reference in one
+process (round-robin, each round at every thread count in turn), each round's time is divided by that
+round's reference sample, and the script prints the median and the min-max of those ratios. The
+contenders, on the scenario (merge by default), per thread count:
+
+- the reference, one sample, at full occupancy (every agent, static, lane and route slot valid) and at
+  the scenario's own (its valid context agents, lanes and route lanes as our feature builder finds them,
+  no static objects; the published encoders skip padded slots);
+- our sampling round: build_features + encode + K = 3 anchors + K x N = 9 branches, 10 steps each;
+- a CoPlanner tick (``Simulation.step``, closed loop, log-replay agents) without and with refine; each
+  round times ``--ticks`` consecutive ticks and keeps their median. Its scoring part (pre-filter +
+  Stage 2, from the tick's own ``timings_ms``) is printed in ms.
+
+Targets (issue 38, 1 thread): tick w/o refine <= 0.25, w/ refine <= 0.30, round <= 0.12 of one
+reference sample at full occupancy.
 """
 
 from __future__ import annotations
@@ -22,30 +27,17 @@ import os
 import statistics
 import sys
 import time
+from dataclasses import dataclass, field
 from pathlib import Path
-
-import torch
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path[:0] = [str(ROOT), str(ROOT / "bench")]
 
-from bench_sampling import _scene  # noqa: E402
-from dp_reference import build, one_sample  # noqa: E402
-
-from core.coplanner import CoPlanner, CoPlannerConfig  # noqa: E402
-from core.generator import Generator  # noqa: E402
-from core.observation import observation_from_log  # noqa: E402
-from core.plausibility import Guidance  # noqa: E402
-from core.scenario import load_scene  # noqa: E402
-from core.simulator import SimConfig, Simulation  # noqa: E402
-
-REF_SAMPLE_MS, REF_ENCODER_MS = 115.0, 31.0  # issue 4's figures for the public Diffusion Planner "here"
-ROUND_TARGET_MS, TICK_TARGET_MS = 60.0, 100.0
+TARGETS = {"round": 0.12, "tick": 0.25, "tick_refine": 0.30}  # ratio to one reference sample, full occupancy
 
 
-def _busy_cpus(seconds: float = 1.0) -> float:
-    """CPUs' worth of work other processes did over ``seconds`` (Linux /proc/stat; the load average would
-    count this script's own earlier runs). NaN where /proc/stat is missing."""
+def busy_cpus(seconds: float = 1.0) -> float:
+    """CPUs' worth of work other processes did over ``seconds`` (Linux /proc/stat). NaN where missing."""
 
     def sample():
         with open("/proc/stat") as f:
@@ -59,96 +51,149 @@ def _busy_cpus(seconds: float = 1.0) -> float:
     return (os.cpu_count() or 1) * (1.0 - (i1 - i0) / max(t1 - t0, 1))
 
 
-def _ms(fn) -> float:
+def ms(fn) -> float:
     t0 = time.perf_counter()
     fn()
     return (time.perf_counter() - t0) * 1e3
 
 
-def main() -> None:
-    ap = argparse.ArgumentParser()
-    ap.add_argument("--rounds", type=int, default=20, help="interleaved rounds (reference, sampling round, ticks)")
-    ap.add_argument("--ticks", type=int, default=60, help="CoPlanner ticks on merge.json (0: skip)")
-    ap.add_argument("--threads", type=int, default=1, help="torch threads (1: what each benchmark worker uses)")
-    ap.add_argument("--family", default="unprotected_left", help="scene of the sampling round (as bench_sampling)")
-    ap.add_argument("--guidance", type=float, default=0.0, help="also time the round and tick with guidance S")
-    args = ap.parse_args()
-    torch.set_num_threads(args.threads)
-    busy = _busy_cpus()
-    print(
-        f"{os.cpu_count()} CPUs, {busy:.2f} busy before the start"
-        + (" (other work is running: the figures below are not idle figures)" if busy > 0.2 else "")
+def spread(xs: list[float], fmt: str = ".3f") -> str:
+    """'median [min-max]'."""
+    return f"{statistics.median(xs):{fmt}} [{min(xs):{fmt}}-{max(xs):{fmt}}]"
+
+
+@dataclass
+class Series:
+    """Per-round times [ms] of every contender at one thread count."""
+
+    times: dict[str, list[float]] = field(default_factory=dict)
+
+    def add(self, name: str, value: float) -> None:
+        self.times.setdefault(name, []).append(value)
+
+    def ratios(self, name: str, ref: str = "ref_full") -> list[float]:
+        return [x / r for x, r in zip(self.times[name], self.times[ref])]
+
+
+def scene_occupancy(feats, cfg):
+    """The scenario's own valid slots as the reference's Occupancy (our feature builder's counts, capped)."""
+    from dp_reference import Occupancy
+
+    agents = int(feats.agents_mask[0, 1:].sum())  # context agents without the ego
+    return Occupancy(
+        min(agents, cfg.agents),
+        0,
+        min(int(feats.lanes_mask.sum()), cfg.lanes),
+        min(int(feats.route_mask.sum()), cfg.route_lanes),
     )
+
+
+def measure(scenario: Path, rounds: int, ticks: int, threads: list[int], K: int = 3, N: int = 3) -> dict[int, Series]:
+    """Interleaved timings; returns {threads: Series}."""
+    import torch
+    from dp_reference import Occupancy, build, one_sample
+
+    from core.coplanner import CoPlanner, CoPlannerConfig
+    from core.generator import Generator
+    from core.observation import observation_from_log
+    from core.scenario import load_scene
+    from core.simulator import SimConfig, Simulation
 
     ref = build()
-    ref_in = ref.inputs(1, torch.Generator().manual_seed(0))
     gen = Generator.load()
-    scene = _scene(args.family)  # the scene of bench_sampling.py
+    scene = load_scene(scenario)
     obs = observation_from_log(scene, scene.start_frame)
+    occ = {"ref_full": Occupancy.full(ref.cfg), "ref_scene": scene_occupancy(gen.build_features(obs), ref.cfg)}
+    ref_in = {k: ref.inputs(1, torch.Generator().manual_seed(0), o) for k, o in occ.items()}
     g = torch.Generator().manual_seed(0)
+    tb = CoPlannerConfig().tb_frames
 
-    guide = Guidance(strength=args.guidance) if args.guidance > 0 else None
-
-    def round_(guidance=None):
+    def round_():
         ctx = gen.encode(gen.build_features(obs))
-        anchors = gen.sample_shared(ctx, 3, 40, 10, generator=g, guidance=guidance)
-        gen.sample_full(ctx, anchors, 3, 40, 10, generator=g, guidance=guidance)
+        anchors = gen.sample_shared(ctx, K, tb, 10, generator=g)
+        gen.sample_full(ctx, anchors, N, tb, 10, generator=g)
 
-    sims = {}
-    if args.ticks:
-        for name, strength in (("", 0.0), ("guided", args.guidance)) if guide else (("", 0.0),):
-            sims[name] = Simulation(
-                load_scene(ROOT / "scenarios" / "merge.json"),
-                CoPlanner(CoPlannerConfig(guidance=strength), gen),
-                SimConfig(mode="nr"),
-            )
-    per_round = -(-args.ticks // args.rounds) if args.ticks else 0
-    enc, sample, rnd, rnd_g = [], [], [], []
-    tick = {name: [] for name in sims}
+    sims = {
+        name: Simulation(scene, CoPlanner(CoPlannerConfig(K=K, N=N, refine=refine), gen), SimConfig(mode="nr"))
+        for name, refine in (("tick", False), ("tick_refine", True))
+    }
+
+    def tick(sim, series, name):
+        t, s = [], []
+        for _ in range(ticks):
+            if sim.done:
+                sim.reset()
+            t.append(ms(sim.step))
+            timing = sim.planner._history[-1].timings_ms
+            s.append(timing.get("prefilter", 0.0) + timing.get("score", 0.0))
+        series.add(name, statistics.median(t))
+        series.add(f"{name}_scoring", statistics.median(s))
+
+    out = {n: Series() for n in threads}
     with torch.inference_mode():
-        for _ in range(2):  # warm-up
-            one_sample(ref, ref_in)
+        for n in threads:  # warm-up at every thread count
+            torch.set_num_threads(n)
+            for inp in ref_in.values():
+                one_sample(ref, inp)
             round_()
-        for _ in range(args.rounds):
-            enc.append(_ms(lambda: ref.encode(ref_in)))
-            sample.append(_ms(lambda: one_sample(ref, ref_in)))
-            rnd.append(_ms(round_))
-            if guide:
-                rnd_g.append(_ms(lambda: round_(guide)))
-            for name, sim in sims.items():
-                ticks = []
-                for _ in range(per_round):
-                    if sim.done:
-                        sim.reset()
-                    ticks.append(_ms(sim.step))
-                tick[name].append(statistics.median(ticks))
-    # The machine's speed drifts within minutes: each round's figures are scaled by that round's yardstick.
-    ref_dec = REF_SAMPLE_MS - REF_ENCODER_MS
-    factors = [(s - e) / ref_dec for s, e in zip(sample, enc)]
-    med = {k: statistics.median(v) for k, v in (("enc", enc), ("sample", sample), ("round", rnd))}
-    dec, factor = statistics.median([s - e for s, e in zip(sample, enc)]), statistics.median(factors)
+            for sim in sims.values():
+                sim.step()
+        for _ in range(rounds):
+            for n in threads:
+                torch.set_num_threads(n)
+                s = out[n]
+                for name, inp in ref_in.items():
+                    s.add(name, ms(lambda inp=inp: one_sample(ref, inp)))
+                s.add("round", ms(round_))
+                for name, sim in sims.items():
+                    tick(sim, s, name)
+    out["occupancy"] = occ
+    return out
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--rounds", type=int, default=15, help="interleaved rounds")
+    ap.add_argument("--ticks", type=int, default=4, help="consecutive ticks per round and planner (median kept)")
+    ap.add_argument("--threads", default="1,2", help="torch thread counts, comma-separated")
+    ap.add_argument("--scenario", default=str(ROOT / "scenarios" / "merge.json"))
+    args = ap.parse_args()
+    threads = [int(x) for x in args.threads.split(",")]
+    busy = busy_cpus()
     print(
-        f"reference (Diffusion Planner layout, {ref.num_params() / 1e6:.2f} M parameters, {ref.cfg.context_tokens} "
-        f"context tokens, {ref.cfg.steps} steps): one sample {med['sample']:.1f} ms = encoder {med['enc']:.1f} + "
-        f"decoder {dec:.1f} ms (issue 4's machine: {REF_SAMPLE_MS:.0f} = {REF_ENCODER_MS:.0f} + "
-        f"{REF_SAMPLE_MS - REF_ENCODER_MS:.0f} ms) -> speed factor {factor:.2f} (decoder / 84 ms; > 1: slower)"
+        f"{time.strftime('%Y-%m-%d %H:%M')}  {os.cpu_count()} CPUs, {busy:.2f} busy before the start"
+        + (" (other work is running: ratios are noisier than on an idle machine)" if busy > 0.2 else "")
     )
-    for label, times in (("", rnd), (f", guidance {args.guidance:g}", rnd_g)):
-        if not times:
-            continue
-        r = statistics.median([x / f for x, f in zip(times, factors)])
-        print(
-            f"sampling round (K=3, N=3, 10 steps{label}): {statistics.median(times):.1f} ms here -> {r:.1f} ms at the "
-            f"reference machine's speed (target {ROUND_TARGET_MS:.0f} ms): {'PASS' if r <= ROUND_TARGET_MS else 'FAIL'}"
-        )
-    for name, times in tick.items():
-        t = statistics.median([x / f for x, f in zip(times, factors)])
-        label = f", guidance {args.guidance:g}" if name else ""
-        print(
-            f"CoPlanner tick (merge.json, w/o refine{label}, {per_round * len(times)} ticks): "
-            f"{statistics.median(times):.1f} ms here -> {t:.1f} ms at the reference machine's speed "
-            f"(target {TICK_TARGET_MS:.0f} ms): {'PASS' if t <= TICK_TARGET_MS else 'FAIL'}"
-        )
+    res = measure(Path(args.scenario), args.rounds, args.ticks, threads)
+    occ = res.pop("occupancy")
+    print(
+        f"reference: the public Diffusion Planner network (dp_reference.py, 6.04 M parameters, 11 evaluations); "
+        f"full occupancy {occ['ref_full']}, scenario occupancy {occ['ref_scene']}"
+    )
+    print(f"{args.rounds} rounds; median [min-max] over rounds; ratio = contender / the same round's reference sample")
+    for n, s in res.items():
+        print(f"\n{n} torch thread{'s' if n > 1 else ''}:")
+        print(f"  {'contender':34s} {'ms (this machine, now)':>26s} {'/ ref full':>22s} {'/ ref scene':>22s}")
+        for name, label in (
+            ("ref_full", "reference sample, full occupancy"),
+            ("ref_scene", "reference sample, scene occupancy"),
+            ("round", "sampling round (3 + 9 samples)"),
+            ("tick", "CoPlanner tick w/o refine"),
+            ("tick_refine", "CoPlanner tick w/ refine"),
+        ):
+            target = TARGETS.get(name)
+            verdict = ""
+            if target is not None and n == 1:
+                verdict = (
+                    f"  target <= {target:.2f}: {'PASS' if statistics.median(s.ratios(name)) <= target else 'FAIL'}"
+                )
+            print(
+                f"  {label:34s} {spread(s.times[name], '.1f'):>26s} {spread(s.ratios(name)):>22s} "
+                f"{spread(s.ratios(name, 'ref_scene')):>22s}{verdict}"
+            )
+        for name in ("tick", "tick_refine"):
+            print(f"  scoring in the {name.replace('_', ' ')} (pre-filter + Stage 2, K = N = 3): "
+                  f"{spread(s.times[name + '_scoring'], '.1f')} ms")  # fmt: skip
 
 
 if __name__ == "__main__":
