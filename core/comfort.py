@@ -1,7 +1,8 @@
 """Savitzky-Golay comfort checks, in the PDM flavour (docs/spec/pdm-and-cls.md §2.3) and the nuPlan flavour (spec §4.2).
 
 Signals are batched (B, n) at dt; every check must hold at every frame with strict inequalities;
-filters are ``scipy.signal.savgol_filter`` with mode "interp", results rounded to 8 decimals.
+filters are ``scipy.signal.savgol_filter`` with mode "interp" (its linear operator rebuilt in numpy: importing
+scipy.signal costs ~0.8 s of every start-up), results rounded to 8 decimals.
 
 Windows longer than the signal are shortened to n (and to an odd length where the spec's
 window is n itself); a check whose window would not exceed its polynomial order passes (too few
@@ -12,9 +13,9 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 from functools import lru_cache
+from math import factorial
 
 import numpy as np
-from scipy.signal import savgol_filter
 
 from .datatypes import DT
 
@@ -53,8 +54,32 @@ def _window(w: int, n: int, poly: int, odd: bool) -> int | None:
 
 @lru_cache(maxsize=64)
 def _sg_matrix(n: int, w: int, poly: int, deriv: int, dt: float) -> np.ndarray:
-    """(n, n) linear operator of savgol_filter(mode="interp") on length-n signals (it is linear in x)."""
-    return savgol_filter(np.eye(n), w, poly, deriv=deriv, delta=dt, axis=-1, mode="interp")  # row i = response to e_i
+    """(n, n) linear operator M of scipy's savgol_filter(x, w, poly, deriv, delta=dt, mode="interp") on length-n
+    signals: filtered = x @ M (column j = output frame j). Equal to scipy's to ~1e-12 (tests/test_comfort_filter.py).
+
+    Interior frames: the least-squares polynomial fit over the window around the frame, its deriv-th derivative
+    at the window centre (an even window has its centre half a frame before the frame, and starts h - 1 frames
+    before it). The first and last w // 2 frames ("interp"): one fit over the first / last w frames, evaluated
+    at each of those frames."""
+    h = w // 2
+    powers = np.arange(poly + 1)
+    centre = h - 0.5 if w % 2 == 0 else float(h)
+    weights = np.linalg.pinv((np.arange(w) - centre)[:, None] ** powers)[deriv] * (factorial(deriv) / dt**deriv)
+    M = np.zeros((n, n))
+    before = h - 1 if w % 2 == 0 else h  # window frames before the output frame
+    for j in range(h, n - h):
+        M[j - before : j - before + w, j] = weights
+    fit = np.linalg.pinv(np.arange(w, dtype=float)[:, None] ** powers)  # (poly + 1, w) polynomial coefficients
+    rate = np.array([factorial(k) / factorial(k - deriv) if k >= deriv else 0.0 for k in powers]) / dt**deriv
+    shift = np.maximum(powers - deriv, 0)
+
+    def at(t: float) -> np.ndarray:  # (w,) the fit's deriv-th derivative at window position t
+        return (rate * float(t) ** shift) @ fit
+
+    for i in range(h):
+        M[:w, i] = at(i)
+        M[n - w :, n - h + i] = at(w - h + i)
+    return M
 
 
 def _sg(x: np.ndarray, w: int | None, poly: int, deriv: int = 0, dt: float = DT) -> np.ndarray | None:
