@@ -30,14 +30,16 @@ COMMANDS = {
 DELEGATED = ("train", "evaluate-model")
 
 
-def build_parser() -> argparse.ArgumentParser:
+def build_parser(command: str | None = None) -> argparse.ArgumentParser:
+    """The full parser, or with a known ``command`` only that command's (its module alone is imported: the
+    debugger's rerun import is ~0.5 s of a ``simulate`` start-up otherwise)."""
     parser = argparse.ArgumentParser(
         prog="python -m coplanner_viz",
         description="CoPlanner with a visual debugger. Without a command, SCENARIO.json runs the debugger (same as 'run').",
     )
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
     seen = set()
-    for module_name in dict.fromkeys(COMMANDS.values()):
+    for module_name in [COMMANDS[command]] if command in COMMANDS else dict.fromkeys(COMMANDS.values()):
         try:
             module = importlib.import_module(module_name)
         except ModuleNotFoundError as err:
@@ -54,7 +56,7 @@ def main(argv: list[str] | None = None) -> int:
     argv = list(sys.argv[1:] if argv is None else argv)
     if argv and argv[0] not in COMMANDS and not argv[0].startswith("-"):
         argv = ["run", *argv]  # python -m coplanner_viz scenarios/merge.json
-    parser = build_parser()
+    parser = build_parser(argv[0] if argv else None)
     if argv and argv[0] in DELEGATED:  # their options are parsed by their own module (argparse's
         args = parser.parse_args(argv[:1])  # REMAINDER drops a leading --option in a subparser)
         args.rest = argv[1:]
