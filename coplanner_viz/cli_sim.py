@@ -51,12 +51,13 @@ def add_planner_knobs(p: argparse.ArgumentParser) -> None:
         "--refine-observed-weight", dest="refine_observed_weight", type=float, help=KNOB_HELP["refine_observed_weight"]
     )
     g.add_argument("--checkpoint", help="generator checkpoint folder (default: the shipped one)")
+    g.add_argument("--device", help="where the generator runs: cpu (default), cuda or cuda:N")
 
 
 def knobs_from_args(args: argparse.Namespace) -> dict:
     keys = ("K", "N", "tb", "steps", "strategy", "guidance", "continuity", "aggregator", "cvar_alpha", "seed")
     keys += ("score_window",)
-    keys += ("refine_centerline", "refine_observed", "refine_observed_weight", "checkpoint")
+    keys += ("refine_centerline", "refine_observed", "refine_observed_weight", "checkpoint", "device")
     return {k: getattr(args, k) for k in keys if getattr(args, k, None) is not None}
 
 

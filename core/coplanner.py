@@ -82,6 +82,7 @@ class CoPlannerConfig:
     record_denoising: bool = False  # keep every denoising step in the TickRecord (the debugger)
     brake_decel: float = 4.0  # [m/s^2] emergency stop, just inside PDM's comfort bound 4.05
     checkpoint: str | None = None  # generator checkpoint folder; None = shipped
+    device: str = "cpu"  # where the generator runs: cpu | cuda | cuda:N (core.device)
 
     def __post_init__(self):
         def check(name, ok, rng):
@@ -181,7 +182,7 @@ class CoPlanner:
         if self._gen is None:
             from .generator import Generator
 
-            self._gen = Generator.load(self.cfg.checkpoint)
+            self._gen = Generator.load(self.cfg.checkpoint, device=self.cfg.device)
         return self._gen
 
     def with_config(self, **changes) -> CoPlanner:

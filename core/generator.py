@@ -142,8 +142,12 @@ class Generator:
     # ------------------------------------------------------------------ loading
 
     @classmethod
-    def load(cls, path: str | Path | None = None, sampler: str = "dpmpp_2m") -> Generator:
-        """Load from a checkpoint folder (G_shared.safetensors, G_full.safetensors, config.json)."""
+    def load(cls, path: str | Path | None = None, sampler: str = "dpmpp_2m", device: str | None = None) -> Generator:
+        """Load from a checkpoint folder (G_shared.safetensors, G_full.safetensors, config.json); device: where
+        the models run ("cpu" default, "cuda"; ``core.device.resolve_device``)."""
+        from .device import resolve_device
+
+        dev = resolve_device(device)
         folder = Path(path) if path is not None else CHECKPOINT_DIR
         if folder.is_file():
             folder = folder.parent
@@ -163,7 +167,7 @@ class Generator:
         models = {n: load_model(folder / f"{n}.safetensors", n, info) for n in MODEL_NAMES}
         if models["G_full"].cfg.conditional is False or models["G_shared"].cfg.conditional:
             raise CheckpointError(f"{folder}: G_full must be conditional and G_shared unconditional")
-        return cls(models["G_shared"], models["G_full"], schedule, sampler, info=info)
+        return cls(models["G_shared"].to(dev), models["G_full"].to(dev), schedule, sampler, info=info)
 
     # ------------------------------------------------------------------ shapes
 
@@ -186,6 +190,11 @@ class Generator:
         """Longest pivot G_shared was trained for (60 frames = 6 s)."""
         return self.shared.cfg.horizon
 
+    @property
+    def device(self) -> torch.device:
+        """Where the models run; inputs move there, samples come back on the CPU."""
+        return self.full.x_in.weight.device
+
     def num_params(self) -> dict[str, int]:
         return {"G_shared": self.shared.num_params(), "G_full": self.full.num_params()}
 
@@ -203,6 +212,7 @@ class Generator:
         """Run both context encoders once (batch 1), caching the cross-attention keys/values."""
         if feats.batch_size != 1:
             raise ValueError(f"encode expects features of one scene (batch 1), got batch {feats.batch_size}")
+        feats = feats.to(self.device) if self.device.type != "cpu" else feats
         return Context(feats=feats, shared=self.shared.encode(feats), full=self.full.encode(feats))
 
     def _times(self, steps: int) -> torch.Tensor:
@@ -225,11 +235,12 @@ class Generator:
                 )
             return x0
 
+        known_emb = model.known_embedding(enc, agent_mask, *extra) if model.cfg.conditional else None  # once a stage
+
         def denoise(xt, h):
             calls[0] += 1
             if model.cfg.conditional:
-                km, kv = extra
-                x0 = model.denoise(xt, h, enc, agent_mask, self.schedule, km, kv)  # (B, A, T, D)
+                x0 = model.denoise(xt, h, enc, agent_mask, self.schedule, known_emb=known_emb)  # (B, A, T, D)
             else:
                 x0 = model.denoise(xt, h, enc, agent_mask, self.schedule)  # (B, A, T, D)
             finite(x0, "model output")
@@ -242,7 +253,7 @@ class Generator:
         out = SAMPLERS[self.sampler](denoise, x, self._times(steps), self.schedule, known, generator, cb)
         if not torch.isfinite(out).all():
             raise NonFiniteOutputError(f"{stage}: the generator produced non-finite values")
-        return out
+        return out.cpu()
 
     @torch.inference_mode()
     def sample_shared(
@@ -261,7 +272,7 @@ class Generator:
         if not 1 <= tb_frames <= self.max_tb_frames:
             raise ValueError(f"tb_frames must be in [1, {self.max_tb_frames}], got {tb_frames}")
         A, T, D = self.num_agents, self.shared.cfg.horizon, self.feature_config.state_dim
-        x = torch.randn((num, A, T, D), generator=generator)  # (K, A, T, D)
+        x = torch.randn((num, A, T, D), generator=generator).to(self.device)  # (K, A, T, D), the CPU stream
         out = self._run(
             self.shared, ctx.shared, ctx.feats, x, None, steps, generator, callback, "shared", None, guidance
         )
@@ -295,29 +306,30 @@ class Generator:
         if strategy not in STRATEGIES:
             raise ValueError(f"unknown strategy {strategy!r} (allowed: {', '.join(STRATEGIES)})")
         A, T, D = self.num_agents, self.horizon, self.feature_config.state_dim
-        N = num_per_anchor
+        N, dev = num_per_anchor, self.device
         if strategy == "regular" or anchors is None:
             if strategy != "regular":
                 raise ValueError(f"strategy {strategy!r} needs anchors (K, A, tb_frames, D)")
-            K, known_mask, values, hook, frozen = 1, torch.zeros(N, T), torch.zeros(N, A, T, D), None, None
+            K, hook, frozen = 1, None, None
+            known_mask, values = torch.zeros(N, T, device=dev), torch.zeros(N, A, T, D, device=dev)
         else:
             K, tb = anchors.shape[0], anchors.shape[2]
             if anchors.shape[1:] != (A, tb_frames, D):
                 raise ValueError(f"anchors must be (K, {A}, {tb_frames}, {D}), got {tuple(anchors.shape)}")
             if not 1 <= tb <= T:
                 raise ValueError(f"tb_frames must be in [1, {T}], got {tb}")
-            values = torch.zeros(K, A, T, D)
-            values[:, :, :tb] = anchors
+            values = torch.zeros(K, A, T, D, device=dev)
+            values[:, :, :tb] = anchors.to(dev)
             values = values.repeat_interleave(N, dim=0)  # (K*N, A, T, D)
-            mask = frozen = torch.arange(T) < tb  # (T,)
+            mask = frozen = torch.arange(T, device=dev) < tb  # (T,)
             known_mask = mask.float().expand(K * N, T)  # (K*N, T)
             shift = None
             if continuity:
                 cfg = self.feature_config
-                shift = BoundaryShift(torch.from_numpy(position_scale(T, cfg)).float(), cfg.heading_scale)
+                shift = BoundaryShift(torch.from_numpy(position_scale(T, cfg)).float().to(dev), cfg.heading_scale)
             hook = KnownFrames(mask, values, strategy, shift)
         cond = (known_mask, values) if condition else (torch.zeros_like(known_mask), torch.zeros_like(values))
-        x = torch.randn((K * N, A, T, D), generator=generator)  # (K*N, A, T, D)
+        x = torch.randn((K * N, A, T, D), generator=generator).to(dev)  # (K*N, A, T, D), the CPU stream
         out = self._run(
             self.full, ctx.full, ctx.feats, x, hook, steps, generator, callback, "full", cond, guidance, frozen
         )

@@ -371,21 +371,44 @@ class TrajectoryDiT(nn.Module):
         key = (schedule, float(h[0]), h.device, h.dtype)
         return self._cached(self._pre_cache, key, lambda: schedule.precondition(h[:1]))  # (1,) each
 
-    def forward(self, x, h, ctx: EncodedContext, agent_mask, known_mask=None, known_values=None):
+    @staticmethod
+    def _valid_agents(agent_mask: torch.Tensor) -> int:
+        return int(agent_mask.sum(1).max())  # valid agents come first: padding slots are skipped
+
+    def known_embedding(self, ctx: EncodedContext, agent_mask, known_mask=None, known_values=None) -> torch.Tensor:
+        """G_full's input embedding minus its noisy-state part, (B, n, C) for the n valid agent slots: the known
+        frames' projection + bias + the agents' history tokens. It is the same at every step of a stage, so the
+        sampler computes it once and passes it to ``forward`` as ``known_emb`` (the same sum as the one input
+        projection, split in two: equal to float rounding, ~1e-7)."""
+        n = self._valid_agents(agent_mask)
+        T, D = self.cfg.horizon, self.cfg.features.state_dim
+        B = known_mask.shape[0] if known_mask is not None else agent_mask.shape[0]
+        if known_mask is None:
+            known_mask = ctx.tokens.new_zeros(B, T)
+            known_values = ctx.tokens.new_zeros(B, n, T, D)
+        kv_in = (known_values[:, :n] * known_mask[:, None, :, None]).flatten(2)  # (B, n, T*D)
+        cond = torch.cat([kv_in, known_mask[:, None, :].expand(B, n, T)], -1)  # (B, n, T*D + T)
+        return F.linear(cond, self.x_in.weight[:, T * D :], self.x_in.bias) + ctx.agent_tokens[:, :n]  # (B, n, C)
+
+    def forward(self, x, h, ctx: EncodedContext, agent_mask, known_mask=None, known_values=None, known_emb=None):
         """Raw network output F (B, A, T, D).
 
         x (B, A, T, D) noisy state (model units), h (B,) diffusion time, agent_mask (B or 1, A) bool,
-        known_mask (B, T) float {0, 1}, known_values (B, A, T, D) clean known frames (G_full only).
+        known_mask (B, T) float {0, 1}, known_values (B, A, T, D) clean known frames (G_full only), or instead
+        of those two known_emb = ``known_embedding(...)`` (B, n, C), computed once per stage.
         """
         B, A, T, D = x.shape
-        n = int(agent_mask.sum(1).max())  # valid agents come first: padding slots are skipped
+        n = self._valid_agents(agent_mask)
         if n < A:
             kv_n = None if known_values is None else known_values[:, :n]
             ctx_n = EncodedContext(ctx.tokens, ctx.mask, ctx.agent_tokens[:, :n], ctx.kv)
             out = x.new_zeros(B, A, T, D)  # padding slots: zero = constant velocity in model units
-            out[:, :n] = self(x[:, :n], h, ctx_n, agent_mask[:, :n], known_mask, kv_n)  # (B, n, T, D)
+            out[:, :n] = self(x[:, :n], h, ctx_n, agent_mask[:, :n], known_mask, kv_n, known_emb)  # (B, n, T, D)
             return out  # (B, A, T, D)
         inp = x.flatten(2)  # (B, A, T*D)
+        if known_emb is not None and self.cfg.conditional:
+            tok = torch.addmm(known_emb.flatten(0, 1), inp.flatten(0, 1), self.x_in.weight[:, : T * D].t())
+            return self._blocks(tok.view(B, A, -1), h, ctx, agent_mask).view(B, A, T, D).to(x.dtype)
         if self.cfg.conditional:
             if known_mask is None:
                 known_mask = x.new_zeros(B, T)
@@ -394,15 +417,20 @@ class TrajectoryDiT(nn.Module):
             m_in = known_mask[:, None, :].expand(B, A, T)  # (B, A, T)
             inp = torch.cat([inp, kv_in, m_in], -1)  # (B, A, 2*T*D + T)
         tok = self.x_in(inp) + ctx.agent_tokens  # (B, A, C)
+        return self._blocks(tok, h, ctx, agent_mask).view(B, A, T, D).to(x.dtype)  # fp32 under bf16 autocast
+
+    def _blocks(self, tok, h, ctx: EncodedContext, agent_mask) -> torch.Tensor:
+        """Input tokens (B, A, C) -> the DiT blocks and the final layer -> (B, A, T*D)."""
         *mods, final = self._conditioning(h)  # per block 9 x (B or 1, 1, C); final 2 x (B or 1, 1, C)
         for blk, kv, mod in zip(self.blocks, ctx.kv, mods):
             tok = blk(tok, mod, agent_mask, kv, ctx.mask)  # (B, A, C)
-        return self.final(tok, final).view(B, A, T, D).to(x.dtype)  # (B, A, T, D); fp32 under bf16 autocast
+        return self.final(tok, final)  # (B, A, T*D)
 
-    def denoise(self, x, h, ctx, agent_mask, schedule: VPSchedule, known_mask=None, known_values=None):
+    def denoise(self, x, h, ctx, agent_mask, schedule: VPSchedule, known_mask=None, known_values=None, known_emb=None):
         """x0 estimate (B, A, T, D) = c_skip(h) x + c_out(h) F(c_in(h) x, h)."""
         c_in, c_skip, c_out, c_noise = self._precondition(schedule, h)  # (B,) or (1,) each
-        out = self(c_in.view(-1, 1, 1, 1) * x, c_noise, ctx, agent_mask, known_mask, known_values)  # (B, A, T, D)
+        x_in = c_in.view(-1, 1, 1, 1) * x
+        out = self(x_in, c_noise, ctx, agent_mask, known_mask, known_values, known_emb)  # (B, A, T, D)
         if not schedule.skip:  # c_skip = 0, c_out = 1: the x0 head (same values, two ops fewer per step)
             return out  # (B, A, T, D)
         return c_skip.view(-1, 1, 1, 1) * x + c_out.view(-1, 1, 1, 1) * out  # (B, A, T, D)

@@ -16,7 +16,6 @@ from typing import Any
 
 import numpy as np
 import shapely
-from scipy.spatial import cKDTree
 
 from .datatypes import EgoSpec, Lane, MapData, StateIndex
 from .geometry import arc_length, project_to_polyline, resample_polyline
@@ -192,6 +191,8 @@ class Path:
 
     @cached_property
     def _tree(self):
+        from scipy.spatial import cKDTree  # here: scipy.spatial is ~0.3 s of a start-up that may not need it
+
         return cKDTree(self.poses[:, :2])
 
     def project(self, xy: np.ndarray) -> np.ndarray:

@@ -115,10 +115,10 @@ class KnownFrames:
         tb = self._prefix
         if tb is not None:  # known frames [0, tb) (the pivot): noise is drawn for those frames only
             out = x.clone()
-            eps = torch.randn((*x.shape[:2], tb, x.shape[3]), generator=generator, dtype=x.dtype, device=x.device)
+            eps = _randn((*x.shape[:2], tb, x.shape[3]), generator, x)
             out[:, :, :tb] = alpha * self.anchor[:, :, :tb] + sigma * eps  # (B, A, tb, D)
             return out
-        eps = torch.randn(x.shape, generator=generator, dtype=x.dtype, device=x.device)
+        eps = _randn(x.shape, generator, x)
         return torch.where(m, alpha * self.anchor + sigma * eps, x)
 
     @cached_property
@@ -128,6 +128,13 @@ class KnownFrames:
             return None
         tb = int(self.mask.sum())
         return tb if bool(self.mask[:tb].all()) else None
+
+
+def _randn(shape, generator: torch.Generator | None, like: torch.Tensor) -> torch.Tensor:
+    """Noise drawn from ``generator``'s stream on its own device (the CPU's for a CPU generator driving a GPU
+    sampler: the same numbers either way), returned on ``like``'s device and dtype."""
+    device = like.device if generator is None else generator.device
+    return torch.randn(shape, generator=generator, dtype=like.dtype, device=device).to(like.device)
 
 
 Denoise = Callable[[torch.Tensor, torch.Tensor], torch.Tensor]
@@ -217,7 +224,7 @@ def sample_ancestral(
             var_st = s_s**2 - a_st**2 * s_t**2
             mean = (a_st * s_t**2 / s_s**2) * x + (a_t * var_st / s_s**2) * x0
             std = (max(var_st, 0.0) ** 0.5) * s_t / s_s
-            z = torch.randn(x.shape, generator=generator, dtype=x.dtype, device=x.device)
+            z = _randn(x.shape, generator, x)
             x_new = mean + std * z
         if correct is not None:
             x_new = correct(x_new, alphas[i + 1], sigmas[i + 1], generator)

@@ -16,7 +16,9 @@ def test_operator_equals_scipy_for_odd_and_even_windows(n, poly, deriv):
     x = rng.normal(size=(3, n))
     for w in range(poly + 1, n + 1):
         ref = savgol_filter(x, w, poly, deriv=deriv, delta=0.1, axis=-1, mode="interp")
-        np.testing.assert_allclose(x @ _sg_matrix(n, w, poly, deriv, 0.1), ref, rtol=0, atol=1e-9 * (1 + np.abs(ref).max()))
+        np.testing.assert_allclose(
+            x @ _sg_matrix(n, w, poly, deriv, 0.1), ref, rtol=0, atol=1e-9 * (1 + np.abs(ref).max())
+        )
 
 
 def test_hand_computed_three_point_smoother():

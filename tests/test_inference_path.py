@@ -1,0 +1,102 @@
+"""The inference path built for overhead gives the samples of the plain path, and runs where it is told to.
+
+Exactness (issue 38): G_shared's anchors are bitwise equal; G_full's branches differ by float rounding only
+(its input projection is split into a per-stage constant part and the noisy-state part: float rounding).
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import pytest
+import torch
+
+from core.coplanner import CoPlanner, CoPlannerConfig
+from core.device import resolve_device
+from core.errors import ConfigError
+from core.generator import Generator
+from core.observation import observation_from_log
+from core.scenario import load_scene
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+class PlainFull(torch.nn.Module):
+    """G_full as it ran before: the known frames through the one input projection at every step."""
+
+    def __init__(self, model):
+        super().__init__()
+        self.m, self.cfg, self.x_in, self.encode = model, model.cfg, model.x_in, model.encode
+
+    def known_embedding(self, enc, agent_mask, known_mask, known_values):
+        return known_mask, known_values  # handed to denoise unchanged
+
+    def denoise(self, xt, h, enc, agent_mask, schedule, known_emb):
+        return self.m.denoise(xt, h, enc, agent_mask, schedule, *known_emb)
+
+
+@pytest.fixture(scope="module")
+def setup():
+    gen = Generator.load()
+    scene = load_scene(ROOT / "scenarios" / "merge.json")
+    feats = gen.build_features(observation_from_log(scene, scene.start_frame))
+    plain = Generator(gen.shared, PlainFull(gen.full), gen.schedule)
+    return gen, plain, feats
+
+
+def _round(gen, feats, seed=3, continuity=False):
+    g = torch.Generator().manual_seed(seed)
+    ctx = gen.encode(feats)
+    anchors = gen.sample_shared(ctx, 3, 40, 10, generator=g)
+    return anchors, gen.sample_full(ctx, anchors, 3, 40, 10, generator=g, continuity=continuity)
+
+
+@pytest.mark.parametrize("continuity", [False, True])
+def test_round_equals_the_plain_path(setup, continuity):
+    gen, plain, feats = setup
+    anchors, branches = _round(gen, feats, continuity=continuity)
+    ref_anchors, ref_branches = _round(plain, feats, continuity=continuity)
+    assert torch.equal(anchors, ref_anchors)  # G_shared: unchanged ops, bitwise
+    assert branches.shape == (3, 3, gen.num_agents, gen.horizon, 4)
+    torch.testing.assert_close(branches, ref_branches, rtol=0, atol=1e-5)  # G_full: float rounding only
+    assert not torch.equal(branches[0, 0], branches[0, 1])  # the branches of an anchor do differ
+
+
+def test_known_embedding_is_the_input_projection_minus_the_state_part(setup):
+    gen, _, feats = setup
+    m = gen.full
+    with torch.inference_mode():
+        ctx = m.encode(feats)
+        B, A, T, D = 2, gen.num_agents, gen.horizon, 4
+        known = (torch.arange(T) < 40).float().expand(B, T)
+        values = torch.randn(B, A, T, D, generator=torch.Generator().manual_seed(0))
+        emb = m.known_embedding(ctx, feats.gen_mask, known, values)
+        n = int(feats.gen_mask.sum())
+        assert emb.shape == (B, n, m.cfg.d_model)
+        x = torch.zeros(B, n, T * D)  # a zero state: the input projection is the known part alone
+        inp = torch.cat([x, (values[:, :n] * known[:, None, :, None]).flatten(2), known[:, None].expand(B, n, T)], -1)
+        torch.testing.assert_close(emb, m.x_in(inp) + ctx.agent_tokens[:, :n], rtol=1e-5, atol=1e-5)
+
+
+def test_device_cpu_by_default_and_a_clear_error_without_cuda():
+    assert resolve_device(None) == torch.device("cpu") == resolve_device("cpu")
+    with pytest.raises(ConfigError, match="unknown device 'tpu'"):
+        resolve_device("tpu")
+    if torch.cuda.is_available():
+        assert resolve_device("cuda").type == "cuda"
+        return
+    with pytest.raises(ConfigError, match="CUDA is not available"):
+        resolve_device("cuda")
+    with pytest.raises(ConfigError, match="CUDA is not available"):
+        _ = CoPlanner(CoPlannerConfig(device="cuda")).generator
+
+
+@pytest.mark.skipif(not torch.cuda.is_available(), reason="no GPU here")
+def test_a_round_on_cuda_matches_the_cpu(setup):
+    gen, _, feats = setup
+    cuda = Generator.load(device="cuda")
+    anchors, branches = _round(cuda, feats)
+    ref_anchors, ref_branches = _round(gen, feats)
+    assert anchors.device.type == "cpu"  # samples come back on the CPU
+    torch.testing.assert_close(anchors, ref_anchors, rtol=0, atol=1e-4)
+    torch.testing.assert_close(branches, ref_branches, rtol=0, atol=1e-4)
