@@ -21,6 +21,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from . import model as model_module
 from .diffusion import VPSchedule
 from .errors import CheckpointError
 from .features import FeatureConfig, Features, build_features, position_scale, to_world
@@ -213,7 +214,8 @@ class Generator:
         if feats.batch_size != 1:
             raise ValueError(f"encode expects features of one scene (batch 1), got batch {feats.batch_size}")
         feats = feats.to(self.device) if self.device.type != "cpu" else feats
-        return Context(feats=feats, shared=self.shared.encode(feats), full=self.full.encode(feats))
+        memo: dict = {}  # the agent cues both encoders append, derived once
+        return Context(feats=feats, shared=self.shared.encode(feats, memo), full=self.full.encode(feats, memo))
 
     def _times(self, steps: int) -> torch.Tensor:
         c = self.sampler_config
@@ -235,12 +237,15 @@ class Generator:
                 )
             return x0
 
-        known_emb = model.known_embedding(enc, agent_mask, *extra) if model.cfg.conditional else None  # once a stage
+        once = model.cfg.conditional and model_module.FAST_INFERENCE
+        known_emb = model.known_embedding(enc, agent_mask, *extra) if once else None  # once a stage
 
         def denoise(xt, h):
             calls[0] += 1
-            if model.cfg.conditional:
+            if once:
                 x0 = model.denoise(xt, h, enc, agent_mask, self.schedule, known_emb=known_emb)  # (B, A, T, D)
+            elif model.cfg.conditional:
+                x0 = model.denoise(xt, h, enc, agent_mask, self.schedule, *extra)  # (B, A, T, D)
             else:
                 x0 = model.denoise(xt, h, enc, agent_mask, self.schedule)  # (B, A, T, D)
             finite(x0, "model output")

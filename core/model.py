@@ -70,13 +70,33 @@ def _as_modulation(chunks: tuple[torch.Tensor, ...]) -> tuple[torch.Tensor, ...]
     return tuple(out)
 
 
+# Inference-only shortcuts (issue 38): the tanh GELU as a sigmoid, all-valid attention masks dropped, the agent
+# cues derived once for both encoders, G_full's known frames projected once a stage (``known_embedding``). Each
+# gives the plain path's values to float rounding or bitwise (tests/test_inference_path.py); False runs the plain
+# path (the tests' reference, A/B timing in bench/bench_inference.py).
+FAST_INFERENCE = True
+
+_GELU_K = 2.0 * math.sqrt(2.0 / math.pi)
+
+
+def gelu_tanh(x: torch.Tensor) -> torch.Tensor:
+    """GELU's tanh form without autograd: 0.5 x (1 + tanh(u)) = x sigmoid(2u), u = sqrt(2 / pi) (x + 0.044715 x^3).
+    The same function to float rounding (~3e-7 from float64, as F.gelu's), ~1.2-2x faster here: this CPU build's
+    tanh kernel is ~3x slower than its sigmoid."""
+    u = torch.addcmul(x, x * x, x, value=0.044715).mul_(_GELU_K)
+    return x * u.sigmoid_()
+
+
 class Mlp(nn.Module):
     def __init__(self, d_in: int, d_hidden: int, d_out: int):
         super().__init__()
         self.fc1, self.fc2 = nn.Linear(d_in, d_hidden), nn.Linear(d_hidden, d_out)
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
-        return self.fc2(F.gelu(self.fc1(x), approximate="tanh"))
+        h = self.fc1(x)
+        if not FAST_INFERENCE or torch.is_grad_enabled() or h.dtype != torch.float32:  # training: F.gelu
+            return self.fc2(F.gelu(h, approximate="tanh"))
+        return self.fc2(gelu_tanh(h))
 
 
 class TimestepEmbedder(nn.Module):
@@ -109,19 +129,20 @@ class Attention(nn.Module):
         return k, v
 
     def forward(self, x: torch.Tensor, kv: tuple[torch.Tensor, torch.Tensor], mask: torch.Tensor) -> torch.Tensor:
-        """x (B, Q, C); kv (Bc, h, N, c) with Bc = B or 1 (shared context); mask (Bc, N) bool."""
+        """x (B, Q, C); kv (Bc, h, N, c) with Bc = B or 1 (shared context); mask (Bc, N) bool or None (all valid)."""
         B, Q, C = x.shape
         k, v = kv
         Bc = k.shape[0]
         q = self.q(x).view(B, Q, self.heads, C // self.heads).transpose(1, 2)  # (B, h, Q, c)
         if Bc == 1 and B > 1:  # one context for all samples: fold the samples into the queries
             q = q.transpose(0, 1).reshape(1, self.heads, B * Q, C // self.heads)  # (1, h, B*Q, c)
+        m = None if mask is None else mask[:, None, None, :]  # None: every key valid (the same values, faster)
         if q.dtype == torch.bfloat16 and q.device.type == "cpu":
             # bf16 autocast (train --precision bf16): the CPU's bf16 attention backward is ~2x slower than fp32's
             with torch.autocast("cpu", enabled=False):
-                y = F.scaled_dot_product_attention(q.float(), k.float(), v.float(), attn_mask=mask[:, None, None, :])
+                y = F.scaled_dot_product_attention(q.float(), k.float(), v.float(), attn_mask=m)
         else:
-            y = F.scaled_dot_product_attention(q, k, v, attn_mask=mask[:, None, None, :])  # (Bc, h, Q', c)
+            y = F.scaled_dot_product_attention(q, k, v, attn_mask=m)  # (Bc, h, Q', c)
         if Bc == 1 and B > 1:
             y = y.reshape(self.heads, B, Q, C // self.heads).transpose(0, 1)  # (B, h, Q, c)
         return self.out(y.transpose(1, 2).reshape(B, Q, C))  # (B, Q, C)
@@ -179,13 +200,13 @@ class ContextEncoder(nn.Module):
     # rounding); only the padding slots differ (zeros here). 0 = always encode the batch whole.
     CHUNK_ROWS = 32
 
-    def forward(self, feats: Features) -> tuple[torch.Tensor, torch.Tensor]:
+    def forward(self, feats: Features, memo: dict | None = None) -> tuple[torch.Tensor, torch.Tensor]:
         """tokens (B, Na + L + R, C), mask (B, Na + L + R), with Na >= A and L >= 1 the batch's largest
         valid agent and lane counts (valid tokens come first in every slot group, so the trailing
         all-padding slots of the batch are cut: exactly the same result, far fewer tokens)."""
         (_, na, nl), *chunks = self.chunk_plan(feats)
         if not chunks:
-            return self._encode(feats, na, nl)
+            return self._encode(feats, na, nl, memo)
         parts = []
         for idx, ca, cl in chunks:
             x, _ = self._encode(feats.select(idx), ca, cl)  # (b, ca + cl + R, C)
@@ -215,16 +236,25 @@ class ContextEncoder(nn.Module):
         mask[:, 0] = True  # the ego token always exists (no row attends to nothing)
         return mask
 
-    def _encode(self, feats: Features, na: int, nl: int) -> tuple[torch.Tensor, torch.Tensor]:
-        """The encoder on the first ``na`` agent and ``nl`` lane slots of every scene of ``feats``."""
+    def _encode(self, feats: Features, na: int, nl: int, memo: dict | None = None) -> tuple[torch.Tensor, torch.Tensor]:
+        """The encoder on the first ``na`` agent and ``nl`` lane slots of every scene of ``feats``. ``memo``: a
+        dict shared by the encoders of one scene, so that G_shared and G_full derive the agent cues once."""
         B = feats.batch_size
+        memo = {} if memo is None or not FAST_INFERENCE else memo
+
+        def cue(fn):
+            key = (fn.__name__, na, self.cfg_features)
+            if key not in memo:
+                memo[key] = fn(feats, self.cfg_features, na)
+            return memo[key]
+
         a = [feats.agents[:, :na].flatten(2), feats.agents_attr[:, :na]]  # (B, Na, H*7), (B, Na, 7)
         if self.derived:
-            a.append(derived_agent_features(feats, self.cfg_features, na))  # (B, Na, 9)
+            a.append(cue(derived_agent_features))  # (B, Na, 9)
         if self.stop_lines:
-            a.append(stop_line_features(feats, self.cfg_features, na))  # (B, Na, 7)
+            a.append(cue(stop_line_features))  # (B, Na, 7)
         if self.bottleneck:
-            a.append(bottleneck_features(feats, self.cfg_features, na))  # (B, Na, 6)
+            a.append(cue(bottleneck_features))  # (B, Na, 6)
         a = torch.cat(a, -1)  # (B, Na, H*7 + 7 [+ 9] [+ 7] [+ 6])
         la = torch.cat([feats.lanes[:, :nl].flatten(2), feats.lanes_attr[:, :nl]], -1)  # (B, L, P*6 + 9)
         ro = feats.route.flatten(2)  # (B, R, P*4)
@@ -318,8 +348,9 @@ class TrajectoryDiT(nn.Module):
     def num_params(self) -> int:
         return sum(p.numel() for p in self.parameters())
 
-    def encode(self, feats: Features) -> EncodedContext:
-        tokens, mask = self.encoder(feats)  # (Bc, N, C), (Bc, N)
+    def encode(self, feats: Features, memo: dict | None = None) -> EncodedContext:
+        """memo: shared by the models encoding one scene (``ContextEncoder._encode``)."""
+        tokens, mask = self.encoder(feats, memo)  # (Bc, N, C), (Bc, N)
         A = feats.gen_mask.shape[1]
         agent_tokens = self.agent_proj(tokens[:, :A])  # (Bc, A, C)
         kv = tuple(blk.cross.project_kv(tokens) for blk in self.blocks)
@@ -422,8 +453,13 @@ class TrajectoryDiT(nn.Module):
     def _blocks(self, tok, h, ctx: EncodedContext, agent_mask) -> torch.Tensor:
         """Input tokens (B, A, C) -> the DiT blocks and the final layer -> (B, A, T*D)."""
         *mods, final = self._conditioning(h)  # per block 9 x (B or 1, 1, C); final 2 x (B or 1, 1, C)
+        # an all-valid mask (one scene's, after the padding cut) is dropped: SDPA's unmasked path, bitwise equal
+        ctx_mask = ctx.mask
+        if FAST_INFERENCE:
+            agent_mask = None if bool(agent_mask.all()) else agent_mask
+            ctx_mask = None if bool(ctx_mask.all()) else ctx_mask
         for blk, kv, mod in zip(self.blocks, ctx.kv, mods):
-            tok = blk(tok, mod, agent_mask, kv, ctx.mask)  # (B, A, C)
+            tok = blk(tok, mod, agent_mask, kv, ctx_mask)  # (B, A, C)
         return self.final(tok, final)  # (B, A, T*D)
 
     def denoise(self, x, h, ctx, agent_mask, schedule: VPSchedule, known_mask=None, known_values=None, known_emb=None):

@@ -1,7 +1,8 @@
 """The inference path built for overhead gives the samples of the plain path, and runs where it is told to.
 
-Exactness (issue 38): G_shared's anchors are bitwise equal; G_full's branches differ by float rounding only
-(its input projection is split into a per-stage constant part and the noisy-state part: float rounding).
+Exactness (issue 38), against ``core.model.FAST_INFERENCE = False`` (the plain path): dropping all-valid attention
+masks and deriving the agent cues once are bitwise; the sigmoid form of the tanh GELU and G_full's input projection
+split into a per-stage constant part and the noisy-state part differ by float rounding (within 1e-5 of a round).
 """
 
 from __future__ import annotations
@@ -11,6 +12,7 @@ from pathlib import Path
 import pytest
 import torch
 
+import core.model
 from core.coplanner import CoPlanner, CoPlannerConfig
 from core.device import resolve_device
 from core.errors import ConfigError
@@ -21,27 +23,12 @@ from core.scenario import load_scene
 ROOT = Path(__file__).resolve().parents[1]
 
 
-class PlainFull(torch.nn.Module):
-    """G_full as it ran before: the known frames through the one input projection at every step."""
-
-    def __init__(self, model):
-        super().__init__()
-        self.m, self.cfg, self.x_in, self.encode = model, model.cfg, model.x_in, model.encode
-
-    def known_embedding(self, enc, agent_mask, known_mask, known_values):
-        return known_mask, known_values  # handed to denoise unchanged
-
-    def denoise(self, xt, h, enc, agent_mask, schedule, known_emb):
-        return self.m.denoise(xt, h, enc, agent_mask, schedule, *known_emb)
-
-
 @pytest.fixture(scope="module")
 def setup():
     gen = Generator.load()
     scene = load_scene(ROOT / "scenarios" / "merge.json")
     feats = gen.build_features(observation_from_log(scene, scene.start_frame))
-    plain = Generator(gen.shared, PlainFull(gen.full), gen.schedule)
-    return gen, plain, feats
+    return gen, feats
 
 
 def _round(gen, feats, seed=3, continuity=False):
@@ -52,18 +39,33 @@ def _round(gen, feats, seed=3, continuity=False):
 
 
 @pytest.mark.parametrize("continuity", [False, True])
-def test_round_equals_the_plain_path(setup, continuity):
-    gen, plain, feats = setup
+def test_round_equals_the_plain_path(setup, continuity, monkeypatch):
+    gen, feats = setup
     anchors, branches = _round(gen, feats, continuity=continuity)
-    ref_anchors, ref_branches = _round(plain, feats, continuity=continuity)
-    assert torch.equal(anchors, ref_anchors)  # G_shared: unchanged ops, bitwise
+    monkeypatch.setattr(core.model, "FAST_INFERENCE", False)
+    ref_anchors, ref_branches = _round(gen, feats, continuity=continuity)
+    torch.testing.assert_close(anchors, ref_anchors, rtol=0, atol=1e-5)  # G_shared: the GELU's rounding only
     assert branches.shape == (3, 3, gen.num_agents, gen.horizon, 4)
     torch.testing.assert_close(branches, ref_branches, rtol=0, atol=1e-5)  # G_full: float rounding only
     assert not torch.equal(branches[0, 0], branches[0, 1])  # the branches of an anchor do differ
 
 
+def test_the_bitwise_shortcuts_are_bitwise(setup, monkeypatch):
+    gen, feats = setup
+    monkeypatch.setattr(core.model, "gelu_tanh", lambda x: torch.nn.functional.gelu(x, approximate="tanh"))
+    anchors, _ = _round(gen, feats)  # masks dropped and cues shared, but the plain GELU
+    monkeypatch.setattr(core.model, "FAST_INFERENCE", False)
+    assert torch.equal(anchors, _round(gen, feats)[0])
+
+
+def test_fast_gelu_is_the_tanh_gelu():
+    x = torch.linspace(-8, 8, 4001)
+    ref = torch.nn.functional.gelu(x.double(), approximate="tanh")
+    torch.testing.assert_close(core.model.gelu_tanh(x).double(), ref, rtol=0, atol=1e-6)
+
+
 def test_known_embedding_is_the_input_projection_minus_the_state_part(setup):
-    gen, _, feats = setup
+    gen, feats = setup
     m = gen.full
     with torch.inference_mode():
         ctx = m.encode(feats)
@@ -93,7 +95,7 @@ def test_device_cpu_by_default_and_a_clear_error_without_cuda():
 
 @pytest.mark.skipif(not torch.cuda.is_available(), reason="no GPU here")
 def test_a_round_on_cuda_matches_the_cpu(setup):
-    gen, _, feats = setup
+    gen, feats = setup
     cuda = Generator.load(device="cuda")
     anchors, branches = _round(cuda, feats)
     ref_anchors, ref_branches = _round(gen, feats)
