@@ -320,6 +320,7 @@ class TrajectoryDiT(nn.Module):
         self._cond_version = -1
         self._cond_params: list[torch.Tensor] | None = None
         self._pre_cache: dict[tuple, tuple] = {}
+        self._mask_memo: dict[int, tuple] = {}
 
     def _apply(self, fn, *args, **kwargs):
         """``to``, ``float``, ... may replace parameters: forget the cached modulations and their inputs."""
@@ -366,7 +367,9 @@ class TrajectoryDiT(nn.Module):
     @staticmethod
     def _one_time(h: torch.Tensor) -> bool:
         """Inference with one diffusion time for the whole batch: what the per-time caches may serve."""
-        return not torch.is_grad_enabled() and h.numel() > 0 and not bool((h != h[0]).any())
+        if torch.is_grad_enabled() or h.numel() == 0:
+            return False
+        return h.numel() == 1 or not bool((h != h[0]).any())
 
     @staticmethod
     def _cached(cache: dict, key: tuple, make):
@@ -391,7 +394,7 @@ class TrajectoryDiT(nn.Module):
         if version != self._cond_version:
             self._cond_cache.clear()
             self._cond_version = version
-        key = (float(h[0]), h.device, h.dtype)
+        key = (h.view(-1)[0].item(), h.device, h.dtype)
         return self._cached(self._cond_cache, key, lambda: self.time_conditioning(h[:1]))  # (1, 1, C) chunks
 
     def _precondition(self, schedule: VPSchedule, h: torch.Tensor) -> tuple:
@@ -402,15 +405,33 @@ class TrajectoryDiT(nn.Module):
         key = (schedule, float(h[0]), h.device, h.dtype)
         return self._cached(self._pre_cache, key, lambda: schedule.precondition(h[:1]))  # (1,) each
 
-    @staticmethod
-    def _valid_agents(agent_mask: torch.Tensor) -> int:
-        return int(agent_mask.sum(1).max())  # valid agents come first: padding slots are skipped
+    def _valid_agents(self, agent_mask: torch.Tensor) -> int:
+        return self._mask_facts(agent_mask)[0]  # valid agents come first: padding slots are skipped
+
+    def _mask_facts(self, mask: torch.Tensor) -> tuple[int, torch.Tensor, bool, bool]:
+        """(n = the most valid slots of a row, mask[:, :n], whether that cut is all valid, whether mask is) of a
+        bool mask (B, A) whose valid slots come first. Memoised by identity at inference with FAST_INFERENCE (a
+        sampler passes the same masks at every step; they are not changed in place), the cut too, so that the
+        padding-cut call finds its facts: 4 host syncs a step fewer."""
+        hit = self._mask_memo.get(id(mask))
+        if hit is not None and hit[0] is mask:
+            return hit[1]
+        n = int(mask.sum(1).max())
+        cut = mask[:, :n]
+        cut_all = bool(cut.all())
+        facts = (n, cut, cut_all, cut_all and n == mask.shape[1])
+        if FAST_INFERENCE and not torch.is_grad_enabled():
+            if len(self._mask_memo) >= 64:
+                self._mask_memo.clear()
+            self._mask_memo[id(mask)] = (mask, facts)
+            self._mask_memo[id(cut)] = (cut, (n, cut, cut_all, cut_all))
+        return facts
 
     def known_embedding(self, ctx: EncodedContext, agent_mask, known_mask=None, known_values=None) -> torch.Tensor:
         """G_full's input embedding minus its noisy-state part, (B, n, C) for the n valid agent slots: the known
         frames' projection + bias + the agents' history tokens. It is the same at every step of a stage, so the
         sampler computes it once and passes it to ``forward`` as ``known_emb`` (the same sum as the one input
-        projection, split in two: equal to float rounding, ~1e-7)."""
+        projection, split in two: equal to float rounding)."""
         n = self._valid_agents(agent_mask)
         T, D = self.cfg.horizon, self.cfg.features.state_dim
         B = known_mask.shape[0] if known_mask is not None else agent_mask.shape[0]
@@ -429,12 +450,12 @@ class TrajectoryDiT(nn.Module):
         of those two known_emb = ``known_embedding(...)`` (B, n, C), computed once per stage.
         """
         B, A, T, D = x.shape
-        n = self._valid_agents(agent_mask)
+        n, cut, _, _ = self._mask_facts(agent_mask)
         if n < A:
             kv_n = None if known_values is None else known_values[:, :n]
             ctx_n = EncodedContext(ctx.tokens, ctx.mask, ctx.agent_tokens[:, :n], ctx.kv)
             out = x.new_zeros(B, A, T, D)  # padding slots: zero = constant velocity in model units
-            out[:, :n] = self(x[:, :n], h, ctx_n, agent_mask[:, :n], known_mask, kv_n, known_emb)  # (B, n, T, D)
+            out[:, :n] = self(x[:, :n], h, ctx_n, cut, known_mask, kv_n, known_emb)  # (B, n, T, D)
             return out  # (B, A, T, D)
         inp = x.flatten(2)  # (B, A, T*D)
         if known_emb is not None and self.cfg.conditional:
@@ -455,9 +476,9 @@ class TrajectoryDiT(nn.Module):
         *mods, final = self._conditioning(h)  # per block 9 x (B or 1, 1, C); final 2 x (B or 1, 1, C)
         # an all-valid mask (one scene's, after the padding cut) is dropped: SDPA's unmasked path, bitwise equal
         ctx_mask = ctx.mask
-        if FAST_INFERENCE:
-            agent_mask = None if bool(agent_mask.all()) else agent_mask
-            ctx_mask = None if bool(ctx_mask.all()) else ctx_mask
+        if FAST_INFERENCE and not torch.is_grad_enabled():
+            agent_mask = None if self._mask_facts(agent_mask)[3] else agent_mask
+            ctx_mask = None if self._mask_facts(ctx_mask)[3] else ctx_mask
         for blk, kv, mod in zip(self.blocks, ctx.kv, mods):
             tok = blk(tok, mod, agent_mask, kv, ctx_mask)  # (B, A, C)
         return self.final(tok, final)  # (B, A, T*D)
