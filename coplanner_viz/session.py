@@ -57,6 +57,7 @@ class Knobs:
     brake_decel: float | None = None
     carry_anchor: bool | None = None
     plan_output: str | None = None
+    device: str | None = None  # where the generator runs (None: the CPU)
 
     @property
     def refine(self) -> bool:
@@ -80,7 +81,7 @@ class Knobs:
             kw["guidance"] = float(self.guidance)
         kw["refine_centerline"], kw["refine_observed"] = self.refine_centerline, self.refine_observed
         for name in ("steps", "checkpoint", "cvar_alpha", "score_window", "refine_observed_weight", "brake_decel",
-                     "carry_anchor", "plan_output"):  # fmt: skip
+                     "carry_anchor", "plan_output", "device"):  # fmt: skip
             if getattr(self, name) is not None:
                 kw[name] = getattr(self, name)
         return kw

@@ -163,7 +163,7 @@ class CoPlanner:
         if self._gen is None:
             from .generator import Generator
 
-            self._gen = Generator.load(self.cfg.checkpoint)
+            self._gen = Generator.load(self.cfg.checkpoint, device=self.cfg.device)
         return self._gen
 
     def with_config(self, **changes) -> CoPlanner:

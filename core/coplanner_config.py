@@ -152,6 +152,7 @@ class CoPlannerConfig:
     checkpoint: str | None = knob(
         None, "generator checkpoint folder (unset: the shipped one)", kind=str, optional=True, concern=RUN
     )
+    device: str = knob("cpu", "where the generator runs: cpu, cuda or cuda:N (core.device)", kind=str, concern=RUN)
 
     def __post_init__(self):
         for k in KNOBS.values():

@@ -23,8 +23,9 @@ from core.planners import DEFAULT_PLANNER, PLANNERS
 from tests.test_viz_logging import small_scene
 
 COMMANDS = (["run", "s.json"], ["simulate", "s.json"], ["benchmark"])
-# knobs without a panel control, and why: a folder path; a weight whose unset value (None) a slider cannot show
-CLI_ONLY = {"checkpoint", "refine_observed_weight"}
+# knobs without a panel control, and why: a folder path; a weight whose unset value (None) a slider cannot show;
+# the device, fixed when the generator loads
+CLI_ONLY = {"checkpoint", "refine_observed_weight", "device"}
 
 
 def _parser() -> argparse.ArgumentParser:
