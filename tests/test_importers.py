@@ -581,6 +581,20 @@ def test_absurd_map_coordinates_are_refused_naming_the_feature(tmp_path, value):
     assert "not finite or beyond 1e6" in _one_line(err, archive.name)
 
 
+@pytest.mark.parametrize(("key", "value"), [("position", float("nan")), ("heading", float("inf")), ("velocity", 1e308)])
+def test_absurd_track_states_are_refused_naming_the_track_and_frame(tmp_path, key, value):
+    """A damaged value in a valid frame (found by bench/fuzz_pickles.py: a NaN position was a GEOS traceback
+    in the overlap check) is one line naming the track, the field and the frame."""
+    raw = _scenarionet_dict(dt=0.1)
+    raw["tracks"]["ped"]["state"][key].reshape(len(raw["tracks"]["ped"]["state"]["valid"]), -1)[7, 0] = value
+    path = tmp_path / "bad.pkl"
+    path.write_bytes(pickle.dumps(raw, protocol=4))
+    with pytest.raises(ImporterError) as err:
+        import_scenarionet(path)
+    field = {"position": "xy", "heading": "heading", "velocity": "velocity"}[key]
+    assert f"tracks['ped'].state.{field}[7]" in _one_line(err, "bad.pkl")
+
+
 def test_damaged_annotation_files_are_one_line_errors(tmp_path):
     """Seeded byte flips in annotations.feather: each imports or is an ImporterError (pyarrow errors and
     crashes on damaged offsets included: the table is validated before it is read)."""

@@ -92,6 +92,7 @@ def import_scenarionet(path: str | Path, cfg: ScenarioNetConfig = ScenarioNetCon
 
         # 2. Ego: crop to its valid span; rear axle -> box centre where the dataset says so.
         ego_s = _state(tracks[sdc_id], ts, grid, on_grid)
+        _check_states(path, sdc_id, ego_s)
         span = np.flatnonzero(ego_s["valid"])
         if len(span) == 0:
             raise ImporterError(path, f"the ego is missing: track {sdc_id!r} is never valid")
@@ -114,6 +115,7 @@ def import_scenarionet(path: str | Path, cfg: ScenarioNetConfig = ScenarioNetCon
             if str(agent_id) == sdc_id:
                 continue
             s = _state(tr, ts, grid, on_grid)
+            _check_states(path, agent_id, s)
             valid = s["valid"][lo:hi]
             if not valid.any():
                 continue
@@ -211,6 +213,23 @@ def _check_points(path: Path, fid: str, f: dict) -> None:
                 path,
                 f"map_features[{fid!r}].{key}[{int(np.flatnonzero(bad)[0])}]: {xy[bad][0].tolist()} "
                 "is not finite or beyond 1e6 m",
+            )
+
+
+def _check_states(path: Path, track_id, s: dict) -> None:
+    """A NaN or absurd position or heading in a valid frame is damage: refused here, naming the track and
+    frame, before it reaches the geometry (a NaN box corner is a GEOS error three steps later)."""
+    valid = np.asarray(s["valid"], bool)
+    for key, bound in (("xy", MAX_COORD), ("heading", 1e3), ("velocity", 1e3)):
+        if s[key] is None:
+            continue
+        v = np.asarray(s[key], float).reshape(len(valid), -1)
+        bad = valid & ~(np.isfinite(v) & (np.abs(v) <= bound)).all(1)
+        if bad.any():
+            frame = int(np.flatnonzero(bad)[0])
+            raise ImporterError(
+                path,
+                f"tracks[{str(track_id)!r}].state.{key}[{frame}]: {v[frame].tolist()} is not finite or out of range",
             )
 
 
