@@ -2,7 +2,7 @@
 
     .venv/bin/python bench/bench_startup.py [--runs 5] [--scenario scenarios/merge.json] [--episode]
 
-Each run starts ``python -m coplanner_viz simulate SCENARIO --ticks 1`` (the default IDM planner, then
+Each run starts ``python -m coplanner_viz simulate SCENARIO --ticks 1`` (``--planner idm``, then
 ``--planner coplanner``) and, with ``--episode``, the whole 150-tick CoPlanner episode, the commands
 interleaved run by run. Wall time depends on what else the machine runs; the children's CPU time (user +
 sys) is printed beside it. Targets (issue 38): first tick <= 2 s; a 150-tick CoPlanner episode <= 8 s
@@ -41,7 +41,7 @@ def main() -> None:
     args = ap.parse_args()
     base = [sys.executable, "-m", "coplanner_viz", "simulate", args.scenario]
     cmds = {
-        "first tick, idm": base + ["--ticks", "1"],
+        "first tick, idm": base + ["--ticks", "1", "--planner", "idm"],
         "first tick, coplanner": base + ["--ticks", "1", "--planner", "coplanner"],
     }
     if args.episode:

@@ -9,6 +9,8 @@ planners reads is an error that says so.
 from __future__ import annotations
 
 import argparse
+import os
+import sys
 
 from core.coplanner_config import KNOBS
 from core.knobs import Knob
@@ -55,10 +57,13 @@ def add_threads_option(p: argparse.ArgumentParser, group=None) -> None:
 
 
 def apply_threads(threads: int) -> None:
-    """The thread policy of every command: ``threads`` torch threads (1 unless --threads says otherwise)."""
-    import torch
+    """The thread policy of every command: ``threads`` torch threads (1 unless --threads says otherwise).
 
-    torch.set_num_threads(int(threads))
+    Without importing torch (1.4 s of start-up a command that plans with IDM never needs): torch sizes
+    its thread pool from OMP_NUM_THREADS when it loads, and one already loaded is set directly."""
+    os.environ["OMP_NUM_THREADS"] = str(int(threads))
+    if "torch" in sys.modules:
+        sys.modules["torch"].set_num_threads(int(threads))
 
 
 def knobs_from_args(args: argparse.Namespace, planners: list[str] | tuple[str, ...] | None = None) -> dict:
