@@ -228,13 +228,18 @@ def run_job(job: Job) -> dict:
             **extra,
         }
     except Exception as err:  # recorded, so one broken scene does not lose the whole benchmark
-        return {
-            "item": job.item,
-            "planner": job.label,
-            "mode": job.mode,
-            "error": f"{type(err).__name__}: {err}",
-            "wall_s": time.perf_counter() - t0,
-        }
+        return failed_result(job, f"{type(err).__name__}: {err}", t0)
+
+
+def failed_result(job: Job, error: str, t0: float) -> dict:
+    """The row of an episode that did not finish: its job, the reason, and the wall time it took."""
+    return {
+        "item": job.item,
+        "planner": job.label,
+        "mode": job.mode,
+        "error": error,
+        "wall_s": time.perf_counter() - t0,
+    }
 
 
 # relative wall time of one episode (this machine, 2026-12-15), only used to order the jobs

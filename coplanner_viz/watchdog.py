@@ -103,17 +103,11 @@ def episode_limit(label: str):
 def run_limited(job) -> dict:
     """``benchmark.run_job`` under its column's limit; a timeout that lands outside run_job's own handler is
     recorded the same way."""
-    from .benchmark import run_job
+    from .benchmark import failed_result, run_job
 
     t0 = time.perf_counter()
     try:
         with episode_limit(job.label):
             return run_job(job)
     except EpisodeTimeout as err:
-        return {
-            "item": job.item,
-            "planner": job.label,
-            "mode": job.mode,
-            "error": f"EpisodeTimeout: {err}",
-            "wall_s": time.perf_counter() - t0,
-        }
+        return failed_result(job, f"EpisodeTimeout: {err}", t0)

@@ -34,7 +34,7 @@ from .geometry import wrap_angle
 from .records import DenoiseStep, TickRecord
 from .route import route_path
 from .scorer import ScoreResult, ScoringContext, score_against_futures, score_candidates, score_groups
-from .strategies import strategy_named
+from .strategies import independent_samples, strategy_named
 from .tracking import simulate_plans
 
 BRAKE_PATH_OFFSET = 2.0  # [m] the emergency stop follows the route centreline within this lateral offset ...
@@ -317,13 +317,7 @@ class CoPlanner:
 
     def _single_stage(self, t: Tick) -> PlanResult:
         """The diffusion baseline: K x N full samples, the best ego sample by PDM against CV forecasts."""
-        cfg, gen = self.sampling, self.generator
-        with t.timer("sample"):
-            samples = gen.sample_full(
-                t.ctx, None, cfg.K * cfg.N, cfg.tb_frames, cfg.steps, "regular", t.rng, t.callback,
-                guidance=cfg.guidance,
-            )[0]  # fmt: skip
-            world = t.world(samples)  # (M, A, T+1, 3)
+        world = independent_samples(t)  # (M, A, T+1, 3)
         with t.timer("track"):
             states = simulate_plans(t.obs.ego_state, world[:, 0])  # (M, T+1, STATE_DIM)
         with t.timer("score"):
@@ -335,7 +329,7 @@ class CoPlanner:
             with t.timer("refine"):
                 plan, refined = self._refine(t, plan, None)
         return self._finish(
-            t, anchors=np.zeros((0, world.shape[1], cfg.tb_frames + 1, 3)), prefilter=None, kept=np.zeros(0, bool),
+            t, anchors=np.zeros((0, world.shape[1], t.sampling.tb_frames + 1, 3)), prefilter=None, kept=np.zeros(0, bool),
             branches=world[None], candidates=states[None], scores=(res,), aggregate=res.total[None], chosen=(0, best),
             plan=plan, refined=refined,
         )  # fmt: skip

@@ -63,20 +63,26 @@ class SharedAnchors:
             return branches, np.repeat(kept[:, None], cfg.N, 1)
 
 
+def independent_samples(tick) -> np.ndarray:
+    """(K N, A, T + 1, 3) world poses of K x N independent full samples (regular sampling, no shared
+    segment): the regular strategy's samples and the single-stage baseline's."""
+    cfg = tick.sampling
+    with tick.timer("sample"):
+        x = tick.gen.sample_full(
+            tick.ctx, None, cfg.K * cfg.N, cfg.tb_frames, cfg.steps, "regular", tick.rng, tick.callback,
+            guidance=cfg.guidance,
+        )[0]  # fmt: skip
+        return tick.world(x)
+
+
 class Regular:
     """K x N independent full samples; each is its own anchor, grouped K x N by index."""
 
     name = "regular"
 
     def sample_anchors(self, tick) -> Anchors:
-        cfg, gen = tick.sampling, tick.gen
-        with tick.timer("sample"):
-            x = gen.sample_full(
-                tick.ctx, None, cfg.K * cfg.N, cfg.tb_frames, cfg.steps, "regular", tick.rng, tick.callback,
-                guidance=cfg.guidance,
-            )[0]  # fmt: skip
-            full = tick.world(x)  # (KN, A, T + 1, 3)
-            return Anchors(full[:, :, : cfg.tb_frames + 1], full=full)
+        full = independent_samples(tick)  # (KN, A, T + 1, 3)
+        return Anchors(full[:, :, : tick.sampling.tb_frames + 1], full=full)
 
     def branches(self, tick, anchors: Anchors, kept: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         cfg = tick.sampling
