@@ -45,6 +45,7 @@ class ImportConfig:
     min_lane_width: float = 2.5  # [m] clip for widths estimated from lane polygons
     max_lane_width: float = 5.0  # [m]
     velocity_smoothing_frames: int = 5  # centred moving average over finite differences
+    ego_despike_frames: int = 7  # running median of the ego's finite differences before the mean (0: none)
     snap_tolerance: float = 0.05  # [s] a sample farther than this from a grid time is dropped
     connect_distance: float = 1.0  # [m] end->start gap that still makes two lanes connected
     connect_heading: float = 0.8  # [rad] heading jump that still makes two lanes connected
@@ -101,16 +102,28 @@ def _runs(valid: np.ndarray) -> list[tuple[int, int]]:
     return list(zip(np.flatnonzero(edges == 1), np.flatnonzero(edges == -1)))
 
 
-def smoothed_velocity(xy: np.ndarray, valid: np.ndarray, window: int) -> np.ndarray:
+def _median_filter(v: np.ndarray, window: int) -> np.ndarray:
+    """Running median (n, 2) over ``window`` frames (edges padded with their value): removes spikes up to
+    window // 2 frames wide and leaves a locally monotone signal unchanged."""
+    if window < 3 or len(v) < window:
+        return v
+    pad = np.pad(v, ((window // 2, window // 2), (0, 0)), mode="edge")
+    return np.median(np.lib.stride_tricks.sliding_window_view(pad, window, axis=0), axis=-1)
+
+
+def smoothed_velocity(xy: np.ndarray, valid: np.ndarray, window: int, despike: int = 0) -> np.ndarray:
     """World velocity (F, 2) [m/s] by central differences per valid run, then a moving average.
 
-    Differences never cross an invalid frame; single-frame runs get zero velocity.
+    Differences never cross an invalid frame; single-frame runs get zero velocity. ``despike`` >= 3: a
+    running median of that width first. nuScenes ego poses jump: scene-0061 moves 0.33 m too far in two
+    frames (finite-difference speed 9.8 m/s amid 8.2), which the 5-frame mean turns into -3.5 m/s^2 at the
+    simulation start and a failed jerk check for every planner; a 7-frame median leaves -0.9 m/s^2.
     """
     vel = np.zeros_like(xy, dtype=float)
     for a, b in _runs(valid):
         if b - a < 2:
             continue
-        v = np.gradient(xy[a:b], DT, axis=0)  # (n, 2)
+        v = _median_filter(np.gradient(xy[a:b], DT, axis=0), despike)  # (n, 2)
         w = min(window, b - a)
         if w > 1:
             # normalised box filter: edges average over the frames that exist
@@ -121,21 +134,21 @@ def smoothed_velocity(xy: np.ndarray, valid: np.ndarray, window: int) -> np.ndar
     return vel
 
 
-def make_track(xy, heading, valid, velocity=None, window: int = 5) -> Track:
+def make_track(xy, heading, valid, velocity=None, window: int = 5, despike: int = 0) -> Track:
     """Track with invalid frames zeroed; velocity by smoothed finite differences when not given."""
     valid = np.asarray(valid, bool)
     xy = np.where(valid[:, None], np.asarray(xy, float), 0.0)
     heading = np.where(valid, wrap_angle(np.asarray(heading, float)), 0.0)
     if velocity is None:
-        velocity = smoothed_velocity(xy, valid, window)
+        velocity = smoothed_velocity(xy, valid, window, despike)
     velocity = np.where(valid[:, None], np.asarray(velocity, float), 0.0)
     return Track(xy=xy, heading=heading, velocity=velocity, valid=valid)
 
 
 def ego_agent(center_xy: np.ndarray, heading: np.ndarray, spec: EgoSpec, cfg: ImportConfig, velocity=None) -> Agent:
-    """The ego as an always-valid agent at its box centre."""
+    """The ego as an always-valid agent at its box centre (velocity from its poses: despiked, then smoothed)."""
     valid = np.ones(len(heading), bool)
-    track = make_track(center_xy, heading, valid, velocity, cfg.velocity_smoothing_frames)
+    track = make_track(center_xy, heading, valid, velocity, cfg.velocity_smoothing_frames, cfg.ego_despike_frames)
     return Agent("ego", AgentType.VEHICLE, spec.length, spec.width, track)
 
 
@@ -453,6 +466,15 @@ def assemble_scene(
     route = route_from_path(map_data, ego.track.xy[sim], ego.track.heading[sim], cfg)
     agents_t = tuple(agents)
     meta = dict(metadata)
+    if not traffic_lights:  # no light in the source: red where the logged ego waited at a junction
+        from .stops import infer_stops
+
+        traffic_lights, stops = infer_stops(map_data, route, ego, START_FRAME, DT)
+        meta["inferred_stops"] = stops
+        if stops:
+            meta["derived"] = list(meta.get("derived", [])) + [
+                f"red lights at {len(stops)} wait(s) of the logged ego at a junction entry (inferred_stops)"
+            ]
     meta["route_coverage"] = round(route_coverage(map_data, route, ego, sim), 4)
     meta["ego_inside_drivable_fraction"] = round(ego_inside_fraction(map_data, ego, sim), 4)
     meta["overlaps_at_start"] = overlaps_at(ego, agents_t, START_FRAME)

@@ -88,7 +88,13 @@ def assumptions(meta: dict, limit: float | None) -> dict:
     d = meta.get("defaults", {})
     out = {}
     if "traffic_lights" in missing:
-        out["traffic_lights"] = "none: every lane is always passable (no red light can be run or obeyed)"
+        stops = meta.get("inferred_stops", [])
+        out["traffic_lights"] = (
+            f"none in the source; red on {len(stops)} route connector(s) while the logged ego waited at their "
+            "entry (inferred_stops: from the log start until it moved on), every other lane always passable"
+            if stops
+            else "none: every lane is always passable (no red light can be run or obeyed)"
+        )
     if "speed_limits" in missing:
         base = d.get("speed_limit_lane_mps", 15.0), d.get("speed_limit_connector_mps", 11.0)
         out["speed_limits"] = f"{base[0]} m/s on lanes, {base[1]} m/s on connectors" + (
@@ -97,7 +103,11 @@ def assumptions(meta: dict, limit: float | None) -> dict:
     if "lane_connectivity" in missing:
         out["lane_connectivity"] = "derived: a lane end within 1 m of a lane start, headings within 0.8 rad"
     if "stop_lines" in missing:
-        out["stop_lines"] = "none: no stop is required anywhere"
+        out["stop_lines"] = (
+            "none in the source; the logged ego's waits stand in for them (see traffic_lights)"
+            if meta.get("inferred_stops")
+            else "none: no stop is required anywhere"
+        )
     if "route" in missing:
         out["route"] = (
             "the lanes the logged ego drove through, joined by successor links where they exist, then on "
