@@ -2,8 +2,8 @@
 
 Every fixture of ../shared/data is named in tests/real_data.py (extra/ included). One log falls short of
 0.90 because of the recording itself, and the test says how: nuScenes scene-0061's driver passes static
-objects 1.4 m to the side at 4.4 m/s (TTC 0.8 s < 0.95 s), and its 2 Hz keyframes, linearly interpolated
-to 10 Hz by the converter, give the tracked replay a longitudinal jerk above nuPlan's bound.
+objects 1.4 m to the side at 4.4 m/s (TTC 0.8 s < 0.95 s). (Its longitudinal jerk came from a 0.33 m
+pose jump at the start, which the ego's despiked velocity now removes: tests/test_inferred_stops.py.)
 """
 
 import pytest
@@ -14,7 +14,7 @@ from core.scenario import scene_from_dict, scene_to_dict
 from core.simulator import SimConfig, simulate
 from tests.real_data import FIXTURES, import_fixture
 
-DATA_LIMITED = {"nuscenes-0061": {"time_to_collision_within_bound", "ego_is_comfortable"}}
+DATA_LIMITED = {"nuscenes-0061": {"time_to_collision_within_bound"}}
 
 
 def _scene(name):
