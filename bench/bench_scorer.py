@@ -1,12 +1,24 @@
-"""Bench: PDM scorer, 27 candidates x 81 frames against 32 agents with explicit futures (target <= 10 ms median).
+"""Bench: PDM scorer. Two scenes:
 
-.venv/bin/python bench/bench_scorer.py [--repeats 50]
+* the merge scene (issue 38 figure, target <= 8 ms): what CoPlanner scores in a tick, K = N = 3, i.e. the
+  pre-filter (3 anchors x 41 frames against their 3 segments' agents) + Stage 2 (3 groups x 3 candidates x
+  81 frames against each group's 3 futures), on the scorer inputs of ``--ticks`` CoPlanner ticks of
+  scenarios/merge.json (recorded once; torch threads 1). ``--baseline REV`` loads REV's core/scorer.py
+  from git and times it interleaved with the working tree's in the same process (same load), after
+  checking that both return bitwise-equal results;
+* a synthetic road: 27 candidates x 81 frames against 32 agents with explicit futures (target <= 10 ms).
+
+.venv/bin/python bench/bench_scorer.py [--repeats 50] [--ticks 8] [--baseline 48f2f41]
 """
 
 from __future__ import annotations
 
 import argparse
+import importlib.util
+import os
+import subprocess
 import sys
+import tempfile
 import time
 from pathlib import Path
 
@@ -15,6 +27,7 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
+import core.scorer  # noqa: E402
 from core.datatypes import AgentType, MapData  # noqa: E402
 from core.forecast import Forecast  # noqa: E402
 from core.scorer import ScoringContext, score_against_futures, score_candidates  # noqa: E402
@@ -75,10 +88,107 @@ def median_ms(fn, repeats: int) -> float:
     return 1e3 * float(np.median(times))
 
 
+def merge_calls(ticks: int) -> list[tuple[str, tuple, dict]]:
+    """The (function name, args, kwargs) of every scorer call CoPlanner makes in ``ticks`` ticks of merge."""
+    import torch
+
+    import core.coplanner as cp
+    from core.generator import Generator
+    from core.scenario import load_scene
+    from core.simulator import SimConfig, simulate
+
+    torch.set_num_threads(1)
+    calls = []
+
+    def recorder(name):
+        fn = getattr(cp, name)
+
+        def record(*a, **k):
+            calls.append((name, a, k))
+            return fn(*a, **k)
+
+        return record
+
+    saved = {n: getattr(cp, n) for n in ("score_against_futures", "score_groups")}
+    try:
+        for n in saved:
+            setattr(cp, n, recorder(n))
+        planner = cp.CoPlanner(cp.CoPlannerConfig(), Generator.load())
+        simulate(load_scene(ROOT / "scenarios" / "merge.json"), planner, SimConfig(mode="nr", ticks=ticks))
+    finally:
+        for n, fn in saved.items():
+            setattr(cp, n, fn)
+    return calls
+
+
+def baseline_scorer(rev: str):
+    """core/scorer.py at git revision ``rev`` as a module of the core package (its relative imports resolve)."""
+    text = subprocess.run(["git", "show", f"{rev}:core/scorer.py"], cwd=ROOT, check=True, capture_output=True).stdout
+    path = Path(tempfile.mkdtemp()) / "scorer_baseline.py"
+    path.write_bytes(text)
+    spec = importlib.util.spec_from_file_location("core._scorer_baseline", path)
+    mod = importlib.util.module_from_spec(spec)
+    sys.modules[spec.name] = mod
+    spec.loader.exec_module(mod)
+    return mod
+
+
+def same_results(a, b) -> bool:
+    """Bitwise-equal ScoreResults (or lists of them)."""
+    if isinstance(a, list):
+        return len(a) == len(b) and all(same_results(x, y) for x, y in zip(a, b))
+    for name, x in a.as_dict().items():
+        y = b.as_dict()[name]
+        if not isinstance(x, np.ndarray):
+            if x != y:
+                return False
+        elif (
+            x.shape != y.shape
+            or x.dtype != y.dtype
+            or (x.tobytes() != y.tobytes() if x.dtype.kind == "f" else not np.array_equal(x, y))
+        ):
+            return False
+    return True
+
+
+def merge_bench(ticks: int, repeats: int, baseline: str | None) -> None:
+    calls = merge_calls(ticks)
+    per_tick = [calls[i : i + 2] for i in range(0, len(calls), 2)]  # (pre-filter, Stage 2) of each tick
+    mods = {"this tree": core.scorer}
+    if baseline:
+        mods[baseline] = baseline_scorer(baseline)
+        same = all(
+            same_results(getattr(mods[baseline], n)(*a, **k), getattr(core.scorer, n)(*a, **k)) for n, a, k in calls
+        )
+        print(f"merge: {baseline} and this tree return bitwise-equal results on all {len(calls)} calls: {same}")
+    times = {m: {"prefilter": [], "stage2": []} for m in mods}
+    for r in range(repeats):
+        order = list(mods) if r % 2 == 0 else list(mods)[::-1]  # interleaved, alternating who goes first
+        for tick in per_tick:
+            for m in order:
+                for (name, a, k), part in zip(tick, ("prefilter", "stage2")):
+                    t0 = time.perf_counter()
+                    getattr(mods[m], name)(*a, **k)
+                    times[m][part].append(time.perf_counter() - t0)
+    load = os.getloadavg()[0]
+    print(f"merge, K = N = 3, {len(per_tick)} ticks x {repeats} rounds, load average {load:.2f}, median ms per tick:")
+    for m, t in times.items():
+        pre, st2 = (1e3 * np.asarray(t[p]) for p in ("prefilter", "stage2"))
+        print(
+            f"  {m:>10}: scoring (pre-filter + Stage 2) {np.median(pre + st2):.2f}  "
+            f"[pre-filter {np.median(pre):.2f}, Stage 2 {np.median(st2):.2f}]  min {np.min(pre + st2):.2f}"
+        )
+
+
 def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("--repeats", type=int, default=50)
+    ap.add_argument("--ticks", type=int, default=8, help="CoPlanner ticks of merge whose scorer inputs are timed")
+    ap.add_argument("--baseline", default=None, help="git revision whose core/scorer.py is timed alongside")
+    ap.add_argument("--no-merge", action="store_true", help="only the synthetic road")
     args = ap.parse_args()
+    if not args.no_merge:
+        merge_bench(args.ticks, max(args.repeats // 5, 5), args.baseline)
     states, fc, ctx = scene()
     res = score_candidates(states, fc, ctx)
     print(

@@ -23,6 +23,7 @@ from __future__ import annotations
 
 from collections.abc import Sequence
 from dataclasses import dataclass, field, fields
+from functools import cached_property
 
 import numpy as np
 import shapely
@@ -139,6 +140,13 @@ class ScoringContext:
     def from_observation(obs: Observation, centerline: np.ndarray) -> ScoringContext:
         return ScoringContext.build(obs.map, obs.route, obs.ego_spec, centerline, obs.traffic_lights)
 
+    @cached_property
+    def polygon_array(self) -> np.ndarray:
+        """(L,) object array of ``polygons``, prepared (shapely.prepare: faster point-in-polygon, same answers)."""
+        arr = np.array(self.polygons, dtype=object)
+        shapely.prepare(arr)
+        return arr
+
 
 @dataclass(frozen=True)
 class ScoreResult:
@@ -233,10 +241,8 @@ def area_masks(corners: np.ndarray, centre: np.ndarray, rear: np.ndarray, ctx: S
     # only the points a mask reads: corners everywhere, centres on route lanes, rear axles in connectors
     kind = np.arange(len(pts)) % 6  # 0-3 corners, 4 centre, 5 rear axle
     near &= (kind < 4) | ((kind == 4) & ctx.on_route[:, None]) | ((kind == 5) & ctx.connector[:, None])
-    for k, poly in enumerate(ctx.polygons):
-        idx = np.flatnonzero(near[k])
-        if len(idx):
-            inside[k, idx] = shapely.contains_xy(poly, pts[idx, 0], pts[idx, 1])
+    k, idx = np.nonzero(near)
+    inside[k, idx] = shapely.contains_xy(ctx.polygon_array[k], pts[idx, 0], pts[idx, 1])  # one call, every pair
     inside = inside.reshape(len(ctx.polygons), *corners.shape[:2], 6)  # (L, C, n, 6)
     corner_in = inside[..., :4]
     n_polys = corner_in.any(-1).sum(0)  # (C, n) polygons holding >= 1 corner
@@ -292,7 +298,7 @@ def _ego(states: np.ndarray, ctx: ScoringContext, cfg: ScorerConfig) -> _Ego:
 
 
 # --------------------------------------------------------------------------------------------------
-# forecast-dependent part: NC and TTC
+# forecast-dependent part: NC and TTC of every (group, future) pair in one pass
 
 
 def _check_forecast(forecast: Forecast, n: int) -> None:
@@ -304,6 +310,55 @@ def _check_forecast(forecast: Forecast, n: int) -> None:
         raise ValueError(f"scorer: forecast has {forecast.num_frames} frames, the window needs {n}")
 
 
+@dataclass(frozen=True)
+class _Agents:
+    """The agents of P = G x E (group, future) pairs side by side, J = their sum, over NF frames: pair
+    p = g * E + e holds future e of group g (a group with fewer futures leaves its last pairs empty).
+    Frames a pair's forecast does not provide (or that the scorer must not read) are invalid."""
+
+    ids: np.ndarray  # (J,) object
+    pair: np.ndarray  # (J,) int
+    group: np.ndarray  # (J,) int
+    is_agent: np.ndarray  # (J,) bool
+    poses: np.ndarray  # (J, NF, 3) box centres
+    valid: np.ndarray  # (J, NF) bool
+    speeds: np.ndarray  # (J, NF) [m/s]
+    half: np.ndarray  # (J, 2) [m] half length, half width
+    radius: np.ndarray  # (J,) [m] half diagonal
+
+
+def _stack_agents(forecasts: Sequence[Sequence[Forecast]], e: int, collided: set, nf: int, frames: int) -> _Agents:
+    """Every pair's agents not in ``collided``, each pair read on its first min(F, nf) frames, padded to ``frames``."""
+    parts = []
+    for g, group in enumerate(forecasts):
+        for k, fc in enumerate(group):
+            keep = np.array([i not in collided for i in fc.ids], bool)
+            if keep.any():
+                parts.append((g * e + k, g, fc, np.flatnonzero(keep), min(fc.num_frames, nf)))
+    num = sum(len(idx) for *_, idx, _ in parts)
+    poses, speeds = np.zeros((num, frames, 3)), np.zeros((num, frames))
+    valid, sizes = np.zeros((num, frames), bool), np.zeros((num, 2))
+    ids, pair, group, is_agent = np.empty(num, object), np.zeros(num, int), np.zeros(num, int), np.zeros(num, bool)
+    j = 0
+    for p, g, fc, idx, f in parts:
+        rows = slice(j, j + len(idx))
+        poses[rows, :f], speeds[rows, :f], valid[rows, :f] = (
+            fc.poses[idx, :f],
+            fc.speeds[idx, :f],
+            fc.valid_mask[idx, :f],
+        )
+        sizes[rows], ids[rows], pair[rows], group[rows], is_agent[rows] = (
+            fc.sizes[idx],
+            np.array(fc.ids, dtype=object)[idx],
+            p,
+            g,
+            fc.is_agent[idx],
+        )
+        j += len(idx)
+    half = 0.5 * sizes
+    return _Agents(ids, pair, group, is_agent, poses, valid, speeds, half, np.hypot(half[:, 0], half[:, 1]))
+
+
 def _first_counted(c, a, key, counts, ignore_if, num_c, num_a):
     """Per-candidate ignore lists (spec §2.2): a hit counts only before the first non-counting hit of its agent."""
     first_ignored = np.full((num_c, num_a), np.iinfo(np.int64).max)
@@ -311,166 +366,172 @@ def _first_counted(c, a, key, counts, ignore_if, num_c, num_a):
     return counts & (key < first_ignored[c, a])
 
 
-def _first_per_candidate(c: np.ndarray, order: np.ndarray) -> np.ndarray:
-    """Hit indices (one per candidate) of the first entry of each candidate in a candidate-sorted order."""
+def _first_per_cell(cell: np.ndarray, order: np.ndarray) -> np.ndarray:
+    """Hit indices (one per output cell) of the first entry of each cell in a cell-sorted order."""
     if len(order) == 0:
         return order
-    _, first = np.unique(c[order], return_index=True)
+    _, first = np.unique(cell[order], return_index=True)
     return order[first]
 
 
-def _collisions(ego: _Ego, fc: Forecast, collided: set, cfg: ScorerConfig) -> dict:
-    """NC and TTC (C,) plus first-event details against one forecast."""
-    num_c, n = ego.corners.shape[:2]
+def _hits(ego: _Ego, ag: _Agents, c: int, sx: np.ndarray, sy: np.ndarray, d: np.ndarray):
+    """Box contacts of the ego at t shifted by (sx, sy) (S, R, n) with agent j at t + d[s], for every shift s,
+    candidate row r = g * c + i of group g and agent j of a pair of group g. Returns (s, j, i, t) (K,) in the
+    order s, j, t, i (within a pair and shift: by agent, then step, then candidate)."""
+    num_s, rows, n = sx.shape
+    ex, ey = ego.centre[None, ..., 0] + sx, ego.centre[None, ..., 1] + sy  # (S, R, n)
+    gx, gy = ex.reshape(num_s, -1, c, n), ey.reshape(num_s, -1, c, n)  # (S, G, C, n)
+    # coarse stage: agents near the circle around all candidates of their group at each step
+    mx, my = 0.5 * (gx.max(2) + gx.min(2)), 0.5 * (gy.max(2) + gy.min(2))  # (S, G, n)
+    spread = np.sqrt(((gx - mx[:, :, None]) ** 2 + (gy - my[:, :, None]) ** 2).max(2)) + ego.radius
+    f = d[:, None] + np.arange(n)  # (S, n) forecast frames
+    ax, ay = ag.poses[:, f, 0].transpose(1, 0, 2), ag.poses[:, f, 1].transpose(1, 0, 2)  # (S, J, n)
+    g = ag.group
+    near = close_pairs(mx[:, g], my[:, g], spread[:, g], ax, ay, ag.radius[None, :, None])
+    near &= ag.valid[:, f].transpose(1, 0, 2)  # (S, J, n)
+    s, j, t = np.nonzero(near)
+    close = close_pairs(
+        gx[s, g[j], :, t],
+        gy[s, g[j], :, t],
+        ego.radius,
+        ax[s, j, t][:, None],
+        ay[s, j, t][:, None],
+        ag.radius[j][:, None],
+    )  # (K, C)  fmt: skip
+    k, i = np.nonzero(close)
+    s, j, t = s[k], j[k], t[k]
+    r, tf = g[j] * c + i, t + d[s]
+    centre = ego.centre[r, t] + np.stack([sx[s, r, t], sy[s, r, t]], -1)
+    hit = obb_intersect(
+        centre, ego.heading[r, t], ego.half[0], ego.half[1],
+        ag.poses[j, tf, :2], ag.poses[j, tf, 2], ag.half[j, 0], ag.half[j, 1],
+    )  # fmt: skip
+    return s[hit], j[hit], i[hit], t[hit]
+
+
+def _collisions(ego: _Ego, forecasts: Sequence[Sequence[Forecast]], collided: set, cfg: ScorerConfig) -> dict:
+    """NC and TTC plus first-event details of every candidate of group g against every future of g:
+    arrays (G, E, C) (E = the most futures of a group; missing futures keep the defaults).
+
+    One pass over all pairs and all ego shifts (NC's, then TTC's constant-velocity offsets): the
+    predicates are the per-pair ones evaluated elementwise, so the results equal one call per pair."""
+    num_g, e = len(forecasts), max(len(x) for x in forecasts)
+    rows, n = ego.corners.shape[:2]
+    c = rows // num_g
+    shape = (num_g, e, c)
     out = {
-        "no_collision": np.ones(num_c),
-        "collision_step": np.full(num_c, -1),
-        "collision_agent": np.full(num_c, "", dtype=object),
-        "collision_type": np.full(num_c, "", dtype=object),
-        "contact_step": np.full(num_c, -1),
-        "contact_agent": np.full(num_c, "", dtype=object),
-        "contact_type": np.full(num_c, "", dtype=object),
-        "ttc": np.ones(num_c),
-        "ttc_step": np.full(num_c, -1),
-        "ttc_agent": np.full(num_c, "", dtype=object),
+        "no_collision": np.ones(shape),
+        "collision_step": np.full(shape, -1),
+        "collision_agent": np.full(shape, "", dtype=object),
+        "collision_type": np.full(shape, "", dtype=object),
+        "contact_step": np.full(shape, -1),
+        "contact_agent": np.full(shape, "", dtype=object),
+        "contact_type": np.full(shape, "", dtype=object),
+        "ttc": np.ones(shape),
+        "ttc_step": np.full(shape, -1),
+        "ttc_agent": np.full(shape, "", dtype=object),
     }
-    keep = np.array([i not in collided for i in fc.ids], bool)
-    if not keep.any():
-        return out
-    ids = np.array(fc.ids, dtype=object)[keep]
-    is_agent = fc.is_agent[keep]
     # TTC looks up to max(offsets) frames past the window's last ego frame when the forecast has them
     # (PDM scores 4 s proposals against 8 s of forecast, spec §2.3); NC uses frames [0, n) only.
-    nf = min(fc.num_frames, n + max(cfg.ttc_offsets)) if cfg.ttc_past_window else n
-    poses = fc.poses[keep, :nf]  # (A, nf, 3)
-    valid = fc.valid_mask[keep, :nf]
-    speeds = fc.speeds[keep, :nf]
-    sizes = fc.sizes[keep]
-    num_a = len(ids)
-    a_x, a_y, a_h = poses[..., 0], poses[..., 1], poses[..., 2]  # (A, n)
-    a_half = 0.5 * sizes  # (A, 2)
-    a_radius = np.hypot(a_half[:, 0], a_half[:, 1])[:, None]  # (A, 1)
-    e_half = ego.half
-    e_x, e_y = ego.centre[..., 0], ego.centre[..., 1]  # (C, n)
-    off_lane = ego.masks["multiple_lanes"] | ego.masks["non_drivable"]  # (C, n)
+    offsets = np.asarray(cfg.ttc_offsets, int)
+    reach = n + int(offsets.max(initial=0))
+    ag = _stack_agents(forecasts, e, collided, reach if cfg.ttc_past_window else n, reach)
+    if len(ag.ids) == 0:
+        return out
+    flat = {k: v.reshape(-1) for k, v in out.items()}  # views: cell = pair * C + candidate
+    num_a, num_cells = len(ag.ids), num_g * e * c
+    off_lane = ego.masks["multiple_lanes"] | ego.masks["non_drivable"]  # (R, n)
     types = np.array([x.value for x in COLLISION_TYPES], dtype=object)
-
-    def hits_at(shift_x, shift_y, d):
-        """Colliding (c, a, t) of the ego at t shifted by (shift_x, shift_y) (C, steps) vs the forecast at t + d."""
-        steps = shift_x.shape[1]
-        ex, ey = e_x[:, :steps] + shift_x, e_y[:, :steps] + shift_y  # (C, n - d)
-        # coarse stage: agents near the circle around all candidates at each step
-        mx, my = 0.5 * (ex.max(0) + ex.min(0)), 0.5 * (ey.max(0) + ey.min(0))  # (n - d,)
-        spread = np.sqrt(((ex - mx) ** 2 + (ey - my) ** 2).max(0)) + ego.radius
-        near = close_pairs(mx, my, spread, a_x[:, d : d + steps], a_y[:, d : d + steps], a_radius)
-        near &= valid[:, d : d + steps]  # (A, steps)
-        a, t = np.nonzero(near)
-        close = close_pairs(ex[:, t], ey[:, t], ego.radius, a_x[a, t + d], a_y[a, t + d], a_radius[a, 0])  # (C, K)
-        c, k = np.nonzero(close)
-        a, t = a[k], t[k]
-        centre = ego.centre[c, t] + np.stack([shift_x[c, t], shift_y[c, t]], -1)
-        hit = obb_intersect(
-            centre, ego.heading[c, t], e_half[0], e_half[1],
-            poses[a, t + d, :2], a_h[a, t + d], a_half[a, 0], a_half[a, 1],
-        )  # fmt: skip
-        return c[hit], a[hit], t[hit]
-
-    # --- NC (spec §2.2): ego at t against the forecast at t
-    zero = np.zeros((num_c, n))
-    c, a, t = hits_at(zero, zero, 0)
-    if len(c):
-        code = classify(
-            np.abs(ego.speed[c, t]), ego.rear[c, t], ego.heading[c, t], ego.centre[c, t], e_half,
-            is_agent[a], speeds[a, t], poses[a, t, :2], a_h[a, t], a_half[a],
-        )  # fmt: skip
-        fault = is_at_fault(code, off_lane[c, t])
-        counted = _first_counted(c, a, t, fault, ~fault, num_c, num_a)
-        penalty = np.where(is_agent[a], 0.0, cfg.static_penalty)
-        order = np.lexsort((penalty, t, c))  # by candidate, then step, then worst penalty
-        k = _first_per_candidate(c, order)
-        out["contact_step"][c[k]], out["contact_agent"][c[k]], out["contact_type"][c[k]] = (
-            t[k],
-            ids[a[k]],
-            types[code[k]],
-        )
-        np.minimum.at(out["no_collision"], c[counted], penalty[counted])
-        k = _first_per_candidate(c, order[counted[order]])
-        out["collision_step"][c[k]], out["collision_agent"][c[k]] = t[k], ids[a[k]]
-        out["collision_type"][c[k]] = types[code[k]]
-
-    # --- TTC (spec §2.3): ego at t extrapolated by d frames at constant velocity against the forecast at t + d
-    risky = off_lane | ego.masks["intersection"]
-    moving = np.abs(ego.speed) >= cfg.ttc_min_speed
+    # shift 0: NC (spec §2.2), the ego at t against the forecast at t; shift 1 + j: TTC (spec §2.3), the ego
+    # at t extrapolated by offsets[j] frames at constant velocity against the forecast at t + offsets[j]
+    dist = ego.speed[None] * offsets[:, None, None] * DT  # (O, R, n)
     cos_h, sin_h = np.cos(ego.heading), np.sin(ego.heading)
-    hits = []
-    for j, d in enumerate(cfg.ttc_offsets):
-        steps = min(n, nf - d)
-        if steps <= 0:
-            continue
-        dist = (ego.speed * d * DT)[:, :steps]
-        sx, sy = dist * cos_h[:, :steps], dist * sin_h[:, :steps]
-        c, a, t = hits_at(sx, sy, d)
-        ok = moving[c, t]  # no TTC check for a standing ego
-        c, a, t = c[ok], a[ok], t[ok]
-        rear = ego.rear[c, t] + np.stack([sx[c, t], sy[c, t]], -1)
-        ang = bearing(rear, ego.heading[c, t], poses[a, t + d, :2])
-        qualifies = (ang < FRONT_ANGLE) | (risky[c, t] & (ang <= REAR_ANGLE))
-        hits.append((c, a, t, t * len(cfg.ttc_offsets) + j, qualifies))
-    if hits:
-        c, a, t, key, q = (np.concatenate(x) for x in zip(*hits))
-        counted = _first_counted(c, a, key, q, ~q, num_c, num_a)
-        order = np.lexsort((key, c))
-        k = _first_per_candidate(c, order[counted[order]])
-        out["ttc"][c[k]], out["ttc_step"][c[k]], out["ttc_agent"][c[k]] = 0.0, t[k], ids[a[k]]
+    zero = np.zeros((1, rows, n))
+    sx, sy = np.concatenate([zero, dist * cos_h]), np.concatenate([zero, dist * sin_h])  # (S, R, n)
+    s, j, i, t = _hits(ego, ag, c, sx, sy, np.concatenate([[0], offsets]))
+    cell = ag.pair[j] * c + i
+    r = ag.group[j] * c + i
+
+    # --- NC
+    m = s == 0
+    jn, tn, cn, rn = j[m], t[m], cell[m], r[m]
+    if len(jn):
+        code = classify(
+            np.abs(ego.speed[rn, tn]), ego.rear[rn, tn], ego.heading[rn, tn], ego.centre[rn, tn], ego.half,
+            ag.is_agent[jn], ag.speeds[jn, tn], ag.poses[jn, tn, :2], ag.poses[jn, tn, 2], ag.half[jn],
+        )  # fmt: skip
+        fault = is_at_fault(code, off_lane[rn, tn])
+        counted = _first_counted(i[m], jn, tn, fault, ~fault, c, num_a)
+        penalty = np.where(ag.is_agent[jn], 0.0, cfg.static_penalty)
+        order = np.lexsort((penalty, tn, cn))  # by cell, then step, then worst penalty
+        k = _first_per_cell(cn, order)
+        flat["contact_step"][cn[k]], flat["contact_agent"][cn[k]] = tn[k], ag.ids[jn[k]]
+        flat["contact_type"][cn[k]] = types[code[k]]
+        nc = np.ones(num_cells)
+        np.minimum.at(nc, cn[counted], penalty[counted])
+        flat["no_collision"][:] = nc
+        k = _first_per_cell(cn, order[counted[order]])
+        flat["collision_step"][cn[k]], flat["collision_agent"][cn[k]] = tn[k], ag.ids[jn[k]]
+        flat["collision_type"][cn[k]] = types[code[k]]
+
+    # --- TTC
+    m = (s > 0) & (np.abs(ego.speed[r, t]) >= cfg.ttc_min_speed)  # no TTC check for a standing ego
+    s, j, i, t, cell, r = s[m], j[m], i[m], t[m], cell[m], r[m]
+    if len(s):
+        risky = off_lane | ego.masks["intersection"]
+        rear = ego.rear[r, t] + np.stack([sx[s, r, t], sy[s, r, t]], -1)
+        ang = bearing(rear, ego.heading[r, t], ag.poses[j, t + offsets[s - 1], :2])
+        q = (ang < FRONT_ANGLE) | (risky[r, t] & (ang <= REAR_ANGLE))
+        key = t * len(offsets) + (s - 1)
+        counted = _first_counted(i, j, key, q, ~q, c, num_a)
+        order = np.lexsort((key, cell))
+        k = _first_per_cell(cell, order[counted[order]])
+        flat["ttc"][cell[k]], flat["ttc_step"][cell[k]], flat["ttc_agent"][cell[k]] = 0.0, t[k], ag.ids[j[k]]
     return out
 
 
 # --------------------------------------------------------------------------------------------------
 # aggregation (spec §2.4)
 
-
-def _multiplied_progress(ego: _Ego, cols: list[dict]) -> tuple[np.ndarray, np.ndarray]:
-    """(C, E) multiplier NC x DAC x DDC and multiplied progress raw x multiplier (spec §2.4)."""
-    nc = np.stack([col["no_collision"] for col in cols], 1)
-    multi = nc * (ego.drivable * ego.direction)[:, None]
-    return multi, ego.progress_raw[:, None] * multi
+_MASKS = ("multiple_lanes", "non_drivable", "oncoming", "intersection")
 
 
-def _assemble(
-    ego: _Ego, cols: list[dict], window: int, cfg: ScorerConfig, squeeze: bool, best: float | None = None
-) -> ScoreResult:
-    """Aggregate one candidate set's columns. best: the progress normaliser P of the whole set (one scale
-    for every column, ``score_groups``); None: P per future over these candidates (PDM, spec §2.4)."""
-    e = len(cols)
-    stack = {k: np.stack([col[k] for col in cols], 1) for k in cols[0]}  # (C, E)
-    c = ego.corners.shape[0]
-    dac = np.broadcast_to(ego.drivable[:, None], (c, e))
-    ddc = np.broadcast_to(ego.direction[:, None], (c, e))
-    raw = np.broadcast_to(ego.progress_raw[:, None], (c, e))
-    comfort = np.broadcast_to(is_comfortable(ego.checks).astype(float)[:, None], (c, e))
-    multi, p = _multiplied_progress(ego, cols)
-    best = p.max(0, keepdims=True) if best is None else np.full((1, e), best)  # (1, E)
+def _assemble(ego: _Ego, cols: dict, real: np.ndarray, window: int, cfg: ScorerConfig, one_scale: bool) -> ScoreResult:
+    """Aggregate the (R, E) columns of R candidate rows; real (R, E): the columns that are futures of the row's
+    group. one_scale: the progress normaliser P is the best multiplied progress of the whole set (every real
+    column, ``score_groups``); else P per future over the rows (PDM, spec §2.4)."""
+    r, e = cols["no_collision"].shape
+    dac = np.broadcast_to(ego.drivable[:, None], (r, e))
+    ddc = np.broadcast_to(ego.direction[:, None], (r, e))
+    raw = np.broadcast_to(ego.progress_raw[:, None], (r, e))
+    comfort = np.broadcast_to(is_comfortable(ego.checks).astype(float)[:, None], (r, e))
+    multi = cols["no_collision"] * (ego.drivable * ego.direction)[:, None]
+    p = ego.progress_raw[:, None] * multi  # multiplied progress (spec §2.4)
+    best = np.full((1, e), p[real].max()) if one_scale else p.max(0, keepdims=True)  # (1, E)
     progress = np.where(best > cfg.progress_threshold, p / np.maximum(best, 1e-12), np.where(multi == 0, 0.0, 1.0))
     wsum = cfg.weight_progress + cfg.weight_ttc + cfg.weight_comfort
-    total = multi * (cfg.weight_progress * progress + cfg.weight_ttc * stack["ttc"] + cfg.weight_comfort * comfort)
+    total = multi * (cfg.weight_progress * progress + cfg.weight_ttc * cols["ttc"] + cfg.weight_comfort * comfort)
     total = total / wsum
-
-    def sq(x):
-        return np.ascontiguousarray(x[:, 0]) if squeeze else np.ascontiguousarray(x)
-
     return ScoreResult(
-        drivable=sq(dac),
-        direction=sq(ddc),
-        progress_raw=sq(raw),
-        progress=sq(progress),
-        comfort=sq(comfort),
-        multiplier=sq(multi),
-        total=sq(total),
-        **{k: sq(v) for k, v in stack.items()},
-        **ego.masks,
-        comfort_checks=dict(ego.checks),
-        window=window,
-    )
+        drivable=dac, direction=ddc, progress_raw=raw, progress=progress, comfort=comfort, multiplier=multi,
+        total=total, **cols, **ego.masks, comfort_checks=dict(ego.checks), window=window,
+    )  # fmt: skip
+
+
+def _part(res: ScoreResult, rows: slice, cols) -> ScoreResult:
+    """Candidates ``rows`` of a set's result and its futures ``cols`` (a slice; an int squeezes to (C,))."""
+    kw = {}
+    for f in fields(res):
+        v = getattr(res, f.name)
+        if f.name in _MASKS:
+            kw[f.name] = v[rows]
+        elif f.name == "comfort_checks":
+            kw[f.name] = {k: x[rows] for k, x in v.items()}
+        elif isinstance(v, np.ndarray):
+            kw[f.name] = np.ascontiguousarray(v[rows, cols])
+        else:
+            kw[f.name] = v
+    return ScoreResult(**kw)
 
 
 def score_candidates(
@@ -489,8 +550,8 @@ def score_candidates(
     """
     states, window = _check_states(states, window)
     _check_forecast(forecast, window + 1)
-    ego = _ego(states, ctx, cfg)
-    return _assemble(ego, [_collisions(ego, forecast, set(collided_ids), cfg)], window, cfg, squeeze=True)
+    res = _score_set(states, [[forecast]], ctx, window, collided_ids, cfg, one_scale=False)
+    return _part(res, slice(None), 0)
 
 
 def score_against_futures(
@@ -510,21 +571,10 @@ def score_against_futures(
     if len(forecasts) == 0:
         raise ValueError("score_against_futures: need at least one forecast")
     states, window = _check_states(states, window)  # the one-candidate-set messages
-    return _score_groups(states[None], [forecasts], ctx, window, collided_ids, cfg, one_scale=False)[0]
-
-
-def _ego_rows(ego: _Ego, rows: slice) -> _Ego:
-    """The candidates ``rows`` of a batched _Ego (every per-candidate array sliced on its first axis)."""
-    kw = {}
-    for f in fields(ego):
-        v = getattr(ego, f.name)
-        if isinstance(v, np.ndarray):
-            kw[f.name] = v[rows]
-        elif isinstance(v, dict):
-            kw[f.name] = {k: x[rows] for k, x in v.items()}
-        else:
-            kw[f.name] = v
-    return _Ego(**kw)
+    for f in forecasts:
+        _check_forecast(f, window + 1)
+    res = _score_set(states, [forecasts], ctx, window, collided_ids, cfg, one_scale=False)
+    return _part(res, slice(None), slice(None))
 
 
 def score_groups(
@@ -543,12 +593,8 @@ def score_groups(
     P = the largest multiplied progress (raw x NC x DAC x DDC) of any candidate against any future of its
     own group, and EP = p / P everywhere (EP = 1, or 0 where the multiplier is 0, when P <= 0.1 m). With
     one group and one future this is PDM's P; a group whose plans go twice as far (equally safe) gets twice
-    the EP. The forecast-independent ego part is computed once for all G x C candidates.
+    the EP. All G x C candidates and all their futures are scored in one vectorised pass.
     """
-    return _score_groups(states, forecasts, ctx, window, collided_ids, cfg, one_scale=True)
-
-
-def _score_groups(states, forecasts, ctx, window, collided_ids, cfg, one_scale: bool) -> list[ScoreResult]:
     states = np.asarray(states, float)
     if states.ndim != 4 or len(forecasts) != states.shape[0]:
         raise ValueError(
@@ -561,12 +607,20 @@ def _score_groups(states, forecasts, ctx, window, collided_ids, cfg, one_scale: 
             raise ValueError("score_groups: every group needs at least one forecast")
         for f in group:
             _check_forecast(f, window + 1)
-    ego = _ego(flat, ctx, cfg)
-    collided = set(collided_ids)
-    subs = [_ego_rows(ego, slice(k * c, (k + 1) * c)) for k in range(g)]
-    cols = [[_collisions(sub, f, collided, cfg) for f in group] for sub, group in zip(subs, forecasts)]
-    best = max(float(_multiplied_progress(s, col)[1].max()) for s, col in zip(subs, cols)) if one_scale else None
-    return [_assemble(s, col, window, cfg, squeeze=False, best=best) for s, col in zip(subs, cols)]
+    res = _score_set(flat, forecasts, ctx, window, collided_ids, cfg, one_scale=True)
+    return [_part(res, slice(k * c, (k + 1) * c), slice(len(group))) for k, group in enumerate(forecasts)]
+
+
+def _score_set(states, forecasts, ctx, window, collided_ids, cfg, one_scale: bool) -> ScoreResult:
+    """Checked rows (G x C, n, STATE_DIM), group g = rows [g C, (g + 1) C), against futures ``forecasts[g]``:
+    a ScoreResult of (G x C, E) arrays, E the most futures of a group (a group's missing futures are
+    padding that P never reads and ``_part`` cuts off)."""
+    ego = _ego(states, ctx, cfg)
+    out = _collisions(ego, forecasts, set(collided_ids), cfg)  # (G, E, C)
+    g, e, c = out["ttc"].shape
+    cols = {k: v.transpose(0, 2, 1).reshape(g * c, e) for k, v in out.items()}  # (G x C, E)
+    real = np.repeat(np.arange(e)[None] < np.array([len(x) for x in forecasts])[:, None], c, axis=0)  # (G x C, E)
+    return _assemble(ego, cols, real, window, cfg, one_scale)
 
 
 def window_frames(horizon_s: float) -> int:
