@@ -1,0 +1,218 @@
+"""The one-pass Stage 2 (``score_groups``: every group x candidate x future at once) against a per-pair reference.
+
+``_reference_pair`` is the scorer's NC / TTC before vectorisation (one candidate group against one
+future, one ego shift at a time), kept here only as the oracle. On random scenes with collisions,
+TTC failures, static objects, invalid frames, collided ids, short forecasts and ragged future counts,
+every sub-score must be bitwise equal.
+"""
+
+from __future__ import annotations
+
+from dataclasses import fields, replace
+
+import numpy as np
+import pytest
+
+from core.collision import (
+    COLLISION_TYPES,
+    FRONT_ANGLE,
+    REAR_ANGLE,
+    bearing,
+    classify,
+    close_pairs,
+    is_at_fault,
+    obb_intersect,
+)
+from core.datatypes import DT, AgentType, StateIndex
+from core.forecast import Forecast
+from core.scorer import ScorerConfig, ScoringContext, _ego, score_against_futures, score_candidates, score_groups
+from tests.roads import centerline, ego_state, observation, straight_states, two_lane_road
+
+TYPES = (AgentType.VEHICLE, AgentType.PEDESTRIAN, AgentType.CYCLIST, AgentType.STATIC)
+
+
+def _rows(ego, rows: slice):
+    kw = {}
+    for f in fields(ego):
+        v = getattr(ego, f.name)
+        kw[f.name] = (
+            v[rows] if isinstance(v, np.ndarray) else {k: x[rows] for k, x in v.items()} if isinstance(v, dict) else v
+        )
+    return replace(ego, **kw)
+
+
+def _first(c, order):
+    if len(order) == 0:
+        return order
+    return order[np.unique(c[order], return_index=True)[1]]
+
+
+def _counted(c, a, key, counts, ignore_if, num_c, num_a):
+    first_ignored = np.full((num_c, num_a), np.iinfo(np.int64).max)
+    np.minimum.at(first_ignored, (c[ignore_if], a[ignore_if]), key[ignore_if])
+    return counts & (key < first_ignored[c, a])
+
+
+def _reference_pair(ego, fc: Forecast, collided: set, cfg: ScorerConfig) -> dict:
+    """NC and TTC (C,) of one candidate group against one forecast, one ego shift per call (the old scorer)."""
+    num_c, n = ego.corners.shape[:2]
+    out = {"no_collision": np.ones(num_c), "collision_step": np.full(num_c, -1),
+           "collision_agent": np.full(num_c, "", dtype=object), "collision_type": np.full(num_c, "", dtype=object),
+           "contact_step": np.full(num_c, -1), "contact_agent": np.full(num_c, "", dtype=object),
+           "contact_type": np.full(num_c, "", dtype=object), "ttc": np.ones(num_c), "ttc_step": np.full(num_c, -1),
+           "ttc_agent": np.full(num_c, "", dtype=object)}  # fmt: skip
+    keep = np.array([i not in collided for i in fc.ids], bool)
+    if not keep.any():
+        return out
+    ids, is_agent = np.array(fc.ids, dtype=object)[keep], fc.is_agent[keep]
+    nf = min(fc.num_frames, n + max(cfg.ttc_offsets)) if cfg.ttc_past_window else n
+    poses, valid, speeds = fc.poses[keep, :nf], fc.valid_mask[keep, :nf], fc.speeds[keep, :nf]
+    num_a = len(ids)
+    a_half = 0.5 * fc.sizes[keep]
+    a_radius = np.hypot(a_half[:, 0], a_half[:, 1])[:, None]
+    e_x, e_y = ego.centre[..., 0], ego.centre[..., 1]
+    off_lane = ego.masks["multiple_lanes"] | ego.masks["non_drivable"]
+    types = np.array([x.value for x in COLLISION_TYPES], dtype=object)
+
+    def hits_at(sx, sy, d):
+        steps = sx.shape[1]
+        ex, ey = e_x[:, :steps] + sx, e_y[:, :steps] + sy
+        mx, my = 0.5 * (ex.max(0) + ex.min(0)), 0.5 * (ey.max(0) + ey.min(0))
+        spread = np.sqrt(((ex - mx) ** 2 + (ey - my) ** 2).max(0)) + ego.radius
+        near = close_pairs(mx, my, spread, poses[:, d : d + steps, 0], poses[:, d : d + steps, 1], a_radius)
+        a, t = np.nonzero(near & valid[:, d : d + steps])
+        close = close_pairs(ex[:, t], ey[:, t], ego.radius, poses[a, t + d, 0], poses[a, t + d, 1], a_radius[a, 0])
+        c, k = np.nonzero(close)
+        a, t = a[k], t[k]
+        centre = ego.centre[c, t] + np.stack([sx[c, t], sy[c, t]], -1)
+        hit = obb_intersect(centre, ego.heading[c, t], *ego.half, poses[a, t + d, :2], poses[a, t + d, 2],
+                            a_half[a, 0], a_half[a, 1])  # fmt: skip
+        return c[hit], a[hit], t[hit]
+
+    zero = np.zeros((num_c, n))
+    c, a, t = hits_at(zero, zero, 0)
+    if len(c):
+        code = classify(np.abs(ego.speed[c, t]), ego.rear[c, t], ego.heading[c, t], ego.centre[c, t], ego.half,
+                        is_agent[a], speeds[a, t], poses[a, t, :2], poses[a, t, 2], a_half[a])  # fmt: skip
+        fault = is_at_fault(code, off_lane[c, t])
+        counted = _counted(c, a, t, fault, ~fault, num_c, num_a)
+        penalty = np.where(is_agent[a], 0.0, cfg.static_penalty)
+        order = np.lexsort((penalty, t, c))
+        k = _first(c, order)
+        out["contact_step"][c[k]], out["contact_agent"][c[k]], out["contact_type"][c[k]] = (
+            t[k],
+            ids[a[k]],
+            types[code[k]],
+        )
+        np.minimum.at(out["no_collision"], c[counted], penalty[counted])
+        k = _first(c, order[counted[order]])
+        out["collision_step"][c[k]], out["collision_agent"][c[k]] = t[k], ids[a[k]]
+        out["collision_type"][c[k]] = types[code[k]]
+    risky = off_lane | ego.masks["intersection"]
+    moving = np.abs(ego.speed) >= cfg.ttc_min_speed
+    cos_h, sin_h = np.cos(ego.heading), np.sin(ego.heading)
+    hits = []
+    for j, d in enumerate(cfg.ttc_offsets):
+        steps = min(n, nf - d)
+        if steps <= 0:
+            continue
+        dist = (ego.speed * d * DT)[:, :steps]
+        sx, sy = dist * cos_h[:, :steps], dist * sin_h[:, :steps]
+        c, a, t = hits_at(sx, sy, d)
+        ok = moving[c, t]
+        c, a, t = c[ok], a[ok], t[ok]
+        rear = ego.rear[c, t] + np.stack([sx[c, t], sy[c, t]], -1)
+        ang = bearing(rear, ego.heading[c, t], poses[a, t + d, :2])
+        hits.append((c, a, t, t * len(cfg.ttc_offsets) + j, (ang < FRONT_ANGLE) | (risky[c, t] & (ang <= REAR_ANGLE))))
+    c, a, t, key, q = (np.concatenate(x) for x in zip(*hits))
+    counted = _counted(c, a, key, q, ~q, num_c, num_a)
+    k = _first(c, np.lexsort((key, c))[counted[np.lexsort((key, c))]])
+    out["ttc"][c[k]], out["ttc_step"][c[k]], out["ttc_agent"][c[k]] = 0.0, t[k], ids[a[k]]
+    return out
+
+
+def _reference_totals(ego, cols: dict, best: float | np.ndarray, cfg: ScorerConfig) -> np.ndarray:
+    """Spec §2.4 totals (C, E) from columns (C, E) and the normaliser P."""
+    multi = cols["no_collision"] * (ego.drivable * ego.direction)[:, None]
+    p = ego.progress_raw[:, None] * multi
+    progress = np.where(best > cfg.progress_threshold, p / np.maximum(best, 1e-12), np.where(multi == 0, 0.0, 1.0))
+    comfort = np.logical_and.reduce(list(ego.checks.values())).astype(float)[:, None]
+    return multi * (cfg.weight_progress * progress + cfg.weight_ttc * cols["ttc"] + cfg.weight_comfort * comfort) / 12.0
+
+
+def _random_scene(rng, g: int, c: int, frames: int):
+    """Candidates (G, C, F, D) on the two-lane road and per-group futures crowding their paths."""
+    obs = observation(two_lane_road(), ego_state(v=8.0), [("o0", AgentType.VEHICLE, 20.0, 0.0, 0.0, 5.0)])
+    ctx = ScoringContext.from_observation(obs, centerline())
+    states = np.zeros((g, c, frames, 11))
+    for k in range(g):
+        for i in range(c):
+            v = np.clip(rng.uniform(-0.5, 14.0) + np.cumsum(rng.normal(0, 0.4, frames)), -1.0, None)
+            v[rng.uniform() < 0.2] = 0.0  # a standing ego: no TTC, STOPPED_EGO contacts
+            states[k, i] = straight_states(0.0, v, y=rng.uniform(-1.0, 4.5), heading=rng.normal(0.0, 0.05))
+            states[k, i, :, StateIndex.AY] = rng.normal(0.0, 0.5, frames)
+    futures, all_ids = [], [f"a{i}" for i in range(10)]
+    for _ in range(g):
+        group = []
+        for _ in range(rng.integers(1, 4)):  # ragged future counts
+            num = rng.integers(0, 11)
+            ids = tuple(rng.choice(all_ids, num, replace=False))
+            f = int(rng.choice([frames, frames + 3, frames + 20]))
+            x0 = rng.uniform(-10.0, 60.0, num)
+            y0 = rng.choice([0.0, 3.5, 1.7], num) + rng.normal(0, 0.3, num)
+            heading = rng.choice([0.0, np.pi, 0.5 * np.pi], num) + rng.normal(0, 0.1, num)
+            v = rng.uniform(0.0, 12.0, num) * (rng.uniform(size=num) < 0.8)
+            t = np.arange(f) * DT
+            poses = np.stack([x0[:, None] + v[:, None] * np.cos(heading)[:, None] * t,
+                              y0[:, None] + v[:, None] * np.sin(heading)[:, None] * t,
+                              np.broadcast_to(heading[:, None], (num, f))], -1)  # fmt: skip
+            poses[..., :2] += np.cumsum(rng.normal(0, 0.05, (num, f, 2)), 1)
+            valid = rng.uniform(size=(num, f)) > 0.1
+            types = tuple(TYPES[i] for i in rng.integers(0, 4, num))
+            sizes = np.stack([rng.uniform(0.5, 5.0, num), rng.uniform(0.5, 2.2, num)], -1)
+            speeds = np.broadcast_to(v[:, None], (num, f)).copy()
+            group.append(Forecast(ids, types, sizes, poses, speeds, valid if rng.uniform() < 0.5 else None))
+        futures.append(group)
+    return states, futures, ctx, list(rng.choice(all_ids, rng.integers(0, 3), replace=False))
+
+
+def _assert_same(a: np.ndarray, b: np.ndarray, what: str) -> None:
+    assert a.shape == b.shape and a.dtype == b.dtype, (what, a.shape, b.shape, a.dtype, b.dtype)
+    if a.dtype.kind == "f":
+        assert a.tobytes() == b.tobytes(), what  # bitwise
+    else:
+        np.testing.assert_array_equal(a, b, err_msg=what)
+
+
+@pytest.mark.parametrize("past_window", [True, False])
+def test_one_pass_stage2_equals_the_per_group_per_future_reference(past_window):
+    cfg = ScorerConfig(ttc_past_window=past_window)
+    rng = np.random.default_rng(38)
+    seen = {"nc0": 0, "nc_half": 0, "ttc0": 0, "contact": 0}
+    for trial in range(16):
+        g, c, frames = int(rng.integers(1, 4)), int(rng.integers(1, 4)), 41
+        window = int(rng.choice([20, 40]))
+        states, futures, ctx, collided = _random_scene(rng, g, c, frames)
+        out = score_groups(states, futures, ctx, window=window, collided_ids=collided, cfg=cfg)
+        ego = _ego(states.reshape(g * c, frames, -1)[:, : window + 1], ctx, cfg)
+        subs = [_rows(ego, slice(k * c, (k + 1) * c)) for k in range(g)]
+        ref = [[_reference_pair(s, f, set(collided), cfg) for f in group] for s, group in zip(subs, futures)]
+        ref = [{name: np.stack([col[name] for col in cols], 1) for name in cols[0]} for cols in ref]  # (C, E_g)
+        best = max(float((s.progress_raw[:, None] * r["no_collision"] * (s.drivable * s.direction)[:, None]).max())
+                   for s, r in zip(subs, ref))  # fmt: skip
+        for k in range(g):
+            for name, want in ref[k].items():
+                _assert_same(getattr(out[k], name), want, f"trial {trial} group {k} {name}")
+            _assert_same(out[k].total, _reference_totals(subs[k], ref[k], best, cfg), f"trial {trial} total")
+            seen["nc0"] += int((ref[k]["no_collision"] == 0).sum())
+            seen["nc_half"] += int((ref[k]["no_collision"] == 0.5).sum())
+            seen["ttc0"] += int((ref[k]["ttc"] == 0).sum())
+            seen["contact"] += int((ref[k]["contact_step"] >= 0).sum())
+        # one group: score_against_futures (P per future) and score_candidates (its first column)
+        joint = score_against_futures(states[0], futures[0], ctx, window=window, collided_ids=collided, cfg=cfg)
+        p = subs[0].progress_raw[:, None] * ref[0]["no_collision"] * (subs[0].drivable * subs[0].direction)[:, None]
+        _assert_same(joint.total, _reference_totals(subs[0], ref[0], p.max(0, keepdims=True), cfg), "per-future P")
+        single = score_candidates(states[0], futures[0][0], ctx, window=window, collided_ids=collided, cfg=cfg)
+        _assert_same(single.total, joint.total[:, 0], "score_candidates")
+        _assert_same(single.ttc_step, ref[0]["ttc_step"][:, 0], "score_candidates ttc_step")
+    assert min(seen.values()) > 0, seen  # the random scenes exercise every outcome
