@@ -312,51 +312,59 @@ def _check_forecast(forecast: Forecast, n: int) -> None:
 
 @dataclass(frozen=True)
 class _Agents:
-    """The agents of P = G x E (group, future) pairs side by side, J = their sum, over NF frames: pair
-    p = g * E + e holds future e of group g (a group with fewer futures leaves its last pairs empty).
-    Frames a pair's forecast does not provide (or that the scorer must not read) are invalid."""
+    """The agents of P = G x E (group, future) pairs, laid out per group: group g's pairs p = g * E + e
+    (future e; a group with fewer futures leaves its last pairs empty) fill slots [0, J_g) of row g, and the
+    rows are padded to J = max J_g with agents that are never valid. Over NF frames; the frames a pair's
+    forecast does not provide (or that the scorer must not read) are invalid. Flat index j = g * J + slot."""
 
-    ids: np.ndarray  # (J,) object
-    pair: np.ndarray  # (J,) int
-    group: np.ndarray  # (J,) int
-    is_agent: np.ndarray  # (J,) bool
-    poses: np.ndarray  # (J, NF, 3) box centres
-    valid: np.ndarray  # (J, NF) bool
-    speeds: np.ndarray  # (J, NF) [m/s]
-    half: np.ndarray  # (J, 2) [m] half length, half width
-    radius: np.ndarray  # (J,) [m] half diagonal
+    ids: np.ndarray  # (G * J,) object
+    pair: np.ndarray  # (G * J,) int
+    is_agent: np.ndarray  # (G * J,) bool
+    poses: np.ndarray  # (G, J, NF, 3) box centres
+    valid: np.ndarray  # (G, J, NF) bool
+    speeds: np.ndarray  # (G * J, NF) [m/s]
+    half: np.ndarray  # (G * J, 2) [m] half length, half width
+    radius: np.ndarray  # (G, J) [m] half diagonal
+
+    @property
+    def xy(self) -> np.ndarray:
+        return self.poses.reshape(-1, *self.poses.shape[2:])  # (G * J, NF, 3)
 
 
 def _stack_agents(forecasts: Sequence[Sequence[Forecast]], e: int, collided: set, nf: int, frames: int) -> _Agents:
     """Every pair's agents not in ``collided``, each pair read on its first min(F, nf) frames, padded to ``frames``."""
-    parts = []
+    parts = []  # (group, slot, pair, forecast, agent indices, frames read)
     for g, group in enumerate(forecasts):
+        slot = 0
         for k, fc in enumerate(group):
-            keep = np.array([i not in collided for i in fc.ids], bool)
-            if keep.any():
-                parts.append((g * e + k, g, fc, np.flatnonzero(keep), min(fc.num_frames, nf)))
-    num = sum(len(idx) for *_, idx, _ in parts)
-    poses, speeds = np.zeros((num, frames, 3)), np.zeros((num, frames))
-    valid, sizes = np.zeros((num, frames), bool), np.zeros((num, 2))
-    ids, pair, group, is_agent = np.empty(num, object), np.zeros(num, int), np.zeros(num, int), np.zeros(num, bool)
-    j = 0
-    for p, g, fc, idx, f in parts:
-        rows = slice(j, j + len(idx))
-        poses[rows, :f], speeds[rows, :f], valid[rows, :f] = (
+            idx = np.flatnonzero([i not in collided for i in fc.ids])
+            if len(idx):
+                parts.append((g, slot, g * e + k, fc, idx, min(fc.num_frames, nf)))
+                slot += len(idx)
+    width = max([slot + len(idx) for _, slot, _, _, idx, _ in parts], default=0)
+    num_g = len(forecasts)
+    poses, valid = np.zeros((num_g, width, frames, 3)), np.zeros((num_g, width, frames), bool)
+    speeds, sizes = np.zeros((num_g, width, frames)), np.zeros((num_g, width, 2))
+    ids, pair = np.full((num_g, width), "", dtype=object), np.full((num_g, width), -1)
+    is_agent = np.zeros((num_g, width), bool)
+    for g, slot, p, fc, idx, f in parts:
+        j = slice(slot, slot + len(idx))
+        poses[g, j, :f], speeds[g, j, :f], valid[g, j, :f] = (
             fc.poses[idx, :f],
             fc.speeds[idx, :f],
             fc.valid_mask[idx, :f],
         )
-        sizes[rows], ids[rows], pair[rows], group[rows], is_agent[rows] = (
+        sizes[g, j], ids[g, j], pair[g, j], is_agent[g, j] = (
             fc.sizes[idx],
-            np.array(fc.ids, dtype=object)[idx],
+            np.array(fc.ids, object)[idx],
             p,
-            g,
             fc.is_agent[idx],
         )
-        j += len(idx)
     half = 0.5 * sizes
-    return _Agents(ids, pair, group, is_agent, poses, valid, speeds, half, np.hypot(half[:, 0], half[:, 1]))
+    return _Agents(
+        ids.ravel(), pair.ravel(), is_agent.ravel(), poses, valid, speeds.reshape(-1, frames), half.reshape(-1, 2),
+        np.hypot(half[..., 0], half[..., 1]),
+    )  # fmt: skip
 
 
 def _first_counted(c, a, key, counts, ignore_if, num_c, num_a):
@@ -375,38 +383,34 @@ def _first_per_cell(cell: np.ndarray, order: np.ndarray) -> np.ndarray:
 
 
 def _hits(ego: _Ego, ag: _Agents, c: int, sx: np.ndarray, sy: np.ndarray, d: np.ndarray):
-    """Box contacts of the ego at t shifted by (sx, sy) (S, R, n) with agent j at t + d[s], for every shift s,
-    candidate row r = g * c + i of group g and agent j of a pair of group g. Returns (s, j, i, t) (K,) in the
-    order s, j, t, i (within a pair and shift: by agent, then step, then candidate)."""
+    """Box contacts of the ego at t shifted by (sx, sy) (S, R, n) with the agents at t + d[s], for every shift s,
+    candidate row r = g * c + i of group g and agent j of group g. Returns (j, s, t, i) (K,) in the order
+    j, s, t, i (within a pair and shift: by agent, then step, then candidate)."""
     num_s, rows, n = sx.shape
+    num_g, width = ag.radius.shape
     ex, ey = ego.centre[None, ..., 0] + sx, ego.centre[None, ..., 1] + sy  # (S, R, n)
-    gx, gy = ex.reshape(num_s, -1, c, n), ey.reshape(num_s, -1, c, n)  # (S, G, C, n)
+    gx, gy = ex.reshape(num_s, num_g, c, n), ey.reshape(num_s, num_g, c, n)  # (S, G, C, n)
     # coarse stage: agents near the circle around all candidates of their group at each step
     mx, my = 0.5 * (gx.max(2) + gx.min(2)), 0.5 * (gy.max(2) + gy.min(2))  # (S, G, n)
     spread = np.sqrt(((gx - mx[:, :, None]) ** 2 + (gy - my[:, :, None]) ** 2).max(2)) + ego.radius
     f = d[:, None] + np.arange(n)  # (S, n) forecast frames
-    ax, ay = ag.poses[:, f, 0].transpose(1, 0, 2), ag.poses[:, f, 1].transpose(1, 0, 2)  # (S, J, n)
-    g = ag.group
-    near = close_pairs(mx[:, g], my[:, g], spread[:, g], ax, ay, ag.radius[None, :, None])
-    near &= ag.valid[:, f].transpose(1, 0, 2)  # (S, J, n)
-    s, j, t = np.nonzero(near)
+    ax, ay = ag.poses[:, :, f, 0], ag.poses[:, :, f, 1]  # (G, J, S, n)
+    circle = [v.transpose(1, 0, 2)[:, None] for v in (mx, my, spread)]  # (G, 1, S, n)
+    near = close_pairs(*circle, ax, ay, ag.radius[..., None, None]) & ag.valid[:, :, f]  # (G, J, S, n)
+    g, slot, s, t = np.nonzero(near)
+    ax, ay, j = ax[g, slot, s, t], ay[g, slot, s, t], g * width + slot
     close = close_pairs(
-        gx[s, g[j], :, t],
-        gy[s, g[j], :, t],
-        ego.radius,
-        ax[s, j, t][:, None],
-        ay[s, j, t][:, None],
-        ag.radius[j][:, None],
-    )  # (K, C)  fmt: skip
-    k, i = np.nonzero(close)
-    s, j, t = s[k], j[k], t[k]
-    r, tf = g[j] * c + i, t + d[s]
+        gx[s, g, :, t], gy[s, g, :, t], ego.radius, ax[:, None], ay[:, None], ag.radius[g, slot][:, None]
+    )
+    k, i = np.nonzero(close)  # (K, C) -> hits in the order agent, shift, step, candidate
+    j, s, t, g = j[k], s[k], t[k], g[k]
+    r, tf = g * c + i, t + d[s]
     centre = ego.centre[r, t] + np.stack([sx[s, r, t], sy[s, r, t]], -1)
+    xy = ag.xy
     hit = obb_intersect(
-        centre, ego.heading[r, t], ego.half[0], ego.half[1],
-        ag.poses[j, tf, :2], ag.poses[j, tf, 2], ag.half[j, 0], ag.half[j, 1],
-    )  # fmt: skip
-    return s[hit], j[hit], i[hit], t[hit]
+        centre, ego.heading[r, t], ego.half[0], ego.half[1], xy[j, tf, :2], xy[j, tf, 2], ag.half[j, 0], ag.half[j, 1]
+    )
+    return j[hit], s[hit], t[hit], i[hit], r[hit]
 
 
 def _collisions(ego: _Ego, forecasts: Sequence[Sequence[Forecast]], collided: set, cfg: ScorerConfig) -> dict:
@@ -439,18 +443,20 @@ def _collisions(ego: _Ego, forecasts: Sequence[Sequence[Forecast]], collided: se
     if len(ag.ids) == 0:
         return out
     flat = {k: v.reshape(-1) for k, v in out.items()}  # views: cell = pair * C + candidate
-    num_a, num_cells = len(ag.ids), num_g * e * c
+    num_a, num_cells, xy = len(ag.ids), num_g * e * c, ag.xy
     off_lane = ego.masks["multiple_lanes"] | ego.masks["non_drivable"]  # (R, n)
     types = np.array([x.value for x in COLLISION_TYPES], dtype=object)
-    # shift 0: NC (spec §2.2), the ego at t against the forecast at t; shift 1 + j: TTC (spec §2.3), the ego
-    # at t extrapolated by offsets[j] frames at constant velocity against the forecast at t + offsets[j]
-    dist = ego.speed[None] * offsets[:, None, None] * DT  # (O, R, n)
+    # shift 0: NC (spec §2.2), the ego at t against the forecast at t; TTC (spec §2.3): the ego at t
+    # extrapolated by d frames at constant velocity against the forecast at t + d, one shift per offset d != 0
+    # (d = 0 is NC's shift: the same contacts)
+    shift_d = np.array([0] + [d for d in offsets if d != 0], int)  # (S,) frames
+    of_shift = np.where(offsets == 0, 0, np.cumsum(offsets != 0))  # (O,) the shift of each offset
+    dist = ego.speed[None] * shift_d[1:, None, None] * DT  # (S - 1, R, n)
     cos_h, sin_h = np.cos(ego.heading), np.sin(ego.heading)
     zero = np.zeros((1, rows, n))
     sx, sy = np.concatenate([zero, dist * cos_h]), np.concatenate([zero, dist * sin_h])  # (S, R, n)
-    s, j, i, t = _hits(ego, ag, c, sx, sy, np.concatenate([[0], offsets]))
+    j, s, t, i, r = _hits(ego, ag, c, sx, sy, shift_d)
     cell = ag.pair[j] * c + i
-    r = ag.group[j] * c + i
 
     # --- NC
     m = s == 0
@@ -458,7 +464,7 @@ def _collisions(ego: _Ego, forecasts: Sequence[Sequence[Forecast]], collided: se
     if len(jn):
         code = classify(
             np.abs(ego.speed[rn, tn]), ego.rear[rn, tn], ego.heading[rn, tn], ego.centre[rn, tn], ego.half,
-            ag.is_agent[jn], ag.speeds[jn, tn], ag.poses[jn, tn, :2], ag.poses[jn, tn, 2], ag.half[jn],
+            ag.is_agent[jn], ag.speeds[jn, tn], xy[jn, tn, :2], xy[jn, tn, 2], ag.half[jn],
         )  # fmt: skip
         fault = is_at_fault(code, off_lane[rn, tn])
         counted = _first_counted(i[m], jn, tn, fault, ~fault, c, num_a)
@@ -474,15 +480,17 @@ def _collisions(ego: _Ego, forecasts: Sequence[Sequence[Forecast]], collided: se
         flat["collision_step"][cn[k]], flat["collision_agent"][cn[k]] = tn[k], ag.ids[jn[k]]
         flat["collision_type"][cn[k]] = types[code[k]]
 
-    # --- TTC
-    m = (s > 0) & (np.abs(ego.speed[r, t]) >= cfg.ttc_min_speed)  # no TTC check for a standing ego
-    s, j, i, t, cell, r = s[m], j[m], i[m], t[m], cell[m], r[m]
-    if len(s):
+    # --- TTC: each contact of a shift once per offset of that shift, none for a standing ego
+    h, o = np.nonzero(of_shift[None] == s[:, None])  # (hit, offset)
+    moving = np.abs(ego.speed[r[h], t[h]]) >= cfg.ttc_min_speed
+    h, o = h[moving], o[moving]
+    if len(h):
+        j, s, t, i, r, cell = j[h], s[h], t[h], i[h], r[h], cell[h]
         risky = off_lane | ego.masks["intersection"]
         rear = ego.rear[r, t] + np.stack([sx[s, r, t], sy[s, r, t]], -1)
-        ang = bearing(rear, ego.heading[r, t], ag.poses[j, t + offsets[s - 1], :2])
+        ang = bearing(rear, ego.heading[r, t], xy[j, t + offsets[o], :2])
         q = (ang < FRONT_ANGLE) | (risky[r, t] & (ang <= REAR_ANGLE))
-        key = t * len(offsets) + (s - 1)
+        key = t * len(offsets) + o
         counted = _first_counted(i, j, key, q, ~q, c, num_a)
         order = np.lexsort((key, cell))
         k = _first_per_cell(cell, order[counted[order]])
