@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import enum
 
+import numba
 import numpy as np
 
 
@@ -138,3 +139,62 @@ def close_pairs(xa, ya, ra, xb, yb, rb) -> np.ndarray:
     dy = ya - yb
     r = ra + rb
     return dx * dx + dy * dy <= r * r + 1e-9
+
+
+@numba.njit(cache=True)
+def box_contacts(ex, ey, cos_e, sin_e, circle, ax, ay, cos_a, sin_a, valid, a_radius, a_half, d, c, e_radius, e_half):
+    """Contacts (K, 5) int64 rows (j, s, t, i, r) of ego boxes with agent boxes, found in one compiled pass.
+
+    Ego: candidate rows r = g * c + i (group g, candidate i) at steps t, shifted by shift s: centres ex, ey
+    (S, R, n), heading cos_e, sin_e (R, n), half-diagonal e_radius, (half length, half width) e_half; circle
+    (3, S, G, n): each group's (x, y, radius) bound of its candidates. Agents: slot j of group g (row
+    j = g * J + slot) at frames t + d[s]: centres ax, ay and heading cos_a, sin_a (G, J, NF), valid (G, J, NF),
+    half-diagonal a_radius (G, J), a_half (G, J, 2). Rows come in the order j, s, t, i.
+
+    The same tests, in the same floating-point operations, as ``close_pairs`` (the group circle, then each
+    candidate's circle) and ``obb_intersect``: numpy's and this kernel's answers are equal bit for bit.
+    """
+    num_s, _, n = ex.shape
+    num_g, width = a_radius.shape
+    out = np.empty((1024, 5), np.int64)
+    k = 0
+    for g in range(num_g):
+        for slot in range(width):
+            rb, lb, wb = a_radius[g, slot], a_half[g, slot, 0], a_half[g, slot, 1]
+            for s in range(num_s):
+                for t in range(n):
+                    f = d[s] + t
+                    if not valid[g, slot, f]:
+                        continue
+                    bx, by = ax[g, slot, f], ay[g, slot, f]
+                    dx, dy, r = circle[0, s, g, t] - bx, circle[1, s, g, t] - by, circle[2, s, g, t] + rb
+                    if not dx * dx + dy * dy <= r * r + 1e-9:
+                        continue
+                    for i in range(c):
+                        row = g * c + i
+                        dx, dy, r = ex[s, row, t] - bx, ey[s, row, t] - by, e_radius + rb
+                        if not dx * dx + dy * dy <= r * r + 1e-9:
+                            continue
+                        if _obb_separated(bx - ex[s, row, t], by - ey[s, row, t], cos_e[row, t], sin_e[row, t],
+                                          e_half[0], e_half[1], cos_a[g, slot, f], sin_a[g, slot, f], lb, wb):  # fmt: skip
+                            continue
+                        if k == len(out):
+                            grown = np.empty((2 * k, 5), np.int64)
+                            grown[:k] = out
+                            out = grown
+                        out[k, 0], out[k, 1], out[k, 2], out[k, 3], out[k, 4] = g * width + slot, s, t, i, row
+                        k += 1
+    return out[:k]
+
+
+@numba.njit(cache=True)
+def _obb_separated(dx, dy, cos_a, sin_a, la, wa, cos_b, sin_b, lb, wb):
+    """``obb_intersect``'s separating-axis test for one pair (d = centre b - centre a), negated."""
+    cos_ab = abs(cos_a * cos_b + sin_a * sin_b)
+    sin_ab = abs(sin_a * cos_b - cos_a * sin_b)
+    return (
+        abs(dx * cos_a + dy * sin_a) > la + lb * cos_ab + wb * sin_ab
+        or abs(-dx * sin_a + dy * cos_a) > wa + lb * sin_ab + wb * cos_ab
+        or abs(dx * cos_b + dy * sin_b) > lb + la * cos_ab + wa * sin_ab
+        or abs(-dx * sin_b + dy * cos_b) > wb + la * sin_ab + wa * cos_ab
+    )

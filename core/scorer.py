@@ -28,16 +28,7 @@ from functools import cached_property
 import numpy as np
 import shapely
 
-from .collision import (
-    COLLISION_TYPES,
-    FRONT_ANGLE,
-    REAR_ANGLE,
-    bearing,
-    classify,
-    close_pairs,
-    is_at_fault,
-    obb_intersect,
-)
+from .collision import COLLISION_TYPES, FRONT_ANGLE, REAR_ANGLE, bearing, box_contacts, classify, is_at_fault
 from .comfort import PDM_COMFORT, ComfortConfig, comfort_checks, is_comfortable
 from .datatypes import DT, STATE_DIM, EgoSpec, LightState, MapData, Observation, StateIndex
 from .forecast import Forecast
@@ -327,8 +318,8 @@ class _Agents:
     radius: np.ndarray  # (G, J) [m] half diagonal
 
     @property
-    def xy(self) -> np.ndarray:
-        return self.poses.reshape(-1, *self.poses.shape[2:])  # (G * J, NF, 3)
+    def flat_poses(self) -> np.ndarray:
+        return self.poses.reshape(-1, *self.poses.shape[2:])  # (G * J, NF, 3), row j
 
 
 def _stack_agents(forecasts: Sequence[Sequence[Forecast]], e: int, collided: set, nf: int, frames: int) -> _Agents:
@@ -337,7 +328,7 @@ def _stack_agents(forecasts: Sequence[Sequence[Forecast]], e: int, collided: set
     for g, group in enumerate(forecasts):
         slot = 0
         for k, fc in enumerate(group):
-            idx = np.flatnonzero([i not in collided for i in fc.ids])
+            idx = np.flatnonzero([i not in collided for i in fc.ids]) if collided else np.arange(fc.num_agents)
             if len(idx):
                 parts.append((g, slot, g * e + k, fc, idx, min(fc.num_frames, nf)))
                 slot += len(idx)
@@ -349,17 +340,10 @@ def _stack_agents(forecasts: Sequence[Sequence[Forecast]], e: int, collided: set
     is_agent = np.zeros((num_g, width), bool)
     for g, slot, p, fc, idx, f in parts:
         j = slice(slot, slot + len(idx))
-        poses[g, j, :f], speeds[g, j, :f], valid[g, j, :f] = (
-            fc.poses[idx, :f],
-            fc.speeds[idx, :f],
-            fc.valid_mask[idx, :f],
-        )
-        sizes[g, j], ids[g, j], pair[g, j], is_agent[g, j] = (
-            fc.sizes[idx],
-            np.array(fc.ids, object)[idx],
-            p,
-            fc.is_agent[idx],
-        )
+        poses[g, j, :f], speeds[g, j, :f] = fc.poses[idx, :f], fc.speeds[idx, :f]
+        valid[g, j, :f] = fc.valid_mask[idx, :f]
+        sizes[g, j], is_agent[g, j], pair[g, j] = fc.sizes[idx], fc.is_agent[idx], p
+        ids[g, j] = np.array(fc.ids, object)[idx]
     half = 0.5 * sizes
     return _Agents(
         ids.ravel(), pair.ravel(), is_agent.ravel(), poses, valid, speeds.reshape(-1, frames), half.reshape(-1, 2),
@@ -384,33 +368,23 @@ def _first_per_cell(cell: np.ndarray, order: np.ndarray) -> np.ndarray:
 
 def _hits(ego: _Ego, ag: _Agents, c: int, sx: np.ndarray, sy: np.ndarray, d: np.ndarray):
     """Box contacts of the ego at t shifted by (sx, sy) (S, R, n) with the agents at t + d[s], for every shift s,
-    candidate row r = g * c + i of group g and agent j of group g. Returns (j, s, t, i) (K,) in the order
-    j, s, t, i (within a pair and shift: by agent, then step, then candidate)."""
+    candidate row r = g * c + i of group g and agent j of group g. Returns (j, s, t, i, r) (K,) in the order
+    j, s, t, i: within a pair and a shift by agent, then step, then candidate (the per-pair order, which
+    breaks ties between agents when the first event of a candidate is picked)."""
     num_s, rows, n = sx.shape
-    num_g, width = ag.radius.shape
     ex, ey = ego.centre[None, ..., 0] + sx, ego.centre[None, ..., 1] + sy  # (S, R, n)
-    gx, gy = ex.reshape(num_s, num_g, c, n), ey.reshape(num_s, num_g, c, n)  # (S, G, C, n)
+    gx, gy = ex.reshape(num_s, -1, c, n), ey.reshape(num_s, -1, c, n)  # (S, G, C, n)
     # coarse stage: agents near the circle around all candidates of their group at each step
     mx, my = 0.5 * (gx.max(2) + gx.min(2)), 0.5 * (gy.max(2) + gy.min(2))  # (S, G, n)
     spread = np.sqrt(((gx - mx[:, :, None]) ** 2 + (gy - my[:, :, None]) ** 2).max(2)) + ego.radius
-    f = d[:, None] + np.arange(n)  # (S, n) forecast frames
-    ax, ay = ag.poses[:, :, f, 0], ag.poses[:, :, f, 1]  # (G, J, S, n)
-    circle = [v.transpose(1, 0, 2)[:, None] for v in (mx, my, spread)]  # (G, 1, S, n)
-    near = close_pairs(*circle, ax, ay, ag.radius[..., None, None]) & ag.valid[:, :, f]  # (G, J, S, n)
-    g, slot, s, t = np.nonzero(near)
-    ax, ay, j = ax[g, slot, s, t], ay[g, slot, s, t], g * width + slot
-    close = close_pairs(
-        gx[s, g, :, t], gy[s, g, :, t], ego.radius, ax[:, None], ay[:, None], ag.radius[g, slot][:, None]
-    )
-    k, i = np.nonzero(close)  # (K, C) -> hits in the order agent, shift, step, candidate
-    j, s, t, g = j[k], s[k], t[k], g[k]
-    r, tf = g * c + i, t + d[s]
-    centre = ego.centre[r, t] + np.stack([sx[s, r, t], sy[s, r, t]], -1)
-    xy = ag.xy
-    hit = obb_intersect(
-        centre, ego.heading[r, t], ego.half[0], ego.half[1], xy[j, tf, :2], xy[j, tf, 2], ag.half[j, 0], ag.half[j, 1]
-    )
-    return j[hit], s[hit], t[hit], i[hit], r[hit]
+    heading = ag.poses[..., 2]  # (G, J, NF)
+    hits = box_contacts(
+        ex, ey, np.cos(ego.heading), np.sin(ego.heading), np.stack([mx, my, spread]),
+        np.ascontiguousarray(ag.poses[..., 0]), np.ascontiguousarray(ag.poses[..., 1]), np.cos(heading),
+        np.sin(heading), ag.valid, ag.radius, ag.half.reshape(*ag.radius.shape, 2), d, c, ego.radius,
+        np.array(ego.half),
+    )  # fmt: skip
+    return tuple(hits.T)
 
 
 def _collisions(ego: _Ego, forecasts: Sequence[Sequence[Forecast]], collided: set, cfg: ScorerConfig) -> dict:
@@ -443,7 +417,7 @@ def _collisions(ego: _Ego, forecasts: Sequence[Sequence[Forecast]], collided: se
     if len(ag.ids) == 0:
         return out
     flat = {k: v.reshape(-1) for k, v in out.items()}  # views: cell = pair * C + candidate
-    num_a, num_cells, xy = len(ag.ids), num_g * e * c, ag.xy
+    num_a, num_cells, xy = len(ag.ids), num_g * e * c, ag.flat_poses
     off_lane = ego.masks["multiple_lanes"] | ego.masks["non_drivable"]  # (R, n)
     types = np.array([x.value for x in COLLISION_TYPES], dtype=object)
     # shift 0: NC (spec §2.2), the ego at t against the forecast at t; TTC (spec §2.3): the ego at t
@@ -501,7 +475,8 @@ def _collisions(ego: _Ego, forecasts: Sequence[Sequence[Forecast]], collided: se
 # --------------------------------------------------------------------------------------------------
 # aggregation (spec §2.4)
 
-_MASKS = ("multiple_lanes", "non_drivable", "oncoming", "intersection")
+_MASKS = ("multiple_lanes", "non_drivable", "oncoming", "intersection")  # (C, n) fields, the rest (C, E)
+_PER_FUTURE = tuple(f.name for f in fields(ScoreResult) if f.name not in (*_MASKS, "comfort_checks", "window"))
 
 
 def _assemble(ego: _Ego, cols: dict, real: np.ndarray, window: int, cfg: ScorerConfig, one_scale: bool) -> ScoreResult:
@@ -528,18 +503,10 @@ def _assemble(ego: _Ego, cols: dict, real: np.ndarray, window: int, cfg: ScorerC
 
 def _part(res: ScoreResult, rows: slice, cols) -> ScoreResult:
     """Candidates ``rows`` of a set's result and its futures ``cols`` (a slice; an int squeezes to (C,))."""
-    kw = {}
-    for f in fields(res):
-        v = getattr(res, f.name)
-        if f.name in _MASKS:
-            kw[f.name] = v[rows]
-        elif f.name == "comfort_checks":
-            kw[f.name] = {k: x[rows] for k, x in v.items()}
-        elif isinstance(v, np.ndarray):
-            kw[f.name] = np.ascontiguousarray(v[rows, cols])
-        else:
-            kw[f.name] = v
-    return ScoreResult(**kw)
+    kw = {name: np.ascontiguousarray(getattr(res, name)[rows, cols]) for name in _PER_FUTURE}
+    kw.update({name: getattr(res, name)[rows] for name in _MASKS})
+    checks = {k: x[rows] for k, x in res.comfort_checks.items()}
+    return ScoreResult(**kw, comfort_checks=checks, window=res.window)
 
 
 def score_candidates(
