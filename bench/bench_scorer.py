@@ -23,14 +23,19 @@ import time
 from pathlib import Path
 
 import numpy as np
+import torch
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
+import core.coplanner as cp  # noqa: E402
 import core.scorer  # noqa: E402
 from core.datatypes import AgentType, MapData  # noqa: E402
 from core.forecast import Forecast  # noqa: E402
+from core.generator import Generator  # noqa: E402
+from core.scenario import load_scene  # noqa: E402
 from core.scorer import ScoringContext, score_against_futures, score_candidates  # noqa: E402
+from core.simulator import SimConfig, simulate  # noqa: E402
 from core.tracking import simulate_plans  # noqa: E402
 from tests.roads import centerline, ego_state, observation, straight_lane  # noqa: E402
 
@@ -88,23 +93,18 @@ def median_ms(fn, repeats: int) -> float:
     return 1e3 * float(np.median(times))
 
 
-def merge_calls(ticks: int) -> list[tuple[str, tuple, dict]]:
-    """The (function name, args, kwargs) of every scorer call CoPlanner makes in ``ticks`` ticks of merge."""
-    import torch
-
-    import core.coplanner as cp
-    from core.generator import Generator
-    from core.scenario import load_scene
-    from core.simulator import SimConfig, simulate
-
+def merge_calls(ticks: int) -> tuple[list[dict], dict]:
+    """Per CoPlanner tick of merge, its scorer calls {function name: (args, kwargs)}, and the ticks' own
+    median "prefilter" and "score" stage timers [ms] (they also build the forecasts and track the anchors)."""
     torch.set_num_threads(1)
-    calls = []
+    planner = cp.CoPlanner(cp.CoPlannerConfig(), Generator.load())
+    calls: dict[int, dict] = {}
 
     def recorder(name):
         fn = getattr(cp, name)
 
         def record(*a, **k):
-            calls.append((name, a, k))
+            calls.setdefault(len(planner._history), {})[name] = (a, k)
             return fn(*a, **k)
 
         return record
@@ -113,12 +113,14 @@ def merge_calls(ticks: int) -> list[tuple[str, tuple, dict]]:
     try:
         for n in saved:
             setattr(cp, n, recorder(n))
-        planner = cp.CoPlanner(cp.CoPlannerConfig(), Generator.load())
         simulate(load_scene(ROOT / "scenarios" / "merge.json"), planner, SimConfig(mode="nr", ticks=ticks))
     finally:
         for n, fn in saved.items():
             setattr(cp, n, fn)
-    return calls
+    stages = {
+        s: float(np.median([r.timings_ms.get(s, np.nan) for r in planner._history])) for s in ("prefilter", "score")
+    }
+    return [c for c in calls.values() if len(c) == 2], stages  # ticks with a pre-filter and a Stage 2
 
 
 def baseline_scorer(rev: str):
@@ -152,32 +154,44 @@ def same_results(a, b) -> bool:
 
 
 def merge_bench(ticks: int, repeats: int, baseline: str | None) -> None:
-    calls = merge_calls(ticks)
-    per_tick = [calls[i : i + 2] for i in range(0, len(calls), 2)]  # (pre-filter, Stage 2) of each tick
+    per_tick, stages = merge_calls(ticks)
+    parts = {"score_against_futures": "pre-filter", "score_groups": "Stage 2"}
     mods = {"this tree": core.scorer}
     if baseline:
         mods[baseline] = baseline_scorer(baseline)
         same = all(
-            same_results(getattr(mods[baseline], n)(*a, **k), getattr(core.scorer, n)(*a, **k)) for n, a, k in calls
+            same_results(getattr(mods[baseline], n)(*a, **k), getattr(core.scorer, n)(*a, **k))
+            for tick in per_tick
+            for n, (a, k) in tick.items()
         )
-        print(f"merge: {baseline} and this tree return bitwise-equal results on all {len(calls)} calls: {same}")
-    times = {m: {"prefilter": [], "stage2": []} for m in mods}
+        print(
+            f"merge: {baseline} and this tree return bitwise-equal results on every call of {len(per_tick)} ticks: {same}"
+        )
+    wall = {m: {p: [] for p in parts.values()} for m in mods}
+    cpu = {m: {p: [] for p in parts.values()} for m in mods}
     for r in range(repeats):
         order = list(mods) if r % 2 == 0 else list(mods)[::-1]  # interleaved, alternating who goes first
         for tick in per_tick:
             for m in order:
-                for (name, a, k), part in zip(tick, ("prefilter", "stage2")):
-                    t0 = time.perf_counter()
+                for name, (a, k) in tick.items():
+                    t0, c0 = time.perf_counter(), time.thread_time()
                     getattr(mods[m], name)(*a, **k)
-                    times[m][part].append(time.perf_counter() - t0)
-    load = os.getloadavg()[0]
-    print(f"merge, K = N = 3, {len(per_tick)} ticks x {repeats} rounds, load average {load:.2f}, median ms per tick:")
-    for m, t in times.items():
-        pre, st2 = (1e3 * np.asarray(t[p]) for p in ("prefilter", "stage2"))
+                    wall[m][parts[name]].append(time.perf_counter() - t0)
+                    cpu[m][parts[name]].append(time.thread_time() - c0)
+    print(
+        f"merge, K = N = 3, {len(per_tick)} ticks x {repeats} rounds, load average {os.getloadavg()[0]:.2f} "
+        f"({os.cpu_count()} CPUs), per tick, median ms wall (CPU time of this thread):"
+    )
+    for m in mods:
+        (pw, sw), (pc, scpu) = ([1e3 * np.asarray(t[p]) for p in parts.values()] for t in (wall[m], cpu[m]))
         print(
-            f"  {m:>10}: scoring (pre-filter + Stage 2) {np.median(pre + st2):.2f}  "
-            f"[pre-filter {np.median(pre):.2f}, Stage 2 {np.median(st2):.2f}]  min {np.min(pre + st2):.2f}"
+            f"  {m:>10}: scoring (pre-filter + Stage 2) {np.median(pw + sw):.2f} ({np.median(pc + scpu):.2f})  "
+            f"[pre-filter {np.median(pw):.2f} ({np.median(pc):.2f}), Stage 2 {np.median(sw):.2f} ({np.median(scpu):.2f})]"
         )
+    print(
+        f"  this tree's tick stage timers (the episode that recorded the inputs, median): prefilter "
+        f"{stages['prefilter']:.2f} + score {stages['score']:.2f} = {stages['prefilter'] + stages['score']:.2f} ms"
+    )
 
 
 def main() -> None:

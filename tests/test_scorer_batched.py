@@ -17,6 +17,7 @@ from core.collision import (
     COLLISION_TYPES,
     FRONT_ANGLE,
     REAR_ANGLE,
+    _obb_separated,
     bearing,
     classify,
     close_pairs,
@@ -216,3 +217,21 @@ def test_one_pass_stage2_equals_the_per_group_per_future_reference(past_window):
         _assert_same(single.total, joint.total[:, 0], "score_candidates")
         _assert_same(single.ttc_step, ref[0]["ttc_step"][:, 0], "score_candidates ttc_step")
     assert min(seen.values()) > 0, seen  # the random scenes exercise every outcome
+
+
+def test_compiled_separating_axis_test_equals_numpy_including_touching_boxes():
+    """collision._obb_separated (numba) and obb_intersect (numpy) agree on every pair, touching ones included."""
+    rng = np.random.default_rng(7)
+    m = 4000
+    ca, cb = rng.uniform(-4, 4, (m, 2)), rng.uniform(-4, 4, (m, 2))
+    ha, hb = rng.uniform(-np.pi, np.pi, m), rng.uniform(-np.pi, np.pi, m)
+    la, wa, lb, wb = 2.4, 1.0, rng.uniform(0.0, 3.0, m), rng.uniform(0.3, 1.5, m)
+    # axis-aligned pairs that touch exactly along x: |dx| == la + lb, where ">" versus ">=" decides
+    t = slice(0, 500)
+    ha[t], hb[t], ca[t] = 0.0, 0.0, 0.0
+    cb[t, 0], cb[t, 1] = la + lb[t], rng.uniform(-1, 1, 500)
+    want = obb_intersect(ca, ha, la, wa, cb, hb, lb, wb)
+    got = ~np.array([_obb_separated(cb[i, 0] - ca[i, 0], cb[i, 1] - ca[i, 1], np.cos(ha[i]), np.sin(ha[i]), la, wa,
+                                    np.cos(hb[i]), np.sin(hb[i]), lb[i], wb[i]) for i in range(m)])  # fmt: skip
+    np.testing.assert_array_equal(got, want)
+    assert want[t].all() and 0 < want.sum() < m  # touching counts as a contact; both outcomes occur
