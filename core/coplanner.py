@@ -152,6 +152,7 @@ class CoPlanner:
         self.sampling, self.scoring, self.refining = cfg.sampling, cfg.scoring, cfg.refining
         self._history: list[TickRecord] = []
         self._cv_memo: tuple[Observation, dict[int, Forecast]] | None = None  # see _cv
+        self._gen_memo: tuple | None = None  # see _generated
         # per episode (reset): the route centreline, the brake's path along it, the refine's PDM-Closed
         self._centerline: np.ndarray | None = None
         self._brake_path = None
@@ -205,17 +206,27 @@ class CoPlanner:
 
     def _explicit_forecast(self, obs: Observation, poses: np.ndarray, feats) -> Forecast:
         """Forecast with the generated agents' futures (A, F, 3) (ego row 0 ignored), CV for the rest."""
-        ids = feats.gen_ids[0]
-        sel = [j for j in range(1, len(ids)) if ids[j]]
+        sel, ids, sizes, types = self._generated(feats)
         return Forecast.with_explicit(
-            obs,
-            [ids[j] for j in sel],
-            poses[sel],
-            poses.shape[1],
-            sizes=feats.gen_sizes[0, sel].numpy().astype(float),
-            types=[_agent_type(int(t)) for t in feats.gen_types[0, sel]],
-            cv=self._cv(obs, poses.shape[1]),
+            obs, ids, poses[sel], poses.shape[1], sizes=sizes, types=types, cv=self._cv(obs, poses.shape[1])
         )
+
+    def _generated(self, feats) -> tuple:
+        """The generated agents' rows, ids, sizes (A', 2) and types, read once per tick's features (its 12
+        forecasts share them; reading torch tensors agent by agent cost ~0.3 ms per forecast)."""
+        memo = self._gen_memo
+        if memo is None or memo[0] is not feats:
+            ids = feats.gen_ids[0]
+            sel = [j for j in range(1, len(ids)) if ids[j]]
+            sizes = feats.gen_sizes[0, sel].numpy().astype(float)
+            memo = self._gen_memo = (
+                feats,
+                sel,
+                [ids[j] for j in sel],
+                sizes,
+                [_agent_type(int(t)) for t in feats.gen_types[0, sel]],
+            )
+        return memo[1:]
 
     def _carried(self, obs: Observation, feats) -> torch.Tensor | None:
         """The previous tick's chosen anchor one tick on, in model units (1, A, tb, D); None when the
