@@ -73,6 +73,10 @@ class ScorerConfig:
     ttc_past_window: bool = True  # TTC at the window's last frames may look into forecast frames past it
     comfort: ComfortConfig = PDM_COMFORT
 
+    def __post_init__(self):
+        if any(int(d) != d or d < 0 for d in self.ttc_offsets):
+            raise ValueError(f"ScorerConfig: ttc_offsets must be frame counts >= 0, got {self.ttc_offsets}")
+
 
 @dataclass(frozen=True)
 class ScoringContext:

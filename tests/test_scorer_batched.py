@@ -235,3 +235,8 @@ def test_compiled_separating_axis_test_equals_numpy_including_touching_boxes():
                                     np.cos(hb[i]), np.sin(hb[i]), lb[i], wb[i]) for i in range(m)])  # fmt: skip
     np.testing.assert_array_equal(got, want)
     assert want[t].all() and 0 < want.sum() < m  # touching counts as a contact; both outcomes occur
+
+
+def test_negative_ttc_offsets_are_refused():
+    with pytest.raises(ValueError, match="ttc_offsets must be frame counts >= 0"):
+        ScorerConfig(ttc_offsets=(0, -3))
