@@ -1,4 +1,5 @@
-"""Oriented-box intersection (separating-axis test, numpy) and nuPlan's collision classification.
+"""Oriented-box intersection (separating-axis test: numpy, and compiled for the scorer's contact search) and nuPlan's
+collision classification.
 
 Boxes are corner arrays (..., 4, 2) in nuPlan order FL, RL, RR, FR (``geometry.box_corners``).
 Touching counts as intersecting, as with shapely's ``intersects`` (docs/spec/pdm-and-cls.md §8).

@@ -17,6 +17,10 @@ frames past w when the forecast has them (``ScorerConfig.ttc_past_window``; offs
 skipped). Other documented choices: TTC extrapolates along the heading with the signed speed vx;
 the comfort accel/jerk window is min(n, 41) made odd (41 = PDM's n at 4 s); ignore lists are per
 candidate and seeded with ``collided_ids``; progress projections are clipped to the centerline.
+
+Speed: every call is one pass. The ego part runs once over all candidates; the contacts of every (group,
+future) pair and every ego shift (NC's and TTC's) come from one compiled search (``collision.box_contacts``)
+that makes the same floating-point tests as the per-pair numpy code, so the scores are bitwise the same.
 """
 
 from __future__ import annotations
