@@ -29,6 +29,7 @@ from collections.abc import Sequence
 from dataclasses import dataclass, field, fields
 from functools import cached_property
 
+import numba
 import numpy as np
 import shapely
 
@@ -228,30 +229,60 @@ def _check_states(states: np.ndarray, window: int | None) -> tuple[np.ndarray, i
 
 def area_masks(corners: np.ndarray, centre: np.ndarray, rear: np.ndarray, ctx: ScoringContext) -> dict:
     """Ego-area masks (C, n) bool (spec §2.1) from corners (C, n, 4, 2), centres and rear axles (C, n, 2)."""
+    c, n = corners.shape[:2]
     pts = np.concatenate([corners, centre[..., None, :], rear[..., None, :]], -2).reshape(-1, 2)  # (M, 2)
-    inside = np.zeros((len(ctx.polygons), len(pts)), bool)  # (L, M)
-    b = ctx.bounds
-    near = (
-        (pts[None, :, 0] >= b[:, None, 0])
-        & (pts[None, :, 0] <= b[:, None, 2])
-        & (pts[None, :, 1] >= b[:, None, 1])
-        & (pts[None, :, 1] <= b[:, None, 3])
-    )  # (L, M) bounding-box prefilter
-    # only the points a mask reads: corners everywhere, centres on route lanes, rear axles in connectors
-    kind = np.arange(len(pts)) % 6  # 0-3 corners, 4 centre, 5 rear axle
-    near &= (kind < 4) | ((kind == 4) & ctx.on_route[:, None]) | ((kind == 5) & ctx.connector[:, None])
-    k, idx = np.nonzero(near)
-    inside[k, idx] = shapely.contains_xy(ctx.polygon_array[k], pts[idx, 0], pts[idx, 1])  # one call, every pair
-    inside = inside.reshape(len(ctx.polygons), *corners.shape[:2], 6)  # (L, C, n, 6)
-    corner_in = inside[..., :4]
-    n_polys = corner_in.any(-1).sum(0)  # (C, n) polygons holding >= 1 corner
-    one_holds_all = corner_in.all(-1).any(0)
-    return {
-        "multiple_lanes": (n_polys >= 2) & ~one_holds_all,
-        "non_drivable": ~corner_in.any(0).all(-1),
-        "oncoming": ~inside[ctx.on_route, ..., 4].any(0),
-        "intersection": inside[ctx.connector, ..., 5].any(0),
-    }
+    k, idx = _bbox_pairs(pts, ctx.bounds, ctx.on_route, ctx.connector)  # (polygon, point) pairs to test
+    inside = shapely.contains_xy(ctx.polygon_array[k], pts[idx, 0], pts[idx, 1])  # one call, every pair
+    masks = _masks_from_pairs(k, idx, inside, len(ctx.polygons), c * n)  # (4, C x n)
+    return dict(zip(("multiple_lanes", "non_drivable", "oncoming", "intersection"), masks.reshape(4, c, n)))
+
+
+@numba.njit(cache=True)
+def _bbox_pairs(pts, bounds, on_route, connector):
+    """(polygon k, point i) pairs whose point lies in the polygon's bounding box, for the points a mask reads:
+    corners (i % 6 < 4) everywhere, box centres (4) on route lanes, rear axles (5) in connectors."""
+    ks, idx = np.empty(len(bounds) * len(pts), np.int64), np.empty(len(bounds) * len(pts), np.int64)
+    m = 0
+    for k in range(len(bounds)):
+        x0, y0, x1, y1 = bounds[k, 0], bounds[k, 1], bounds[k, 2], bounds[k, 3]
+        for i in range(len(pts)):
+            kind = i % 6
+            if (kind == 4 and not on_route[k]) or (kind == 5 and not connector[k]):
+                continue
+            if pts[i, 0] >= x0 and pts[i, 0] <= x1 and pts[i, 1] >= y0 and pts[i, 1] <= y1:
+                ks[m], idx[m] = k, i
+                m += 1
+    return ks[:m], idx[:m]
+
+
+@numba.njit(cache=True)
+def _masks_from_pairs(ks, idx, inside, num_polys, num_frames):
+    """(4, P) masks multiple_lanes, non_drivable, oncoming, intersection of P ego frames from the pairs' tests:
+    corners held per polygon, corners held by any polygon, centre on a route lane, rear axle in a connector."""
+    held = np.zeros((num_frames, num_polys), np.int64)  # corners of frame p inside polygon k
+    corner_in = np.zeros((num_frames, 4), np.bool_)
+    centre_in, rear_in = np.zeros(num_frames, np.bool_), np.zeros(num_frames, np.bool_)
+    for q in range(len(ks)):
+        if inside[q]:
+            p, kind = idx[q] // 6, idx[q] % 6
+            if kind < 4:
+                held[p, ks[q]] += 1
+                corner_in[p, kind] = True
+            elif kind == 4:
+                centre_in[p] = True
+            else:
+                rear_in[p] = True
+    out = np.zeros((4, num_frames), np.bool_)
+    for p in range(num_frames):
+        polys, one_holds_all = 0, False
+        for k in range(num_polys):
+            polys += held[p, k] > 0
+            one_holds_all |= held[p, k] == 4
+        out[0, p] = polys >= 2 and not one_holds_all
+        out[1, p] = not (corner_in[p, 0] and corner_in[p, 1] and corner_in[p, 2] and corner_in[p, 3])
+        out[2, p] = not centre_in[p]
+        out[3, p] = rear_in[p]
+    return out
 
 
 def _direction(centre: np.ndarray, oncoming: np.ndarray, cfg: ScorerConfig) -> np.ndarray:

@@ -12,6 +12,7 @@ from dataclasses import fields, replace
 
 import numpy as np
 import pytest
+import shapely
 
 from core.collision import (
     COLLISION_TYPES,
@@ -24,10 +25,19 @@ from core.collision import (
     is_at_fault,
     obb_intersect,
 )
-from core.datatypes import DT, AgentType, StateIndex
+from core.datatypes import DT, AgentType, MapData, StateIndex
 from core.forecast import Forecast
-from core.scorer import ScorerConfig, ScoringContext, _ego, score_against_futures, score_candidates, score_groups
-from tests.roads import centerline, ego_state, observation, straight_states, two_lane_road
+from core.geometry import box_corners
+from core.scorer import (
+    ScorerConfig,
+    ScoringContext,
+    _ego,
+    area_masks,
+    score_against_futures,
+    score_candidates,
+    score_groups,
+)
+from tests.roads import centerline, ego_state, observation, straight_lane, straight_states, two_lane_road
 
 TYPES = (AgentType.VEHICLE, AgentType.PEDESTRIAN, AgentType.CYCLIST, AgentType.STATIC)
 
@@ -240,3 +250,40 @@ def test_compiled_separating_axis_test_equals_numpy_including_touching_boxes():
 def test_negative_ttc_offsets_are_refused():
     with pytest.raises(ValueError, match="ttc_offsets must be frame counts >= 0"):
         ScorerConfig(ttc_offsets=(0, -3))
+
+
+def _reference_area_masks(corners, centre, rear, ctx):
+    """The per-polygon numpy area masks (the scorer's before compilation)."""
+    pts = np.concatenate([corners, centre[..., None, :], rear[..., None, :]], -2).reshape(-1, 2)
+    inside = np.zeros((len(ctx.polygons), len(pts)), bool)
+    for k, poly in enumerate(ctx.polygons):
+        inside[k] = shapely.contains_xy(poly, pts[:, 0], pts[:, 1])
+    inside = inside.reshape(len(ctx.polygons), *corners.shape[:2], 6)
+    corner_in = inside[..., :4]
+    return {
+        "multiple_lanes": (corner_in.any(-1).sum(0) >= 2) & ~corner_in.all(-1).any(0),
+        "non_drivable": ~corner_in.any(0).all(-1),
+        "oncoming": ~inside[ctx.on_route, ..., 4].any(0),
+        "intersection": inside[ctx.connector, ..., 5].any(0),
+    }
+
+
+def test_compiled_area_masks_equal_the_per_polygon_reference():
+    lanes = {
+        "r0": straight_lane("r0", 0.0, -50.0, 60.0, roadblock="rb"),
+        "r1": straight_lane("r1", 3.5, -50.0, 60.0, roadblock="rb"),
+        "x": straight_lane("x", 0.0, 60.0, 90.0, roadblock="rx", type="connector"),  # on the route
+        "side": straight_lane("side", 7.0, 90.0, -50.0, roadblock="rs"),  # oncoming, off the route
+        "cross": straight_lane("cross", 20.0, 40.0, 80.0, type="connector"),  # a connector off the route
+    }
+    obs = observation(MapData(lanes=lanes), ego_state(), [], route=("r0", "x"))
+    ctx = ScoringContext.from_observation(obs, centerline())
+    rng = np.random.default_rng(5)
+    rear = np.stack([rng.uniform(-60, 100, (6, 30)), rng.uniform(-3, 24, (6, 30))], -1)
+    heading = rng.uniform(-np.pi, np.pi, (6, 30))
+    centre = rear + 1.4 * np.stack([np.cos(heading), np.sin(heading)], -1)
+    corners = box_corners(centre, heading, 4.8, 2.0)
+    got, want = area_masks(corners, centre, rear, ctx), _reference_area_masks(corners, centre, rear, ctx)
+    for name in want:
+        _assert_same(got[name], want[name], name)
+        assert 0 < want[name].sum() < want[name].size, name  # both outcomes occur
