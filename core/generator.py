@@ -21,6 +21,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from . import graph_denoiser
 from . import model as model_module
 from .diffusion import VPSchedule
 from .errors import CheckpointError
@@ -139,6 +140,7 @@ class Generator:
         self.shared, self.full = shared.eval(), full.eval()
         self.schedule, self.sampler, self.sampler_config = schedule, sampler, sampler_config
         self.info = info or {}
+        self._graphs: dict[int, graph_denoiser.GraphDenoiser] = {}  # per model, built on its first stage
 
     # ------------------------------------------------------------------ loading
 
@@ -239,10 +241,13 @@ class Generator:
 
         once = model.cfg.conditional and model_module.FAST_INFERENCE
         known_emb = model.known_embedding(enc, agent_mask, *extra) if once else None  # once a stage
+        net = self._graph_net(model, enc, agent_mask, known_emb, x)
 
         def denoise(xt, h):
             calls[0] += 1
-            if once:
+            if net is not None:
+                x0 = model.denoise(xt, h, enc, agent_mask, self.schedule, net=net)  # (B, A, T, D)
+            elif once:
                 x0 = model.denoise(xt, h, enc, agent_mask, self.schedule, known_emb=known_emb)  # (B, A, T, D)
             elif model.cfg.conditional:
                 x0 = model.denoise(xt, h, enc, agent_mask, self.schedule, *extra)  # (B, A, T, D)
@@ -259,6 +264,21 @@ class Generator:
         if not torch.isfinite(out).all():
             raise NonFiniteOutputError(f"{stage}: the generator produced non-finite values")
         return out.cpu()
+
+    def _graph_net(self, model, enc: EncodedContext, agent_mask, known_emb, x):
+        """The stage's network on ONNX Runtime (``core.graph_denoiser``), or None for the torch path: without
+        onnxruntime, off the CPU, for another dtype, or where the agents' padding cut is not all valid."""
+        if not (graph_denoiser.GRAPH and graph_denoiser.ort is not None and model_module.FAST_INFERENCE):
+            return None
+        if self.device.type != "cpu" or x.dtype != torch.float32 or enc.mask.shape[0] != 1:
+            return None
+        n, _, cut_all, _ = model._mask_facts(agent_mask)
+        if not cut_all or (model.cfg.conditional and known_emb is None):
+            return None
+        graph = self._graphs.get(id(model))
+        if graph is None or graph.model is not model or graph.weights != graph_denoiser.weights_state(model):
+            graph = self._graphs[id(model)] = graph_denoiser.GraphDenoiser(model)
+        return graph.stage(enc, known_emb if model.cfg.conditional else enc.agent_tokens[:, :n])
 
     @torch.inference_mode()
     def sample_shared(

@@ -1,8 +1,9 @@
 """The inference path built for overhead gives the samples of the plain path, and runs where it is told to.
 
 Exactness (issue 38), against ``core.model.FAST_INFERENCE = False`` (the plain path): dropping all-valid attention
-masks and deriving the agent cues once are bitwise; the sigmoid form of the tanh GELU and G_full's input projection
-split into a per-stage constant part and the noisy-state part differ by float rounding (within 1e-5 of a round).
+masks and deriving the agent cues once are bitwise; the sigmoid form of the tanh GELU, G_full's input projection
+split into a per-stage constant part and the noisy-state part, and the network on ONNX Runtime
+(``core.graph_denoiser``, tests/test_graph_denoiser.py) differ by float rounding (within 1e-5 of a round).
 """
 
 from __future__ import annotations
@@ -12,6 +13,7 @@ from pathlib import Path
 import pytest
 import torch
 
+import core.graph_denoiser
 import core.model
 from core.coplanner import CoPlanner, CoPlannerConfig
 from core.device import resolve_device
@@ -52,6 +54,7 @@ def test_round_equals_the_plain_path(setup, continuity, monkeypatch):
 
 def test_the_bitwise_shortcuts_are_bitwise(setup, monkeypatch):
     gen, feats = setup
+    monkeypatch.setattr(core.graph_denoiser, "GRAPH", False)  # torch's kernels on both sides
     monkeypatch.setattr(core.model, "gelu_tanh", lambda x: torch.nn.functional.gelu(x, approximate="tanh"))
     anchors, _ = _round(gen, feats)  # masks dropped and cues shared, but the plain GELU
     monkeypatch.setattr(core.model, "FAST_INFERENCE", False)

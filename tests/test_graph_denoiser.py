@@ -1,0 +1,125 @@
+"""The denoiser's network on ONNX Runtime (core.graph_denoiser) against the torch path, on the shipped checkpoint.
+
+Exactness (issue 38): not bitwise, ONNX Runtime's kernels sum in another order; one step's output within 1e-5 of
+torch's, a round's samples (3 anchors + 9 branches, 10 steps each) within 1e-5. Without onnxruntime the torch
+path runs, bitwise the same as ``GRAPH = False``.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import pytest
+import torch
+
+import core.graph_denoiser as gd
+from core.generator import Generator
+from core.observation import observation_from_log
+from core.scenario import load_scene
+
+ROOT = Path(__file__).resolve().parents[1]
+pytestmark = pytest.mark.skipif(gd.ort is None, reason="onnxruntime is not installed")
+
+
+@pytest.fixture(autouse=True)
+def _cache(tmp_path_factory, monkeypatch):
+    monkeypatch.setattr(gd, "CACHE_DIR", tmp_path_factory.getbasetemp() / "graphs")  # not the user's cache
+
+
+@pytest.fixture(scope="module")
+def setup():
+    gen = Generator.load()
+    scene = load_scene(ROOT / "scenarios" / "merge.json")
+    feats = gen.build_features(observation_from_log(scene, scene.start_frame))
+    return gen, feats
+
+
+def _round(gen, feats, seed=3, **kw):
+    g = torch.Generator().manual_seed(seed)
+    ctx = gen.encode(feats)
+    anchors = gen.sample_shared(ctx, 3, 40, 10, generator=g)
+    return anchors, gen.sample_full(ctx, anchors, 3, 40, 10, generator=g, **kw)
+
+
+@pytest.mark.parametrize("name", ["shared", "full"])
+def test_one_step_is_the_torch_network(setup, name, tmp_path):
+    gen, feats = setup
+    model = getattr(gen, name)
+    graph = gd.GraphDenoiser(model, cache_dir=tmp_path)
+    with torch.inference_mode():
+        enc = model.encode(feats)
+        n, A = int(feats.gen_mask.sum()), gen.num_agents
+        B, T = 4, model.cfg.horizon
+        x = torch.randn(B, A, T, 4, generator=torch.Generator().manual_seed(1))
+        h = torch.full((B,), 0.37)
+        if model.cfg.conditional:
+            known = (torch.arange(T) < 30).float().expand(B, T)
+            values = torch.randn(B, A, T, 4, generator=torch.Generator().manual_seed(2))
+            tok_in = model.known_embedding(enc, feats.gen_mask, known, values)
+            ref = model(x, h, enc, feats.gen_mask, known, values)
+        else:
+            tok_in = enc.agent_tokens[:, :n]
+            ref = model(x, h, enc, feats.gen_mask)
+        out = graph.stage(enc, tok_in)(x, h)
+    assert out.shape == ref.shape == (B, A, T, 4)
+    assert n < A and not out[:, n:].any()  # the padding slots are zero, as the torch path leaves them
+    assert ref.abs().max() > 0.1  # a trained network's output, not the zero-initialised one
+    torch.testing.assert_close(out, ref, rtol=0, atol=1e-5)
+
+
+@pytest.mark.parametrize("kw", [{}, {"continuity": True}, {"strategy": "direct"}])
+def test_a_round_is_the_torch_paths_within_1e_5(setup, kw, monkeypatch):
+    gen, feats = setup
+    anchors, branches = _round(gen, feats, **kw)
+    monkeypatch.setattr(gd, "GRAPH", False)
+    ref_anchors, ref_branches = _round(gen, feats, **kw)
+    torch.testing.assert_close(anchors, ref_anchors, rtol=0, atol=1e-5)
+    torch.testing.assert_close(branches, ref_branches, rtol=0, atol=1e-5)
+    assert len(gen._graphs) == 2  # both stages did run on the graph
+
+
+def test_without_onnxruntime_the_torch_path_runs_bitwise(setup, monkeypatch):
+    gen, feats = setup
+    monkeypatch.setattr(gd, "ort", None)
+    anchors, branches = _round(gen, feats)
+    monkeypatch.setattr(gd, "GRAPH", False)
+    ref_anchors, ref_branches = _round(gen, feats)
+    assert torch.equal(anchors, ref_anchors) and torch.equal(branches, ref_branches)
+
+
+def test_callbacks_see_every_step(setup):
+    gen, feats = setup
+    events = []
+    ctx = gen.encode(feats)
+    gen.sample_shared(ctx, 2, 40, 10, generator=torch.Generator().manual_seed(0), callback=events.append)
+    assert [e["step"] for e in events] == list(range(10)) and events[-1]["sigma"] == 0.0
+
+
+def test_the_cache_serves_the_export_and_a_damaged_file_is_exported_again(setup, tmp_path, monkeypatch):
+    gen, _ = setup
+    first = gd.GraphDenoiser(gen.shared, cache_dir=tmp_path)
+    (file,) = tmp_path.glob("*.onnx")
+    assert file.read_bytes() == first._bytes
+
+    def no_export(model):
+        raise AssertionError("exported although the cache holds the graph")
+
+    monkeypatch.setattr(gd, "export", no_export)
+    assert gd.GraphDenoiser(gen.shared, cache_dir=tmp_path)._bytes == first._bytes
+    monkeypatch.undo()
+    file.write_bytes(b"not an onnx model")
+    again = gd.GraphDenoiser(gen.shared, cache_dir=tmp_path)
+    assert again._bytes == first._bytes == file.read_bytes()  # exported and cached anew
+    assert gd.cache_key(gen.shared) != gd.cache_key(gen.full)
+
+
+def test_changed_weights_rebuild_the_graph(setup):
+    gen, feats = setup
+    gen2 = Generator(gen.shared, Generator.load().full, gen.schedule)
+    a = _round(gen2, feats)[1]
+    old = gen2._graphs[id(gen2.full)]
+    with torch.no_grad():
+        gen2.full.final.linear.bias.add_(0.5)  # in place: the graph is stale
+    b = _round(gen2, feats)[1]
+    assert gen2._graphs[id(gen2.full)] is not old
+    assert (a - b).abs().max() > 0.1
