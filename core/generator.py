@@ -277,7 +277,12 @@ class Generator:
             return None
         graph = self._graphs.get(id(model))
         if graph is None or graph.model is not model or graph.weights != graph_denoiser.weights_state(model):
-            graph = self._graphs[id(model)] = graph_denoiser.GraphDenoiser(model)
+            try:
+                graph = graph_denoiser.GraphDenoiser(model)
+            except graph_denoiser.ExportError:  # e.g. the onnx package is missing: the torch path, for good
+                graph_denoiser.GRAPH = False
+                return None
+            self._graphs[id(model)] = graph
         return graph.stage(enc, known_emb if model.cfg.conditional else enc.agent_tokens[:, :n])
 
     @torch.inference_mode()

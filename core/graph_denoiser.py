@@ -78,8 +78,12 @@ def _example(model) -> tuple[torch.Tensor, ...]:
     return (torch.zeros(2, A, T, D), torch.zeros(2, 3, C), torch.zeros(20, C), *kv, torch.ones(1, 7, dtype=torch.bool))
 
 
+class ExportError(RuntimeError):
+    """The graph could not be exported here (the onnx package missing, an exporter failure)."""
+
+
 def export(model) -> bytes:
-    """The ONNX model of ``_Net(model)``, dynamic in batch, agents and context tokens."""
+    """The ONNX model of ``_Net(model)``, dynamic in batch, agents and context tokens; ExportError if it fails."""
     if len(model.blocks) != 2:
         raise ValueError(f"the graph is written for 2 DiT blocks, the model has {len(model.blocks)}")
     buf = io.BytesIO()
@@ -92,6 +96,8 @@ def export(model) -> bytes:
                 _Net(model), _example(model), buf, dynamo=False, input_names=list(_INPUTS), output_names=["out"],
                 dynamic_axes=_DYNAMIC, opset_version=17,
             )  # fmt: skip
+    except Exception as err:  # torch.onnx raises several unrelated types
+        raise ExportError(f"denoiser graph export failed ({type(err).__name__}: {err})") from err
     finally:
         model_module.FAST_INFERENCE = fast
     return buf.getvalue()

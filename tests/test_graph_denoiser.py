@@ -123,3 +123,19 @@ def test_changed_weights_rebuild_the_graph(setup):
     b = _round(gen2, feats)[1]
     assert gen2._graphs[id(gen2.full)] is not old
     assert (a - b).abs().max() > 0.1
+
+
+def test_a_failed_export_falls_back_to_the_torch_path(setup, monkeypatch):
+    gen, feats = setup
+    fresh = Generator(gen.shared, gen.full, gen.schedule)
+
+    def fail(model):
+        raise gd.ExportError("no onnx here")
+
+    monkeypatch.setattr(gd, "export", fail)
+    monkeypatch.setattr(gd, "GRAPH", True)  # restored after the test: the failure turns it off
+    monkeypatch.setattr(gd, "CACHE_DIR", Path("/nonexistent/graphs"))  # no cached graph either
+    anchors, branches = _round(fresh, feats)
+    assert gd.GRAPH is False and fresh._graphs == {}
+    ref_anchors, ref_branches = _round(fresh, feats)
+    assert torch.equal(anchors, ref_anchors) and torch.equal(branches, ref_branches)
