@@ -11,7 +11,8 @@ contenders, on the scenario (merge by default), per thread count:
 - the reference, one sample, at full occupancy (every agent, static, lane and route slot valid) and at
   the scenario's own (its valid context agents, lanes and route lanes as our feature builder finds them,
   no static objects; the published encoders skip padded slots);
-- our sampling round: build_features + encode + K = 3 anchors + K x N = 9 branches, 10 steps each;
+- our sampling round: build_features + encode + K = 3 anchors + K x N = 9 branches, 10 steps each; and
+  the same round with the network on torch instead of ONNX Runtime (``core.graph_denoiser``);
 - a CoPlanner tick (``Simulation.step``, closed loop, log-replay agents) without and with refine; each
   round times ``--ticks`` consecutive ticks and keeps their median. Its scoring part (pre-filter +
   Stage 2, from the tick's own ``timings_ms``) is printed in ms.
@@ -30,8 +31,19 @@ import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
+import torch
+
 ROOT = Path(__file__).resolve().parents[1]
 sys.path[:0] = [str(ROOT), str(ROOT / "bench")]
+
+from dp_reference import Occupancy, build, one_sample  # noqa: E402
+
+from core import graph_denoiser  # noqa: E402
+from core.coplanner import CoPlanner, CoPlannerConfig  # noqa: E402
+from core.generator import Generator  # noqa: E402
+from core.observation import observation_from_log  # noqa: E402
+from core.scenario import load_scene  # noqa: E402
+from core.simulator import SimConfig, Simulation  # noqa: E402
 
 TARGETS = {"round": 0.12, "tick": 0.25, "tick_refine": 0.30}  # ratio to one reference sample, full occupancy
 
@@ -77,8 +89,6 @@ class Series:
 
 def scene_occupancy(feats, cfg):
     """The scenario's own valid slots as the reference's Occupancy (our feature builder's counts, capped)."""
-    from dp_reference import Occupancy
-
     agents = int(feats.agents_mask[0, 1:].sum())  # context agents without the ego
     return Occupancy(
         min(agents, cfg.agents),
@@ -90,15 +100,6 @@ def scene_occupancy(feats, cfg):
 
 def measure(scenario: Path, rounds: int, ticks: int, threads: list[int], K: int = 3, N: int = 3) -> dict[int, Series]:
     """Interleaved timings; returns {threads: Series}."""
-    import torch
-    from dp_reference import Occupancy, build, one_sample
-
-    from core.coplanner import CoPlanner, CoPlannerConfig
-    from core.generator import Generator
-    from core.observation import observation_from_log
-    from core.scenario import load_scene
-    from core.simulator import SimConfig, Simulation
-
     ref = build()
     gen = Generator.load()
     scene = load_scene(scenario)
@@ -112,6 +113,13 @@ def measure(scenario: Path, rounds: int, ticks: int, threads: list[int], K: int 
         ctx = gen.encode(gen.build_features(obs))
         anchors = gen.sample_shared(ctx, K, tb, 10, generator=g)
         gen.sample_full(ctx, anchors, N, tb, 10, generator=g)
+
+    def round_torch():  # the same round with the network on torch (core.graph_denoiser.GRAPH off)
+        graph, graph_denoiser.GRAPH = graph_denoiser.GRAPH, False
+        try:
+            round_()
+        finally:
+            graph_denoiser.GRAPH = graph
 
     sims = {
         name: Simulation(scene, CoPlanner(CoPlannerConfig(K=K, N=N, refine=refine), gen), SimConfig(mode="nr"))
@@ -136,6 +144,7 @@ def measure(scenario: Path, rounds: int, ticks: int, threads: list[int], K: int 
             for inp in ref_in.values():
                 one_sample(ref, inp)
             round_()
+            round_torch()
             for sim in sims.values():
                 sim.step()
         for _ in range(rounds):
@@ -145,6 +154,7 @@ def measure(scenario: Path, rounds: int, ticks: int, threads: list[int], K: int 
                 for name, inp in ref_in.items():
                     s.add(name, ms(lambda inp=inp: one_sample(ref, inp)))
                 s.add("round", ms(round_))
+                s.add("round_torch", ms(round_torch))
                 for name, sim in sims.items():
                     tick(sim, s, name)
     out["occupancy"] = occ
@@ -178,6 +188,7 @@ def main() -> None:
             ("ref_full", "reference sample, full occupancy"),
             ("ref_scene", "reference sample, scene occupancy"),
             ("round", "sampling round (3 + 9 samples)"),
+            ("round_torch", "the round, network on torch"),
             ("tick", "CoPlanner tick w/o refine"),
             ("tick_refine", "CoPlanner tick w/ refine"),
         ):

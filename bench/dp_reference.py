@@ -28,10 +28,17 @@ slots are valid: the encoders skip padded ones, as published, so a sample's cost
 from __future__ import annotations
 
 import math
+import sys
 from dataclasses import dataclass
+from pathlib import Path
 
 import torch
 import torch.nn as nn
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # run as a script: the repository's core
+
+from core.diffusion import VPSchedule  # noqa: E402
+from core.sampler import sample_dpmpp_2m, time_grid  # noqa: E402
 
 
 @dataclass(frozen=True)
@@ -283,9 +290,6 @@ def one_sample(model: DiffusionPlannerLayout, inp: dict[str, torch.Tensor], gene
     current states (frame 0) re-imposed after every step. Our DPM-Solver++(2M) on ``steps + 1`` log-SNR
     times down to 1e-3 is the public solver's multistep order 2 with denoise_to_zero: ``steps`` updates
     (first order first) between those times, then the last evaluation's x0 is the sample."""
-    from core.diffusion import VPSchedule
-    from core.sampler import sample_dpmpp_2m, time_grid
-
     c, sched = model.cfg, VPSchedule()
     ctx = model.encode(inp)
     B, P = inp["agents"].shape[0], c.generated
@@ -348,8 +352,4 @@ def self_check() -> None:
 
 
 if __name__ == "__main__":
-    import sys
-    from pathlib import Path
-
-    sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
     self_check()

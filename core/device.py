@@ -2,13 +2,13 @@
 
 from __future__ import annotations
 
+import torch
+
 from .errors import ConfigError
 
 
 def resolve_device(name: str | None):
     """``torch.device`` for "cpu", "cuda" or "cuda:N"; ConfigError (one line) for anything else or a missing GPU."""
-    import torch
-
     name = name or "cpu"
     try:
         device = torch.device(name)

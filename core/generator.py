@@ -13,6 +13,7 @@ All K * N samples of a stage are batched into one forward per denoising step.
 
 from __future__ import annotations
 
+import hashlib
 import json
 from collections.abc import Callable
 from dataclasses import asdict, dataclass, fields
@@ -20,9 +21,12 @@ from pathlib import Path
 
 import numpy as np
 import torch
+from safetensors import SafetensorError, safe_open
 
 from . import graph_denoiser
 from . import model as model_module
+from .checkpoint_integrity import check_finite, check_model_config, check_schedule, verify_digests
+from .device import resolve_device
 from .diffusion import VPSchedule
 from .errors import CheckpointError
 from .features import FeatureConfig, Features, build_features, position_scale, to_world
@@ -36,8 +40,6 @@ MODEL_NAMES = ("G_shared", "G_full")
 
 def checkpoint_digest(path: str | Path | None = None) -> str:
     """Short sha256 over a checkpoint folder's model files (which weights produced a result)."""
-    import hashlib
-
     folder = Path(path) if path is not None else CHECKPOINT_DIR
     if folder.is_file():
         folder = folder.parent
@@ -77,10 +79,6 @@ def load_model(file: Path, name: str, info: dict | None = None) -> TrajectoryDiT
 
     info: the folder's config.json, whose ``models.<name>`` the metadata must agree with. Non-finite
     weights and metadata outside its schema are refused (``core.checkpoint_integrity``)."""
-    from safetensors import SafetensorError, safe_open
-
-    from .checkpoint_integrity import check_finite, check_model_config
-
     if not file.is_file():
         raise CheckpointError(f"{file}: checkpoint file not found")
     try:
@@ -148,14 +146,10 @@ class Generator:
     def load(cls, path: str | Path | None = None, sampler: str = "dpmpp_2m", device: str | None = None) -> Generator:
         """Load from a checkpoint folder (G_shared.safetensors, G_full.safetensors, config.json); device: where
         the models run ("cpu" default, "cuda"; ``core.device.resolve_device``)."""
-        from .device import resolve_device
-
         dev = resolve_device(device)
         folder = Path(path) if path is not None else CHECKPOINT_DIR
         if folder.is_file():
             folder = folder.parent
-        from .checkpoint_integrity import check_schedule, verify_digests
-
         info: dict = {}
         cfg_file = folder / "config.json"
         if cfg_file.is_file():

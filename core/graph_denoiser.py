@@ -37,7 +37,8 @@ try:  # optional: without it the torch path runs
 except ImportError:  # pragma: no cover - where onnxruntime is not installed
     ort = None
 
-GRAPH = True  # False: the torch path everywhere (A/B timing, the tests' reference)
+# False (or COPLANNER_GRAPH=0 in the environment): the torch path everywhere (A/B timing, the tests' reference)
+GRAPH = os.environ.get("COPLANNER_GRAPH", "1") != "0"
 CACHE_DIR = Path(os.environ.get("XDG_CACHE_HOME", Path.home() / ".cache")) / "coplanner_viz" / "graphs"
 _INPUTS = ("x", "tok_in", "mods", "k0", "v0", "k1", "v1", "ctx_mask")
 _DYNAMIC = {"x": {0: "B", 1: "A"}, "tok_in": {0: "Bt", 1: "n"}, "ctx_mask": {1: "N"}}
