@@ -226,8 +226,8 @@ class Generator:
         def finite(x0, what):
             # every element counts: one NaN in a padded slot or an overwritten known frame can vanish from
             # the final sample, and the plan would then rest on a model that has failed
-            bad = int((~torch.isfinite(x0)).sum())
-            if bad:
+            if not bool(torch.isfinite(x0).all()):  # the count only where it is needed: one reduction a step
+                bad = int((~torch.isfinite(x0)).sum())
                 raise NonFiniteOutputError(
                     f"{stage}: {bad} of {x0.numel()} elements of {what} {calls[0]} are non-finite"
                 )
@@ -240,7 +240,7 @@ class Generator:
         def denoise(xt, h):
             calls[0] += 1
             if net is not None:
-                x0 = model.denoise(xt, h, enc, agent_mask, self.schedule, net=net)  # (B, A, T, D)
+                x0 = net(xt, h)  # (B, A, T, D), the network on ONNX Runtime
             elif once:
                 x0 = model.denoise(xt, h, enc, agent_mask, self.schedule, known_emb=known_emb)  # (B, A, T, D)
             elif model.cfg.conditional:
@@ -260,7 +260,7 @@ class Generator:
         return out.cpu()
 
     def _graph_net(self, model, enc: EncodedContext, agent_mask, known_emb, x):
-        """The stage's network on ONNX Runtime (``core.graph_denoiser``), or None for the torch path: without
+        """The stage's denoiser with its network on ONNX Runtime (``core.graph_denoiser``), or None for the torch path: without
         onnxruntime, off the CPU, for another dtype, or where the agents' padding cut is not all valid."""
         if not (graph_denoiser.GRAPH and graph_denoiser.ort is not None and model_module.FAST_INFERENCE):
             return None
@@ -277,7 +277,7 @@ class Generator:
                 graph_denoiser.GRAPH = False
                 return None
             self._graphs[id(model)] = graph
-        return graph.stage(enc, known_emb if model.cfg.conditional else enc.agent_tokens[:, :n])
+        return graph.stage(enc, known_emb if model.cfg.conditional else enc.agent_tokens[:, :n], self.schedule)
 
     @torch.inference_mode()
     def sample_shared(

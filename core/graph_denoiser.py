@@ -131,7 +131,7 @@ class GraphDenoiser:
         self.weights = weights_state(model)  # the parameters the graph was exported from
         self._sessions: dict[int, object] = {}  # per torch thread count
         self._bytes = self._load(CACHE_DIR if cache_dir is None else cache_dir)
-        self._mods: dict[int, tuple] = {}
+        self._steps: dict[tuple, tuple] = {}  # (schedule, time) -> coefficients and modulations
 
     def _load(self, cache_dir: Path) -> bytes:
         """The graph from the cache, or exported (and cached) where there is none or it does not load."""
@@ -167,21 +167,26 @@ class GraphDenoiser:
             sess = self._sessions[n] = self._session(self._bytes, n)
         return sess
 
-    def modulations(self, h: torch.Tensor) -> np.ndarray:
-        """(20, C) adaLN modulations of diffusion time h (one time for the batch), cached like the model's."""
-        mods = self.model._conditioning(h)  # the model's cache: recomputed after a parameter change
-        key = id(mods)
-        hit = self._mods.get(key)
-        if hit is None or hit[0] is not mods:
-            if len(self._mods) >= 1024:
-                self._mods.clear()
-            flat = torch.cat([t.reshape(1, -1) for chunks in mods for t in chunks]).numpy()
-            hit = self._mods[key] = (mods, flat)
-        return hit[1]
+    def _step(self, schedule, h: torch.Tensor) -> tuple:
+        """(c_in, c_skip, c_out as (1, 1, 1, 1), the (20, C) adaLN modulations) of diffusion time h, computed once
+        per (schedule, time) by the torch model, as its ``denoise`` does, and kept while this graph lives (a
+        change of the weights builds a new GraphDenoiser): every step after the first tick is a lookup."""
+        key = (schedule, float(h.view(-1)[0]))
+        hit = self._steps.get(key)
+        if hit is None:
+            c_in, c_skip, c_out, c_noise = self.model._precondition(schedule, h[:1])
+            mods = self.model._conditioning(c_noise)  # per block 9 chunks, then the final layer's 2
+            flat = torch.cat([t.reshape(1, -1) for chunks in mods for t in chunks]).numpy()  # (20, C)
+            if len(self._steps) >= 1024:
+                self._steps.clear()
+            hit = self._steps[key] = (*(c.view(-1, 1, 1, 1) for c in (c_in, c_skip, c_out)), flat)
+        return hit
 
-    def stage(self, ctx, tok_in: torch.Tensor):
-        """``net(x, h)`` -> F (B, A, T, D) for x (B, A, T, D) scaled by c_in at time h, over context ``ctx``
-        (EncodedContext, one scene) and tok_in (B|1, n, C); the stage's constant inputs are laid out once."""
+    def stage(self, ctx, tok_in: torch.Tensor, schedule):
+        """``denoise(x, h)`` -> the x0 estimate (B, A, T, D) of ``TrajectoryDiT.denoise`` for the noisy state x
+        (B, A, T, D) at diffusion time h (B,), one time for the batch (the samplers' ``torch.full``), over
+        context ``ctx`` (EncodedContext, one scene) and tok_in (B|1, n, C); the stage's constant inputs are
+        laid out once."""
         sess = self.session()
         const = {
             "tok_in": tok_in, "ctx_mask": ctx.mask,
@@ -189,8 +194,10 @@ class GraphDenoiser:
         }  # fmt: skip
         feed = {k: np.ascontiguousarray(v.numpy()) for k, v in const.items()}
 
-        def net(x: torch.Tensor, h: torch.Tensor) -> torch.Tensor:
-            feed["x"], feed["mods"] = np.ascontiguousarray(x.numpy()), self.modulations(h)
-            return torch.from_numpy(sess.run(None, feed)[0])
+        def denoise(x: torch.Tensor, h: torch.Tensor) -> torch.Tensor:
+            c_in, c_skip, c_out, feed["mods"] = self._step(schedule, h)
+            feed["x"] = (c_in * x).numpy()  # contiguous: a fresh product
+            out = torch.from_numpy(sess.run(None, feed)[0])  # F (B, A, T, D)
+            return c_skip * x + c_out * out if schedule.skip else out
 
-        return net
+        return denoise

@@ -483,17 +483,11 @@ class TrajectoryDiT(nn.Module):
             tok = blk(tok, mod, agent_mask, kv, ctx_mask)  # (B, A, C)
         return self.final(tok, final)  # (B, A, T*D)
 
-    def denoise(
-        self, x, h, ctx, agent_mask, schedule: VPSchedule, known_mask=None, known_values=None, known_emb=None, net=None
-    ):
-        """x0 estimate (B, A, T, D) = c_skip(h) x + c_out(h) F(c_in(h) x, h). net(x_in, c_noise): another
-        implementation of F for this context (``core.graph_denoiser``) in place of ``forward``."""
+    def denoise(self, x, h, ctx, agent_mask, schedule: VPSchedule, known_mask=None, known_values=None, known_emb=None):
+        """x0 estimate (B, A, T, D) = c_skip(h) x + c_out(h) F(c_in(h) x, h)."""
         c_in, c_skip, c_out, c_noise = self._precondition(schedule, h)  # (B,) or (1,) each
         x_in = c_in.view(-1, 1, 1, 1) * x
-        if net is not None:
-            out = net(x_in, c_noise)  # (B, A, T, D)
-        else:
-            out = self(x_in, c_noise, ctx, agent_mask, known_mask, known_values, known_emb)  # (B, A, T, D)
+        out = self(x_in, c_noise, ctx, agent_mask, known_mask, known_values, known_emb)  # (B, A, T, D)
         if not schedule.skip:  # c_skip = 0, c_out = 1: the x0 head (same values, two ops fewer per step)
             return out  # (B, A, T, D)
         return c_skip.view(-1, 1, 1, 1) * x + c_out.view(-1, 1, 1, 1) * out  # (B, A, T, D)

@@ -42,7 +42,7 @@ def _round(gen, feats, seed=3, **kw):
 
 
 @pytest.mark.parametrize("name", ["shared", "full"])
-def test_one_step_is_the_torch_network(setup, name, tmp_path):
+def test_one_step_is_the_torch_denoiser(setup, name, tmp_path):
     gen, feats = setup
     model = getattr(gen, name)
     graph = gd.GraphDenoiser(model, cache_dir=tmp_path)
@@ -56,15 +56,18 @@ def test_one_step_is_the_torch_network(setup, name, tmp_path):
             known = (torch.arange(T) < 30).float().expand(B, T)
             values = torch.randn(B, A, T, 4, generator=torch.Generator().manual_seed(2))
             tok_in = model.known_embedding(enc, feats.gen_mask, known, values)
-            ref = model(x, h, enc, feats.gen_mask, known, values)
+            ref = model.denoise(x, h, enc, feats.gen_mask, gen.schedule, known, values)
         else:
             tok_in = enc.agent_tokens[:, :n]
-            ref = model(x, h, enc, feats.gen_mask)
-        out = graph.stage(enc, tok_in)(x, h)
+            ref = model.denoise(x, h, enc, feats.gen_mask, gen.schedule)
+        denoise = graph.stage(enc, tok_in, gen.schedule)
+        out = denoise(x, h)
+        again = denoise(x, h)  # the time's coefficients and modulations from the table
     assert out.shape == ref.shape == (B, A, T, 4)
     assert n < A and not out[:, n:].any()  # the padding slots are zero, as the torch path leaves them
     assert ref.abs().max() > 0.1  # a trained network's output, not the zero-initialised one
     torch.testing.assert_close(out, ref, rtol=0, atol=1e-5)
+    assert torch.equal(out, again) and len(graph._steps) == 1
 
 
 @pytest.mark.parametrize("kw", [{}, {"continuity": True}, {"strategy": "direct"}])
