@@ -211,7 +211,12 @@ class Generator:
             raise ValueError(f"encode expects features of one scene (batch 1), got batch {feats.batch_size}")
         feats = feats.to(self.device) if self.device.type != "cpu" else feats
         memo: dict = {}  # the agent cues both encoders append, derived once
-        return Context(feats=feats, shared=self.shared.encode(feats, memo), full=self.full.encode(feats, memo))
+        shared, full = (self._graph(m, feats.batch_size) for m in (self.shared, self.full))
+        return Context(
+            feats=feats,
+            shared=shared.encode(feats, memo) if shared else self.shared.encode(feats, memo),
+            full=full.encode(feats, memo) if full else self.full.encode(feats, memo),
+        )
 
     def _times(self, steps: int) -> torch.Tensor:
         c = self.sampler_config
@@ -259,15 +264,12 @@ class Generator:
             raise NonFiniteOutputError(f"{stage}: the generator produced non-finite values")
         return out.cpu()
 
-    def _graph_net(self, model, enc: EncodedContext, agent_mask, known_emb, x):
-        """The stage's denoiser with its network on ONNX Runtime (``core.graph_denoiser``), or None for the torch path: without
-        onnxruntime, off the CPU, for another dtype, or where the agents' padding cut is not all valid."""
+    def _graph(self, model, batch: int = 1, dtype=torch.float32):
+        """``model``'s networks on ONNX Runtime (``core.graph_denoiser``), or None for the torch path: without
+        onnxruntime (or its export), off the CPU, for another dtype or several scenes."""
         if not (graph_denoiser.GRAPH and graph_denoiser.ort is not None and model_module.FAST_INFERENCE):
             return None
-        if self.device.type != "cpu" or x.dtype != torch.float32 or enc.mask.shape[0] != 1:
-            return None
-        n, _, cut_all, _ = model._mask_facts(agent_mask)
-        if not cut_all or (model.cfg.conditional and known_emb is None):
+        if self.device.type != "cpu" or dtype != torch.float32 or batch != 1:
             return None
         graph = self._graphs.get(id(model))
         if graph is None or graph.model is not model or graph.weights != graph_denoiser.weights_state(model):
@@ -277,6 +279,17 @@ class Generator:
                 graph_denoiser.GRAPH = False
                 return None
             self._graphs[id(model)] = graph
+        return graph
+
+    def _graph_net(self, model, enc: EncodedContext, agent_mask, known_emb, x):
+        """The stage's denoiser with its network on ONNX Runtime, or None for the torch path (``_graph``, and
+        where the agents' padding cut is not all valid)."""
+        graph = self._graph(model, enc.mask.shape[0], x.dtype)
+        if graph is None:
+            return None
+        n, _, cut_all, _ = model._mask_facts(agent_mask)
+        if not cut_all or (model.cfg.conditional and known_emb is None):
+            return None
         return graph.stage(enc, known_emb if model.cfg.conditional else enc.agent_tokens[:, :n], self.schedule)
 
     @torch.inference_mode()

@@ -1,20 +1,21 @@
-"""The denoiser's network as one ONNX Runtime graph per model (issue 38: the tick is overhead-bound).
+"""The generator's networks as ONNX Runtime graphs, two per model: the context encoder and one denoising step.
 
 At inference the torch path dispatches ~150 tensor ops per denoising step from Python; here one step's network
 (input projection, the DiT blocks, the final layer) is one exported graph that ONNX Runtime runs in a single
-call. The sampler, the known-frames hook, guidance, callbacks and the solver's updates stay in torch, so they,
-and the generator's random stream, are untouched. What depends on the diffusion time only, the adaLN
-modulations, comes from the torch model's cached ``_conditioning`` (computed once per time, up front); the
-cross-attention keys / values are the context's, computed once a tick (``TrajectoryDiT.encode``).
+call, and so is the context encoder with its cross-attention key / value projections (once a tick). The sampler,
+the known-frames hook, guidance, callbacks, the solver's updates and the encoder's input features stay in torch,
+so they, and the generator's random stream, are untouched. What depends on the diffusion time only, c_in /
+c_skip / c_out and the adaLN modulations of every block, is computed once per grid time by the torch model and
+kept (``GraphDenoiser._step``): a step after the first tick looks them up.
 
-ONNX Runtime sums in another order than torch's kernels: a step's output agrees to ~1e-6, a stage's samples
-within 1e-5, not bitwise (tests/test_graph_denoiser.py). The torch path stays the reference: it runs where
-onnxruntime is missing, on CUDA, for batches of several scenes, with ``core.model.FAST_INFERENCE = False`` or
-``GRAPH = False``, and for gradients.
+ONNX Runtime sums in another order than torch's kernels: a step's output and the encoder's agree to ~1e-6, a
+round's samples within 1e-5, not bitwise (tests/test_graph_denoiser.py). The torch path stays the reference: it
+runs where onnxruntime (or the onnx exporter) is missing, on CUDA, for batches of several scenes, with
+``core.model.FAST_INFERENCE = False``, ``GRAPH = False`` or COPLANNER_GRAPH=0, and for gradients.
 
-The graph is exported from the loaded (safetensors) weights and kept in a cache folder under a key that hashes
+The graphs are exported from the loaded (safetensors) weights and kept in a cache folder under a key that hashes
 the weights, this code and the library versions; a cache file is ONNX (protobuf: data, never code), written
-atomically, and one that does not load is exported again.
+atomically, and one that does not load is exported again. A change of the weights in place builds new graphs.
 """
 
 from __future__ import annotations
@@ -31,6 +32,7 @@ import torch.nn as nn
 
 from . import model as model_module
 from .atomic import atomic_write
+from .model import EncodedContext
 
 try:  # optional: without it the torch path runs
     import onnxruntime as ort
@@ -72,19 +74,54 @@ class _Net(nn.Module):
         return torch.cat([out, x.new_zeros(B, A - n, T, D)], 1)  # (B, A, T, D)
 
 
-def _example(model) -> tuple[torch.Tensor, ...]:
+class _Encoder(nn.Module):
+    """What is exported for the context: ``TrajectoryDiT.encode``'s network on one scene's cut inputs."""
+
+    def __init__(self, model):
+        super().__init__()
+        self.model = model
+
+    def forward(self, a, la, ro, mask):
+        """``ContextEncoder.inputs`` (1, Na, d_agent), (1, L, d_lane), (1, R, d_route), mask (1, N) -> tokens
+        (1, N, C), the generated agents' tokens (1, A, C) and per block the cross-attention k, v (1, h, N, c)."""
+        m = self.model
+        tokens = m.encoder.network(a, la, ro, mask)
+        agent_tokens = m.agent_proj(tokens[:, : m.cfg.features.num_agents])
+        (k0, v0), (k1, v1) = (blk.cross.project_kv(tokens) for blk in m.blocks)
+        return tokens, agent_tokens, k0, v0, k1, v1
+
+
+def _example(model, part: str) -> tuple[torch.Tensor, ...]:
     cfg = model.cfg
     A, T, D, C = cfg.features.num_agents, cfg.horizon, cfg.features.state_dim, cfg.d_model
+    if part == "encoder":
+        enc, R = model.encoder, cfg.features.num_route
+        ins = (enc.agent_in.fc1.in_features, enc.lane_in.fc1.in_features, enc.route_in.fc1.in_features)
+        mask = torch.ones(1, A + 1 + 5 + R, dtype=torch.bool)
+        return torch.zeros(1, A + 1, ins[0]), torch.zeros(1, 5, ins[1]), torch.zeros(1, R, ins[2]), mask
     kv = (torch.zeros(1, cfg.heads, 7, C // cfg.heads) for _ in range(4))
     return (torch.zeros(2, A, T, D), torch.zeros(2, 3, C), torch.zeros(20, C), *kv, torch.ones(1, 7, dtype=torch.bool))
+
+
+_KV = ("k0", "v0", "k1", "v1")
+# per part: the module, input names, output names, dynamic axes (batch, agents, lanes, context tokens)
+_PARTS = {
+    "net": (_Net, _INPUTS, ("out",), _DYNAMIC),
+    "encoder": (
+        _Encoder, ("a", "la", "ro", "mask"), ("tokens", "agent_tokens", *_KV),
+        {"a": {1: "Na"}, "la": {1: "L"}, "mask": {1: "N"}, "tokens": {1: "N"}, **{k: {2: "N"} for k in _KV}},
+    ),
+}  # fmt: skip
 
 
 class ExportError(RuntimeError):
     """The graph could not be exported here (the onnx package missing, an exporter failure)."""
 
 
-def export(model) -> bytes:
-    """The ONNX model of ``_Net(model)``, dynamic in batch, agents and context tokens; ExportError if it fails."""
+def export(model, part: str = "net") -> bytes:
+    """The ONNX model of ``_Net(model)`` (part "net") or ``_Encoder(model)`` ("encoder"), dynamic in batch, agents,
+    lanes and context tokens; ExportError if it fails."""
+    module, inputs, outputs, dynamic = _PARTS[part]
     if len(model.blocks) != 2:
         raise ValueError(f"the graph is written for 2 DiT blocks, the model has {len(model.blocks)}")
     buf = io.BytesIO()
@@ -94,11 +131,11 @@ def export(model) -> bytes:
         with torch.no_grad(), warnings.catch_warnings():
             warnings.simplefilter("ignore")  # the legacy exporter's deprecation and tracer warnings
             torch.onnx.export(
-                _Net(model), _example(model), buf, dynamo=False, input_names=list(_INPUTS), output_names=["out"],
-                dynamic_axes=_DYNAMIC, opset_version=17,
+                module(model), _example(model, part), buf, dynamo=False, input_names=list(inputs),
+                output_names=list(outputs), dynamic_axes=dynamic, opset_version=17,
             )  # fmt: skip
     except Exception as err:  # torch.onnx raises several unrelated types
-        raise ExportError(f"denoiser graph export failed ({type(err).__name__}: {err})") from err
+        raise ExportError(f"{part} graph export failed ({type(err).__name__}: {err})") from err
     finally:
         model_module.FAST_INFERENCE = fast
     return buf.getvalue()
@@ -123,27 +160,29 @@ def weights_state(model) -> tuple:
 
 
 class GraphDenoiser:
-    """One model's exported network and its ONNX Runtime sessions (one per torch thread count)."""
+    """One model's exported encoder and step network, and their ONNX Runtime sessions (per torch thread count)."""
 
     def __init__(self, model, cache_dir: Path | None = None):
-        """cache_dir: where the exported graph is kept (None: ``CACHE_DIR``)."""
+        """cache_dir: where the exported graphs are kept (None: ``CACHE_DIR``)."""
         self.model = model
-        self.weights = weights_state(model)  # the parameters the graph was exported from
-        self._sessions: dict[int, object] = {}  # per torch thread count
-        self._bytes = self._load(CACHE_DIR if cache_dir is None else cache_dir)
+        self.weights = weights_state(model)  # the parameters the graphs were exported from
+        self._sessions: dict[tuple[str, int], object] = {}  # (part, torch thread count) -> session
+        key = cache_key(model)
+        folder = CACHE_DIR if cache_dir is None else cache_dir
+        self._bytes = {part: self._load(folder / f"{key}-{part}.onnx", part) for part in _PARTS}
         self._steps: dict[tuple, tuple] = {}  # (schedule, time) -> coefficients and modulations
 
-    def _load(self, cache_dir: Path) -> bytes:
+    def _load(self, file: Path, part: str) -> bytes:
         """The graph from the cache, or exported (and cached) where there is none or it does not load."""
-        file = cache_dir / f"{cache_key(self.model)}.onnx"
+        threads = torch.get_num_threads()
         if file.is_file():
             data = file.read_bytes()
             try:
-                self._sessions[torch.get_num_threads()] = self._session(data, torch.get_num_threads())
+                self._sessions[part, threads] = self._session(data, threads)
                 return data
             except Exception:  # onnxruntime's errors have no common base: a damaged file is exported again
                 pass
-        data = export(self.model)
+        data = export(self.model, part)
         try:
             file.parent.mkdir(parents=True, exist_ok=True)
             atomic_write(file, data)
@@ -159,13 +198,23 @@ class GraphDenoiser:
         opts.log_severity_level = 3  # errors only
         return ort.InferenceSession(data, opts, providers=["CPUExecutionProvider"])
 
-    def session(self):
+    def session(self, part: str = "net"):
         """The session for torch's current thread count (ONNX Runtime's pool is fixed when it is made)."""
-        n = torch.get_num_threads()
-        sess = self._sessions.get(n)
+        key = (part, torch.get_num_threads())
+        sess = self._sessions.get(key)
         if sess is None:
-            sess = self._sessions[n] = self._session(self._bytes, n)
+            sess = self._sessions[key] = self._session(self._bytes[part], key[1])
         return sess
+
+    def encode(self, feats, memo: dict | None = None):
+        """``TrajectoryDiT.encode`` of one scene (batch 1) with the network on ONNX Runtime."""
+        enc = self.model.encoder
+        (_, na, nl), *chunks = enc.chunk_plan(feats)  # batch 1: no chunks
+        a, la, ro, mask = enc.inputs(feats, na, nl, memo)
+        feed = {"a": a, "la": la, "ro": ro, "mask": mask}
+        out = self.session("encoder").run(None, {k: np.ascontiguousarray(v.numpy()) for k, v in feed.items()})
+        tokens, agent_tokens, k0, v0, k1, v1 = (torch.from_numpy(x) for x in out)
+        return EncodedContext(tokens=tokens, mask=mask, agent_tokens=agent_tokens, kv=((k0, v0), (k1, v1)))
 
     def _step(self, schedule, h: torch.Tensor) -> tuple:
         """(c_in, c_skip, c_out as (1, 1, 1, 1), the (20, C) adaLN modulations) of diffusion time h, computed once

@@ -239,7 +239,12 @@ class ContextEncoder(nn.Module):
     def _encode(self, feats: Features, na: int, nl: int, memo: dict | None = None) -> tuple[torch.Tensor, torch.Tensor]:
         """The encoder on the first ``na`` agent and ``nl`` lane slots of every scene of ``feats``. ``memo``: a
         dict shared by the encoders of one scene, so that G_shared and G_full derive the agent cues once."""
-        B = feats.batch_size
+        a, la, ro, mask = self.inputs(feats, na, nl, memo)
+        return self.network(a, la, ro, mask), mask.view(feats.batch_size, -1)  # (B, N, C), (B, N)
+
+    def inputs(self, feats: Features, na: int, nl: int, memo: dict | None = None) -> tuple[torch.Tensor, ...]:
+        """The network's inputs: agent tokens' features (B, Na, d_agent), lanes' (B, L, d_lane), route's (B, R,
+        d_route) and the token mask (B, N) (``_encode``)."""
         memo = {} if memo is None or not FAST_INFERENCE else memo
 
         def cue(fn):
@@ -258,13 +263,16 @@ class ContextEncoder(nn.Module):
         a = torch.cat(a, -1)  # (B, Na, H*7 + 7 [+ 9] [+ 7] [+ 6])
         la = torch.cat([feats.lanes[:, :nl].flatten(2), feats.lanes_attr[:, :nl]], -1)  # (B, L, P*6 + 9)
         ro = feats.route.flatten(2)  # (B, R, P*4)
+        return a, la, ro, self._mask(feats, na, nl)
+
+    def network(self, a: torch.Tensor, la: torch.Tensor, ro: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
+        """Context tokens (B, N, C) from ``inputs``."""
         x = torch.cat(
             [self.agent_in(a) + self.kind[0], self.lane_in(la) + self.kind[1], self.route_in(ro) + self.kind[2]], 1
         )  # (B, N, C)
-        mask = self._mask(feats, na, nl)  # (B, N)
         for layer in self.layers:
             x = layer(x, mask)  # (B, N, C)
-        return self.norm(x), mask.view(B, -1)  # (B, N, C), (B, N)
+        return self.norm(x)  # (B, N, C)
 
 
 class DiTBlock(nn.Module):

@@ -101,19 +101,33 @@ def test_callbacks_see_every_step(setup):
 def test_the_cache_serves_the_export_and_a_damaged_file_is_exported_again(setup, tmp_path, monkeypatch):
     gen, _ = setup
     first = gd.GraphDenoiser(gen.shared, cache_dir=tmp_path)
-    (file,) = tmp_path.glob("*.onnx")
-    assert file.read_bytes() == first._bytes
+    files = {f.name.rsplit("-", 1)[1]: f for f in tmp_path.glob("*.onnx")}
+    assert sorted(files) == ["encoder.onnx", "net.onnx"]
+    assert files["net.onnx"].read_bytes() == first._bytes["net"]
 
-    def no_export(model):
+    def no_export(model, part):
         raise AssertionError("exported although the cache holds the graph")
 
     monkeypatch.setattr(gd, "export", no_export)
     assert gd.GraphDenoiser(gen.shared, cache_dir=tmp_path)._bytes == first._bytes
     monkeypatch.undo()
-    file.write_bytes(b"not an onnx model")
+    files["net.onnx"].write_bytes(b"not an onnx model")
     again = gd.GraphDenoiser(gen.shared, cache_dir=tmp_path)
-    assert again._bytes == first._bytes == file.read_bytes()  # exported and cached anew
+    assert again._bytes == first._bytes and files["net.onnx"].read_bytes() == first._bytes["net"]  # cached anew
     assert gd.cache_key(gen.shared) != gd.cache_key(gen.full)
+
+
+@pytest.mark.parametrize("name", ["shared", "full"])
+def test_the_encoder_is_the_torch_encoder(setup, name, tmp_path):
+    gen, feats = setup
+    model = getattr(gen, name)
+    with torch.inference_mode():
+        ref, out = model.encode(feats), gd.GraphDenoiser(model, cache_dir=tmp_path).encode(feats)
+    assert torch.equal(out.mask, ref.mask) and not ref.mask.all()  # padded route / agent slots are masked
+    for a, b in [(out.tokens, ref.tokens), (out.agent_tokens, ref.agent_tokens), *zip(out.kv[0], ref.kv[0])]:
+        assert a.shape == b.shape
+        torch.testing.assert_close(a, b, rtol=0, atol=1e-5)
+    torch.testing.assert_close(out.kv[1][1], ref.kv[1][1], rtol=0, atol=1e-5)
 
 
 def test_changed_weights_rebuild_the_graph(setup):
@@ -132,7 +146,7 @@ def test_a_failed_export_falls_back_to_the_torch_path(setup, monkeypatch):
     gen, feats = setup
     fresh = Generator(gen.shared, gen.full, gen.schedule)
 
-    def fail(model):
+    def fail(model, part):
         raise gd.ExportError("no onnx here")
 
     monkeypatch.setattr(gd, "export", fail)
