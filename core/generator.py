@@ -245,7 +245,7 @@ class Generator:
         def denoise(xt, h):
             calls[0] += 1
             if net is not None:
-                x0 = net(xt, h)  # (B, A, T, D), the network on ONNX Runtime
+                x0 = model.denoise(xt, h, enc, agent_mask, self.schedule, net=net)  # (B, A, T, D), on ONNX Runtime
             elif once:
                 x0 = model.denoise(xt, h, enc, agent_mask, self.schedule, known_emb=known_emb)  # (B, A, T, D)
             elif model.cfg.conditional:

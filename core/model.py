@@ -491,8 +491,13 @@ class TrajectoryDiT(nn.Module):
             tok = blk(tok, mod, agent_mask, kv, ctx_mask)  # (B, A, C)
         return self.final(tok, final)  # (B, A, T*D)
 
-    def denoise(self, x, h, ctx, agent_mask, schedule: VPSchedule, known_mask=None, known_values=None, known_emb=None):
-        """x0 estimate (B, A, T, D) = c_skip(h) x + c_out(h) F(c_in(h) x, h)."""
+    def denoise(
+        self, x, h, ctx, agent_mask, schedule: VPSchedule, known_mask=None, known_values=None, known_emb=None, net=None
+    ):
+        """x0 estimate (B, A, T, D) = c_skip(h) x + c_out(h) F(c_in(h) x, h). net(x, h): this denoiser on another
+        runtime, prepared for this context (``core.graph_denoiser``), used in its place."""
+        if net is not None:
+            return net(x, h)  # (B, A, T, D)
         c_in, c_skip, c_out, c_noise = self._precondition(schedule, h)  # (B,) or (1,) each
         x_in = c_in.view(-1, 1, 1, 1) * x
         out = self(x_in, c_noise, ctx, agent_mask, known_mask, known_values, known_emb)  # (B, A, T, D)
