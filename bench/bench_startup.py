@@ -7,6 +7,7 @@ Each run starts ``python -m coplanner_viz simulate SCENARIO --ticks 1`` (``--pla
 interleaved run by run. Wall time depends on what else the machine runs; the children's CPU time (user +
 sys) is printed beside it. Targets (issue 38): first tick <= 2 s; a 150-tick CoPlanner episode <= 8 s
 wall, start-up included. ``python -X importtime -m coplanner_viz simulate ...`` shows where imports go.
+COPLANNER_GRAPH=0 in the environment times the torch path (core.graph_denoiser) for comparison.
 """
 
 from __future__ import annotations
@@ -46,7 +47,7 @@ def main() -> None:
     }
     if args.episode:
         cmds["150-tick episode, coplanner"] = base + ["--ticks", "150", "--planner", "coplanner"]
-    run(cmds["first tick, coplanner"])  # warm the file cache and numba's on-disk cache
+    run(cmds["first tick, coplanner"])  # warm the file cache, numba's on-disk cache and the ONNX graph cache
     out: dict[str, list[tuple[float, float]]] = {k: [] for k in cmds}
     for _ in range(args.runs):
         for name, cmd in cmds.items():
