@@ -266,11 +266,13 @@ class Generator:
 
     def _graph(self, model, batch: int = 1, dtype=torch.float32):
         """``model``'s networks on ONNX Runtime (``core.graph_denoiser``), or None for the torch path: without
-        onnxruntime (or its export), off the CPU, for another dtype or several scenes."""
+        onnxruntime (or its export), off the CPU, for another dtype or several scenes, or a replaced forward."""
         if not (graph_denoiser.GRAPH and graph_denoiser.ort is not None and model_module.FAST_INFERENCE):
             return None
         if self.device.type != "cpu" or dtype != torch.float32 or batch != 1:
             return None
+        if "forward" in vars(model) or "forward" in vars(model.encoder):  # replaced on the instance (a hook):
+            return None  # the graph is the class's forward, so the replacement runs on the torch path
         graph = self._graphs.get(id(model))
         if graph is None or graph.model is not model or graph.weights != graph_denoiser.weights_state(model):
             try:
