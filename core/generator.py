@@ -8,7 +8,9 @@ One CoPlanner round::
     futures = gen.sample_full(ctx, anchors, 3, tb)  # (K, N, A, T, D), known frames == anchors
     poses = gen.to_world(futures, ctx.feats)    # (K, N, A, T, 3) [x, y, heading] world
 
-All K * N samples of a stage are batched into one forward per denoising step.
+All K * N samples of a stage are batched into one forward per denoising step, on ONNX Runtime where it is
+installed (``core.graph_denoiser``), on torch otherwise. This module loads torch (and onnxruntime) at import:
+it is the lazy torch boundary, imported only where a generator is needed.
 """
 
 from __future__ import annotations
