@@ -53,6 +53,7 @@ class Job:
     mode: str
     knobs: tuple  # sorted (key, value) pairs
     label: str  # planner column name (planner + knob variant)
+    ticks: int | None = None  # --ticks: cut the episode to this many ticks (None: the whole log)
 
 
 def add_benchmark_args(p: argparse.ArgumentParser) -> None:
@@ -202,13 +203,13 @@ def run_job(job: Job) -> dict:
     try:
         scene = load_item(job.item)
         planner = make_planner(job.planner, **dict(job.knobs))
-        log = simulate(scene, planner, SimConfig(mode=job.mode, ticks=None))
+        log = simulate(scene, planner, SimConfig(mode=job.mode, ticks=job.ticks))
         res = compute_metrics(log)
         extra = {}
         consistency = getattr(planner, "consistency", None)
         if callable(consistency):
             extra = consistency(log)
-        weights = _weights(job)
+        weights, score = _weights(job), float(res.score)
         return {
             "scenario": scene.name,
             "item": job.item,
@@ -218,7 +219,7 @@ def run_job(job: Job) -> dict:
             "knobs": dict(job.knobs),
             "weights": weights,
             # the whole spec, for `python -m coplanner_viz run EPISODE.json` (coplanner_viz.episode)
-            "episode": spec_of(job.item, job.planner, job.mode, planner, weights, float(res.score)).to_dict(),
+            "episode": spec_of(job.item, job.planner, job.mode, planner, weights, score, job.ticks).to_dict(),
             "scene_version": scene_version(job.item),
             "score": float(res.score),
             "metrics": {k: float(v) for k, v in res.metrics.items()},
@@ -267,13 +268,13 @@ def _weights(job: Job) -> str | None:
     return checkpoint_digest(dict(job.knobs).get("checkpoint"))
 
 
-def _episode_key(mode: str, item: str, planner: str, knobs: dict, weights: str | None, scene: str | None) -> str:
+def _episode_key(mode: str, item: str, planner: str, knobs: dict, weights, scene: str | None, ticks=None) -> str:
     """What determines an episode's result (the column label is only its name). A model-based planner's
     weights are named by their digest, not by the folder they were read from: the same weights copied
     elsewhere (a candidate shipped to core/checkpoints) give the same episodes."""
     if weights is not None:
         knobs = {k: v for k, v in knobs.items() if k != "checkpoint"}
-    return json.dumps([mode, item, scene, planner, sorted(knobs.items()), weights], default=str)
+    return json.dumps([mode, item, scene, planner, sorted(knobs.items()), weights, ticks], default=str)
 
 
 def load_done(folders: list[Path], jobs: list[Job]) -> tuple[list[dict], list[Job]]:
@@ -288,8 +289,9 @@ def load_done(folders: list[Path], jobs: list[Job]) -> tuple[list[dict], list[Jo
                 continue  # a torn file: run the episode again
             if "error" in r or "knobs" not in r:
                 continue
+            ticks = (r.get("episode") or {}).get("ticks")  # a --ticks episode is not a whole one
             key = _episode_key(
-                r["mode"], r["item"], r["base_planner"], r["knobs"], r.get("weights"), r.get("scene_version")
+                r["mode"], r["item"], r["base_planner"], r["knobs"], r.get("weights"), r.get("scene_version"), ticks
             )
             done.setdefault(key, r)
     digests: dict = {}
@@ -300,7 +302,8 @@ def load_done(folders: list[Path], jobs: list[Job]) -> tuple[list[dict], list[Jo
         if job.planner in MODEL_PLANNERS and ck not in digests:
             digests[ck] = _weights(job)
         weights = digests.get(ck) if job.planner in MODEL_PLANNERS else None
-        hit = done.get(_episode_key(job.mode, job.item, job.planner, dict(job.knobs), weights, versions[job.item]))
+        key = _episode_key(job.mode, job.item, job.planner, dict(job.knobs), weights, versions[job.item], job.ticks)
+        hit = done.get(key)
         (reused.append({**hit, "planner": job.label}) if hit is not None else todo.append(job))
     return reused, todo
 
@@ -368,6 +371,8 @@ def cmd_benchmark(args: argparse.Namespace) -> int:
     for m in modes:
         if m not in ("nr", "r"):
             raise UserError(f"--modes: unknown mode {m!r} (allowed: nr, r)")
+    if args.ticks is not None and args.ticks < 1:
+        raise UserError(f"--ticks: must be >= 1, got {args.ticks}")
     if args.backend not in ("pool", "ray"):
         raise UserError(f"--backend: unknown value {args.backend!r} (allowed: pool, ray)")
     base = knobs_from_args(args, planners)
@@ -384,7 +389,7 @@ def cmd_benchmark(args: argparse.Namespace) -> int:
 
     check_writable(out / "episodes" / "probe")  # --out onto a file, unwritable: one line before any episode runs
     jobs = [
-        Job(item, planner, mode, tuple(sorted(knobs.items())), label)
+        Job(item, planner, mode, tuple(sorted(knobs.items())), label, args.ticks)
         for label, planner, knobs in columns
         for mode in modes
         for item in items

@@ -161,3 +161,32 @@ def test_viewer_url_at_a_tick():
         "http://127.0.0.1:9090/?url=rerun%2Bhttp%3A%2F%2F127.0.0.1%3A9876%2Fproxy%23when%3Dtick%40108"
     )
     assert url_at(Viewer(None, grpc, grpc, web=False), "tick", 5) == grpc + "#when=tick@5"
+
+
+def test_benchmark_ticks_cut_every_episode_and_replay_the_same_length(tmp_path):
+    """`benchmark --ticks N` runs N ticks, records N in the episode's spec (so `run EPISODE` replays N ticks to
+    the same CLS), and a resume reuses an episode only for the same --ticks."""
+    out = tmp_path / "bench"
+    common = ("benchmark", "--split", "curated", "--limit", "1", "--planners", "idm", "--modes", "nr")
+    common += ("--workers", "1", "--out", str(out))
+
+    def bench(*extra):
+        return subprocess.run(
+            [sys.executable, "-m", "coplanner_viz", *common, *extra], cwd=REPO, capture_output=True, text=True
+        )
+
+    first = bench("--ticks", "15")
+    assert first.returncode == 0, first.stderr
+    (path,) = (out / "episodes").glob("*.json")
+    res = json.loads(path.read_text())
+    assert res["ticks"] == 15 and res["episode"]["ticks"] == 15
+    score, obs, rrd, spec = _replay(path, tmp_path)
+    assert spec.ticks == 15 and abs(score - res["score"]) < 1e-9
+    assert read_rrd(rrd).at(E.SERIES_SPEED, "Scalars:scalars").keys() == set(range(15))
+    same = bench("--ticks", "15", "--resume")
+    assert "resume: 1 episodes reused" in same.stdout, same.stdout + same.stderr
+    whole = bench("--resume")  # the whole log is another episode
+    assert whole.returncode == 0 and "resume: 0 episodes reused" in whole.stdout
+    assert json.loads(path.read_text())["ticks"] > 15
+    bad = bench("--ticks", "0")
+    assert bad.returncode == 2 and bad.stderr.strip() == "error: --ticks: must be >= 1, got 0"
