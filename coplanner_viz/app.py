@@ -98,7 +98,9 @@ def add_parser(subparsers) -> None:
     )
     run.add_argument("--split", default=None, help="with --scene: take the scene from this benchmark split")
     run.add_argument(
-        "--scene", default=None, help="with --split: FAMILY:SEED (train / val / test-hard) or a file name of the split"
+        "--scene",
+        default=None,
+        help="with --split: FAMILY:SEED (train / val / test-hard / hard) or a file name of the split",
     )
     run.add_argument(
         "--compare",
@@ -106,6 +108,9 @@ def add_parser(subparsers) -> None:
         metavar="KNOB=V1,V2[,V3]",
         help="run two or three values of one knob in lockstep from the same seed, bird's-eye views side by side "
         "(e.g. strategy=pivot,direct)",
+    )
+    run.add_argument(
+        "--summary", type=Path, default=None, help="with --compare: also write what differs per tick as markdown"
     )
     g = run.add_argument_group("planner")
     add_planner_option(run, g)
@@ -375,6 +380,8 @@ def _report_outcome(obs, spec, path: Path | None = None) -> None:
 
 # ------------------------------------------------------------------ commands
 def cmd_run(args) -> int:
+    if getattr(args, "summary", None) is not None and not args.compare:
+        raise UserError("--summary: goes with --compare (the summary of what differs between the variants)")
     viewer = None
     if not (args.headless or args.compare):  # the viewer comes up while torch, the scene and the planner load
         from .viewer import check_port_free, has_display, start_viewer

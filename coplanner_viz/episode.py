@@ -30,7 +30,7 @@ from .errors import UserError
 FORMAT = "coplanner-episode/1"
 # config fields that describe the debugger's logging, not the plan
 NOT_KNOBS = ("record_denoising",)
-PROCEDURAL_SPLITS = ("train", "val", "test-hard")
+PROCEDURAL_SPLITS = ("train", "val", "test-hard", "hard")
 REPO = Path(__file__).resolve().parents[1]
 
 
@@ -69,9 +69,9 @@ class EpisodeSpec:
             if want and _sha1(path) != want:
                 raise UserError(f"{path}: the scenario file changed since the episode was recorded (sha1 {want})")
             return load_scene(path)
-        from core.families import FAMILIES, generate_scene
+        from core.families import FAMILIES, HARD_FAMILIES, generate_scene
 
-        if self.source["family"] not in FAMILIES:
+        if self.source["family"] not in FAMILIES + HARD_FAMILIES:
             raise UserError(f"episode source: unknown family {self.source['family']!r}")
         return generate_scene(self.source["family"], int(self.source["seed"]))
 
@@ -163,11 +163,12 @@ def load_spec(path: str | Path) -> EpisodeSpec | None:
 def spec_from_split(split: str, scene: str, planner: str, mode: str, knobs: dict, ticks=None) -> EpisodeSpec:
     """``run --split S --scene NAME``: a procedural split's FAMILY:SEED, or a scenario file of a folder split."""
     if split in PROCEDURAL_SPLITS:
-        from core.families import FAMILIES
+        from core.families import FAMILIES, HARD_FAMILIES
 
+        families = HARD_FAMILIES if split == "hard" else FAMILIES
         family, _, seed = scene.rpartition(":")
-        if family not in FAMILIES or not seed.isdigit():
-            raise UserError(f"--scene: expected FAMILY:SEED of split {split} (families: {', '.join(FAMILIES)})")
+        if family not in families or not seed.isdigit():
+            raise UserError(f"--scene: expected FAMILY:SEED of split {split} (families: {', '.join(families)})")
         source = {"split": split, "family": family, "seed": int(seed)}
         got = source_of(f"{family}:{seed}")["split"]
         if got != split:

@@ -85,6 +85,16 @@ def test_source_names_the_split_from_the_seed():
     with pytest.raises(UserError, match="FAMILY:SEED"):
         spec_from_split("val", "nosuch:1000000", "idm", "nr", {})
     assert spec_from_split("curated", "cut_in", "idm", "nr", {}).source["file"] == CUT_IN
+    # the hard split's own families (benchmark --split hard episodes replay too)
+    hard = spec_from_split("hard", "hesitant_crossing:3000004", "idm", "nr", {})
+    assert hard.source == source_of("hesitant_crossing:3000004") == {
+        "split": "hard",
+        "family": "hesitant_crossing",
+        "seed": 3000004,
+    }
+    assert hard.load_scene().num_ticks == 80
+    with pytest.raises(UserError, match="families: hesitant_crossing"):
+        spec_from_split("hard", "merge:3000000", "idm", "nr", {})
 
 
 def test_first_failure_is_the_earliest_and_named():
