@@ -6,7 +6,9 @@ the debugger's usual entities under its own root ``v{i}/`` (``v0/world/...``); t
 bird's-eye views side by side (synchronised: one time cursor) next to ``compare/diff``, a per-tick
 table of what differs: the chosen anchor and branch, the chosen plan's sub-scores, and its shift from
 variant 0's plan [m]. Denoising steps are not logged here (three runs' worth would be large): open a
-variant alone with ``run`` for them.
+variant alone with ``run`` for them. ``--summary OUT.md`` also writes that data as markdown (``summary_markdown``):
+per tick the chosen anchor, shift and differing sub-scores; aggregated, the ticks where the choices differ and
+the mean shift (docs/results/compare-strategies/).
 """
 
 from __future__ import annotations
@@ -158,8 +160,70 @@ def diff_markdown(tick: int, labels: list[str], chosen: list[dict]) -> tuple[str
     return "\n".join(lines), shifts
 
 
-def run_compare(scene, knobs, spec: str, make_planner, sinks: list, focus_xy=None) -> list:
-    """Run the variants of ``spec`` ("KNOB=V1,V2[,V3]") in lockstep into one recording; returns their metrics."""
+SUB_SCORES = ("no_collision", "drivable", "direction", "progress", "ttc", "comfort")
+
+
+def _choice(c: dict) -> str:
+    """A variant's choice at a tick: "anchor (branch)", or "brake" when no group was executable."""
+    if "anchor" not in c:
+        return "brake" if c["brake"] else "-"
+    return f"{c['anchor']} ({c['branch']})" + (" brake" if c["brake"] else "")
+
+
+def summary_markdown(header: list[str], labels: list[str], ticks: list, results: list) -> str:
+    """The compare run as markdown: aggregated over ticks (how often each variant chose another anchor or
+    plan than variant 0, its mean shift from variant 0's plan), then one row per tick (each variant's
+    chosen anchor (branch), the shifts, the sub-scores where the variants differ). ``ticks`` as collected
+    by ``run_compare``; ``results`` the variants' MetricsResults."""
+    from .episode import first_failure
+
+    n = len(ticks)
+    chosen = [row[1] for row in ticks]
+    shifts = np.array([row[2] for row in ticks], float).reshape(n, len(labels))
+    short = [label.partition("=")[2] or label for label in labels]  # the values: the per-tick columns
+    lines = [*header, "", f"## Aggregated over {n} ticks", ""]
+    lines += ["| variant | CLS | first failure | other anchor than v0 | other plan (anchor, branch) | "
+              "shift from v0 mean / max [m] | brake ticks |", "|---|---|---|---|---|---|---|"]  # fmt: skip
+    for i, (label, res) in enumerate(zip(labels, results)):
+        anchor = sum(c[i].get("anchor") != c[0].get("anchor") for c in chosen)
+        plan = sum(_choice(c[i]) != _choice(c[0]) for c in chosen)
+        fail = first_failure(res) if res is not None else None
+        cls = f"{res.score:.4f}" if res is not None else "-"
+        why = f"tick {fail.tick}: {fail.text}" if fail is not None else "none"
+        sh = shifts[:, i]
+        lines.append(
+            f"| {label} | {cls} | {why} | {anchor} / {n} | {plan} / {n} | "
+            f"{sh.mean():.2f} / {sh.max() if n else 0:.2f} | {sum(c[i]['brake'] for c in chosen)} |"
+        )
+    any_anchor = sum(len({c.get("anchor") for c in cs}) > 1 for cs in chosen)
+    any_plan = sum(len({_choice(c) for c in cs}) > 1 for cs in chosen)
+    lines += [
+        "",
+        f"Ticks where the variants' chosen anchors differ: **{any_anchor} / {n}**; chosen (anchor, branch): "
+        f"**{any_plan} / {n}**.",
+        "Anchor = index k of the chosen anchor group, branch = candidate n in it; indices name samples of each "
+        "variant's own draw, so the shift (mean distance of the chosen plan from variant 0's at the same tick, "
+        "which includes how far the variants' egos have drifted apart) says how different the plans are.",
+        "",
+        "## Per tick",
+        "",
+        "Chosen anchor (branch) of each variant, its shift from the first variant's plan [m], and the chosen plans' "
+        "sub-scores (mean over the group's futures, in variant order) where they differ.",
+        "",
+        "| tick | " + " | ".join(short) + " | " + " | ".join(f"shift {v}" for v in short[1:]) + " | differing |",
+        "|---" * (2 * len(labels) + 1) + "|",
+    ]
+    for tick, cs, sh in ticks:
+        differ = [s for s in ("total", *SUB_SCORES) if len({round(c[s], 3) if s in c else None for c in cs}) > 1]
+        subs = "; ".join(f"{s} " + " / ".join(f"{c[s]:.2f}" if s in c else "-" for c in cs) for s in differ)
+        cells = [str(tick), *(_choice(c) for c in cs), *(f"{x:.2f}" for x in sh[1:]), subs or "-"]
+        lines.append("| " + " | ".join(cells) + " |")
+    return "\n".join(lines) + "\n"
+
+
+def run_compare(scene, knobs, spec: str, make_planner, sinks: list, focus_xy=None, ticks: list | None = None) -> list:
+    """Run the variants of ``spec`` ("KNOB=V1,V2[,V3]") in lockstep into one recording; returns their metrics.
+    ``ticks``, when given, receives each tick's (tick, [chosen of each variant, without its trajectory], shifts)."""
     name, values = parse_compare(spec, knobs)
     variants = [replace(knobs, **{name: v}) for v in values]
     labels = [f"{name}={v}" for v in values]
@@ -185,6 +249,8 @@ def run_compare(scene, knobs, spec: str, make_planner, sinks: list, focus_xy=Non
                     s.step()
             chosen = [_chosen(last.plan) for last in lasts]
             text, shifts = diff_markdown(tick, labels, chosen)
+            if ticks is not None:
+                ticks.append((tick, [{k: v for k, v in c.items() if k != "traj"} for c in chosen], shifts))
             set_tick(rec, tick)
             rec.log(DIFF, rr.TextDocument(text, media_type=rr.MediaType.MARKDOWN))
             for i, (c, sh) in enumerate(zip(chosen, shifts)):
@@ -199,6 +265,8 @@ def run_compare(scene, knobs, spec: str, make_planner, sinks: list, focus_xy=Non
 
 def cmd_compare(args, scene, knobs, make_planner) -> int:
     """``run --compare``: headless into --save (default runs/<scene>.compare.rrd), or streamed to the viewer."""
+    from core.atomic import atomic_write, check_writable
+
     from .app import _prepare_save, focus_points
     from .viewer import has_display, start_viewer
 
@@ -217,10 +285,18 @@ def cmd_compare(args, scene, knobs, make_planner) -> int:
         sinks.append(rr.GrpcSink(viewer.grpc_url))
         print(f"Rerun {'web ' if viewer.web else ''}viewer: {viewer.url}", flush=True)
     try:
-        results = run_compare(scene, knobs, args.compare, make_planner, sinks, focus_points(scene, knobs.ticks))
+        summary = getattr(args, "summary", None)
+        if summary is not None:
+            check_writable(summary)  # before the run, not after minutes of it
+        ticks: list = []
+        results = run_compare(scene, knobs, args.compare, make_planner, sinks, focus_points(scene, knobs.ticks), ticks)
         name, values = parse_compare(args.compare, knobs)
         for v, r in zip(values, results):
             print(f"{name}={v}: CLS {r.score:.4f}" if r is not None else f"{name}={v}: no metrics")
+        if summary is not None:
+            labels = [f"{name}={v}" for v in values]
+            atomic_write(summary, summary_markdown(summary_header(scene, knobs, args), labels, ticks, results))
+            print(f"summary: {summary}", flush=True)
         if save:
             print(f"recording: {save}", flush=True)
         if viewer is not None:
@@ -235,3 +311,21 @@ def cmd_compare(args, scene, knobs, make_planner) -> int:
     finally:
         if viewer is not None:
             viewer.stop()
+
+
+def summary_header(scene, knobs, args) -> list[str]:
+    """The summary's title and provenance: scene, the command, the shared knobs and the generator's digest."""
+    from core.generator import checkpoint_digest
+
+    from .provenance import command_line
+
+    source = f"`{args.split}` split scene `{args.scene}`" if args.split else f"`{args.scenario}`"
+    shared = f"planner {knobs.planner}, mode {knobs.mode.upper()}, K {knobs.K}, N {knobs.N}, tb {knobs.tb:g} s, "
+    shared += f"seed {knobs.seed}" + (f", {knobs.ticks} ticks" if knobs.ticks else "")
+    weights = checkpoint_digest(knobs.checkpoint) if knobs.planner in MODEL_PLANNERS else "none"
+    return [
+        f"# Compare {args.compare} on {scene.name}",
+        "",
+        f"Scene: {source}. Shared: {shared}; generator {weights}.",
+        f"Command: `{command_line()}` (written by `--summary`; the variants run in lockstep from one seed).",
+    ]
