@@ -478,7 +478,7 @@ def _serve_run(args, scene, knobs, denoise: bool, make=None, spec=None, viewer=N
                 reported = True
                 _report_outcome(first_run, spec)
                 if first_run.failure is not None and not jump_viewer(viewer.grpc_url, first_run.failure.tick):
-                    # the web viewer takes no remote commands: a link that opens at the failure
+                    # the web viewer takes no remote commands (nor a #when= link): where to go (viewer.url_at)
                     print(f"at the failure: {url_at(viewer, E.TL_TICK, first_run.failure.tick)}", flush=True)
             time.sleep(0.3)
         return 0

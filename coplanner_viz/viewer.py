@@ -162,11 +162,15 @@ def start_viewer(
 
 
 def url_at(viewer: Viewer, timeline: str, t: int) -> str:
-    """The viewer's address with the time cursor at ``t`` on ``timeline`` (a ``#when=`` fragment on the data URL)."""
-    at = f"{viewer.grpc_url}#when={timeline}@{int(t)}"
+    """Where to look at ``t`` on ``timeline`` when the viewer cannot be moved there remotely (``jump_viewer``).
+
+    Native viewer: its data URL with a ``#when=`` fragment. The web viewer (Rerun 0.41) ignores a ``#when=``
+    fragment on a proxy's (or an .rrd file's) URL and opens at the end of the recording (tests/test_viz_browser.py
+    checks this in chromium), and it takes no remote commands: its plain address and the tick to type into its
+    time panel's box, instead of a link that would not open there."""
     if not viewer.web:
-        return at
-    return viewer.url.split("?url=")[0] + "?url=" + quote(at, safe="")
+        return f"{viewer.grpc_url}#when={timeline}@{int(t)}"
+    return f"{viewer.url} (it opens at the end: set {timeline} {int(t)} in the time panel's box, bottom right)"
 
 
 def end_on_signals() -> None:

@@ -64,3 +64,91 @@ def test_panel_in_a_browser_steps_the_simulation(tmp_path):
         panel.close()
         session.close()
         server.stop()
+
+
+def _varint(b: bytes, i: int) -> tuple[int, int]:
+    value = shift = 0
+    while True:
+        c = b[i]
+        i += 1
+        value |= (c & 0x7F) << shift
+        shift += 7
+        if c < 0x80:
+            return value, i
+
+
+def _fields(b: bytes) -> list[tuple[int, object]]:
+    """One level of a protobuf message: (field number, varint or bytes) pairs."""
+    out, i = [], 0
+    while i < len(b):
+        key, i = _varint(b, i)
+        kind = key & 7
+        if kind == 0:
+            value, i = _varint(b, i)
+        elif kind == 2:
+            n, i = _varint(b, i)
+            value, i = b[i : i + n], i + n
+        else:  # fixed64 / fixed32
+            n = 8 if kind == 1 else 4
+            value, i = b[i : i + n], i + n
+        out.append((key >> 3, value))
+    return out
+
+
+def _time_cursors(state: bytes) -> list[tuple[str, int]]:
+    """(timeline, time) of each recording's time cursor in the web viewer's encoded GetStateResponse
+    (viewer control API: recordings = 3, Recording.current_time = 3 {timeline = 1 {name = 1}, time = 3 {1}})."""
+    out = []
+    for f, rec in _fields(state):
+        for g, cursor in _fields(rec) if f == 3 else ():
+            if g == 3:
+                c = dict(_fields(cursor))
+                out.append((dict(_fields(c.get(1, b""))).get(1, b"").decode(), dict(_fields(c.get(3, b""))).get(1, 0)))
+    return out
+
+
+def test_web_viewer_link_at_a_tick(tmp_path, monkeypatch):
+    """What `url_at` prints for the web viewer opens the recording in chromium; and the `#when=tick@N` link it
+    printed before does not move the web viewer's cursor (Rerun 0.41 opens at the end), which is why the web
+    line names the tick to set instead. If the second check fails, Rerun honours #when now: link it again."""
+    from urllib.parse import quote
+
+    from coplanner_viz.app import run_headless
+    from coplanner_viz.viewer import start_viewer, url_at
+
+    sync_playwright = _playwright()
+    monkeypatch.setenv("XDG_CONFIG_HOME", str(tmp_path / "xdg"))
+    monkeypatch.setenv("XDG_DATA_HOME", str(tmp_path / "xdg"))
+    rrd = tmp_path / "run.rrd"
+    ticks, _ = run_headless(small_scene("straight"), Knobs(planner="idm", ticks=30), rrd, denoise=False)
+    assert ticks == 30
+    viewer = start_viewer("127.0.0.1", free_port(), free_port(), web=True, files=(str(rrd),))
+    line = url_at(viewer, "tick", 7)
+    assert line.startswith(viewer.url + " ") and "set tick 7 in the time panel" in line
+    old_link = viewer.url.split("?url=")[0] + "?url=" + quote(f"{viewer.grpc_url}#when=tick@7", safe="")
+    try:
+        with sync_playwright() as p:
+            browser = p.chromium.launch(executable_path=CHROMIUM, headless=True, args=CHROMIUM_ARGS)
+
+            def cursor(url: str) -> tuple[str, int]:
+                page = browser.new_page(viewport={"width": 1200, "height": 700})
+                page.goto(url, timeout=60_000)
+                t_end = time.monotonic() + 150  # wasm start + SwiftShader on a busy 2-core machine
+                seen = []
+                while time.monotonic() < t_end:
+                    state = bytes(
+                        page.evaluate("() => window._handle ? Array.from(window._handle.viewer_state()) : []")
+                    )
+                    loading = any(f == 7 for f, _ in _fields(state))  # GetStateResponse.loading: sources still loading
+                    seen.append([c for c in _time_cursors(state) if c[0] == "tick"] if not loading else [])
+                    if len(seen) >= 3 and seen[-1] and seen[-1] == seen[-2] == seen[-3]:  # loaded, and it stays there
+                        page.close()
+                        return seen[-1][0]
+                    time.sleep(1.0)
+                pytest.fail(f"the web viewer did not load {url} within 150 s")
+
+            assert cursor(line.split(" ")[0]) == ("tick", 30)  # the printed address: the recording, at its end
+            assert cursor(old_link) == ("tick", 30), "the web viewer honours #when= now: print that link again"
+            browser.close()
+    finally:
+        viewer.stop()

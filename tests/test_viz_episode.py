@@ -87,11 +87,8 @@ def test_source_names_the_split_from_the_seed():
     assert spec_from_split("curated", "cut_in", "idm", "nr", {}).source["file"] == CUT_IN
     # the hard split's own families (benchmark --split hard episodes replay too)
     hard = spec_from_split("hard", "hesitant_crossing:3000004", "idm", "nr", {})
-    assert hard.source == source_of("hesitant_crossing:3000004") == {
-        "split": "hard",
-        "family": "hesitant_crossing",
-        "seed": 3000004,
-    }
+    want = {"split": "hard", "family": "hesitant_crossing", "seed": 3000004}
+    assert hard.source == source_of("hesitant_crossing:3000004") == want
     assert hard.load_scene().num_ticks == 80
     with pytest.raises(UserError, match="families: hesitant_crossing"):
         spec_from_split("hard", "merge:3000000", "idm", "nr", {})
@@ -167,8 +164,9 @@ def test_viewer_url_at_a_tick():
 
     grpc = "rerun+http://127.0.0.1:9876/proxy"
     web = Viewer(None, grpc, "http://127.0.0.1:9090/?url=rerun%2Bhttp%3A%2F%2F127.0.0.1%3A9876%2Fproxy", web=True)
-    assert url_at(web, "tick", 108) == (
-        "http://127.0.0.1:9090/?url=rerun%2Bhttp%3A%2F%2F127.0.0.1%3A9876%2Fproxy%23when%3Dtick%40108"
+    assert url_at(web, "tick", 108) == (  # the web viewer ignores #when= (tests/test_viz_browser.py): the tick to set
+        "http://127.0.0.1:9090/?url=rerun%2Bhttp%3A%2F%2F127.0.0.1%3A9876%2Fproxy "
+        "(it opens at the end: set tick 108 in the time panel's box, bottom right)"
     )
     assert url_at(Viewer(None, grpc, grpc, web=False), "tick", 5) == grpc + "#when=tick@5"
 
