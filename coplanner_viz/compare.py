@@ -214,7 +214,8 @@ def summary_markdown(header: list[str], labels: list[str], ticks: list, results:
         "|---" * (2 * len(labels) + 1) + "|",
     ]
     for tick, cs, sh in ticks:
-        differ = [s for s in ("total", *SUB_SCORES) if len({round(c[s], 3) if s in c else None for c in cs}) > 1]
+        # among the variants that scored a plan (a brake has none; the choice column says so)
+        differ = [s for s in ("total", *SUB_SCORES) if len({round(c[s], 3) for c in cs if s in c}) > 1]
         subs = "; ".join(f"{s} " + " / ".join(f"{c[s]:.2f}" if s in c else "-" for c in cs) for s in differ)
         cells = [str(tick), *(_choice(c) for c in cs), *(f"{x:.2f}" for x in sh[1:]), subs or "-"]
         lines.append("| " + " | ".join(cells) + " |")

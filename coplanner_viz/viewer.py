@@ -255,7 +255,16 @@ def screenshot(
         else:
             client.set_time(line.name, sequence=at, play_state="paused")
         time.sleep(settle)
-        Path(png).write_bytes(client.take_screenshot())
+        # a large recording's views fill in chunk by chunk after it "loaded" (a view shows "(empty)" or
+        # "Loading..." until then): take the picture once two in a row are the same
+        shot, t_end = client.take_screenshot(), time.monotonic() + timeout
+        while time.monotonic() < t_end:
+            time.sleep(1.0)
+            again = client.take_screenshot()
+            if again == shot:
+                break
+            shot = again
+        Path(png).write_bytes(shot)
         return {"timeline": line.name, "time": at, "start": line.start, "end": line.end}
     finally:
         viewer.stop()

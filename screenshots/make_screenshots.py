@@ -5,7 +5,7 @@
 Needs mesa-vulkan-drivers (the native viewer renders headless on lavapipe) and, for the panel,
 playwright + Debian's chromium. Writes screenshots/rerun_tick_*.png, rerun_denoising.png,
 rerun_denoising_step.png, rerun_inspect.png, viser_panel.png and, with --real NAME=FILE.json (an imported
-log, never committed), rerun_NAME.png.
+log, never committed), rerun_NAME.png; with --compare, only rerun_compare.png (compare mode, Table II's strategies).
 """
 
 from __future__ import annotations
@@ -117,6 +117,24 @@ def rerun_screenshots(rrd: Path, ticks: list[int], denoise_tick: int, steps: int
         proc.wait(10)
 
 
+def compare_screenshot(rrd: Path, split: str, scene_name: str, tick: int) -> None:
+    """screenshots/rerun_compare.png: a --compare recording at ``tick``, every variant's view framed on the ego
+    around that tick (the recording is `run --split SPLIT --scene NAME --compare ... --save REC.rrd`)."""
+    from coplanner_viz.app import focus_points
+    from coplanner_viz.episode import spec_from_split
+
+    scene = spec_from_split(split, scene_name, "coplanner", "nr", {}).load_scene()
+    proc, client, _ = _headless_viewer(rrd, "1800x900")
+    try:
+        time.sleep(6)  # let the start-up notifications fade
+        client.set_time(E.TL_TICK, sequence=tick, play_state="paused")
+        _frame(client, focus_points(scene, start_tick=max(0, tick - 10), window=35))
+        _shot(client, OUT / "rerun_compare.png", settle=8.0)  # three views' worth of chunks to fill in
+    finally:
+        proc.terminate()
+        proc.wait(10)
+
+
 def real_screenshot(scenario: Path, name: str, tmp: Path, ticks: int, checkpoint: str | None) -> None:
     """CoPlanner on an imported real log (AV2, nuScenes): short agent labels, the default layout."""
     from coplanner_viz.app import focus_points
@@ -209,9 +227,20 @@ def main() -> int:
         "python -m coplanner_viz import av2 ../shared/data/av2/sensor_log_adcf7d18 -o /tmp/av2.json)",
     )
     ap.add_argument("--only-real", action="store_true", help="only the --real screenshots")
+    ap.add_argument(
+        "--compare",
+        nargs=4,
+        metavar=("REC.rrd", "SPLIT", "SCENE", "TICK"),
+        help="only shoot screenshots/rerun_compare.png from a --compare recording of SPLIT's SCENE at TICK "
+        "(docs/results/compare-strategies/: runs/compare-hard-3000003.rrd hard hesitant_crossing:3000003 44)",
+    )
     args = ap.parse_args()
     os.environ.setdefault("XDG_CONFIG_HOME", tempfile.mkdtemp())
     subprocess.run([viewer_binary(), "analytics", "disable"], capture_output=True)
+    if args.compare:
+        rrd, split, name, tick = args.compare
+        compare_screenshot(Path(rrd), split, name, int(tick))
+        return 0
     from core.scenario import load_scene
 
     scene = load_scene(args.scenario)

@@ -93,7 +93,7 @@ def test_summary_counts_the_ticks_where_the_choices_differ():
     assert "| tick | pivot | direct | shift direct | differing |" in rows
     assert "| 0 | 0 (1) | 0 (1) | 0.00 | - |" in rows
     assert "| 2 | 1 (0) | 2 (0) | 2.00 | ttc 1.00 / 0.00 |" in rows
-    assert "| 3 | 1 (0) | brake | 5.00 | total 0.90 / -; ttc 1.00 / -; comfort 1.00 / - |" in rows
+    assert "| 3 | 1 (0) | brake | 5.00 | - |" in rows  # a brake has no sub-scores to differ in
 
 
 def test_summary_needs_compare():
