@@ -89,14 +89,19 @@ def cmd_import(args: argparse.Namespace) -> int:
         raise UserError(f"--output: {args.output!r} must end in .json")
     if args.source == "scenarionet" and not args.max_memory > 0:
         raise UserError(f"--max-memory: {args.max_memory} must be a positive number of GiB")
-    t0 = time.perf_counter()
-    if args.source == "scenarionet":
-        from core.importers.scenarionet import ScenarioNetConfig
+    from .progress import StageProgress
 
-        scene = import_scenarionet(args.path, ScenarioNetConfig(max_memory=int(args.max_memory * (1 << 30))))
-    else:
-        scene = import_av2(args.path)
-    save_scene(scene, args.output)
+    t0 = time.perf_counter()
+    with StageProgress(True, f"import {args.source}", ("read the log", "write the scenario")) as bar:  # a terminal only
+        bar.stage("read the log")
+        if args.source == "scenarionet":
+            from core.importers.scenarionet import ScenarioNetConfig
+
+            scene = import_scenarionet(args.path, ScenarioNetConfig(max_memory=int(args.max_memory * (1 << 30))))
+        else:
+            scene = import_av2(args.path)
+        bar.stage("write the scenario")
+        save_scene(scene, args.output)
     print(
         f"imported {scene.name}: {scene.num_frames} frames, {len(scene.agents)} agents, {len(scene.map.lanes)} lanes "
         f"-> {args.output} ({time.perf_counter() - t0:.2f} s)"

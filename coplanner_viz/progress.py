@@ -36,3 +36,41 @@ class TickProgress(SimObserver):
         if self.bar is not None:
             self.bar.close()
             self.bar = None
+
+
+class StageProgress:
+    """Named stages of one long call that has no loop of its own to count (``import``: read the log, write the
+    scenario) as a tqdm bar whose elapsed time keeps moving during a stage (a 0.5 s refresh thread), so a
+    several-second import is visibly working. ``with StageProgress(on, name, stages) as p: p.stage("read") ...``."""
+
+    def __init__(self, enabled: bool, desc: str, stages: tuple[str, ...]):
+        self.enabled = enabled and interactive()
+        self.desc, self.stages = desc, stages
+        self.bar = self._stop = None
+
+    def __enter__(self) -> StageProgress:
+        if self.enabled:
+            import threading
+
+            from tqdm import tqdm
+
+            self.bar = tqdm(total=len(self.stages), desc=self.desc, unit="stage", leave=False, file=sys.stderr)
+            self._stop = threading.Event()
+            threading.Thread(target=self._tick, daemon=True).start()
+        return self
+
+    def _tick(self) -> None:
+        while not self._stop.wait(0.5):
+            self.bar.refresh()
+
+    def stage(self, name: str) -> None:
+        """Enter stage ``name``: the stages before it are done."""
+        if self.bar is not None:
+            self.bar.n = self.stages.index(name)
+            self.bar.set_postfix_str(name)  # refreshes
+
+    def __exit__(self, *exc) -> None:
+        if self.bar is not None:
+            self._stop.set()
+            self.bar.close()
+            self.bar = None

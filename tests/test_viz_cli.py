@@ -261,3 +261,22 @@ def test_continuity_flag_reaches_the_knobs():
     add_parser(parser.add_subparsers(dest="cmd"))
     assert run_knobs(parser.parse_args(["run", "scenarios/merge.json"])).continuity is False
     assert run_knobs(parser.parse_args(["run", "scenarios/merge.json", "--continuity"])).continuity is True
+
+
+def test_import_shows_its_stages_on_a_terminal_only(tmp_path, capsys, monkeypatch):
+    """`import` (up to ~3.5 s for a nuScenes log on a busy machine) draws a stage bar on a terminal, nothing in a
+    pipe; the scenario and the report are the same either way."""
+    import coplanner_viz.progress as progress
+    from coplanner_viz.__main__ import main
+    from tests.test_importers import _write_sensor_log
+
+    folder = _write_sensor_log(tmp_path / "log")
+    assert main(["import", "av2", str(folder), "-o", str(tmp_path / "a.json")]) == 0
+    piped = capsys.readouterr()
+    assert piped.err == "" and "imported " in piped.out
+    monkeypatch.setattr(progress, "interactive", lambda: True)
+    assert main(["import", "av2", str(folder), "-o", str(tmp_path / "b.json")]) == 0
+    term = capsys.readouterr()
+    assert "import av2:" in term.err and "read the log" in term.err and "write the scenario" in term.err
+    assert "1/2" in term.err and term.out.split("->")[0] == piped.out.split("->")[0]
+    assert (tmp_path / "a.json").read_text() == (tmp_path / "b.json").read_text()
