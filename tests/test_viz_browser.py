@@ -95,16 +95,20 @@ def _fields(b: bytes) -> list[tuple[int, object]]:
     return out
 
 
-def _time_cursors(state: bytes) -> list[tuple[str, int]]:
-    """(timeline, time) of each recording's time cursor in the web viewer's encoded GetStateResponse
-    (viewer control API: recordings = 3, Recording.current_time = 3 {timeline = 1 {name = 1}, time = 3 {1}})."""
-    out = []
+def _tick_state(state: bytes) -> tuple[int | None, int | None]:
+    """(end of the ``tick`` timeline, the time cursor on it) of the web viewer's encoded GetStateResponse
+    (viewer control API: recordings = 3; Recording.timelines = 2 {name = 1 {1}, range = 3 {start = 1, end = 2}},
+    Recording.current_time = 3 {timeline = 1 {name = 1}, time = 3 {1}}); None where not there yet."""
+    end = at = None
     for f, rec in _fields(state):
-        for g, cursor in _fields(rec) if f == 3 else ():
-            if g == 3:
-                c = dict(_fields(cursor))
-                out.append((dict(_fields(c.get(1, b""))).get(1, b"").decode(), dict(_fields(c.get(3, b""))).get(1, 0)))
-    return out
+        for g, item in _fields(rec) if f == 3 else ():
+            d = dict(_fields(item)) if g in (2, 3) else {}
+            if d and dict(_fields(d.get(1, b""))).get(1) == b"tick":
+                if g == 2:
+                    end = dict(_fields(d.get(3, b""))).get(2, 0)
+                else:
+                    at = dict(_fields(d.get(3, b""))).get(1, 0)
+    return end, at
 
 
 def test_web_viewer_link_at_a_tick(tmp_path, monkeypatch):
@@ -130,7 +134,7 @@ def test_web_viewer_link_at_a_tick(tmp_path, monkeypatch):
         with sync_playwright() as p:
             browser = p.chromium.launch(executable_path=CHROMIUM, headless=True, args=CHROMIUM_ARGS)
 
-            def cursor(url: str) -> tuple[str, int]:
+            def cursor(url: str) -> int:
                 page = browser.new_page(viewport={"width": 1200, "height": 700})
                 page.goto(url, timeout=60_000)
                 t_end = time.monotonic() + 150  # wasm start + SwiftShader on a busy 2-core machine
@@ -139,16 +143,16 @@ def test_web_viewer_link_at_a_tick(tmp_path, monkeypatch):
                     state = bytes(
                         page.evaluate("() => window._handle ? Array.from(window._handle.viewer_state()) : []")
                     )
-                    loading = any(f == 7 for f, _ in _fields(state))  # GetStateResponse.loading: sources still loading
-                    seen.append([c for c in _time_cursors(state) if c[0] == "tick"] if not loading else [])
-                    if len(seen) >= 3 and seen[-1] and seen[-1] == seen[-2] == seen[-3]:  # loaded, and it stays there
+                    end, at = _tick_state(state)
+                    seen.append(at if end == ticks else None)  # every tick has arrived
+                    if len(seen) >= 4 and seen[-1] is not None and len(set(seen[-4:])) == 1:  # and it stays there
                         page.close()
-                        return seen[-1][0]
+                        return seen[-1]
                     time.sleep(1.0)
                 pytest.fail(f"the web viewer did not load {url} within 150 s")
 
-            assert cursor(line.split(" ")[0]) == ("tick", 30)  # the printed address: the recording, at its end
-            assert cursor(old_link) == ("tick", 30), "the web viewer honours #when= now: print that link again"
+            assert cursor(line.split(" ")[0]) == 30  # the printed address: the recording, at its end
+            assert cursor(old_link) == 30, "the web viewer honours #when= now: print that link again"
             browser.close()
     finally:
         viewer.stop()
