@@ -25,20 +25,17 @@ from dataclasses import asdict, dataclass, field, replace
 import numpy as np
 import torch
 
+from .brake import brake_poses, stop_distances
 from .coplanner_config import AGGREGATORS, CoPlannerConfig, SamplingConfig
 from .datatypes import DT, FUTURE_FRAMES, Observation, PlanResult, Scene, SimLog, StateIndex
 from .errors import ConfigError
 from .forecast import Forecast
 from .generator import NonFiniteOutputError
-from .geometry import wrap_angle
 from .records import DenoiseStep, TickRecord
 from .route import route_path
 from .scorer import ScoreResult, ScoringContext, score_against_futures, score_candidates, score_groups
 from .strategies import independent_samples, strategy_named
 from .tracking import simulate_plans
-
-BRAKE_PATH_OFFSET = 2.0  # [m] the emergency stop follows the route centreline within this lateral offset ...
-BRAKE_PATH_HEADING = np.deg2rad(30.0)  # [rad] ... and this heading difference, else it is straight
 
 
 def aggregate(scores: np.ndarray, how: str, alpha: float = 0.5) -> np.ndarray:
@@ -51,32 +48,6 @@ def aggregate(scores: np.ndarray, how: str, alpha: float = 0.5) -> np.ndarray:
         k = max(1, int(np.ceil(alpha * scores.shape[-1])))
         return np.sort(scores, -1)[..., :k].mean(-1)
     raise ConfigError(f"aggregator: unknown value {how!r} (allowed: {', '.join(AGGREGATORS)})")
-
-
-def brake_poses(state: np.ndarray, decel: float, horizon: int = FUTURE_FRAMES, path=None) -> np.ndarray:
-    """(horizon + 1, 3) rear-axle poses of a stop at constant deceleration.
-
-    Along ``path`` (a pdm_closed.Path, e.g. the route centreline) at the ego's current lateral offset when
-    the ego is on it (offset <= BRAKE_PATH_OFFSET, heading within BRAKE_PATH_HEADING of the path's), so a
-    stop in a bend stays in its lane; otherwise straight along the heading."""
-    t = np.arange(horizon + 1) * DT
-    v0 = max(float(state[StateIndex.VX]), 0.0)
-    t_stop = v0 / decel
-    s = np.where(t < t_stop, v0 * t - 0.5 * decel * t**2, 0.5 * v0 * t_stop)
-    h = state[StateIndex.HEADING]
-    if path is not None:
-        s0 = float(path.project(state[None, :2])[0])
-        ref = path.interpolate(np.array([s0]))[0]
-        normal = np.array([-np.sin(ref[2]), np.cos(ref[2])])
-        offset = float((state[:2] - ref[:2]) @ normal)
-        along = abs(wrap_angle(h - ref[2])) <= BRAKE_PATH_HEADING
-        if along and abs(offset) <= BRAKE_PATH_OFFSET and s0 + s[-1] <= path.length:
-            poses = path.interpolate(s0 + s)  # (horizon + 1, 3)
-            poses[:, :2] += offset * np.stack([-np.sin(poses[:, 2]), np.cos(poses[:, 2])], -1)
-            poses[0] = state[:3]
-            poses[:, 2] = h + np.unwrap(wrap_angle(poses[:, 2] - h))
-            return poses
-    return np.stack([state[0] + s * np.cos(h), state[1] + s * np.sin(h), np.full_like(t, h)], -1)
 
 
 class Timer:
@@ -387,12 +358,13 @@ class CoPlanner:
         return result.candidates[result.chosen].copy(), result
 
     def _brake(self, t: Tick, reason: str, anchors=None, prefilter=None, kept=None) -> PlanResult:
-        """The emergency stop along the lane (brake_poses). With refine (and its observed-world score) on,
+        """The emergency stop along the lane (core.brake). With refine (and its observed-world score) on,
         the refine stage post-processes the brake as any plan: PDM-Closed's proposals scored against the
         observed world compete with it, and one that beats it replaces it (the tick is then not an
         emergency brake)."""
         cfg = self.sampling
-        plan = brake_poses(t.obs.ego_state, self.cfg.brake_decel, path=self._brake_path)
+        state = t.obs.ego_state
+        plan = brake_poses(state, stop_distances(state[StateIndex.VX], self.cfg.brake_decel), path=self._brake_path)
         a = self.generator.num_agents
         refined, braking = None, True
         if self.refining.enabled and self.refining.observed:

@@ -30,6 +30,7 @@ from dataclasses import dataclass
 import numpy as np
 import shapely
 
+from .brake import brake_poses, constant_speed_distances
 from .datatypes import DT, FUTURE_FRAMES, Observation, PlanResult, Scene, StateIndex
 from .forecast import Forecast, ForecastConfig
 from .geometry import box_corners
@@ -58,16 +59,13 @@ class PDMClosedConfig:
 # 8. emergency brake
 
 
-def emergency_brake_poses(state: np.ndarray, cfg: PDMClosedConfig = PDMClosedConfig()) -> np.ndarray:
-    """(output_steps + 1, 3) straight constant-speed poses along the heading (spec §1.1 step 8); speed may be < 0."""
+def emergency_brake_speed(state: np.ndarray, cfg: PDMClosedConfig = PDMClosedConfig()) -> float:
+    """tuplan_garage's one-step speed command [m/s], held over the brake (core.brake); it may be < 0 (spec
+    §1.1 step 8): above 0.2 m/s 1.1 (v + clip(-10 v)), else clip(-4 v - a)."""
     v, a = float(state[StateIndex.VX]), float(state[StateIndex.AX])
     if v > 0.2:
-        speed = 1.1 * (v + np.clip(-10.0 * v, cfg.brake_min_accel, cfg.brake_max_accel))
-    else:
-        speed = np.clip(-4.0 * v - a, cfg.brake_min_accel, cfg.brake_max_accel)
-    t = np.arange(cfg.output_steps + 1) * DT
-    h = state[StateIndex.HEADING]
-    return np.stack([state[0] + speed * t * np.cos(h), state[1] + speed * t * np.sin(h), np.full_like(t, h)], -1)
+        return 1.1 * (v + np.clip(-10.0 * v, cfg.brake_min_accel, cfg.brake_max_accel))
+    return np.clip(-4.0 * v - a, cfg.brake_min_accel, cfg.brake_max_accel)
 
 
 # --------------------------------------------------------------------------------------------------
@@ -183,6 +181,7 @@ class PDMClosedPlanner:
         speed = float(np.hypot(state[StateIndex.VX], state[StateIndex.VY]))
         if step >= 0 and step * DT <= cfg.brake_time and speed <= cfg.brake_max_speed:
             reason = f"at-fault collision with {scores.collision_agent[best]} in {step * DT:.1f} s at {speed:.1f} m/s"
-            return PlanResult(emergency_brake_poses(state, cfg), info, emergency_brake=True, reason=reason)
+            brake = brake_poses(state, constant_speed_distances(emergency_brake_speed(state, cfg), cfg.output_steps))
+            return PlanResult(brake, info, emergency_brake=True, reason=reason)
         # 9. the chosen proposal continued to 8 s
         return PlanResult(poses[best], info)

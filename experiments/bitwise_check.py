@@ -117,18 +117,18 @@ def _blocked(scene):
 
 
 def brakes(out: dict) -> None:
-    from core.coplanner import brake_poses
+    from core.brake import brake_poses, constant_speed_distances, stop_distances
     from core.pdm_closed import Path as PPath
-    from core.pdm_closed import emergency_brake_poses
+    from core.pdm_closed import emergency_brake_speed
 
     line = np.stack([np.linspace(0, 80, 81), 0.05 * np.linspace(0, 80, 81) ** 1.5], -1)
     path = PPath.from_polyline(line, 0.5)
     for i, (vx, ax, y) in enumerate(((8.0, 0.0, 0.3), (0.1, -1.0, 0.0), (12.0, 1.0, 3.0))):
         st = np.zeros(11)
         st[1], st[3], st[5] = y, vx, ax
-        out[f"brake/{i}/coplanner"] = brake_poses(st, 4.0)
-        out[f"brake/{i}/coplanner_path"] = brake_poses(st, 4.0, path=path)
-        out[f"brake/{i}/pdm"] = emergency_brake_poses(st)
+        out[f"brake/{i}/coplanner"] = brake_poses(st, stop_distances(vx, 4.0))
+        out[f"brake/{i}/coplanner_path"] = brake_poses(st, stop_distances(vx, 4.0), path=path)
+        out[f"brake/{i}/pdm"] = brake_poses(st, constant_speed_distances(emergency_brake_speed(st)))
 
 
 def recording(out: dict) -> None:

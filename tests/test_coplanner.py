@@ -154,35 +154,6 @@ def test_non_finite_model_output_brakes_instead_of_crashing(gen, monkeypatch):
     assert np.isfinite(res.trajectory).all()
 
 
-def test_emergency_stop_follows_a_curved_route_centreline():
-    from core.coplanner import BRAKE_PATH_HEADING, brake_poses
-    from core.datatypes import STATE_DIM, StateIndex
-    from core.route import Path
-
-    radius = 40.0
-    phi = np.linspace(0.0, np.pi / 2, 400)
-    path = Path.from_polyline(np.stack([radius * np.sin(phi), radius * (1 - np.cos(phi))], -1), 0.5)
-    state = np.zeros(STATE_DIM)
-    state[[StateIndex.Y, StateIndex.VX]] = [0.5, 12.0]  # 0.5 m left of the arc's start, heading along it
-    poses = brake_poses(state, 4.0, path=path)
-    assert poses.shape == (81, 3)
-    np.testing.assert_allclose(poses[0], state[:3])
-    # every pose stays on the arc at the ego's offset (inside the bend: radius - 0.5)
-    r = np.hypot(poses[:, 0], poses[:, 1] - radius)
-    np.testing.assert_allclose(r, radius - 0.5, atol=0.02)
-    step = np.hypot(*np.diff(poses[:, :2], axis=0).T) / DT
-    assert (np.diff(step) <= 1e-6).all() and step[-1] < 1e-9  # monotone deceleration to a stop
-    assert step[0] == pytest.approx((12.0 - 0.5 * 4.0 * DT) * (radius - 0.5) / radius, abs=0.05)  # inner side
-    stop = 12.0**2 / (2 * 4.0)  # 18 m along the arc, at radius 39.5 -> heading change 18 / 40 rad
-    assert poses[-1, 2] == pytest.approx(stop / radius, abs=0.01)
-    # off the path's heading (a U-turn) or far from it: a straight stop along the heading
-    state[StateIndex.HEADING] = BRAKE_PATH_HEADING + 0.1
-    straight = brake_poses(state, 4.0, path=path)
-    np.testing.assert_allclose(straight[:, 2], state[StateIndex.HEADING])
-    state[StateIndex.HEADING], state[StateIndex.Y] = 0.0, 5.0
-    np.testing.assert_allclose(brake_poses(state, 4.0, path=path)[:, 1], 5.0)
-
-
 def test_refine_replaces_the_brake_when_a_proposal_is_executable(gen, monkeypatch):
     # force Step A to reject every anchor on a clear road: without refine the ego brakes; with refine,
     # PDM-Closed's proposals scored against the observed world compete with the brake and win

@@ -1,10 +1,9 @@
-"""CoPlanner knobs, aggregators and the emergency-brake profile (no model needed)."""
+"""CoPlanner knobs and aggregators (no model needed)."""
 
 import numpy as np
 import pytest
 
-from core.coplanner import CoPlannerConfig, aggregate, brake_poses, make_coplanner
-from core.datatypes import STATE_DIM, StateIndex
+from core.coplanner import CoPlannerConfig, aggregate, make_coplanner
 from core.errors import ConfigError
 
 
@@ -44,15 +43,3 @@ def test_aggregators_order_candidates_as_defined():
         np.argmax(aggregate(scores, "mean")) == 0
         and np.argmax(aggregate(np.array([[0.5, 0.5], [1.0, 0.2]]), "mean")) == 1
     )
-
-
-def test_brake_profile_stops_at_constant_deceleration():
-    s = np.zeros(STATE_DIM)
-    s[StateIndex.VX] = 8.0
-    s[StateIndex.HEADING] = np.pi / 2
-    poses = brake_poses(s, 4.0)
-    assert poses.shape == (81, 3)
-    assert np.allclose(poses[:, 0], 0.0)
-    assert poses[-1, 1] == pytest.approx(8.0**2 / (2 * 4.0))  # stopping distance v^2 / 2a
-    d = np.diff(poses[:, 1])
-    assert (d >= -1e-12).all() and d[-1] == pytest.approx(0.0)

@@ -5,10 +5,11 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
+from core.brake import brake_poses, constant_speed_distances
 from core.datatypes import AgentType, LightState, MapData, StateIndex
 from core.forecast import Forecast
 from core.geometry import box_corners
-from core.pdm_closed import PDMClosedPlanner, emergency_brake_poses
+from core.pdm_closed import PDMClosedPlanner, emergency_brake_speed
 from core.refine import refine
 from core.route import route_centerline
 from core.scorer import ScoringContext
@@ -49,7 +50,8 @@ def test_emergency_brake_fires_when_a_collision_is_imminent_at_low_speed():
     obs = observation(two_lane_road(), ego_state(v=4.0), [("car", AgentType.VEHICLE, car_x, 0.0, 0.0, 0.0)])
     res = PDMClosedPlanner().plan(obs)
     assert res.emergency_brake and "car" in res.reason
-    np.testing.assert_allclose(res.trajectory, emergency_brake_poses(obs.ego_state))
+    speed = emergency_brake_speed(obs.ego_state)
+    np.testing.assert_allclose(res.trajectory, brake_poses(obs.ego_state, constant_speed_distances(speed)))
     assert res.trajectory[1, 0] < 0.0  # 1.1 (v + clip(-10 v)) < 0: poses behind the ego brake hard
     # the same geometry above 5 m/s is no emergency-brake case
     fast = observation(two_lane_road(), ego_state(v=8.0), [("car", AgentType.VEHICLE, car_x + 4, 0.0, 0.0, 0.0)])
