@@ -20,6 +20,12 @@ from pathlib import Path
 import numpy as np
 import rerun as rr
 
+from core.atomic import check_writable
+from core.planners import make_planner
+from core.scenario import ScenarioError, load_scene
+
+from . import entities as E
+from .blueprint import debugger_blueprint, inspector_blueprint
 from .cli_knobs import (
     HelpFormatter,
     add_knob_options,
@@ -28,10 +34,15 @@ from .cli_knobs import (
     apply_threads,
     knobs_from_args,
 )
+from .compare import cmd_compare
+from .episode import jump_viewer, load_spec, spec_from_split
 from .errors import UserError
-from .logging import DEFAULT_DENOISE_EGO_STRIDE, DEFAULT_DENOISE_STRIDE
+from .inspector import log_inspection, scene_warnings
+from .logging import DEFAULT_DENOISE_EGO_STRIDE, DEFAULT_DENOISE_STRIDE, make_recording
+from .panel import Panel
 from .progress import TickProgress
 from .session import Knobs, Session
+from .viewer import check_port_free, has_display, screenshot, start_viewer, url_at, url_host
 
 DEFAULT_VIEWER_PORT = 9876
 DEFAULT_WEB_PORT = 9090
@@ -182,8 +193,6 @@ def add_parser(subparsers) -> None:
 # ------------------------------------------------------------------ shared pieces
 def load(path: str | Path):
     """Load a scenario; a missing or invalid file raises ScenarioError (one line, exit 2)."""
-    from core.scenario import ScenarioError, load_scene
-
     p = Path(path)
     if not p.is_file():
         raise ScenarioError(f"{path}: no such scenario file")
@@ -218,8 +227,6 @@ def run_path(save: Path, index: int) -> Path:
 
 def recording_factory(grpc_url: str | None, save: Path | None, ticks: int | None = None):
     """factory(name, index, scene) -> RecordingStream streaming to the viewer and/or a file."""
-    from .blueprint import debugger_blueprint
-    from .logging import make_recording
 
     def make(name: str, index: int, scene) -> rr.RecordingStream:
         rec = make_recording(name, file_only=not grpc_url)
@@ -241,8 +248,6 @@ def recording_factory(grpc_url: str | None, save: Path | None, ticks: int | None
 
 def _make_planner(name: str, **kw):
     """core.planners.make_planner whose reset() (where CoPlanner loads its checkpoint) reports user errors."""
-    from core.planners import make_planner
-
     try:
         planner = make_planner(name, **kw)
     except (ImportError, FileNotFoundError) as err:  # e.g. a planner module not in this build
@@ -264,7 +269,6 @@ def _make_planner(name: str, **kw):
 def _prepare_save(path: Path) -> Path:
     if path.suffix != ".rrd":
         raise UserError(f"--save {path}: the recording file must end in .rrd")
-    from core.atomic import check_writable
 
     check_writable(path)  # a folder, an unwritable folder: one OutputError line before the run starts
     return path
@@ -315,8 +319,6 @@ def resolve_run(args):
     An episode (coplanner_viz.episode) brings its own planner, mode, ticks and every knob; its planner
     is rebuilt with exactly those (the panel's changed knobs still apply on top after a reset).
     """
-    from .episode import load_spec, spec_from_split
-
     if args.split or args.scene:
         if args.scenario is not None:
             raise UserError("run: give a scenario or episode file, or --split with --scene, not both")
@@ -353,7 +355,7 @@ def _check_weights(spec) -> None:
     """Warn (one line) when the checkpoint's weights are not the ones the episode ran with."""
     if not spec.weights:
         return
-    from core.generator import checkpoint_digest
+    from core.generator import checkpoint_digest  # lazy: torch (core.generator; checkpoint_digest itself is torch-free)
 
     try:
         now = checkpoint_digest(spec.knobs.get("checkpoint"))
@@ -384,8 +386,6 @@ def cmd_run(args) -> int:
         raise UserError("--summary: goes with --compare (the summary of what differs between the variants)")
     viewer = None
     if not (args.headless or args.compare):  # the viewer comes up while torch, the scene and the planner load
-        from .viewer import check_port_free, has_display, start_viewer
-
         if not args.no_panel:
             check_port_free(args.host, args.panel_port, "--panel-port")  # before starting anything
         web = args.web or not has_display()
@@ -401,8 +401,6 @@ def _cmd_run(args, viewer) -> int:
     apply_threads(args.threads)
     scene, knobs, make, spec = resolve_run(args)
     if args.compare:
-        from .compare import cmd_compare
-
         return cmd_compare(args, scene, knobs, make)
     denoise = not args.no_denoise
     if args.headless:
@@ -431,13 +429,6 @@ def _cmd_run(args, viewer) -> int:
 
 
 def _serve_run(args, scene, knobs, denoise: bool, make=None, spec=None, viewer=None) -> int:
-    from core.scenario import load_scene
-
-    from . import entities as E
-    from .episode import jump_viewer
-    from .panel import Panel
-    from .viewer import check_port_free, has_display, start_viewer, url_at, url_host
-
     save = _prepare_save(args.save) if args.save else None
     if viewer is None:
         if not args.no_panel:
@@ -495,9 +486,7 @@ def _serve_run(args, scene, knobs, denoise: bool, make=None, spec=None, viewer=N
 
 
 def _viser_server(host: str, port: int):
-    import viser
-
-    from .viewer import check_port_free
+    import viser  # lazy: viser (the panel's server, only with a panel)
 
     check_port_free(host, port, "--panel-port")  # viser would silently move to the next port
     return viser.ViserServer(host=host, port=port, verbose=False)
@@ -523,12 +512,8 @@ def check_rrd(path: Path) -> None:
 
 
 def cmd_open(args) -> int:
-    from .viewer import has_display, start_viewer
-
     check_rrd(args.path)
     if args.screenshot is not None:
-        from .viewer import screenshot
-
         args.screenshot.parent.mkdir(parents=True, exist_ok=True)
         try:
             where = screenshot(args.path, args.screenshot, args.window_size, args.host, at=args.tick)
@@ -546,10 +531,6 @@ def cmd_open(args) -> int:
     try:
         print(f"Rerun {'web ' if viewer.web else ''}viewer: {viewer.url}", flush=True)
         if args.tick is not None:
-            from . import entities as E
-            from .episode import jump_viewer
-            from .viewer import url_at
-
             time.sleep(1.0)  # let the viewer load the file first
             if not jump_viewer(viewer.grpc_url, args.tick):  # the web viewer: a link that opens there
                 print(f"at tick {args.tick}: {url_at(viewer, E.TL_TICK, args.tick)}", flush=True)
@@ -565,10 +546,6 @@ def cmd_open(args) -> int:
 
 def inspect_recording(scene, grpc_url: str | None, save: Path | None) -> rr.RecordingStream:
     """Log one scenario for inspection into a new recording (viewer and/or file); returns it, finalised if file-only."""
-    from .blueprint import inspector_blueprint
-    from .inspector import log_inspection, scene_warnings
-    from .logging import make_recording
-
     rec = make_recording(f"{scene.name} · inspect")
     sinks = ([rr.GrpcSink(grpc_url)] if grpc_url else []) + ([rr.FileSink(str(save))] if save else [])
     rec.set_sinks(*sinks, default_blueprint=inspector_blueprint(scene.ego.track.xy))
@@ -578,20 +555,15 @@ def inspect_recording(scene, grpc_url: str | None, save: Path | None) -> rr.Reco
 
 
 def cmd_inspect(args) -> int:
-    from .viewer import has_display, start_viewer, url_host
-
     scene = load(args.scenario)
     if args.headless:
         path = _prepare_save(args.save or RUNS_DIR / f"{Path(args.scenario).stem}.inspect.rrd")
         inspect_recording(scene, None, path).disconnect()
         print(f"recording: {path}")
         return 0
-    from .panel import Panel
 
     save = _prepare_save(args.save) if args.save else None
     if not args.no_panel:
-        from .viewer import check_port_free
-
         check_port_free(args.host, args.panel_port, "--panel-port")
     viewer = start_viewer(args.host, args.viewer_port, args.web_port, web=args.web or not has_display())
     server = panel = None

@@ -10,14 +10,31 @@ from __future__ import annotations
 
 import argparse
 import csv
+import hashlib
+import io
 import json
 import os
 import time
 from dataclasses import dataclass
+from multiprocessing import get_context
 from pathlib import Path
 
+import numpy as np
+
+from core.atomic import atomic_path, atomic_write, check_writable
+from core.metrics import compute_metrics
+from core.planners import PLANNER_NAMES, make_planner
+from core.scenario import load_scene
+from core.simulator import SimConfig, simulate
+
+from .cli_knobs import knobs_from_args
+from .episode import spec_of
 from .errors import UserError
 from .provenance import MODEL_PLANNERS, check_reuse, column_digests, command_line
+from .real_logs import real_items, scene_items
+from .report_html import write_html
+from .stats import PAIR_HEAD, cell_text, pair_row, table_stats
+from .watchdog import EpisodeLimits, EpisodeTimeout, episode_limit, install
 
 SPLITS = ("train", "val", "test-hard", "hard", "curated", "real")
 PRESETS = {
@@ -108,11 +125,10 @@ def add_benchmark_args(p: argparse.ArgumentParser) -> None:
 
 def split_items(split: str, limit: int | None, per_family: int | None = None) -> list[str]:
     if split in ("train", "val", "test-hard", "hard"):
-        from core.families import split_items as family_split
+        from core.families import FAMILIES  # lazy: scipy (core.families)
+        from core.families import split_items as family_split  # lazy: scipy (core.families)
 
         if split == "train":  # unbounded: take what --limit / --per-family ask for
-            from core.families import FAMILIES
-
             if not (limit or per_family):
                 raise UserError("--split train: give --limit or --per-family (the training split has no end)")
             pairs = family_split("train", limit or per_family * len(FAMILIES))
@@ -127,8 +143,6 @@ def split_items(split: str, limit: int | None, per_family: int | None = None) ->
             pairs = kept
         items = [f"{family}:{seed}" for family, seed in pairs]
     elif split == "real":
-        from .real_logs import real_items
-
         items = real_items()
     elif split == "curated":
         items = sorted(str(p) for p in Path(__file__).resolve().parents[1].joinpath("scenarios").glob("*.json"))
@@ -143,11 +157,9 @@ def split_items(split: str, limit: int | None, per_family: int | None = None) ->
 
 
 def load_item(item: str):
-    from core.scenario import load_scene
-
     if item.endswith(".json"):
         return load_scene(item)
-    from core.families import generate_scene
+    from core.families import generate_scene  # lazy: scipy (core.families)
 
     family, seed = item.rsplit(":", 1)
     return generate_scene(family, int(seed))
@@ -157,13 +169,11 @@ def scene_version(item: str) -> str:
     """What an item's scene is made from: the families' version for a procedural item, the file's digest
     for a scenario file. Part of an episode's resume key, so a changed scene is run again."""
     if item.endswith(".json"):
-        import hashlib
-
         try:
             return "sha1:" + hashlib.sha1(Path(item).read_bytes()).hexdigest()[:16]
         except OSError:
             return "missing"
-    from core.families.common import GENERATOR_VERSION
+    from core.families.common import GENERATOR_VERSION  # lazy: scipy (core.families)
 
     return GENERATOR_VERSION
 
@@ -191,14 +201,6 @@ def _coerce(v: str):
 
 def run_job(job: Job) -> dict:
     """Worker entry point: one episode, never raises (errors are recorded)."""
-    import numpy as np
-
-    from core.metrics import compute_metrics
-    from core.planners import make_planner
-    from core.simulator import SimConfig, simulate
-
-    from .episode import spec_of
-
     t0 = time.perf_counter()
     try:
         scene = load_item(job.item)
@@ -247,6 +249,17 @@ def failed_result(job: Job, error: str, t0: float) -> dict:
 EPISODE_COST = {"coplanner-refine": 12.0, "coplanner": 9.0, "diffusion": 6.0, "pdm-closed": 2.0, "idm": 0.6}
 
 
+def run_limited(job: Job) -> dict:
+    """``run_job`` under its column's limit (coplanner_viz.watchdog); a timeout that lands outside run_job's own
+    handler is recorded the same way."""
+    t0 = time.perf_counter()
+    try:
+        with episode_limit(job.label):
+            return run_job(job)
+    except EpisodeTimeout as err:
+        return failed_result(job, f"EpisodeTimeout: {err}", t0)
+
+
 def order_jobs(jobs: list[Job]) -> list[Job]:
     """Longest episodes first (greedy LPT), so that the workers finish together instead of one idling while
     the other runs the slowest planner's last episodes; stable within a planner. Reports sort their rows."""
@@ -263,7 +276,7 @@ def _weights(job: Job) -> str | None:
     """Digest of the generator weights a model-based planner uses (None for the others)."""
     if job.planner not in MODEL_PLANNERS:
         return None
-    from core.generator import checkpoint_digest
+    from core.generator import checkpoint_digest  # lazy: torch (core.generator; checkpoint_digest itself is torch-free)
 
     return checkpoint_digest(dict(job.knobs).get("checkpoint"))
 
@@ -309,11 +322,7 @@ def load_done(folders: list[Path], jobs: list[Job]) -> tuple[list[dict], list[Jo
 
 
 def _run_pool(jobs: list[Job], workers: int, limits=None):
-    from multiprocessing import get_context
-
-    from tqdm import tqdm
-
-    from .watchdog import install, run_limited
+    from tqdm import tqdm  # lazy: tqdm (0.1 s of every start-up otherwise)
 
     os.environ.setdefault("OMP_NUM_THREADS", "1")
     state = limits.state() if limits is not None else None
@@ -330,9 +339,7 @@ def _run_pool(jobs: list[Job], workers: int, limits=None):
 
 
 def _worker_init(limits_state=None) -> None:
-    import torch
-
-    from .watchdog import install
+    import torch  # lazy: torch (a worker's thread count; the parent may never load it)
 
     torch.set_num_threads(1)  # one process per core
     install(limits_state)  # per-episode wall-clock limits (coplanner_viz/watchdog.py)
@@ -340,10 +347,10 @@ def _worker_init(limits_state=None) -> None:
 
 def _run_ray(jobs: list[Job]):
     try:
-        import ray
+        import ray  # lazy: ray (optional, --backend ray only)
     except ImportError:
         raise UserError("--backend ray: ray is not installed (pip install ray)") from None
-    from tqdm import tqdm
+    from tqdm import tqdm  # lazy: tqdm (0.1 s of every start-up otherwise)
 
     ray.init(address=os.environ.get("RAY_ADDRESS"), ignore_reinit_error=True, include_dashboard=False)
     remote = ray.remote(num_cpus=1)(run_job)
@@ -356,10 +363,6 @@ def _run_ray(jobs: list[Job]):
 
 
 def cmd_benchmark(args: argparse.Namespace) -> int:
-    from core.planners import PLANNER_NAMES
-
-    from .cli_knobs import knobs_from_args
-
     if args.preset:
         args.planners = PRESETS[args.preset]["planners"]
         args.variant = PRESETS[args.preset]["variants"] + list(args.variant)
@@ -378,14 +381,11 @@ def cmd_benchmark(args: argparse.Namespace) -> int:
     base = knobs_from_args(args, planners)
     columns = [(p, p, base) for p in planners] + [_parse_variant(v, base) for v in args.variant]
     if args.scenes:  # the user's own logs
-        from .real_logs import scene_items
-
         args.split = args.scenes
         items = scene_items(args.scenes)[: args.limit] if args.limit else scene_items(args.scenes)
     else:
         items = split_items(args.split, args.limit, args.per_family)
     out = Path(args.out or f"runs/benchmark-{Path(args.split).name.replace('*', 'x')}-{time.strftime('%Y%m%d-%H%M%S')}")
-    from core.atomic import atomic_write, check_writable
 
     check_writable(out / "episodes" / "probe")  # --out onto a file, unwritable: one line before any episode runs
     jobs = [
@@ -413,7 +413,6 @@ def cmd_benchmark(args: argparse.Namespace) -> int:
             if not (out / "episodes" / name).exists():
                 atomic_write(out / "episodes" / name, json.dumps(r, indent=1))
     reused = len(results)
-    from .watchdog import EpisodeLimits
 
     if args.episode_timeout is not None and not args.episode_timeout > 0:
         raise UserError(f"--episode-timeout: must be > 0 seconds, got {args.episode_timeout}")
@@ -440,14 +439,6 @@ def cmd_benchmark(args: argparse.Namespace) -> int:
 
 
 def write_reports(results: list[dict], out: Path, labels: list[str], modes: list[str], meta: dict) -> None:
-    import io
-
-    import numpy as np
-
-    from core.atomic import atomic_write
-
-    from .stats import PAIR_HEAD, cell_text, pair_row, table_stats
-
     ok = [r for r in results if "error" not in r]
     metric_names = sorted({k for r in ok for k in r["metrics"]})
     cells, pairs = table_stats(ok, labels, modes)  # CLS intervals over scenes, paired differences
@@ -531,7 +522,6 @@ def write_reports(results: list[dict], out: Path, labels: list[str], modes: list
     atomic_write(out / "table.md", "\n".join(lines) + "\n")
     atomic_write(out / "summary.json", json.dumps({f"{k[0]}|{k[1]}": v for k, v in summary.items()} | meta, indent=1))
     _plot(summary, labels, modes, out / "plot.png")
-    from .report_html import write_html
 
     write_html(results, out, labels, modes, meta)  # report.html: histograms, scenes worst first, open commands
 
@@ -542,13 +532,12 @@ def _cell_bounds(c) -> tuple[str, str]:
 
 def _plot(summary: dict, labels: list[str], modes: list[str], path: Path) -> None:
     try:
-        import matplotlib
+        import matplotlib  # lazy: matplotlib (the plot only)
 
         matplotlib.use("Agg")
-        import matplotlib.pyplot as plt
+        import matplotlib.pyplot as plt  # lazy: matplotlib
     except ImportError:
         return
-    import numpy as np
 
     fig, ax = plt.subplots(figsize=(max(6, 1.2 * len(labels)), 4))
     width = 0.8 / max(len(modes), 1)
@@ -565,7 +554,6 @@ def _plot(summary: dict, labels: list[str], modes: list[str], path: Path) -> Non
     ax.legend(loc="lower right", bbox_to_anchor=(1.0, 1.0), ncol=len(modes), frameon=False, fontsize=8)
     ax.set_title("CLS per planner and mode", loc="left")
     fig.tight_layout()
-    from core.atomic import atomic_path
 
     with atomic_path(path) as tmp:
         fig.savefig(tmp, dpi=110, format="png")

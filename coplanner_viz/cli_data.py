@@ -3,9 +3,17 @@
 from __future__ import annotations
 
 import argparse
+import ast
+import importlib
 import time
+from pathlib import Path
+
+from core.importers import import_av2, import_scenarionet
+from core.importers.scenarionet import ScenarioNetConfig
+from core.scenario import save_scene
 
 from .errors import UserError
+from .progress import StageProgress
 
 # import sources: the module whose docstring is the source's --help, and a one-line summary
 SOURCES = {
@@ -16,9 +24,6 @@ SOURCES = {
 
 def _docstring(path: str) -> str:
     """A module's docstring, read without importing it (the importers pull in pandas / pyarrow)."""
-    import ast
-    from pathlib import Path
-
     try:
         return ast.get_docstring(ast.parse((Path(__file__).resolve().parents[1] / path).read_text())) or ""
     except (OSError, SyntaxError):
@@ -68,8 +73,6 @@ def add_parser(sub) -> None:
 
 def _delegate(name: str, module_name: str):
     def run(args: argparse.Namespace) -> int:
-        import importlib
-
         module = importlib.import_module(module_name)
         parser = argparse.ArgumentParser(prog=f"python -m coplanner_viz {name}")
         adder = getattr(module, "add_train_args" if name == "train" else "add_evaluate_args")
@@ -82,21 +85,14 @@ def _delegate(name: str, module_name: str):
 
 
 def cmd_import(args: argparse.Namespace) -> int:
-    from core.importers import import_av2, import_scenarionet
-    from core.scenario import save_scene
-
     if not args.output.endswith(".json"):
         raise UserError(f"--output: {args.output!r} must end in .json")
     if args.source == "scenarionet" and not args.max_memory > 0:
         raise UserError(f"--max-memory: {args.max_memory} must be a positive number of GiB")
-    from .progress import StageProgress
-
     t0 = time.perf_counter()
     with StageProgress(True, f"import {args.source}", ("read the log", "write the scenario")) as bar:  # a terminal only
         bar.stage("read the log")
         if args.source == "scenarionet":
-            from core.importers.scenarionet import ScenarioNetConfig
-
             scene = import_scenarionet(args.path, ScenarioNetConfig(max_memory=int(args.max_memory * (1 << 30))))
         else:
             scene = import_av2(args.path)

@@ -10,6 +10,7 @@ from pathlib import Path
 
 import torch
 
+from core.atomic import atomic_write
 from core.coplanner_config import KNOBS
 from core.datatypes import DT
 from core.errors import ConfigError
@@ -115,7 +116,6 @@ def run_evaluate(args: argparse.Namespace) -> dict:
     text = markdown(report)
     print(text)
     out = args.out if args.out.suffix == ".json" else args.out.with_name(args.out.name + ".json")
-    from core.atomic import atomic_write  # creates the folder; a path problem is one OutputError line
 
     atomic_write(out, json.dumps(report, indent=2))
     atomic_write(out.with_suffix(".md"), text + "\n")

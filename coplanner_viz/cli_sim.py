@@ -8,6 +8,14 @@ import sys
 import time
 from pathlib import Path
 
+import numpy as np
+
+from core.metrics import compute_metrics
+from core.planners import make_planner
+from core.scenario import load_scene
+from core.simulator import SimConfig, simulate
+
+from .benchmark import add_benchmark_args
 from .cli_knobs import (
     HelpFormatter,
     add_knob_options,
@@ -48,7 +56,6 @@ def add_parser(sub) -> None:
         description="Closed-loop benchmark: planners x modes x scenarios in parallel worker processes (one torch "
         "thread each). The knobs go to every planner that reads them.",
     )
-    from .benchmark import add_benchmark_args
 
     add_benchmark_args(b)
     add_knob_options(b)
@@ -58,10 +65,6 @@ def run_episode(
     scenario: str, planner: str, mode: str, ticks: int | None = None, knobs: dict | None = None, progress: bool = False
 ) -> dict:
     """Simulate one episode and score it: the JSON-ready result of ``simulate``."""
-    from core.planners import make_planner
-    from core.scenario import load_scene
-    from core.simulator import SimConfig, simulate
-
     if mode not in ("nr", "r"):
         raise UserError(f"--mode: unknown value {mode!r} (allowed: nr, r)")
     if ticks is not None and ticks < 1:
@@ -73,7 +76,6 @@ def run_episode(
     with TickProgress(progress, scene.name) as bar:
         log = simulate(scene, plan, config, observers=bar.observers())
     wall = time.perf_counter() - t0
-    from core.metrics import compute_metrics
 
     result = compute_metrics(log)
     return {
@@ -90,8 +92,6 @@ def run_episode(
 
 
 def _median(x) -> float:
-    import numpy as np
-
     return float(np.median(x)) if len(x) else 0.0
 
 

@@ -13,6 +13,7 @@ import torch
 
 from core.augment import PerturbConfig
 from core.errors import ConfigError
+from core.families import FAMILIES
 from core.families.common import GENERATOR_VERSION
 from core.features import FeatureConfig
 from core.model import MODEL_CONFIGS, ModelConfig
@@ -250,8 +251,6 @@ def run_train(args: argparse.Namespace) -> dict:
     )
     clip_weights = None
     if family_weights or visible_weights:
-        from core.families import FAMILIES
-
         fams = clip_families(data, spec, tuple(extra_blocks))
         clip_weights = family_clip_weights(fams, family_weights)
         if visible_weights:

@@ -23,8 +23,11 @@ from dataclasses import asdict, dataclass, field, fields, is_dataclass
 from pathlib import Path
 from typing import Any
 
-from core.planners import MODEL_PLANNERS
+from core.coplanner_config import CoPlannerConfig
+from core.planners import MODEL_PLANNERS, PLANNER_NAMES
+from core.scenario import load_scene
 
+from . import entities as E
 from .errors import UserError
 
 FORMAT = "coplanner-episode/1"
@@ -61,15 +64,13 @@ class EpisodeSpec:
 
     def load_scene(self):
         """The episode's scene; a file whose digest changed since the episode is an error."""
-        from core.scenario import load_scene
-
         if "file" in self.source:
             path = _find_file(self.source["file"])
             want = self.source.get("sha1")
             if want and _sha1(path) != want:
                 raise UserError(f"{path}: the scenario file changed since the episode was recorded (sha1 {want})")
             return load_scene(path)
-        from core.families import FAMILIES, HARD_FAMILIES, generate_scene
+        from core.families import FAMILIES, HARD_FAMILIES, generate_scene  # lazy: scipy (core.families)
 
         if self.source["family"] not in FAMILIES + HARD_FAMILIES:
             raise UserError(f"episode source: unknown family {self.source['family']!r}")
@@ -79,8 +80,6 @@ class EpisodeSpec:
         """The knobs to rebuild the planner with (tuples restored from JSON lists)."""
         if self.planner not in MODEL_PLANNERS:
             return {}
-        from core.coplanner import CoPlannerConfig
-
         defaults = CoPlannerConfig()
         kw = {}
         for f in fields(CoPlannerConfig):
@@ -108,7 +107,7 @@ def source_of(item: str) -> dict:
         path = _find_file(item).resolve()
         name = str(path.relative_to(REPO)) if path.is_relative_to(REPO) else str(path)  # portable inside the repo
         return {"file": name, "sha1": _sha1(path)}
-    from core.families.splits import SEED_BASE
+    from core.families.splits import SEED_BASE  # lazy: scipy (core.families)
 
     family, seed = item.rsplit(":", 1)
     seed = int(seed)
@@ -150,7 +149,6 @@ def load_spec(path: str | Path) -> EpisodeSpec | None:
     src = d["source"]
     if not isinstance(src, dict) or not ("file" in src or {"family", "seed"} <= set(src)):
         raise UserError(f"{p}: field 'source' must hold 'file' or 'family' and 'seed'")
-    from core.planners import PLANNER_NAMES
 
     if d["planner"] not in PLANNER_NAMES:
         raise UserError(f"{p}: field 'planner': unknown planner {d['planner']!r}")
@@ -163,7 +161,7 @@ def load_spec(path: str | Path) -> EpisodeSpec | None:
 def spec_from_split(split: str, scene: str, planner: str, mode: str, knobs: dict, ticks=None) -> EpisodeSpec:
     """``run --split S --scene NAME``: a procedural split's FAMILY:SEED, or a scenario file of a folder split."""
     if split in PROCEDURAL_SPLITS:
-        from core.families import FAMILIES, HARD_FAMILIES
+        from core.families import FAMILIES, HARD_FAMILIES  # lazy: scipy (core.families)
 
         families = HARD_FAMILIES if split == "hard" else FAMILIES
         family, _, seed = scene.rpartition(":")
@@ -217,9 +215,7 @@ def first_failure(result: Any) -> Failure | None:
 def jump_viewer(grpc_url: str, tick: int) -> bool:
     """Move a running viewer's time cursor to ``tick`` (paused); False where the viewer does not take it."""
     try:
-        import rerun as rr
-
-        from . import entities as E
+        import rerun as rr  # lazy: rerun (a viewer jump; simulate never loads rerun)
 
         rr.experimental.ViewerClient.connect(grpc_url).set_time(E.TL_TICK, sequence=int(tick), play_state="paused")
         return True

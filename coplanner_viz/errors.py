@@ -2,25 +2,15 @@
 
 from __future__ import annotations
 
+from core.errors import CheckpointError, ConfigError, OutputError
+from core.importers import ImporterError
+from core.scenario import ScenarioError
+
 
 class UserError(Exception):
     """A bad argument, path or knob value; str(err) is one line naming the culprit."""
 
 
 def user_error_types() -> tuple[type[BaseException], ...]:
-    from core.scenario import ScenarioError
-
-    types: list[type[BaseException]] = [UserError, ScenarioError]
-    try:
-        from core.importers import ImporterError
-
-        types.append(ImporterError)
-    except ImportError:
-        pass
-    try:
-        from core.errors import CheckpointError, ConfigError, OutputError
-
-        types += [ConfigError, CheckpointError, OutputError]
-    except ImportError:
-        pass
-    return tuple(types)
+    """The errors that are a user's mistake: one line on stderr, exit 2 (coplanner_viz.__main__)."""
+    return (UserError, ScenarioError, ImporterError, ConfigError, CheckpointError, OutputError)

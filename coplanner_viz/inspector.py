@@ -6,6 +6,7 @@ from collections.abc import Sequence
 
 import numpy as np
 import rerun as rr
+import shapely
 
 from core.datatypes import AgentType, Scene
 
@@ -15,8 +16,6 @@ from .logging import box_strips, log_agents, log_lights, log_scene
 
 def scene_warnings(scene: Scene) -> list[str]:
     """Cheap plausibility checks of a loaded scenario (the loader already rejected invalid files)."""
-    import shapely
-
     out = []
     start = scene.start_frame
     if scene.num_ticks < 150:

@@ -9,9 +9,10 @@ The markdown the recording shows is built in ``report``; the scenario inspector 
 
 from __future__ import annotations
 
+import json
 import uuid
 from collections.abc import Callable, Iterable, Sequence
-from dataclasses import fields, is_dataclass
+from dataclasses import fields, is_dataclass, replace
 from typing import Any
 
 import numpy as np
@@ -20,10 +21,13 @@ import rerun as rr
 
 from core.datatypes import DT, AgentType, EgoSpec, Observation, PlanResult, Scene, StateIndex
 from core.geometry import box_corners, rear_axle_to_center
+from core.metrics import compute_metrics
 from core.records import DenoiseStep, TickRecord
+from core.route import route_path
 from core.simulator import SimObserver
 
 from . import entities as E
+from .episode import first_failure
 from .report import (
     SCORE_COLUMNS,
     _md,
@@ -187,8 +191,6 @@ def log_scene(rec: rr.RecordingStream, scene: Scene, info: dict[str, Any] | None
 def route_polyline(scene: Scene) -> np.ndarray | None:
     """(P, 2) the route's reference path (core.route), or the concatenated route centerlines."""
     try:
-        from core.route import route_path
-
         path = route_path(scene.map, scene.route)
         return np.asarray(getattr(path, "points", path), float)[:, :2]
     except Exception:  # a map the route builder rejects still shows its lanes
@@ -198,8 +200,6 @@ def route_polyline(scene: Scene) -> np.ndarray | None:
 
 def log_info(rec: rr.RecordingStream, scene: Scene, info: dict[str, Any]) -> None:
     """Scenario metadata (family, recorded agent decisions, ...) and the run's knobs as a static markdown document."""
-    import json
-
     lines = [f"# {scene.name}", ""]
     meta = {k: v for k, v in scene.metadata.items() if k != "name"}
     rows = [(k, v) for k, v in [*info.items(), *meta.items()] if not isinstance(v, (list, dict))]
@@ -657,8 +657,6 @@ def log_metrics(rec: rr.RecordingStream, tick: int, metrics: Any, table: bool = 
 
 def truncate_log(log, ticks: int):
     """The first ``ticks`` ticks of a SimLog (frames 0..ticks), for metrics over time."""
-    from dataclasses import replace
-
     a, f = log.agents, ticks + 1
     agents = replace(a, xy=a.xy[:f], heading=a.heading[:f], velocity=a.velocity[:f], valid=a.valid[:f])
     return replace(
@@ -775,10 +773,6 @@ class RerunObserver(SimObserver):
         if not self.metrics:
             return
         try:
-            from core.metrics import compute_metrics
-        except ImportError:
-            return  # the metrics module has not landed in this build
-        try:
             self.result = log_metrics_over_time(self.rec, log, compute_metrics, self.metrics_every)
         except Exception as err:  # a metric failure must not lose the recording
             set_tick(self.rec, sim.tick)
@@ -789,8 +783,6 @@ class RerunObserver(SimObserver):
 
 def log_failure(rec: rr.RecordingStream, result: Any, ticks: int):
     """Name the run's first failure (episode.first_failure) in the decision log at its tick; returns it or None."""
-    from .episode import first_failure
-
     failure = first_failure(result)
     if failure is not None:
         tick = min(failure.tick, ticks)

@@ -36,7 +36,9 @@ from core.records import TickRecord
 
 from . import entities as E
 from .logging import box_strips, route_polyline
+from .report import decision_line
 from .session import REFINE_PLANNERS, Knobs, RecordingFactory, Session  # noqa: F401 (re-exported)
+from .whatif import what_if
 
 STRATEGY_LABELS = {"direct": "direct assignment"}  # the strategy dropdown's labels (others: the value)
 MODES = {"NR (log replay)": "nr", "R (reactive IDM)": "r"}
@@ -227,8 +229,6 @@ class Panel:
                 return
         if action == "replan":
             if not s.sim.done and self.pending:  # changed knobs: a what-if beside this tick's plan
-                from .whatif import what_if
-
                 what_if(s, self.knobs())
             elif not s.sim.done:
                 s.replan()
@@ -274,8 +274,6 @@ class Panel:
         if plan is not None:
             rec = plan.info.get("record") if isinstance(plan.info, dict) else None
             if isinstance(rec, TickRecord):
-                from .report import decision_line
-
                 lines.append(decision_line(s.last.obs.tick, rec))
             elif plan.emergency_brake:
                 lines.append(f"EMERGENCY BRAKE: {plan.reason}")

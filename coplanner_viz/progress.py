@@ -24,7 +24,7 @@ class TickProgress(SimObserver):
 
     def on_state(self, sim, tick: int) -> None:
         if self.bar is None:  # made on the first tick: an observer may join after the simulation started
-            from tqdm import tqdm
+            from tqdm import tqdm  # lazy: tqdm (0.1 s of every start-up otherwise)
 
             self.bar = tqdm(total=sim.num_ticks, desc=self.desc, unit="tick", leave=False, file=sys.stderr)
         self.bar.update(1)

@@ -23,7 +23,7 @@ def command_line(argv: list[str] | None = None) -> str:
 
 def column_digests(columns: list[tuple[str, str, dict]]) -> dict[str, str]:
     """{label: generator checkpoint digest} of the model-based columns (label, planner, knobs)."""
-    from core.generator import checkpoint_digest
+    from core.generator import checkpoint_digest  # lazy: torch (core.generator; checkpoint_digest itself is torch-free)
 
     memo: dict = {}
     out = {}

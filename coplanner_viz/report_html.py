@@ -8,6 +8,7 @@ files, fonts or scripts: the page works offline and can be mailed.
 
 from __future__ import annotations
 
+import argparse
 import html
 import json
 import time
@@ -193,8 +194,6 @@ SCRIPT = """
 
 def main(argv: list[str] | None = None) -> int:
     """Rebuild report.html of an existing benchmark folder from its episodes/*.json."""
-    import argparse
-
     ap = argparse.ArgumentParser(description=main.__doc__)
     ap.add_argument("folder", type=Path)
     args = ap.parse_args(argv)

@@ -24,8 +24,8 @@ WALL_CLOCK_COLUMNS = ("rerun.controls.RowId", "log_time")
 
 def contents(path: str | Path) -> dict[str, list[str]]:
     """entity (suffixed " (static)" for static rows) -> its rows as sorted canonical JSON strings."""
-    import pyarrow as pa
-    import rerun as rr
+    import pyarrow as pa  # lazy: pyarrow
+    import rerun as rr  # lazy: rerun (reading a recording only)
 
     out: dict[str, list[str]] = defaultdict(list)
     for chunk in rr.chunk.RrdReader(str(path)).stream().to_chunks():

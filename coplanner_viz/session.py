@@ -17,6 +17,7 @@ import rerun as rr
 from core.coplanner_config import KNOBS
 from core.datatypes import Observation, PlanResult, Scene
 from core.planners import DEFAULT_PLANNER, MODEL_PLANNERS
+from core.planners import make_planner as core_make_planner
 from core.simulator import SimConfig, SimObserver, Simulation
 
 from .logging import DEFAULT_DENOISE_EGO_STRIDE, DEFAULT_DENOISE_STRIDE, RerunObserver
@@ -147,8 +148,6 @@ class Session:
         denoise_stride: int = DEFAULT_DENOISE_STRIDE,
         denoise_ego_stride: int = DEFAULT_DENOISE_EGO_STRIDE,
     ):
-        from core.planners import make_planner as core_make_planner
-
         self.scene = scene
         self.knobs = knobs
         self.factory = factory

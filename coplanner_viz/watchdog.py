@@ -11,16 +11,27 @@ that never returns is outside its reach.
 
 from __future__ import annotations
 
+import importlib
 import signal
 import statistics
 import threading
 import time
 from contextlib import contextmanager
+from multiprocessing import get_context
 
 FACTOR = 10.0  # default limit: this many times the median episode of the same planner column
 MIN_SAMPLES = 3  # finished episodes of a column before its median sets the limit
 COLD_LIMIT_S = 1800.0  # [s] limit until then (no fixed --episode-timeout)
 CHECK_EVERY_S = 0.5  # [s] timer interval inside a worker
+# imported by ``install`` before the first episode (see there)
+EPISODE_MODULES = (
+    "core.baselines",
+    "core.metrics",
+    "core.pdm_closed",
+    "core.planners",
+    "core.refine",
+    "core.simulator",
+)
 
 
 class EpisodeTimeout(Exception):
@@ -31,8 +42,6 @@ class EpisodeLimits:
     """Per-column episode limits [s] in shared memory (inherited by spawned workers through the pool's initargs)."""
 
     def __init__(self, labels: list[str], fixed_s: float | None = None):
-        from multiprocessing import get_context
-
         self.labels = list(labels)
         self.fixed_s = fixed_s
         start = fixed_s if fixed_s is not None else COLD_LIMIT_S
@@ -65,12 +74,8 @@ def install(state: tuple | None) -> None:
     """
     global _WORKER
     if state is not None:
-        import core.baselines  # noqa: F401
-        import core.metrics  # noqa: F401
-        import core.pdm_closed  # noqa: F401
-        import core.planners  # noqa: F401
-        import core.refine  # noqa: F401
-        import core.simulator  # noqa: F401
+        for name in EPISODE_MODULES:
+            importlib.import_module(name)
     _WORKER = state
 
 
@@ -98,16 +103,3 @@ def episode_limit(label: str):
     finally:
         signal.setitimer(signal.ITIMER_REAL, 0)
         signal.signal(signal.SIGALRM, old)
-
-
-def run_limited(job) -> dict:
-    """``benchmark.run_job`` under its column's limit; a timeout that lands outside run_job's own handler is
-    recorded the same way."""
-    from .benchmark import failed_result, run_job
-
-    t0 = time.perf_counter()
-    try:
-        with episode_limit(job.label):
-            return run_job(job)
-    except EpisodeTimeout as err:
-        return failed_result(job, f"EpisodeTimeout: {err}", t0)

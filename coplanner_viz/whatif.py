@@ -16,6 +16,7 @@ import numpy as np
 import rerun as rr
 
 from core.datatypes import PlanResult
+from core.planners import make_planner as core_make_planner
 from core.records import TickRecord
 
 from . import entities as E
@@ -31,8 +32,6 @@ def knob_diff(base, new) -> str:
 
 def what_if(session, knobs, make_planner=None) -> PlanResult:
     """Plan the session's current tick with ``knobs`` (a panel.Knobs) and log it beside the run's plan."""
-    from core.planners import make_planner as core_make_planner
-
     make = make_planner or session.make_planner or core_make_planner
     with session.lock:
         sim = session.sim

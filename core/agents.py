@@ -13,6 +13,7 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 
 import numpy as np
+import shapely
 
 from .datatypes import DT, AgentType, LightState, MapData, Scene
 from .geometry import (
@@ -169,7 +170,6 @@ class IDMAgents:
         ego_corners = box_corners(
             scene.ego.track.xy[f0], scene.ego.track.heading[f0], scene.ego_spec.length, scene.ego_spec.width
         )
-        import shapely
 
         occupied = [shapely.Polygon(ego_corners)]
         for i, a in enumerate(scene.agents):

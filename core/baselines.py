@@ -20,7 +20,7 @@ from .geometry import (
 )
 from .idm import IDMConfig, idm_accel_scalar
 from .observation import ego_states_from_log
-from .route import route_path
+from .route import lane_at, route_path
 
 
 def constant_velocity_poses(state: np.ndarray, horizon: int = FUTURE_FRAMES) -> np.ndarray:
@@ -141,8 +141,6 @@ class IDMPlanner:
 
 
 def _lanes_along(scene: Scene, path: np.ndarray) -> list[str]:
-    from .route import lane_at
-
     out, last = [], scene.route[0]
     h = np.arctan2(np.gradient(path[:, 1]), np.gradient(path[:, 0]))
     for p, hh in zip(path, h):

@@ -82,11 +82,9 @@ def verify_digests(folder: Path, info: dict, names) -> None:
 
 def check_finite(file: Path, state: dict) -> None:
     """Refuse NaN or infinite weights, naming the first tensor that holds one."""
-    import torch
-
-    for key, tensor in state.items():
-        if tensor.is_floating_point() and not bool(torch.isfinite(tensor).all()):
-            bad = int((~torch.isfinite(tensor)).sum())
+    for key, tensor in state.items():  # tensor methods: this module stays torch-free
+        if tensor.is_floating_point() and not bool(tensor.isfinite().all()):
+            bad = int((~tensor.isfinite()).sum())
             raise CheckpointError(f"{file}: tensor {key}: {bad} of {tensor.numel()} weights are NaN or infinite")
 
 

@@ -26,13 +26,19 @@ import numpy as np
 import torch
 
 from .brake import brake_poses, stop_distances
+from .carry import carried_anchor
 from .coplanner_config import AGGREGATORS, CoPlannerConfig, SamplingConfig
-from .datatypes import DT, FUTURE_FRAMES, Observation, PlanResult, Scene, SimLog, StateIndex
+from .datatypes import DT, FUTURE_FRAMES, AgentType, Observation, PlanResult, Scene, SimLog, StateIndex
 from .errors import ConfigError
+from .features import from_world
 from .forecast import Forecast
-from .generator import NonFiniteOutputError
+from .generator import Generator, NonFiniteOutputError
+from .pdm_closed import PDMClosedConfig, PDMClosedPlanner
+from .planners import make_planner
+from .proposals import ProposalConfig
 from .records import DenoiseStep, TickRecord
-from .route import route_path
+from .refine import RefineConfig, refine
+from .route import Path, route_path
 from .scorer import ScoreResult, ScoringContext, score_against_futures, score_candidates, score_groups
 from .strategies import independent_samples, strategy_named
 from .tracking import simulate_plans
@@ -133,8 +139,6 @@ class CoPlanner:
     @property
     def generator(self):
         if self._gen is None:
-            from .generator import Generator
-
             self._gen = Generator.load(self.cfg.checkpoint, device=self.cfg.device)
         return self._gen
 
@@ -147,7 +151,6 @@ class CoPlanner:
             raise ConfigError(
                 f"tb: {self.cfg.tb} s is beyond what G_shared was trained for ({self.generator.max_tb_frames * DT:.0f} s)"
             )
-        from .route import Path
 
         self._centerline = route_path(scene.map, scene.route)
         self._brake_path = Path.from_polyline(self._centerline, 0.5) if len(self._centerline) >= 2 else None
@@ -158,9 +161,6 @@ class CoPlanner:
 
     def _refine_pdm(self):
         """The per-episode PDM-Closed whose centreline paths and collided tokens the hybrid refine uses."""
-        from .pdm_closed import PDMClosedConfig, PDMClosedPlanner
-        from .proposals import ProposalConfig
-
         offsets = self.refining.centerline_offsets
         return PDMClosedPlanner(PDMClosedConfig(proposals=ProposalConfig(lateral_offsets=offsets)))
 
@@ -202,9 +202,6 @@ class CoPlanner:
     def _carried(self, obs: Observation, feats) -> torch.Tensor | None:
         """The previous tick's chosen anchor one tick on, in model units (1, A, tb, D); None when the
         previous tick chose none (a brake, the first tick)."""
-        from .carry import carried_anchor
-        from .features import from_world
-
         prev = self._history[-1] if self._history else None
         if prev is None or prev.chosen is None or len(prev.anchors) <= prev.chosen[0]:
             return None
@@ -321,9 +318,6 @@ class CoPlanner:
         default, PDM-Closed's centreline proposals), scored against the group's futures (and the
         observed world). futures: the group's Forecasts (None: single stage). ``brake``: the plan is the
         emergency stop and only the observed world scores."""
-        from .proposals import ProposalConfig
-        from .refine import RefineConfig, refine
-
         rc, sc, obs = self.refining, self.scoring, t.obs
         observed = None
         if brake:  # no executable generated future: PDM-Closed's view of the world decides
@@ -445,8 +439,6 @@ def temporal_consistency(records: list[TickRecord], tb_frames: int) -> dict:
 
 
 def _agent_type(index: int):
-    from .datatypes import AgentType
-
     return list(AgentType)[index]
 
 
@@ -478,6 +470,4 @@ def _diagonal(res: ScoreResult) -> ScoreResult:
 
 def make_coplanner(name: str, **knobs) -> CoPlanner:
     """Planners 'coplanner', 'coplanner-refine' and 'diffusion' with flat knobs (K, N, tb, steps, ...)."""
-    from .planners import make_planner
-
     return make_planner(name, **knobs)

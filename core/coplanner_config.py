@@ -193,7 +193,7 @@ class CoPlannerConfig:
         """The sampler's core.plausibility.Guidance, or None when guidance is off."""
         if self.guidance <= 0:
             return None
-        from .plausibility import Guidance  # torch: loaded only when a planner samples
+        from .plausibility import Guidance  # lazy: torch (loaded only when a planner samples)
 
         return Guidance(strength=float(self.guidance))
 

@@ -22,6 +22,7 @@ from functools import cached_property
 from typing import Any
 
 import numpy as np
+import shapely
 
 DT = 0.1  # [s] simulation and model time step
 HISTORY_FRAMES = 21  # H: 2 s of history plus the current frame
@@ -136,16 +137,12 @@ class Lane:
     @cached_property
     def polygon(self):
         """shapely Polygon between the two boundaries."""
-        import shapely
-
         ring = np.concatenate([self.left_boundary, self.right_boundary[::-1]])
         poly = shapely.Polygon(ring)
         return poly if poly.is_valid else poly.buffer(0)
 
     @cached_property
     def centerline_geom(self):
-        import shapely
-
         return shapely.LineString(self.centerline)
 
 
@@ -178,16 +175,12 @@ class MapData:
     @cached_property
     def drivable_polygons(self) -> list:
         """Every lane polygon plus every extra drivable-area polygon (shapely)."""
-        import shapely
-
         polys = [lane.polygon for lane in self.lanes.values()]
         polys += [shapely.Polygon(d.polygon).buffer(0) for d in self.drivable_areas]
         return polys
 
     @cached_property
     def drivable_union(self):
-        import shapely
-
         return shapely.union_all(self.drivable_polygons)
 
     @cached_property
@@ -197,8 +190,6 @@ class MapData:
     @cached_property
     def lane_tree(self):
         """STRtree over lane polygons, indices follow ``lane_ids``."""
-        import shapely
-
         return shapely.STRtree([self.lanes[i].polygon for i in self.lane_ids])
 
 

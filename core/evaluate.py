@@ -26,11 +26,14 @@ from collections import defaultdict
 from pathlib import Path
 
 import numpy as np
+import shapely
 import torch
+from tqdm import tqdm
 
 from .collision import obb_intersect
 from .datatypes import StateIndex
 from .errors import ConfigError
+from .families import FAMILIES, classify_outcome, generate_scene, split_items
 from .features import build_training_clip
 from .generator import Generator
 from .geometry import rear_axle_to_center
@@ -94,8 +97,6 @@ def first_overlap_frames(
 
 def _offroad(ego_poses: np.ndarray, scene) -> np.ndarray:
     """(S,) bool: ego box centre outside the drivable area at any frame. ego_poses (S, T, 3) rear axle."""
-    import shapely
-
     c = rear_axle_to_center(ego_poses[..., :2], ego_poses[..., 2], scene.ego_spec.rear_axle_to_center)
     inside = shapely.contains_xy(scene.map.drivable_union, c[..., 0].ravel(), c[..., 1].ravel())
     return ~inside.reshape(c.shape[:-1]).all(-1)
@@ -106,8 +107,6 @@ def _mode_shares(
 ) -> list[dict]:
     """Per binary decision whose agent is generated: share of samples showing the first outcome (and,
     given the logged future poses (A, T, 3), whether the log shows it: 1.0 / 0.0, None if unclassified)."""
-    from .families import classify_outcome
-
     out = []
     for dec in scene.metadata.get("decisions", []):
         if len(dec.get("outcomes", [])) != 2 or dec.get("agent_id") not in feats.gen_ids[0]:
@@ -168,9 +167,6 @@ def eval_frame(scene, where: str = "start") -> int:
 def evaluate(gen: Generator, items, samples: int = 64, steps: int = 10, tb_frames: int = 40, two_stage: bool = True,
              seed: int = 0, progress: bool = True, where: str = "start", guidance: Guidance | None = None,
              vote: str = "peak") -> dict:  # fmt: skip
-    from tqdm import tqdm
-
-    from .families import generate_scene
 
     g = torch.Generator().manual_seed(seed)
     strategies = ["regular"] + (["two_stage"] if two_stage else [])
@@ -404,8 +400,6 @@ def _calibration_lines(report: dict) -> list[str]:
 
 def parse_families(text: str | None) -> tuple[str, ...] | None:
     """``--families a,b`` -> ("a", "b"), or None for every family; an unknown name is a ConfigError."""
-    from .families import FAMILIES
-
     if text is None:
         return None
     names = tuple(dict.fromkeys(n.strip() for n in text.split(",") if n.strip()))
@@ -421,8 +415,6 @@ def parse_families(text: str | None) -> tuple[str, ...] | None:
 def evaluation_items(split: str, scenes: int, families: tuple[str, ...] | None = None) -> list[tuple[str, int]]:
     """The first ``scenes`` (family, seed) pairs of the split, families interleaved; with ``families``, the
     first ``scenes`` of those families' pairs (the same seeds, in the same order, as without the filter)."""
-    from .families import FAMILIES, split_items
-
     if scenes < 1:
         raise ConfigError(f"--scenes: {scenes} (at least 1)")
     if families is None:

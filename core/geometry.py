@@ -150,7 +150,7 @@ def offset_polyline(polyline: np.ndarray, offset: float) -> np.ndarray:
 def project_to_dense_polyline(points: np.ndarray, polyline: np.ndarray, tree=None) -> tuple[np.ndarray, np.ndarray]:
     """``project_to_polyline`` for densely sampled polylines (~1 m): nearest vertex by KD-tree, then
     only its two adjacent segments are considered. O(M log P) instead of O(M P)."""
-    from scipy.spatial import cKDTree
+    from scipy.spatial import cKDTree  # lazy: scipy (~0.3 s of a start-up that may not need it)
 
     points = np.atleast_2d(np.asarray(points, float))
     tree = cKDTree(polyline) if tree is None else tree

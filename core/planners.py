@@ -12,6 +12,7 @@ from typing import Any
 
 from .coplanner_config import KNOBS
 from .errors import ConfigError
+from .pdm_closed import PDMClosedPlanner
 
 
 @dataclass(frozen=True)
@@ -62,14 +63,12 @@ def make_planner(name: str, **knobs: Any):
     planners (the others ignore them: the CLI reports a knob the planner does not use)."""
     spec = planner_spec(name)
     if name in ("expert", "constant-velocity", "idm"):
-        from .baselines import PLANNERS as BASELINES
+        from .baselines import PLANNERS as BASELINES  # lazy: scipy (core.baselines)
 
         return BASELINES[name]()
     if name == "pdm-closed":
-        from .pdm_closed import PDMClosedPlanner
-
         return PDMClosedPlanner()
-    from .coplanner import CoPlanner, CoPlannerConfig
+    from .coplanner import CoPlanner, CoPlannerConfig  # lazy: torch (the one boundary: model planners)
 
     known = set(CoPlannerConfig.__dataclass_fields__)
     unknown = set(knobs) - known

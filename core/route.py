@@ -191,7 +191,7 @@ class Path:
 
     @cached_property
     def _tree(self):
-        from scipy.spatial import cKDTree  # here: scipy.spatial is ~0.3 s of a start-up that may not need it
+        from scipy.spatial import cKDTree  # lazy: scipy (~0.3 s of a start-up that may not need it)
 
         return cKDTree(self.poses[:, :2])
 

@@ -12,7 +12,9 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+import shapely
 
+from .atomic import atomic_write
 from .datatypes import (
     DT,
     HISTORY_FRAMES,
@@ -159,8 +161,6 @@ class _Reader:
         shapely.make_valid splits a bow-tie into its two triangles; holes are dropped (a drivable area or
         crosswalk is its outline). A ring with no area is an error.
         """
-        import shapely
-
         pts = self.points(value, path, 3)
         poly = shapely.Polygon(pts)
         if poly.is_valid and poly.area > 0:
@@ -530,8 +530,6 @@ def save_scene(scene: Scene, path: str | Path) -> None:
 
     Raises ScenarioError, naming the field, if the scene holds a value the loader would refuse (NaN, a
     coordinate beyond 1e6 m, ...)."""
-    from .atomic import atomic_write
-
     text = json.dumps(scene_to_dict(scene), separators=(",", ":"))  # a NaN is named by the check below
     scene_from_dict(_parse(text, Path(path)), source=str(path))  # never write a file the loader would refuse
     atomic_write(path, text)

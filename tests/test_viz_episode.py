@@ -118,10 +118,10 @@ def test_first_failure_is_the_earliest_and_named():
 
 def test_failure_is_logged_at_its_tick(tmp_path, monkeypatch):
     """A run whose metrics fail names the failure in the decision log at the failing tick (ERROR level)."""
-    import coplanner_viz.episode as episode
+    import coplanner_viz.logging as logging
     from coplanner_viz.episode import Failure
 
-    monkeypatch.setattr(episode, "first_failure", lambda result: Failure(7, "drivable_area_compliance", "off road"))
+    monkeypatch.setattr(logging, "first_failure", lambda result: Failure(7, "drivable_area_compliance", "off road"))
     path = tmp_path / "ep.json"
     res = run_job(Job(str(REPO / CUT_IN), "idm", "nr", (), "idm"))
     path.write_text(json.dumps(res))

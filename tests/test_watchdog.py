@@ -52,16 +52,16 @@ class _Hangs:
 
 
 def test_benchmark_records_a_hung_episode_and_goes_on(tmp_path, monkeypatch, capsys):
-    import core.planners
+    import coplanner_viz.benchmark as benchmark
 
-    real = core.planners.make_planner
+    real = benchmark.make_planner
     calls = []
 
     def make(name, **knobs):
         calls.append(name)
         return _Hangs() if len(calls) == 1 else real(name, **knobs)
 
-    monkeypatch.setattr(core.planners, "make_planner", make)
+    monkeypatch.setattr(benchmark, "make_planner", make)
     out = tmp_path / "bench"
     args = ["benchmark", "--split", "curated", "--limit", "2", "--planners", "idm", "--modes", "nr"]
     code = main([*args, "--workers", "1", "--ticks", "5", "--episode-timeout", "15", "--out", str(out)])

@@ -35,7 +35,7 @@ from types import ModuleType
 
 import numpy as np
 
-from ..datatypes import DT, EgoSpec, Scene
+from ..datatypes import DT, Agent, AgentType, EgoSpec, Scene
 from . import (
     cut_in,
     hesitant_crossing,
@@ -50,21 +50,7 @@ from . import (
 from .checks import CheckConfig, check_expert
 from .common import GENERATOR_VERSION, LICENSE, START_FRAME, FamilyOutput, make_map, mission_route
 from .outcomes import classify_outcome, outcome_position
-from .splits import interactivity, split_items
-
-FAMILIES: tuple[str, ...] = (
-    "merge",
-    "unprotected_left",
-    "cut_in",
-    "lead_brake",
-    "pedestrian_crossing",
-    "lane_change",
-    "signalised_intersection",
-    "narrow_passing",
-)
-
-# families of the `hard` split only (not in train / val / test-hard, whose seeds and order they leave alone)
-HARD_FAMILIES: tuple[str, ...] = ("hesitant_crossing",)
+from .splits import FAMILIES, HARD_FAMILIES, interactivity, split_items
 
 MODULES: dict[str, ModuleType] = {
     "merge": merge,
@@ -155,8 +141,6 @@ def _build(family: str, seed: int, attempt: int, num_frames: int, outcome: str |
 
 
 def _assemble(family: str, seed: int, attempt: int, out: FamilyOutput, outcomes: tuple[str, ...] = ()) -> Scene:
-    from ..datatypes import Agent, AgentType
-
     spec = EgoSpec()
     ego = Agent("ego", AgentType.VEHICLE, spec.length, spec.width, out.ego)
     name = f"{family}_{seed}"

@@ -10,6 +10,7 @@ import shapely
 
 from ..datatypes import Agent, AgentType, Crosswalk, DrivableArea, EgoSpec, Lane, LightState, MapData, StopLine, Track
 from ..route import extend_lanes
+from .motion import track_on_ref
 from .roads import RoadRef, lane_on_ref, link, strip_polygon
 
 START_FRAME = 20  # 2 s of history
@@ -247,8 +248,6 @@ def lane_vehicles(
     spacing: float = 35.0,
 ) -> list[Agent]:
     """n constant-speed vehicles on the lane at offset d, spaced >= ``spacing`` m apart at the start frame."""
-    from .motion import track_on_ref
-
     out = []
     t = (np.arange(num_frames) - START_FRAME) * 0.1
     s = s_centre + rng.uniform(*spread)
@@ -271,8 +270,6 @@ def sidewalk_pedestrians(
     rng: np.random.Generator, ref: RoadRef, n: int, d: float, s_centre: float, num_frames: int, prefix: str = "ped"
 ) -> list[Agent]:
     """n pedestrians walking along the sidewalk at offset d, either way."""
-    from .motion import track_on_ref
-
     out = []
     t = (np.arange(num_frames) - START_FRAME) * 0.1
     for j in range(n):
@@ -295,8 +292,6 @@ def shoulder_cyclists(
     rng: np.random.Generator, ref: RoadRef, n: int, d: float, s_centre: float, num_frames: int
 ) -> list[Agent]:
     """n cyclists riding along the road edge at offset d (left positive), 3.5-6 m/s."""
-    from .motion import track_on_ref
-
     out = []
     t = (np.arange(num_frames) - START_FRAME) * 0.1
     for j in range(n):

@@ -14,6 +14,21 @@ from functools import lru_cache
 
 from ..datatypes import Scene
 
+# the families of train / val / test-hard, in their interleaving order
+FAMILIES: tuple[str, ...] = (
+    "merge",
+    "unprotected_left",
+    "cut_in",
+    "lead_brake",
+    "pedestrian_crossing",
+    "lane_change",
+    "signalised_intersection",
+    "narrow_passing",
+)
+
+# families of the `hard` split only (not in train / val / test-hard, whose seeds and order they leave alone)
+HARD_FAMILIES: tuple[str, ...] = ("hesitant_crossing",)
+
 SEED_BASE = {"train": 0, "val": 1_000_000, "test-hard": 2_000_000, "hard": 3_000_000}
 HARD_SPLIT_SIZE = 208
 
@@ -44,8 +59,6 @@ def interactivity(scene: Scene) -> float:
 
 def split_items(split: str, n: int | None = None) -> list[tuple[str, int]]:
     """(family, seed) pairs of a split, families interleaved so any prefix is balanced."""
-    from . import FAMILIES
-
     if split not in SEED_BASE:
         raise ValueError(f"unknown split {split!r} (allowed: train, val, test-hard, hard)")
     if split == "train":
@@ -53,8 +66,6 @@ def split_items(split: str, n: int | None = None) -> list[tuple[str, int]]:
             raise ValueError("split 'train' needs n")
         return [(FAMILIES[i % len(FAMILIES)], SEED_BASE["train"] + i // len(FAMILIES)) for i in range(n)]
     if split == "hard":
-        from . import HARD_FAMILIES
-
         n = HARD_SPLIT_SIZE if n is None else n
         k = len(HARD_FAMILIES)
         return [(HARD_FAMILIES[i % k], SEED_BASE["hard"] + i // k) for i in range(n)]
@@ -70,7 +81,7 @@ def split_items(split: str, n: int | None = None) -> list[tuple[str, int]]:
 
 @lru_cache(maxsize=64)
 def _hard_seeds(family: str, count: int) -> tuple[int, ...]:
-    from . import generate_scene
+    from . import generate_scene  # lazy: cycle (core.families imports this module; the scene generator is its)
 
     seeds = []
     for k in range(HARD.max_scan):

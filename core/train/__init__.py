@@ -34,7 +34,6 @@ from .config import (
 )
 from .data import (
     OtherOutcome,
-    _families,
     _scene_clips,
     _scene_versions,
     append_extra_clips,
@@ -90,7 +89,6 @@ __all__ = [
     "RUNS_DIR",
     "TARGET_SCHEMES",
     "TrainConfig",
-    "_families",
     "_scene_clips",
     "_scene_versions",
     "_with_penalties",

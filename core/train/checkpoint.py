@@ -8,7 +8,11 @@ from dataclasses import asdict
 from pathlib import Path
 
 import torch
+from safetensors import safe_open
+from safetensors.torch import save_file
 
+from ..atomic import atomic_path, atomic_write
+from ..checkpoint_integrity import add_digests
 from ..diffusion import VPSchedule
 from .config import REPO
 
@@ -33,8 +37,6 @@ def git_commit() -> str:
 
 
 def save_train_state(path: Path, models, emas, opts, step: int, elapsed: float, meta: dict):
-    from safetensors.torch import save_file
-
     tensors = {}
     for name in models:
         for k, v in models[name].state_dict().items():
@@ -50,15 +52,12 @@ def save_train_state(path: Path, models, emas, opts, step: int, elapsed: float, 
                     else v.detach().cpu().contiguous()
                 )
     info = dict(meta, step=step, elapsed_s=elapsed)
-    from ..atomic import atomic_path
 
     with atomic_path(path) as tmp:
         save_file(tensors, str(tmp), metadata={"info": json.dumps(info)})
 
 
 def load_train_state(path: Path, models, emas, opts) -> tuple[int, float]:
-    from safetensors import safe_open
-
     with safe_open(str(path), "pt") as f:
         info = json.loads(f.metadata()["info"])
         keys = set(f.keys())
@@ -79,11 +78,6 @@ def load_train_state(path: Path, models, emas, opts) -> tuple[int, float]:
 
 def export_checkpoint(out_dir: Path, emas: dict, meta: dict):
     """Shipped files: <name>.safetensors (EMA weights) per model + config.json."""
-    from safetensors.torch import save_file
-
-    from ..atomic import atomic_path, atomic_write
-    from ..checkpoint_integrity import add_digests
-
     for name, ema in emas.items():
         sd = {k: v.detach().cpu().contiguous() for k, v in ema.state_dict().items()}
         with atomic_path(out_dir / f"{name}.safetensors") as tmp:

@@ -7,7 +7,9 @@ import json
 from dataclasses import asdict, dataclass
 from pathlib import Path
 
+from ..families import FAMILIES, split_items
 from ..families.common import GENERATOR_VERSION
+from ..families.splits import SEED_BASE
 from ..features import FeatureConfig
 
 REPO = Path(__file__).resolve().parents[2]
@@ -52,8 +54,6 @@ class DataSpec:
 
     def __post_init__(self):
         if self.family:
-            from ..families import FAMILIES
-
             if self.family not in FAMILIES:
                 raise ValueError(f"family {self.family!r}: expected one of {', '.join(FAMILIES)}")
         elif self.first_seed:
@@ -75,9 +75,6 @@ class DataSpec:
 
     def items(self) -> list[tuple[str, int]]:
         """The (family, seed) pairs whose clips this spec stores, in the cache's order."""
-        from ..families import split_items
-        from ..families.splits import SEED_BASE
-
         if not self.family:
             return split_items(self.split, self.num_scenes)
         return [(self.family, SEED_BASE[self.split] + self.first_seed + i) for i in range(self.num_scenes)]

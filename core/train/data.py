@@ -3,27 +3,24 @@ mixture target's other outcome."""
 
 from __future__ import annotations
 
+import multiprocessing as mp
 import zlib
 from dataclasses import dataclass, replace
 
 import numpy as np
 import torch
+from safetensors.numpy import load_file, save_file
+from tqdm import tqdm
 
+from .. import families
+from ..atomic import atomic_path
 from ..errors import ConfigError
+from ..families import FAMILIES
 from ..features import Features, build_training_clip
 from ..observation import ego_states_from_log
 from .config import CACHE_DIR, FEATURE_KEYS, HALF_KEYS, DataSpec, TrainConfig
 
 # ----------------------------------------------------------------------------- data
-
-
-def _families():
-    try:
-        from .. import families
-
-        return families
-    except ImportError:
-        return None
 
 
 def clip_frames(scene, n: int, spec: DataSpec, rng: np.random.Generator) -> list[int]:
@@ -61,9 +58,8 @@ def _scene_versions(fam, family: str, seed: int, spec: DataSpec) -> list[tuple[o
 def _scene_clips(args) -> dict[str, np.ndarray]:
     family, seed, spec = args
     torch.set_num_threads(1)
-    fam = _families()
     try:
-        versions = _scene_versions(fam, family, seed, spec)
+        versions = _scene_versions(families, family, seed, spec)
     except Exception as err:  # noqa: BLE001 - a family that cannot build this seed is skipped (counted)
         return {"error": f"{family} {seed}: {err!r}"[:300]}
     rng = np.random.default_rng([spec.seed, seed, zlib.crc32(family.encode())])
@@ -110,8 +106,6 @@ def clip_families(data: dict[str, np.ndarray], spec: DataSpec, extra: tuple[tupl
     stores ``clips_per_scene`` frames (times its two outcomes for "both" data) as consecutive rows. ``extra``:
     (family, clips) blocks appended after the cache's rows (``append_extra_clips``), in order. A cache with
     skipped scenes has no such layout and is refused."""
-    from ..families import FAMILIES
-
     rows = spec.clips_per_scene * (2 if spec.outcomes == "both" else 1)
     failed = int(data["num_failed"][0]) if "num_failed" in data else 0
     main = len(data["target"]) - sum(n for _, n in extra)
@@ -131,8 +125,6 @@ def family_clip_weights(
 ) -> np.ndarray:
     """Per clip, its family's weight in ``weights`` (1 for a family not named); with ``where`` (bool per
     clip), only on the clips where it is True (1 elsewhere)."""
-    from ..families import FAMILIES
-
     table = np.ones(len(FAMILIES))
     for name, w in weights:
         table[FAMILIES.index(name)] = w
@@ -160,8 +152,6 @@ def visible_decision_pairs(data: dict[str, np.ndarray], threshold: float = 0.1, 
 def parse_family_weights(text: str, option: str = "--family-weights") -> tuple[tuple[str, float], ...]:
     """``--family-weights`` "cut_in=2,narrow_passing=1.5" -> (("cut_in", 2.0), ("narrow_passing", 1.5)); ``option``
     names the option in the errors."""
-    from ..families import FAMILIES
-
     out = []
     for part in filter(None, (p.strip() for p in str(text).split(","))):
         name, eq, value = part.partition("=")
@@ -182,8 +172,6 @@ def parse_family_weights(text: str, option: str = "--family-weights") -> tuple[t
 
 def parse_extra_scenes(text: str) -> tuple[tuple[str, int], ...]:
     """``--extra-scenes`` "narrow_passing=16000" -> (("narrow_passing", 16000),)."""
-    from ..families import FAMILIES
-
     out = []
     for part in filter(None, (p.strip() for p in str(text).split(","))):
         name, eq, value = (x.strip() for x in part.partition("="))
@@ -202,8 +190,6 @@ def parse_extra_scenes(text: str) -> tuple[tuple[str, int], ...]:
 def extra_spec(spec: DataSpec, family: str, num_scenes: int) -> DataSpec:
     """The DataSpec of ``num_scenes`` more scenes of ``family`` for a main cache ``spec``: the same clip
     scheme, the family's seeds after the ones the main cache's interleaved split used."""
-    from ..families import FAMILIES
-
     return replace(spec, num_scenes=num_scenes, family=family, first_seed=-(-spec.num_scenes // len(FAMILIES)))
 
 
@@ -230,17 +216,10 @@ def append_extra_clips(
 
 def generate_clips(spec: DataSpec, workers: int = 2, progress: bool = True) -> dict[str, np.ndarray]:
     """All clips of a DataSpec as arrays (N, ...); scene generation + features, ``workers`` processes."""
-    from tqdm import tqdm
-
-    fam = _families()
-    if fam is None:
-        raise RuntimeError("core.families is not available yet: cannot generate training clips")
     items = [(f, s, spec) for f, s in spec.items()]
     parts = []
     bar = tqdm(total=len(items), desc=f"clips {spec.split}", unit="scene", disable=not progress)
     if workers > 1:
-        import multiprocessing as mp
-
         with mp.get_context("fork").Pool(workers) as pool:
             for part in pool.imap(_scene_clips, items, chunksize=16):
                 parts.append(part)
@@ -264,13 +243,10 @@ def generate_clips(spec: DataSpec, workers: int = 2, progress: bool = True) -> d
 
 
 def load_or_generate(spec: DataSpec, workers: int = 2, regenerate: bool = False) -> dict[str, np.ndarray]:
-    from safetensors.numpy import load_file, save_file
-
     path = CACHE_DIR / f"{spec.key()}.safetensors"
     if path.exists() and not regenerate:
         return load_file(str(path))
     data = generate_clips(spec, workers)
-    from ..atomic import atomic_path
 
     with atomic_path(path) as tmp:
         save_file({k: np.ascontiguousarray(v) for k, v in data.items()}, str(tmp))

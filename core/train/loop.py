@@ -3,6 +3,9 @@
 from __future__ import annotations
 
 import contextlib
+import copy
+import ctypes
+import ctypes.util
 import json
 import math
 import os
@@ -13,10 +16,15 @@ from pathlib import Path
 
 import numpy as np
 import torch
+import torch.distributed as dist
+from safetensors import SafetensorError
+from torch.nn.parallel import DistributedDataParallel as DDP
+from tqdm import tqdm
 
 from ..augment import PerturbConfig, perturb_ego
 from ..diffusion import VPSchedule
 from ..errors import ConfigError
+from ..generator import load_model
 from ..model import MODEL_CONFIGS, ModelConfig, TrajectoryDiT
 from .checkpoint import export_checkpoint, load_train_state, save_train_state
 from .config import PRECISIONS, TrainConfig
@@ -36,8 +44,6 @@ def keep_freed_memory(mmap_threshold: int = 32 << 20, trim_threshold: int = 1 <<
     those pages mapped. Values and results are unchanged; ``bench/bench_train_step.py`` measures it."""
     if not sys.platform.startswith("linux"):
         return False
-    import ctypes
-    import ctypes.util
 
     try:
         mallopt = ctypes.CDLL(ctypes.util.find_library("c") or "libc.so.6").mallopt
@@ -171,15 +177,9 @@ def train(
     fine-tune; ignored when resuming from run_dir's train state). ``model_configs``: per model name, an
     architecture other than ``MODEL_CONFIGS``' (the exported files record the one trained). ``clip_weights``:
     per stored clip, its sampling weight (``draw_clips``; None = uniform)."""
-    import copy
-
-    from tqdm import tqdm
-
     ddp = int(os.environ.get("WORLD_SIZE", "1")) > 1
     rank = int(os.environ.get("RANK", "0"))
     if ddp:
-        import torch.distributed as dist
-
         dist.init_process_group("nccl" if torch.cuda.is_available() else "gloo")
     device = training_device()
     check_precision(cfg.precision, device)
@@ -192,7 +192,6 @@ def train(
         n: torch.optim.AdamW(m.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay, betas=(0.9, 0.99))
         for n, m in models.items()
     }
-    from safetensors import SafetensorError
 
     state_path = run_dir / "train_state.safetensors"
     step, elapsed0 = 0, 0.0
@@ -206,8 +205,6 @@ def train(
             ) from None
         print(f"resumed from {state_path} at step {step} ({elapsed0 / 60:.1f} min)", flush=True)
     elif init is not None:
-        from ..generator import load_model
-
         for n in model_names:
             start_model = load_model(Path(init) / f"{n}.safetensors", n)
             if start_model.cfg != archs[n]:
@@ -221,8 +218,6 @@ def train(
         print(f"initialised from {init}", flush=True)
     objectives = {n: Objective(m, n, schedule, cfg) for n, m in models.items()}
     if ddp:  # the loss runs inside DDP's forward so that gradients are all-reduced
-        from torch.nn.parallel import DistributedDataParallel as DDP
-
         ids = [device.index] if device.type == "cuda" else None
         objectives = {n: DDP(o, device_ids=ids) for n, o in objectives.items()}
     world = int(os.environ.get("WORLD_SIZE", "1"))
@@ -314,7 +309,5 @@ def train(
     if val is not None and rank == 0:
         summary["val"] = evaluate_loss(emas, schedule, val, cfg, device)
     if ddp:
-        import torch.distributed as dist
-
         dist.destroy_process_group()
     return summary

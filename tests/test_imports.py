@@ -1,0 +1,105 @@
+"""Imports sit at the top of their modules; an import inside a function is a lazy boundary that says why.
+
+A start-up loads only what its command needs (issue 38: ``simulate --planner idm`` loads neither torch nor
+rerun), so a few imports stay inside functions, each marked ``# lazy: REASON``. LAZY lists how many a
+module may hold; a new one fails here until it is justified and counted.
+"""
+
+import ast
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+ROOT = Path(__file__).resolve().parents[1]
+PACKAGES = ("core", "coplanner_viz")
+REASONS = ("torch", "scipy", "rerun", "viser", "tqdm", "matplotlib", "pyarrow", "ray", "cycle")
+
+LAZY = {  # module -> lazy imports it may hold (all marked "# lazy: REASON")
+    "core/planners.py": 2,  # the planner registry: model planners (torch, the one boundary), baselines (scipy)
+    "core/coplanner_config.py": 1,  # torch: the guidance model, only when a planner samples
+    "core/geometry.py": 1,  # scipy
+    "core/route.py": 1,  # scipy
+    "core/families/splits.py": 1,  # cycle: the package imports splits, and the test-hard scan generates scenes
+    "coplanner_viz/app.py": 2,  # torch (checkpoint digest), viser (the panel)
+    "coplanner_viz/benchmark.py": 11,  # scipy (families), torch, tqdm, ray, matplotlib
+    "coplanner_viz/episode.py": 4,  # scipy (families), rerun
+    "coplanner_viz/progress.py": 1,  # tqdm
+    "coplanner_viz/provenance.py": 1,  # torch (checkpoint digest)
+    "coplanner_viz/rrd_contents.py": 2,  # rerun, pyarrow
+}
+# in-function imports not yet moved in modules that other work owned when this test was written (issue 37):
+# at most this many, unmarked
+UNMARKED = {
+    "core/generator.py": 5,
+    "core/device.py": 1,
+    "core/importers/av2.py": 6,
+    "core/importers/common.py": 13,
+    "core/importers/drivable.py": 6,
+    "core/importers/safe_pickle.py": 2,
+    "core/importers/scenarionet.py": 1,
+    "core/importers/validate.py": 2,
+    "coplanner_viz/compare.py": 4,
+    "coplanner_viz/real_logs.py": 2,
+    "coplanner_viz/viewer.py": 2,
+}
+
+
+def in_function_imports(path: Path) -> list[tuple[int, str]]:
+    """(line, source text) of every import statement inside a function of the file."""
+    text = path.read_text()
+    lines = text.splitlines()
+    out = set()
+    for fn in ast.walk(ast.parse(text)):
+        if isinstance(fn, (ast.FunctionDef, ast.AsyncFunctionDef)):
+            for node in ast.walk(fn):
+                if isinstance(node, (ast.Import, ast.ImportFrom)):
+                    out.add((node.lineno, "\n".join(lines[node.lineno - 1 : node.end_lineno])))
+    return sorted(out)
+
+
+def modules() -> list[Path]:
+    return sorted(p for pkg in PACKAGES for p in (ROOT / pkg).rglob("*.py"))
+
+
+def test_the_counter_sees_nested_imports():
+    src = "import os\ndef f():\n    import json  # lazy: torch\n    def g():\n        from a import (\n            b,\n        )\n"
+    path = ROOT / "tests" / "_imports_probe.py"
+    path.write_text(src)
+    try:
+        found = in_function_imports(path)
+    finally:
+        path.unlink()
+    assert [line for line, _ in found] == [3, 5]
+
+
+def test_imports_inside_functions_are_the_listed_lazy_boundaries():
+    problems = []
+    for path in modules():
+        rel = path.relative_to(ROOT).as_posix()
+        found = in_function_imports(path)
+        if rel in UNMARKED:
+            if len(found) > UNMARKED[rel]:
+                problems.append(f"{rel}: {len(found)} in-function imports, at most {UNMARKED[rel]}")
+            continue
+        if len(found) != LAZY.get(rel, 0):
+            problems.append(f"{rel}: {len(found)} in-function imports, LAZY allows {LAZY.get(rel, 0)}")
+        for line, text in found:
+            marks = [r for r in REASONS if f"# lazy: {r}" in text]
+            if not marks:
+                problems.append(f"{rel}:{line}: in-function import without '# lazy: REASON' ({', '.join(REASONS)})")
+    assert not problems, "\n".join(problems)
+
+
+@pytest.mark.parametrize(
+    "argv,absent",
+    [(["simulate", "scenarios/merge.json", "--ticks", "1", "--planner", "idm"], ("torch", "rerun", "viser", "tqdm"))],
+)
+def test_a_command_loads_only_what_it_needs(argv, absent):
+    code = (
+        "import sys; from coplanner_viz.__main__ import main; rc = main(sys.argv[1:]); "
+        f"print(rc, *[m for m in {absent!r} if m in sys.modules])"
+    )
+    out = subprocess.run([sys.executable, "-c", code, *argv], cwd=ROOT, capture_output=True, text=True, check=True)
+    assert out.stdout.splitlines()[-1] == "0", out.stdout[-300:]
