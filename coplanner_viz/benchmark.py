@@ -27,7 +27,7 @@ from core.planners import PLANNER_NAMES, make_planner
 from core.scenario import load_scene
 from core.simulator import SimConfig, simulate
 
-from .cli_knobs import knobs_from_args
+from .cli_knobs import apply_threads, knobs_from_args
 from .episode import spec_of
 from .errors import UserError
 from .provenance import MODEL_PLANNERS, check_reuse, column_digests, command_line
@@ -339,9 +339,7 @@ def _run_pool(jobs: list[Job], workers: int, limits=None):
 
 
 def _worker_init(limits_state=None) -> None:
-    import torch  # lazy: torch (a worker's thread count; the parent may never load it)
-
-    torch.set_num_threads(1)  # one process per core
+    apply_threads(1)  # one process per core (without loading torch: an IDM-only worker never needs it)
     install(limits_state)  # per-episode wall-clock limits (coplanner_viz/watchdog.py)
 
 

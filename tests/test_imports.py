@@ -23,7 +23,7 @@ LAZY = {  # module -> lazy imports it may hold (all marked "# lazy: REASON")
     "core/route.py": 1,  # scipy
     "core/families/splits.py": 1,  # cycle: the package imports splits, and the test-hard scan generates scenes
     "coplanner_viz/app.py": 2,  # torch (checkpoint digest), viser (the panel)
-    "coplanner_viz/benchmark.py": 11,  # scipy (families), torch, tqdm, ray, matplotlib
+    "coplanner_viz/benchmark.py": 10,  # scipy (families), torch (checkpoint digest), tqdm, ray, matplotlib
     "coplanner_viz/episode.py": 4,  # scipy (families), rerun
     "coplanner_viz/progress.py": 1,  # tqdm
     "coplanner_viz/provenance.py": 1,  # torch (checkpoint digest)
