@@ -116,8 +116,7 @@ def run_evaluate(args: argparse.Namespace) -> dict:
     text = markdown(report)
     print(text)
     out = args.out if args.out.suffix == ".json" else args.out.with_name(args.out.name + ".json")
-
-    atomic_write(out, json.dumps(report, indent=2))
+    atomic_write(out, json.dumps(report, indent=2))  # creates the folder; a path problem is one OutputError line
     atomic_write(out.with_suffix(".md"), text + "\n")
     print(f"\nwrote {out} and {out.with_suffix('.md').name}")
     return report
