@@ -19,7 +19,7 @@ COMMANDS = {
     "open": "coplanner_viz.app",
     "inspect": "coplanner_viz.app",
     "simulate": "coplanner_viz.cli_sim",
-    "benchmark": "coplanner_viz.cli_sim",
+    "benchmark": "coplanner_viz.benchmark",
     "import": "coplanner_viz.cli_data",
     "train": "coplanner_viz.cli_data",
     "evaluate-model": "coplanner_viz.cli_data",

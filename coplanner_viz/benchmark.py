@@ -27,7 +27,7 @@ from core.planners import PLANNER_NAMES, make_planner
 from core.scenario import load_scene
 from core.simulator import SimConfig, simulate
 
-from .cli_knobs import apply_threads, knobs_from_args
+from .cli_knobs import HelpFormatter, add_knob_options, apply_threads, knobs_from_args
 from .episode import spec_of
 from .errors import UserError
 from .provenance import MODEL_PLANNERS, check_reuse, column_digests, command_line
@@ -71,6 +71,19 @@ class Job:
     knobs: tuple  # sorted (key, value) pairs
     label: str  # planner column name (planner + knob variant)
     ticks: int | None = None  # --ticks: cut the episode to this many ticks (None: the whole log)
+
+
+def add_parser(sub) -> None:
+    """The ``benchmark`` command (its own module: ``simulate`` starts without loading it)."""
+    b = sub.add_parser(
+        "benchmark",
+        help="closed-loop benchmark of planners over a split, in parallel",
+        formatter_class=HelpFormatter,
+        description="Closed-loop benchmark: planners x modes x scenarios in parallel worker processes (one torch "
+        "thread each). The knobs go to every planner that reads them.",
+    )
+    add_benchmark_args(b)
+    add_knob_options(b)
 
 
 def add_benchmark_args(p: argparse.ArgumentParser) -> None:

@@ -1,4 +1,5 @@
-"""Commands ``simulate`` (one scenario, one planner, one mode) and ``benchmark`` (a split, many planners)."""
+"""Command ``simulate``: one scenario, one planner, one mode (``benchmark``, a split and many planners, is
+coplanner_viz.benchmark)."""
 
 from __future__ import annotations
 
@@ -15,7 +16,6 @@ from core.planners import make_planner
 from core.scenario import load_scene
 from core.simulator import SimConfig, simulate
 
-from .benchmark import add_benchmark_args
 from .cli_knobs import (
     HelpFormatter,
     add_knob_options,
@@ -48,17 +48,6 @@ def add_parser(sub) -> None:
     add_threads_option(p)
     add_knob_options(p)
     p.set_defaults(func=cmd_simulate)
-
-    b = sub.add_parser(
-        "benchmark",
-        help="closed-loop benchmark of planners over a split, in parallel",
-        formatter_class=HelpFormatter,
-        description="Closed-loop benchmark: planners x modes x scenarios in parallel worker processes (one torch "
-        "thread each). The knobs go to every planner that reads them.",
-    )
-
-    add_benchmark_args(b)
-    add_knob_options(b)
 
 
 def run_episode(

@@ -3,8 +3,6 @@
 from __future__ import annotations
 
 from core.errors import CheckpointError, ConfigError, OutputError
-from core.importers import ImporterError
-from core.scenario import ScenarioError
 
 
 class UserError(Exception):
@@ -12,5 +10,9 @@ class UserError(Exception):
 
 
 def user_error_types() -> tuple[type[BaseException], ...]:
-    """The errors that are a user's mistake: one line on stderr, exit 2 (coplanner_viz.__main__)."""
+    """The errors that are a user's mistake: one line on stderr, exit 2 (coplanner_viz.__main__). Called on
+    the error path only (``except user_error_types()``), so their modules load with the command that needs them."""
+    from core.importers import ImporterError  # lazy: cli (core.importers is ~1 s of every start-up otherwise)
+    from core.scenario import ScenarioError  # lazy: cli (the error path only)
+
     return (UserError, ScenarioError, ImporterError, ConfigError, CheckpointError, OutputError)

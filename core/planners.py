@@ -1,8 +1,8 @@
 """The planner registry: every planner by its CLI name, what it is, and which knobs it takes.
 
 The CLI's --planner choices, its "knob not used by this planner" errors, the benchmark's model-based
-planners and the panel's CoPlanner-family switch all read ``PLANNERS``. Heavy planners import lazily
-(torch only loads when a model-based planner is built).
+planners and the panel's CoPlanner-family switch all read ``PLANNERS``. Each planner family imports
+when it is built (torch only with a model-based planner).
 """
 
 from __future__ import annotations
@@ -12,7 +12,6 @@ from typing import Any
 
 from .coplanner_config import KNOBS
 from .errors import ConfigError
-from .pdm_closed import PDMClosedPlanner
 
 
 @dataclass(frozen=True)
@@ -67,6 +66,8 @@ def make_planner(name: str, **knobs: Any):
 
         return BASELINES[name]()
     if name == "pdm-closed":
+        from .pdm_closed import PDMClosedPlanner  # lazy: startup (its scorer stack; the IDM start-up needs none)
+
         return PDMClosedPlanner()
     from .coplanner import CoPlanner, CoPlannerConfig  # lazy: torch (the one boundary: model planners)
 

@@ -14,14 +14,16 @@ import pytest
 
 ROOT = Path(__file__).resolve().parents[1]
 PACKAGES = ("core", "coplanner_viz")
-REASONS = ("torch", "scipy", "rerun", "viser", "tqdm", "matplotlib", "pyarrow", "ray", "cycle")
+REASONS = ("torch", "scipy", "rerun", "viser", "tqdm", "matplotlib", "pyarrow", "ray", "cli", "startup", "cycle")
 
 LAZY = {  # module -> lazy imports it may hold (all marked "# lazy: REASON")
-    "core/planners.py": 2,  # the planner registry: model planners (torch, the one boundary), baselines (scipy)
+    "core/planners.py": 3,  # the registry builds each family: model planners (torch, the one boundary), baselines
+    # (scipy), PDM-Closed (startup: its scorer stack)
     "core/coplanner_config.py": 1,  # torch: the guidance model, only when a planner samples
     "core/geometry.py": 1,  # scipy
     "core/route.py": 1,  # scipy
     "core/families/splits.py": 1,  # cycle: the package imports splits, and the test-hard scan generates scenes
+    "coplanner_viz/errors.py": 2,  # cli: the error types' modules, on the error path only
     "coplanner_viz/app.py": 2,  # torch (checkpoint digest), viser (the panel)
     "coplanner_viz/benchmark.py": 10,  # scipy (families), torch (checkpoint digest), tqdm, ray, matplotlib
     "coplanner_viz/episode.py": 4,  # scipy (families), rerun
