@@ -11,6 +11,7 @@ import viser
 
 from coplanner_viz.app import add_parser as add_app_parser
 from coplanner_viz.app import recording_factory
+from coplanner_viz.benchmark import add_parser as add_benchmark_parser
 from coplanner_viz.cli_knobs import flag, knobs_from_args
 from coplanner_viz.cli_sim import add_parser as add_sim_parser
 from coplanner_viz.errors import UserError
@@ -33,6 +34,7 @@ def _parser() -> argparse.ArgumentParser:
     sub = parser.add_subparsers(dest="cmd")
     add_app_parser(sub)
     add_sim_parser(sub)
+    add_benchmark_parser(sub)
     return parser
 
 
