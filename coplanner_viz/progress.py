@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import sys
+import threading
 
 from core.simulator import SimObserver
 
@@ -50,9 +51,7 @@ class StageProgress:
 
     def __enter__(self) -> StageProgress:
         if self.enabled:
-            import threading
-
-            from tqdm import tqdm
+            from tqdm import tqdm  # lazy: tqdm (0.1 s of every start-up otherwise)
 
             self.bar = tqdm(total=len(self.stages), desc=self.desc, unit="stage", leave=False, file=sys.stderr)
             self._stop = threading.Event()

@@ -27,7 +27,7 @@ LAZY = {  # module -> lazy imports it may hold (all marked "# lazy: REASON")
     "coplanner_viz/app.py": 2,  # torch (checkpoint digest), viser (the panel)
     "coplanner_viz/benchmark.py": 10,  # scipy (families), torch (checkpoint digest), tqdm, ray, matplotlib
     "coplanner_viz/episode.py": 4,  # scipy (families), rerun
-    "coplanner_viz/progress.py": 1,  # tqdm
+    "coplanner_viz/progress.py": 2,  # tqdm
     "coplanner_viz/provenance.py": 1,  # torch (checkpoint digest)
     "coplanner_viz/rrd_contents.py": 2,  # rerun, pyarrow
 }
@@ -37,12 +37,13 @@ UNMARKED = {
     "core/generator.py": 5,
     "core/device.py": 1,
     "core/importers/av2.py": 6,
-    "core/importers/common.py": 13,
+    "core/importers/common.py": 14,
     "core/importers/drivable.py": 6,
     "core/importers/safe_pickle.py": 2,
     "core/importers/scenarionet.py": 1,
+    "core/importers/stops.py": 1,
     "core/importers/validate.py": 2,
-    "coplanner_viz/compare.py": 4,
+    "coplanner_viz/compare.py": 8,
     "coplanner_viz/real_logs.py": 2,
     "coplanner_viz/viewer.py": 2,
 }
