@@ -34,8 +34,6 @@ LAZY = {  # module -> lazy imports it may hold (all marked "# lazy: REASON")
 # in-function imports not yet moved in modules that other work owned when this test was written (issue 37):
 # at most this many, unmarked
 UNMARKED = {
-    "core/generator.py": 5,
-    "core/device.py": 1,
     "core/importers/av2.py": 6,
     "core/importers/common.py": 14,
     "core/importers/drivable.py": 6,
