@@ -13,6 +13,9 @@ import glob
 import hashlib
 from pathlib import Path
 
+from core.importers import ImporterError, import_av2, import_scenarionet
+from core.scenario import save_scene
+
 from .errors import UserError
 
 REPO = Path(__file__).resolve().parents[1]
@@ -46,9 +49,6 @@ def _digest(kind: str, path: Path) -> str:
 
 def real_items(root: Path = DATA, cache: Path = CACHE) -> list[str]:
     """Scenario JSON paths of every importable real log under root (imported once, then cached)."""
-    from core.importers import ImporterError, import_av2, import_scenarionet
-    from core.scenario import save_scene
-
     if not root.is_dir():
         raise UserError(f"--split real: no real-data folder at {root} (see ../shared/data/NOTICE.md)")
     cache.mkdir(parents=True, exist_ok=True)

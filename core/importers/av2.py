@@ -17,6 +17,7 @@ from dataclasses import dataclass, replace
 from pathlib import Path
 
 import numpy as np
+import shapely
 
 from ..datatypes import DT, Agent, AgentType, Crosswalk, DrivableArea, EgoSpec, Lane, MapData
 from ..geometry import rear_axle_to_center
@@ -97,17 +98,17 @@ def import_av2(path: str | Path, cfg: Av2Config = Av2Config()):
 
 def _read_table(file: Path, columns: tuple[str, ...]) -> dict[str, np.ndarray]:
     """Columns of a feather / parquet file as numpy arrays; any read problem is an ImporterError."""
-    import pyarrow as pa
+    import pyarrow as pa  # lazy: pyarrow (0.15 s of every `import` and `benchmark` start-up otherwise)
 
     if not file.exists():
         raise ImporterError(file, "file not found")
     try:
         if file.suffix == ".parquet":
-            import pyarrow.parquet as pq
+            import pyarrow.parquet as pq  # lazy: pyarrow
 
             table = pq.read_table(file)
         else:
-            import pyarrow.feather as feather
+            import pyarrow.feather as feather  # lazy: pyarrow
 
             table = feather.read_table(file)
         table.validate(full=True)  # damaged offsets would otherwise crash the process when read
@@ -186,8 +187,6 @@ def read_map(file: Path, cfg: Av2Config = Av2Config()) -> MapData:
             for k, ln in lanes.items()
         }
         # the map's drivable areas and every lane strip, repaired into rings valid as saved
-        import shapely
-
         polys = [
             repair(shapely.Polygon(_xy(a["area_boundary"])))
             for a in (raw.get("drivable_areas") or {}).values()
@@ -233,7 +232,7 @@ def _roadblocks(segments: dict[str, dict]) -> dict[str, str]:
 
 def _quat_to_matrix(qw, qx, qy, qz) -> np.ndarray:
     """(M, 3, 3) rotations of unit quaternions (M,) in AV2's scalar-first order."""
-    from scipy.spatial.transform import Rotation
+    from scipy.spatial.transform import Rotation  # lazy: scipy (0.3 s of every `import` start-up otherwise)
 
     return Rotation.from_quat(np.stack([qx, qy, qz, qw], -1)).as_matrix()
 
@@ -249,7 +248,7 @@ def _ego_poses_at(times_ns: np.ndarray, ego: dict[str, np.ndarray], file: Path):
     Annotation stamps coincide with ego-pose stamps in AV2, so this is an exact lookup there; other
     times are interpolated (slerp for the rotation, linear for the translation).
     """
-    from scipy.spatial.transform import Rotation, Slerp
+    from scipy.spatial.transform import Rotation, Slerp  # lazy: scipy
 
     t = ego["timestamp_ns"].astype(np.int64)
     order = np.argsort(t, kind="stable")

@@ -9,15 +9,18 @@ from __future__ import annotations
 
 from collections import deque
 from collections.abc import Mapping
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from types import MappingProxyType
 
 import numpy as np
+import shapely
 
-from ..datatypes import DT, HISTORY_FRAMES, Agent, AgentType, EgoSpec, Lane, MapData, Track
-from ..geometry import arc_length, box_corners, offset_polyline, polyline_headings, wrap_angle
+from ..datatypes import DT, HISTORY_FRAMES, Agent, AgentType, EgoSpec, Lane, MapData, Scene, Track
+from ..geometry import arc_length, box_corners, offset_polyline, polyline_headings, project_to_polyline, wrap_angle
 from ..scenario import MIN_FUTURE_FRAMES
+from .stops import infer_stops
+from .validate import assumptions, corners_inside, ego_corners, import_warnings, raise_missing_speed_limits
 
 START_FRAME = HISTORY_FRAMES - 1  # 20: exactly 2 s of history before simulation time 0
 
@@ -202,8 +205,6 @@ def boundaries_from_centerline(centerline: np.ndarray, width: float, spacing: fl
 
 def width_from_polygon(polygon: np.ndarray, centerline: np.ndarray, cfg: ImportConfig) -> float:
     """Mean width of a lane strip: its area over its centreline length, clipped to sane widths."""
-    import shapely
-
     length = arc_length(centerline)[-1]
     poly = shapely.Polygon(polygon).buffer(0)
     if length < 1e-3 or poly.is_empty:
@@ -213,8 +214,6 @@ def width_from_polygon(polygon: np.ndarray, centerline: np.ndarray, cfg: ImportC
 
 def derive_connectivity(lanes: dict[str, Lane], cfg: ImportConfig) -> dict[str, Lane]:
     """Successors / predecessors where the source has none: an end meets a start, headings agree."""
-    from dataclasses import replace
-
     ids = list(lanes)
     ends = np.array([lanes[i].centerline[-1] for i in ids])  # (L, 2)
     starts = np.array([lanes[i].centerline[0] for i in ids])  # (L, 2)
@@ -239,10 +238,6 @@ def _aligned_lanes(map_data: MapData, xy: np.ndarray, heading: float, cfg: Impor
     """(cost, lane id) of lanes whose polygon holds xy and whose direction matches; cost = |lateral
     offset| [m] + 2 m per radian of heading error, so that of overlapping connectors the one the car
     follows is cheapest."""
-    import shapely
-
-    from ..geometry import project_to_polyline
-
     ids = map_data.lane_ids
     hits = map_data.lane_tree.query(shapely.Point(xy), predicate="intersects")
     out = []
@@ -318,8 +313,6 @@ def route_from_path(map_data: MapData, xy: np.ndarray, heading: np.ndarray, cfg:
                     break
         seq = list(dict.fromkeys(picks))
     if not seq:  # the ego is off every lane: take the lane nearest to its first pose
-        import shapely
-
         k = map_data.lane_tree.nearest(shapely.Point(xy[0]))
         return (map_data.lane_ids[int(k)],)
     route = [seq[0]]
@@ -332,8 +325,6 @@ def route_from_path(map_data: MapData, xy: np.ndarray, heading: np.ndarray, cfg:
 
 def extend_route(map_data: MapData, route: tuple[str, ...], last_xy: np.ndarray, cfg: ImportConfig):
     """Route lanes plus the straightest successors until ``route_ahead_m`` of road lies past ``last_xy``."""
-    from ..geometry import project_to_polyline
-
     lanes = map_data.lanes
     last = lanes[route[-1]].centerline
     s, _ = project_to_polyline(np.asarray(last_xy, float)[None], last)
@@ -354,11 +345,6 @@ def extend_route(map_data: MapData, route: tuple[str, ...], last_xy: np.ndarray,
 # ------------------------------------------------------------------- reports
 
 
-def ego_corners(ego: Agent) -> np.ndarray:
-    """(F, 4, 2) corners of the ego box."""
-    return box_corners(ego.track.xy, ego.track.heading, ego.length, ego.width)
-
-
 def ego_inside_fraction(map_data: MapData, ego: Agent, frames: slice | None = None) -> float:
     """Fraction of frames whose four ego corners all lie in the union of lanes and drivable areas."""
 
@@ -366,23 +352,8 @@ def ego_inside_fraction(map_data: MapData, ego: Agent, frames: slice | None = No
     return float(corners_inside(map_data.drivable_union, corners, 0.01).all(-1).mean())
 
 
-def corners_inside(union, corners: np.ndarray, tol: float) -> np.ndarray:
-    """(F, 4) bool: corner within ``tol`` of the union (slack for polygons that meet edge to edge).
-    Distances only for the points outside: buffering a whole city's union costs far more."""
-    import shapely
-
-    inside = shapely.contains_xy(union, corners[..., 0], corners[..., 1])
-    out = np.flatnonzero(~inside.reshape(-1))
-    if len(out):
-        pts = shapely.points(corners.reshape(-1, 2)[out])
-        inside.reshape(-1)[out] = shapely.distance(union, pts) <= tol
-    return inside
-
-
 def route_coverage(map_data: MapData, route: tuple[str, ...], ego: Agent, frames: slice | None = None) -> float:
     """Fraction of frames whose ego centre lies inside one of the route's lanes."""
-    import shapely
-
     union = shapely.union_all([map_data.lanes[i].polygon for i in route]).buffer(0.01)
     xy = ego.track.xy[frames or slice(None)]
     return float(shapely.contains_xy(union, xy[:, 0], xy[:, 1]).mean())
@@ -390,8 +361,6 @@ def route_coverage(map_data: MapData, route: tuple[str, ...], ego: Agent, frames
 
 def overlaps_at(ego: Agent, agents: tuple[Agent, ...], frame: int) -> list[dict]:
     """Agents whose box overlaps the ego box at ``frame``: [{"id", "type", "area_m2"}]."""
-    import shapely
-
     ego_poly = shapely.Polygon(box_corners(ego.track.xy[frame], ego.track.heading[frame], ego.length, ego.width))
     out = []
     for a in agents:
@@ -409,8 +378,6 @@ def overlaps_in_log(ego: Agent, agents: tuple[Agent, ...], frames: slice) -> lis
 
     Replaying the log would collide there whatever the planner does: worth knowing before scoring.
     """
-    import shapely
-
     idx = np.arange(ego.track.num_frames)[frames]
     ego_polys = shapely.polygons(ego_corners(ego)[idx])  # (F',)
     out = []
@@ -448,15 +415,9 @@ def assemble_scene(
     the simulated frames), overlaps_at_start (agents whose box touches the ego at t = 0) and
     overlaps_in_log (agents the logged ego box touches at any simulated frame).
     """
-    from ..datatypes import Scene
-
     if not map_data.lanes:
         raise ImporterError(source, "the map has no lanes")
     check_length(len(ego_heading), source)
-    from dataclasses import replace
-
-    from .validate import assumptions, import_warnings, raise_missing_speed_limits
-
     ego = ego_agent(ego_center, ego_heading, spec, cfg, ego_velocity)
     sim = slice(START_FRAME, None)
     limit = None
@@ -467,8 +428,6 @@ def assemble_scene(
     agents_t = tuple(agents)
     meta = dict(metadata)
     if not traffic_lights:  # no light in the source: red where the logged ego waited at a junction
-        from .stops import infer_stops
-
         traffic_lights, stops = infer_stops(map_data, route, ego, START_FRAME, DT)
         meta["inferred_stops"] = stops
         if stops:

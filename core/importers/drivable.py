@@ -14,6 +14,8 @@ TopologyException.
 from __future__ import annotations
 
 import numpy as np
+import shapely
+from shapely.ops import split
 
 SAVE_DECIMALS = 2  # core.scenario writes polygon coordinates with 2 decimals
 MIN_AREA = 0.05  # [m^2] slivers left by the repair are dropped
@@ -22,8 +24,6 @@ EDGE_REACH = 3.0  # [m] how far beyond the lanes an open road edge can extend th
 
 def repair(geom):
     """A valid (Multi)Polygon of the areal part of any geometry (shapely.make_valid, lines dropped)."""
-    import shapely
-
     geom = shapely.make_valid(geom)
     polys = [g for g in shapely.get_parts(geom) if isinstance(g, shapely.Polygon) and g.area > 0]
     if not polys:
@@ -33,9 +33,6 @@ def repair(geom):
 
 def _hole_free(poly, depth: int = 0) -> list:
     """Cut a polygon with holes into pieces without holes: a vertical line through each hole."""
-    import shapely
-    from shapely.ops import split
-
     if not poly.interiors or depth > 64:
         return [shapely.Polygon(poly.exterior)]
     x = poly.interiors[0].centroid.x
@@ -49,8 +46,6 @@ def _hole_free(poly, depth: int = 0) -> list:
 
 def saved_rings(geom) -> list[np.ndarray]:
     """(P, 2) rings of hole-free pieces that are valid after rounding to ``SAVE_DECIMALS``."""
-    import shapely
-
     rings: list[np.ndarray] = []
     todo = [repair(geom)]
     for _ in range(4):  # rounding can break a piece again: repair and retry a few times
@@ -77,8 +72,6 @@ def saved_rings(geom) -> list[np.ndarray]:
 def even_odd(rings: list[np.ndarray]):
     """Region enclosed by closed rings under the even-odd rule (an outline and its holes): the faces the
     rings cut the plane into, kept where an odd number of rings encloses them."""
-    import shapely
-
     polys = [repair(shapely.Polygon(r)) for r in rings]
     tree = shapely.STRtree(polys)
     lines = shapely.union_all([shapely.LineString(np.vstack([r, r[:1]])) for r in rings])
@@ -90,8 +83,6 @@ def even_odd(rings: list[np.ndarray]):
 def edge_cells(lanes, edges: list[np.ndarray], reach: float = EDGE_REACH):
     """Road between the lanes and open road edges: the cells that the edges cut out of the lanes grown by
     ``reach`` and that hold lane surface. Without a cut the growth is bounded by ``reach``."""
-    import shapely
-
     grown = lanes.buffer(reach)
     lines = shapely.union_all([shapely.LineString(e) for e in edges if len(e) >= 2] + [grown.boundary])
     cells = shapely.get_parts(shapely.polygonize(shapely.get_parts(lines)))

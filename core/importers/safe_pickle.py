@@ -29,6 +29,11 @@ from pathlib import Path
 
 import numpy as np
 
+try:
+    from numpy._core import multiarray, numeric  # numpy >= 2
+except ImportError:  # pragma: no cover - numpy 1.x
+    from numpy.core import multiarray, numeric
+
 from .common import ImporterError
 
 ALLOC_FACTOR = 64  # budget per byte of file
@@ -38,14 +43,6 @@ _POINTER = 8  # [bytes] charged per element a container call copies
 
 class PickleRefused(Exception):
     """Raised inside the unpickler; turned into an ImporterError naming the file."""
-
-
-def _numpy_modules():
-    try:
-        from numpy._core import multiarray, numeric  # numpy >= 2
-    except ImportError:  # pragma: no cover - numpy 1.x
-        from numpy.core import multiarray, numeric
-    return multiarray, numeric
 
 
 def _latin1(text, encoding="latin1", errors="strict"):
@@ -67,7 +64,6 @@ def _defaultdict(factory=None, *items):
 
 def _build_tables() -> tuple[dict, set]:
     """(module, name) -> object the file may name; the objects among them it may call."""
-    multiarray, numeric = _numpy_modules()
     allowed: dict[tuple[str, str], object] = {}
     for pkg in ("numpy.core", "numpy._core"):
         allowed[(f"{pkg}.multiarray", "_reconstruct")] = multiarray._reconstruct
@@ -147,7 +143,6 @@ class BoundedUnpickler(pickle._Unpickler):
             raise PickleRefused(f"refused to call {getattr(func, '__name__', type(func).__name__)} while unpickling")
         if not isinstance(args, tuple):
             raise PickleRefused("call arguments are not a tuple")
-        multiarray, _ = _numpy_modules()
         if func is multiarray._reconstruct:  # (cls, shape, dtype): numpy writes an empty array, then BUILD
             if len(args) != 3 or args[0] is not np.ndarray:
                 raise PickleRefused("numpy _reconstruct of something other than a plain ndarray")

@@ -18,6 +18,7 @@ from dataclasses import dataclass, replace
 from pathlib import Path
 
 import numpy as np
+import shapely
 
 from ..datatypes import DT, Agent, AgentType, Crosswalk, DrivableArea, EgoSpec, Lane, LightState, MapData, Scene
 from ..geometry import rear_axle_to_center
@@ -235,8 +236,6 @@ def _check_states(path: Path, track_id, s: dict) -> None:
 
 def _read_map(path: Path, features: dict, dataset: str, cfg: ScenarioNetConfig) -> tuple[MapData, dict]:
     """Lanes (boundaries offset from the centreline where missing), crosswalks, drivable areas."""
-    import shapely
-
     c = cfg.common
     lanes: dict[str, Lane] = {}
     crosswalks, areas, edges, rings = [], [], [], []

@@ -16,6 +16,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
+import shapely
 
 from ..datatypes import Agent, LightState, MapData
 from ..geometry import polyline_headings
@@ -37,8 +38,6 @@ def _runs(mask: np.ndarray) -> list[tuple[int, int]]:
 
 def _connector_ahead(map_data: MapData, route: tuple[str, ...], front: np.ndarray, centre, cfg: StopConfig):
     """First route connector whose entry lies just ahead of (or just behind) the ego's front, or None."""
-    import shapely
-
     for lane_id in route:
         lane = map_data.lanes[lane_id]
         if not lane.is_connector or shapely.contains_xy(lane.polygon, *centre):

@@ -8,17 +8,35 @@ and one line of text. ``import`` prints them as its report; they are saved in ``
 
 from __future__ import annotations
 
-import numpy as np
+from dataclasses import replace
 
-from ..datatypes import Scene
+import numpy as np
+import shapely
+
+from ..datatypes import Agent, Scene
+from ..geometry import box_corners
 
 ROUTE_COVERAGE_MIN = 0.95  # the logged ego centre is in a route lane at least this often
 
 
+def ego_corners(ego: Agent) -> np.ndarray:
+    """(F, 4, 2) corners of the ego box."""
+    return box_corners(ego.track.xy, ego.track.heading, ego.length, ego.width)
+
+
+def corners_inside(union, corners: np.ndarray, tol: float) -> np.ndarray:
+    """(F, 4) bool: corner within ``tol`` of the union (slack for polygons that meet edge to edge).
+    Distances only for the points outside: buffering a whole city's union costs far more."""
+    inside = shapely.contains_xy(union, corners[..., 0], corners[..., 1])
+    out = np.flatnonzero(~inside.reshape(-1))
+    if len(out):
+        pts = shapely.points(corners.reshape(-1, 2)[out])
+        inside.reshape(-1)[out] = shapely.distance(union, pts) <= tol
+    return inside
+
+
 def off_drivable_frames(scene: Scene) -> np.ndarray:
     """Simulated frames where an ego corner lies outside every lane and drivable area (10 cm slack)."""
-    from .common import corners_inside, ego_corners
-
     corners = ego_corners(scene.ego)[scene.start_frame :]
     inside = corners_inside(scene.map.drivable_union, corners, 0.1).all(-1)
     return scene.start_frame + np.flatnonzero(~inside)
@@ -75,8 +93,6 @@ def import_warnings(scene: Scene) -> list[dict]:
 def raise_missing_speed_limits(lanes: dict, ego_speed: np.ndarray, default: float) -> tuple[dict, float]:
     """Where the source has no speed limits: lanes below the recorded driver's top speed (+0.5 m/s, rounded
     up to 1 m/s) are raised to it, so that the log itself is not a speeding offence. Returns (lanes, limit)."""
-    from dataclasses import replace
-
     limit = max(default, float(np.ceil(float(np.max(ego_speed)) + 0.5)))
     out = {k: (replace(ln, speed_limit=limit) if (ln.speed_limit or 0.0) < limit else ln) for k, ln in lanes.items()}
     return out, limit
