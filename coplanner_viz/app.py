@@ -17,15 +17,14 @@ import sys
 import time
 from pathlib import Path
 
-import numpy as np
 import rerun as rr
 
-from core.atomic import check_writable
+from core.checkpoint_integrity import checkpoint_digest
 from core.planners import make_planner
 from core.scenario import ScenarioError, load_scene
 
 from . import entities as E
-from .blueprint import debugger_blueprint, inspector_blueprint
+from .blueprint import debugger_blueprint, focus_points, inspector_blueprint
 from .cli_knobs import (
     HelpFormatter,
     add_knob_options,
@@ -38,7 +37,7 @@ from .compare import cmd_compare
 from .episode import jump_viewer, load_spec, spec_from_split
 from .errors import UserError
 from .inspector import log_inspection, scene_warnings
-from .logging import DEFAULT_DENOISE_EGO_STRIDE, DEFAULT_DENOISE_STRIDE, make_recording
+from .logging import DEFAULT_DENOISE_EGO_STRIDE, DEFAULT_DENOISE_STRIDE, make_recording, prepare_save
 from .panel import Panel
 from .progress import TickProgress
 from .session import Knobs, Session
@@ -210,16 +209,6 @@ def run_knobs(args) -> Knobs:
     )
 
 
-def focus_points(scene, ticks: int | None = None, start_tick: int = 0, window: int = 60) -> np.ndarray:
-    """World points (M, 2) the bird's-eye view frames: the ego's logged path over ``window`` ticks from start_tick.
-
-    A 2D view cannot follow the ego, so the default frames the first 6 s (zoom out or pan for the rest).
-    """
-    n = min(ticks or scene.num_ticks, scene.num_ticks, start_tick + window)
-    f0 = scene.start_frame + min(start_tick, n)
-    return scene.ego.track.xy[f0 : scene.start_frame + n + 1]
-
-
 def run_path(save: Path, index: int) -> Path:
     """The file of a session's index-th run: PATH for the first, PATH.runN.rrd after it."""
     return save if index == 0 else save.with_name(f"{save.stem}.run{index}{save.suffix or '.rrd'}")
@@ -264,14 +253,6 @@ def _make_planner(name: str, **kw):
 
     planner.reset = checked_reset
     return planner
-
-
-def _prepare_save(path: Path) -> Path:
-    if path.suffix != ".rrd":
-        raise UserError(f"--save {path}: the recording file must end in .rrd")
-
-    check_writable(path)  # a folder, an unwritable folder: one OutputError line before the run starts
-    return path
 
 
 def run_headless(
@@ -355,8 +336,6 @@ def _check_weights(spec) -> None:
     """Warn (one line) when the checkpoint's weights are not the ones the episode ran with."""
     if not spec.weights:
         return
-    from core.generator import checkpoint_digest  # lazy: torch (core.generator; checkpoint_digest itself is torch-free)
-
     try:
         now = checkpoint_digest(spec.knobs.get("checkpoint"))
     except Exception as err:
@@ -405,7 +384,7 @@ def _cmd_run(args, viewer) -> int:
     denoise = not args.no_denoise
     if args.headless:
         stem = Path(args.scenario).stem if args.scenario else scene.name.replace(":", "-")
-        path = _prepare_save(args.save or RUNS_DIR / f"{stem}.rrd")
+        path = prepare_save(args.save or RUNS_DIR / f"{stem}.rrd")
         ticks = 0
         try:
             with TickProgress(True, scene.name) as bar:  # a bar on a terminal only
@@ -429,7 +408,7 @@ def _cmd_run(args, viewer) -> int:
 
 
 def _serve_run(args, scene, knobs, denoise: bool, make=None, spec=None, viewer=None) -> int:
-    save = _prepare_save(args.save) if args.save else None
+    save = prepare_save(args.save) if args.save else None
     if viewer is None:
         if not args.no_panel:
             check_port_free(args.host, args.panel_port, "--panel-port")  # before starting anything
@@ -557,12 +536,12 @@ def inspect_recording(scene, grpc_url: str | None, save: Path | None) -> rr.Reco
 def cmd_inspect(args) -> int:
     scene = load(args.scenario)
     if args.headless:
-        path = _prepare_save(args.save or RUNS_DIR / f"{Path(args.scenario).stem}.inspect.rrd")
+        path = prepare_save(args.save or RUNS_DIR / f"{Path(args.scenario).stem}.inspect.rrd")
         inspect_recording(scene, None, path).disconnect()
         print(f"recording: {path}")
         return 0
 
-    save = _prepare_save(args.save) if args.save else None
+    save = prepare_save(args.save) if args.save else None
     if not args.no_panel:
         check_port_free(args.host, args.panel_port, "--panel-port")
     viewer = start_viewer(args.host, args.viewer_port, args.web_port, web=args.web or not has_display())

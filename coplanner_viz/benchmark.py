@@ -22,6 +22,7 @@ from pathlib import Path
 import numpy as np
 
 from core.atomic import atomic_path, atomic_write, check_writable
+from core.checkpoint_integrity import checkpoint_digest
 from core.metrics import compute_metrics
 from core.planners import PLANNER_NAMES, make_planner
 from core.scenario import load_scene
@@ -289,8 +290,6 @@ def _weights(job: Job) -> str | None:
     """Digest of the generator weights a model-based planner uses (None for the others)."""
     if job.planner not in MODEL_PLANNERS:
         return None
-    from core.generator import checkpoint_digest  # lazy: torch (core.generator; checkpoint_digest itself is torch-free)
-
     return checkpoint_digest(dict(job.knobs).get("checkpoint"))
 
 

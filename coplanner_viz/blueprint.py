@@ -29,6 +29,16 @@ def bounds_ranges(xy: np.ndarray, margin: float = 15.0, aspect: float = 1.3) -> 
     return [float(lo[0]), float(hi[0])], [float(-hi[1]), float(-lo[1])]
 
 
+def focus_points(scene, ticks: int | None = None, start_tick: int = 0, window: int = 60) -> np.ndarray:
+    """World points (M, 2) the bird's-eye view frames: the ego's logged path over ``window`` ticks from start_tick.
+
+    A 2D view cannot follow the ego, so the default frames the first 6 s (zoom out or pan for the rest).
+    """
+    n = min(ticks or scene.num_ticks, scene.num_ticks, start_tick + window)
+    f0 = scene.start_frame + min(start_tick, n)
+    return scene.ego.track.xy[f0 : scene.start_frame + n + 1]
+
+
 def view_bounds(xy: np.ndarray, margin: float = 15.0, aspect: float = 1.3) -> rrb.VisualBounds2D:
     x, y = bounds_ranges(xy, margin, aspect)
     return rrb.VisualBounds2D(x_range=x, y_range=y)

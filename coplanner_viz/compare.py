@@ -13,6 +13,7 @@ the mean shift (docs/results/compare-strategies/).
 
 from __future__ import annotations
 
+import time
 from dataclasses import fields, replace
 from pathlib import Path
 
@@ -20,15 +21,21 @@ import numpy as np
 import rerun as rr
 import rerun.blueprint as rrb
 
+from core.atomic import atomic_write, check_writable
+from core.checkpoint_integrity import checkpoint_digest
 from core.coplanner_config import KNOBS
 from core.planners import MODEL_PLANNERS
 from core.records import TickRecord
 from core.simulator import SimConfig, SimObserver, Simulation
 
 from . import entities as E
+from .blueprint import focus_points, view_bounds
+from .episode import first_failure
 from .errors import UserError
-from .logging import RerunObserver, make_recording, set_tick
+from .logging import RerunObserver, make_recording, prepare_save, set_tick
+from .provenance import command_line
 from .report import group_sub_scores
+from .viewer import has_display, start_viewer
 
 DIFF = "compare/diff"
 SERIES_TOTAL = "compare/total"  # compare/total/v{i}: the chosen plan's total (mean over its futures)
@@ -92,8 +99,6 @@ class _Last(SimObserver):
 
 
 def compare_blueprint(labels: list[str], focus_xy: np.ndarray | None) -> rrb.Blueprint:
-    from .blueprint import view_bounds
-
     bounds = view_bounds(np.asarray(focus_xy, float), aspect=0.9) if focus_xy is not None and len(focus_xy) else None
     views = [
         rrb.Spatial2DView(
@@ -175,8 +180,6 @@ def summary_markdown(header: list[str], labels: list[str], ticks: list, results:
     plan than variant 0, its mean shift from variant 0's plan), then one row per tick (each variant's
     chosen anchor (branch), the shifts, the sub-scores where the variants differ). ``ticks`` as collected
     by ``run_compare``; ``results`` the variants' MetricsResults."""
-    from .episode import first_failure
-
     n = len(ticks)
     chosen = [row[1] for row in ticks]
     shifts = np.array([row[2] for row in ticks], float).reshape(n, len(labels))
@@ -266,11 +269,6 @@ def run_compare(scene, knobs, spec: str, make_planner, sinks: list, focus_xy=Non
 
 def cmd_compare(args, scene, knobs, make_planner) -> int:
     """``run --compare``: headless into --save (default runs/<scene>.compare.rrd), or streamed to the viewer."""
-    from core.atomic import atomic_write, check_writable
-
-    from .app import _prepare_save, focus_points
-    from .viewer import has_display, start_viewer
-
     if args.compare and knobs.planner not in MODEL_PLANNERS:
         name = args.compare.partition("=")[0]
         if name not in ("mode", "planner"):
@@ -279,7 +277,7 @@ def cmd_compare(args, scene, knobs, make_planner) -> int:
     if args.headless:
         stem = Path(args.scenario).stem if args.scenario else scene.name.replace(":", "-")
         save = save or Path("runs") / f"{stem}.compare.rrd"
-    sinks = [rr.FileSink(str(_prepare_save(save)))] if save else []
+    sinks = [rr.FileSink(str(prepare_save(save)))] if save else []
     viewer = None
     if not args.headless:
         viewer = start_viewer(args.host, args.viewer_port, args.web_port, web=args.web or not has_display())
@@ -301,8 +299,6 @@ def cmd_compare(args, scene, knobs, make_planner) -> int:
         if save:
             print(f"recording: {save}", flush=True)
         if viewer is not None:
-            import time
-
             print("serving; press Ctrl-C to quit", flush=True)
             while viewer.proc.poll() is None:
                 time.sleep(0.3)
@@ -316,10 +312,6 @@ def cmd_compare(args, scene, knobs, make_planner) -> int:
 
 def summary_header(scene, knobs, args) -> list[str]:
     """The summary's title and provenance: scene, the command, the shared knobs and the generator's digest."""
-    from core.generator import checkpoint_digest
-
-    from .provenance import command_line
-
     source = f"`{args.split}` split scene `{args.scene}`" if args.split else f"`{args.scenario}`"
     shared = f"planner {knobs.planner}, mode {knobs.mode.upper()}, K {knobs.K}, N {knobs.N}, tb {knobs.tb:g} s, "
     shared += f"seed {knobs.seed}" + (f", {knobs.ticks} ticks" if knobs.ticks else "")

@@ -13,12 +13,14 @@ import json
 import uuid
 from collections.abc import Callable, Iterable, Sequence
 from dataclasses import fields, is_dataclass, replace
+from pathlib import Path
 from typing import Any
 
 import numpy as np
 import pyarrow as pa
 import rerun as rr
 
+from core.atomic import check_writable
 from core.datatypes import DT, AgentType, EgoSpec, Observation, PlanResult, Scene, StateIndex
 from core.geometry import box_corners, rear_axle_to_center
 from core.metrics import compute_metrics
@@ -28,6 +30,7 @@ from core.simulator import SimObserver
 
 from . import entities as E
 from .episode import first_failure
+from .errors import UserError
 from .report import (
     SCORE_COLUMNS,
     _md,
@@ -61,6 +64,14 @@ def make_recording(name: str, recording_id: str | None = None, file_only: bool =
     )
     rec.send_recording_name(name)
     return rec
+
+
+def prepare_save(path: Path) -> Path:
+    """``--save PATH`` checked before a run starts: an .rrd file that can be written."""
+    if path.suffix != ".rrd":
+        raise UserError(f"--save {path}: the recording file must end in .rrd")
+    check_writable(path)  # a folder, an unwritable folder: one OutputError line before the run starts
+    return path
 
 
 def set_tick(rec: rr.RecordingStream, tick: int, global_step: int | None = None) -> None:

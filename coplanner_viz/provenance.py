@@ -11,6 +11,7 @@ import shlex
 import sys
 from pathlib import Path
 
+from core.checkpoint_integrity import checkpoint_digest
 from core.planners import MODEL_PLANNERS
 
 from .errors import UserError
@@ -23,8 +24,6 @@ def command_line(argv: list[str] | None = None) -> str:
 
 def column_digests(columns: list[tuple[str, str, dict]]) -> dict[str, str]:
     """{label: generator checkpoint digest} of the model-based columns (label, planner, knobs)."""
-    from core.generator import checkpoint_digest  # lazy: torch (core.generator; checkpoint_digest itself is torch-free)
-
     memo: dict = {}
     out = {}
     for label, planner, knobs in columns:

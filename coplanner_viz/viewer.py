@@ -20,7 +20,14 @@ from dataclasses import dataclass
 from pathlib import Path
 from urllib.parse import quote
 
+import rerun as rr
+
 from .errors import UserError
+
+try:  # the rerun-sdk wheel ships the native viewer binary beside this package
+    import rerun_cli
+except ImportError:  # pragma: no cover - a rerun install without it: the viewer on PATH
+    rerun_cli = None
 
 
 def has_display() -> bool:
@@ -29,14 +36,10 @@ def has_display() -> bool:
 
 def viewer_binary() -> str:
     """Path of the viewer binary shipped in the rerun-sdk wheel (not the Python shim in venv/bin)."""
-    try:
-        import rerun_cli
-
+    if rerun_cli is not None:
         exe = Path(rerun_cli.__file__).parent / "rerun"
         if exe.exists():
             return str(exe)
-    except ImportError:
-        pass
     found = shutil.which("rerun")
     if found is None:
         raise UserError("the Rerun viewer binary was not found (pip install rerun-sdk)")
@@ -215,8 +218,6 @@ def screenshot(
     ``timeline`` (default: the end of the active timeline), then screenshot. Raises UserError (exit 2)
     with the viewer's own error when the recording does not load. Returns where the cursor was.
     """
-    import rerun as rr
-
     port = free_port(host)
     cmd = [viewer_binary(), str(rrd), "--headless", "--bind", host, "--port", str(port), "--window-size", window_size]
     proc = subprocess.Popen(cmd, stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE,

@@ -4,7 +4,7 @@ and the safetensors metadata.
 A damaged checkpoint must fail at load with its file and key named, not load and plan silently with
 flipped or NaN weights, and not crash later (a bad schedule entry as a TypeError, a wrong ``heads`` as a
 shape error at the first forward). ``Generator.load`` calls these; ``train.export_checkpoint`` writes the
-digests with ``add_digests``.
+digests with ``add_digests``. ``checkpoint_digest`` names a checkpoint's weights in results (torch-free).
 """
 
 from __future__ import annotations
@@ -15,6 +15,8 @@ from pathlib import Path
 
 from .errors import CheckpointError
 
+CHECKPOINT_DIR = Path(__file__).resolve().parent / "checkpoints"  # the shipped generator
+MODEL_NAMES = ("G_shared", "G_full")  # its tensor files: <name>.safetensors
 DIGESTS_KEY = "sha256"  # config.json: {"sha256": {"G_shared.safetensors": "<hex>", ...}}
 
 # field: (type, lo, hi) of the diffusion schedule in config.json (core.diffusion.VPSchedule)
@@ -41,6 +43,21 @@ MODEL_SCHEMA = {
 }
 # model-config keys config.json also records; they must agree with the tensor file's metadata
 SHAPE_KEYS = ("horizon", "conditional", "d_model", "heads", "encoder_layers", "dit_blocks", "mlp_ratio")
+
+
+def checkpoint_digest(path: str | Path | None = None) -> str:
+    """Short sha256 over a checkpoint folder's model files (which weights produced a result); torch-free, so
+    provenance and benchmark records name the weights without loading them."""
+    folder = Path(path) if path is not None else CHECKPOINT_DIR
+    if folder.is_file():
+        folder = folder.parent
+    h = hashlib.sha256()
+    for name in MODEL_NAMES:
+        file = folder / f"{name}.safetensors"
+        if not file.is_file():
+            raise CheckpointError(f"{file}: checkpoint file not found")
+        h.update(file.read_bytes())
+    return h.hexdigest()[:12]
 
 
 def file_sha256(path: Path) -> str:

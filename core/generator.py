@@ -15,7 +15,6 @@ it is the lazy torch boundary, imported only where a generator is needed.
 
 from __future__ import annotations
 
-import hashlib
 import json
 from collections.abc import Callable
 from dataclasses import asdict, dataclass, fields
@@ -27,7 +26,14 @@ from safetensors import SafetensorError, safe_open
 
 from . import graph_denoiser
 from . import model as model_module
-from .checkpoint_integrity import check_finite, check_model_config, check_schedule, verify_digests
+from .checkpoint_integrity import (
+    CHECKPOINT_DIR,
+    MODEL_NAMES,
+    check_finite,
+    check_model_config,
+    check_schedule,
+    verify_digests,
+)
 from .device import resolve_device
 from .diffusion import VPSchedule
 from .errors import CheckpointError
@@ -35,23 +41,6 @@ from .features import FeatureConfig, Features, build_features, position_scale, t
 from .model import MODEL_CONFIGS, EncodedContext, ModelConfig, TrajectoryDiT
 from .plausibility import Guidance
 from .sampler import SAMPLERS, STRATEGIES, BoundaryShift, KnownFrames, SamplerConfig, time_grid
-
-CHECKPOINT_DIR = Path(__file__).resolve().parent / "checkpoints"
-MODEL_NAMES = ("G_shared", "G_full")
-
-
-def checkpoint_digest(path: str | Path | None = None) -> str:
-    """Short sha256 over a checkpoint folder's model files (which weights produced a result)."""
-    folder = Path(path) if path is not None else CHECKPOINT_DIR
-    if folder.is_file():
-        folder = folder.parent
-    h = hashlib.sha256()
-    for name in MODEL_NAMES:
-        file = folder / f"{name}.safetensors"
-        if not file.is_file():
-            raise CheckpointError(f"{file}: checkpoint file not found")
-        h.update(file.read_bytes())
-    return h.hexdigest()[:12]
 
 
 class NonFiniteOutputError(RuntimeError):

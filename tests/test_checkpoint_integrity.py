@@ -1,13 +1,17 @@
 """Damaged checkpoints fail at load naming the file and key; a non-finite model output brakes."""
 
+import hashlib
 import json
 import shutil
+import subprocess
+import sys
 from pathlib import Path
 
 import numpy as np
 import pytest
 import torch
 
+from core.checkpoint_integrity import checkpoint_digest
 from core.errors import CheckpointError
 from core.generator import Generator
 
@@ -66,6 +70,22 @@ def test_shipped_config_records_the_digests_and_loads(ckpt):
     digests = _config(SHIPPED)["sha256"]
     assert digests == {f"{n}.safetensors": file_sha256(SHIPPED / f"{n}.safetensors") for n in NAMES}
     assert Generator.load(ckpt).full.cfg.heads == 4
+
+
+SHIPPED_DIGEST = "628ab51157b0"  # the shipped generator's weights (docs/results name them by it); a new one changes it
+
+
+def test_checkpoint_digest_names_the_weights_without_torch(ckpt):
+    """sha256 over G_shared then G_full, 12 hex digits: the folder or a file in it, wherever it was copied."""
+    by_hand = hashlib.sha256(b"".join((SHIPPED / f"{n}.safetensors").read_bytes() for n in NAMES)).hexdigest()[:12]
+    assert checkpoint_digest() == checkpoint_digest(SHIPPED) == by_hand == SHIPPED_DIGEST
+    assert checkpoint_digest(ckpt) == checkpoint_digest(ckpt / "G_full.safetensors") == SHIPPED_DIGEST
+    code = "import sys; from coplanner_viz import provenance; print(provenance.checkpoint_digest(), 'torch' in sys.modules)"
+    out = subprocess.run([sys.executable, "-c", code], cwd=SHIPPED.parents[1], capture_output=True, text=True)
+    assert out.stdout.split() == [SHIPPED_DIGEST, "False"], out.stderr[-300:]
+    (ckpt / "G_shared.safetensors").unlink()
+    with pytest.raises(CheckpointError, match="G_shared.safetensors: checkpoint file not found"):
+        checkpoint_digest(ckpt)
 
 
 def test_a_flipped_byte_is_a_digest_mismatch_naming_the_file(ckpt):
