@@ -33,7 +33,7 @@ class SamplingConfig:
     steps: int
     strategy: str
     continuity: bool
-    guidance: object  # core.plausibility.Guidance | None
+    guidance: float  # collision-guidance strength, 0 = off (core.strategies.guidance_of builds the Guidance)
     carry_anchor: bool
 
 
@@ -162,7 +162,7 @@ class CoPlannerConfig:
     @property
     def sampling(self) -> SamplingConfig:
         return SamplingConfig(
-            self.K, self.N, self.tb_frames, self.steps, self.strategy, self.continuity, self.sampling_guidance,
+            self.K, self.N, self.tb_frames, self.steps, self.strategy, self.continuity, float(self.guidance),
             self.carry_anchor,
         )  # fmt: skip
 
@@ -187,15 +187,6 @@ class CoPlannerConfig:
     @property
     def tb_frames(self) -> int:
         return int(round(self.tb / DT))
-
-    @property
-    def sampling_guidance(self):
-        """The sampler's core.plausibility.Guidance, or None when guidance is off."""
-        if self.guidance <= 0:
-            return None
-        from .plausibility import Guidance  # lazy: torch (loaded only when a planner samples)
-
-        return Guidance(strength=float(self.guidance))
 
     @property
     def score_frames(self) -> int:

@@ -19,6 +19,13 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 
+from .plausibility import Guidance
+
+
+def guidance_of(cfg) -> Guidance | None:
+    """The sampler's collision guidance at the knobs' strength (``cfg``: CoPlannerConfig.sampling), None when off."""
+    return Guidance(strength=cfg.guidance) if cfg.guidance > 0 else None
+
 
 @dataclass(frozen=True)
 class Anchors:
@@ -43,7 +50,9 @@ class SharedAnchors:
             fresh = cfg.K - (carried is not None)
             x = None
             if fresh:
-                x = gen.sample_shared(tick.ctx, fresh, cfg.tb_frames, cfg.steps, tick.rng, tick.callback, cfg.guidance)
+                x = gen.sample_shared(
+                    tick.ctx, fresh, cfg.tb_frames, cfg.steps, tick.rng, tick.callback, guidance_of(cfg)
+                )
             if carried is not None:  # anchor 0: last tick's executed segment
                 x = carried if x is None else torch.cat([carried, x])
             return Anchors(tick.world(x), latent=x)  # (K, A, tb, D) -> (K, A, tb + 1, 3)
@@ -55,7 +64,7 @@ class SharedAnchors:
             keep = np.flatnonzero(kept)
             x = gen.sample_full(
                 tick.ctx, anchors.latent[keep], cfg.N, cfg.tb_frames, cfg.steps, self.name, tick.rng, tick.callback,
-                cfg.continuity, guidance=cfg.guidance,
+                cfg.continuity, guidance=guidance_of(cfg),
             )  # fmt: skip
             world = tick.world(x)  # (K', N, A, T + 1, 3)
             branches = np.full((cfg.K, cfg.N, *world.shape[2:]), np.nan)
@@ -70,7 +79,7 @@ def independent_samples(tick) -> np.ndarray:
     with tick.timer("sample"):
         x = tick.gen.sample_full(
             tick.ctx, None, cfg.K * cfg.N, cfg.tb_frames, cfg.steps, "regular", tick.rng, tick.callback,
-            guidance=cfg.guidance,
+            guidance=guidance_of(cfg),
         )[0]  # fmt: skip
         return tick.world(x)
 

@@ -257,13 +257,14 @@ def test_knobs_continuity_reaches_the_planner_and_names_the_run():
 def test_knobs_guidance_reaches_the_planner_and_names_the_run():
     from core.coplanner import CoPlannerConfig
     from core.plausibility import Guidance
+    from core.strategies import guidance_of
 
     assert Knobs().guidance == CoPlannerConfig.guidance == 0.0
-    assert CoPlannerConfig().sampling_guidance is None  # off by default: the sampler of Tables I and II
+    assert guidance_of(CoPlannerConfig().sampling) is None  # off by default: the sampler of Tables I and II
     assert "guidance" not in Knobs().planner_kwargs() and "guided" not in Knobs().run_name("merge")
     k = Knobs(guidance=1.5)
     cfg = make_planner("coplanner", **k.planner_kwargs()).cfg
-    assert cfg.guidance == 1.5 and cfg.sampling_guidance == Guidance(strength=1.5)
+    assert cfg.guidance == 1.5 and guidance_of(cfg.sampling) == Guidance(strength=1.5)
     assert k.run_name("merge") == "merge · pivot K3 N3 seed0 guided1.5"
 
 
