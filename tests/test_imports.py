@@ -2,7 +2,8 @@
 
 A start-up loads only what its command needs (issue 38: ``simulate --planner idm`` loads neither torch nor
 rerun), so a few imports stay inside functions, each marked ``# lazy: REASON``. LAZY lists how many a
-module may hold; a new one fails here until it is justified and counted.
+module may hold; a new one fails here until it is justified and counted. Torch has one such boundary (issue 37):
+the planner registry's model planners.
 """
 
 import ast
@@ -19,31 +20,16 @@ REASONS = ("torch", "scipy", "rerun", "viser", "tqdm", "matplotlib", "pyarrow", 
 LAZY = {  # module -> lazy imports it may hold (all marked "# lazy: REASON")
     "core/planners.py": 3,  # the registry builds each family: model planners (torch, the one boundary), baselines
     # (scipy), PDM-Closed (startup: its scorer stack)
-    "core/coplanner_config.py": 1,  # torch: the guidance model, only when a planner samples
     "core/geometry.py": 1,  # scipy
     "core/route.py": 1,  # scipy
     "core/families/splits.py": 1,  # cycle: the package imports splits, and the test-hard scan generates scenes
+    "core/importers/av2.py": 5,  # an AV2 log's readers: pyarrow (feather, parquet), scipy (rotations, slerp)
     "coplanner_viz/errors.py": 2,  # cli: the error types' modules, on the error path only
-    "coplanner_viz/app.py": 2,  # torch (checkpoint digest), viser (the panel)
-    "coplanner_viz/benchmark.py": 10,  # scipy (families), torch (checkpoint digest), tqdm, ray, matplotlib
+    "coplanner_viz/app.py": 1,  # viser (the panel)
+    "coplanner_viz/benchmark.py": 9,  # scipy (families), tqdm, ray, matplotlib
     "coplanner_viz/episode.py": 4,  # scipy (families), rerun
     "coplanner_viz/progress.py": 2,  # tqdm
-    "coplanner_viz/provenance.py": 1,  # torch (checkpoint digest)
     "coplanner_viz/rrd_contents.py": 2,  # rerun, pyarrow
-}
-# in-function imports not yet moved in modules that other work owned when this test was written (issue 37):
-# at most this many, unmarked
-UNMARKED = {
-    "core/importers/av2.py": 6,
-    "core/importers/common.py": 14,
-    "core/importers/drivable.py": 6,
-    "core/importers/safe_pickle.py": 2,
-    "core/importers/scenarionet.py": 1,
-    "core/importers/stops.py": 1,
-    "core/importers/validate.py": 2,
-    "coplanner_viz/compare.py": 8,
-    "coplanner_viz/real_logs.py": 2,
-    "coplanner_viz/viewer.py": 2,
 }
 
 
@@ -80,10 +66,6 @@ def test_imports_inside_functions_are_the_listed_lazy_boundaries():
     for path in modules():
         rel = path.relative_to(ROOT).as_posix()
         found = in_function_imports(path)
-        if rel in UNMARKED:
-            if len(found) > UNMARKED[rel]:
-                problems.append(f"{rel}: {len(found)} in-function imports, at most {UNMARKED[rel]}")
-            continue
         if len(found) != LAZY.get(rel, 0):
             problems.append(f"{rel}: {len(found)} in-function imports, LAZY allows {LAZY.get(rel, 0)}")
         for line, text in found:
@@ -93,13 +75,30 @@ def test_imports_inside_functions_are_the_listed_lazy_boundaries():
     assert not problems, "\n".join(problems)
 
 
+def test_torch_has_one_lazy_boundary():
+    """The model planners, built by the planner registry: every other module that needs torch imports it at
+    the top and is reached only through that boundary (or by commands that load a model anyway)."""
+    marked = [
+        path.relative_to(ROOT).as_posix()
+        for path in modules()
+        for _, text in in_function_imports(path)
+        if "# lazy: torch" in text
+    ]
+    assert marked == ["core/planners.py"]
+
+
 @pytest.mark.parametrize(
     "argv,absent",
-    [(["simulate", "scenarios/merge.json", "--ticks", "1", "--planner", "idm"], ("torch", "rerun", "viser", "tqdm"))],
+    [
+        (["simulate", "scenarios/merge.json", "--ticks", "1", "--planner", "idm"], ("torch", "rerun", "viser", "tqdm")),
+        (["import", "--help"], ("torch", "rerun", "viser", "tqdm", "pyarrow", "scipy.spatial.transform")),
+        (["benchmark", "--help"], ("torch", "rerun", "viser", "tqdm", "pyarrow")),
+    ],
 )
 def test_a_command_loads_only_what_it_needs(argv, absent):
     code = (
-        "import sys; from coplanner_viz.__main__ import main; rc = main(sys.argv[1:]); "
+        "import sys\nfrom coplanner_viz.__main__ import main\n"
+        "try:\n    rc = main(sys.argv[1:])\nexcept SystemExit as err:  # --help\n    rc = err.code\n"
         f"print(rc, *[m for m in {absent!r} if m in sys.modules])"
     )
     out = subprocess.run([sys.executable, "-c", code, *argv], cwd=ROOT, capture_output=True, text=True, check=True)
