@@ -46,7 +46,17 @@ def test_signal_ends_the_viewer_and_frees_its_ports(sig, tmp_path):
     env.pop("DISPLAY", None)
     cmd = [sys.executable, "-m", "coplanner_viz", "run", "scenarios/cut_in.json", "--planner", "idm", "--ticks", "5"]
     cmd += ["--no-panel", "--web", "--viewer-port", str(grpc), "--web-port", str(web)]
-    proc = subprocess.Popen(cmd, cwd=REPO, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    # a run under nohup inherits an ignored SIGHUP and rightly keeps it (the user asked to survive a hang-up):
+    # the child starts from the default disposition, however this test was launched
+    proc = subprocess.Popen(
+        cmd,
+        cwd=REPO,
+        env=env,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+        preexec_fn=lambda: signal.signal(sig, signal.SIG_DFL),
+    )
     try:
         t_end = time.monotonic() + 90
         lines = []
