@@ -505,7 +505,7 @@ def write_reports(results: list[dict], out: Path, labels: list[str], modes: list
         lines += [
             "",
             "Paired CLS differences over the scenes both planners ran (x100); an ordering holds "
-            "only where the 95 % interval excludes 0.",
+            "only where the 95 % interval excludes 0 and the paired sign-flip test gives p < 0.05.",
             "",
             *PAIR_HEAD,
         ]

@@ -4,8 +4,13 @@ A benchmark table's cells are means over scenes of per-episode scores in [0, 1].
 sampling unit: each cell gets a percentile-bootstrap 95 % interval of its mean over its scenes, and each
 pair of planners compared in one mode gets the paired difference over the scenes both ran (resampled
 jointly, so a scene hard for both cancels), its interval and the number of scenes whose scores differ.
-An ordering is "separated" only where the paired interval excludes 0. With fewer than 2 scenes no
-interval is given ("n too small"): a resample of one value is that value, not an interval.
+An ordering is "separated" only where the paired interval excludes 0 **and** the paired sign-flip test
+rejects "no difference" at the same level. The percentile bootstrap alone is anti-conservative when few
+scenes differ: with 4 of 32 scenes differing, all the same way, a resample misses all 4 with probability
+(28/32)^32 = 1.4 % < 2.5 %, so its interval excludes 0, while flipping the signs of those 4 differences
+reaches the observed sum in 2 of 16 patterns (p = 0.125). The sign-flip test (exact below 17 differing
+scenes, else seeded Monte Carlo) needs at least 6 differing scenes of one sign to reject at 5 %. With
+fewer than 2 scenes no interval is given ("n too small"): a resample of one value is that value.
 
 Pure numpy, vectorised and seeded (the same input gives the same intervals).
 
@@ -17,6 +22,7 @@ Pure numpy, vectorised and seeded (the same input gives the same intervals).
 from __future__ import annotations
 
 from dataclasses import dataclass
+from functools import lru_cache
 from itertools import combinations
 
 import numpy as np
@@ -27,6 +33,8 @@ SEED = 0
 MIN_N = 2  # fewer scenes than this: "n too small"
 _CHUNK = 2_000_000  # resampled values per vectorised block (bounds memory for large n)
 _DIFFER = 1e-9  # |a - b| above this: the scene's scores differ
+_EXACT = 16  # sign-flip test: every pattern up to this many differing scenes (2^16), Monte Carlo above
+_FLIPS = 10_000  # Monte Carlo sign patterns (the p-value to +/- 0.002 at p = 0.05)
 
 
 @dataclass(frozen=True)
@@ -44,11 +52,13 @@ class Interval:
 @dataclass(frozen=True)
 class Paired(Interval):
     differ: int = 0  # scenes whose two scores differ
+    p: float = 1.0  # two-sided paired sign-flip p-value of "no difference"
+    level: float = LEVEL
 
     @property
     def separated(self) -> bool:
-        """The interval of the mean difference excludes 0."""
-        return self.valid and (self.lo > 0.0 or self.hi < 0.0)
+        """The interval of the mean difference excludes 0 and the sign-flip test rejects at 1 - level."""
+        return self.valid and (self.lo > 0.0 or self.hi < 0.0) and self.p < 1.0 - self.level
 
 
 def bootstrap_means(values: np.ndarray, resamples: int = RESAMPLES, seed: int = SEED) -> np.ndarray:
@@ -78,14 +88,48 @@ def interval(values, level: float = LEVEL, resamples: int = RESAMPLES, seed: int
     return Interval(n, mean, float(lo), float(hi))
 
 
+@lru_cache(maxsize=16)
+def _signs(m: int, exact: bool, flips: int, seed: int) -> np.ndarray:
+    """(patterns, m) float signs: all 2^m patterns where exact, else ``flips`` seeded random ones. Kept:
+    a table's pairs share few distinct m, and drawing the patterns costs more than using them."""
+    if exact:
+        bits = (np.arange(2**m)[:, None] >> np.arange(m)) & 1
+    else:
+        bits = np.random.default_rng(seed).integers(0, 2, (flips, m))
+    out = (1.0 - 2.0 * bits).astype(np.float64)
+    out.flags.writeable = False
+    return out
+
+
+def sign_flip_p(d, flips: int = _FLIPS, seed: int = SEED) -> float:
+    """Two-sided p-value of the paired sign-flip (randomisation) test that the differences ``d`` are symmetric
+    about 0: the share of sign patterns over the nonzero differences whose |sum| reaches the observed one.
+    Exact (all 2^m patterns) for m <= _EXACT nonzero differences, else ``flips`` seeded random patterns
+    counted with the observed one, (1 + hits) / (1 + flips). 1.0 where no difference is nonzero."""
+    d = np.asarray(d, float)
+    d = d[np.abs(d) > _DIFFER]
+    m = len(d)
+    if m == 0:
+        return 1.0
+    observed = abs(d.sum()) * (1.0 - 1e-12)  # patterns that tie with the observed sum count as reaching it
+    exact = m <= _EXACT
+    hits = int((np.abs(_signs(m, exact, flips, seed) @ d) >= observed).sum())
+    if exact:
+        return hits / 2**m
+    return (1 + hits) / (1 + flips)
+
+
 def paired(a, b, level: float = LEVEL, resamples: int = RESAMPLES, seed: int = SEED) -> Paired:
-    """Mean of a - b over the same scenes (a[i], b[i]: scene i), its interval and the scenes that differ."""
+    """Mean of a - b over the same scenes (a[i], b[i]: scene i), its interval, the scenes that differ and the
+    sign-flip p-value."""
     a, b = np.asarray(a, float), np.asarray(b, float)
     if a.shape != b.shape:
         raise ValueError(f"stats: paired scores need the same scenes, got {a.shape} and {b.shape}")
     d = a - b
     base = interval(d, level, resamples, seed)
-    return Paired(base.n, base.mean, base.lo, base.hi, differ=int((np.abs(d) > _DIFFER).sum()))
+    differ = int((np.abs(d) > _DIFFER).sum())
+    p = sign_flip_p(d, seed=seed) if base.valid else 1.0
+    return Paired(base.n, base.mean, base.lo, base.hi, differ=differ, p=p, level=level)
 
 
 def table_stats(
@@ -119,18 +163,25 @@ def cell_text(c: Interval, scale: float = 100.0) -> str:
     return f"{scale * c.mean:.2f} [{scale * c.lo:.2f}, {scale * c.hi:.2f}]"
 
 
+def signed(x: float) -> str:
+    """'+1.23'; a nonzero value that would print as +/-0.00 keeps two significant digits ('+0.0016')."""
+    if x != 0.0 and abs(x) < 0.005:
+        return f"{x:+.2g}" if abs(x) >= 1e-4 else f"{x:+.1e}"
+    return f"{x:+.2f}"
+
+
 def pair_row(mode: str, a: str, b: str, p: Paired, scale: float = 100.0) -> str:
-    """A markdown row: mode, a - b, the interval, scenes that differ, and the verdict."""
+    """A markdown row: mode, a - b, the interval, scenes that differ, the sign-flip p and the verdict."""
     if not p.valid:
-        return f"| {mode.upper()} | {a} - {b} | {scale * p.mean:+.2f} | n too small | {p.differ} / {p.n} | - |"
+        return f"| {mode.upper()} | {a} - {b} | {signed(scale * p.mean)} | n too small | {p.differ} / {p.n} | - | - |"
     verdict = (a if p.mean > 0 else b) + " higher" if p.separated else "not separated"
     return (
-        f"| {mode.upper()} | {a} - {b} | {scale * p.mean:+.2f} | [{scale * p.lo:+.2f}, {scale * p.hi:+.2f}] "
-        f"| {p.differ} / {p.n} | {verdict} |"
+        f"| {mode.upper()} | {a} - {b} | {signed(scale * p.mean)} | [{signed(scale * p.lo)}, {signed(scale * p.hi)}] "
+        f"| {p.differ} / {p.n} | {p.p:.3g} | {verdict} |"
     )
 
 
 PAIR_HEAD = (
-    "| mode | pair (a - b) | mean diff | 95 % interval | scenes differ / n | verdict |",
-    "|---|---|---|---|---|---|",
+    "| mode | pair (a - b) | mean diff | 95 % interval | scenes differ / n | sign-flip p | verdict |",
+    "|---|---|---|---|---|---|---|",
 )

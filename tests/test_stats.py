@@ -9,7 +9,7 @@ import pytest
 
 from coplanner_viz.errors import UserError
 from coplanner_viz.provenance import check_reuse
-from coplanner_viz.stats import bootstrap_means, cell_text, interval, pair_row, paired, table_stats
+from coplanner_viz.stats import bootstrap_means, cell_text, interval, pair_row, paired, sign_flip_p, signed, table_stats
 
 
 def test_interval_of_a_constant_is_the_constant_and_of_one_scene_is_none():
@@ -83,3 +83,44 @@ def test_reuse_of_another_generator_is_refused_naming_both_digests(tmp_path):
     check_reuse([tmp_path], set())  # no model planner in this benchmark: nothing to mix
     with pytest.raises(UserError, match="aaaaaaaaaaaa.*bbbbbbbbbbbb"):
         check_reuse([tmp_path], {"bbbbbbbbbbbb"})
+
+
+def test_sign_flip_p_hand_computed():
+    # 4 differences of one sign: only the all-plus and all-minus patterns reach |sum| = 4 -> 2 / 16
+    assert sign_flip_p([0.01, 0.01, 0.01, 0.01, 0.0, 0.0]) == 2 / 16
+    # [3, 1]: patterns +3+1 = 4, +3-1 = 2, -3+1 = -2, -3-1 = -4 -> |sum| >= 4 in 2 of 4
+    assert sign_flip_p([3.0, 1.0]) == 0.5
+    # [3, -1]: observed |2|; |4|, |2|, |2|, |4| all reach it -> 1
+    assert sign_flip_p([3.0, -1.0]) == 1.0
+    assert sign_flip_p(np.zeros(5)) == 1.0
+    assert sign_flip_p(np.full(6, 0.02)) == 2 / 64  # the fewest same-sign scenes that reject at 5 %
+
+
+def test_sign_flip_monte_carlo_agrees_with_the_exact_count(monkeypatch):
+    import coplanner_viz.stats as stats
+
+    rng = np.random.default_rng(2)
+    d = rng.normal(0.3, 1.0, 14)
+    exact = sign_flip_p(d)
+    monkeypatch.setattr(stats, "_EXACT", 4)  # force the Monte Carlo branch on the same 14 values
+    mc = sign_flip_p(d, flips=40_000)
+    assert abs(mc - exact) < 0.01 and 0.0 < exact < 1.0
+    assert sign_flip_p(d, flips=40_000) == mc  # seeded
+
+
+def test_few_same_sign_scenes_are_not_separated_although_the_bootstrap_excludes_0():
+    # the hard Table II case: 4 of 32 scenes differ by a little, all the same way
+    a = np.linspace(0.2, 1.0, 32)
+    b = a.copy()
+    b[[3, 9, 20, 27]] += np.array([0.01, 0.02, 0.005, 0.015])
+    p = paired(b, a)
+    assert p.lo > 0.0  # (28 / 32) ** 32 = 1.4 % < 2.5 %: the percentile interval alone would call it
+    assert p.p == 2 / 16 and not p.separated
+    row = pair_row("nr", "b", "a", p)
+    assert "not separated" in row and "| 0.125 |" in row
+    assert "| +0.16 |" in row and signed(0.0016) == "+0.0016" and signed(-0.00004) == "-4.0e-05"
+    assert signed(0.0) == "+0.00" and signed(1.234) == "+1.23"
+    # six or more of one sign with a clear interval: separated
+    b[[1, 5, 12, 16, 24, 30]] += 0.01
+    q = paired(b, a)
+    assert q.differ == 10 and q.p < 0.05 and q.separated
