@@ -9,7 +9,8 @@ rejects "no difference" at the same level. The percentile bootstrap alone is ant
 scenes differ: with 4 of 32 scenes differing, all the same way, a resample misses all 4 with probability
 (28/32)^32 = 1.4 % < 2.5 %, so its interval excludes 0, while flipping the signs of those 4 differences
 reaches the observed sum in 2 of 16 patterns (p = 0.125). The sign-flip test (exact below 17 differing
-scenes, else seeded Monte Carlo) needs at least 6 differing scenes of one sign to reject at 5 %. With
+scenes, else seeded Monte Carlo) needs at least 6 differing scenes of one sign to reject at 5 %; scenes
+whose scores differ by under 0.001 count as ties, not as differing (float noise must not add trials). With
 fewer than 2 scenes no interval is given ("n too small"): a resample of one value is that value.
 
 Pure numpy, vectorised and seeded (the same input gives the same intervals).
@@ -32,7 +33,7 @@ RESAMPLES = 4000
 SEED = 0
 MIN_N = 2  # fewer scenes than this: "n too small"
 _CHUNK = 2_000_000  # resampled values per vectorised block (bounds memory for large n)
-_DIFFER = 1e-9  # |a - b| above this: the scene's scores differ
+_DIFFER = 1e-3  # |a - b| above this (0.1 CLS points x100): the scores differ; below it a tie (float-noise digits)
 _EXACT = 16  # sign-flip test: every pattern up to this many differing scenes (2^16), Monte Carlo above
 _FLIPS = 10_000  # Monte Carlo sign patterns (the p-value to +/- 0.002 at p = 0.05)
 
