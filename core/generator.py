@@ -28,6 +28,7 @@ from . import graph_denoiser
 from . import model as model_module
 from .checkpoint_integrity import (
     CHECKPOINT_DIR,
+    DIGESTS_KEY,
     MODEL_NAMES,
     check_finite,
     check_model_config,
@@ -153,6 +154,8 @@ class Generator:
         schedule = VPSchedule(**check_schedule(cfg_file, info["schedule"])) if "schedule" in info else VPSchedule()
         verify_digests(folder, info, MODEL_NAMES)
         models = {n: load_model(folder / f"{n}.safetensors", n, info) for n in MODEL_NAMES}
+        for n, m in models.items():  # the verified file digest names the weights of its graphs (no re-hash)
+            graph_denoiser.name_weights(m, (info.get(DIGESTS_KEY) or {}).get(f"{n}.safetensors"))
         if models["G_full"].cfg.conditional is False or models["G_shared"].cfg.conditional:
             raise CheckpointError(f"{folder}: G_full must be conditional and G_shared unconditional")
         return cls(models["G_shared"].to(dev), models["G_full"].to(dev), schedule, sampler, info=info)

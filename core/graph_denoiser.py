@@ -24,6 +24,7 @@ import hashlib
 import io
 import os
 import warnings
+import weakref
 from pathlib import Path
 
 import numpy as np
@@ -141,12 +142,29 @@ def export(model, part: str = "net") -> bytes:
     return buf.getvalue()
 
 
+def name_weights(model, digest: str | None) -> None:
+    """Name ``model``'s weights by ``digest`` (the sha256 of the checkpoint file they were loaded from, checked
+    at load) for ``cache_key``, as long as no parameter is replaced or changed in place; None: forget it."""
+    if digest is None:
+        _names.pop(model, None)
+    else:
+        _names[model] = (digest, weights_state(model))
+
+
+_names: weakref.WeakKeyDictionary = weakref.WeakKeyDictionary()  # model -> (weights digest, weights_state)
+
+
 def cache_key(model) -> str:
-    """sha256 over the weights, the code the graph is traced from and the library versions."""
+    """sha256 over the weights (their checkpoint digest where ``name_weights`` gave one and they are unchanged
+    since, else their bytes), the code the graph is traced from and the library versions."""
     h = hashlib.sha256()
-    for k, v in model.state_dict().items():
-        h.update(k.encode())
-        h.update(v.detach().cpu().contiguous().numpy().tobytes())
+    named = _names.get(model)
+    if named is not None and named[1] == weights_state(model):
+        h.update(f"checkpoint sha256 {named[0]}".encode())
+    else:
+        for k, v in model.state_dict().items():
+            h.update(k.encode())
+            h.update(v.detach().cpu().contiguous().numpy().tobytes())
     h.update(repr(model.cfg).encode())
     for file in (Path(__file__), Path(model_module.__file__)):
         h.update(file.read_bytes())

@@ -117,6 +117,28 @@ def test_the_cache_serves_the_export_and_a_damaged_file_is_exported_again(setup,
     assert gd.cache_key(gen.shared) != gd.cache_key(gen.full)
 
 
+def test_the_checkpoint_digest_names_the_weights_until_they_change():
+    gen = Generator.load()  # its own models: one is changed below
+    digests = gen.info["sha256"]
+    model = gen.shared
+    assert gd._names[model][0] == digests["G_shared.safetensors"]
+    assert gd._names[gen.full][0] == digests["G_full.safetensors"]
+    named = gd.cache_key(model)  # from the digest, the weights not hashed again
+    gd.name_weights(model, None)
+    hashed = gd.cache_key(model)
+    assert named != hashed
+    gd.name_weights(model, "0" * 64)
+    assert gd.cache_key(model) not in (named, hashed)  # another digest, another key
+    gd.name_weights(model, digests["G_shared.safetensors"])
+    assert gd.cache_key(model) == named
+    with torch.no_grad():
+        model.final.linear.bias.add_(0.5)  # in place: the digest no longer names the weights
+    changed = gd.cache_key(model)
+    assert changed not in (named, hashed)
+    gd.name_weights(model, None)
+    assert gd.cache_key(model) == changed  # the bytes hashed
+
+
 @pytest.mark.parametrize("name", ["shared", "full"])
 def test_the_encoder_is_the_torch_encoder(setup, name, tmp_path):
     gen, feats = setup
