@@ -22,6 +22,9 @@ if [ ! -f "$stamp" ]; then
   fi
   touch "$stamp"
 fi
+if [ "$want" = run ]; then
+  bash tools/warm.sh  # numba's kernels and the ONNX graphs built here, not inside the first run
+fi
 if [ "$want" = test ] && [ "$(id -u)" = 0 ] && command -v apt-get >/dev/null; then
   missing=()
   [ -x /usr/bin/chromium ] || missing+=(chromium)

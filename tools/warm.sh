@@ -1,0 +1,17 @@
+#!/usr/bin/env bash
+# Fill the caches a first run would otherwise fill inside itself: numba's compiled kernels (core/__pycache__) and
+# the shipped generator's ONNX graphs (~/.cache/coplanner_viz/graphs). One short refine episode in reactive mode
+# reaches every kernel the debugger's and `simulate`'s first ticks use. ~25 CPU-s once (a cold first tick costs ~20);
+# again only after core/ changes. tools/setup.sh runs it; a failure only warns (the first run then compiles).
+set -euo pipefail
+cd "$(dirname "$0")/.."
+stamp=".venv/.warm-$(find core -type f \( -name '*.py' -o -path 'core/checkpoints/*' \) -print0 | sort -z | xargs -0 cat | sha1sum | cut -c1-12)"
+[ -f "$stamp" ] && exit 0
+echo "setup: compiling the numba kernels and exporting the generator's graphs (once, ~30 s)" >&2
+if OMP_NUM_THREADS=1 .venv/bin/python -m coplanner_viz simulate scenarios/merge.json --ticks 2 --planner coplanner-refine \
+  --mode r --json >/dev/null; then
+  rm -f .venv/.warm-*
+  touch "$stamp"
+else
+  echo "setup: warm-up failed; the first run compiles instead" >&2
+fi
