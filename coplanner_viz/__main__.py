@@ -12,6 +12,7 @@ import importlib
 import sys
 
 from .errors import user_error_types
+from .startup import paused_gc
 
 # command name -> module that defines it
 COMMANDS = {
@@ -56,7 +57,8 @@ def main(argv: list[str] | None = None) -> int:
     argv = list(sys.argv[1:] if argv is None else argv)
     if argv and argv[0] not in COMMANDS and not argv[0].startswith("-"):
         argv = ["run", *argv]  # python -m coplanner_viz scenarios/merge.json
-    parser = build_parser(argv[0] if argv else None)
+    with paused_gc():  # the command module's imports (simulate's: numba, shapely, the metrics)
+        parser = build_parser(argv[0] if argv else None)
     if argv and argv[0] in DELEGATED:  # their options are parsed by their own module (argparse's
         args = parser.parse_args(argv[:1])  # REMAINDER drops a leading --option in a subparser)
         args.rest = argv[1:]

@@ -41,6 +41,7 @@ from .logging import DEFAULT_DENOISE_EGO_STRIDE, DEFAULT_DENOISE_STRIDE, make_re
 from .panel import Panel
 from .progress import TickProgress
 from .session import Knobs, Session
+from .startup import paused_gc
 from .viewer import check_port_free, has_display, screenshot, start_viewer, url_at, url_host
 
 DEFAULT_VIEWER_PORT = 9876
@@ -270,15 +271,16 @@ def run_headless(
 
     make_planner: instead of ``_make_planner`` (an episode's exact knobs); on_done(session) runs after the run.
     """
-    session = Session(
-        scene,
-        knobs,
-        recording_factory(None, path, knobs.ticks),
-        make_planner=make_planner or _make_planner,
-        denoise=denoise,
-        denoise_stride=stride,
-        denoise_ego_stride=ego_stride,
-    )
+    with paused_gc():  # start-up: the planner's imports (torch), its checkpoint, numba's start
+        session = Session(
+            scene,
+            knobs,
+            recording_factory(None, path, knobs.ticks),
+            make_planner=make_planner or _make_planner,
+            denoise=denoise,
+            denoise_stride=stride,
+            denoise_ego_stride=ego_stride,
+        )
     session.sim.observers.extend(observers)
     t0 = time.perf_counter()
     try:
@@ -415,15 +417,16 @@ def _serve_run(args, scene, knobs, denoise: bool, make=None, spec=None, viewer=N
         viewer = start_viewer(args.host, args.viewer_port, args.web_port, web=args.web or not has_display())
     server = panel = session = None
     try:
-        session = Session(
-            scene,
-            knobs,
-            recording_factory(viewer.grpc_url, save, knobs.ticks),
-            make_planner=make or _make_planner,
-            denoise=denoise,
-            denoise_stride=args.denoise_stride,
-            denoise_ego_stride=args.denoise_ego_stride,
-        )
+        with paused_gc():  # start-up: the planner's imports (torch), its checkpoint, numba's start
+            session = Session(
+                scene,
+                knobs,
+                recording_factory(viewer.grpc_url, save, knobs.ticks),
+                make_planner=make or _make_planner,
+                denoise=denoise,
+                denoise_stride=args.denoise_stride,
+                denoise_ego_stride=args.denoise_ego_stride,
+            )
         print(f"Rerun {'web ' if viewer.web else ''}viewer: {viewer.url}", flush=True)
         if not args.no_panel:
             server = _viser_server(args.host, args.panel_port)

@@ -14,7 +14,7 @@ import numpy as np
 from core.metrics import compute_metrics
 from core.planners import make_planner
 from core.scenario import load_scene
-from core.simulator import SimConfig, simulate
+from core.simulator import SimConfig, Simulation
 
 from .cli_knobs import (
     HelpFormatter,
@@ -26,6 +26,7 @@ from .cli_knobs import (
 )
 from .errors import UserError
 from .progress import TickProgress
+from .startup import paused_gc
 
 
 def add_parser(sub) -> None:
@@ -59,11 +60,13 @@ def run_episode(
     if ticks is not None and ticks < 1:
         raise UserError(f"--ticks: must be >= 1, got {ticks}")
     scene = load_scene(scenario)
-    plan = make_planner(planner, **(knobs or {}))
-    t0 = time.perf_counter()
     config = SimConfig(mode=mode, ticks=ticks)
     with TickProgress(progress, scene.name) as bar:
-        log = simulate(scene, plan, config, observers=bar.observers())
+        with paused_gc():  # start-up: the planner's imports (torch), its checkpoint, numba's start (reset)
+            plan = make_planner(planner, **(knobs or {}))
+            t0 = time.perf_counter()
+            sim = Simulation(scene, plan, config, observers=bar.observers())
+        log = sim.run()
     wall = time.perf_counter() - t0
 
     result = compute_metrics(log)
