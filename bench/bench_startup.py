@@ -17,6 +17,7 @@ detail. COPLANNER_GRAPH=0 in the environment times the torch path (core.graph_de
 from __future__ import annotations
 
 import argparse
+import gc
 import os
 import resource
 import statistics
@@ -27,7 +28,8 @@ import time
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
-# the floor: what every CoPlanner first tick imports and starts, without this project's code
+# the floor: what every CoPlanner first tick imports and starts, without this project's code (with the garbage
+# collector off, as the CLI's start-up has it: coplanner_viz.startup)
 FLOOR = {
     "python": "pass",
     "import numpy": "import numpy",
@@ -77,6 +79,7 @@ def child(scenario: str) -> None:
         last[0] = now
 
     stamp("interpreter start")
+    gc.disable()  # as coplanner_viz.startup.paused_gc has it in `simulate`: from the imports to the reset
     import coplanner_viz.cli_sim  # noqa: F401  (what `simulate` imports before it runs: metrics, numba, shapely)
 
     stamp("import coplanner_viz.cli_sim")
@@ -125,6 +128,8 @@ def child(scenario: str) -> None:
     stamp("Generator.load")
     sim = Simulation(scene, planner, SimConfig(mode="nr", ticks=1))
     stamp("planner reset (route; numba's start)")
+    gc.freeze()
+    gc.enable()
     log = sim.run()
     stamp("first tick")
     compute_metrics(log)
@@ -148,7 +153,7 @@ def breakdown(args) -> None:
     out: dict[str, list[tuple[float, float]]] = {k: [] for k in FLOOR}
     for _ in range(args.runs):
         for name, code in FLOOR.items():
-            out[name].append(run([sys.executable, "-c", code]))
+            out[name].append(run([sys.executable, "-c", "import gc\ngc.disable()\n" + code]))
     for name, xs in out.items():
         report(name, xs)
 
