@@ -5,7 +5,8 @@ live as long as the process. Collected as they come, they cost ~570 collections 
 of a ~4 s ``simulate --ticks 1`` (issue 38), almost all of it before the first tick. ``paused_gc`` runs a start-up
 without collections; at its end the survivors are frozen (``gc.freeze``: the later collections never scan them again)
 and collection resumes, so the run's own garbage is collected as before. The start-up's few cyclic leftovers (~10^5
-objects, no change in peak memory) then stay: a fixed amount, once.
+objects, no change in peak memory) then stay: a fixed amount, once. So it is for a process's start-up, not for a
+loop (each span would keep its own leftovers).
 """
 
 from __future__ import annotations
