@@ -9,13 +9,15 @@ from pathlib import Path
 
 import pytest
 
+from coplanner_viz import startup
 from coplanner_viz.startup import paused_gc
 
 ROOT = Path(__file__).resolve().parents[1]
 
 
 @pytest.fixture(autouse=True)
-def _unfrozen():
+def _unfrozen(monkeypatch):
+    monkeypatch.setattr(startup, "_frozen", False)  # as in a fresh process
     yield
     gc.unfreeze()  # the frozen objects back to the collector: the rest of the suite as before
     gc.enable()
@@ -33,6 +35,15 @@ def test_no_collection_inside_then_the_survivors_frozen_and_collection_on():
         assert gc.isenabled() and gc.get_freeze_count() >= frozen + len(kept)
     finally:
         gc.callbacks.pop()
+
+
+def test_only_the_first_span_of_a_process_freezes():
+    with paused_gc():
+        pass
+    frozen = gc.get_freeze_count()
+    with paused_gc():  # a test suite calling main() again: its garbage since is not frozen
+        garbage = [[i] for i in range(10_000)]
+    assert gc.isenabled() and gc.get_freeze_count() == frozen and len(garbage) == 10_000
 
 
 def test_collection_is_on_again_after_an_error():
