@@ -16,7 +16,9 @@ it is the lazy torch boundary, imported only where a generator is needed.
 from __future__ import annotations
 
 import json
+import threading
 from collections.abc import Callable
+from contextlib import contextmanager
 from dataclasses import asdict, dataclass, fields
 from pathlib import Path
 
@@ -42,6 +44,32 @@ from .features import FeatureConfig, Features, build_features, position_scale, t
 from .model import MODEL_CONFIGS, EncodedContext, ModelConfig, TrajectoryDiT
 from .plausibility import Guidance
 from .sampler import SAMPLERS, STRATEGIES, BoundaryShift, KnownFrames, SamplerConfig, time_grid
+
+_threads_lock = threading.Lock()
+_threads_state = [0, 1]  # [generator calls in progress, torch's thread count before the first of them]
+
+
+@contextmanager
+def one_thread():
+    """torch on one thread for a generator call on the CPU, restored after the last call in progress ends.
+
+    A tick's tensors are tiny (a (9, 10, 400) linear, a reduction over a few thousand lane points): a second
+    OpenMP thread gains nothing on them and, where the other core is busy, each parallel region waits on it
+    for a time slice (~24 ms for that linear at 2 threads against 0.3 ms at 1 on the 2-core test machine):
+    the round was 2-2.5x slower at 2 threads (issue 38). Samples are then the same at every thread count."""
+    with _threads_lock:
+        if _threads_state[0] == 0:
+            _threads_state[1] = torch.get_num_threads()
+            if _threads_state[1] != 1:
+                torch.set_num_threads(1)
+        _threads_state[0] += 1
+    try:
+        yield
+    finally:
+        with _threads_lock:
+            _threads_state[0] -= 1
+            if _threads_state[0] == 0 and _threads_state[1] != 1:
+                torch.set_num_threads(_threads_state[1])
 
 
 class NonFiniteOutputError(RuntimeError):
@@ -191,6 +219,7 @@ class Generator:
 
     # ------------------------------------------------------------------ inference
 
+    @one_thread()
     def build_features(self, obs) -> Features:
         return build_features(obs, self.feature_config)
 
@@ -198,6 +227,7 @@ class Generator:
         """Model units (..., A, T, D) -> world poses (..., A, T, 3); ego rows rear axle, agents box centres."""
         return to_world(x, feats, self.feature_config)
 
+    @one_thread()
     @torch.inference_mode()
     def encode(self, feats: Features) -> Context:
         """Run both context encoders once (batch 1), caching the cross-attention keys/values."""
@@ -288,6 +318,7 @@ class Generator:
             return None
         return graph.stage(enc, known_emb if model.cfg.conditional else enc.agent_tokens[:, :n], self.schedule)
 
+    @one_thread()
     @torch.inference_mode()
     def sample_shared(
         self,
@@ -311,6 +342,7 @@ class Generator:
         )
         return out[:, :, :tb_frames].clone()  # (K, A, tb, D)
 
+    @one_thread()
     @torch.inference_mode()
     def sample_full(
         self,

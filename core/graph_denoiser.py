@@ -173,18 +173,29 @@ def cache_key(model) -> str:
 
 
 def weights_state(model) -> tuple:
-    """Which parameter tensors ``model`` has and their in-place versions: a graph is stale once this changes."""
-    return tuple((id(p), p._version) for p in model.parameters())
+    """Which parameter tensors ``model`` has and their in-place versions: a graph is stale once this changes.
+
+    Checked at every encode and stage, so it reads the parameter slots (module, name) listed once per model
+    instead of walking the module tree each time (``model.parameters()``: ~1 ms a call here, 4 calls a round):
+    a parameter replaced in its slot (a new id) or changed in place (its ``_version``) shows. A submodule
+    replaced in the tree after the first call does not: build a new Generator for that."""
+    slots = _slots.get(model)
+    if slots is None:
+        slots = _slots[model] = [(m, name) for m in model.modules() for name in m._parameters]
+    return tuple((id(p), getattr(p, "_version", None)) for p in (m._parameters.get(name) for m, name in slots))
+
+
+_slots: weakref.WeakKeyDictionary = weakref.WeakKeyDictionary()  # model -> its parameter slots (module, name)
 
 
 class GraphDenoiser:
-    """One model's exported encoder and step network, and their ONNX Runtime sessions (per torch thread count)."""
+    """One model's exported encoder and step network, and their ONNX Runtime sessions."""
 
     def __init__(self, model, cache_dir: Path | None = None):
         """cache_dir: where the exported graphs are kept (None: ``CACHE_DIR``)."""
         self.model = model
         self.weights = weights_state(model)  # the parameters the graphs were exported from
-        self._sessions: dict[tuple[str, int], object] = {}  # (part, torch thread count) -> session
+        self._sessions: dict[tuple[str, int], object] = {}  # (part, torch thread count when made) -> session
         key = cache_key(model)
         folder = CACHE_DIR if cache_dir is None else cache_dir
         self._bytes = {part: self._load(folder / f"{key}-{part}.onnx", part) for part in _PARTS}
@@ -210,18 +221,25 @@ class GraphDenoiser:
 
     @staticmethod
     def _session(data: bytes, threads: int):
+        """A session on the calling thread only, whatever torch's thread count (``threads``, kept for the
+        callers): a step's graph is ~1-3 ms of small matmuls, which a second pool thread does not speed up, and
+        ONNX Runtime's pool threads spin between calls, so on 2 cores beside torch's OpenMP pool they made a
+        round 2-2.5x slower at 2 torch threads (issue 38)."""
         opts = ort.SessionOptions()
-        opts.intra_op_num_threads = threads
+        opts.intra_op_num_threads = 1
         opts.inter_op_num_threads = 1
+        opts.execution_mode = ort.ExecutionMode.ORT_SEQUENTIAL
+        opts.add_session_config_entry("session.intra_op.allow_spinning", "0")  # no pool; and never spin
+        opts.add_session_config_entry("session.inter_op.allow_spinning", "0")
         opts.log_severity_level = 3  # errors only
         return ort.InferenceSession(data, opts, providers=["CPUExecutionProvider"])
 
     def session(self, part: str = "net"):
-        """The session for torch's current thread count (ONNX Runtime's pool is fixed when it is made)."""
-        key = (part, torch.get_num_threads())
-        sess = self._sessions.get(key)
-        if sess is None:
-            sess = self._sessions[key] = self._session(self._bytes[part], key[1])
+        """The part's session (any thread count: each runs on the calling thread, ``_session``)."""
+        for (name, _), sess in self._sessions.items():
+            if name == part:
+                return sess
+        sess = self._sessions[part, 1] = self._session(self._bytes[part], 1)
         return sess
 
     def encode(self, feats, memo: dict | None = None):
