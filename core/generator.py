@@ -16,6 +16,7 @@ it is the lazy torch boundary, imported only where a generator is needed.
 from __future__ import annotations
 
 import json
+import math
 import threading
 from collections.abc import Callable
 from contextlib import contextmanager
@@ -252,9 +253,12 @@ class Generator:
         prepared = None if guidance is None else guidance.prepare(feats, x.shape[2], self.feature_config)
         calls = [0]
 
-        def finite(x0, what):
+        def finite(x0, what, total=None):
             # every element counts: one NaN in a padded slot or an overwritten known frame can vanish from
-            # the final sample, and the plan would then rest on a model that has failed
+            # the final sample, and the plan would then rest on a model that has failed. total: x0's sum where
+            # the graph gives it (``graph_denoiser.Stage.total``): finite, so is every element
+            if total is not None and math.isfinite(total):
+                return x0
             if not bool(torch.isfinite(x0).all()):  # the count only where it is needed: one reduction a step
                 bad = int((~torch.isfinite(x0)).sum())
                 raise NonFiniteOutputError(
@@ -276,7 +280,7 @@ class Generator:
                 x0 = model.denoise(xt, h, enc, agent_mask, self.schedule, *extra)  # (B, A, T, D)
             else:
                 x0 = model.denoise(xt, h, enc, agent_mask, self.schedule)  # (B, A, T, D)
-            finite(x0, "model output")
+            finite(x0, "model output", None if net is None else net.total)
             if guidance is None:
                 return x0
             alpha = float(self.schedule.alpha(h[:1].double()))
