@@ -160,6 +160,7 @@ class Generator:
         self.schedule, self.sampler, self.sampler_config = schedule, sampler, sampler_config
         self.info = info or {}
         self._graphs: dict[int, graph_denoiser.GraphDenoiser] = {}  # per model, built on its first stage
+        self._grids: dict[tuple, torch.Tensor] = {}  # (schedule, steps, sampler config) -> the time grid
 
     # ------------------------------------------------------------------ loading
 
@@ -244,8 +245,13 @@ class Generator:
         )
 
     def _times(self, steps: int) -> torch.Tensor:
+        """The sampler's grid, computed once per (schedule, steps, sampler config): ~0.1 ms a stage otherwise."""
         c = self.sampler_config
-        return time_grid(self.schedule, steps, c.t_max, c.t_last, c.skip)
+        key = (self.schedule, steps, c)
+        grid = self._grids.get(key)
+        if grid is None:
+            grid = self._grids[key] = time_grid(self.schedule, steps, c.t_max, c.t_last, c.skip)
+        return grid.clone()  # the sampler's own (a callback could change it in place)
 
     def _run(self, model, enc, feats, x, known, steps, generator, callback, stage, extra=None, guidance=None,
              frozen=None):  # fmt: skip
@@ -257,14 +263,12 @@ class Generator:
             # every element counts: one NaN in a padded slot or an overwritten known frame can vanish from
             # the final sample, and the plan would then rest on a model that has failed. total: x0's sum where
             # the graph gives it (``graph_denoiser.Stage.total``): finite, so is every element
-            if total is not None and math.isfinite(total):
+            if total is None:  # a sum is ~10x cheaper than isfinite().all() here, and finite only if every element is
+                total = float(x0.sum())
+            if math.isfinite(total) or bool(torch.isfinite(x0).all()):  # a non-finite sum can be an overflow
                 return x0
-            if not bool(torch.isfinite(x0).all()):  # the count only where it is needed: one reduction a step
-                bad = int((~torch.isfinite(x0)).sum())
-                raise NonFiniteOutputError(
-                    f"{stage}: {bad} of {x0.numel()} elements of {what} {calls[0]} are non-finite"
-                )
-            return x0
+            bad = int((~torch.isfinite(x0)).sum())  # the count only where it is needed
+            raise NonFiniteOutputError(f"{stage}: {bad} of {x0.numel()} elements of {what} {calls[0]} are non-finite")
 
         once = model.cfg.conditional and model_module.FAST_INFERENCE
         known_emb = model.known_embedding(enc, agent_mask, *extra) if once else None  # once a stage
@@ -280,7 +284,7 @@ class Generator:
                 x0 = model.denoise(xt, h, enc, agent_mask, self.schedule, *extra)  # (B, A, T, D)
             else:
                 x0 = model.denoise(xt, h, enc, agent_mask, self.schedule)  # (B, A, T, D)
-            finite(x0, "model output", None if net is None else net.total)
+            finite(x0, "model output", net.total if net is not None and x0 is net.out else None)
             if guidance is None:
                 return x0
             alpha = float(self.schedule.alpha(h[:1].double()))
@@ -288,7 +292,7 @@ class Generator:
 
         cb = None if callback is None else (lambda ev: callback(dict(ev, stage=stage)))
         out = SAMPLERS[self.sampler](denoise, x, self._times(steps), self.schedule, known, generator, cb)
-        if not torch.isfinite(out).all():
+        if not math.isfinite(float(out.sum())) and not bool(torch.isfinite(out).all()):  # as ``finite``
             raise NonFiniteOutputError(f"{stage}: the generator produced non-finite values")
         return out.cpu()
 

@@ -350,15 +350,15 @@ class Stage:
     """``denoise(x, h)`` -> the x0 estimate (B, A, T, D) of ``TrajectoryDiT.denoise`` for the noisy state x
     (B, A, T, D) at diffusion time h (B,), one time for the batch (the samplers' ``torch.full``), on the graph.
 
-    ``total``: the sum of the last network output F, from the graph (NaN where it does not give x0, with the
-    schedule's skip): a finite sum means every element of x0 is finite, so the sampler's check of every step
-    (``core.generator``) reads one number instead of reducing the tensor; a non-finite sum (a NaN, an inf, or
-    finite values whose sum overflows) sends it to the full check."""
+    ``total``: the sum of ``out``, the last x0 returned (NaN and None where the schedule's skip makes x0 in torch),
+    from the graph: a finite sum means every element of x0 is finite, so the sampler's check of every step
+    (``core.generator``) reads one number instead of reducing the tensor, where the x0 it checks is ``out``; a
+    non-finite sum (a NaN, an inf, or finite values whose sum overflows) sends it to the full check."""
 
     def __init__(self, graph: GraphDenoiser, feed: dict, schedule):
         self.graph, self.feed, self.schedule = graph, feed, schedule
         self.session = graph.session()
-        self.total = float("nan")
+        self.total, self.out = float("nan"), None
 
     def __call__(self, x: torch.Tensor, h: torch.Tensor) -> torch.Tensor:
         feed = self.feed
@@ -369,7 +369,7 @@ class Stage:
         out, total = self.session.run(None, feed)
         out = torch.from_numpy(out)  # F (B, A, T, D)
         if self.schedule.skip:
-            self.total = float("nan")
+            self.total, self.out = float("nan"), None
             return c_skip * x + c_out * out
-        self.total = float(total)
+        self.total, self.out = float(total), out
         return out

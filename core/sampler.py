@@ -142,12 +142,21 @@ Correct = Callable[[torch.Tensor, float, float, "torch.Generator | None"], torch
 
 
 def _levels(schedule: VPSchedule, times: torch.Tensor):
-    """Per grid point (S + 1, the last is clean): alpha, sigma, lambda as python floats."""
-    t = times.to(torch.float64)
-    alphas = schedule.alpha(t).tolist() + [1.0]
-    sigmas = schedule.sigma(t).tolist() + [0.0]
-    lams = schedule.lam(t).tolist() + [float("inf")]
-    return alphas, sigmas, lams
+    """Per grid point (S + 1, the last is clean): alpha, sigma, lambda as python floats (new lists on every
+    call), computed once per (schedule, grid): a tick's stages use the same grid (~0.1 ms a stage)."""
+    key = (schedule, tuple(times.tolist()), times.dtype)
+    hit = _levels_memo.get(key)
+    if hit is None:
+        t = times.to(torch.float64)
+        hit = (schedule.alpha(t).tolist() + [1.0], schedule.sigma(t).tolist() + [0.0])
+        hit += (schedule.lam(t).tolist() + [float("inf")],)
+        if len(_levels_memo) >= 64:
+            _levels_memo.clear()
+        _levels_memo[key] = hit
+    return tuple(list(v) for v in hit)
+
+
+_levels_memo: dict[tuple, tuple] = {}  # (schedule, grid times, dtype) -> (alphas, sigmas, lams)
 
 
 def _start(x, times, schedule, correct, generator):

@@ -178,3 +178,26 @@ def test_a_failed_export_falls_back_to_the_torch_path(setup, monkeypatch):
     assert gd.GRAPH is False and fresh._graphs == {}
     ref_anchors, ref_branches = _round(fresh, feats)
     assert torch.equal(anchors, ref_anchors) and torch.equal(branches, ref_branches)
+
+
+def test_the_step_graph_sums_its_output_and_a_nan_weight_is_reported(setup):
+    """The per-step finiteness check reads the graph's sum of its output (``Stage.total``); a NaN in the
+    network still raises, counted over every element as on the torch path."""
+    from core.generator import NonFiniteOutputError
+
+    gen, feats = setup
+    fresh = Generator(gen.shared, Generator.load().full, gen.schedule)
+    ctx = fresh.encode(feats)
+    anchors = fresh.sample_shared(ctx, 3, 40, 10, generator=torch.Generator().manual_seed(0))
+    graph = fresh._graphs[id(fresh.full)]
+    with torch.inference_mode():
+        n = fresh.full._valid_agents(feats.gen_mask)
+        stage = graph.stage(ctx.full, ctx.full.agent_tokens[:, :n], gen.schedule)
+        x = torch.randn(2, gen.num_agents, 80, 4, generator=torch.Generator().manual_seed(1))
+        out = stage(x, torch.full((2,), 0.5))
+    assert stage.out is out and stage.total == pytest.approx(float(out.double().sum()), rel=1e-5, abs=1e-3)
+    with torch.no_grad():
+        fresh.full.final.linear.bias[7] = float("nan")  # in place: the graph is built again, with the NaN
+    with pytest.raises(NonFiniteOutputError, match=r"full: \d+ of \d+ elements of model output 1 are non-finite"):
+        fresh.sample_full(fresh.encode(feats), anchors, 3, 40, 10, generator=torch.Generator().manual_seed(0))
+    assert fresh._graphs[id(fresh.full)] is not graph
