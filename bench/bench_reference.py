@@ -17,6 +17,10 @@ contenders, on the scenario (merge by default), per thread count:
   round times ``--ticks`` consecutive ticks and keeps their median. Its scoring part (pre-filter +
   Stage 2, from the tick's own ``timings_ms``) is printed in ms.
 
+Our contenders run torch on one thread whatever the thread count set (``core.generator.one_thread``: a
+tick's tensors are too small for a second thread, whose parallel regions wait on a busy core), and ONNX
+Runtime on the calling thread; so at 2 threads only the reference, the scoring and the tracking use both.
+
 Targets (issue 38, 1 thread): tick w/o refine <= 0.25, w/ refine <= 0.30, round <= 0.12 of one
 reference sample at full occupancy.
 """

@@ -201,3 +201,17 @@ def test_the_step_graph_sums_its_output_and_a_nan_weight_is_reported(setup):
     with pytest.raises(NonFiniteOutputError, match=r"full: \d+ of \d+ elements of model output 1 are non-finite"):
         fresh.sample_full(fresh.encode(feats), anchors, 3, 40, 10, generator=torch.Generator().manual_seed(0))
     assert fresh._graphs[id(fresh.full)] is not graph
+
+
+def test_a_parameter_replaced_in_its_slot_rebuilds_the_graph(setup):
+    gen, feats = setup
+    gen2 = Generator(gen.shared, Generator.load().full, gen.schedule)
+    a = _round(gen2, feats)[1]
+    old = gen2._graphs[id(gen2.full)]
+    state = gd.weights_state(gen2.full)
+    assert gd.weights_state(gen2.full) == state  # unchanged weights: the same state, the graph kept
+    lin = gen2.full.final.linear
+    lin.bias = torch.nn.Parameter(lin.bias.detach() + 0.5, requires_grad=False)  # a new tensor in the slot
+    assert gd.weights_state(gen2.full) != state
+    b = _round(gen2, feats)[1]
+    assert gen2._graphs[id(gen2.full)] is not old and (a - b).abs().max() > 0.1

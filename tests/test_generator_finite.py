@@ -1,0 +1,44 @@
+"""The generator's finiteness check (issue 38 made it a sum first): a sum that overflows on finite values is no
+failure, one NaN anywhere is, counted over every element."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import pytest
+import torch
+
+from core.generator import Generator, NonFiniteOutputError
+from core.observation import observation_from_log
+from core.scenario import load_scene
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+@pytest.fixture(scope="module")
+def setup():
+    gen = Generator.load()
+    scene = load_scene(ROOT / "scenarios" / "merge.json")
+    return gen, gen.build_features(observation_from_log(scene, scene.start_frame))
+
+
+@pytest.mark.parametrize("value, raises", [(3e38, False), (float("nan"), True), (float("inf"), True)])
+def test_an_overflowing_sum_of_finite_values_passes_and_a_nan_does_not(setup, monkeypatch, value, raises):
+    gen, feats = setup
+    fresh = Generator(gen.shared, gen.full, gen.schedule)
+    ctx = fresh.encode(feats)
+    original = fresh.shared.denoise
+
+    def big(*args, **kwargs):
+        out = original(*args, **kwargs).clone()
+        out[0, 0, :4, 0] = value  # 4 x 3e38 sum to inf in float32; each is finite
+        return out
+
+    monkeypatch.setattr(fresh.shared, "denoise", big)
+    run = lambda: fresh.sample_shared(ctx, 2, 40, 1, generator=torch.Generator().manual_seed(0))  # noqa: E731
+    if raises:
+        with pytest.raises(NonFiniteOutputError, match="shared: 4 of .* elements of model output 1 are non-finite"):
+            run()
+    else:
+        out = run()
+        assert torch.isfinite(out).all() and not torch.isfinite(out.sum()) and out[0, 0, 0, 0] == value
