@@ -4,7 +4,8 @@
 
 Machines and their loads differ from day to day and from thread count to thread count, so no figure
 here is scaled to another machine: every contender is timed interleaved with the reference in one
-process (round-robin, each round at every thread count in turn), each round's time is divided by that
+process (round-robin, each round at every thread count in turn, a 50 ms pause before each timed call so that
+one contender's spinning OpenMP workers do not slow the next), each round's time is divided by that
 round's reference sample, and the script prints the median and the min-max of those ratios. The
 contenders, on the scenario (merge by default), per thread count:
 
@@ -67,7 +68,15 @@ def busy_cpus(seconds: float = 1.0) -> float:
     return (os.cpu_count() or 1) * (1.0 - (i1 - i0) / max(t1 - t0, 1))
 
 
+SETTLE_S = 0.05  # pause before each timed call (``ms``)
+
+
 def ms(fn) -> float:
+    """fn's wall time [ms], after a ``SETTLE_S`` pause: torch's OpenMP workers spin for a while after a parallel
+    region (libgomp's default wait policy), and after the reference at 2 threads they took a core from the
+    contender timed next (our round 119 ms after a reference sample against 53 ms without; 64 against 66 ms
+    with a 50 ms pause)."""
+    time.sleep(SETTLE_S)
     t0 = time.perf_counter()
     fn()
     return (time.perf_counter() - t0) * 1e3

@@ -264,7 +264,7 @@ class GraphDenoiser:
         """cache_dir: where the exported graphs are kept (None: ``CACHE_DIR``)."""
         self.model = model
         self.weights = weights_state(model)  # the parameters the graphs were exported from
-        self._sessions: dict[tuple[str, int], object] = {}  # (part, torch thread count when made) -> session
+        self._sessions: dict[tuple[str, int], object] = {}  # (part, torch thread count) -> session
         key = cache_key(model)
         folder = CACHE_DIR if cache_dir is None else cache_dir
         self._bytes = {part: self._load(folder / f"{key}-{part}.onnx", part) for part in _PARTS}
