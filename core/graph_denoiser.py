@@ -242,19 +242,18 @@ def cache_key(model) -> str:
 
 
 def weights_state(model) -> tuple:
-    """Which parameter tensors ``model`` has and their in-place versions: a graph is stale once this changes.
+    """Which parameter tensors ``model`` has and their in-place versions: a graph is stale once this changes (and
+    ``cache_key`` trusts the checkpoint digest while it has not).
 
-    Checked at every encode and stage, so it reads the parameter slots (module, name) listed once per model
-    instead of walking the module tree each time (``model.parameters()``: ~1 ms a call here, 4 calls a round):
-    a parameter replaced in its slot (a new id) or changed in place (its ``_version``) shows. A submodule
-    replaced in the tree after the first call does not: build a new Generator for that."""
-    slots = _slots.get(model)
-    if slots is None:
-        slots = _slots[model] = [(m, name) for m in model.modules() for name in m._parameters]
-    return tuple((id(p), getattr(p, "_version", None)) for p in (m._parameters.get(name) for m, name in slots))
-
-
-_slots: weakref.WeakKeyDictionary = weakref.WeakKeyDictionary()  # model -> its parameter slots (module, name)
+    Checked at every encode and stage, so it walks the modules' own dicts instead of ``model.parameters()``
+    (~90 against ~210 us a call here, 4 calls a round): a parameter or submodule replaced (a new id) or changed
+    in place (its ``_version``) shows, as with ``parameters()``."""
+    state, stack = [], [model]
+    while stack:
+        module = stack.pop()
+        stack.extend(m for m in module._modules.values() if m is not None)
+        state.extend((id(p), p._version) for p in module._parameters.values() if p is not None)
+    return tuple(state)
 
 
 class GraphDenoiser:

@@ -203,7 +203,7 @@ def test_the_step_graph_sums_its_output_and_a_nan_weight_is_reported(setup):
     assert fresh._graphs[id(fresh.full)] is not graph
 
 
-def test_a_parameter_replaced_in_its_slot_rebuilds_the_graph(setup):
+def test_a_parameter_or_submodule_replaced_rebuilds_the_graph(setup):
     gen, feats = setup
     gen2 = Generator(gen.shared, Generator.load().full, gen.schedule)
     a = _round(gen2, feats)[1]
@@ -215,3 +215,11 @@ def test_a_parameter_replaced_in_its_slot_rebuilds_the_graph(setup):
     assert gd.weights_state(gen2.full) != state
     b = _round(gen2, feats)[1]
     assert gen2._graphs[id(gen2.full)] is not old and (a - b).abs().max() > 0.1
+    state = gd.weights_state(gen2.full)
+    new = torch.nn.Linear(lin.in_features, lin.out_features).requires_grad_(False)
+    with torch.no_grad():
+        new.weight.copy_(lin.weight)
+        new.bias.copy_(lin.bias - 0.5)
+    gen2.full.final.linear = new  # a submodule replaced: seen too (cache_key trusts the digest only while unchanged)
+    assert gd.weights_state(gen2.full) != state
+    assert (_round(gen2, feats)[1] - a).abs().max() < 1e-5  # the bias back where it was: the first round's samples
