@@ -61,7 +61,7 @@ def _net_graph(model) -> bytes:
     chunks, then the final layer's 2, scales as 1 + scale, flat; k0, v0, k1, v1 (1, h, N, c) per block's
     cross-attention; ctx_mask (1, N) bool; pads (8,) int64 the Pad op's, zero but A - n after the agents.
     Outputs: out = F (B, A, T, D), zero on the A - n padding slots; total, its sum (a cheap finiteness check)."""
-    from onnx import TensorProto, helper, numpy_helper  # the exporter's dependency (ImportError: ExportError)
+    from onnx import TensorProto, helper, numpy_helper  # lazy: onnx, only to build a graph (ImportError: ExportError)
 
     cfg = model.cfg
     T, D, C, H = cfg.horizon, cfg.features.state_dim, cfg.d_model, cfg.heads

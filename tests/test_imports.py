@@ -15,11 +15,12 @@ import pytest
 
 ROOT = Path(__file__).resolve().parents[1]
 PACKAGES = ("core", "coplanner_viz")
-REASONS = ("torch", "scipy", "rerun", "viser", "tqdm", "matplotlib", "pyarrow", "ray", "cli", "startup", "cycle")
+REASONS = ("torch", "scipy", "rerun", "viser", "tqdm", "matplotlib", "pyarrow", "ray", "onnx", "cli", "startup", "cycle")  # fmt: skip
 
 LAZY = {  # module -> lazy imports it may hold (all marked "# lazy: REASON")
     "core/planners.py": 3,  # the registry builds each family: model planners (torch, the one boundary), baselines
     # (scipy), PDM-Closed (startup: its scorer stack)
+    "core/graph_denoiser.py": 1,  # onnx (~1 s to import): only where a graph is built, not on a cached one
     "core/geometry.py": 1,  # scipy
     "core/route.py": 1,  # scipy
     "core/families/splits.py": 1,  # cycle: the package imports splits, and the test-hard scan generates scenes
