@@ -16,7 +16,7 @@ fewer than 2 scenes no interval is given ("n too small"): a resample of one valu
 Pure numpy, vectorised and seeded (the same input gives the same intervals).
 
     cell = interval(scores)                      # Interval(n, mean, lo, hi)
-    pair = paired(scores_a, scores_b)            # Paired(n, mean, lo, hi, differ)
+    pair = paired(scores_a, scores_b)            # Paired(n, mean, lo, hi, differ, p); pair.separated
     rows, pairs = table_stats(episodes, labels, modes)
 """
 
@@ -104,9 +104,9 @@ def _signs(m: int, exact: bool, flips: int, seed: int) -> np.ndarray:
 
 def sign_flip_p(d, flips: int = _FLIPS, seed: int = SEED) -> float:
     """Two-sided p-value of the paired sign-flip (randomisation) test that the differences ``d`` are symmetric
-    about 0: the share of sign patterns over the nonzero differences whose |sum| reaches the observed one.
-    Exact (all 2^m patterns) for m <= _EXACT nonzero differences, else ``flips`` seeded random patterns
-    counted with the observed one, (1 + hits) / (1 + flips). 1.0 where no difference is nonzero."""
+    about 0: the share of sign patterns over the differences above _DIFFER whose |sum| reaches the observed one.
+    Exact (all 2^m patterns) for m <= _EXACT such differences, else ``flips`` seeded random patterns
+    counted with the observed one, (1 + hits) / (1 + flips). 1.0 where no scene differs."""
     d = np.asarray(d, float)
     d = d[np.abs(d) > _DIFFER]
     m = len(d)
