@@ -3,28 +3,15 @@ failure, one NaN anywhere is, counted over every element."""
 
 from __future__ import annotations
 
-from pathlib import Path
-
 import pytest
 import torch
 
 from core.generator import Generator, NonFiniteOutputError
-from core.observation import observation_from_log
-from core.scenario import load_scene
-
-ROOT = Path(__file__).resolve().parents[1]
-
-
-@pytest.fixture(scope="module")
-def setup():
-    gen = Generator.load()
-    scene = load_scene(ROOT / "scenarios" / "merge.json")
-    return gen, gen.build_features(observation_from_log(scene, scene.start_frame))
 
 
 @pytest.mark.parametrize("value, raises", [(3e38, False), (float("nan"), True), (float("inf"), True)])
-def test_an_overflowing_sum_of_finite_values_passes_and_a_nan_does_not(setup, monkeypatch, value, raises):
-    gen, feats = setup
+def test_an_overflowing_sum_of_finite_values_passes_and_a_nan_does_not(merge_generator, monkeypatch, value, raises):
+    gen, feats = merge_generator
     fresh = Generator(gen.shared, gen.full, gen.schedule)
     ctx = fresh.encode(feats)
     original = fresh.shared.denoise

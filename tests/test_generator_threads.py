@@ -3,23 +3,10 @@ comes back afterwards, also after an error, and the samples are the same at ever
 
 from __future__ import annotations
 
-from pathlib import Path
-
 import pytest
 import torch
 
 from core.generator import Generator, NonFiniteOutputError, one_thread
-from core.observation import observation_from_log
-from core.scenario import load_scene
-
-ROOT = Path(__file__).resolve().parents[1]
-
-
-@pytest.fixture(scope="module")
-def setup():
-    gen = Generator.load()
-    scene = load_scene(ROOT / "scenarios" / "merge.json")
-    return gen, gen.build_features(observation_from_log(scene, scene.start_frame))
 
 
 @pytest.fixture
@@ -46,8 +33,8 @@ def test_one_thread_inside_and_the_count_restored_after_nesting(two_threads):
     assert torch.get_num_threads() == 2
 
 
-def test_samples_at_two_threads_are_those_at_one_bitwise(setup, two_threads):
-    gen, feats = setup
+def test_samples_at_two_threads_are_those_at_one_bitwise(merge_generator, two_threads):
+    gen, feats = merge_generator
     a2, b2 = _round(gen, feats)
     assert torch.get_num_threads() == 2
     torch.set_num_threads(1)
@@ -55,8 +42,8 @@ def test_samples_at_two_threads_are_those_at_one_bitwise(setup, two_threads):
     assert torch.equal(a1, a2) and torch.equal(b1, b2)
 
 
-def test_the_thread_count_comes_back_after_an_error(setup, two_threads):
-    gen, feats = setup
+def test_the_thread_count_comes_back_after_an_error(merge_generator, two_threads):
+    gen, feats = merge_generator
     fresh = Generator(Generator.load().shared, gen.full, gen.schedule)
     with torch.no_grad():
         fresh.shared.final.linear.bias.fill_(float("nan"))
