@@ -177,9 +177,14 @@ class CoPlanner:
 
     def _explicit_forecast(self, obs: Observation, poses: np.ndarray, feats) -> Forecast:
         """Forecast with the generated agents' futures (A, F, 3) (ego row 0 ignored), CV for the rest."""
+        return self._explicit_forecasts(obs, poses[None], feats)[0]
+
+    def _explicit_forecasts(self, obs: Observation, poses: np.ndarray, feats) -> list[Forecast]:
+        """``_explicit_forecast`` of each of M joint futures (M, A, F, 3), built together."""
         sel, ids, sizes, types = self._generated(feats)
-        return Forecast.with_explicit(
-            obs, ids, poses[sel], poses.shape[1], sizes=sizes, types=types, cv=self._cv(obs, poses.shape[1])
+        frames = poses.shape[-2]
+        return Forecast.with_explicit_many(
+            obs, ids, poses[:, sel], frames, sizes=sizes, types=types, cv=self._cv(obs, frames)
         )
 
     def _generated(self, feats) -> tuple:
@@ -268,7 +273,7 @@ class CoPlanner:
         with t.timer("prefilter"):
             n = anchors.shape[2]
             states = simulate_plans(t.obs.ego_state, anchors[:, 0])  # (K, tb+1, STATE_DIM)
-            forecasts = [self._explicit_forecast(t.obs, a, t.feats) for a in anchors]
+            forecasts = self._explicit_forecasts(t.obs, anchors, t.feats)
             res = score_against_futures(states, forecasts, t.sctx, window=n - 1)
             diag = _diagonal(res)
             return diag, diag.total > 0.0
@@ -289,7 +294,8 @@ class CoPlanner:
         (K, N), sc = (self.sampling.K, self.sampling.N), self.scoring
         with t.timer("score"):
             scores: list[ScoreResult | None] = [None] * K
-            futures = [[self._explicit_forecast(t.obs, branches[k, n], t.feats) for n in range(N)] for k in groups]
+            flat = self._explicit_forecasts(t.obs, branches[groups].reshape(-1, *branches.shape[2:]), t.feats)
+            futures = [flat[i * N : (i + 1) * N] for i in range(len(groups))]
             for k, res in zip(groups, score_groups(states[groups], futures, t.sctx, window=sc.window)):
                 scores[k] = res
             return futures, scores

@@ -118,13 +118,31 @@ class Forecast:
         whatever their distance from the ego. ``cv``: ``constant_velocity(obs, num_frames, cfg)`` when the
         caller has it already (many explicit forecasts of one observation share it).
         """
+        poses = np.asarray(poses, float)
+        if poses.ndim != 3:
+            raise ValueError(f"Forecast.with_explicit: poses must be (A'={len(ids)}, F, 3), got {poses.shape}")
+        return Forecast.with_explicit_many(obs, ids, poses[None], num_frames, sizes, types, cfg, cv)[0]
+
+    @staticmethod
+    def with_explicit_many(
+        obs: Observation,
+        ids,
+        poses: np.ndarray,
+        num_frames: int,
+        sizes: np.ndarray | None = None,
+        types=None,
+        cfg: ForecastConfig = ForecastConfig(),
+        cv: Forecast | None = None,
+    ) -> list[Forecast]:
+        """``with_explicit`` for M futures (M, A', F, 3) of the same agents: one forecast each, equal to M calls
+        (a tick builds 12 of them; the shared work is done once)."""
         ids = tuple(str(i) for i in ids)
         poses = np.asarray(poses, float)
-        if poses.ndim != 3 or poses.shape[0] != len(ids) or poses.shape[2] != 3:
-            raise ValueError(f"Forecast.with_explicit: poses must be (A'={len(ids)}, F, 3), got {poses.shape}")
-        if poses.shape[1] != num_frames:
+        if poses.ndim != 4 or poses.shape[1] != len(ids) or poses.shape[3] != 3:
+            raise ValueError(f"Forecast.with_explicit: poses must be (A'={len(ids)}, F, 3), got {poses.shape[1:]}")
+        if poses.shape[2] != num_frames:
             raise ValueError(
-                f"Forecast.with_explicit: explicit futures have {poses.shape[1]} frames, expected {num_frames} "
+                f"Forecast.with_explicit: explicit futures have {poses.shape[2]} frames, expected {num_frames} "
                 "(index 0 = now, at DT)"
             )
         if not np.isfinite(poses).all():
@@ -150,19 +168,27 @@ class Forecast:
             else:
                 raise ValueError(f"Forecast.with_explicit: agent {a!r} is not observed; pass sizes and types")
         if len(ids) and num_frames > 1:
-            d = np.gradient(poses[..., :2], DT, axis=1)  # (A', F, 2)
+            d = np.gradient(poses[..., :2], DT, axis=2)  # (M, A', F, 2)
             exp_speeds = np.hypot(d[..., 0], d[..., 1])
         else:
-            exp_speeds = np.zeros(poses.shape[:2])
+            exp_speeds = np.zeros(poses.shape[:3])
         explicit = set(ids)
         rest = [i for i, a in enumerate(cv.ids) if a not in explicit]
-        return Forecast(
-            ids=ids + tuple(cv.ids[i] for i in rest),
-            types=tuple(exp_types) + tuple(cv.types[i] for i in rest),
-            sizes=np.concatenate([exp_sizes, cv.sizes[rest]]).reshape(-1, 2),
-            poses=np.concatenate([poses, cv.poses[rest]]).reshape(-1, num_frames, 3),
-            speeds=np.concatenate([exp_speeds, cv.speeds[rest]]).reshape(-1, num_frames),
-        )
+        all_ids = ids + tuple(cv.ids[i] for i in rest)
+        all_types = tuple(exp_types) + tuple(cv.types[i] for i in rest)
+        all_sizes = np.concatenate([exp_sizes, cv.sizes[rest]]).reshape(-1, 2)
+        all_sizes.flags.writeable = False  # shared by the M forecasts
+        rest_poses, rest_speeds = cv.poses[rest], cv.speeds[rest]
+        return [
+            Forecast(
+                ids=all_ids,
+                types=all_types,
+                sizes=all_sizes,
+                poses=np.concatenate([p, rest_poses]).reshape(-1, num_frames, 3),
+                speeds=np.concatenate([v, rest_speeds]).reshape(-1, num_frames),
+            )
+            for p, v in zip(poses, exp_speeds)
+        ]
 
 
 def _nearby(obs: Observation, radius: float) -> np.ndarray:

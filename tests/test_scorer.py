@@ -323,3 +323,23 @@ def test_constant_velocity_forecast_translates_along_heading():
     np.testing.assert_allclose(fc.poses[1, -1], [5.0, 3.0, 0.3])  # static objects stay put
     held = Forecast.constant_velocity(obs, 11, ForecastConfig(hold_steps=2))
     np.testing.assert_allclose(held.poses[0, 3, 0], 10.0 + 4.0 * 0.2)  # 0.2 s zero-order hold
+
+
+def test_explicit_forecasts_built_together_equal_one_at_a_time():
+    """with_explicit_many over M futures gives, element for element, the M with_explicit forecasts."""
+    agents = [("a", AgentType.VEHICLE, 30.0, 0.0, 0.0, 0.0), ("b", AgentType.VEHICLE, 25.0, 3.5, 0.0, 3.0)]
+    obs, ctx, cv = setup(agents)
+    rng = np.random.default_rng(3)
+    poses = cv.poses[None, :1] + np.cumsum(rng.normal(size=(4, 1, F, 3)), axis=2)
+    many = Forecast.with_explicit_many(obs, ["a"], poses, F)
+    assert len(many) == 4
+    for m, fc in enumerate(many):
+        one = Forecast.with_explicit(obs, ["a"], poses[m], F)
+        assert fc.ids == one.ids == ("a", "b") and fc.types == one.types
+        for name in ("sizes", "poses", "speeds"):
+            np.testing.assert_array_equal(getattr(fc, name), getattr(one, name))
+        np.testing.assert_array_equal(fc.poses[0], poses[m, 0])
+    assert not (many[0].poses == many[1].poses).all()
+    assert not many[0].sizes.flags.writeable  # shared by the four
+    with pytest.raises(ValueError, match="frames, expected"):
+        Forecast.with_explicit_many(obs, ["a"], poses, F + 1)
