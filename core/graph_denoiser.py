@@ -45,6 +45,7 @@ except ImportError:  # pragma: no cover - where onnxruntime is not installed
 # False (or COPLANNER_GRAPH=0 in the environment): the torch path everywhere (A/B timing, the tests' reference)
 GRAPH = os.environ.get("COPLANNER_GRAPH", "1") != "0"
 CACHE_DIR = Path(os.environ.get("XDG_CACHE_HOME", Path.home() / ".cache")) / "coplanner_viz" / "graphs"
+CACHE_KEEP = 16  # weight sets whose graphs the cache keeps (~3.4 MB each); the least recently used go first
 
 
 def _net_graph(model) -> bytes:
@@ -256,6 +257,32 @@ def weights_state(model) -> tuple:
     return tuple(state)
 
 
+def _touch(file: Path) -> None:
+    """Mark a cached graph as used (``prune`` keeps the most recently used)."""
+    try:
+        os.utime(file)
+    except OSError:  # a read-only cache
+        pass
+
+
+def prune(folder: Path, keep: int = CACHE_KEEP) -> list[str]:
+    """Delete the graphs of all but the ``keep`` most recently used weight sets in ``folder`` (every test model and
+    every retrained checkpoint exports its own: without this the cache only grows). Returns the keys deleted."""
+    try:
+        files = [f for f in folder.iterdir() if f.suffix == ".onnx" and "-" in f.name]
+        used: dict[str, float] = {}
+        for f in files:
+            key = f.name.split("-", 1)[0]
+            used[key] = max(used.get(key, 0.0), f.stat().st_mtime)
+    except OSError:
+        return []
+    old = sorted(used, key=used.get, reverse=True)[keep:]
+    for f in files:
+        if f.name.split("-", 1)[0] in old:
+            f.unlink(missing_ok=True)
+    return old
+
+
 class GraphDenoiser:
     """One model's exported encoder and step network, and their ONNX Runtime sessions."""
 
@@ -272,19 +299,26 @@ class GraphDenoiser:
     def _load(self, file: Path, part: str) -> bytes:
         """The graph from the cache, or exported (and cached) where there is none or it does not load."""
         threads = torch.get_num_threads()
-        if file.is_file():
+        try:
             data = file.read_bytes()
+        except OSError:  # none yet (or pruned by another process a moment ago)
+            data = None
+        if data is not None:
             try:
                 self._sessions[part, threads] = self._session(data, threads)
-                return data
             except Exception:  # onnxruntime's errors have no common base: a damaged file is exported again
                 pass
+            else:
+                _touch(file)
+                return data
         data = export(self.model, part)
         try:
             file.parent.mkdir(parents=True, exist_ok=True)
             atomic_write(file, data)
         except OSError:  # a read-only cache: exported on every load
             pass
+        else:
+            prune(file.parent)
         return data
 
     @staticmethod

@@ -117,6 +117,24 @@ def test_the_cache_serves_the_export_and_a_damaged_file_is_exported_again(setup,
     assert gd.cache_key(gen.shared) != gd.cache_key(gen.full)
 
 
+def test_the_cache_keeps_the_most_recently_used_weight_sets(tmp_path):
+    """prune deletes whole weight sets (both parts), least recently used first; a load marks a set used."""
+    import os
+
+    for i, key in enumerate(("aaa", "bbb", "ccc", "ddd")):
+        for part in ("encoder", "net"):
+            f = tmp_path / f"{key}-{part}.onnx"
+            f.write_bytes(b"x")
+            os.utime(f, (1000.0 + i, 1000.0 + i))
+    (tmp_path / "notes.txt").write_text("not a graph")
+    gd._touch(tmp_path / "aaa-net.onnx")  # the oldest, used just now
+    assert sorted(gd.prune(tmp_path, keep=2)) == ["bbb", "ccc"]
+    assert sorted(f.name for f in tmp_path.iterdir()) == [
+        "aaa-encoder.onnx", "aaa-net.onnx", "ddd-encoder.onnx", "ddd-net.onnx", "notes.txt",
+    ]  # fmt: skip
+    assert gd.prune(tmp_path / "missing") == []
+
+
 def test_the_checkpoint_digest_names_the_weights_until_they_change():
     gen = Generator.load()  # its own models: one is changed below
     digests = gen.info["sha256"]
