@@ -24,7 +24,7 @@ from core.atomic import check_writable
 from core.datatypes import DT, AgentType, EgoSpec, Observation, PlanResult, Scene, StateIndex
 from core.geometry import box_corners, rear_axle_to_center
 from core.metrics import compute_metrics
-from core.records import DenoiseStep, TickRecord
+from core.records import DenoiseStep, TickRecord, denoise_xy
 from core.route import route_path
 from core.simulator import SimObserver
 
@@ -535,7 +535,7 @@ def log_denoise_steps(
     if not steps:
         return
     stage = steps[0].stage
-    B, A, T = np.shape(steps[0].x0)[:3]
+    B, A, T = steps[0].samples[1].shape[:3]
     real = real_agents(agent_ids, A) if agent_ids else np.ones(A, bool)
     others = np.flatnonzero(real[1:]) + 1
     e_idx, a_idx = _stride_index(T, ego_stride), _stride_index(T, stride)
@@ -545,9 +545,8 @@ def log_denoise_steps(
     colors[:, 3] = np.tile(np.r_[230, np.full(len(others), 110)], B)  # the ego stands out
     lengths = np.tile(np.r_[len(e_idx), np.full(len(others), len(a_idx))], B)
     for which in ("x_t", "x0"):
-        x = np.stack([np.asarray(getattr(st, which), np.float32) for st in steps])  # (S, B, A, T', 3)
-        ego = x[:, :, 0][:, :, e_idx, :2]  # (S, B, Le, 2)
-        ags = x[:, :, others][:, :, :, a_idx, :2]  # (S, B, A', La, 2)
+        ego = denoise_xy(steps, which, [0], e_idx)[:, :, 0]  # (S, B, Le, 2)
+        ags = denoise_xy(steps, which, others, a_idx)  # (S, B, A', La, 2)
         ok = np.isfinite(ego).all((1, 2, 3)) & np.isfinite(ags).all((1, 2, 3, 4))  # (S,) a non-finite step: skip
         rows = np.flatnonzero(ok)
         if not len(rows):

@@ -387,6 +387,8 @@ class CoPlanner:
             config=asdict(self.cfg), agent_ids=t.feats.gen_ids[0], denoise=tuple(t.denoise), timings_ms=t.timer.ms,
             **fields,
         )  # fmt: skip
+        if self._history and self._history[-1].denoise:  # only the latest tick keeps its steps (~3 MB a tick)
+            self._history[-1] = replace(self._history[-1], denoise=())
         self._history.append(record)
         info = {"record": record}
         if record.chosen is not None:
@@ -394,7 +396,7 @@ class CoPlanner:
         return PlanResult(record.plan, info=info, emergency_brake=record.emergency_brake, reason=record.reason)
 
     def _recorder(self, out: list, feats):
-        gen = self.generator
+        convert = _WorldOf(self.generator, feats)
 
         def callback(ev: dict) -> None:
             x_t, x0 = ev["x_t"], ev["x0"]
@@ -405,8 +407,8 @@ class CoPlanner:
                     num_steps=int(ev["num_steps"]),
                     h=float(ev["h"]),
                     sigma=float(ev["sigma"]),
-                    x_t=gen.to_world(x_t.reshape(-1, *x_t.shape[-3:]), feats).astype(np.float32),
-                    x0=gen.to_world(x0.reshape(-1, *x0.shape[-3:]), feats).astype(np.float32),
+                    samples=tuple(_model_units(x) for x in (x_t, x0)),
+                    to_world=convert,
                 )
             )
 
@@ -442,6 +444,21 @@ def temporal_consistency(records: list[TickRecord], tb_frames: int) -> dict:
         "consistency_switch_rate": float(np.mean(switches)) if switches else 0.0,
         "consistency_switch_chance": float(np.mean(chance)) if chance else 0.0,
     }
+
+
+class _WorldOf:
+    """A tick's model units -> world poses (``Generator.to_world`` with that tick's features)."""
+
+    def __init__(self, gen, feats):
+        self.gen, self.feats = gen, feats
+
+    def __call__(self, x, **subset) -> np.ndarray:
+        return self.gen.to_world(x, self.feats, **subset)
+
+
+def _model_units(x: torch.Tensor) -> np.ndarray:
+    """A sampler state (..., A, T, D) as its own float32 array (B, A, T, D) (the sampler's tensors move on)."""
+    return np.array(x.detach().cpu().reshape(-1, *x.shape[-3:]).numpy(), np.float32)
 
 
 def _agent_type(index: int):

@@ -602,11 +602,16 @@ def position_scale(num_frames: int, cfg: FeatureConfig = FeatureConfig()) -> np.
     return _traj_scale(num_frames, cfg)[1]
 
 
-def to_world(x, feats: Features, cfg: FeatureConfig = FeatureConfig()) -> np.ndarray:
+def to_world(
+    x, feats: Features, cfg: FeatureConfig = FeatureConfig(), agents=None, frames=None, heading: bool = True
+) -> np.ndarray:
     """Model units (..., A, T, D) -> world poses (..., A, T, 3) [x, y, heading].
 
     feats has batch 1 (broadcast over any leading dims) or B matching x's dim -4.
     Ego rows are rear-axle poses, agent rows box centres. T may be shorter than the horizon.
+    ``agents`` / ``frames`` (index arrays into A / T) convert only those rows and frames, ``heading=False``
+    returns xy (..., 2) only: the same values as the full conversion there (the debugger logs the
+    denoising states' xy at every 4th or 12th frame of the real agents only).
     """
     x = _np(x).astype(np.float64)
     T = x.shape[-2]
@@ -615,16 +620,22 @@ def to_world(x, feats: Features, cfg: FeatureConfig = FeatureConfig()) -> np.nda
     org = _np(feats.origin).astype(np.float64)[:, None, None, :]  # (B, 1, 1, 3)
     if cur.shape[0] == 1:
         cur, org = cur[0], org[0]
+    if agents is not None:
+        x, cur = x[..., agents, :, :], cur[..., agents, :, :]
+    if frames is not None:
+        x, tau, sc = x[..., frames, :], tau[frames], sc[frames]
     lx = x[..., 0] * sc + cur[..., 3] * tau  # (..., A, T) own frame
     ly = x[..., 1] * sc + cur[..., 4] * tau
-    k = cfg.heading_scale
-    dpsi = np.arctan2(x[..., 3] / k, x[..., 2] / k + 1.0)
     ch, sh = np.cos(cur[..., 2]), np.sin(cur[..., 2])
     ex = cur[..., 0] + ch * lx - sh * ly  # ego frame
     ey = cur[..., 1] + sh * lx + ch * ly
     co, so = np.cos(org[..., 2]), np.sin(org[..., 2])
     wx = org[..., 0] + co * ex - so * ey
     wy = org[..., 1] + so * ex + co * ey
+    if not heading:
+        return np.stack([wx, wy], -1)
+    k = cfg.heading_scale
+    dpsi = np.arctan2(x[..., 3] / k, x[..., 2] / k + 1.0)
     return np.stack([wx, wy, wrap_angle(cur[..., 2] + dpsi + org[..., 2])], -1)
 
 

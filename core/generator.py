@@ -225,9 +225,10 @@ class Generator:
     def build_features(self, obs) -> Features:
         return build_features(obs, self.feature_config)
 
-    def to_world(self, x, feats: Features) -> np.ndarray:
-        """Model units (..., A, T, D) -> world poses (..., A, T, 3); ego rows rear axle, agents box centres."""
-        return to_world(x, feats, self.feature_config)
+    def to_world(self, x, feats: Features, **subset) -> np.ndarray:
+        """Model units (..., A, T, D) -> world poses (..., A, T, 3); ego rows rear axle, agents box centres.
+        ``subset``: ``features.to_world``'s agents / frames / heading."""
+        return to_world(x, feats, self.feature_config, **subset)
 
     @one_thread()
     @torch.inference_mode()

@@ -6,18 +6,22 @@ others are box centres of ``agent_ids[1:]``. Shapes use the legend of ``core.dat
 
 from __future__ import annotations
 
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
+from functools import cached_property
 from typing import Any
 
 import numpy as np
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, eq=False)
 class DenoiseStep:
     """One reverse-diffusion step of one sampling stage.
 
     stage: "shared" (G_shared, K anchors) | "full" (G_full, K x N branches) | "regular".
-    x_t, x0: world poses (B, A, T', 3) of the state after the step and of the model's x0 estimate.
+    x_t, x0: world poses (B, A, T', 3) of the state after the step and of the model's x0 estimate, converted
+    from the model-unit ``samples`` on first use: converting every step of a tick whole took ~20 ms, while the
+    debugger logs only some frames' xy of the real agents (``denoise_xy``).
     """
 
     stage: str
@@ -25,8 +29,28 @@ class DenoiseStep:
     num_steps: int
     h: float  # diffusion time in [0, 1]
     sigma: float  # noise level of x_t
-    x_t: np.ndarray
-    x0: np.ndarray
+    samples: tuple[np.ndarray, np.ndarray]  # (x_t, x0) in model units (B, A, T', D), float32
+    to_world: Callable = field(repr=False)  # model units -> world poses, ``features.to_world``'s keywords
+
+    @cached_property
+    def x_t(self) -> np.ndarray:
+        return self.to_world(self.samples[0]).astype(np.float32)
+
+    @cached_property
+    def x0(self) -> np.ndarray:
+        return self.to_world(self.samples[1]).astype(np.float32)
+
+
+def denoise_xy(steps: Sequence[DenoiseStep], which: str, agents, frames) -> np.ndarray:
+    """World xy (S, B, len(agents), len(frames), 2) float32 of x_t or x0 (``which``) of consecutive steps of one
+    stage, at those agent rows and frames only: equal to ``x_t`` / ``x0`` there, in one conversion."""
+    if which not in ("x_t", "x0"):
+        raise ValueError(f"denoise_xy: which must be 'x_t' or 'x0', got {which!r}")
+    convert = steps[0].to_world
+    if any(st.to_world is not convert for st in steps):
+        raise ValueError("denoise_xy: the steps come from different ticks")
+    raw = np.stack([st.samples[0 if which == "x_t" else 1] for st in steps])  # (S, B, A, T', D)
+    return convert(raw, agents=agents, frames=frames, heading=False).astype(np.float32)
 
 
 @dataclass(frozen=True)

@@ -58,6 +58,30 @@ def test_record_shapes(gen):
     assert rec.aggregate.shape == (2, 4)
 
 
+def test_recorded_denoising_steps_convert_on_demand_and_only_the_latest_tick_keeps_them(gen):
+    """x_t / x0 are the world poses of the final sample (the last x0 is the anchors' own); ``denoise_xy`` gives
+    the same xy at the frames and agents asked for; the planner's history drops older ticks' steps."""
+    from core.records import denoise_xy
+
+    sim, res = _plan(gen, _scene(), record_denoising=True)
+    rec = res.info["record"]
+    shared = [st for st in rec.denoise if st.stage == "shared"]
+    assert [st.step for st in shared] == list(range(len(shared))) and shared[-1].sigma == 0.0
+    tb = rec.anchors.shape[2] - 1
+    np.testing.assert_allclose(shared[-1].x0[:, :, :tb], rec.anchors[:, :, 1:], atol=1e-3)
+    frames, agents = np.array([0, 5, tb - 1]), np.array([0, 1])
+    xy = denoise_xy(shared, "x_t", agents, frames)  # (S, K, 2, 3, 2)
+    full = np.stack([st.x_t for st in shared])
+    np.testing.assert_array_equal(xy, full[:, :, agents][:, :, :, frames, :2])
+    with pytest.raises(ValueError, match="which"):
+        denoise_xy(shared, "x1", agents, frames)
+    while len(sim.planner._history) < 2:
+        sim.step()
+    first, second = sim.planner._history[-2:]
+    assert first.denoise == () and len(second.denoise) == len(rec.denoise)
+    assert len(rec.denoise) > 0  # the record handed out keeps its steps
+
+
 def test_chosen_plan_is_a_candidate_and_its_score_matches_a_rescore(gen):
     sim, res = _plan(gen, _scene())
     rec = res.info["record"]

@@ -133,6 +133,20 @@ def test_model_units_round_trip_and_logged_future():
     assert np.allclose(zero[k, -1, 0] - zero[k, 0, 0], 9.0 * 7.9, atol=1e-3)
 
 
+def test_to_world_of_some_agents_and_frames_equals_the_full_conversion_there():
+    """The debugger converts only the frames and agents it logs: bitwise the full conversion's xy there, over
+    leading batch dims too."""
+    scene = tiny_scene(2)
+    clip = build_training_clip(scene, 50)
+    x = np.random.default_rng(0).normal(size=(2, 3, 11, 80, 4)).astype(np.float32)  # (S, B, A, T, D)
+    full = to_world(x, clip.features)
+    agents, frames = np.array([0, 2, 5]), np.array([0, 12, 24, 79])
+    part = to_world(x, clip.features, agents=agents, frames=frames, heading=False)
+    assert part.shape == (2, 3, 3, 4, 2)
+    np.testing.assert_array_equal(part, full[:, :, agents][:, :, :, frames, :2])
+    np.testing.assert_array_equal(to_world(x, clip.features, frames=frames), full[..., frames, :])
+
+
 def test_derived_agent_features_hand_computed():
     """a1 brakes at 2 m/s^2 from frame 60; a2 drives 0.4 m left of lane l1's centre at 9 m/s."""
     scene = tiny_scene(0)
