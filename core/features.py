@@ -609,21 +609,21 @@ def to_world(
 
     feats has batch 1 (broadcast over any leading dims) or B matching x's dim -4.
     Ego rows are rear-axle poses, agent rows box centres. T may be shorter than the horizon.
-    ``agents`` / ``frames`` (index arrays into A / T) convert only those rows and frames, ``heading=False``
-    returns xy (..., 2) only: the same values as the full conversion there (the debugger logs the
-    denoising states' xy at every 4th or 12th frame of the real agents only).
+    ``agents`` / ``frames``: index arrays saying which agent rows and frames of the whole (A, T) the rows and
+    frames of x are (x is then (..., len(agents), len(frames), D)); ``heading=False`` returns xy (..., 2)
+    only. The values are the whole conversion's there: the debugger converts just the xy it logs.
     """
     x = _np(x).astype(np.float64)
-    T = x.shape[-2]
-    tau, sc = _traj_scale(T, cfg)
+    idx = np.arange(x.shape[-2]) if frames is None else np.asarray(frames)
+    tau, sc = _traj_scale(int(idx[-1]) + 1 if len(idx) else 0, cfg)
+    if frames is not None:
+        tau, sc = tau[idx], sc[idx]
     cur = _np(feats.gen_current).astype(np.float64)[..., None, :]  # (B, A, 1, 5)
     org = _np(feats.origin).astype(np.float64)[:, None, None, :]  # (B, 1, 1, 3)
     if cur.shape[0] == 1:
         cur, org = cur[0], org[0]
     if agents is not None:
-        x, cur = x[..., agents, :, :], cur[..., agents, :, :]
-    if frames is not None:
-        x, tau, sc = x[..., frames, :], tau[frames], sc[frames]
+        cur = cur[..., np.asarray(agents), :, :]
     lx = x[..., 0] * sc + cur[..., 3] * tau  # (..., A, T) own frame
     ly = x[..., 1] * sc + cur[..., 4] * tau
     ch, sh = np.cos(cur[..., 2]), np.sin(cur[..., 2])

@@ -49,7 +49,10 @@ def denoise_xy(steps: Sequence[DenoiseStep], which: str, agents, frames) -> np.n
     convert = steps[0].to_world
     if any(st.to_world is not convert for st in steps):
         raise ValueError("denoise_xy: the steps come from different ticks")
-    raw = np.stack([st.samples[0 if which == "x_t" else 1] for st in steps])  # (S, B, A, T', D)
+    agents, frames = np.asarray(agents), np.asarray(frames)
+    k = 0 if which == "x_t" else 1
+    pick = (slice(None), agents[:, None], frames[None], slice(0, 2))  # one gather per step
+    raw = np.stack([st.samples[k][pick] for st in steps])  # (S, B, A', T'', 2)
     return convert(raw, agents=agents, frames=frames, heading=False).astype(np.float32)
 
 

@@ -141,10 +141,12 @@ def test_to_world_of_some_agents_and_frames_equals_the_full_conversion_there():
     x = np.random.default_rng(0).normal(size=(2, 3, 11, 80, 4)).astype(np.float32)  # (S, B, A, T, D)
     full = to_world(x, clip.features)
     agents, frames = np.array([0, 2, 5]), np.array([0, 12, 24, 79])
-    part = to_world(x, clip.features, agents=agents, frames=frames, heading=False)
+    picked = x[:, :, agents][:, :, :, frames]  # the rows and frames of x that the call is told about
+    part = to_world(picked, clip.features, agents=agents, frames=frames, heading=False)
     assert part.shape == (2, 3, 3, 4, 2)
     np.testing.assert_array_equal(part, full[:, :, agents][:, :, :, frames, :2])
-    np.testing.assert_array_equal(to_world(x, clip.features, frames=frames), full[..., frames, :])
+    np.testing.assert_array_equal(to_world(x[..., frames, :], clip.features, frames=frames), full[..., frames, :])
+    np.testing.assert_array_equal(to_world(x, clip.features, frames=np.arange(80)), full)
 
 
 def test_derived_agent_features_hand_computed():
