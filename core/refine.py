@@ -16,7 +16,14 @@ from .datatypes import Observation
 from .forecast import Forecast, ForecastConfig
 from .proposals import ProposalConfig, idm_unroll
 from .route import Path, extend_straight, lane_under, speed_limit_at
-from .scorer import ScorerConfig, ScoreResult, ScoringContext, score_against_futures, score_candidates
+from .scorer import (
+    ScorerConfig,
+    ScoreResult,
+    ScoringContext,
+    ego_geometry,
+    score_against_futures,
+    score_candidates,
+)
 from .tracking import simulate_plans
 
 
@@ -123,13 +130,14 @@ def refine(
     candidates, labels = refine_candidates(obs, plan_poses, None, cfg, extra_paths, extra_names, collided_ids)
     labels = (plan_label,) + labels[1:]
     states = simulate_plans(obs.ego_state, candidates)
+    geometry = ego_geometry(states, ctx) if len(forecasts) and observed is not None else None  # scored twice
     columns, scores, seen = [], None, None
     if len(forecasts):
-        scores = score_against_futures(states, forecasts, ctx, window, collided_ids, cfg.scorer)
+        scores = score_against_futures(states, forecasts, ctx, window, collided_ids, cfg.scorer, geometry)
         columns.append(scores.total)  # (C, E)
     if observed is not None:
         w = min(observed_window, states.shape[1] - 1)
-        seen = score_candidates(states, observed, ctx, w, collided_ids, cfg.scorer)
+        seen = score_candidates(states, observed, ctx, w, collided_ids, cfg.scorer, geometry)
         columns.append(seen.total[:, None])  # (C, 1)
     reduce = (lambda s: s.mean(-1)) if aggregator is None else aggregator
     if observed_weight is not None and observed is not None and scores is not None:

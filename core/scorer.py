@@ -298,14 +298,51 @@ def _direction(centre: np.ndarray, oncoming: np.ndarray, cfg: ScorerConfig) -> n
     return np.where(m < cfg.direction_full, 1.0, np.where(m < cfg.direction_half, 0.5, 0.0))
 
 
-def _ego(states: np.ndarray, ctx: ScoringContext, cfg: ScorerConfig) -> _Ego:
+@dataclass(frozen=True, eq=False)
+class EgoGeometry:
+    """The window-independent part of scoring one states array (C, F, STATE_DIM): the ego box's corners, centres,
+    rear axles and headings and the area masks at every frame (the costly part: point-in-polygon tests).
+    ``score_candidates`` / ``score_against_futures`` given it slice it to their window instead of computing it
+    again: the refine scores its candidates over two windows (the futures' and the observed world's 4 s)."""
+
+    states: np.ndarray  # the array it was computed from (the scorers check that they are given that one)
+    ctx: ScoringContext
+    corners: np.ndarray  # (C, F, 4, 2)
+    centre: np.ndarray  # (C, F, 2)
+    masks: dict  # name -> (C, F) bool
+
+
+def ego_geometry(states: np.ndarray, ctx: ScoringContext) -> EgoGeometry:
+    """``EgoGeometry`` of candidates (C, F, STATE_DIM) on ``ctx``'s map."""
+    checked, _ = _check_states(states, None)
+    centre, corners = _box(checked, ctx.ego_spec)
+    return EgoGeometry(states, ctx, corners, centre, area_masks(corners, centre, checked[..., :2], ctx))
+
+
+def _box(states: np.ndarray, spec: EgoSpec) -> tuple[np.ndarray, np.ndarray]:
+    """Ego box centres (C, n, 2) and corners (C, n, 4, 2) of rear-axle states (C, n, STATE_DIM)."""
+    heading = states[..., StateIndex.HEADING]
+    centre = states[..., :2] + spec.rear_axle_to_center * np.stack([np.cos(heading), np.sin(heading)], -1)
+    return centre, box_corners(centre, heading, spec.length, spec.width)
+
+
+def _use_geometry(geometry: EgoGeometry | None, states, ctx: ScoringContext) -> None:
+    if geometry is not None and (geometry.states is not states or geometry.ctx is not ctx):
+        raise ValueError("scorer: geometry was computed from other states or another scoring context")
+
+
+def _ego(states: np.ndarray, ctx: ScoringContext, cfg: ScorerConfig, geometry: EgoGeometry | None = None) -> _Ego:
+    """The forecast-independent part over the window's frames (C, n, STATE_DIM), from ``geometry`` where given."""
     spec = ctx.ego_spec
     c, n, _ = states.shape
     rear = states[..., :2]
     heading = states[..., StateIndex.HEADING]
-    centre = rear + spec.rear_axle_to_center * np.stack([np.cos(heading), np.sin(heading)], -1)
-    corners = box_corners(centre, heading, spec.length, spec.width)  # (C, n, 4, 2)
-    masks = area_masks(corners, centre, rear, ctx)
+    if geometry is None:
+        centre, corners = _box(states, spec)  # (C, n, 2), (C, n, 4, 2)
+        masks = area_masks(corners, centre, rear, ctx)
+    else:  # every frame's box and masks depend on that frame alone: the window's are the first n
+        centre, corners = geometry.centre[:, :n], geometry.corners[:, :n]
+        masks = {k: v[:, :n] for k, v in geometry.masks.items()}
     # spec §2.3 progress: centre projected on the centerline at t = 0 and at the window end.
     s, _ = project_to_polyline(np.concatenate([centre[:, 0], centre[:, -1]]), ctx.centerline)
     s = np.clip(s, 0.0, arc_length(ctx.centerline)[-1])
@@ -555,16 +592,19 @@ def score_candidates(
     window: int | None = None,
     collided_ids: Sequence[str] = (),
     cfg: ScorerConfig = ScorerConfig(),
+    geometry: EgoGeometry | None = None,
 ) -> ScoreResult:
     """Score candidates (C, F, STATE_DIM) jointly against one forecast over frames [0, window].
 
     window: last scored frame (default F - 1); the forecast needs >= window + 1 frames at DT.
     collided_ids: agents already in contact with the real ego (ignored by NC and TTC, spec §1.3).
+    geometry: ``ego_geometry(states, ctx)`` where the caller scores these states more than once.
     Returns a ScoreResult of (C,) arrays. Raises ValueError on malformed or non-finite input.
     """
+    _use_geometry(geometry, states, ctx)
     states, window = _check_states(states, window)
     _check_forecast(forecast, window + 1)
-    res = _score_set(states, [[forecast]], ctx, window, collided_ids, cfg, one_scale=False)
+    res = _score_set(states, [[forecast]], ctx, window, collided_ids, cfg, one_scale=False, geometry=geometry)
     return _part(res, slice(None), 0)
 
 
@@ -575,19 +615,21 @@ def score_against_futures(
     window: int | None = None,
     collided_ids: Sequence[str] = (),
     cfg: ScorerConfig = ScorerConfig(),
+    geometry: EgoGeometry | None = None,
 ) -> ScoreResult:
     """Score every candidate (C, F, STATE_DIM) against each of E forecasts: a ScoreResult of (C, E) arrays.
 
     The forecast-independent parts (area masks, DAC, DDC, raw progress, comfort) are computed once;
     progress is normalised per future over the candidate set (spec §2.4), so column e equals
-    ``score_candidates(states, forecasts[e], ...)``.
+    ``score_candidates(states, forecasts[e], ...)``. geometry: as ``score_candidates``'.
     """
     if len(forecasts) == 0:
         raise ValueError("score_against_futures: need at least one forecast")
+    _use_geometry(geometry, states, ctx)
     states, window = _check_states(states, window)  # the one-candidate-set messages
     for f in forecasts:
         _check_forecast(f, window + 1)
-    res = _score_set(states, [forecasts], ctx, window, collided_ids, cfg, one_scale=False)
+    res = _score_set(states, [forecasts], ctx, window, collided_ids, cfg, one_scale=False, geometry=geometry)
     return _part(res, slice(None), slice(None))
 
 
@@ -625,11 +667,11 @@ def score_groups(
     return [_part(res, slice(k * c, (k + 1) * c), slice(len(group))) for k, group in enumerate(forecasts)]
 
 
-def _score_set(states, forecasts, ctx, window, collided_ids, cfg, one_scale: bool) -> ScoreResult:
+def _score_set(states, forecasts, ctx, window, collided_ids, cfg, one_scale: bool, geometry=None) -> ScoreResult:
     """Checked rows (G x C, n, STATE_DIM), group g = rows [g C, (g + 1) C), against futures ``forecasts[g]``:
     a ScoreResult of (G x C, E) arrays, E the most futures of a group (a group's missing futures are
     padding that P never reads and ``_part`` cuts off)."""
-    ego = _ego(states, ctx, cfg)
+    ego = _ego(states, ctx, cfg, geometry)
     out = _collisions(ego, forecasts, set(collided_ids), cfg)  # (G, E, C)
     g, e, c = out["ttc"].shape
     cols = {k: v.transpose(0, 2, 1).reshape(g * c, e) for k, v in out.items()}  # (G x C, E)

@@ -15,6 +15,7 @@ from core.scorer import (
     NAMES,
     ScorerConfig,
     ScoringContext,
+    ego_geometry,
     score_against_futures,
     score_candidates,
     score_groups,
@@ -343,3 +344,27 @@ def test_explicit_forecasts_built_together_equal_one_at_a_time():
     assert not many[0].sizes.flags.writeable  # shared by the four
     with pytest.raises(ValueError, match="frames, expected"):
         Forecast.with_explicit_many(obs, ["a"], poses, F + 1)
+
+
+def test_scores_from_a_shared_ego_geometry_are_the_same_over_any_window():
+    """The refine scores its candidates over two windows from one EgoGeometry: every sub-score and mask equals
+    scoring without it; geometry from other states (or another context) is refused."""
+    agents = [("car", AgentType.VEHICLE, 30.0, 0.0, 0.0, 4.0), ("b", AgentType.VEHICLE, 25.0, 3.5, 0.0, 3.0)]
+    obs, ctx, cv = setup(agents)
+    states = np.stack([const(10.0), const(6.0), const(10.0, y=-3.5), const(8.0, y=2.0)])  # off-road and 2 lanes
+    geometry = ego_geometry(states, ctx)
+    for window in (None, 20, 5):
+        plain, shared = (
+            score_candidates(states, cv, ctx, window),
+            score_candidates(states, cv, ctx, window, geometry=geometry),
+        )
+        got = shared.as_dict()
+        for name, value in plain.as_dict().items():
+            np.testing.assert_array_equal(got[name], value, err_msg=name)
+    assert plain.non_drivable.shape == (4, 6) and plain.total[2] == 0.0
+    joint = score_against_futures(states, [cv, cv], ctx, 30, geometry=geometry)
+    np.testing.assert_array_equal(joint.total, score_against_futures(states, [cv, cv], ctx, 30).total)
+    with pytest.raises(ValueError, match="other states"):
+        score_candidates(states.copy(), cv, ctx, geometry=geometry)
+    with pytest.raises(ValueError, match="other states"):
+        score_candidates(states, cv, ScoringContext.from_observation(obs, centerline()), geometry=geometry)
