@@ -383,8 +383,24 @@ def _thinned_strips(poses: np.ndarray, use: np.ndarray, agent: np.ndarray, strid
     """Like _finite_strips, keeping every stride-th frame (and the last) of the agents' rows (agent > 0) and
     every frame of the ego's; returns (one arrow array, index of each strip's row)."""
     thin = _stride_index(poses.shape[1], stride)
+    rows = np.flatnonzero(use)
+    ego = agent[rows] == 0
+    full, thinned = poses[rows[ego], :, :2], poses[rows[~ego]][:, thin, :2]
+    if (
+        len(rows)
+        and min(full.shape[1], thinned.shape[1]) >= 2
+        and np.isfinite(full).all()
+        and np.isfinite(thinned).all()
+    ):
+        # fast path (every row finite): the strips laid out in row order by index arithmetic, not row by row
+        lengths = np.where(ego, full.shape[1], thinned.shape[1])
+        starts = np.cumsum(lengths) - lengths
+        pts = np.empty((int(lengths.sum()), 2))
+        pts[starts[ego][:, None] + np.arange(full.shape[1])] = full
+        pts[starts[~ego][:, None] + np.arange(thinned.shape[1])] = thinned
+        return strips_array(pts, lengths), rows
     pts, lengths, kept = [], [], []
-    for i in np.flatnonzero(use):
+    for i in rows:
         p = poses[i, :, :2] if agent[i] == 0 else poses[i, thin, :2]
         p = p[np.isfinite(p).all(-1)]
         if len(p) >= 2:
@@ -544,9 +560,12 @@ def log_denoise_steps(
     colors = _PALETTE[(sample // max(group, 1)) % len(_PALETTE)]
     colors[:, 3] = np.tile(np.r_[230, np.full(len(others), 110)], B)  # the ego stands out
     lengths = np.tile(np.r_[len(e_idx), np.full(len(others), len(a_idx))], B)
+    frames = np.union1d(e_idx, a_idx)  # one conversion for the ego's and the agents' frames
+    e_at, a_at = np.searchsorted(frames, e_idx), np.searchsorted(frames, a_idx)
     for which in ("x_t", "x0"):
-        ego = denoise_xy(steps, which, [0], e_idx)[:, :, 0]  # (S, B, Le, 2)
-        ags = denoise_xy(steps, which, others, a_idx)  # (S, B, A', La, 2)
+        xy = denoise_xy(steps, which, np.r_[0, others], frames)  # (S, B, 1 + A', F', 2)
+        ego = xy[:, :, 0][:, :, e_at]  # (S, B, Le, 2)
+        ags = xy[:, :, 1:][:, :, :, a_at]  # (S, B, A', La, 2)
         ok = np.isfinite(ego).all((1, 2, 3)) & np.isfinite(ags).all((1, 2, 3, 4))  # (S,) a non-finite step: skip
         rows = np.flatnonzero(ok)
         if not len(rows):

@@ -47,15 +47,26 @@ def legend_markdown() -> str:
 
 
 def group_sub_scores(record: TickRecord) -> dict[tuple[int, int], dict[str, float]]:
-    """(k, n) -> mean over the group's futures of each sub-score of candidate n of kept group k."""
+    """(k, n) -> mean over the group's futures of each sub-score of candidate n of kept group k.
+
+    Kept for the last record asked about (a tick's candidates and its score series both read it; records are
+    immutable)."""
+    global _last
+    if _last[0] is record:
+        return _last[1]
     out = {}
     for k, res in enumerate(record.scores or ()):
         f = _score_fields(res)
         if not f:
             continue
+        means = {name: v.reshape(len(v), -1).mean(1).tolist() for name, v in f.items()}  # over the futures
         for n in range(f["total"].shape[0]):
-            out[(k, n)] = {name: float(np.mean(v[n])) for name, v in f.items()}
+            out[(k, n)] = {name: m[n] for name, m in means.items()}
+    _last = (record, out)
     return out
+
+
+_last: tuple = (None, {})  # group_sub_scores' last record and its result
 
 
 def refine_summary(refined: Any) -> dict[str, np.ndarray] | None:

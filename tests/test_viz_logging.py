@@ -424,3 +424,25 @@ def test_short_labels_keep_readable_ids_and_cut_uuids():
     assert E.short_label("5c3b2e9f8a7d4c1b0e6f5a4b3c2d1e0f") == "5c3b2e"  # nuScenes token
     assert E.short_label("main_behind1") == "main_behind1" and E.short_label("cross_E0") == "cross_E0"
     assert E.short_label("a_very_long_agent_name") == "a_very_long_\u2026"
+
+
+def test_thinned_strips_fast_path_lays_out_the_same_strips_as_row_by_row():
+    """Branch strips: the ego's rows keep every frame, the agents' every stride-th (and the last); the all-finite
+    fast path gives the row-by-row layout exactly, and a row with a NaN falls back to dropping that point."""
+    from coplanner_viz.logging import _thinned_strips
+
+    rng = np.random.default_rng(1)
+    poses = rng.normal(size=(6, 9, 3))  # N x A = 2 x 3 rows, 9 frames
+    agent = np.tile(np.arange(3), 2)
+    use = np.array([True, True, False, True, True, True])
+    strips, rows = _thinned_strips(poses, use, agent, 4)
+    assert rows.tolist() == [0, 1, 3, 4, 5]
+    want = [poses[0, :, :2], poses[1, [0, 4, 8], :2], poses[3, :, :2], poses[4, [0, 4, 8], :2], poses[5, [0, 4, 8], :2]]
+    got = [np.array(s.values.to_pylist()) for s in strips]  # one arrow list per strip
+    assert len(got) == 5
+    for g, w in zip(got, want):
+        np.testing.assert_array_equal(g, w.astype(np.float32))
+    poses[4, 4, 0] = np.nan  # row 4 loses frame 4 only
+    strips, rows = _thinned_strips(poses, use, agent, 4)
+    assert rows.tolist() == [0, 1, 3, 4, 5]
+    np.testing.assert_array_equal(np.array(strips[3].values.to_pylist()), poses[4, [0, 8], :2].astype(np.float32))
