@@ -13,6 +13,7 @@ import json
 import uuid
 from collections.abc import Callable, Iterable, Sequence
 from dataclasses import fields, is_dataclass, replace
+from functools import lru_cache
 from pathlib import Path
 from typing import Any
 
@@ -555,42 +556,58 @@ def log_denoise_steps(
     real = real_agents(agent_ids, A) if agent_ids else np.ones(A, bool)
     others = np.flatnonzero(real[1:]) + 1
     e_idx, a_idx = _stride_index(T, ego_stride), _stride_index(T, stride)
-    per_sample = 1 + len(others)
-    sample = np.repeat(np.arange(B, dtype=np.uint16), per_sample)  # (B * per_sample,)
-    colors = _PALETTE[(sample // max(group, 1)) % len(_PALETTE)]
-    colors[:, 3] = np.tile(np.r_[230, np.full(len(others), 110)], B)  # the ego stands out
     lengths = np.tile(np.r_[len(e_idx), np.full(len(others), len(a_idx))], B)
     frames = np.union1d(e_idx, a_idx)  # one conversion for the ego's and the agents' frames
     e_at, a_at = np.searchsorted(frames, e_idx), np.searchsorted(frames, a_idx)
-    for which in ("x_t", "x0"):
-        xy = denoise_xy(steps, which, np.r_[0, others], frames)  # (S, B, 1 + A', F', 2)
-        ego = xy[:, :, 0][:, :, e_at]  # (S, B, Le, 2)
-        ags = xy[:, :, 1:][:, :, :, a_at]  # (S, B, A', La, 2)
+    xy = denoise_xy(steps, "both", np.r_[0, others], frames)  # (2, S, B, 1 + A', F', 2): x_t, x0
+    for which, state in zip(("x_t", "x0"), xy):
+        ego = state[:, :, 0][:, :, e_at]  # (S, B, Le, 2)
+        ags = state[:, :, 1:][:, :, :, a_at]  # (S, B, A', La, 2)
         ok = np.isfinite(ego).all((1, 2, 3)) & np.isfinite(ags).all((1, 2, 3, 4))  # (S,) a non-finite step: skip
         rows = np.flatnonzero(ok)
         if not len(rows):
             continue
         n = len(rows)
         points = np.concatenate([ego[rows], ags[rows].reshape(n, B, -1, 2)], 2).reshape(-1, 2)
-        per_row = [len(lengths)] * n
         indexes = [
             rr.TimeColumn(E.TL_TICK, sequence=[tick] * n),
             rr.TimeColumn(E.TL_SIM_TIME, duration=[tick * DT] * n),
             rr.TimeColumn(E.TL_DENOISE_STEP, sequence=[int(steps[i].step) for i in rows]),
             rr.TimeColumn(E.TL_DENOISE_GLOBAL, sequence=[global_start + int(i) for i in rows]),
         ]
-        strips = strips_array(points, np.tile(lengths, n))
         cols = [
-            *rr.LineStrips2D.columns(strips=strips, colors=np.tile(colors, (n, 1))).partition(per_row),
-            *rr.LineStrips2D.columns(radii=[0.08] * n, draw_order=[9.0 if which == "x0" else 2.0] * n),
+            *rr.LineStrips2D.columns(strips=strips_array(points, np.tile(lengths, n))).partition([len(lengths)] * n),
+            *_denoise_style(which, n, B, len(others), max(group, 1)),
         ]
         if which == "x0":  # hover values once per step
-            cols += [
-                *rr.AnyValues.columns(sample=np.tile(sample, n)).partition(per_row),
-                *rr.AnyValues.columns(step=[int(steps[i].step) for i in rows], h=[steps[i].h for i in rows]),
-                *rr.AnyValues.columns(sigma=[steps[i].sigma for i in rows]),
-            ]
+            cols += _denoise_hover(tuple((int(steps[i].step), steps[i].h, steps[i].sigma) for i in rows))
         rec.send_columns(E.denoise_path(stage, which), indexes=indexes, columns=cols)
+
+
+@lru_cache(maxsize=64)
+def _denoise_style(which: str, n: int, samples: int, agents: int, group: int) -> tuple:
+    """The denoising strips' colours (one per anchor, the ego's opaque), radii, draw order and (x0) sample index
+    for n steps of ``samples`` samples of 1 + ``agents`` strips: the same every tick, so built once (a tick's
+    four denoising entities spent ~2 ms on these columns)."""
+    per_sample = 1 + agents
+    sample = np.repeat(np.arange(samples, dtype=np.uint16), per_sample)  # (B * per_sample,)
+    colors = _PALETTE[(sample // group) % len(_PALETTE)]
+    colors[:, 3] = np.tile(np.r_[230, np.full(agents, 110)], samples)  # the ego stands out
+    per_row = [len(sample)] * n
+    cols = [
+        *rr.LineStrips2D.columns(colors=np.tile(colors, (n, 1))).partition(per_row),
+        *rr.LineStrips2D.columns(radii=[0.08] * n, draw_order=[9.0 if which == "x0" else 2.0] * n),
+    ]
+    if which == "x0":
+        cols += [*rr.AnyValues.columns(sample=np.tile(sample, n)).partition(per_row)]
+    return tuple(cols)
+
+
+@lru_cache(maxsize=64)
+def _denoise_hover(values: tuple) -> list:
+    """Hover columns step, h and sigma of the logged steps (the same grid every tick)."""
+    step, h, sigma = (list(v) for v in zip(*values))
+    return [*rr.AnyValues.columns(step=step, h=h), *rr.AnyValues.columns(sigma=sigma)]
 
 
 def log_tick_record(

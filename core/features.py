@@ -21,6 +21,7 @@ from __future__ import annotations
 from dataclasses import dataclass, fields
 from typing import NamedTuple
 
+import numba
 import numpy as np
 import torch
 
@@ -613,7 +614,9 @@ def to_world(
     frames of x are (x is then (..., len(agents), len(frames), D)); ``heading=False`` returns xy (..., 2)
     only. The values are the whole conversion's there: the debugger converts just the xy it logs.
     """
-    x = _np(x).astype(np.float64)
+    x = _np(x)
+    if x.dtype not in (np.float32, np.float64):
+        x = x.astype(np.float64)
     idx = np.arange(x.shape[-2]) if frames is None else np.asarray(frames)
     tau, sc = _traj_scale(int(idx[-1]) + 1 if len(idx) else 0, cfg)
     if frames is not None:
@@ -624,6 +627,17 @@ def to_world(
         cur, org = cur[0], org[0]
     if agents is not None:
         cur = cur[..., np.asarray(agents), :, :]
+    if not heading and cur.ndim == 3:  # xy of batch-1 features: one pass, the same arithmetic in the same order
+        lead = x.shape[:-3]
+        out = np.empty((*lead, *x.shape[-3:-1], 2), np.float64)
+        c = np.ascontiguousarray(cur[:, 0])  # (A, 5)
+        ch, sh = np.cos(c[:, 2]), np.sin(c[:, 2])  # numpy's, as below
+        o = org.reshape(3)
+        co, so = np.cos(o[2:]), np.sin(o[2:])
+        flat = np.ascontiguousarray(x.reshape(-1, *x.shape[-3:]))  # float32 or 64: widened element by element
+        _xy_kernel(flat, sc, tau, c, ch, sh, o, co[0], so[0], out.reshape(-1, *out.shape[-3:]))
+        return out
+    x = x.astype(np.float64)
     lx = x[..., 0] * sc + cur[..., 3] * tau  # (..., A, T) own frame
     ly = x[..., 1] * sc + cur[..., 4] * tau
     ch, sh = np.cos(cur[..., 2]), np.sin(cur[..., 2])
@@ -637,6 +651,23 @@ def to_world(
     k = cfg.heading_scale
     dpsi = np.arctan2(x[..., 3] / k, x[..., 2] / k + 1.0)
     return np.stack([wx, wy, wrap_angle(cur[..., 2] + dpsi + org[..., 2])], -1)
+
+
+@numba.njit(cache=True)
+def _xy_kernel(x, sc, tau, cur, ch, sh, org, co, so, out):
+    """``to_world``'s xy for x (M, A, T, >=2) and batch-1 agents ``cur`` (A, 5), written into out (M, A, T, 2):
+    each element through the numpy expressions' operations in their order (bitwise equal, tested), without
+    their (M, A, T) temporaries (the debugger converts ~40k points a tick)."""
+    m, a, t = x.shape[0], x.shape[1], x.shape[2]
+    for i in range(m):
+        for j in range(a):
+            for k in range(t):
+                lx = x[i, j, k, 0] * sc[k] + cur[j, 3] * tau[k]
+                ly = x[i, j, k, 1] * sc[k] + cur[j, 4] * tau[k]
+                ex = cur[j, 0] + ch[j] * lx - sh[j] * ly
+                ey = cur[j, 1] + sh[j] * lx + ch[j] * ly
+                out[i, j, k, 0] = org[0] + co * ex - so * ey
+                out[i, j, k, 1] = org[1] + so * ex + co * ey
 
 
 def to_ego_frame(x: torch.Tensor, feats: Features, cfg: FeatureConfig = FeatureConfig()) -> torch.Tensor:

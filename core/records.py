@@ -42,18 +42,20 @@ class DenoiseStep:
 
 
 def denoise_xy(steps: Sequence[DenoiseStep], which: str, agents, frames) -> np.ndarray:
-    """World xy (S, B, len(agents), len(frames), 2) float32 of x_t or x0 (``which``) of consecutive steps of one
-    stage, at those agent rows and frames only: equal to ``x_t`` / ``x0`` there, in one conversion."""
-    if which not in ("x_t", "x0"):
-        raise ValueError(f"denoise_xy: which must be 'x_t' or 'x0', got {which!r}")
+    """World xy (S, B, len(agents), len(frames), 2) float32 of x_t or x0 (``which``; "both": (2, S, ...), x_t
+    first) of consecutive steps of one stage, at those agent rows and frames only: equal to ``x_t`` / ``x0``
+    there, in one conversion."""
+    parts = {"x_t": (0,), "x0": (1,), "both": (0, 1)}.get(which)
+    if parts is None:
+        raise ValueError(f"denoise_xy: which must be 'x_t', 'x0' or 'both', got {which!r}")
     convert = steps[0].to_world
     if any(st.to_world is not convert for st in steps):
         raise ValueError("denoise_xy: the steps come from different ticks")
     agents, frames = np.asarray(agents), np.asarray(frames)
-    k = 0 if which == "x_t" else 1
     pick = (slice(None), agents[:, None], frames[None], slice(0, 2))  # one gather per step
-    raw = np.stack([st.samples[k][pick] for st in steps])  # (S, B, A', T'', 2)
-    return convert(raw, agents=agents, frames=frames, heading=False).astype(np.float32)
+    raw = np.stack([[st.samples[k][pick] for st in steps] for k in parts])  # (P, S, B, A', T'', 2)
+    xy = convert(raw, agents=agents, frames=frames, heading=False).astype(np.float32)
+    return xy if which == "both" else xy[0]
 
 
 @dataclass(frozen=True)
