@@ -21,6 +21,7 @@ import time
 from collections.abc import Callable, Iterator
 from contextlib import contextmanager
 from dataclasses import asdict, dataclass, field, replace
+from functools import partial
 
 import numpy as np
 import torch
@@ -396,7 +397,7 @@ class CoPlanner:
         return PlanResult(record.plan, info=info, emergency_brake=record.emergency_brake, reason=record.reason)
 
     def _recorder(self, out: list, feats):
-        convert = _WorldOf(self.generator, feats)
+        convert = partial(self.generator.to_world, feats=feats)  # one per tick: denoise_xy checks steps share it
 
         def callback(ev: dict) -> None:
             x_t, x0 = ev["x_t"], ev["x0"]
@@ -444,16 +445,6 @@ def temporal_consistency(records: list[TickRecord], tb_frames: int) -> dict:
         "consistency_switch_rate": float(np.mean(switches)) if switches else 0.0,
         "consistency_switch_chance": float(np.mean(chance)) if chance else 0.0,
     }
-
-
-class _WorldOf:
-    """A tick's model units -> world poses (``Generator.to_world`` with that tick's features)."""
-
-    def __init__(self, gen, feats):
-        self.gen, self.feats = gen, feats
-
-    def __call__(self, x, **subset) -> np.ndarray:
-        return self.gen.to_world(x, self.feats, **subset)
 
 
 def _model_units(x: torch.Tensor) -> np.ndarray:

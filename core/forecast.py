@@ -118,10 +118,9 @@ class Forecast:
         whatever their distance from the ego. ``cv``: ``constant_velocity(obs, num_frames, cfg)`` when the
         caller has it already (many explicit forecasts of one observation share it).
         """
-        poses = np.asarray(poses, float)
-        if poses.ndim != 3:
-            raise ValueError(f"Forecast.with_explicit: poses must be (A'={len(ids)}, F, 3), got {poses.shape}")
-        return Forecast.with_explicit_many(obs, ids, poses[None], num_frames, sizes, types, cfg, cv)[0]
+        return Forecast.with_explicit_many(obs, ids, np.asarray(poses, float)[None], num_frames, sizes, types, cfg, cv)[
+            0
+        ]
 
     @staticmethod
     def with_explicit_many(
