@@ -12,8 +12,10 @@ contenders, on the scenario (merge by default), per thread count:
 - the reference, one sample, at full occupancy (every agent, static, lane and route slot valid) and at
   the scenario's own (its valid context agents, lanes and route lanes as our feature builder finds them,
   no static objects; the published encoders skip padded slots);
-- our sampling round: build_features + encode + K = 3 anchors + K x N = 9 branches, 10 steps each; and
-  the same round with the network on torch instead of ONNX Runtime (``core.graph_denoiser``);
+- our sampling round: build_features + encode + K = 3 anchors + K x N = 9 branches, 10 steps each, as a tick
+  samples it (``core.runtime.GraphRuntime``: numpy around the ONNX Runtime graphs); the same round through the torch
+  Generator's graph path (the same samples, torch's dispatch around the graphs); and with the network on torch
+  instead of ONNX Runtime (``core.graph_denoiser``);
 - a CoPlanner tick (``Simulation.step``, closed loop, log-replay agents) without and with refine; each
   round times ``--ticks`` consecutive ticks and keeps their median. Its scoring part (pre-filter +
   Stage 2, from the tick's own ``timings_ms``) is printed in ms.
@@ -36,6 +38,7 @@ import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
+import numpy as np
 import torch
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -46,6 +49,7 @@ from dp_reference import Occupancy, build, one_sample  # noqa: E402
 from core import graph_denoiser  # noqa: E402
 from core.coplanner import CoPlanner, CoPlannerConfig  # noqa: E402
 from core.generator import Generator  # noqa: E402
+from core.noise import Noise  # noqa: E402
 from core.observation import observation_from_log  # noqa: E402
 from core.scenario import load_scene  # noqa: E402
 from core.simulator import SimConfig, Simulation  # noqa: E402
@@ -119,18 +123,44 @@ def measure(scenario: Path, rounds: int, ticks: int, threads: list[int], K: int 
     obs = observation_from_log(scene, scene.start_frame)
     occ = {"ref_full": Occupancy.full(ref.cfg), "ref_scene": scene_occupancy(gen.build_features(obs), ref.cfg)}
     ref_in = {k: ref.inputs(1, torch.Generator().manual_seed(0), o) for k, o in occ.items()}
-    g = torch.Generator().manual_seed(0)
     tb = CoPlannerConfig().tb_frames
+    rt = gen.runtime()
 
-    def round_():
-        ctx = gen.encode(gen.build_features(obs))
-        anchors = gen.sample_shared(ctx, K, tb, 10, generator=g)
-        gen.sample_full(ctx, anchors, N, tb, 10, generator=g)
+    def round_(sampler=rt):
+        g = Noise(0)
+        ctx = sampler.encode(sampler.build_features(obs))
+        anchors = sampler.sample_shared(ctx, K, tb, 10, generator=g)
+        sampler.sample_full(ctx, anchors, N, tb, 10, generator=g)
+
+    calls = []  # (session, feed) of one round's 22 ONNX Runtime calls, replayed by ``graph_calls``
+
+    class Spy:  # a session that records every call's inputs
+        def __init__(self, sess):
+            self.sess = sess
+
+        def run(self, names, feed):
+            calls.append((self.sess, {k: np.array(v) for k, v in feed.items()}))
+            return self.sess.run(names, feed)
+
+    parts = [(m, part) for m in rt.models.values() for part in ("encoder", "net")]
+    for m, part in parts:
+        setattr(m, part, Spy(getattr(m, part)))
+    round_()
+    for m, part in parts:
+        setattr(m, part, getattr(m, part).sess)
+    assert len(calls) == 22, len(calls)
+
+    def graph_calls():  # the floor: the round's graph calls alone, without anything around them
+        for sess, feed in calls:
+            sess.run(None, feed)
+
+    def round_graph():  # the torch Generator's graph path: the same samples, torch around the graphs
+        round_(gen)
 
     def round_torch():  # the same round with the network on torch (core.graph_denoiser.GRAPH off)
         graph, graph_denoiser.GRAPH = graph_denoiser.GRAPH, False
         try:
-            round_()
+            round_(gen)
         finally:
             graph_denoiser.GRAPH = graph
 
@@ -157,6 +187,8 @@ def measure(scenario: Path, rounds: int, ticks: int, threads: list[int], K: int 
             for inp in ref_in.values():
                 one_sample(ref, inp)
             round_()
+            graph_calls()
+            round_graph()
             round_torch()
             for sim in sims.values():
                 sim.step()
@@ -167,6 +199,8 @@ def measure(scenario: Path, rounds: int, ticks: int, threads: list[int], K: int 
                 for name, inp in ref_in.items():
                     s.add(name, ms(lambda inp=inp: one_sample(ref, inp)))
                 s.add("round", ms(round_))
+                s.add("graph_calls", ms(graph_calls))
+                s.add("round_graph", ms(round_graph))
                 s.add("round_torch", ms(round_torch))
                 for name, sim in sims.items():
                     tick(sim, s, name)
@@ -201,6 +235,8 @@ def main() -> None:
             ("ref_full", "reference sample, full occupancy"),
             ("ref_scene", "reference sample, scene occupancy"),
             ("round", "sampling round (3 + 9 samples)"),
+            ("graph_calls", "its 22 graph calls alone (the floor)"),
+            ("round_graph", "the round, torch Generator's graph path"),
             ("round_torch", "the round, network on torch"),
             ("tick", "CoPlanner tick w/o refine"),
             ("tick_refine", "CoPlanner tick w/ refine"),

@@ -10,6 +10,7 @@ digests with ``add_digests``. ``checkpoint_digest`` names a checkpoint's weights
 from __future__ import annotations
 
 import hashlib
+import json
 import math
 from pathlib import Path
 
@@ -95,6 +96,27 @@ def verify_digests(folder: Path, info: dict, names) -> None:
             raise CheckpointError(
                 f"{file}: sha256 {have[:16]}... differs from {want[:16]}... in config.json (damaged or replaced)"
             )
+
+
+def read_info(path: str | Path | None = None) -> tuple[Path, dict]:
+    """(folder, its config.json) of a checkpoint (a folder, or a file in it; None: the shipped one), torch-free: the
+    JSON and its schedule checked, the tensor files verified against their digests (CheckpointError naming the file)."""
+    folder = Path(path) if path is not None else CHECKPOINT_DIR
+    if folder.is_file():
+        folder = folder.parent
+    info: dict = {}
+    cfg_file = folder / "config.json"
+    if cfg_file.is_file():
+        try:
+            info = json.loads(cfg_file.read_text())
+        except (ValueError, RecursionError) as err:
+            raise CheckpointError(f"{cfg_file}: malformed JSON ({err})") from None
+        if not isinstance(info, dict):
+            raise CheckpointError(f"{cfg_file}: expected a JSON object, got {type(info).__name__}")
+    if "schedule" in info:
+        check_schedule(cfg_file, info["schedule"])
+    verify_digests(folder, info, MODEL_NAMES)
+    return folder, info
 
 
 def check_finite(file: Path, state: dict) -> None:

@@ -24,22 +24,22 @@ from dataclasses import asdict, dataclass, field, replace
 from functools import partial
 
 import numpy as np
-import torch
 
 from .brake import brake_poses, stop_distances
 from .carry import carried_anchor
 from .coplanner_config import AGGREGATORS, CoPlannerConfig, SamplingConfig
 from .datatypes import DT, FUTURE_FRAMES, AgentType, Observation, PlanResult, Scene, SimLog, StateIndex
-from .errors import ConfigError
+from .errors import ConfigError, NonFiniteOutputError
 from .features import from_world
 from .forecast import Forecast
-from .generator import Generator, NonFiniteOutputError
+from .noise import Noise
 from .pdm_closed import PDMClosedConfig, PDMClosedPlanner
 from .planners import make_planner
 from .proposals import ProposalConfig
 from .records import DenoiseStep, TickRecord
 from .refine import RefineConfig, refine
 from .route import Path, route_path
+from .runtime import GraphRuntime, load_generator
 from .scorer import ScoreResult, ScoringContext, score_against_futures, score_candidates, score_groups
 from .strategies import independent_samples, strategy_named
 from .tracking import simulate_plans
@@ -80,11 +80,11 @@ class Tick:
 
     obs: Observation
     sampling: SamplingConfig
-    gen: object  # core.generator.Generator
+    gen: object  # what samples this tick: core.runtime.GraphRuntime, or core.generator.Generator (CoPlanner._sampler)
     feats: object
     ctx: object
     sctx: ScoringContext
-    rng: torch.Generator
+    rng: Noise  # torch's CPU stream of the tick's seed
     callback: Callable | None
     timer: Timer = field(default_factory=Timer)
     denoise: list[DenoiseStep] = field(default_factory=list)
@@ -139,9 +139,20 @@ class CoPlanner:
     # ------------------------------------------------------------------ set-up
     @property
     def generator(self):
+        """The checkpoint's GraphRuntime (torch-free) where one serves, else its torch Generator (``load_generator``);
+        or the generator this planner was given."""
         if self._gen is None:
-            self._gen = Generator.load(self.cfg.checkpoint, device=self.cfg.device)
+            self._gen = load_generator(self.cfg.checkpoint, device=self.cfg.device)
         return self._gen
+
+    def _sampler(self):
+        """What samples a tick with this planner's knobs: the generator's GraphRuntime where it serves them (the same
+        samples as the torch Generator's graph path, without torch's dispatch), else the torch Generator."""
+        gen = self.generator
+        if isinstance(gen, GraphRuntime):
+            return gen if gen.serves(self.sampling) else gen.torch()
+        rt = gen.runtime()
+        return rt if rt is not None and rt.serves(self.sampling) else gen
 
     def with_config(self, **changes) -> CoPlanner:
         """A planner with changed knobs sharing the loaded generator (the panel re-plans with it)."""
@@ -195,7 +206,7 @@ class CoPlanner:
         if memo is None or memo[0] is not feats:
             ids = feats.gen_ids[0]
             sel = [j for j in range(1, len(ids)) if ids[j]]
-            sizes = feats.gen_sizes[0, sel].numpy().astype(float)
+            sizes = np.asarray(feats.gen_sizes[0, sel], float)
             memo = self._gen_memo = (
                 feats,
                 sel,
@@ -205,7 +216,7 @@ class CoPlanner:
             )
         return memo[1:]
 
-    def _carried(self, obs: Observation, feats) -> torch.Tensor | None:
+    def _carried(self, obs: Observation, feats) -> np.ndarray | None:
         """The previous tick's chosen anchor one tick on, in model units (1, A, tb, D); None when the
         previous tick chose none (a brake, the first tick)."""
         prev = self._history[-1] if self._history else None
@@ -222,7 +233,7 @@ class CoPlanner:
             prev.anchors[prev.chosen[0]], prev.agent_ids, ids, _current_poses(obs, feats), vel, self.cfg.tb_frames
         )
         x = from_world(world[:, 1:], feats, self.generator.feature_config)
-        return torch.from_numpy(x)[None]
+        return np.asarray(x, np.float32)[None]
 
     # ------------------------------------------------------------------ the tick (Sec. IV)
     def plan(self, obs: Observation) -> PlanResult:
@@ -256,9 +267,9 @@ class CoPlanner:
     # ------------------------------------------------------------------ stages
     def _begin(self, obs: Observation) -> Tick:
         """The tick's state: scoring context, features, the context encoded once, rng, denoising recorder."""
-        cfg, gen = self.cfg, self.generator
+        cfg, gen = self.cfg, self._sampler()
         timer = Timer()
-        rng = torch.Generator().manual_seed(cfg.seed * 100_003 + obs.tick)
+        rng = Noise(cfg.seed * 100_003 + obs.tick)
         sctx = ScoringContext.from_observation(obs, self._centerline)
         with timer("encode"):
             feats = gen.build_features(obs)
@@ -447,9 +458,12 @@ def temporal_consistency(records: list[TickRecord], tb_frames: int) -> dict:
     }
 
 
-def _model_units(x: torch.Tensor) -> np.ndarray:
-    """A sampler state (..., A, T, D) as its own float32 array (B, A, T, D) (the sampler's tensors move on)."""
-    return np.array(x.detach().cpu().reshape(-1, *x.shape[-3:]).numpy(), np.float32)
+def _model_units(x) -> np.ndarray:
+    """A sampler state (..., A, T, D) (numpy, or a torch tensor) as its own float32 array (B, A, T, D) (the
+    sampler's arrays move on)."""
+    if hasattr(x, "detach"):  # torch, perhaps on a GPU
+        x = x.detach().cpu().numpy()
+    return np.array(x.reshape(-1, *x.shape[-3:]), np.float32)
 
 
 def _agent_type(index: int):

@@ -13,3 +13,7 @@ class CheckpointError(RuntimeError):
 
 class OutputError(OSError):
     """An output path cannot be written (a folder, read-only, disk full); the message names the path."""
+
+
+class NonFiniteOutputError(RuntimeError):
+    """The generator produced NaN or infinite values (the planner emergency-brakes on this)."""

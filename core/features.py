@@ -18,12 +18,14 @@ per-element affine map given the current state (conditioning is unaffected by it
 
 from __future__ import annotations
 
+import functools
+import sys
 from dataclasses import dataclass, fields
-from typing import NamedTuple
+from types import SimpleNamespace
+from typing import TYPE_CHECKING, NamedTuple
 
 import numba
 import numpy as np
-import torch
 
 from .datatypes import (
     DT,
@@ -40,6 +42,9 @@ from .datatypes import (
 from .geometry import project_to_polyline, to_local, wrap_angle
 from .observation import ego_states_from_log, observation_from_log
 
+if TYPE_CHECKING:  # annotations only: torch is imported where a tensor is made (_torch)
+    import torch
+
 AGENT_TYPES = tuple(AgentType)
 LIGHT_SLOTS = (None, LightState.GREEN, LightState.YELLOW, LightState.RED, LightState.UNKNOWN)
 AGENT_FRAME_DIM = 7  # x, y, cos, sin, vx, vy, valid
@@ -47,6 +52,14 @@ AGENT_ATTR_DIM = 3 + len(AGENT_TYPES)  # length, width, is_ego, type one-hot
 LANE_POINT_DIM = 6  # x, y, cos, sin, left width, right width
 LANE_ATTR_DIM = 4 + len(LIGHT_SLOTS)  # speed limit, has limit, on route, connector, light one-hot
 ROUTE_POINT_DIM = 4  # x, y, cos, sin
+
+
+def _torch():
+    """torch, imported on first use (1.1-1.5 s): numpy features, their cues and ``to_world`` / ``from_world`` of
+    numpy arrays never import it."""
+    import torch  # lazy: torch (the planner's per-tick path: build_features(numpy=True) and its cues)
+
+    return torch
 
 
 @dataclass(frozen=True)
@@ -82,7 +95,8 @@ class FeatureConfig:
 
 @dataclass(frozen=True)
 class Features:
-    """Model inputs with a batch dim B (float32 tensors unless noted).
+    """Model inputs with a batch dim B (float32 tensors unless noted; numpy arrays of the same shapes and dtypes
+    from ``build_features(numpy=True)``, which the cues, ``to_world`` and ``from_world`` take too).
 
     agents (B, 1 + Nc, H, 7), agents_attr (B, 1 + Nc, 7), agents_mask (B, 1 + Nc) bool;
     lanes (B, L, P, 6), lanes_attr (B, L, 9), lanes_mask (B, L) bool;
@@ -116,7 +130,7 @@ class Features:
     def tensors(self) -> dict[str, torch.Tensor]:
         return {f.name: getattr(self, f.name) for f in fields(self) if f.name != "gen_ids"}
 
-    def to(self, device) -> Features:
+    def to(self, device) -> Features:  # tensors only
         return Features(**{k: v.to(device) for k, v in self.tensors().items()}, gen_ids=self.gen_ids)
 
     def select(self, idx: torch.Tensor) -> Features:
@@ -126,9 +140,10 @@ class Features:
 
 
 def collate(items: list[Features]) -> Features:
-    """Concatenate along the batch dim."""
+    """Concatenate along the batch dim (tensors or numpy arrays)."""
     keys = items[0].tensors().keys()
-    out = {k: torch.cat([getattr(f, k) for f in items]) for k in keys}
+    cat = _ops(items[0].agents).cat
+    out = {k: cat([getattr(f, k) for f in items]) for k in keys}
     return Features(**out, gen_ids=tuple(i for f in items for i in f.gen_ids))
 
 
@@ -203,8 +218,9 @@ def _ego_frame(obs: Observation) -> tuple[np.ndarray, float]:
     return np.array([st[StateIndex.X], st[StateIndex.Y]]), float(st[StateIndex.HEADING])
 
 
-def build_features(obs: Observation, cfg: FeatureConfig = FeatureConfig()) -> Features:
-    """Ego-centric features at the observation's current frame (batch of 1)."""
+def build_features(obs: Observation, cfg: FeatureConfig = FeatureConfig(), numpy: bool = False) -> Features:
+    """Ego-centric features at the observation's current frame (batch of 1). ``numpy``: as numpy arrays (the same
+    values, shapes and dtypes), built without importing torch (the planner's per-tick path runs on numpy)."""
     oxy, oh = _ego_frame(obs)
     c, s = np.cos(oh), np.sin(oh)
     H, nc, A = cfg.history_frames, cfg.num_context_agents, cfg.num_agents
@@ -331,23 +347,102 @@ def build_features(obs: Observation, cfg: FeatureConfig = FeatureConfig()) -> Fe
             )
             route_mask[:] = True
 
-    t = torch.from_numpy
-    return Features(
-        agents=t(agents)[None],
-        agents_attr=t(attr)[None],
-        agents_mask=t(agents_mask)[None],
-        lanes=t(lanes)[None],
-        lanes_attr=t(lanes_attr)[None],
-        lanes_mask=t(lanes_mask)[None],
-        route=t(route_t)[None],
-        route_mask=t(route_mask)[None],
-        gen_current=t(gen_current)[None],
-        gen_mask=t(gen_mask)[None],
-        gen_sizes=t(gen_sizes)[None],
-        gen_types=t(gen_types)[None],
-        origin=torch.tensor([[oxy[0], oxy[1], oh]], dtype=torch.float64),
-        gen_ids=(gen_ids,),
+    arrays = dict(
+        agents=agents,
+        agents_attr=attr,
+        agents_mask=agents_mask,
+        lanes=lanes,
+        lanes_attr=lanes_attr,
+        lanes_mask=lanes_mask,
+        route=route_t,
+        route_mask=route_mask,
+        gen_current=gen_current,
+        gen_mask=gen_mask,
+        gen_sizes=gen_sizes,
+        gen_types=gen_types,
+        origin=np.array([oxy[0], oxy[1], oh], np.float64),
     )
+    if numpy:
+        return Features(**{k: v[None] for k, v in arrays.items()}, gen_ids=(gen_ids,))
+    torch = _torch()
+    return Features(**{k: torch.from_numpy(v)[None] for k, v in arrays.items()}, gen_ids=(gen_ids,))
+
+
+# ----------------------------------------------------------------------------- array ops of the cues
+
+
+def _np_clamp(x: np.ndarray, lo=None, hi=None) -> np.ndarray:
+    """torch's clamp, min(max(x, lo), hi), which keeps x (its sign of zero, NaN) where it is not beyond a bound:
+    np.clip turns -0.0 into 0.0."""
+    if lo is not None:
+        x = np.where(x < lo, x.dtype.type(lo), x)
+    if hi is not None:
+        x = np.where(x > hi, x.dtype.type(hi), x)
+    return x
+
+
+def _np_norm2(v: np.ndarray) -> np.ndarray:
+    """torch's CPU ``norm(dim=-1)`` of float32 2-vectors (..., 2): its AVX2 and AVX-512 kernels contract the
+    accumulation into an FMA, sqrt(fma(y, y, x * x)), which differs from sqrt(x * x + y * y) in the last bit of
+    6-8% (its DEFAULT kernel, ATEN_CPU_CAPABILITY=default, does not contract: numpy then differs there). numpy
+    has no FMA: the sum is taken in float64 (y * y is exact there) and rounded to odd, which makes its rounding
+    to float32 the correctly rounded FMA (53 >= 24 + 2 bits)."""
+    a = (v[..., 0] * v[..., 0]).astype(np.float64)
+    y = v[..., 1].astype(np.float64)
+    b = y * y
+    s = a + b
+    z = s - a
+    err = (a - (s - z)) + (b - z)  # TwoSum: a + b == s + err exactly
+    bits = s.view(np.int64)  # s >= 0: one int step is one float64 step
+    bits = bits + ((err > 0).astype(np.int64) - (err < 0)) * (~bits & 1)  # inexact and even: to the odd neighbour
+    return np.sqrt(bits.view(np.float64).astype(np.float32))
+
+
+def _np_min(x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    i = x.argmin(-1)  # the first minimum, as torch's
+    return np.take_along_axis(x, i[..., None], -1)[..., 0], i
+
+
+# The ops of the agent cues that torch and numpy spell differently: the cues are written once, for tensors and
+# numpy arrays alike; each numpy op is bitwise torch's CPU op on these inputs (tests/test_features.py).
+_NUMPY_OPS = SimpleNamespace(
+    cat=np.concatenate,
+    stack=np.stack,
+    ones_like=np.ones_like,
+    cast=lambda x, like: x.astype(like.dtype),
+    where=lambda cond, x, fill: np.where(cond, x, x.dtype.type(fill)),
+    clamp=_np_clamp,
+    norm=_np_norm2,
+    min=_np_min,  # (values, indices) over the last dim
+    argmin=lambda x: x.argmin(-1, keepdims=True),
+    gather=lambda x, dim, idx: np.take_along_axis(x, idx, dim),
+    expand=np.broadcast_to,
+    arange=lambda n, like: np.arange(n),
+)
+
+
+@functools.cache
+def _torch_ops() -> SimpleNamespace:
+    torch = _torch()
+    return SimpleNamespace(
+        cat=torch.cat,
+        stack=torch.stack,
+        ones_like=torch.ones_like,
+        cast=lambda x, like: x.to(like.dtype),
+        where=lambda cond, x, fill: torch.where(cond, x, torch.full_like(x, fill)),
+        clamp=lambda x, lo=None, hi=None: x.clamp(lo, hi),
+        norm=lambda v: v.norm(dim=-1),
+        min=lambda x: x.min(-1),
+        argmin=lambda x: x.argmin(-1, keepdim=True),
+        gather=lambda x, dim, idx: x.gather(dim, idx),
+        expand=lambda x, shape: x.expand(shape),
+        arange=lambda n, like: torch.arange(n, device=like.device),
+    )
+
+
+def _ops(x) -> SimpleNamespace:
+    """The ops for x's kind: numpy's for an ndarray (torch is not imported then), else torch's."""
+    return _NUMPY_OPS if isinstance(x, np.ndarray) else _torch_ops()
 
 
 # ----------------------------------------------------------------------------- derived agent features
@@ -358,8 +453,8 @@ DERIVED_AGENT_DIM = 9  # see derived_agent_features
 def derived_agent_features(feats: Features, cfg: FeatureConfig = FeatureConfig(), num_agents: int | None = None):
     """Per context agent, cues a linear layer cannot read off ``pos_scale``-normalised history (B, Na, 9).
 
-    Computed in torch from the feature tensors themselves (so cached training clips need no
-    rebuild, and the result is exactly as invariant to world-frame moves as the features are):
+    Computed from the feature tensors themselves (so cached training clips need no rebuild, and the result is
+    exactly as invariant to world-frame moves as the features are; numpy features give the same bits in numpy):
 
     0-1  ego-frame position at t=0 in metres / 10, clipped to +-6 (fine resolution near the ego)
     2    longitudinal acceleration over the last second (own heading; m/s^2, clipped to +-5; 0 if
@@ -372,10 +467,11 @@ def derived_agent_features(feats: Features, cfg: FeatureConfig = FeatureConfig()
     7    1 if such a lane point exists within 6 m, else 0 (then 4-6 are 0)
     8    1 for a valid agent
     """
+    xp = _ops(feats.agents)
     na = feats.agents.shape[1] if num_agents is None else num_agents
     ag = feats.agents[:, :na]  # (B, Na, H, 7)
     cur = ag[:, :, -1]  # (B, Na, 7)
-    valid = feats.agents_mask[:, :na].to(ag.dtype)  # (B, Na)
+    valid = xp.cast(feats.agents_mask[:, :na], ag)  # (B, Na)
     pos = cur[..., 0:2] * cfg.pos_scale  # (B, Na, 2) m
     c, s = cur[..., 2], cur[..., 3]
     vel = cur[..., 4:6] * cfg.vel_scale  # (B, Na, 2) m/s, ego frame
@@ -384,38 +480,38 @@ def derived_agent_features(feats: Features, cfg: FeatureConfig = FeatureConfig()
     old = ag[:, :, -1 - lag]
     v_old = (old[..., 4] * old[..., 2] + old[..., 5] * old[..., 3]) * cfg.vel_scale
     seen = old[..., 6] > 0.5
-    acc = torch.where(seen, (v_lon - v_old) / (lag * DT), torch.zeros_like(v_lon))
+    acc = xp.where(seen, (v_lon - v_old) / (lag * DT), 0.0)
     rel_v = v_lon - v_lon[:, :1]
 
     lanes = feats.lanes  # (B, L, P, 6)
     B, L, P, _ = lanes.shape
     lp = lanes[..., 0:2].reshape(B, 1, L * P, 2) * cfg.pos_scale
     lc, ls = lanes[..., 2].reshape(B, 1, L * P), lanes[..., 3].reshape(B, 1, L * P)
-    lmask = feats.lanes_mask[:, None, :, None].expand(B, 1, L, P).reshape(B, 1, L * P)
+    lmask = xp.expand(feats.lanes_mask[:, None, :, None], (B, 1, L, P)).reshape(B, 1, L * P)
     d = pos[:, :, None, :] - lp  # (B, Na, LP, 2)
-    dist = d.norm(dim=-1)  # (B, Na, LP)
+    dist = xp.norm(d)  # (B, Na, LP)
     compatible = (c[..., None] * lc + s[..., None] * ls) > 0.5
-    cost = torch.where(lmask & compatible, dist, torch.full_like(dist, 1e6))
-    best = cost.argmin(-1, keepdim=True)  # (B, Na, 1)
-    near = cost.gather(-1, best)[..., 0] < 6.0  # (B, Na)
-    dx, dy = d[..., 0].gather(-1, best)[..., 0], d[..., 1].gather(-1, best)[..., 0]
-    bc = lc.expand_as(dist).gather(-1, best)[..., 0]
-    bs = ls.expand_as(dist).gather(-1, best)[..., 0]
+    cost = xp.where(lmask & compatible, dist, 1e6)
+    best = xp.argmin(cost)  # (B, Na, 1)
+    near = xp.gather(cost, -1, best)[..., 0] < 6.0  # (B, Na)
+    dx, dy = xp.gather(d[..., 0], -1, best)[..., 0], xp.gather(d[..., 1], -1, best)[..., 0]
+    bc = xp.gather(xp.expand(lc, dist.shape), -1, best)[..., 0]
+    bs = xp.gather(xp.expand(ls, dist.shape), -1, best)[..., 0]
     off = -bs * dx + bc * dy
     rel_head = s * bc - c * bs
     v_lat = -bs * vel[..., 0] + bc * vel[..., 1]
-    nf = near.to(ag.dtype)
-    out = torch.stack(
+    nf = xp.cast(near, ag)
+    out = xp.stack(
         [
-            (pos[..., 0] / 10.0).clamp(-6, 6),
-            (pos[..., 1] / 10.0).clamp(-6, 6),
-            acc.clamp(-5, 5),
+            xp.clamp(pos[..., 0] / 10.0, -6, 6),
+            xp.clamp(pos[..., 1] / 10.0, -6, 6),
+            xp.clamp(acc, -5, 5),
             rel_v / 5.0,
-            off.clamp(-3, 3) * nf,
+            xp.clamp(off, -3, 3) * nf,
             rel_head * nf,
-            (v_lat / 2.0).clamp(-3, 3) * nf,
+            xp.clamp(v_lat / 2.0, -3, 3) * nf,
             nf,
-            torch.ones_like(nf),
+            xp.ones_like(nf),
         ],
         -1,
     )
@@ -429,7 +525,8 @@ _EGO_REAR_AXLE_TO_CENTER = EgoSpec().rear_axle_to_center  # [m] the ego's featur
 
 
 class _AgentsNow(NamedTuple):
-    """The context agents' state at t = 0 in metres and m/s, ego frame (each (B, Na), pos (B, Na, 2))."""
+    """The context agents' state at t = 0 in metres and m/s, ego frame (each (B, Na), pos (B, Na, 2); tensors or
+    numpy arrays, as the features)."""
 
     valid: torch.Tensor
     pos: torch.Tensor
@@ -443,6 +540,7 @@ class _AgentsNow(NamedTuple):
 
 
 def _agents_now(feats: Features, cfg: FeatureConfig, na: int) -> _AgentsNow:
+    xp = _ops(feats.agents)
     cur = feats.agents[:, :na, -1]  # (B, Na, 7)
     c, s = cur[..., 2], cur[..., 3]
     vel = cur[..., 4:6] * cfg.vel_scale
@@ -453,11 +551,11 @@ def _agents_now(feats: Features, cfg: FeatureConfig, na: int) -> _AgentsNow:
         pos=cur[..., 0:2] * cfg.pos_scale,
         c=c,
         s=s,
-        speed=vel.norm(dim=-1),
-        v_lon=(vel[..., 0] * c + vel[..., 1] * s).clamp(min=0.0),
+        speed=xp.norm(vel),
+        v_lon=xp.clamp(vel[..., 0] * c + vel[..., 1] * s, 0.0),
         length=length,
         width=feats.agents_attr[:, :na, 1] * cfg.size_scale,
-        front=torch.cat([half[:, :1] + _EGO_REAR_AXLE_TO_CENTER, half[:, 1:]], 1),
+        front=xp.cat([half[:, :1] + _EGO_REAR_AXLE_TO_CENTER, half[:, 1:]], 1),
     )
 
 
@@ -478,6 +576,7 @@ def stop_line_features(feats: Features, cfg: FeatureConfig = FeatureConfig(), nu
     3    deceleration that stops the agent there, v^2 / (2 max(d, 1 m)) (m/s^2 / 5, clipped to 3)
     4-6  that lane's light: green, yellow, red (all 0 for unknown)
     """
+    xp = _ops(feats.agents)
     na = feats.agents.shape[1] if num_agents is None else num_agents
     now = _agents_now(feats, cfg, na)
     valid, pos, c, s, v_lon, half = now.valid, now.pos, now.c, now.s, now.v_lon, now.front
@@ -492,30 +591,30 @@ def stop_line_features(feats: Features, cfg: FeatureConfig = FeatureConfig(), nu
     lon = d[..., 0] * c[..., None] + d[..., 1] * s[..., None] - half[..., None]  # ahead of the front bumper
     lat = -d[..., 0] * s[..., None] + d[..., 1] * c[..., None]
     ok = (
-        signalised[:, None, :, None].expand(B, 1, L, P).reshape(B, 1, L * P)
+        xp.expand(signalised[:, None, :, None], (B, 1, L, P)).reshape(B, 1, L * P)
         & ((c[..., None] * lc + s[..., None] * ls) > 0.5)
         & (lon >= 0.0)
         & (lon <= STOP_LINE_RANGE)
-        & (lat.abs() <= STOP_LINE_LATERAL)
+        & (abs(lat) <= STOP_LINE_LATERAL)
     )  # (B, Na, LP)
-    dist, best = torch.where(ok, lon, torch.full_like(lon, 1e6)).min(-1)  # (B, Na) m, point index
+    dist, best = xp.min(xp.where(ok, lon, 1e6))  # (B, Na) m, point index
     found = (dist < 1e5) & valid  # (B, Na)
-    dd = dist.clamp(max=STOP_LINE_RANGE)
+    dd = xp.clamp(dist, None, STOP_LINE_RANGE)
     lane_of = best // P  # (B, Na)
-    lt = light.gather(1, lane_of[..., None].expand(B, na, 3))  # (B, Na, 3)
-    t = dd / v_lon.clamp(min=0.5)
-    decel = v_lon**2 / (2 * dd.clamp(min=1.0))
-    out = torch.cat(
+    lt = xp.gather(light, 1, xp.expand(lane_of[..., None], (B, na, 3)))  # (B, Na, 3)
+    t = dd / xp.clamp(v_lon, 0.5)
+    decel = v_lon**2 / (2 * xp.clamp(dd, 1.0))
+    out = xp.cat(
         [
-            torch.ones_like(dd)[..., None],
+            xp.ones_like(dd)[..., None],
             (dd / 50.0)[..., None],
-            (t / 5.0).clamp(max=3.0)[..., None],
-            (decel / 5.0).clamp(max=3.0)[..., None],
+            xp.clamp(t / 5.0, None, 3.0)[..., None],
+            xp.clamp(decel / 5.0, None, 3.0)[..., None],
             lt,
         ],
         -1,
     )  # (B, Na, 7)
-    return out * found[..., None].to(out.dtype)
+    return out * xp.cast(found[..., None], out)
 
 
 BOTTLENECK_DIM = 6  # see bottleneck_features
@@ -529,8 +628,8 @@ def bottleneck_features(feats: Features, cfg: FeatureConfig = FeatureConfig(), n
     """Per context agent, its timing against the ego's bottleneck (B, Na, 6): who reaches the first stationary
     object in the ego's path first, the ego or this agent (a parked car reaching into the ego lane that an
     oncoming car must pass too; a stopped car ahead). Attention reads positions and speeds of single tokens
-    well, but this is a distance between two other tokens over a speed; computed in torch from the feature
-    tensors, like the other cues.
+    well, but this is a distance between two other tokens over a speed; computed from the feature tensors (or
+    numpy arrays), like the other cues.
 
     The bottleneck is the nearest stationary (speed < ``BOTTLENECK_STATIONARY``) context agent whose box,
     taken as aligned with the ego, comes within ``BOTTLENECK_MARGIN`` of the ego's width laterally and lies
@@ -546,51 +645,53 @@ def bottleneck_features(feats: Features, cfg: FeatureConfig = FeatureConfig(), n
     5    how far the bottleneck's box reaches into the ego's corridor: ego half-width + margin - its lateral
          gap to the ego's heading line (m, clipped to [0, 3])
     """
+    xp = _ops(feats.agents)
     na = feats.agents.shape[1] if num_agents is None else num_agents
     valid, pos, c, s, speed, v_lon, length, width, front = _agents_now(feats, cfg, na)
-    slot = torch.arange(na, device=pos.device)[None]  # (1, Na)
+    slot = xp.arange(na, pos)[None]  # (1, Na)
 
     # the bottleneck: nearest stationary box ahead of the ego within its corridor
     d0 = pos - pos[:, :1]  # (B, Na, 2) from the ego's row
     c0, s0 = c[:, :1], s[:, :1]
     lon0 = d0[..., 0] * c0 + d0[..., 1] * s0 - front[:, :1] - length / 2  # ego front bumper -> box near end
     lat0 = -d0[..., 0] * s0 + d0[..., 1] * c0
-    reach = width[:, :1] / 2 + BOTTLENECK_MARGIN - (lat0.abs() - width / 2)  # > 0: it intrudes on the corridor
+    reach = width[:, :1] / 2 + BOTTLENECK_MARGIN - (abs(lat0) - width / 2)  # > 0: it intrudes on the corridor
     is_box = valid & (slot > 0) & (speed < BOTTLENECK_STATIONARY)
     ok = is_box & (reach > 0) & (lon0 > 0) & (lon0 <= BOTTLENECK_RANGE)  # (B, Na)
-    dist0, j = torch.where(ok, lon0, torch.full_like(lon0, 1e6)).min(-1)  # (B,) m, its slot
+    dist0, j = xp.min(xp.where(ok, lon0, 1e6))  # (B,) m, its slot
     has = dist0 < 1e5  # (B,)
-    pj = pos.gather(1, j[:, None, None].expand(-1, 1, 2))  # (B, 1, 2)
-    lj = length.gather(1, j[:, None])  # (B, 1)
-    reach_j = reach.gather(1, j[:, None])[:, 0]  # (B,)
+    pj = xp.gather(pos, 1, xp.expand(j[:, None, None], (len(j), 1, 2)))  # (B, 1, 2)
+    lj = xp.gather(length, 1, j[:, None])  # (B, 1)
+    reach_j = xp.gather(reach, 1, j[:, None])[:, 0]  # (B,)
 
     # every agent's approach to it
     d = pj - pos  # (B, Na, 2)
     lon = d[..., 0] * c + d[..., 1] * s - front - lj / 2  # agent front bumper -> bottleneck near end
     lat = -d[..., 0] * s + d[..., 1] * c
-    t = lon / v_lon.clamp(min=0.5)  # (B, Na) s
+    t = lon / xp.clamp(v_lon, 0.5)  # (B, Na) s
     t_ego = t[:, :1]
-    found = valid & has[:, None] & (lon > 0) & (lat.abs() <= BOTTLENECK_LATERAL)
+    found = valid & has[:, None] & (lon > 0) & (abs(lat) <= BOTTLENECK_LATERAL)
     found = found & (slot != j[:, None]) & ((slot == 0) | (v_lon >= BOTTLENECK_STATIONARY))  # movers, and the ego
-    out = torch.stack(
+    out = xp.stack(
         [
-            torch.ones_like(t),
-            (t / 5.0).clamp(max=3.0),
-            ((t - t_ego) / 5.0).clamp(-3.0, 3.0),
-            lon.clamp(min=0.0) / 50.0,
-            (t_ego / 5.0).clamp(max=3.0).expand_as(t),
-            reach_j.clamp(0.0, 3.0)[:, None].expand_as(t),
+            xp.ones_like(t),
+            xp.clamp(t / 5.0, None, 3.0),
+            xp.clamp((t - t_ego) / 5.0, -3.0, 3.0),
+            xp.clamp(lon, 0.0) / 50.0,
+            xp.expand(xp.clamp(t_ego / 5.0, None, 3.0), t.shape),
+            xp.expand(xp.clamp(reach_j, 0.0, 3.0)[:, None], t.shape),
         ],
         -1,
     )  # (B, Na, 6)
-    return out * found[..., None].to(out.dtype)
+    return out * xp.cast(found[..., None], out)
 
 
 # ----------------------------------------------------------------------------- model units <-> world
 
 
 def _np(x) -> np.ndarray:
-    return x.detach().cpu().numpy() if isinstance(x, torch.Tensor) else np.asarray(x)
+    torch = sys.modules.get("torch")  # a tensor means torch is imported: numpy inputs import nothing
+    return x.detach().cpu().numpy() if torch is not None and isinstance(x, torch.Tensor) else np.asarray(x)
 
 
 def _traj_scale(num_frames: int, cfg: FeatureConfig) -> tuple[np.ndarray, np.ndarray]:
@@ -676,6 +777,7 @@ def to_ego_frame(x: torch.Tensor, feats: Features, cfg: FeatureConfig = FeatureC
     x (B, A, T, D) model units, feats of batch B -> poses (B, A, T, 3) [x, y, heading]: ``to_world``
     with the origin left out (training clips' origins are zero; collisions do not depend on it).
     """
+    torch = _torch()
     tau_np, sc_np = _traj_scale(x.shape[-2], cfg)
     tau, sc = (torch.as_tensor(v, dtype=x.dtype, device=x.device) for v in (tau_np, sc_np))
     cur = feats.gen_current.to(x.dtype)[..., None, :]  # (B, A, 1, 5)
@@ -690,6 +792,7 @@ def to_ego_frame(x: torch.Tensor, feats: Features, cfg: FeatureConfig = FeatureC
 def from_ego_frame(poses: torch.Tensor, current: torch.Tensor, cfg: FeatureConfig = FeatureConfig()) -> torch.Tensor:
     """Inverse of ``to_ego_frame`` (torch): poses (B, A, T, 3) in the ego frame at t = 0 and the agents'
     current states (B, A, 5) [x, y, heading, v_lon, v_lat] -> model units (B, A, T, 4), same dtype."""
+    torch = _torch()
     tau_np, sc_np = _traj_scale(poses.shape[-2], cfg)
     tau, sc = (torch.as_tensor(v, dtype=poses.dtype, device=poses.device) for v in (tau_np, sc_np))
     cur = current.to(poses.dtype)[..., None, :]
@@ -770,4 +873,5 @@ def build_training_clip(
         valid[j] = tr.valid[fi] & inside
     target = from_world(poses, feats, cfg)
     target[~valid] = 0.0
-    return TrainingClip(features=feats, target=torch.from_numpy(target), valid=torch.from_numpy(valid))
+    t = _torch().from_numpy
+    return TrainingClip(features=feats, target=t(target), valid=t(valid))

@@ -27,7 +27,7 @@ import numpy as np
 import torch
 from safetensors import SafetensorError, safe_open
 
-from . import graph_denoiser
+from . import graph_denoiser, runtime
 from . import model as model_module
 from .checkpoint_integrity import (
     CHECKPOINT_DIR,
@@ -36,15 +36,17 @@ from .checkpoint_integrity import (
     check_finite,
     check_model_config,
     check_schedule,
-    verify_digests,
+    read_info,
 )
 from .device import resolve_device
 from .diffusion import VPSchedule
-from .errors import CheckpointError
+from .errors import CheckpointError, NonFiniteOutputError
 from .features import FeatureConfig, Features, build_features, position_scale, to_world
 from .model import MODEL_CONFIGS, EncodedContext, ModelConfig, TrajectoryDiT
+from .noise import Noise
 from .plausibility import Guidance
-from .sampler import SAMPLERS, STRATEGIES, BoundaryShift, KnownFrames, SamplerConfig, time_grid
+from .runtime import known_embedding
+from .sampler import SAMPLERS, STRATEGIES, BoundaryShift, KnownFrames, SamplerConfig, _levels, time_grid
 
 _threads_lock = threading.Lock()
 _threads_state = [0, 1]  # [generator calls in progress, torch's thread count before the first of them]
@@ -73,10 +75,6 @@ def one_thread():
                 torch.set_num_threads(_threads_state[1])
 
 
-class NonFiniteOutputError(RuntimeError):
-    """The generator produced NaN or infinite values (the planner emergency-brakes on this)."""
-
-
 @dataclass(frozen=True)
 class Context:
     """Everything reused across denoising steps and samples of one planning tick."""
@@ -84,6 +82,19 @@ class Context:
     feats: Features
     shared: EncodedContext
     full: EncodedContext
+
+
+def _patched(*models) -> bool:
+    """Whether a method of the models or their encoders is replaced on the instance (a callable in its dict)."""
+    return any(callable(v) for m in models for part in (m, m.encoder) for v in vars(part).values())
+
+
+def _randn(shape, generator) -> torch.Tensor:
+    """Initial noise from ``generator``: a torch.Generator's stream, or a ``core.noise.Noise`` (the same stream,
+    drawn without torch: the CoPlanner's, shared with GraphRuntime)."""
+    if isinstance(generator, Noise):
+        return torch.from_numpy(generator.randn(shape))
+    return torch.randn(shape, generator=generator)
 
 
 def _model_config_from_dict(d: dict) -> ModelConfig:
@@ -161,6 +172,8 @@ class Generator:
         self.info = info or {}
         self._graphs: dict[int, graph_denoiser.GraphDenoiser] = {}  # per model, built on its first stage
         self._grids: dict[tuple, torch.Tensor] = {}  # (schedule, steps, sampler config) -> the time grid
+        self._runtime: tuple | None = None  # (its graphs, core.runtime.GraphRuntime) of ``runtime``
+        self.folder = CHECKPOINT_DIR  # where the weights came from (``load``): the runtime's torch fallback
 
     # ------------------------------------------------------------------ loading
 
@@ -169,26 +182,17 @@ class Generator:
         """Load from a checkpoint folder (G_shared.safetensors, G_full.safetensors, config.json); device: where
         the models run ("cpu" default, "cuda"; ``core.device.resolve_device``)."""
         dev = resolve_device(device)
-        folder = Path(path) if path is not None else CHECKPOINT_DIR
-        if folder.is_file():
-            folder = folder.parent
-        info: dict = {}
+        folder, info = read_info(path)  # config.json and its schedule checked, tensor files against their digests
         cfg_file = folder / "config.json"
-        if cfg_file.is_file():
-            try:
-                info = json.loads(cfg_file.read_text())
-            except (ValueError, RecursionError) as err:
-                raise CheckpointError(f"{cfg_file}: malformed JSON ({err})") from None
-            if not isinstance(info, dict):
-                raise CheckpointError(f"{cfg_file}: expected a JSON object, got {type(info).__name__}")
         schedule = VPSchedule(**check_schedule(cfg_file, info["schedule"])) if "schedule" in info else VPSchedule()
-        verify_digests(folder, info, MODEL_NAMES)
         models = {n: load_model(folder / f"{n}.safetensors", n, info) for n in MODEL_NAMES}
         for n, m in models.items():  # the verified file digest names the weights of its graphs (no re-hash)
             graph_denoiser.name_weights(m, (info.get(DIGESTS_KEY) or {}).get(f"{n}.safetensors"))
         if models["G_full"].cfg.conditional is False or models["G_shared"].cfg.conditional:
             raise CheckpointError(f"{folder}: G_full must be conditional and G_shared unconditional")
-        return cls(models["G_shared"].to(dev), models["G_full"].to(dev), schedule, sampler, info=info)
+        gen = cls(models["G_shared"].to(dev), models["G_full"].to(dev), schedule, sampler, info=info)
+        gen.folder = folder
+        return gen
 
     # ------------------------------------------------------------------ shapes
 
@@ -218,6 +222,59 @@ class Generator:
 
     def num_params(self) -> dict[str, int]:
         return {"G_shared": self.shared.num_params(), "G_full": self.full.num_params()}
+
+    def runtime(self):
+        """This generator's CPU graph path as a torch-free ``core.runtime.GraphRuntime`` (the same samples, bit for
+        bit), or None where the graph path does not run (``_graph``: no onnxruntime, off the CPU, a replaced
+        forward, ...), a model's method is replaced on the instance (a test's hook: the runtime would not call it)
+        or the solver is not the default dpmpp_2m. Rebuilt when a graph is (its weights changed); its
+        file is written to the cache for a later torch-free process only for the checkpoint's own weights."""
+        if self.sampler != "dpmpp_2m" or self.sampler_config != SamplerConfig():
+            return None
+        graphs = tuple(self._graph(m) for m in (self.shared, self.full))
+        if None in graphs or _patched(self.shared, self.full):
+            return None
+        hit = self._runtime
+        if hit is None or any(a is not b for a, b in zip(hit[0], graphs)):
+            arrays = self._runtime_arrays(graphs)
+            key = runtime.runtime_key(self.info)
+            if key is not None and all(graph_denoiser.is_checkpoint(m) for m in (self.shared, self.full)):
+                file = runtime.cache_dir() / f"{key}-runtime.npz"  # for the next process
+                if not file.is_file() and runtime.write(file, arrays):
+                    graph_denoiser.prune(file.parent)
+            sessions = {n: (g.session("encoder"), g.session("net")) for n, g in zip(MODEL_NAMES, graphs)}
+            rt = runtime.from_arrays(arrays, self.info, self.folder, sessions)
+            rt._torch = self
+            hit = self._runtime = (graphs, rt)
+        return hit[1]
+
+    def _runtime_arrays(self, graphs) -> dict[str, np.ndarray]:
+        """A runtime file's arrays (``core.runtime``): per model its ModelConfig, its two graphs, G_full's known-frame
+        weights, and per time of every ``runtime.STEPS`` grid the step's coefficients and modulations as the graph
+        path computes them (``GraphDenoiser._step``); per grid its levels and the solver's expm1(-h)."""
+        out: dict[str, np.ndarray] = {"format": np.array(runtime.FORMAT)}
+        configs = {name: asdict(m.cfg) for name, m in zip(MODEL_NAMES, (self.shared, self.full))}
+        out["models"] = np.array(json.dumps(configs))
+        for steps in runtime.STEPS:
+            times = self._times(steps)
+            alphas, sigmas, lams = _levels(self.schedule, times)
+            phis = [torch.expm1(torch.tensor(lams[i] - lams[i + 1], dtype=torch.float64)).item() for i in range(steps - 1)]  # fmt: skip
+            grid = {"times": times.numpy(), "alphas": alphas, "sigmas": sigmas, "lams": lams, "phis": phis + [0.0]}
+            out.update({f"grid{steps}.{k}": np.asarray(v, np.float64) for k, v in grid.items()})
+        times = sorted({float(t) for s in runtime.STEPS for t in out[f"grid{s}.times"].astype(np.float32)})
+        for name, model, graph in zip(MODEL_NAMES, (self.shared, self.full), graphs):
+            out[f"{name}.encoder"] = np.frombuffer(graph._bytes["encoder"], np.uint8)
+            out[f"{name}.net"] = np.frombuffer(graph._bytes["net"], np.uint8)
+            rows = [graph._step(self.schedule, torch.full((1,), t, dtype=torch.float32)) for t in times]
+            out[f"{name}.times"] = np.asarray(times, np.float32)
+            for j, part in enumerate(("c_in", "c_skip", "c_out")):
+                out[f"{name}.{part}"] = np.stack([r[j].reshape(-1).numpy() for r in rows])
+            out[f"{name}.mods"] = np.stack([r[3] for r in rows])
+            if model.cfg.conditional:
+                T, D = model.cfg.horizon, model.cfg.features.state_dim
+                out[f"{name}.known_w"] = model.x_in.weight[:, T * D :].numpy().copy()
+                out[f"{name}.known_b"] = model.x_in.bias.numpy().copy()
+        return out
 
     # ------------------------------------------------------------------ inference
 
@@ -272,7 +329,17 @@ class Generator:
             raise NonFiniteOutputError(f"{stage}: {bad} of {x0.numel()} elements of {what} {calls[0]} are non-finite")
 
         once = model.cfg.conditional and model_module.FAST_INFERENCE
-        known_emb = model.known_embedding(enc, agent_mask, *extra) if once else None  # once a stage
+        known_emb = None
+        if once:  # once a stage; on the graph path in numpy, as GraphRuntime computes it (the same bits)
+            graph = self._graph(model, enc.mask.shape[0], x.dtype)
+            n, _, cut_all, _ = model._mask_facts(agent_mask)
+            if graph is not None and cut_all:
+                T, D = model.cfg.horizon, self.feature_config.state_dim
+                w, b = (p.detach().numpy() for p in (model.x_in.weight[:, T * D :], model.x_in.bias))
+                arrays = (extra[0].numpy(), extra[1].numpy(), n, w, b, enc.agent_tokens.numpy())
+                known_emb = torch.from_numpy(known_embedding(*arrays))
+            else:
+                known_emb = model.known_embedding(enc, agent_mask, *extra)
         net = self._graph_net(model, enc, agent_mask, known_emb, x)
 
         def denoise(xt, h):
@@ -345,7 +412,7 @@ class Generator:
         if not 1 <= tb_frames <= self.max_tb_frames:
             raise ValueError(f"tb_frames must be in [1, {self.max_tb_frames}], got {tb_frames}")
         A, T, D = self.num_agents, self.shared.cfg.horizon, self.feature_config.state_dim
-        x = torch.randn((num, A, T, D), generator=generator).to(self.device)  # (K, A, T, D), the CPU stream
+        x = _randn((num, A, T, D), generator).to(self.device)  # (K, A, T, D), the CPU stream
         out = self._run(
             self.shared, ctx.shared, ctx.feats, x, None, steps, generator, callback, "shared", None, guidance
         )
@@ -387,6 +454,7 @@ class Generator:
             K, hook, frozen = 1, None, None
             known_mask, values = torch.zeros(N, T, device=dev), torch.zeros(N, A, T, D, device=dev)
         else:
+            anchors = torch.as_tensor(anchors)  # numpy anchors (a carried anchor, GraphRuntime's) too
             K, tb = anchors.shape[0], anchors.shape[2]
             if anchors.shape[1:] != (A, tb_frames, D):
                 raise ValueError(f"anchors must be (K, {A}, {tb_frames}, {D}), got {tuple(anchors.shape)}")
@@ -403,7 +471,7 @@ class Generator:
                 shift = BoundaryShift(torch.from_numpy(position_scale(T, cfg)).float().to(dev), cfg.heading_scale)
             hook = KnownFrames(mask, values, strategy, shift)
         cond = (known_mask, values) if condition else (torch.zeros_like(known_mask), torch.zeros_like(values))
-        x = torch.randn((K * N, A, T, D), generator=generator).to(dev)  # (K*N, A, T, D), the CPU stream
+        x = _randn((K * N, A, T, D), generator).to(dev)  # (K*N, A, T, D), the CPU stream
         out = self._run(
             self.full, ctx.full, ctx.feats, x, hook, steps, generator, callback, "full", cond, guidance, frozen
         )

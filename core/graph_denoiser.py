@@ -34,6 +34,7 @@ import torch
 import torch.nn as nn
 
 from . import model as model_module
+from . import runtime
 from .atomic import atomic_write
 from .model import EncodedContext
 
@@ -44,7 +45,7 @@ except ImportError:  # pragma: no cover - where onnxruntime is not installed
 
 # False (or COPLANNER_GRAPH=0 in the environment): the torch path everywhere (A/B timing, the tests' reference)
 GRAPH = os.environ.get("COPLANNER_GRAPH", "1") != "0"
-CACHE_DIR = Path(os.environ.get("XDG_CACHE_HOME", Path.home() / ".cache")) / "coplanner_viz" / "graphs"
+CACHE_DIR = runtime.CACHE_DIR  # ONNX files and core.runtime's files, named by key
 CACHE_KEEP = 16  # weight sets whose graphs the cache keeps (~3.4 MB each); the least recently used go first
 
 
@@ -224,13 +225,18 @@ def name_weights(model, digest: str | None) -> None:
 _names: weakref.WeakKeyDictionary = weakref.WeakKeyDictionary()  # model -> (weights digest, weights_state)
 
 
+def is_checkpoint(model) -> bool:
+    """Whether ``model``'s weights are still those of the checkpoint ``name_weights`` named them by."""
+    named = _names.get(model)
+    return named is not None and named[1] == weights_state(model)
+
+
 def cache_key(model) -> str:
     """sha256 over the weights (their checkpoint digest where ``name_weights`` gave one and they are unchanged
     since, else their bytes), the code the graph is traced from and the library versions."""
     h = hashlib.sha256()
-    named = _names.get(model)
-    if named is not None and named[1] == weights_state(model):
-        h.update(f"checkpoint sha256 {named[0]}".encode())
+    if is_checkpoint(model):
+        h.update(f"checkpoint sha256 {_names[model][0]}".encode())
     else:
         for k, v in model.state_dict().items():
             h.update(k.encode())
@@ -269,7 +275,7 @@ def prune(folder: Path, keep: int = CACHE_KEEP) -> list[str]:
     """Delete the graphs of all but the ``keep`` most recently used weight sets in ``folder`` (every test model and
     every retrained checkpoint exports its own: without this the cache only grows). Returns the keys deleted."""
     try:
-        files = [f for f in folder.iterdir() if f.suffix == ".onnx" and "-" in f.name]
+        files = [f for f in folder.iterdir() if f.suffix in (".onnx", ".npz") and "-" in f.name]
         used: dict[str, float] = {}
         for f in files:
             key = f.name.split("-", 1)[0]
@@ -323,18 +329,9 @@ class GraphDenoiser:
 
     @staticmethod
     def _session(data: bytes, threads: int):
-        """A session on the calling thread only, whatever torch's thread count (``threads``, kept for the
-        callers): a step's graph is ~1-3 ms of small matmuls, which a second pool thread does not speed up, and
-        ONNX Runtime's pool threads spin between calls, so on 2 cores beside torch's OpenMP pool they made a
-        round 2-2.5x slower at 2 torch threads (issue 38)."""
-        opts = ort.SessionOptions()
-        opts.intra_op_num_threads = 1
-        opts.inter_op_num_threads = 1
-        opts.execution_mode = ort.ExecutionMode.ORT_SEQUENTIAL
-        opts.add_session_config_entry("session.intra_op.allow_spinning", "0")  # no pool; and never spin
-        opts.add_session_config_entry("session.inter_op.allow_spinning", "0")
-        opts.log_severity_level = 3  # errors only
-        return ort.InferenceSession(data, opts, providers=["CPUExecutionProvider"])
+        """A session on the calling thread only, whatever torch's thread count (``threads``, kept for the callers;
+        ``core.runtime.ort_session``)."""
+        return runtime.ort_session(data)
 
     def session(self, part: str = "net"):
         """The part's session (any thread count: each runs on the calling thread, ``_session``)."""

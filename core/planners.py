@@ -69,7 +69,7 @@ def make_planner(name: str, **knobs: Any):
         from .pdm_closed import PDMClosedPlanner  # lazy: startup (its scorer stack; the IDM start-up needs none)
 
         return PDMClosedPlanner()
-    from .coplanner import CoPlanner, CoPlannerConfig  # lazy: torch (the one boundary: model planners)
+    from .coplanner import CoPlanner, CoPlannerConfig  # lazy: torch (model planners: the torch Generator, or onnx)
 
     known = set(CoPlannerConfig.__dataclass_fields__)
     unknown = set(knobs) - known

@@ -21,6 +21,7 @@ from functools import cached_property
 import torch
 
 from .diffusion import VPSchedule
+from .noise import Noise
 
 STRATEGIES = ("pivot", "direct", "regular")
 
@@ -132,7 +133,10 @@ class KnownFrames:
 
 def _randn(shape, generator: torch.Generator | None, like: torch.Tensor) -> torch.Tensor:
     """Noise drawn from ``generator``'s stream on its own device (the CPU's for a CPU generator driving a GPU
-    sampler: the same numbers either way), returned on ``like``'s device and dtype."""
+    sampler: the same numbers either way), returned on ``like``'s device and dtype. A ``core.noise.Noise`` is that
+    CPU stream drawn without torch (the CoPlanner's)."""
+    if isinstance(generator, Noise):
+        return torch.from_numpy(generator.randn(shape)).to(like.device, like.dtype)
     device = like.device if generator is None else generator.device
     return torch.randn(shape, generator=generator, dtype=like.dtype, device=device).to(like.device)
 

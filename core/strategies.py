@@ -17,14 +17,16 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
-import torch
-
-from .plausibility import Guidance
 
 
-def guidance_of(cfg) -> Guidance | None:
-    """The sampler's collision guidance at the knobs' strength (``cfg``: CoPlannerConfig.sampling), None when off."""
-    return Guidance(strength=cfg.guidance) if cfg.guidance > 0 else None
+def guidance_of(cfg):
+    """The sampler's collision guidance at the knobs' strength (``cfg``: CoPlannerConfig.sampling), None when off
+    (core.plausibility.Guidance: torch, loaded only then)."""
+    if cfg.guidance <= 0:
+        return None
+    from .plausibility import Guidance  # lazy: torch
+
+    return Guidance(strength=cfg.guidance)
 
 
 @dataclass(frozen=True)
@@ -54,7 +56,7 @@ class SharedAnchors:
                     tick.ctx, fresh, cfg.tb_frames, cfg.steps, tick.rng, tick.callback, guidance_of(cfg)
                 )
             if carried is not None:  # anchor 0: last tick's executed segment
-                x = carried if x is None else torch.cat([carried, x])
+                x = carried if x is None else np.concatenate([carried, np.asarray(x)])
             return Anchors(tick.world(x), latent=x)  # (K, A, tb, D) -> (K, A, tb + 1, 3)
 
     def branches(self, tick, anchors: Anchors, kept: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

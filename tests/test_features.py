@@ -1,6 +1,11 @@
-"""Features: world-frame invariance, model-unit round trip, training clips (tiny hand-made scene)."""
+"""Features: world-frame invariance, model-unit round trip, training clips (tiny hand-made scene); the numpy
+features and cues (the planner's torch-free path), bitwise the torch ones."""
 
 from __future__ import annotations
+
+import subprocess
+import sys
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -8,16 +13,27 @@ import torch
 
 from core.datatypes import Agent, AgentType, EgoSpec, Lane, LightState, MapData, Scene, Track
 from core.features import (
+    BOTTLENECK_DIM,
+    DERIVED_AGENT_DIM,
+    STOP_LINE_DIM,
     FeatureConfig,
+    _np_clamp,
+    _np_norm2,
     bottleneck_features,
     build_features,
     build_training_clip,
+    collate,
     derived_agent_features,
     from_world,
     stop_line_features,
     to_world,
 )
 from core.observation import observation_from_log
+from core.scenario import load_scene
+
+ROOT = Path(__file__).resolve().parents[1]
+SCENARIOS = sorted((ROOT / "scenarios").glob("*.json"))
+CUES = ((derived_agent_features, DERIVED_AGENT_DIM), (stop_line_features, STOP_LINE_DIM), (bottleneck_features, BOTTLENECK_DIM))  # fmt: skip
 
 
 def _lane(lid: str, y: float, x0: float = -100.0, x1: float = 200.0, **kw) -> Lane:
@@ -338,3 +354,149 @@ def test_model_units_round_trip_in_a_turn(k):
     valid = clip.valid.numpy()
     back = from_world(world, clip.features, cfg)
     assert np.allclose(back[valid], x[valid], atol=1e-4)
+
+
+# ----------------------------------------------------------------------------- numpy features (no torch)
+
+
+def assert_bitwise(ref, got, what: str = ""):
+    """got (numpy) has ref's dtype, shape and bits (ref: a tensor or array; -0.0 != 0.0 here)."""
+    ref = ref.numpy() if isinstance(ref, torch.Tensor) else ref
+    assert isinstance(got, np.ndarray), (what, type(got))
+    assert (got.dtype, got.shape) == (ref.dtype, ref.shape), what
+    u = np.dtype(f"u{ref.itemsize}")
+    a, b = np.ascontiguousarray(ref).view(u), np.ascontiguousarray(got).view(u)
+    if not np.array_equal(a, b):
+        diff = np.abs(ref.astype(np.float64) - got.astype(np.float64))
+        pytest.fail(f"{what}: {np.count_nonzero(a != b)} of {a.size} differ, max abs diff {np.nanmax(diff):.3g}")
+
+
+def assert_numpy_path_matches(obs, cfg: FeatureConfig = FeatureConfig(), what: str = ""):
+    """build_features(numpy=True) and the cues of those arrays: bitwise the torch path's, at every agent cut the
+    encoder uses (all slots, A, and the runtime's max(valid agents, A))."""
+    ft, fn = build_features(obs, cfg), build_features(obs, cfg, numpy=True)
+    assert fn.gen_ids == ft.gen_ids
+    for k, v in ft.tensors().items():
+        assert_bitwise(v, getattr(fn, k), f"{what} {k}")
+    A = cfg.num_agents
+    for na in (None, A, max(int(fn.agents_mask.sum(1).max()), A)):
+        for cue, _ in CUES:
+            assert_bitwise(cue(ft, cfg, na), cue(fn, cfg, na), f"{what} {cue.__name__} na={na}")
+
+
+@pytest.mark.parametrize("path", SCENARIOS, ids=lambda p: p.stem)
+def test_numpy_features_and_cues_are_bitwise_the_torch_ones_on_every_scenario(path):
+    scene = load_scene(path)
+    for frame in sorted({0, scene.start_frame, scene.start_frame + 15, scene.num_frames // 2, scene.num_frames - 1}):
+        assert_numpy_path_matches(observation_from_log(scene, frame), what=f"{path.stem}@{frame}")
+
+
+def test_numpy_cues_are_bitwise_the_torch_ones_where_they_fire():
+    """The hand-made scenes above: a lane cue, stop lines under each light, a bottleneck (and none)."""
+    scenes = [(tiny_scene(0), 75), (_bottleneck_scene(), 20), (_bottleneck_scene(3.0), 30)]
+    scenes += [(_signal_scene(light), f) for light in (LightState.GREEN, LightState.RED) for f in (20, 59)]
+    small = FeatureConfig(num_context_agents=4, num_generated_agents=2, history_frames=5)
+    for scene, frame in scenes:
+        obs = observation_from_log(scene, frame)
+        assert_numpy_path_matches(obs, what=f"{scene.name}@{frame}")
+        assert_numpy_path_matches(obs, small, f"{scene.name}@{frame} small")
+    red, passing = (observation_from_log(s, 20) for s in (_signal_scene(LightState.RED), _bottleneck_scene()))
+    assert stop_line_features(build_features(red, numpy=True))[0, :, 0].any()  # the cues do fire here
+    assert bottleneck_features(build_features(passing, numpy=True))[0, :, 0].any()
+
+
+def test_numpy_features_dtypes_and_shapes():
+    cfg = FeatureConfig()
+    f = build_features(observation_from_log(tiny_scene(0), 30), cfg, numpy=True)
+    A, Na, L, P = cfg.num_agents, 1 + cfg.num_context_agents, cfg.num_lanes, cfg.lane_points
+    expect = {
+        "agents": ((1, Na, cfg.history_frames, 7), np.float32),
+        "agents_attr": ((1, Na, 7), np.float32),
+        "agents_mask": ((1, Na), np.bool_),
+        "lanes": ((1, L, P, 6), np.float32),
+        "lanes_attr": ((1, L, 9), np.float32),
+        "lanes_mask": ((1, L), np.bool_),
+        "route": ((1, cfg.num_route, cfg.route_points, 4), np.float32),
+        "route_mask": ((1, cfg.num_route), np.bool_),
+        "gen_current": ((1, A, 5), np.float32),
+        "gen_mask": ((1, A), np.bool_),
+        "gen_sizes": ((1, A, 2), np.float32),
+        "gen_types": ((1, A), np.int64),
+        "origin": ((1, 3), np.float64),
+    }
+    got = {k: (v.shape, v.dtype.type) for k, v in f.tensors().items()}
+    assert got == expect and all(isinstance(v, np.ndarray) for v in f.tensors().values())
+    assert f.batch_size == 1 and f.gen_ids[0][0] == "ego"
+    for cue, dim in CUES:
+        for na in (None, A):
+            out = cue(f, cfg, na)
+            assert isinstance(out, np.ndarray) and out.dtype == np.float32, cue.__name__
+            assert out.shape == (1, Na if na is None else na, dim), cue.__name__
+    two = collate([f, f])
+    assert two.batch_size == 2 and isinstance(two.agents, np.ndarray) and two.gen_ids == f.gen_ids * 2
+    for cue, _ in CUES:  # a batch of numpy features: row by row the batch-1 result
+        assert_bitwise(np.concatenate([cue(f, cfg)] * 2), cue(two, cfg), cue.__name__)
+
+
+def test_numpy_cue_ops_are_bitwise_torchs_where_scenes_rarely_go():
+    """The two ops whose plain numpy spelling differs from torch's CPU kernels: norm(dim=-1) of 2-vectors (an
+    FMA there: sqrt(x * x + y * y) differs in the last bit of ~7% of these) and clamp (np.clip turns -0.0 into
+    0.0). The scenes above only reach them through thresholds and argmin ties."""
+    rng = np.random.default_rng(0)
+    v = (rng.normal(size=(4, 50000, 2)) * np.array([1e-3, 1.0, 50.0, 3e3])[:, None, None]).astype(np.float32)
+    v[:, :8] = [[0, 0], [-0.0, 0], [3, 4], [1e-20, 1e-20], [1e-45, 0], [1, 2**-12], [2**-12, 1], [1e18, 1e18]]
+    assert_bitwise(torch.from_numpy(v).norm(dim=-1), _np_norm2(v), "norm")
+    x = np.concatenate([rng.normal(size=1000) * 8, [-0.0, 0.0, np.nan, -np.inf, np.inf, 3.0, -3.0, 0.5]]).astype(np.float32)  # fmt: skip
+    t = torch.from_numpy(x)
+    for lo, hi in ((0.0, None), (None, 3.0), (-3.0, 3.0), (0.5, None), (-6, 6)):
+        assert_bitwise(t.clamp(lo, hi), _np_clamp(x, lo, hi), f"clamp({lo}, {hi})")
+
+
+def test_to_world_and_from_world_take_numpy_features():
+    """Bitwise the tensor features' conversions: every path of to_world (batch 1 and B, heading or xy only,
+    some agents and frames) and from_world."""
+    scene = tiny_scene(2)
+    obs = [observation_from_log(scene, f) for f in (50, 90)]
+    ft, fn = build_features(obs[0]), build_features(obs[0], numpy=True)
+    x = np.random.default_rng(0).normal(size=(3, 11, 80, 4)).astype(np.float32)
+    agents, frames = np.array([0, 2, 5]), np.array([0, 12, 79])
+    picked = x[:, agents][:, :, frames]
+    for args, kw in (
+        ((x,), {}),
+        ((x,), {"heading": False}),
+        ((picked,), {"agents": agents, "frames": frames, "heading": False}),
+        ((x[..., frames, :],), {"frames": frames}),
+    ):
+        assert_bitwise(to_world(*args, ft, **kw), to_world(*args, fn, **kw), str(kw))
+    world = to_world(x, fn)
+    assert_bitwise(from_world(world, ft), from_world(world, fn), "from_world")
+    assert np.allclose(from_world(world, fn)[..., :2], x[..., :2], atol=1e-3)  # (x's heading channels are noise)
+    bt = collate([build_features(o) for o in obs])
+    bn = collate([build_features(o, numpy=True) for o in obs])
+    xb = x[:2]  # (B, A, T, D)
+    assert_bitwise(to_world(xb, bt), to_world(xb, bn), "batch")
+    assert_bitwise(from_world(to_world(xb, bt), bt), from_world(to_world(xb, bn), bn), "batch from_world")
+
+
+def test_numpy_path_does_not_import_torch():
+    """The planner's tick: numpy features of a scene, their cues, to_world and from_world, with torch never
+    imported (its import costs 1.1-1.5 s of start-up)."""
+    code = """if True:
+        import sys
+        import numpy as np
+        import core.features as F
+        assert "torch" not in sys.modules, "import core.features"
+        from core.observation import observation_from_log
+        from core.scenario import load_scene
+
+        scene = load_scene("scenarios/merge.json")
+        f = F.build_features(observation_from_log(scene, scene.start_frame), numpy=True)
+        cues = [c(f, F.FeatureConfig(), 11) for c in (F.derived_agent_features, F.stop_line_features, F.bottleneck_features)]
+        world = F.to_world(np.zeros((11, 80, 4), np.float32), f)
+        F.from_world(world, f)
+        F.to_world(np.zeros((2, 11, 80, 4), np.float32), f, heading=False)
+        assert "torch" not in sys.modules, "the numpy path"
+        print("ok", *(c.shape for c in cues))
+    """
+    out = subprocess.run([sys.executable, "-c", code], cwd=ROOT, capture_output=True, text=True)
+    assert out.returncode == 0 and out.stdout.startswith("ok"), out.stderr[-2000:]

@@ -2,8 +2,9 @@
 
 A start-up loads only what its command needs (issue 38: ``simulate --planner idm`` loads neither torch nor
 rerun), so a few imports stay inside functions, each marked ``# lazy: REASON``. LAZY lists how many a
-module may hold; a new one fails here until it is justified and counted. Torch has one such boundary (issue 37):
-the planner registry's model planners.
+module may hold; a new one fails here until it is justified and counted. A CoPlanner tick on the CPU runs without
+torch (core.runtime); torch's boundaries are what that path does not serve: the torch Generator (core.runtime),
+collision guidance (core.strategies), the features' tensors (core.features), and the planner registry.
 """
 
 import ast
@@ -21,6 +22,9 @@ LAZY = {  # module -> lazy imports it may hold (all marked "# lazy: REASON")
     "core/planners.py": 3,  # the registry builds each family: model planners (torch, the one boundary), baselines
     # (scipy), PDM-Closed (startup: its scorer stack)
     "core/graph_denoiser.py": 1,  # onnx (~1 s to import): only where a graph is built, not on a cached one
+    "core/runtime.py": 2,  # torch: the torch Generator where the runtime does not serve; onnx(runtime): optional
+    "core/features.py": 1,  # torch: the tensors of training and the torch Generator (a tick's are numpy)
+    "core/strategies.py": 1,  # torch: collision guidance (core.plausibility)
     "core/geometry.py": 1,  # scipy
     "core/route.py": 1,  # scipy
     "core/families/splits.py": 1,  # cycle: the package imports splits, and the test-hard scan generates scenes
@@ -76,16 +80,16 @@ def test_imports_inside_functions_are_the_listed_lazy_boundaries():
     assert not problems, "\n".join(problems)
 
 
-def test_torch_has_one_lazy_boundary():
-    """The model planners, built by the planner registry: every other module that needs torch imports it at
-    the top and is reached only through that boundary (or by commands that load a model anyway)."""
+def test_torch_has_its_listed_lazy_boundaries():
+    """Every other module that needs torch imports it at the top and is reached only through these (or by
+    commands that load a model anyway)."""
     marked = [
         path.relative_to(ROOT).as_posix()
         for path in modules()
         for _, text in in_function_imports(path)
         if "# lazy: torch" in text
     ]
-    assert marked == ["core/planners.py"]
+    assert marked == ["core/features.py", "core/planners.py", "core/runtime.py", "core/strategies.py"]
 
 
 @pytest.mark.parametrize(
