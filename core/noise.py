@@ -215,6 +215,19 @@ def _randn_kernel(words, out):
             out[n - 8 + j] = s[8 * nb + j]
 
 
+@numba.njit(cache=True)
+def _init_genrand(seed):
+    """The 624-word MT19937 state of the reference ``init_genrand(seed)``."""
+    key = np.empty(624, np.uint32)
+    key[0] = seed
+    for i in range(1, 624):
+        prev = np.uint64(key[i - 1])
+        key[i] = np.uint32(
+            (np.uint64(1812433253) * (prev ^ (prev >> np.uint64(30))) + np.uint64(i)) & np.uint64(0xFFFFFFFF)
+        )
+    return key
+
+
 class Noise:
     """The random stream of ``torch.Generator().manual_seed(seed)`` on the CPU, without torch.
 
@@ -226,11 +239,10 @@ class Noise:
 
     def __init__(self, seed: int):
         seed = operator.index(seed)
-        # init_genrand on the low 32 bits, as torch's mt19937 does; RandomState seeds that way
-        # (public API) and its state carries over to a bare MT19937, whose random_raw gives the words.
-        _, key, pos, _, _ = np.random.RandomState(seed & 0xFFFFFFFF).get_state(legacy=True)
+        # init_genrand on the low 32 bits, as torch's mt19937 does (``_init_genrand``), as the state of a bare
+        # numpy MT19937, whose random_raw gives the words (RandomState(seed) seeds the same way, ~0.4 ms slower)
         self._bits = np.random.MT19937()
-        self._bits.state = {"bit_generator": "MT19937", "state": {"key": key, "pos": pos}}
+        self._bits.state = {"bit_generator": "MT19937", "state": {"key": _init_genrand(seed & 0xFFFFFFFF), "pos": 624}}
         self._cached: float | None = None  # torch's next_double_normal_sample
 
     def randn(self, shape) -> np.ndarray:

@@ -30,6 +30,7 @@ import threading
 from dataclasses import dataclass
 from pathlib import Path
 
+import numba
 import numpy as np
 
 from .atomic import atomic_write
@@ -299,28 +300,35 @@ class GraphRuntime:
         if hook is not None:
             x = hook(x, alphas[0], sigmas[0], noise)
         x0_prev = h_prev = None
+        mode, anchor, tb = (0, x, 0) if hook is None else (hook.mode(), hook.anchor, hook.tb)
+        c_in = m.steps[np.float32(times[0])][0]
+        x_in = c_in * x
         for i in range(S):
             c_in, c_skip, c_out, feed["mods"] = m.steps[np.float32(times[i])]
-            feed["x"] = c_in * x
+            feed["x"] = x_in
             out, total = m.net.run(None, feed)
             x0 = c_skip * x + c_out * out if self._skip else out
-            if not (math.isfinite(float(total)) or self._skip) or not math.isfinite(float(x0.sum())):
-                if not bool(np.isfinite(x0).all()):  # a non-finite sum can be an overflow: count only then
-                    bad = int((~np.isfinite(x0)).sum())
-                    raise NonFiniteOutputError(f"{stage}: {bad} of {x0.size} elements of model output {i + 1} are non-finite")  # fmt: skip
-            if i == S - 1:
-                x_new = x0
-            else:
+            if not math.isfinite(float(x0.sum() if self._skip else total)) and not bool(np.isfinite(x0).all()):
+                bad = int((~np.isfinite(x0)).sum())  # a non-finite sum can be an overflow: the count only here
+                raise NonFiniteOutputError(f"{stage}: {bad} of {x0.size} elements of model output {i + 1} are non-finite")  # fmt: skip
+            last = i == S - 1
+            first = x0_prev is None
+            a = b = s_ = c = 0.0
+            if not last:
                 h = lams[i + 1] - lams[i]
-                if x0_prev is None:
-                    d = x0
-                else:
+                if not first:
                     r = h_prev / h
-                    d = (1.0 + 0.5 / r) * x0 - (0.5 / r) * x0_prev
-                x_new = (sigmas[i + 1] / sigmas[i]) * x - alphas[i + 1] * float(grid.phis[i]) * d
+                    a, b = 1.0 + 0.5 / r, 0.5 / r
+                s_, c = sigmas[i + 1] / sigmas[i], alphas[i + 1] * float(grid.phis[i])
                 h_prev = h
-            if hook is not None:
-                x_new = hook(x_new, alphas[i + 1], sigmas[i + 1], noise)
+            step_mode = 1 if mode == 2 and last else mode  # the clean level: the anchor itself
+            eps = noise.randn((*x.shape[:2], tb, x.shape[3])) if step_mode == 2 else _NO_EPS
+            c_next = 0.0 if last else m.steps[np.float32(times[i + 1])][0].item()
+            x_new, x_in = _solver_step(
+                x, x0, x0 if first else x0_prev, np.float32(a), np.float32(b), np.float32(s_), np.float32(c),
+                first, last, anchor, eps, tb, np.float32(alphas[i + 1]), np.float32(sigmas[i + 1]), step_mode,
+                np.float32(c_next),
+            )  # fmt: skip
             x, x0_prev = x_new, x0
             if callback is not None:
                 ev = {"step": i, "num_steps": S, "h": float(times[i + 1]) if i + 1 < S else 0.0,
@@ -334,21 +342,56 @@ class GraphRuntime:
 @dataclass(frozen=True)
 class _KnownPrefix:
     """``sampler.KnownFrames`` for a known prefix [0, tb) in numpy: pivot re-noises the anchor to the state's level
-    (noise drawn for the prefix only), direct and the clean level overwrite with the clean anchor."""
+    (noise drawn for the prefix only), direct and the clean level overwrite with the clean anchor. The solver's steps
+    apply it inside ``_solver_step``; ``__call__`` is the one on the initial state."""
 
     anchor: np.ndarray  # (B, A, T, D)
     tb: int
     strategy: str
 
+    def mode(self) -> int:
+        """``_solver_step``'s: 1 overwrite with the clean anchor, 2 re-noise it."""
+        return 1 if self.strategy == "direct" else 2
+
     def __call__(self, x, alpha: float, sigma: float, noise: Noise):
+        out = x.copy()
         if self.strategy == "direct" or sigma == 0.0:
-            out = x.copy()
             out[:, :, : self.tb] = self.anchor[:, :, : self.tb]
             return out
-        out = x.copy()
         eps = noise.randn((*x.shape[:2], self.tb, x.shape[3]))
         out[:, :, : self.tb] = alpha * self.anchor[:, :, : self.tb] + sigma * eps
         return out
+
+
+_NO_EPS = np.zeros((1, 1, 1, 1), np.float32)  # eps where a step draws none (one compiled signature)
+
+
+@numba.njit(cache=True)
+def _solver_step(x, x0, x0_prev, a, b, s, c, first, last, anchor, eps, tb, alpha, sigma, mode, c_next):
+    """One DPM-Solver++(2M) update, the known-prefix hook and the next step's scaled input in one pass, each element
+    through the float32 operations of ``sampler.sample_dpmpp_2m`` and ``KnownFrames`` in their order (bitwise: numba
+    contracts nothing without fastmath): d = x0 (first step) or a x0 - b x0_prev, x_new = s x - c d (x0 on the last
+    step); then frames < tb: mode 1 the clean anchor, mode 2 alpha anchor + sigma eps (eps (B, A, tb, D)). Returns
+    (x_new, c_next x_new), both (B, A, T, D)."""
+    B, A, T, D = x.shape
+    out = np.empty_like(x)
+    scaled = np.empty_like(x)
+    for i in range(B):
+        for j in range(A):
+            for t in range(T):
+                for k in range(D):
+                    if mode == 1 and t < tb:
+                        v = anchor[i, j, t, k]
+                    elif mode == 2 and t < tb:
+                        v = alpha * anchor[i, j, t, k] + sigma * eps[i, j, t, k]
+                    elif last:
+                        v = x0[i, j, t, k]
+                    else:
+                        d = x0[i, j, t, k] if first else a * x0[i, j, t, k] - b * x0_prev[i, j, t, k]
+                        v = s * x[i, j, t, k] - c * d
+                    out[i, j, t, k] = v
+                    scaled[i, j, t, k] = c_next * v
+    return out, scaled
 
 
 def _noise(generator) -> Noise:
