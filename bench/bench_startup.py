@@ -29,15 +29,16 @@ from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
 # the floor: what every CoPlanner first tick imports and starts, without this project's code (with the garbage
-# collector off, as the CLI's start-up has it: coplanner_viz.startup)
+# collector off, as the CLI's start-up has it: coplanner_viz.startup); torch for comparison: a tick on the CPU
+# does not load it (core.runtime)
 FLOOR = {
     "python": "pass",
     "import numpy": "import numpy",
-    "import torch": "import torch",
+    "import torch (not loaded by a CPU tick)": "import torch",
     "import numba": "import numba",
     "import onnxruntime": "import onnxruntime",
-    "torch + numba + onnxruntime + shapely, numba's first dispatch": (
-        "import torch, onnxruntime, shapely, numba\n"
+    "numba + onnxruntime + shapely, numba's first dispatch": (
+        "import onnxruntime, shapely, numba\n"
         "from numba.core.registry import cpu_target\n"
         "cpu_target.target_context.refresh()  # numba's start at its first dispatch (imports scipy.linalg)"
     ),
@@ -83,17 +84,13 @@ def child(scenario: str) -> None:
     import coplanner_viz.cli_sim  # noqa: F401  (what `simulate` imports before it runs: metrics, numba, shapely)
 
     stamp("import coplanner_viz.cli_sim")
-    import torch  # noqa: F401
+    import core.coplanner  # noqa: F401  (the runtime, the scorer stack; torch only where the runtime does not serve)
 
-    stamp("import torch")
-    import core.coplanner  # noqa: F401  (onnxruntime, the model and scorer stack)
-
-    stamp("import core.coplanner, less torch")
+    stamp("import core.coplanner")
     import numba.core.base
     import numba.core.dispatcher
 
-    import core.generator
-    import core.graph_denoiser
+    import core.runtime
     from core.metrics import compute_metrics
     from core.planners import make_planner
     from core.scenario import load_scene
@@ -114,18 +111,17 @@ def child(scenario: str) -> None:
 
         setattr(owner, attr, staticmethod(wrapper) if isinstance(raw, staticmethod) else wrapper)
 
-    timed(core.generator, "verify_digests", "checkpoint sha256 check")
-    timed(core.generator, "load_model", "load_model (safetensors, build, finite check)")
-    timed(core.graph_denoiser, "cache_key", "graph cache key")
-    timed(core.graph_denoiser.GraphDenoiser, "_session", "ONNX Runtime session")
-    timed(core.graph_denoiser, "export", "ONNX export (a cold cache)")
+    timed(core.runtime, "read_info", "checkpoint sha256 check")
+    timed(core.runtime, "open_runtime", "the runtime file (graphs, sessions, step tables)")
+    timed(core.runtime, "ort_session", "ONNX Runtime session")
+    timed(core.runtime, "_torch_generator", "the torch Generator (no runtime file: torch, export)")
     timed(numba.core.dispatcher.Dispatcher, "compile", "numba dispatch: cache load or compile, with its start")
     timed(numba.core.base.BaseContext, "refresh", "numba target start (registries, scipy.linalg)")
     scene = load_scene(scenario)
     stamp("load_scene")
     planner = make_planner("coplanner")
     planner.generator  # noqa: B018  (loaded here rather than in reset, to be stamped apart)
-    stamp("Generator.load")
+    stamp("load_generator (the runtime file)")
     sim = Simulation(scene, planner, SimConfig(mode="nr", ticks=1))
     stamp("planner reset (route; numba's start)")
     gc.freeze()

@@ -5,8 +5,8 @@ it holds torch models, so a process that only plans pays torch's import (1.1-1.5
 issue 38). Besides the graphs a CPU tick needs little, and it depends on the checkpoint only: per time of the
 solver's grid the step's coefficients and adaLN modulations, the grid's levels, and G_full's known-frame projection.
 ``Generator.runtime`` computes those once with torch and keeps them, with the graphs, in one file of the graph cache
-(``save``); ``load_generator`` opens that file in a later process, whose ticks then import neither torch nor the
-models. Where there is none yet it loads the torch Generator, which writes it.
+(``write``); ``load_generator`` opens that file in a later process, whose ticks then import neither torch nor the
+models. Where there is none yet it loads the torch Generator, which writes it (tools/warm.sh does, at set-up).
 
 ``GraphRuntime`` computes what the Generator's graph path computes, operation for operation, so the two give the
 same bits (tests/test_runtime.py): the features and their cues in numpy (``core.features``, bitwise the torch
@@ -376,21 +376,29 @@ def _solver_step(x, x0, x0_prev, a, b, s, c, first, last, anchor, eps, tb, alpha
     B, A, T, D = x.shape
     out = np.empty_like(x)
     scaled = np.empty_like(x)
-    for i in range(B):
-        for j in range(A):
-            for t in range(T):
-                for k in range(D):
-                    if mode == 1 and t < tb:
-                        v = anchor[i, j, t, k]
-                    elif mode == 2 and t < tb:
-                        v = alpha * anchor[i, j, t, k] + sigma * eps[i, j, t, k]
-                    elif last:
-                        v = x0[i, j, t, k]
-                    else:
-                        d = x0[i, j, t, k] if first else a * x0[i, j, t, k] - b * x0_prev[i, j, t, k]
-                        v = s * x[i, j, t, k] - c * d
-                    out[i, j, t, k] = v
-                    scaled[i, j, t, k] = c_next * v
+    xf, x0f, pf = x.reshape(B * A, T * D), x0.reshape(B * A, T * D), x0_prev.reshape(B * A, T * D)
+    af = anchor.reshape(anchor.shape[0] * anchor.shape[1], -1)
+    of, sf = out.reshape(B * A, T * D), scaled.reshape(B * A, T * D)
+    ef = eps.reshape(eps.shape[0] * eps.shape[1], -1)
+    known = tb * D if mode else 0  # the prefix's elements of a row: branch-free loops that LLVM vectorises
+    for r in range(B * A):
+        if mode == 1:
+            for q in range(known):
+                of[r, q] = af[r, q]
+        elif mode == 2:
+            for q in range(known):
+                of[r, q] = alpha * af[r, q] + sigma * ef[r, q]
+        if last:
+            for q in range(known, T * D):
+                of[r, q] = x0f[r, q]
+        elif first:
+            for q in range(known, T * D):
+                of[r, q] = s * xf[r, q] - c * x0f[r, q]
+        else:
+            for q in range(known, T * D):
+                of[r, q] = s * xf[r, q] - c * (a * x0f[r, q] - b * pf[r, q])
+        for q in range(T * D):
+            sf[r, q] = c_next * of[r, q]
     return out, scaled
 
 

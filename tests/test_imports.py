@@ -108,3 +108,17 @@ def test_a_command_loads_only_what_it_needs(argv, absent):
     )
     out = subprocess.run([sys.executable, "-c", code, *argv], cwd=ROOT, capture_output=True, text=True, check=True)
     assert out.stdout.splitlines()[-1] == "0", out.stdout[-300:]
+
+
+def test_a_coplanner_tick_loads_no_torch():
+    """``simulate --planner coplanner-refine`` plans on core.runtime: no torch, rerun, viser or tqdm (issue 38)."""
+    from core.generator import Generator
+
+    assert Generator.load().runtime() is not None  # its cache file, where this cache has none yet
+    code = (
+        "import sys\nfrom coplanner_viz.__main__ import main\n"
+        "rc = main(['simulate', 'scenarios/merge.json', '--ticks', '2', '--planner', 'coplanner-refine'])\n"
+        "print(rc, *[m for m in ('torch', 'rerun', 'viser', 'tqdm') if m in sys.modules])"
+    )
+    out = subprocess.run([sys.executable, "-c", code], cwd=ROOT, capture_output=True, text=True, check=True)
+    assert out.stdout.splitlines()[-1] == "0", out.stdout[-300:]
