@@ -560,6 +560,7 @@ def log_denoise_steps(
     frames = np.union1d(e_idx, a_idx)  # one conversion for the ego's and the agents' frames
     e_at, a_at = np.searchsorted(frames, e_idx), np.searchsorted(frames, a_idx)
     xy = denoise_xy(steps, "both", np.r_[0, others], frames)  # (2, S, B, 1 + A', F', 2): x_t, x0
+    index_columns: dict[tuple, list] = {}  # per set of logged steps: x_t and x0 share them (built once)
     for which, state in zip(("x_t", "x0"), xy):
         ego = state[:, :, 0][:, :, e_at]  # (S, B, Le, 2)
         ags = state[:, :, 1:][:, :, :, a_at]  # (S, B, A', La, 2)
@@ -569,12 +570,15 @@ def log_denoise_steps(
             continue
         n = len(rows)
         points = np.concatenate([ego[rows], ags[rows].reshape(n, B, -1, 2)], 2).reshape(-1, 2)
-        indexes = [
-            rr.TimeColumn(E.TL_TICK, sequence=[tick] * n),
-            rr.TimeColumn(E.TL_SIM_TIME, duration=[tick * DT] * n),
-            rr.TimeColumn(E.TL_DENOISE_STEP, sequence=[int(steps[i].step) for i in rows]),
-            rr.TimeColumn(E.TL_DENOISE_GLOBAL, sequence=[global_start + int(i) for i in rows]),
-        ]
+        indexes = index_columns.get(tuple(rows))
+        if indexes is None:
+            sim_ns = np.full(n, round(1e9 * float(tick * DT)), "timedelta64[ns]")  # rerun's own rounding, at once
+            indexes = index_columns[tuple(rows)] = [
+                rr.TimeColumn(E.TL_TICK, sequence=np.full(n, tick, np.int64)),
+                rr.TimeColumn(E.TL_SIM_TIME, duration=sim_ns),
+                rr.TimeColumn(E.TL_DENOISE_STEP, sequence=[int(steps[i].step) for i in rows]),
+                rr.TimeColumn(E.TL_DENOISE_GLOBAL, sequence=global_start + rows.astype(np.int64)),
+            ]
         cols = [
             *rr.LineStrips2D.columns(strips=strips_array(points, np.tile(lengths, n))).partition([len(lengths)] * n),
             *_denoise_style(which, n, B, len(others), max(group, 1)),
