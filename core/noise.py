@@ -6,8 +6,8 @@ yields the same float32 values, call after call, as ``torch.randn(shape, generat
 
 How torch makes them (float32, numel >= 16, contiguous; its AVX2 kernel):
 
-* The generator is MT19937 seeded by the reference ``init_genrand`` with the seed's low 32 bits;
-  numpy's ``MT19937`` bit generator holds the same state and gives the same 32-bit words.
+* The generator is MT19937 seeded by the reference ``init_genrand`` with the seed's low 32 bits; its
+  words are the reference ``genrand_int32``'s (``_words``; numpy's ``MT19937`` gives the same, a test checks).
 * Every value first becomes a uniform ``(word & 0xFFFFFF) * 2**-24``. Each full block of 16 is then
   turned into normals by Box-Muller, lane j paired with lane j + 8: ``u1 = 1 - d[j]``,
   ``u2 = d[j + 8]``, ``r = sqrt(-2 log u1)``, ``t = 2 pi u2``, ``d[j] = r cos t``,
@@ -228,6 +228,33 @@ def _init_genrand(seed):
     return key
 
 
+@numba.njit(cache=True)
+def _words(key, pos, m):
+    """The next m 32-bit outputs of the MT19937 state ``key`` (624,) at position ``pos[0]`` (both advanced in place):
+    the reference genrand_int32 (numpy's MT19937 gives the same words), compiled into the draw so that a round's
+    ~200k words need no numpy uint64 array."""
+    out = np.empty(m, np.uint32)
+    p = pos[0]
+    for i in range(m):
+        if p >= 624:  # twist
+            for k in range(624):
+                y = (key[k] & np.uint32(0x80000000)) | (key[(k + 1) % 624] & np.uint32(0x7FFFFFFF))
+                v = key[(k + 397) % 624] ^ (y >> np.uint32(1))
+                if y & np.uint32(1):
+                    v ^= np.uint32(0x9908B0DF)
+                key[k] = v
+            p = 0
+        y = key[p]
+        p += 1
+        y ^= y >> np.uint32(11)
+        y ^= (y << np.uint32(7)) & np.uint32(0x9D2C5680)
+        y ^= (y << np.uint32(15)) & np.uint32(0xEFC60000)
+        y ^= y >> np.uint32(18)
+        out[i] = y
+    pos[0] = p
+    return out
+
+
 class Noise:
     """The random stream of ``torch.Generator().manual_seed(seed)`` on the CPU, without torch.
 
@@ -239,10 +266,9 @@ class Noise:
 
     def __init__(self, seed: int):
         seed = operator.index(seed)
-        # init_genrand on the low 32 bits, as torch's mt19937 does (``_init_genrand``), as the state of a bare
-        # numpy MT19937, whose random_raw gives the words (RandomState(seed) seeds the same way, ~0.4 ms slower)
-        self._bits = np.random.MT19937()
-        self._bits.state = {"bit_generator": "MT19937", "state": {"key": _init_genrand(seed & 0xFFFFFFFF), "pos": 624}}
+        # init_genrand on the low 32 bits, as torch's mt19937 does; the first draw twists (pos 624)
+        self._key = _init_genrand(seed & 0xFFFFFFFF)
+        self._pos = np.array([624], np.int64)
         self._cached: float | None = None  # torch's next_double_normal_sample
 
     def randn(self, shape) -> np.ndarray:
@@ -252,7 +278,7 @@ class Noise:
             raise ValueError(f"negative dimension in shape {shape}")
         if n >= 16:
             out = np.empty(n, np.float32)
-            _randn_kernel(self._bits.random_raw(n + (16 if n % 16 else 0)), out)
+            _randn_kernel(_words(self._key, self._pos, n + (16 if n % 16 else 0)), out)
         else:
             out = np.array([self._serial_normal() for _ in range(n)], np.float32)
         return out.reshape(shape)
@@ -262,7 +288,7 @@ class Noise:
         if self._cached is not None:
             v, self._cached = self._cached, None
             return v + 0.0
-        w = self._bits.random_raw(4)
+        w = _words(self._key, self._pos, 4)
         u1 = (int(w[0]) << 32 | int(w[1])) % (1 << 53) * 2.0**-53
         u2 = (int(w[2]) << 32 | int(w[3])) % (1 << 53) * 2.0**-53
         r = math.sqrt(-2.0 * math.log1p(-u2))

@@ -99,6 +99,19 @@ def test_output_dtype_shape_and_errors():
     assert abs(big.mean()) < 0.02 and abs(big.std() - 1) < 0.02
 
 
+def test_words_are_numpys_mt19937():
+    """The compiled twister against numpy's MT19937 seeded by RandomState: 3 twists' worth, in odd-sized draws."""
+    from core.noise import _init_genrand, _words
+
+    for seed in (0, 5489, 2**32 - 1):
+        bits = np.random.MT19937()
+        key = np.random.RandomState(seed).get_state(legacy=True)[1]  # init_genrand(seed), numpy's own
+        bits.state = {"bit_generator": "MT19937", "state": {"key": key, "pos": 624}}
+        key, pos = _init_genrand(seed), np.array([624], np.int64)
+        ours = np.concatenate([_words(key, pos, m) for m in (1, 623, 700, 500)])
+        assert np.array_equal(ours, bits.random_raw(len(ours)).astype(np.uint32))
+
+
 def test_seed_uses_low_32_bits_like_torch():
     a, b = Noise(7).randn(64), Noise(7 + 2**32).randn(64)
     _assert_bitwise(a, b)
