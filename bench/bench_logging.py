@@ -7,7 +7,9 @@ Measures, for CoPlanner closed-loop on scenarios/merge.json:
      measured inside it (time spent in the observer / planner wall time; robust to machine load);
   2. wall time of --overhead-ticks without any logging (record_denoising off, no observer) vs
      logging everything (every denoising step of every tick, the TickRecord, metrics) into an .rrd,
-     interleaved A B A B ... so load from other processes hits both alike (medians);
+     with the observer on its own thread as the debugger has it (``RerunObserver(background=True)``) and,
+     with ``--inline``, on the simulation's thread too, interleaved A B A B ... so load from other processes hits
+     all alike (medians);
   3. the time the native viewer needs to open the 15 s recording and render it (headless screenshot).
 Targets (issue 6): overhead <= 30 %, .rrd <= 50 MB for 15 s, open <= 5 s.
 """
@@ -36,13 +38,13 @@ from core.simulator import SimConfig, Simulation  # noqa: E402
 
 
 class TimedObserver(RerunObserver):
-    """RerunObserver that adds up its own time."""
+    """RerunObserver that adds up its own logging time (on whichever thread it logs)."""
 
     spent = 0.0
 
-    def on_plan(self, *a, **k):
+    def _log_plan(self, *a, **k):
         t0 = time.perf_counter()
-        super().on_plan(*a, **k)
+        super()._log_plan(*a, **k)
         self.spent += time.perf_counter() - t0
 
     def on_end(self, *a, **k):
@@ -51,8 +53,10 @@ class TimedObserver(RerunObserver):
         self.spent += time.perf_counter() - t0
 
 
-def run(scene, ticks: int, checkpoint, log_to: Path | None, stride: int, ego_stride: int, record=None) -> dict:
-    """One closed loop; record: the planner's record_denoising (default: on when logging)."""
+def run(scene, ticks: int, checkpoint, log_to: Path | None, stride: int, ego_stride: int, record=None,
+        background: bool = True) -> dict:  # fmt: skip
+    """One closed loop; record: the planner's record_denoising (default: on when logging); background: the
+    observer's thread (the debugger's)."""
     knobs = {"checkpoint": checkpoint} if checkpoint else {}
     record = log_to is not None if record is None else record
     planner = make_planner("coplanner", record_denoising=record, **knobs)
@@ -60,7 +64,9 @@ def run(scene, ticks: int, checkpoint, log_to: Path | None, stride: int, ego_str
     if log_to is not None:
         rec = recording_factory(None, log_to, ticks)("bench", 0, scene)
         observers.append(
-            TimedObserver(rec, info={"run": "bench"}, denoise_stride=stride, denoise_ego_stride=ego_stride)
+            TimedObserver(
+                rec, info={"run": "bench"}, denoise_stride=stride, denoise_ego_stride=ego_stride, background=background
+            )  # fmt: skip
         )
     sim = Simulation(scene, planner, SimConfig(ticks=ticks), observers=observers)
     t0, c0 = time.perf_counter(), time.process_time()
@@ -100,6 +106,7 @@ def main() -> int:
         "--threads", type=int, default=0, help="torch threads (1 keeps CPU times stable on a loaded machine)"
     )
     ap.add_argument("--skip-full", action="store_true", help="only the wall/CPU comparison (no 15 s run, no open time)")
+    ap.add_argument("--inline", action="store_true", help="also time the observer on the simulation's thread")
     args = ap.parse_args()
     if args.threads:
         import torch
@@ -107,7 +114,7 @@ def main() -> int:
         torch.set_num_threads(args.threads)
     os.environ.setdefault("XDG_CONFIG_HOME", tempfile.mkdtemp())
     scene = load_scene(args.scenario)
-    base, recorded, logged = [], [], []
+    base, recorded, logged, inline = [], [], [], []
     with tempfile.TemporaryDirectory() as d:
         full_rrd, rrd = Path(d) / "full.rrd", Path(d) / "bench.rrd"
         full, opens = {"rrd_mb": float("nan"), "observer_s": float("nan"), "planner_s": 1.0}, [float("nan")]
@@ -119,6 +126,9 @@ def main() -> int:
             base.append(run(scene, args.overhead_ticks, args.checkpoint, None, args.stride, args.ego_stride))
             recorded.append(run(scene, args.overhead_ticks, args.checkpoint, None, args.stride, args.ego_stride, True))
             logged.append(run(scene, args.overhead_ticks, args.checkpoint, rrd, args.stride, args.ego_stride))
+            if args.inline:
+                inline.append(run(scene, args.overhead_ticks, args.checkpoint, rrd, args.stride, args.ego_stride,
+                                  background=False))  # fmt: skip
             b, lg = base[-1], logged[-1]
             print(
                 f"repeat {i}: plain {b['wall_s']:.1f} s wall / {b['cpu_s']:.1f} s cpu, "
@@ -146,11 +156,15 @@ def main() -> int:
         "overhead_cpu": med(logged, "cpu_s") / med(base, "cpu_s") - 1.0,
         "open_screenshot_s": statistics.median(opens),
     }
+    if inline:
+        figures["wall_logged_inline_s"] = med(inline, "wall_s")
+        figures["overhead_wall_inline"] = med(inline, "wall_s") / med(base, "wall_s") - 1.0
     share = figures["observer_share_of_planner"]
     print(json.dumps(figures, indent=2))
+    inline_txt = f", {figures['overhead_wall_inline'] * 100:+.1f} % wall inline" if inline else ""
     print(
-        f"overhead {figures['overhead_wall'] * 100:+.1f} % wall, {figures['overhead_cpu'] * 100:+.1f} % cpu "
-        f"(observer {share * 100:.1f} % of planner time; target <= 30 %), "
+        f"overhead {figures['overhead_wall'] * 100:+.1f} % wall (target <= 30 %){inline_txt}, "
+        f"{figures['overhead_cpu'] * 100:+.1f} % cpu (observer {share * 100:.1f} % of planner time), "
         f".rrd {figures['rrd_mb']:.1f} MB (<= 50), open + render {figures['open_screenshot_s']:.1f} s (<= 5)"
     )
     if args.json:

@@ -446,3 +446,41 @@ def test_thinned_strips_fast_path_lays_out_the_same_strips_as_row_by_row():
     strips, rows = _thinned_strips(poses, use, agent, 4)
     assert rows.tolist() == [0, 1, 3, 4, 5]
     np.testing.assert_array_equal(np.array(strips[3].values.to_pylist()), poses[4, [0, 8], :2].astype(np.float32))
+
+
+def test_background_observer_logs_what_the_inline_one_does_and_raises_its_errors(tmp_path, monkeypatch):
+    """The debugger's observer logs on its own thread (background=True): the same rows, in the same order per entity;
+    the run's end waits for it; a logging error surfaces on the simulation's thread, not lost in the worker."""
+    from core.planners import make_planner
+
+    def run(path, background):
+        rec = saved_recording(path)
+        obs = RerunObserver(rec, background=background)
+        Simulation(small_scene(), make_planner("idm"), SimConfig(ticks=6), observers=[obs]).run()
+        rec.disconnect()
+        return obs, read_rrd(path)
+
+    inline, a = run(tmp_path / "inline.rrd", False)
+    threaded, b = run(tmp_path / "threaded.rrd", True)
+    assert threaded.result is not None and threaded.result.score == inline.result.score  # on_end waited
+
+    def plain(rows):  # without the wall-clock column and the row ids (random)
+        return [{k: v for k, v in r.items() if k not in ("log_time", "rerun.controls.RowId")} for r in rows]
+
+    assert set(a.rows) == set(b.rows) and set(a.static) == set(b.static)
+    for entity in a.rows:
+        if not entity.startswith("/series/timing"):  # the planner's wall-clock times
+            assert repr(plain(a.rows[entity])) == repr(plain(b.rows[entity])), entity  # repr: NaN == NaN
+
+    import coplanner_viz.logging as L
+
+    def broken(*args, **kwargs):
+        raise ValueError("boom")
+
+    monkeypatch.setattr(L, "log_tick", broken)
+    rec = saved_recording(tmp_path / "broken.rrd")
+    obs = RerunObserver(rec, background=True, metrics=False)
+    sim = Simulation(small_scene(), make_planner("idm"), SimConfig(ticks=6), observers=[obs])
+    with pytest.raises(L.LoggingError, match="boom"):
+        sim.run()
+    rec.disconnect()
