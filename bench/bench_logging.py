@@ -7,9 +7,7 @@ Measures, for CoPlanner closed-loop on scenarios/merge.json:
      measured inside it (time spent in the observer / planner wall time; robust to machine load);
   2. wall time of --overhead-ticks without any logging (record_denoising off, no observer) vs
      logging everything (every denoising step of every tick, the TickRecord, metrics) into an .rrd,
-     with the observer on its own thread as the debugger has it (``RerunObserver(background=True)``) and,
-     with ``--inline``, on the simulation's thread too, interleaved A B A B ... so load from other processes hits
-     all alike (medians);
+     interleaved A B A B ... so load from other processes hits both alike (medians);
   3. the time the native viewer needs to open the 15 s recording and render it (headless screenshot).
 Targets (issue 6): overhead <= 30 %, .rrd <= 50 MB for 15 s, open <= 5 s.
 """
@@ -38,13 +36,13 @@ from core.simulator import SimConfig, Simulation  # noqa: E402
 
 
 class TimedObserver(RerunObserver):
-    """RerunObserver that adds up its own logging time (on whichever thread it logs)."""
+    """RerunObserver that adds up its own time."""
 
     spent = 0.0
 
-    def _log_plan(self, *a, **k):
+    def on_plan(self, *a, **k):
         t0 = time.perf_counter()
-        super()._log_plan(*a, **k)
+        super().on_plan(*a, **k)
         self.spent += time.perf_counter() - t0
 
     def on_end(self, *a, **k):
@@ -53,10 +51,8 @@ class TimedObserver(RerunObserver):
         self.spent += time.perf_counter() - t0
 
 
-def run(scene, ticks: int, checkpoint, log_to: Path | None, stride: int, ego_stride: int, record=None,
-        background: bool = True) -> dict:  # fmt: skip
-    """One closed loop; record: the planner's record_denoising (default: on when logging); background: the
-    observer's thread (the debugger's)."""
+def run(scene, ticks: int, checkpoint, log_to: Path | None, stride: int, ego_stride: int, record=None) -> dict:
+    """One closed loop; record: the planner's record_denoising (default: on when logging)."""
     knobs = {"checkpoint": checkpoint} if checkpoint else {}
     record = log_to is not None if record is None else record
     planner = make_planner("coplanner", record_denoising=record, **knobs)
@@ -64,9 +60,7 @@ def run(scene, ticks: int, checkpoint, log_to: Path | None, stride: int, ego_str
     if log_to is not None:
         rec = recording_factory(None, log_to, ticks)("bench", 0, scene)
         observers.append(
-            TimedObserver(
-                rec, info={"run": "bench"}, denoise_stride=stride, denoise_ego_stride=ego_stride, background=background
-            )  # fmt: skip
+            TimedObserver(rec, info={"run": "bench"}, denoise_stride=stride, denoise_ego_stride=ego_stride)
         )
     sim = Simulation(scene, planner, SimConfig(ticks=ticks), observers=observers)
     t0, c0 = time.perf_counter(), time.process_time()
@@ -106,7 +100,6 @@ def main() -> int:
         "--threads", type=int, default=0, help="torch threads (1 keeps CPU times stable on a loaded machine)"
     )
     ap.add_argument("--skip-full", action="store_true", help="only the wall/CPU comparison (no 15 s run, no open time)")
-    ap.add_argument("--inline", action="store_true", help="also time the observer on the simulation's thread")
     args = ap.parse_args()
     if args.threads:
         import torch
@@ -114,7 +107,7 @@ def main() -> int:
         torch.set_num_threads(args.threads)
     os.environ.setdefault("XDG_CONFIG_HOME", tempfile.mkdtemp())
     scene = load_scene(args.scenario)
-    base, recorded, logged, inline = [], [], [], []
+    base, recorded, logged = [], [], []
     with tempfile.TemporaryDirectory() as d:
         full_rrd, rrd = Path(d) / "full.rrd", Path(d) / "bench.rrd"
         full, opens = {"rrd_mb": float("nan"), "observer_s": float("nan"), "planner_s": 1.0}, [float("nan")]
@@ -126,9 +119,6 @@ def main() -> int:
             base.append(run(scene, args.overhead_ticks, args.checkpoint, None, args.stride, args.ego_stride))
             recorded.append(run(scene, args.overhead_ticks, args.checkpoint, None, args.stride, args.ego_stride, True))
             logged.append(run(scene, args.overhead_ticks, args.checkpoint, rrd, args.stride, args.ego_stride))
-            if args.inline:
-                inline.append(run(scene, args.overhead_ticks, args.checkpoint, rrd, args.stride, args.ego_stride,
-                                  background=False))  # fmt: skip
             b, lg = base[-1], logged[-1]
             print(
                 f"repeat {i}: plain {b['wall_s']:.1f} s wall / {b['cpu_s']:.1f} s cpu, "
@@ -156,15 +146,11 @@ def main() -> int:
         "overhead_cpu": med(logged, "cpu_s") / med(base, "cpu_s") - 1.0,
         "open_screenshot_s": statistics.median(opens),
     }
-    if inline:
-        figures["wall_logged_inline_s"] = med(inline, "wall_s")
-        figures["overhead_wall_inline"] = med(inline, "wall_s") / med(base, "wall_s") - 1.0
     share = figures["observer_share_of_planner"]
     print(json.dumps(figures, indent=2))
-    inline_txt = f", {figures['overhead_wall_inline'] * 100:+.1f} % wall inline" if inline else ""
     print(
-        f"overhead {figures['overhead_wall'] * 100:+.1f} % wall (target <= 30 %){inline_txt}, "
-        f"{figures['overhead_cpu'] * 100:+.1f} % cpu (observer {share * 100:.1f} % of planner time), "
+        f"overhead {figures['overhead_wall'] * 100:+.1f} % wall, {figures['overhead_cpu'] * 100:+.1f} % cpu "
+        f"(observer {share * 100:.1f} % of planner time; target <= 30 %), "
         f".rrd {figures['rrd_mb']:.1f} MB (<= 50), open + render {figures['open_screenshot_s']:.1f} s (<= 5)"
     )
     if args.json:

@@ -10,8 +10,6 @@ The markdown the recording shows is built in ``report``; the scenario inspector 
 from __future__ import annotations
 
 import json
-import queue
-import threading
 import uuid
 from collections.abc import Callable, Iterable, Sequence
 from dataclasses import fields, is_dataclass, replace
@@ -749,23 +747,12 @@ def _flatten(obj: Any, prefix: str = "") -> Iterable[tuple[str, Any]]:
 
 
 # ------------------------------------------------------------------ the observer
-class LoggingError(Exception):
-    """The background observer failed to log an event (a bug, not a full disk: not a RuntimeError, which the
-    file writer's failures are)."""
-
-
 class RerunObserver(SimObserver):
     """Logs a Simulation as it runs: the map once, then every tick (and every denoising step).
 
     denoise: log the denoising steps (off: ``--no-denoise``); denoise_stride / denoise_ego_stride: keep
     every n-th frame of an agent's / the ego's denoising state; metrics: compute core.metrics on the
     finished run (prefixes every metrics_every ticks, then the whole run).
-
-    background: log on a thread of its own, in order, from snapshots taken at each event (the tick's observation,
-    plan and record are not changed after it; the driven path is copied), so that a tick's logging overlaps the
-    next tick's planning (its ONNX Runtime calls release the GIL) instead of adding to it. ``drain`` waits for
-    it and re-raises a logging error; the end of a run drains, and so must anything that logs to the same
-    recording from another thread and relies on the order (``whatif``, ``Session.close``).
     """
 
     def __init__(
@@ -777,7 +764,6 @@ class RerunObserver(SimObserver):
         metrics: bool = True,
         metrics_every: int = 25,
         denoise_ego_stride: int = DEFAULT_DENOISE_EGO_STRIDE,
-        background: bool = False,
     ):
         self.rec = rec
         self.denoise_ego_stride = denoise_ego_stride
@@ -793,72 +779,31 @@ class RerunObserver(SimObserver):
         self.failure = None  # episode.Failure of the finished run, if any
         self.whatif_tick = None  # the tick a what-if re-plan was logged at (whatif.what_if)
         self._scene_logged = False
-        self._queue: queue.Queue | None = None
-        self._error: BaseException | None = None
-        if background:
-            self._queue = queue.Queue(maxsize=8)  # a slow sink holds the run back a few ticks, not its memory
-            threading.Thread(target=self._work, name="rerun-observer", daemon=True).start()
-
-    # ------------------------------------------------------------------ the background thread
-    def _submit(self, fn: Callable, *args) -> None:
-        if self._queue is None:
-            fn(*args)
-            return
-        self._raise()
-        self._queue.put((fn, args))
-
-    def _work(self) -> None:
-        while True:
-            fn, args = self._queue.get()
-            try:
-                if self._error is None:  # after an error nothing more is logged: it is raised at the next event
-                    fn(*args)
-            except BaseException as err:  # noqa: BLE001 - handed to the simulation's thread by _raise
-                self._error = err
-            finally:
-                self._queue.task_done()
-
-    def _raise(self) -> None:
-        if self._error is not None:
-            err, self._error = self._error, None
-            raise LoggingError(f"logging to the recording failed: {err!r}") from err
-
-    def drain(self) -> None:
-        """Wait until every event so far is logged (background); raise the first logging error."""
-        if self._queue is not None:
-            self._queue.join()
-        self._raise()
 
     def on_start(self, sim) -> None:
         if not self._scene_logged:  # reset() of the same run: the map is already there
-            self._submit(log_scene, self.rec, sim.scene, self.info)
+            log_scene(self.rec, sim.scene, self.info)
             self._scene_logged = True
 
     def on_tick_start(self, sim, tick: int, obs: Observation) -> None:
         if self.ticks_logged == 0:  # the first frame: the world before the first plan, so a viewer shows it now
-            self._submit(self._first_frame, tick, obs)
-
-    def _first_frame(self, tick: int, obs: Observation) -> None:
-        set_tick(self.rec, tick, self.global_step)
-        ag = obs.agents
-        log_agents(self.rec, ag.ids, ag.types, ag.sizes, ag.xy[-1], ag.heading[-1], ag.velocity[-1], ag.valid[-1])
-        log_ego(self.rec, obs.ego_state, obs.ego_spec)
-        self.rec.flush()
+            set_tick(self.rec, tick, self.global_step)
+            ag = obs.agents
+            log_agents(self.rec, ag.ids, ag.types, ag.sizes, ag.xy[-1], ag.heading[-1], ag.velocity[-1], ag.valid[-1])
+            log_ego(self.rec, obs.ego_state, obs.ego_spec)
+            self.rec.flush()
 
     def on_plan(self, sim, tick: int, obs: Observation, plan: PlanResult, wall_s: float) -> None:
-        self._submit(self._log_plan, sim.scene, tick, obs, plan, sim.ego_states()[:, :2], wall_s)  # a copy: driven
-        self.ticks_logged += 1
-
-    def _log_plan(self, scene: Scene, tick: int, obs: Observation, plan: PlanResult, driven, wall_s: float) -> None:
         if self.whatif_tick is not None and self.whatif_tick != tick:  # a what-if belongs to its own tick only
             set_tick(self.rec, tick)
             self.rec.log(E.WHATIF, rr.Clear(recursive=True))
             self.rec.log(E.WHATIF_SCORES, rr.Clear(recursive=False))
             self.whatif_tick = None
+        driven = sim.ego_states()[:, :2]
         self.global_step += log_tick(
             self.rec,
             tick,
-            scene,
+            sim.scene,
             obs,
             plan,
             driven,
@@ -872,9 +817,9 @@ class RerunObserver(SimObserver):
         if isinstance(rec, TickRecord) and rec.branches is not None and np.ndim(rec.branches) == 5:
             self.max_k = max(self.max_k, int(np.shape(rec.branches)[0]))
         self.rec.log(E.timing_path("total"), rr.Scalars(wall_s * 1e3))
+        self.ticks_logged += 1
 
     def on_end(self, sim, log) -> None:
-        self.drain()  # the ticks first: the metrics go after them, and result / failure are read once this returns
         if not self.metrics:
             return
         try:

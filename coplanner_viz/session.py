@@ -181,7 +181,6 @@ class Session:
                 denoise=self.denoise,
                 denoise_stride=self.denoise_stride,
                 denoise_ego_stride=self.denoise_ego_stride,
-                background=True,  # a tick's logging overlaps the next tick's planning
             )
             self.last = _LastTick()
             self.sim = Simulation(
@@ -219,9 +218,6 @@ class Session:
     def close(self) -> None:
         """Flush and finalise the current recording (a file is complete only after disconnect)."""
         if self.rec is not None:
-            try:
-                self.observer.drain()  # every tick logged before the file is finalised
-            finally:
-                self.rec.flush()
-                self.rec.disconnect()
-                self.rec = None
+            self.rec.flush()
+            self.rec.disconnect()
+            self.rec = None

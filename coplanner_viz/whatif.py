@@ -41,7 +41,6 @@ def what_if(session, knobs, make_planner=None) -> PlanResult:
         planner.reset(session.scene)
         obs = sim.observation()
         plan = planner.plan(obs)
-        session.observer.drain()  # the run's own ticks first: their observer clears a what-if of an earlier tick
         log_what_if(session.rec, sim.tick, plan, knob_diff(session.knobs, knobs))
         session.observer.whatif_tick = sim.tick  # cleared when the run moves on
         session.rec.flush()
