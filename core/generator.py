@@ -328,19 +328,23 @@ class Generator:
             bad = int((~torch.isfinite(x0)).sum())  # the count only where it is needed
             raise NonFiniteOutputError(f"{stage}: {bad} of {x0.numel()} elements of {what} {calls[0]} are non-finite")
 
+        # the network on ONNX Runtime (``_graph``) where the agents' padding cut is all valid, else on torch
+        graph = self._graph(model, enc.mask.shape[0], x.dtype)
+        n, _, cut_all, _ = model._mask_facts(agent_mask)
+        on_graph = graph is not None and cut_all
         once = model.cfg.conditional and model_module.FAST_INFERENCE
         known_emb = None
-        if once:  # once a stage; on the graph path in numpy, as GraphRuntime computes it (the same bits)
-            graph = self._graph(model, enc.mask.shape[0], x.dtype)
-            n, _, cut_all, _ = model._mask_facts(agent_mask)
-            if graph is not None and cut_all:
-                T, D = model.cfg.horizon, self.feature_config.state_dim
-                w, b = (p.detach().numpy() for p in (model.x_in.weight[:, T * D :], model.x_in.bias))
-                arrays = (extra[0].numpy(), extra[1].numpy(), n, w, b, enc.agent_tokens.numpy())
-                known_emb = torch.from_numpy(known_embedding(*arrays))
-            else:
-                known_emb = model.known_embedding(enc, agent_mask, *extra)
-        net = self._graph_net(model, enc, agent_mask, known_emb, x)
+        if once and on_graph:  # once a stage, in numpy as GraphRuntime computes it (the same bits)
+            T, D = model.cfg.horizon, self.feature_config.state_dim
+            w, b = (p.detach().numpy() for p in (model.x_in.weight[:, T * D :], model.x_in.bias))
+            known_emb = torch.from_numpy(
+                known_embedding(extra[0].numpy(), extra[1].numpy(), n, w, b, enc.agent_tokens.numpy())
+            )
+        elif once:
+            known_emb = model.known_embedding(enc, agent_mask, *extra)
+        net = None
+        if on_graph:
+            net = graph.stage(enc, known_emb if model.cfg.conditional else enc.agent_tokens[:, :n], self.schedule)
 
         def denoise(xt, h):
             calls[0] += 1
@@ -382,17 +386,6 @@ class Generator:
                 return None
             self._graphs[id(model)] = graph
         return graph
-
-    def _graph_net(self, model, enc: EncodedContext, agent_mask, known_emb, x):
-        """The stage's denoiser with its network on ONNX Runtime, or None for the torch path (``_graph``, and
-        where the agents' padding cut is not all valid)."""
-        graph = self._graph(model, enc.mask.shape[0], x.dtype)
-        if graph is None:
-            return None
-        n, _, cut_all, _ = model._mask_facts(agent_mask)
-        if not cut_all or (model.cfg.conditional and known_emb is None):
-            return None
-        return graph.stage(enc, known_emb if model.cfg.conditional else enc.agent_tokens[:, :n], self.schedule)
 
     @one_thread()
     @torch.inference_mode()

@@ -276,7 +276,7 @@ class GraphRuntime:
             values[:, :, :tb] = anchors
             values = np.repeat(values, N, axis=0)  # (K*N, A, T, D)
             known = np.broadcast_to((np.arange(T) < tb).astype(np.float32), (K * N, T))
-            hook = _KnownPrefix(values, tb, strategy)
+            hook = _KnownPrefix(values, tb, 1 if strategy == "direct" else 2)
         if not condition:
             known, values = np.zeros_like(known), np.zeros_like(values)
         noise = _noise(generator)
@@ -292,17 +292,18 @@ class GraphRuntime:
         grid = self.grids.get(steps)
         if grid is None:
             raise ValueError(f"GraphRuntime: no grid for {steps} solver steps (serves)")
-        feed = {"tok_in": np.ascontiguousarray(tok_in, np.float32), "ctx_mask": enc.mask, "pads": None}
+        pads = np.array([0, 0, 0, 0, 0, x.shape[1] - tok_in.shape[1], 0, 0], np.int64)
+        feed = {"tok_in": np.ascontiguousarray(tok_in, np.float32), "ctx_mask": enc.mask, "pads": pads}
         feed.update(zip(("k0", "v0", "k1", "v1"), enc.kv))
-        feed["pads"] = np.array([0, 0, 0, 0, 0, x.shape[1] - tok_in.shape[1], 0, 0], np.int64)
-        S, times, alphas, sigmas, lams = len(grid.times), grid.times, grid.alphas, grid.sigmas, grid.lams
-        alphas, sigmas, lams = alphas.tolist(), sigmas.tolist(), lams.tolist()
-        if hook is not None:
-            x = hook(x, alphas[0], sigmas[0], noise)
+        S, times = len(grid.times), grid.times
+        alphas, sigmas, lams = grid.alphas.tolist(), grid.sigmas.tolist(), grid.lams.tolist()
+        mode, anchor, tb = (0, x, 0) if hook is None else (hook.mode, hook.anchor, hook.tb)
+        # the hook on the initial state (``_start``) and its scaled input: the kernel's "last step" copies x0 = x
+        eps = noise.randn((*x.shape[:2], tb, x.shape[3])) if mode == 2 else _NO_EPS
+        c_in = m.steps[np.float32(times[0])][0].item()
+        x, x_in = _solver_step(x, x, x, *(np.float32(0.0),) * 4, True, True, anchor, eps, tb,
+                               np.float32(alphas[0]), np.float32(sigmas[0]), mode, np.float32(c_in))  # fmt: skip
         x0_prev = h_prev = None
-        mode, anchor, tb = (0, x, 0) if hook is None else (hook.mode(), hook.anchor, hook.tb)
-        c_in = m.steps[np.float32(times[0])][0]
-        x_in = c_in * x
         for i in range(S):
             c_in, c_skip, c_out, feed["mods"] = m.steps[np.float32(times[i])]
             feed["x"] = x_in
@@ -341,26 +342,13 @@ class GraphRuntime:
 
 @dataclass(frozen=True)
 class _KnownPrefix:
-    """``sampler.KnownFrames`` for a known prefix [0, tb) in numpy: pivot re-noises the anchor to the state's level
-    (noise drawn for the prefix only), direct and the clean level overwrite with the clean anchor. The solver's steps
-    apply it inside ``_solver_step``; ``__call__`` is the one on the initial state."""
+    """``sampler.KnownFrames`` for a known prefix [0, tb), applied inside ``_solver_step``: mode 2 (pivot) re-noises
+    the anchor to the state's level (noise drawn for the prefix only), mode 1 (direct, and every mode at the clean
+    level) overwrites with the clean anchor."""
 
     anchor: np.ndarray  # (B, A, T, D)
     tb: int
-    strategy: str
-
-    def mode(self) -> int:
-        """``_solver_step``'s: 1 overwrite with the clean anchor, 2 re-noise it."""
-        return 1 if self.strategy == "direct" else 2
-
-    def __call__(self, x, alpha: float, sigma: float, noise: Noise):
-        out = x.copy()
-        if self.strategy == "direct" or sigma == 0.0:
-            out[:, :, : self.tb] = self.anchor[:, :, : self.tb]
-            return out
-        eps = noise.randn((*x.shape[:2], self.tb, x.shape[3]))
-        out[:, :, : self.tb] = alpha * self.anchor[:, :, : self.tb] + sigma * eps
-        return out
+    mode: int
 
 
 _NO_EPS = np.zeros((1, 1, 1, 1), np.float32)  # eps where a step draws none (one compiled signature)
