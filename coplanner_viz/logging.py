@@ -115,6 +115,36 @@ def strips_array(points: np.ndarray, lengths: np.ndarray) -> pa.Array:
     return pa.ListArray.from_arrays(offsets, values, type=dtype)
 
 
+def scalar(value: float) -> list:
+    """``rr.Scalars(value)``'s one component, built straight as arrow: a tick logs ~20 series points, and the
+    archetype's converters cost more than the log call itself (~70 against ~35 us a point)."""
+    return [rr.DescribedComponentBatch(_Column(_SCALARS, pa.array([float(value)], pa.float64())), _SCALARS)]
+
+
+class _Column:
+    """A component column whose arrow array is built already: what ``send_columns`` reads of a column (its
+    descriptor and array). Rerun's own columns rebuild their list array on every send (~15 us each)."""
+
+    __slots__ = ("descriptor", "array")
+
+    def __init__(self, descriptor, array: pa.Array):
+        self.descriptor, self.array = descriptor, array
+
+    def component_descriptor(self):
+        return self.descriptor
+
+    def as_arrow_array(self) -> pa.Array:
+        return self.array
+
+
+def _frozen(columns) -> tuple:
+    return tuple(_Column(c.component_descriptor(), c.as_arrow_array()) for c in columns)
+
+
+_STRIPS = rr.LineStrips2D.descriptor_strips()
+_SCALARS = rr.Scalars.descriptor_scalars()
+
+
 def _finite_strips(poses: np.ndarray, use: np.ndarray | None = None) -> tuple[list[np.ndarray] | pa.Array, np.ndarray]:
     """Split (M, T, >=2) into strips of xy, dropping non-finite points and rows with use[i] False.
 
@@ -334,7 +364,7 @@ def log_ego(rec: rr.RecordingStream, state: np.ndarray, spec: EgoSpec, driven: n
         rec.log(
             E.EGO_DRIVEN, rr.LineStrips2D([np.asarray(driven)[:, :2]], colors=E.COLOR_DRIVEN, radii=0.2, draw_order=4)
         )
-    rec.log(E.SERIES_SPEED, rr.Scalars(float(state[StateIndex.VX])))
+    rec.log(E.SERIES_SPEED, scalar(float(state[StateIndex.VX])))
 
 
 def log_plan(
@@ -355,7 +385,7 @@ def log_plan(
             reason=[plan.reason or ""],
         ),
     )
-    rec.log(E.SERIES_EMERGENCY, rr.Scalars(1.0 if plan.emergency_brake else 0.0))
+    rec.log(E.SERIES_EMERGENCY, scalar(1.0 if plan.emergency_brake else 0.0))
 
 
 # ------------------------------------------------------------------ per tick: CoPlanner intermediates
@@ -491,7 +521,7 @@ def log_refine(rec: rr.RecordingStream, refined: Any) -> None:
         rec.log(E.REFINE, rr.Clear(recursive=False))
         return
     chosen = int(refined.chosen)
-    rec.log(E.SERIES_REFINE_IMPROVED, rr.Scalars(1.0 if chosen != 0 else 0.0))
+    rec.log(E.SERIES_REFINE_IMPROVED, scalar(1.0 if chosen != 0 else 0.0))
     strips, idx = _finite_strips(states)
     if not len(idx):
         rec.log(E.REFINE, rr.Clear(recursive=False))
@@ -520,15 +550,15 @@ def log_scores(rec: rr.RecordingStream, record: TickRecord) -> None:
         K = len(pre["total"])
         rec.log(E.SCORES_PREFILTER, rr.AnyValues(anchor=np.arange(K), kept=np.asarray(record.kept, bool), **pre))
         for k in range(K):
-            rec.log(E.prefilter_series_path(k), rr.Scalars(float(pre["total"][k])))
+            rec.log(E.prefilter_series_path(k), scalar(float(pre["total"][k])))
     rec.log(E.SCORES_TABLE, rr.TextDocument(scores_markdown(record), media_type=rr.MediaType.MARKDOWN))
     if record.chosen is not None:
         chosen = group_sub_scores(record).get(tuple(record.chosen), {})
         for name in E.PLAN_SUB_SCORES:
             if name in chosen:
-                rec.log(E.plan_series_path(name), rr.Scalars(chosen[name]))
+                rec.log(E.plan_series_path(name), scalar(chosen[name]))
     for stage, ms in (record.timings_ms or {}).items():
-        rec.log(E.timing_path(stage), rr.Scalars(float(ms)))
+        rec.log(E.timing_path(stage), scalar(float(ms)))
 
 
 def log_denoise_steps(
@@ -579,8 +609,9 @@ def log_denoise_steps(
                 rr.TimeColumn(E.TL_DENOISE_STEP, sequence=[int(steps[i].step) for i in rows]),
                 rr.TimeColumn(E.TL_DENOISE_GLOBAL, sequence=global_start + rows.astype(np.int64)),
             ]
+        strips = strips_array(points, np.tile(lengths, n))  # n rows of len(lengths) strips each
         cols = [
-            *rr.LineStrips2D.columns(strips=strips_array(points, np.tile(lengths, n))).partition([len(lengths)] * n),
+            _Column(_STRIPS, pa.ListArray.from_arrays(np.arange(n + 1, dtype=np.int32) * len(lengths), strips)),
             *_denoise_style(which, n, B, len(others), max(group, 1)),
         ]
         if which == "x0":  # hover values once per step
@@ -604,14 +635,14 @@ def _denoise_style(which: str, n: int, samples: int, agents: int, group: int) ->
     ]
     if which == "x0":
         cols += [*rr.AnyValues.columns(sample=np.tile(sample, n)).partition(per_row)]
-    return tuple(cols)
+    return _frozen(cols)
 
 
 @lru_cache(maxsize=64)
-def _denoise_hover(values: tuple) -> list:
+def _denoise_hover(values: tuple) -> tuple:
     """Hover columns step, h and sigma of the logged steps (the same grid every tick)."""
     step, h, sigma = (list(v) for v in zip(*values))
-    return [*rr.AnyValues.columns(step=step, h=h), *rr.AnyValues.columns(sigma=sigma)]
+    return _frozen([*rr.AnyValues.columns(step=step, h=h), *rr.AnyValues.columns(sigma=sigma)])
 
 
 def log_tick_record(
@@ -697,7 +728,7 @@ def log_metrics(rec: rr.RecordingStream, tick: int, metrics: Any, table: bool = 
     lines = [f"closed-loop metrics after tick {tick}", "", "| metric | value |", "|---|---|"]
     for name, v in values.items():
         if isinstance(v, (bool, int, float, np.floating, np.integer)) and np.isfinite(float(v)):
-            rec.log(E.metric_path(name), rr.Scalars(float(v)))
+            rec.log(E.metric_path(name), scalar(float(v)))
             lines.append(f"| {name} | {float(v):.4g} |")
     if table:
         if details:
@@ -816,7 +847,7 @@ class RerunObserver(SimObserver):
         rec = plan.info.get("record") if isinstance(plan.info, dict) else None
         if isinstance(rec, TickRecord) and rec.branches is not None and np.ndim(rec.branches) == 5:
             self.max_k = max(self.max_k, int(np.shape(rec.branches)[0]))
-        self.rec.log(E.timing_path("total"), rr.Scalars(wall_s * 1e3))
+        self.rec.log(E.timing_path("total"), scalar(wall_s * 1e3))
         self.ticks_logged += 1
 
     def on_end(self, sim, log) -> None:

@@ -719,7 +719,7 @@ def to_world(
     if x.dtype not in (np.float32, np.float64):
         x = x.astype(np.float64)
     idx = np.arange(x.shape[-2]) if frames is None else np.asarray(frames)
-    tau, sc = _traj_scale(int(idx[-1]) + 1 if len(idx) else 0, cfg)
+    tau, sc = _traj_scale(int(idx.max()) + 1 if len(idx) else 0, cfg)  # frames in any order
     if frames is not None:
         tau, sc = tau[idx], sc[idx]
     cur = _np(feats.gen_current).astype(np.float64)[..., None, :]  # (B, A, 1, 5)

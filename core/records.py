@@ -11,6 +11,7 @@ from dataclasses import dataclass, field
 from functools import cached_property
 from typing import Any
 
+import numba
 import numpy as np
 
 
@@ -51,11 +52,32 @@ def denoise_xy(steps: Sequence[DenoiseStep], which: str, agents, frames) -> np.n
     convert = steps[0].to_world
     if any(st.to_world is not convert for st in steps):
         raise ValueError("denoise_xy: the steps come from different ticks")
-    agents, frames = np.asarray(agents), np.asarray(frames)
-    pick = (slice(None), agents[:, None], frames[None], slice(0, 2))  # one gather per step
-    raw = np.stack([[st.samples[k][pick] for st in steps] for k in parts])  # (P, S, B, A', T'', 2)
+    agents, frames = np.asarray(agents, np.int64), np.asarray(frames, np.int64)
+    B, A, T = steps[0].samples[0].shape[:3]
+    if (
+        len(agents)
+        and not (0 <= agents.min() and agents.max() < A)
+        or len(frames)
+        and not (0 <= frames.min() and frames.max() < T)
+    ):  # the kernel does not check bounds
+        raise IndexError(f"denoise_xy: agents / frames out of range for samples of shape {(A, T)}")
+    raw = np.empty((len(parts), len(steps), B, len(agents), len(frames), 2), steps[0].samples[0].dtype)
+    for p, k in enumerate(parts):
+        for s, st in enumerate(steps):
+            _gather_xy(st.samples[k], agents, frames, raw[p, s])
     xy = convert(raw, agents=agents, frames=frames, heading=False).astype(np.float32)
     return xy if which == "both" else xy[0]
+
+
+@numba.njit(cache=True)
+def _gather_xy(src, agents, frames, out):
+    """out[b, i, j] = src[b, agents[i], frames[j], :2]: numpy's fancy-index gather cost ~35 us a step in
+    indexing set-up alone (40 steps a tick)."""
+    for b in range(src.shape[0]):
+        for i in range(agents.shape[0]):
+            for j in range(frames.shape[0]):
+                out[b, i, j, 0] = src[b, agents[i], frames[j], 0]
+                out[b, i, j, 1] = src[b, agents[i], frames[j], 1]
 
 
 @dataclass(frozen=True)

@@ -73,8 +73,15 @@ def test_recorded_denoising_steps_convert_on_demand_and_only_the_latest_tick_kee
     xy = denoise_xy(shared, "x_t", agents, frames)  # (S, K, 2, 3, 2)
     full = np.stack([st.x_t for st in shared])
     np.testing.assert_array_equal(xy, full[:, :, agents][:, :, :, frames, :2])
+    agents, frames = np.array([1, 0]), np.array([tb - 1, 3, 3])  # out of order, repeated: still a plain gather
+    both = denoise_xy(shared, "both", agents, frames)
+    np.testing.assert_array_equal(both[1], np.stack([st.x0 for st in shared])[:, :, agents][:, :, :, frames, :2])
     with pytest.raises(ValueError, match="which"):
         denoise_xy(shared, "x1", agents, frames)
+    A, T = shared[0].samples[0].shape[1:3]
+    for bad in ({"agents": [0, A]}, {"frames": [T]}, {"frames": [-1]}):  # the kernel does not check bounds itself
+        with pytest.raises(IndexError, match="out of range"):
+            denoise_xy(shared, "x0", bad.get("agents", [0]), bad.get("frames", [0]))
     while len(sim.planner._history) < 2:
         sim.step()
     first, second = sim.planner._history[-2:]
