@@ -13,7 +13,7 @@ import json
 import uuid
 from collections.abc import Callable, Iterable, Sequence
 from dataclasses import fields, is_dataclass, replace
-from functools import lru_cache
+from functools import cache, lru_cache
 from pathlib import Path
 from typing import Any
 
@@ -119,6 +119,16 @@ def scalar(value: float) -> list:
     """``rr.Scalars(value)``'s one component, built straight as arrow: a tick logs ~20 series points, and the
     archetype's converters cost more than the log call itself (~70 against ~35 us a point)."""
     return [rr.DescribedComponentBatch(_Column(_SCALARS, pa.array([float(value)], pa.float64())), _SCALARS)]
+
+
+@cache
+def packed(color: tuple) -> np.ndarray:
+    """One colour as Rerun's packed 0xRRGGBBAA (1,) uint32: the same arrow values as the tuple, converted once
+    (Rerun converts a colour tuple for ~50 us on every log)."""
+    r, g, b, a = (*color, 255) if len(color) == 3 else color
+    out = np.array([(r << 24) | (g << 16) | (b << 8) | a], np.uint32)
+    out.flags.writeable = False  # shared by every caller
+    return out
 
 
 class _Column:
@@ -337,7 +347,7 @@ def log_agents(
         rr.Points2D(
             xy[idx],
             radii=0.05,
-            colors=E.COLOR_LABEL,
+            colors=packed(E.COLOR_LABEL),
             labels=[E.short_label(ids[i]) for i in idx],
             show_labels=True,
             draw_order=11.5,
@@ -354,7 +364,7 @@ def log_ego(rec: rr.RecordingStream, state: np.ndarray, spec: EgoSpec, driven: n
         E.EGO_BOX,
         rr.LineStrips2D(
             box_strips(centre[None], np.array([h]), spec.length, spec.width),
-            colors=E.COLOR_EGO,
+            colors=packed(E.COLOR_EGO),
             radii=0.15,
             draw_order=12,
         ),
@@ -362,7 +372,8 @@ def log_ego(rec: rr.RecordingStream, state: np.ndarray, spec: EgoSpec, driven: n
     )
     if driven is not None and len(driven) >= 2:
         rec.log(
-            E.EGO_DRIVEN, rr.LineStrips2D([np.asarray(driven)[:, :2]], colors=E.COLOR_DRIVEN, radii=0.2, draw_order=4)
+            E.EGO_DRIVEN,
+            rr.LineStrips2D([np.asarray(driven)[:, :2]], colors=packed(E.COLOR_DRIVEN), radii=0.2, draw_order=4),
         )
     rec.log(E.SERIES_SPEED, scalar(float(state[StateIndex.VX])))
 
@@ -376,7 +387,7 @@ def log_plan(
     k, n = chosen if chosen is not None else (-1, -1)
     rec.log(
         E.PLAN,
-        rr.LineStrips2D([traj[:, :2]], colors=color, radii=0.18, draw_order=10),  # a core inside its anchor
+        rr.LineStrips2D([traj[:, :2]], colors=packed(color), radii=0.18, draw_order=10),  # a core inside its anchor
         rr.AnyValues(
             anchor=[k],
             branch=[n],

@@ -59,9 +59,10 @@ def group_sub_scores(record: TickRecord) -> dict[tuple[int, int], dict[str, floa
         f = _score_fields(res)
         if not f:
             continue
-        means = {name: v.reshape(len(v), -1).mean(1).tolist() for name, v in f.items()}  # over the futures
-        for n in range(f["total"].shape[0]):
-            out[(k, n)] = {name: m[n] for name, m in means.items()}
+        names = list(f)
+        means = np.stack([v.reshape(len(v), -1) for v in f.values()]).mean(-1).T.tolist()  # (N, names) over futures
+        for n, row in enumerate(means):
+            out[(k, n)] = dict(zip(names, row))
     _last = (record, out)
     return out
 
@@ -142,10 +143,11 @@ def scores_markdown(record: TickRecord) -> str:
             "|---" * (E_ + 3) + "|",
         ]
         for k, f, _ in groups:
-            for n in range(f["total"].shape[0]):
+            row_fmt = " | ".join(["%.2f"] * f["total"].shape[1])  # one format per row: as f"{v:.2f}" per cell
+            for n, row in enumerate(f["total"].tolist()):
                 a = agg[k, n] if agg is not None and agg.ndim == 2 else np.nan
                 chosen = record.chosen is not None and tuple(record.chosen) == (k, n)
-                cells = " | ".join(f"{v:.2f}" for v in f["total"][n])
+                cells = row_fmt % tuple(row)
                 mark = f"**{a:.3f} chosen**" if chosen else f"{a:.3f}"
                 lines.append(f"| {k} | {n} | {cells} | {mark} |")
         lines.append("")
@@ -165,13 +167,16 @@ def scores_markdown(record: TickRecord) -> str:
     for k, f, res in groups:
         d = res.as_dict() if hasattr(res, "as_dict") else {}
         step, agent = d.get("collision_step"), d.get("collision_agent")
-        for n in range(f["total"].shape[0]):
-            for m in range(f["total"].shape[1]):
-                vals = " | ".join(f"{f[c][n, m]:.2f}" for c in SCORE_COLUMNS if c in f)
+        steps = np.asarray(step).tolist() if step is not None and np.ndim(step) == 2 else None
+        cols = [c for c in SCORE_COLUMNS if c in f]
+        cells = np.stack([f[c] for c in cols], -1).tolist()  # (N, M, columns) as Python floats
+        row_fmt = "| %d | %d | %d | " + " | ".join(["%.2f"] * len(cols)) + " | %s |"
+        for n, futures in enumerate(cells):
+            for m, vals in enumerate(futures):
                 hit = ""
-                if step is not None and np.ndim(step) == 2 and int(step[n, m]) >= 0:
-                    hit = f"{agent[n, m]} @ {int(step[n, m]) * DT:.1f} s"
-                lines.append(f"| {k} | {n} | {m} | {vals} | {hit} |")
+                if steps is not None and int(steps[n][m]) >= 0:
+                    hit = f"{agent[n, m]} @ {int(steps[n][m]) * DT:.1f} s"
+                lines.append(row_fmt % (k, n, m, *vals, hit))
     return "\n".join(lines)
 
 

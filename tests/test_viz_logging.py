@@ -9,6 +9,7 @@ from __future__ import annotations
 import os
 import socket
 from pathlib import Path
+from types import SimpleNamespace
 
 import numpy as np
 import pyarrow as pa
@@ -446,3 +447,42 @@ def test_thinned_strips_fast_path_lays_out_the_same_strips_as_row_by_row():
     strips, rows = _thinned_strips(poses, use, agent, 4)
     assert rows.tolist() == [0, 1, 3, 4, 5]
     np.testing.assert_array_equal(np.array(strips[3].values.to_pylist()), poses[4, [0, 8], :2].astype(np.float32))
+
+
+def test_prebuilt_arrow_components_equal_rerun_s_own():
+    """``scalar`` and ``packed`` skip Rerun's converters; the arrow values must be the ones Rerun builds."""
+    from coplanner_viz.logging import packed, scalar
+
+    for v in (0.0, -0.0, 1.5, -3.25e-7, np.inf, 1e300):
+        (ours,) = scalar(v)
+        (theirs,) = rr.Scalars(v).as_component_batches()
+        assert ours.component_descriptor() == theirs.component_descriptor()
+        assert ours.as_arrow_array().equals(theirs.as_arrow_array())
+    assert np.isnan(scalar(np.nan)[0].as_arrow_array().to_numpy()).all()
+    assert packed((1, 2, 3, 4))[0] == 0x01020304 and packed((255, 0, 128))[0] == 0xFF0080FF  # by hand
+    for c in (E.COLOR_EGO, E.COLOR_DRIVEN, E.COLOR_PLAN, (9, 8, 7)):
+        assert rr.components.ColorBatch(packed(c)).as_arrow_array().equals(rr.components.ColorBatch(c).as_arrow_array())
+
+
+def test_score_table_rows_and_group_means_by_hand():
+    """The candidate x future rows format every sub-score as %.2f (half-even on the binary value, nan kept) and
+    the group means are the plain means over the futures."""
+    from dataclasses import replace
+
+    from coplanner_viz.report import SCORE_COLUMNS, group_sub_scores
+
+    C, M = 2, 2
+    vals = {c: np.full((C, M), 0.5) for c in SCORE_COLUMNS}
+    vals["total"] = np.array([[0.125, 0.375], [np.nan, 1.0]])  # 0.125 -> "0.12", 0.375 -> "0.38" (exact binaries)
+    vals["progress"] = np.array([[-0.0, 0.004], [0.996, 0.2]])
+    hits = {"collision_step": np.array([[-1, 3], [-1, -1]]), "collision_agent": np.array([["", "car7"], ["", ""]])}
+    res = SimpleNamespace(as_dict=lambda: {**vals, **hits})  # what the table reads of a ScoreResult
+    record = replace(_fake_record(1, 2), scores=(res,), aggregate=np.array([[0.25, 0.5]]))
+    md = scores_markdown(record).splitlines()
+    assert "| 0 | 0 | 0 | 0.50 | 0.50 | 0.50 | -0.00 | 0.50 | 0.50 | 0.12 |  |" in md
+    assert "| 0 | 0 | 1 | 0.50 | 0.50 | 0.50 | 0.00 | 0.50 | 0.50 | 0.38 | car7 @ 0.3 s |" in md
+    assert "| 0 | 1 | 0 | 0.50 | 0.50 | 0.50 | 1.00 | 0.50 | 0.50 | nan |  |" in md
+    assert "| 0 | 0 | 0.12 | 0.38 | **0.250 chosen** |" in md and "| 0 | 1 | nan | 1.00 | 0.500 |" in md
+    means = group_sub_scores(record)
+    assert means[(0, 0)]["total"] == 0.25 and means[(0, 0)]["progress"] == 0.002 and np.isnan(means[(0, 1)]["total"])
+    assert means[(0, 1)]["progress"] == (0.996 + 0.2) / 2 and set(means) == {(0, 0), (0, 1)}
