@@ -13,7 +13,7 @@ import json
 import uuid
 from collections.abc import Callable, Iterable, Sequence
 from dataclasses import fields, is_dataclass, replace
-from functools import cache, lru_cache
+from functools import lru_cache
 from pathlib import Path
 from typing import Any
 
@@ -30,6 +30,19 @@ from core.route import route_path
 from core.simulator import SimObserver
 
 from . import entities as E
+from .arrow import (
+    STRIPS,
+    Column,
+    batches,
+    finite_strips,
+    frozen,
+    packed,
+    scalar,
+    stride_index,
+    strips_array,
+    strips_batch,
+    thinned_strips,
+)
 from .episode import first_failure
 from .errors import UserError
 from .report import (
@@ -102,91 +115,12 @@ def box_strips(xy: np.ndarray, heading: np.ndarray, length, width) -> np.ndarray
     return np.stack([front, c[:, 0], c[:, 1], c[:, 2], c[:, 3], front, np.asarray(xy, float)], 1)
 
 
-def strips_array(points: np.ndarray, lengths: np.ndarray) -> pa.Array:
-    """LineStrip2D arrow array from concatenated points (M, 2) and strip lengths (S,).
-
-    Building the arrow array ourselves skips Rerun's per-strip Python conversion (the bulk of the
-    logging time for the K x N x A denoising strips).
-    """
-    dtype = rr.components.LineStrip2DBatch._ARROW_DATATYPE  # list<fixed_size_list<float not null>[2] not null>
-    flat = pa.array(np.ascontiguousarray(points, np.float32).reshape(-1))
-    values = pa.FixedSizeListArray.from_arrays(flat, type=dtype.value_type)
-    offsets = pa.array(np.concatenate([[0], np.cumsum(lengths)]).astype(np.int32))
-    return pa.ListArray.from_arrays(offsets, values, type=dtype)
-
-
-def scalar(value: float) -> list:
-    """``rr.Scalars(value)``'s one component, built straight as arrow: a tick logs ~20 series points, and the
-    archetype's converters cost more than the log call itself (~70 against ~35 us a point)."""
-    return [rr.DescribedComponentBatch(_Column(_SCALARS, pa.array([float(value)], pa.float64())), _SCALARS)]
-
-
-@cache
-def packed(color: tuple) -> np.ndarray:
-    """One colour as Rerun's packed 0xRRGGBBAA (1,) uint32: the same arrow values as the tuple, converted once
-    (Rerun converts a colour tuple for ~50 us on every log)."""
-    r, g, b, a = (*color, 255) if len(color) == 3 else color
-    out = np.array([(r << 24) | (g << 16) | (b << 8) | a], np.uint32)
-    out.flags.writeable = False  # shared by every caller
-    return out
-
-
-class _Column:
-    """A component column whose arrow array is built already: what ``send_columns`` reads of a column (its
-    descriptor and array). Rerun's own columns rebuild their list array on every send (~15 us each)."""
-
-    __slots__ = ("descriptor", "array")
-
-    def __init__(self, descriptor, array: pa.Array):
-        self.descriptor, self.array = descriptor, array
-
-    def component_descriptor(self):
-        return self.descriptor
-
-    def as_arrow_array(self) -> pa.Array:
-        return self.array
-
-
-def _frozen(columns) -> tuple:
-    return tuple(_Column(c.component_descriptor(), c.as_arrow_array()) for c in columns)
-
-
-_STRIPS = rr.LineStrips2D.descriptor_strips()
-_SCALARS = rr.Scalars.descriptor_scalars()
-
-
-def _finite_strips(poses: np.ndarray, use: np.ndarray | None = None) -> tuple[list[np.ndarray] | pa.Array, np.ndarray]:
-    """Split (M, T, >=2) into strips of xy, dropping non-finite points and rows with use[i] False.
-
-    Returns (strips, index of each strip's row); strips is one arrow array when every kept row is finite.
-    """
-    rows = np.arange(len(poses)) if use is None else np.flatnonzero(use)
-    xy = poses[rows, :, :2]
-    if len(rows) and np.isfinite(xy).all():  # fast path: equal-length strips
-        return strips_array(xy.reshape(-1, 2), np.full(len(rows), xy.shape[1])), rows
-    strips, kept = [], []
-    for i, p in enumerate(poses):
-        if use is not None and not use[i]:
-            continue
-        ok = np.isfinite(p[:, :2]).all(-1)
-        if ok.sum() >= 2:
-            strips.append(np.ascontiguousarray(p[ok, :2], np.float32))
-            kept.append(i)
-    return strips, np.array(kept, int)
-
-
 def real_agents(agent_ids: Sequence[str], num: int) -> np.ndarray:
     """(A,) bool: generated agent slots that hold an agent (the model pads to a fixed A with empty ids)."""
     ids = list(agent_ids) + [""] * max(0, num - len(agent_ids))
     mask = np.array([bool(i) for i in ids[:num]], bool)
     mask[:1] = True  # slot 0 is the ego
     return mask
-
-
-def _stride_index(n: int, stride: int) -> np.ndarray:
-    """Every stride-th frame of n, always keeping the last (decimation of denoising states)."""
-    idx = np.arange(0, n, max(1, stride))
-    return idx if idx[-1] == n - 1 else np.append(idx, n - 1)
 
 
 # ------------------------------------------------------------------ static: map, route, series styles
@@ -408,50 +342,24 @@ def log_anchors(rec: rr.RecordingStream, record: TickRecord) -> None:
         return
     K, A = anchors.shape[:2]
     real = real_agents(record.agent_ids, A)
-    strips, kept_idx = _finite_strips(anchors.reshape(K * A, *anchors.shape[2:]), np.tile(real, K))
-    k_of, a_of = kept_idx // A, kept_idx % A
+    strips, kept_idx = finite_strips(anchors.reshape(K * A, *anchors.shape[2:]), np.tile(real, K))
     kept = np.asarray(record.kept, bool) if record.kept is not None else np.ones(K, bool)
-    colors = [E.anchor_color(int(k)) if kept[k] else E.COLOR_DROPPED for k in k_of]
+    style = _anchor_style(A, np.asarray(kept_idx, np.int64).tobytes(), kept.tobytes(), tuple(record.agent_ids))
+    rec.log(E.ANCHORS, [strips_batch(strips), *style])
+
+
+@lru_cache(maxsize=64)
+def _anchor_style(A: int, rows: bytes, kept: bytes, ids: tuple) -> tuple:
+    """Colours, radii, draw order and hover of the anchor strips (rows of the K x A): the same tick after tick
+    while the agents and the pre-filter's outcome are, so converted once."""
+    kept_idx, kept_k = np.frombuffer(rows, np.int64), np.frombuffer(kept, bool)
+    k_of, a_of = kept_idx // A, kept_idx % A
+    colors = [E.anchor_color(int(k)) if kept_k[k] else E.COLOR_DROPPED for k in k_of]
     radii = np.where(a_of == 0, E.RADIUS_EGO * 1.5, E.RADIUS_AGENT * 2)
-    ids = list(record.agent_ids)
-    rec.log(
-        E.ANCHORS,
-        rr.LineStrips2D(strips, colors=colors, radii=radii, draw_order=8),  # under the plan
-        rr.AnyValues(anchor=k_of, agent=[ids[a] if a < len(ids) else str(a) for a in a_of], kept=kept[k_of]),
+    return batches(
+        rr.LineStrips2D.from_fields(colors=colors, radii=radii, draw_order=8),  # under the plan
+        rr.AnyValues(anchor=k_of, agent=[ids[a] if a < len(ids) else str(a) for a in a_of], kept=kept_k[k_of]),
     )
-
-
-def _thinned_strips(poses: np.ndarray, use: np.ndarray, agent: np.ndarray, stride: int):
-    """Like _finite_strips, keeping every stride-th frame (and the last) of the agents' rows (agent > 0) and
-    every frame of the ego's; returns (one arrow array, index of each strip's row)."""
-    thin = _stride_index(poses.shape[1], stride)
-    rows = np.flatnonzero(use)
-    ego = agent[rows] == 0
-    full, thinned = poses[rows[ego], :, :2], poses[rows[~ego]][:, thin, :2]
-    if (
-        len(rows)
-        and min(full.shape[1], thinned.shape[1]) >= 2
-        and np.isfinite(full).all()
-        and np.isfinite(thinned).all()
-    ):
-        # fast path (every row finite): the strips laid out in row order by index arithmetic, not row by row
-        lengths = np.where(ego, full.shape[1], thinned.shape[1])
-        starts = np.cumsum(lengths) - lengths
-        pts = np.empty((int(lengths.sum()), 2))
-        pts[starts[ego][:, None] + np.arange(full.shape[1])] = full
-        pts[starts[~ego][:, None] + np.arange(thinned.shape[1])] = thinned
-        return strips_array(pts, lengths), rows
-    pts, lengths, kept = [], [], []
-    for i in rows:
-        p = poses[i, :, :2] if agent[i] == 0 else poses[i, thin, :2]
-        p = p[np.isfinite(p).all(-1)]
-        if len(p) >= 2:
-            pts.append(p)
-            lengths.append(len(p))
-            kept.append(i)
-    if not kept:
-        return [], np.zeros(0, int)
-    return strips_array(np.concatenate(pts), np.array(lengths)), np.array(kept, int)
 
 
 def log_branches(
@@ -464,35 +372,40 @@ def log_branches(
     """
     branches = np.asarray(record.branches, float) if record.branches is not None else np.zeros((0,))
     K = branches.shape[0] if branches.ndim == 5 else 0
-    ids = list(record.agent_ids)
+    ids = tuple(record.agent_ids)
     for k in range(K):
         N, A = branches.shape[1:3]
         real = real_agents(record.agent_ids, A)
         agent = np.tile(np.arange(A), N)
-        strips, kept_idx = _thinned_strips(branches[k].reshape(N * A, *branches.shape[3:]), np.tile(real, N), agent,
+        strips, kept_idx = thinned_strips(branches[k].reshape(N * A, *branches.shape[3:]), np.tile(real, N), agent,
                                            branch_stride)  # fmt: skip
         if not len(kept_idx):
             rec.log(E.branch_path(k), rr.Clear(recursive=False))
             continue
-        n_of, a_of = kept_idx // A, kept_idx % A
-        base = np.array(E.anchor_color(k), float)
-        # shade branch n a little so the N futures of one anchor stay distinguishable
-        shade = 1.0 - 0.45 * n_of / max(N - 1, 1)
-        colors = np.concatenate([base[None, :3] * shade[:, None], np.where(a_of == 0, 255, 150)[:, None]], 1)
-        rec.log(
-            E.branch_path(k),
-            rr.LineStrips2D(
-                strips,
-                colors=colors.astype(np.uint8),
-                radii=np.where(a_of == 0, E.RADIUS_EGO, E.RADIUS_AGENT),
-                draw_order=3,
-            ),
-            rr.AnyValues(
-                anchor=np.full(len(kept_idx), k), branch=n_of, agent=[ids[a] if a < len(ids) else str(a) for a in a_of]
-            ),
-        )
+        style = _branch_style(k, N, A, np.asarray(kept_idx, np.int64).tobytes(), ids)
+        rec.log(E.branch_path(k), [strips_batch(strips), *style])
     for k in range(K, clear_up_to):
         rec.log(E.branch_path(k), rr.Clear(recursive=False))
+
+
+@lru_cache(maxsize=64)
+def _branch_style(k: int, N: int, A: int, rows: bytes, ids: tuple) -> tuple:
+    """Colours, radii, draw order and hover of anchor k's branch strips (rows of its N x A): the same tick after
+    tick while the agents are, so converted once."""
+    kept_idx = np.frombuffer(rows, np.int64)
+    n_of, a_of = kept_idx // A, kept_idx % A
+    base = np.array(E.anchor_color(k), float)
+    # shade branch n a little so the N futures of one anchor stay distinguishable
+    shade = 1.0 - 0.45 * n_of / max(N - 1, 1)
+    colors = np.concatenate([base[None, :3] * shade[:, None], np.where(a_of == 0, 255, 150)[:, None]], 1)
+    return batches(
+        rr.LineStrips2D.from_fields(
+            colors=colors.astype(np.uint8), radii=np.where(a_of == 0, E.RADIUS_EGO, E.RADIUS_AGENT), draw_order=3
+        ),
+        rr.AnyValues(
+            anchor=np.full(len(kept_idx), k), branch=n_of, agent=[ids[a] if a < len(ids) else str(a) for a in a_of]
+        ),
+    )
 
 
 def log_candidates(rec: rr.RecordingStream, record: TickRecord) -> None:
@@ -502,7 +415,7 @@ def log_candidates(rec: rr.RecordingStream, record: TickRecord) -> None:
         rec.log(E.CANDIDATES, rr.Clear(recursive=False))
         return
     K, N = cand.shape[:2]
-    strips, kept_idx = _finite_strips(cand.reshape(K * N, *cand.shape[2:]))
+    strips, kept_idx = finite_strips(cand.reshape(K * N, *cand.shape[2:]))
     if not strips:
         rec.log(E.CANDIDATES, rr.Clear(recursive=False))
         return
@@ -533,7 +446,7 @@ def log_refine(rec: rr.RecordingStream, refined: Any) -> None:
         return
     chosen = int(refined.chosen)
     rec.log(E.SERIES_REFINE_IMPROVED, scalar(1.0 if chosen != 0 else 0.0))
-    strips, idx = _finite_strips(states)
+    strips, idx = finite_strips(states)
     if not len(idx):
         rec.log(E.REFINE, rr.Clear(recursive=False))
         return
@@ -596,7 +509,7 @@ def log_denoise_steps(
     B, A, T = steps[0].samples[1].shape[:3]
     real = real_agents(agent_ids, A) if agent_ids else np.ones(A, bool)
     others = np.flatnonzero(real[1:]) + 1
-    e_idx, a_idx = _stride_index(T, ego_stride), _stride_index(T, stride)
+    e_idx, a_idx = stride_index(T, ego_stride), stride_index(T, stride)
     lengths = np.tile(np.r_[len(e_idx), np.full(len(others), len(a_idx))], B)
     frames = np.union1d(e_idx, a_idx)  # one conversion for the ego's and the agents' frames
     e_at, a_at = np.searchsorted(frames, e_idx), np.searchsorted(frames, a_idx)
@@ -622,7 +535,7 @@ def log_denoise_steps(
             ]
         strips = strips_array(points, np.tile(lengths, n))  # n rows of len(lengths) strips each
         cols = [
-            _Column(_STRIPS, pa.ListArray.from_arrays(np.arange(n + 1, dtype=np.int32) * len(lengths), strips)),
+            Column(STRIPS, pa.ListArray.from_arrays(np.arange(n + 1, dtype=np.int32) * len(lengths), strips)),
             *_denoise_style(which, n, B, len(others), max(group, 1)),
         ]
         if which == "x0":  # hover values once per step
@@ -646,14 +559,14 @@ def _denoise_style(which: str, n: int, samples: int, agents: int, group: int) ->
     ]
     if which == "x0":
         cols += [*rr.AnyValues.columns(sample=np.tile(sample, n)).partition(per_row)]
-    return _frozen(cols)
+    return frozen(cols)
 
 
 @lru_cache(maxsize=64)
 def _denoise_hover(values: tuple) -> tuple:
     """Hover columns step, h and sigma of the logged steps (the same grid every tick)."""
     step, h, sigma = (list(v) for v in zip(*values))
-    return _frozen([*rr.AnyValues.columns(step=step, h=h), *rr.AnyValues.columns(sigma=sigma)])
+    return frozen([*rr.AnyValues.columns(step=step, h=h), *rr.AnyValues.columns(sigma=sigma)])
 
 
 def log_tick_record(

@@ -18,7 +18,8 @@ import pytest
 import rerun as rr
 
 from coplanner_viz import entities as E
-from coplanner_viz.logging import DEFAULT_BRANCH_STRIDE, _stride_index
+from coplanner_viz.arrow import stride_index as _stride_index
+from coplanner_viz.logging import DEFAULT_BRANCH_STRIDE
 from core.datatypes import DT
 from core.scenario import save_scene
 from tests.test_viz_logging import REPO, checkpoint, read_rrd, small_scene, strips  # noqa: F401

@@ -430,7 +430,7 @@ def test_short_labels_keep_readable_ids_and_cut_uuids():
 def test_thinned_strips_fast_path_lays_out_the_same_strips_as_row_by_row():
     """Branch strips: the ego's rows keep every frame, the agents' every stride-th (and the last); the all-finite
     fast path gives the row-by-row layout exactly, and a row with a NaN falls back to dropping that point."""
-    from coplanner_viz.logging import _thinned_strips
+    from coplanner_viz.arrow import thinned_strips as _thinned_strips
 
     rng = np.random.default_rng(1)
     poses = rng.normal(size=(6, 9, 3))  # N x A = 2 x 3 rows, 9 frames
@@ -451,7 +451,7 @@ def test_thinned_strips_fast_path_lays_out_the_same_strips_as_row_by_row():
 
 def test_prebuilt_arrow_components_equal_rerun_s_own():
     """``scalar`` and ``packed`` skip Rerun's converters; the arrow values must be the ones Rerun builds."""
-    from coplanner_viz.logging import packed, scalar
+    from coplanner_viz.arrow import batches, packed, scalar, strips_array, strips_batch
 
     for v in (0.0, -0.0, 1.5, -3.25e-7, np.inf, 1e300):
         (ours,) = scalar(v)
@@ -460,6 +460,17 @@ def test_prebuilt_arrow_components_equal_rerun_s_own():
         assert ours.as_arrow_array().equals(theirs.as_arrow_array())
     assert np.isnan(scalar(np.nan)[0].as_arrow_array().to_numpy()).all()
     assert packed((1, 2, 3, 4))[0] == 0x01020304 and packed((255, 0, 128))[0] == 0xFF0080FF  # by hand
+    strips = [np.array([[0.0, 1.0], [2.0, 3.5]]), np.array([[1.0, 1.0], [2.0, 2.0], [3.0, 3.0]])]
+    style = {"colors": np.array([[1, 2, 3, 4], [5, 6, 7, 8]], np.uint8), "radii": [0.1, 0.2], "draw_order": 3}
+    hover = {"anchor": np.arange(2), "agent": ["ego", "car"]}
+    theirs = [*rr.LineStrips2D(strips, **style).as_component_batches(), *rr.AnyValues(**hover).as_component_batches()]
+    points = np.concatenate(strips)
+    ours = [
+        strips_batch(strips_array(points, [2, 3])),
+        *batches(rr.LineStrips2D.from_fields(**style), rr.AnyValues(**hover)),
+    ]
+    assert [b.component_descriptor() for b in ours] == [b.component_descriptor() for b in theirs]
+    assert all(a.as_arrow_array().equals(b.as_arrow_array()) for a, b in zip(ours, theirs))
     for c in (E.COLOR_EGO, E.COLOR_DRIVEN, E.COLOR_PLAN, (9, 8, 7)):
         assert rr.components.ColorBatch(packed(c)).as_arrow_array().equals(rr.components.ColorBatch(c).as_arrow_array())
 
