@@ -64,6 +64,20 @@ def scalar(value: float) -> list:
     return [rr.DescribedComponentBatch(Column(SCALARS, pa.array([float(value)], pa.float64())), SCALARS)]
 
 
+def any_values(**fields) -> list:
+    """``rr.AnyValues(**fields)``'s components for float values: Rerun parses each through its type registry
+    (~20 us a field); float64 is what that registry gives them."""
+    return [
+        rr.DescribedComponentBatch(Column(d, pa.array(np.asarray(v, np.float64).reshape(-1))), d)
+        for d, v in ((_any_descriptor(k), v) for k, v in fields.items())
+    ]
+
+
+@cache
+def _any_descriptor(name: str) -> rr.ComponentDescriptor:
+    return rr.ComponentDescriptor(name)
+
+
 @cache
 def packed(color: tuple) -> np.ndarray:
     """One colour as Rerun's packed 0xRRGGBBAA (1,) uint32: the same arrow values as the tuple, converted once."""

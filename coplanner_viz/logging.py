@@ -33,6 +33,7 @@ from . import entities as E
 from .arrow import (
     STRIPS,
     Column,
+    any_values,
     batches,
     finite_strips,
     frozen,
@@ -265,44 +266,45 @@ def log_agents(
         rec.log(E.AGENT_LABELS, rr.Clear(recursive=False))
         return
     idx = np.flatnonzero(keep)
-    tv = [getattr(types[i], "value", str(types[i])) for i in idx]
+    boxes, labels = _agent_style(
+        tuple(ids[i] for i in idx), tuple(getattr(types[i], "value", str(types[i])) for i in idx)
+    )
     strips = box_strips(xy[idx], heading[idx], sizes[idx, 0], sizes[idx, 1])
-    hover = rr.AnyValues(id=[ids[i] for i in idx], type=tv, speed=np.hypot(velocity[idx, 0], velocity[idx, 1]))
+    speed = any_values(speed=np.hypot(velocity[idx, 0], velocity[idx, 1]))  # the hover's last value
     rec.log(
         E.AGENTS,
-        rr.LineStrips2D(
-            strips, colors=[E.AGENT_COLORS.get(t, E.AGENT_COLORS["vehicle"]) for t in tv], radii=0.1, draw_order=11
-        ),
-        hover,
+        [strips_batch(strips_array(strips.reshape(-1, 2), np.full(len(idx), strips.shape[1]))), *boxes, *speed],
     )
     # labels apart from the boxes: light text whatever the agent's colour, and short (a UUID covers the scene)
-    rec.log(
-        E.AGENT_LABELS,
-        rr.Points2D(
-            xy[idx],
-            radii=0.05,
-            colors=packed(E.COLOR_LABEL),
-            labels=[E.short_label(ids[i]) for i in idx],
-            show_labels=True,
-            draw_order=11.5,
-        ),
-        hover,
+    rec.log(E.AGENT_LABELS, [*rr.Points2D.from_fields(positions=xy[idx]).as_component_batches(), *labels, *speed])
+
+
+@lru_cache(maxsize=16)
+def _agent_style(ids: tuple, types: tuple) -> tuple[tuple, tuple]:
+    """The agent boxes' colours, radii, draw order and hover (id, type), and the labels' whole style: the same
+    tick after tick while the agents are, so converted once."""
+    hover = rr.AnyValues(id=list(ids), type=list(types))
+    colors = [E.AGENT_COLORS.get(t, E.AGENT_COLORS["vehicle"]) for t in types]
+    boxes = batches(rr.LineStrips2D.from_fields(colors=colors, radii=0.1, draw_order=11), hover)
+    labels = rr.Points2D.from_fields(
+        radii=0.05,
+        colors=packed(E.COLOR_LABEL),
+        labels=[E.short_label(i) for i in ids],
+        show_labels=True,
+        draw_order=11.5,
     )
+    return boxes, batches(labels, hover)
 
 
 def log_ego(rec: rr.RecordingStream, state: np.ndarray, spec: EgoSpec, driven: np.ndarray | None = None) -> None:
     """Ego box from a rear-axle state (STATE_DIM,), and the driven rear-axle path (n, >=2) so far."""
     h = float(state[StateIndex.HEADING])
     centre = rear_axle_to_center(state[:2], h, spec.rear_axle_to_center)
+    box = box_strips(centre[None], np.array([h]), spec.length, spec.width)  # (1, 7, 2)
     rec.log(
         E.EGO_BOX,
-        rr.LineStrips2D(
-            box_strips(centre[None], np.array([h]), spec.length, spec.width),
-            colors=packed(E.COLOR_EGO),
-            radii=0.15,
-            draw_order=12,
-        ),
-        rr.AnyValues(speed=[float(state[StateIndex.VX])], accel=[float(state[StateIndex.AX])], heading=[h]),
+        [strips_batch(strips_array(box[0], [len(box[0])])), *_EGO_BOX_STYLE],
+        any_values(speed=[float(state[StateIndex.VX])], accel=[float(state[StateIndex.AX])], heading=[h]),
     )
     if driven is not None and len(driven) >= 2:
         rec.log(
@@ -310,6 +312,9 @@ def log_ego(rec: rr.RecordingStream, state: np.ndarray, spec: EgoSpec, driven: n
             rr.LineStrips2D([np.asarray(driven)[:, :2]], colors=packed(E.COLOR_DRIVEN), radii=0.2, draw_order=4),
         )
     rec.log(E.SERIES_SPEED, scalar(float(state[StateIndex.VX])))
+
+
+_EGO_BOX_STYLE = batches(rr.LineStrips2D.from_fields(colors=packed(E.COLOR_EGO), radii=0.15, draw_order=12))
 
 
 def log_plan(

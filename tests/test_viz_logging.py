@@ -451,7 +451,7 @@ def test_thinned_strips_fast_path_lays_out_the_same_strips_as_row_by_row():
 
 def test_prebuilt_arrow_components_equal_rerun_s_own():
     """``scalar`` and ``packed`` skip Rerun's converters; the arrow values must be the ones Rerun builds."""
-    from coplanner_viz.arrow import batches, packed, scalar, strips_array, strips_batch
+    from coplanner_viz.arrow import any_values, batches, packed, scalar, strips_array, strips_batch
 
     for v in (0.0, -0.0, 1.5, -3.25e-7, np.inf, 1e300):
         (ours,) = scalar(v)
@@ -469,6 +469,10 @@ def test_prebuilt_arrow_components_equal_rerun_s_own():
         strips_batch(strips_array(points, [2, 3])),
         *batches(rr.LineStrips2D.from_fields(**style), rr.AnyValues(**hover)),
     ]
+    assert [b.component_descriptor() for b in ours] == [b.component_descriptor() for b in theirs]
+    assert all(a.as_arrow_array().equals(b.as_arrow_array()) for a, b in zip(ours, theirs))
+    fields = {"speed": np.array([1.5, 0.0]), "accel": [-2.0], "heading": [float(np.pi)]}
+    theirs, ours = rr.AnyValues(**fields).as_component_batches(), any_values(**fields)
     assert [b.component_descriptor() for b in ours] == [b.component_descriptor() for b in theirs]
     assert all(a.as_arrow_array().equals(b.as_arrow_array()) for a, b in zip(ours, theirs))
     for c in (E.COLOR_EGO, E.COLOR_DRIVEN, E.COLOR_PLAN, (9, 8, 7)):
