@@ -164,3 +164,30 @@ def _thin_points(poses, rows, ego, thin, out) -> bool:
             out[w, 1] = y
             w += 1
     return True
+
+
+def row_points(xy: np.ndarray, first: np.ndarray, rest: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """xy (S, B, R, F, 2) -> (S, B, len(first) + (R - 1) len(rest), 2) float32: per (s, b) row 0 at frames
+    ``first``, then rows 1.. at frames ``rest``, laid out as strips; and (S,) whether all of step s is finite."""
+    S, B, R = xy.shape[:3]
+    out = np.empty((S, B, len(first) + (R - 1) * len(rest), 2), np.float32)
+    ok = np.empty(S, np.bool_)
+    _row_points(xy, np.asarray(first, np.int64), np.asarray(rest, np.int64), out, ok)
+    return out, ok
+
+
+@numba.njit(cache=True)
+def _row_points(xy, first, rest, out, ok):
+    for s in range(xy.shape[0]):
+        finite = True
+        for b in range(xy.shape[1]):
+            w = 0
+            for r in range(xy.shape[2]):
+                frames = first if r == 0 else rest
+                for f in frames:
+                    x, y = xy[s, b, r, f, 0], xy[s, b, r, f, 1]
+                    finite = finite and np.isfinite(x) and np.isfinite(y)
+                    out[s, b, w, 0] = x
+                    out[s, b, w, 1] = y
+                    w += 1
+        ok[s] = finite

@@ -38,6 +38,7 @@ from .arrow import (
     finite_strips,
     frozen,
     packed,
+    row_points,
     scalar,
     stride_index,
     strips_array,
@@ -521,14 +522,12 @@ def log_denoise_steps(
     xy = denoise_xy(steps, "both", np.r_[0, others], frames)  # (2, S, B, 1 + A', F', 2): x_t, x0
     index_columns: dict[tuple, list] = {}  # per set of logged steps: x_t and x0 share them (built once)
     for which, state in zip(("x_t", "x0"), xy):
-        ego = state[:, :, 0][:, :, e_at]  # (S, B, Le, 2)
-        ags = state[:, :, 1:][:, :, :, a_at]  # (S, B, A', La, 2)
-        ok = np.isfinite(ego).all((1, 2, 3)) & np.isfinite(ags).all((1, 2, 3, 4))  # (S,) a non-finite step: skip
-        rows = np.flatnonzero(ok)
+        laid, ok = row_points(state, e_at, a_at)  # (S, B, Le + A' La, 2): per sample the ego's strip, then its agents'
+        rows = np.flatnonzero(ok)  # a non-finite step is skipped
         if not len(rows):
             continue
         n = len(rows)
-        points = np.concatenate([ego[rows], ags[rows].reshape(n, B, -1, 2)], 2).reshape(-1, 2)
+        points = (laid if n == len(ok) else laid[rows]).reshape(-1, 2)
         indexes = index_columns.get(tuple(rows))
         if indexes is None:
             sim_ns = np.full(n, round(1e9 * float(tick * DT)), "timedelta64[ns]")  # rerun's own rounding, at once

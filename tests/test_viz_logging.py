@@ -501,3 +501,17 @@ def test_score_table_rows_and_group_means_by_hand():
     means = group_sub_scores(record)
     assert means[(0, 0)]["total"] == 0.25 and means[(0, 0)]["progress"] == 0.002 and np.isnan(means[(0, 1)]["total"])
     assert means[(0, 1)]["progress"] == (0.996 + 0.2) / 2 and set(means) == {(0, 0), (0, 1)}
+
+
+def test_row_points_lays_out_the_ego_then_its_agents_and_flags_non_finite_steps():
+    from coplanner_viz.arrow import row_points
+
+    rng = np.random.default_rng(2)
+    xy = rng.normal(size=(3, 2, 4, 6, 2)).astype(np.float32)  # S steps, B samples, R rows, F frames
+    xy[1, 1, 2, 5, 0] = np.nan  # step 1: a frame the agents keep
+    xy[2, 0, 0, 1, 1] = np.inf  # step 2: a frame only the agents keep, on the ego's row: not laid out
+    first, rest = np.array([0, 2, 5]), np.array([1, 5])
+    out, ok = row_points(xy, first, rest)
+    want = np.concatenate([xy[:, :, 0][:, :, first], xy[:, :, 1:][:, :, :, rest].reshape(3, 2, -1, 2)], 2)
+    np.testing.assert_array_equal(out, want)
+    assert ok.tolist() == [True, False, True] and out.dtype == np.float32
