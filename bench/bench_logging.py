@@ -7,9 +7,11 @@ Measures, for CoPlanner closed-loop on scenarios/merge.json:
      measured inside it (time spent in the observer / planner wall time; robust to machine load);
   2. wall time of --overhead-ticks without any logging (record_denoising off, no observer) vs
      logging everything (every denoising step of every tick, the TickRecord, metrics) into an .rrd,
-     interleaved A B A B ... so load from other processes hits both alike (medians);
+     interleaved A B A B ... so load from other processes hits both alike (medians); both for the whole run
+     and for its ticks alone (first tick's start to last tick's state: no recording set-up, end-of-run
+     metrics or final flush), the figure the target is about;
   3. the time the native viewer needs to open the 15 s recording and render it (headless screenshot).
-Targets (issue 6): overhead <= 30 %, .rrd <= 50 MB for 15 s, open <= 5 s.
+Targets (issues 6, 38): the ticks' overhead <= 30 %, .rrd <= 50 MB for 15 s, open <= 5 s.
 """
 
 from __future__ import annotations
@@ -32,7 +34,7 @@ from coplanner_viz.logging import DEFAULT_DENOISE_EGO_STRIDE, DEFAULT_DENOISE_ST
 from coplanner_viz.viewer import free_port, viewer_binary  # noqa: E402
 from core.planners import make_planner  # noqa: E402
 from core.scenario import load_scene  # noqa: E402
-from core.simulator import SimConfig, Simulation  # noqa: E402
+from core.simulator import SimConfig, SimObserver, Simulation  # noqa: E402
 
 
 class TimedObserver(RerunObserver):
@@ -51,6 +53,21 @@ class TimedObserver(RerunObserver):
         self.spent += time.perf_counter() - t0
 
 
+class TickClock(SimObserver):
+    """Wall time from the first tick's start to the last tick's new state: the ticks alone, without the
+    recording's set-up (map), the end-of-run metrics and the final flush. Listed last, so it includes the
+    logger's work of each tick."""
+
+    start = end = None
+
+    def on_tick_start(self, sim, tick, obs):
+        if self.start is None:
+            self.start = time.perf_counter()
+
+    def on_state(self, sim, tick):
+        self.end = time.perf_counter()
+
+
 def run(scene, ticks: int, checkpoint, log_to: Path | None, stride: int, ego_stride: int, record=None) -> dict:
     """One closed loop; record: the planner's record_denoising (default: on when logging)."""
     knobs = {"checkpoint": checkpoint} if checkpoint else {}
@@ -62,14 +79,15 @@ def run(scene, ticks: int, checkpoint, log_to: Path | None, stride: int, ego_str
         observers.append(
             TimedObserver(rec, info={"run": "bench"}, denoise_stride=stride, denoise_ego_stride=ego_stride)
         )
-    sim = Simulation(scene, planner, SimConfig(ticks=ticks), observers=observers)
+    clock = TickClock()
+    sim = Simulation(scene, planner, SimConfig(ticks=ticks), observers=[*observers, clock])
     t0, c0 = time.perf_counter(), time.process_time()
     sim.run()
     if rec is not None:
         rec.flush()
         rec.disconnect()
     wall, cpu = time.perf_counter() - t0, time.process_time() - c0  # cpu: all threads of this process
-    out = {"wall_s": wall, "cpu_s": cpu, "planner_s": float(sum(sim.wall))}
+    out = {"wall_s": wall, "cpu_s": cpu, "planner_s": float(sum(sim.wall)), "ticks_s": clock.end - clock.start}
     if observers:
         out["observer_s"] = observers[0].spent
         out["rrd_mb"] = log_to.stat().st_size / 1e6
@@ -123,7 +141,8 @@ def main() -> int:
             print(
                 f"repeat {i}: plain {b['wall_s']:.1f} s wall / {b['cpu_s']:.1f} s cpu, "
                 f"core recording the denoising only {recorded[-1]['wall_s']:.1f} s wall, "
-                f"logged {lg['wall_s']:.1f} s wall / {lg['cpu_s']:.1f} s cpu",
+                f"logged {lg['wall_s']:.1f} s wall / {lg['cpu_s']:.1f} s cpu; ticks alone {b['ticks_s']:.2f} -> "
+                f"{lg['ticks_s']:.2f} s",
                 flush=True,
             )
     med = lambda rows, key: statistics.median(r[key] for r in rows)  # noqa: E731
@@ -139,6 +158,11 @@ def main() -> int:
         "wall_plain_s": med(base, "wall_s"),
         "wall_logged_s": med(logged, "wall_s"),
         "overhead_wall": med(logged, "wall_s") / med(base, "wall_s") - 1.0,
+        "ticks_plain_s": med(base, "ticks_s"),
+        "ticks_logged_s": med(logged, "ticks_s"),
+        "overhead_ticks_wall": med(logged, "ticks_s") / med(base, "ticks_s") - 1.0,
+        "planner_plain_s": med(base, "planner_s"),  # the planner's own time in those runs
+        "planner_logged_s": med(logged, "planner_s"),
         "wall_record_only_s": med(recorded, "wall_s"),
         "overhead_wall_core_record_only": med(recorded, "wall_s") / med(base, "wall_s") - 1.0,
         "cpu_plain_s": med(base, "cpu_s"),
@@ -149,8 +173,9 @@ def main() -> int:
     share = figures["observer_share_of_planner"]
     print(json.dumps(figures, indent=2))
     print(
-        f"overhead {figures['overhead_wall'] * 100:+.1f} % wall, {figures['overhead_cpu'] * 100:+.1f} % cpu "
-        f"(observer {share * 100:.1f} % of planner time; target <= 30 %), "
+        f"ticks alone {figures['overhead_ticks_wall'] * 100:+.1f} % wall (target <= 30 %), observer {share * 100:.1f} % "
+        f"of planner time; the whole run (set-up, metrics, flush) {figures['overhead_wall'] * 100:+.1f} % wall, "
+        f"{figures['overhead_cpu'] * 100:+.1f} % cpu; "
         f".rrd {figures['rrd_mb']:.1f} MB (<= 50), open + render {figures['open_screenshot_s']:.1f} s (<= 5)"
     )
     if args.json:
