@@ -308,26 +308,28 @@ def log_ego(rec: rr.RecordingStream, state: np.ndarray, spec: EgoSpec, driven: n
         any_values(speed=[float(state[StateIndex.VX])], accel=[float(state[StateIndex.AX])], heading=[h]),
     )
     if driven is not None and len(driven) >= 2:
-        rec.log(
-            E.EGO_DRIVEN,
-            rr.LineStrips2D([np.asarray(driven)[:, :2]], colors=packed(E.COLOR_DRIVEN), radii=0.2, draw_order=4),
-        )
+        path = np.asarray(driven)[:, :2]
+        rec.log(E.EGO_DRIVEN, [strips_batch(strips_array(path, [len(path)])), *_DRIVEN_STYLE])
     rec.log(E.SERIES_SPEED, scalar(float(state[StateIndex.VX])))
 
 
 _EGO_BOX_STYLE = batches(rr.LineStrips2D.from_fields(colors=packed(E.COLOR_EGO), radii=0.15, draw_order=12))
+_DRIVEN_STYLE = batches(rr.LineStrips2D.from_fields(colors=packed(E.COLOR_DRIVEN), radii=0.2, draw_order=4))
+_PLAN_STYLE = {  # a core inside its anchor
+    brake: batches(rr.LineStrips2D.from_fields(colors=packed(c), radii=0.18, draw_order=10))
+    for brake, c in ((False, E.COLOR_PLAN), (True, E.COLOR_EMERGENCY))
+}
 
 
 def log_plan(
     rec: rr.RecordingStream, plan: PlanResult, chosen: tuple[int, int] | None = None, score: float = np.nan
 ) -> None:
     """The planner's output trajectory (T + 1, 3) and its emergency-brake flag."""
-    traj = np.asarray(plan.trajectory, float)
-    color = E.COLOR_EMERGENCY if plan.emergency_brake else E.COLOR_PLAN
+    xy = np.asarray(plan.trajectory, float)[:, :2]
     k, n = chosen if chosen is not None else (-1, -1)
     rec.log(
         E.PLAN,
-        rr.LineStrips2D([traj[:, :2]], colors=packed(color), radii=0.18, draw_order=10),  # a core inside its anchor
+        [strips_batch(strips_array(xy, [len(xy)])), *_PLAN_STYLE[bool(plan.emergency_brake)]],
         rr.AnyValues(
             anchor=[k],
             branch=[n],
@@ -428,14 +430,27 @@ def log_candidates(rec: rr.RecordingStream, record: TickRecord) -> None:
     k_of, n_of = kept_idx // N, kept_idx % N
     agg = np.asarray(record.aggregate, float).reshape(K, N) if record.aggregate is not None else np.full((K, N), np.nan)
     subs = group_sub_scores(record)
-    hover = {c: [subs.get((int(k), int(n)), {}).get(c, np.nan) for k, n in zip(k_of, n_of)] for c in SCORE_COLUMNS}
+    hover = {
+        f"mean_{c}": [subs.get((k, n), {}).get(c, np.nan) for k, n in zip(k_of.tolist(), n_of.tolist())]
+        for c in SCORE_COLUMNS
+    }
+    colors = np.concatenate([packed(E.score_color(a)) for a in agg[k_of, n_of].tolist()])
     rec.log(
         E.CANDIDATES,
-        rr.LineStrips2D(
-            strips, colors=[E.score_color(agg[k, n]) for k, n in zip(k_of, n_of)], radii=0.12, draw_order=6.5
-        ),
-        rr.AnyValues(anchor=k_of, branch=n_of, aggregate=agg[k_of, n_of], **{f"mean_{c}": v for c, v in hover.items()}),
+        [strips_batch(strips), *batches(rr.LineStrips2D.from_fields(colors=colors)), *_CANDIDATE_STYLE],
+        _candidate_ids(kept_idx.astype(np.int64).tobytes(), N),
+        any_values(aggregate=agg[k_of, n_of], **hover),
     )
+
+
+_CANDIDATE_STYLE = batches(rr.LineStrips2D.from_fields(radii=0.12, draw_order=6.5))
+
+
+@lru_cache(maxsize=16)
+def _candidate_ids(rows: bytes, N: int) -> tuple:
+    """The candidates' hover (anchor, branch) of rows of the K x N, converted once."""
+    kept_idx = np.frombuffer(rows, np.int64)
+    return batches(rr.AnyValues(anchor=kept_idx // N, branch=kept_idx % N))
 
 
 def log_refine(rec: rr.RecordingStream, refined: Any) -> None:
