@@ -96,6 +96,12 @@ def strips_array(points: np.ndarray, lengths: np.ndarray) -> pa.Array:
     return pa.ListArray.from_arrays(offsets, values, type=_STRIP_TYPE)
 
 
+def equal_strips(strips: np.ndarray) -> pa.Array:
+    """``strips_array`` of M strips of L points each, (M, L, 2)."""
+    M, L = strips.shape[:2]
+    return strips_array(strips.reshape(M * L, 2), np.full(M, L))
+
+
 def finite_strips(poses: np.ndarray, use: np.ndarray | None = None) -> tuple[list[np.ndarray] | pa.Array, np.ndarray]:
     """Split (M, T, >=2) into strips of xy, dropping non-finite points and rows with use[i] False.
 

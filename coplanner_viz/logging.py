@@ -35,6 +35,7 @@ from .arrow import (
     Column,
     any_values,
     batches,
+    equal_strips,
     finite_strips,
     frozen,
     packed,
@@ -274,7 +275,7 @@ def log_agents(
     speed = any_values(speed=np.hypot(velocity[idx, 0], velocity[idx, 1]))  # the hover's last value
     rec.log(
         E.AGENTS,
-        [strips_batch(strips_array(strips.reshape(-1, 2), np.full(len(idx), strips.shape[1]))), *boxes, *speed],
+        [strips_batch(equal_strips(strips)), *boxes, *speed],
     )
     # labels apart from the boxes: light text whatever the agent's colour, and short (a UUID covers the scene)
     rec.log(E.AGENT_LABELS, [*rr.Points2D.from_fields(positions=xy[idx]).as_component_batches(), *labels, *speed])
@@ -304,12 +305,12 @@ def log_ego(rec: rr.RecordingStream, state: np.ndarray, spec: EgoSpec, driven: n
     box = box_strips(centre[None], np.array([h]), spec.length, spec.width)  # (1, 7, 2)
     rec.log(
         E.EGO_BOX,
-        [strips_batch(strips_array(box[0], [len(box[0])])), *_EGO_BOX_STYLE],
+        [strips_batch(equal_strips(box)), *_EGO_BOX_STYLE],
         any_values(speed=[float(state[StateIndex.VX])], accel=[float(state[StateIndex.AX])], heading=[h]),
     )
     if driven is not None and len(driven) >= 2:
         path = np.asarray(driven)[:, :2]
-        rec.log(E.EGO_DRIVEN, [strips_batch(strips_array(path, [len(path)])), *_DRIVEN_STYLE])
+        rec.log(E.EGO_DRIVEN, [strips_batch(equal_strips(path[None])), *_DRIVEN_STYLE])
     rec.log(E.SERIES_SPEED, scalar(float(state[StateIndex.VX])))
 
 
@@ -329,7 +330,7 @@ def log_plan(
     k, n = chosen if chosen is not None else (-1, -1)
     rec.log(
         E.PLAN,
-        [strips_batch(strips_array(xy, [len(xy)])), *_PLAN_STYLE[bool(plan.emergency_brake)]],
+        [strips_batch(equal_strips(xy[None])), *_PLAN_STYLE[bool(plan.emergency_brake)]],
         rr.AnyValues(
             anchor=[k],
             branch=[n],
