@@ -27,7 +27,6 @@ from __future__ import annotations
 
 from collections.abc import Sequence
 from dataclasses import dataclass, field, fields
-from functools import cached_property
 
 import numba
 import numpy as np
@@ -38,6 +37,7 @@ from .comfort import PDM_COMFORT, ComfortConfig, comfort_checks, is_comfortable
 from .datatypes import DT, STATE_DIM, EgoSpec, LightState, MapData, Observation, StateIndex
 from .forecast import Forecast
 from .geometry import arc_length, box_corners, project_to_polyline
+from .inside import PolygonIndex, polygon_index
 
 NAMES: dict[str, str] = {
     "no_collision": "no at-fault collision: 1, 0.5 (static object), 0 (agent) (multiplier)",
@@ -140,12 +140,10 @@ class ScoringContext:
     def from_observation(obs: Observation, centerline: np.ndarray) -> ScoringContext:
         return ScoringContext.build(obs.map, obs.route, obs.ego_spec, centerline, obs.traffic_lights)
 
-    @cached_property
-    def polygon_array(self) -> np.ndarray:
-        """(L,) object array of ``polygons``, prepared (shapely.prepare: faster point-in-polygon, same answers)."""
-        arr = np.array(self.polygons, dtype=object)
-        shapely.prepare(arr)
-        return arr
+    @property
+    def polygon_index(self) -> PolygonIndex:
+        """``polygons`` indexed for the compiled point-in-polygon test (core.inside), shared by contexts on one map."""
+        return polygon_index(self.polygons)
 
 
 @dataclass(frozen=True)
@@ -232,7 +230,7 @@ def area_masks(corners: np.ndarray, centre: np.ndarray, rear: np.ndarray, ctx: S
     c, n = corners.shape[:2]
     pts = np.concatenate([corners, centre[..., None, :], rear[..., None, :]], -2).reshape(-1, 2)  # (M, 2)
     k, idx = _bbox_pairs(pts, ctx.bounds, ctx.on_route, ctx.connector)  # (polygon, point) pairs to test
-    inside = shapely.contains_xy(ctx.polygon_array[k], pts[idx, 0], pts[idx, 1])  # one call, every pair
+    inside = ctx.polygon_index.contains(k, pts[idx, 0], pts[idx, 1])  # shapely.contains_xy's answers, compiled
     masks = _masks_from_pairs(k, idx, inside, len(ctx.polygons), c * n)  # (4, C x n)
     return dict(zip(("multiple_lanes", "non_drivable", "oncoming", "intersection"), masks.reshape(4, c, n)))
 
