@@ -9,11 +9,13 @@ PDM-Closed's chain of centerlines from the lane under the ego, which never chang
 
 from __future__ import annotations
 
+import math
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass
 from functools import cached_property
 from typing import Any
 
+import numba
 import numpy as np
 import shapely
 
@@ -200,19 +202,12 @@ class Path:
 
         Nearest vertex by KD-tree, then the better of its two adjacent segments (the path is densely
         resampled, so this equals shapely's ``project`` up to points near sharp kinks)."""
-        xy = np.asarray(xy, float).reshape(-1, 2)
-        i = self._tree.query(xy)[1]
-        pts = self.poses[:, :2]
-        best_s, best_d = self.s[i].copy(), np.full(len(xy), np.inf)
-        for lo in (i - 1, i):
-            lo = np.clip(lo, 0, len(pts) - 2)
-            a, ab = pts[lo], pts[lo + 1] - pts[lo]
-            u = np.clip(((xy - a) * ab).sum(-1) / np.maximum((ab**2).sum(-1), 1e-12), 0.0, 1.0)
-            d = np.hypot(*(a + u[:, None] * ab - xy).T)
-            better = d < best_d
-            best_d = np.where(better, d, best_d)
-            best_s = np.where(better, self.s[lo] + u * (self.s[lo + 1] - self.s[lo]), best_s)
-        return best_s
+        xy = np.ascontiguousarray(np.asarray(xy, float).reshape(-1, 2))
+        return _project_near(xy, self._tree.query(xy)[1], self._xy, self.s)
+
+    @cached_property
+    def _xy(self) -> np.ndarray:
+        return np.ascontiguousarray(self.poses[:, :2])
 
     def offset(self, lateral: float, spacing: float) -> Path:
         """Parallel copy shifted along the left normal of each pose (heading unchanged, spec §1.1 step 4)."""
@@ -221,6 +216,30 @@ class Path:
         h = self.poses[:, 2]
         xy = self.poses[:, :2] + lateral * np.stack([-np.sin(h), np.cos(h)], -1)
         return Path.from_polyline(xy, spacing)
+
+
+@numba.njit(cache=True)
+def _project_near(xy, nearest, pts, s):
+    """``Path.project`` after the KD-tree: per point the better of the two segments at its nearest vertex, in
+    the numpy formulation's operations and order (bitwise equal, tested; a tick projects a few hundred points
+    in ~10 calls, which numpy's small-array overhead made ~1 ms)."""
+    out = np.empty(len(xy))
+    last = len(pts) - 2
+    for m in range(len(xy)):
+        x, y = xy[m, 0], xy[m, 1]
+        best_s, best_d = s[nearest[m]], np.inf
+        for lo in (nearest[m] - 1, nearest[m]):
+            lo = min(max(lo, 0), last)
+            ax, ay = pts[lo, 0], pts[lo, 1]
+            bx, by = pts[lo + 1, 0] - ax, pts[lo + 1, 1] - ay
+            u = ((x - ax) * bx + (y - ay) * by) / max(bx * bx + by * by, 1e-12)
+            u = u if u > 0.0 else 0.0  # np.clip's order of tests (a -0.0 becomes 0.0)
+            u = u if u < 1.0 else 1.0
+            d = math.hypot(ax + u * bx - x, ay + u * by - y)
+            if d < best_d:
+                best_d, best_s = d, s[lo] + u * (s[lo + 1] - s[lo])
+        out[m] = best_s
+    return out
 
 
 def extend_straight(xy: np.ndarray, heading: float, length: float) -> np.ndarray:
