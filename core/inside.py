@@ -1,15 +1,18 @@
-"""Point-in-polygon with shapely's answers, compiled: ``PolygonIndex.contains`` (the scorer's area masks).
+"""Polygon predicates with shapely's answers, compiled: ``PolygonIndex.contains`` (points, the scorer's area
+masks) and ``PolygonIndex.intersects_boxes`` (oriented boxes, the IDM proposals' corridor test).
 
 ``shapely.contains_xy`` (GEOS) counts the crossings of a ray from the point with the rings' edges,
 deciding each edge's side with an orientation predicate: a floating-point determinant behind an
 error-bound filter, double-double arithmetic where the filter cannot decide. It costs ~120 ns a
-(polygon, point) pair, and the scorer tests ~12k pairs per candidate set, three sets a tick.
+(polygon, point) pair, and the scorer tests ~12k pairs per candidate set, three sets a tick;
+``shapely.intersects`` of a freshly buffered corridor with ~100 agent boxes ~0.2 ms (most of it GEOS
+preparing the corridor), four corridors a refine.
 
-Here the same count runs in numba over only the edges whose y-range can hold the point (each polygon's
-edges binned by y), with the same exact comparisons (a vertex, a horizontal edge, the half-open
-y-range) and the same filter. Where the filter decides, its sign is the exact one, so the answer is
-the exact answer, which GEOS's is too; where it cannot (the point within rounding of an edge's line)
-the pair goes to shapely. Boundary points are outside, as for ``contains``.
+Here the same tests run in numba over only the edges whose y-range can matter (each polygon's edges
+binned by y), with GEOS's exact comparisons (a vertex, a horizontal edge, the half-open y-range) and
+its orientation filter. Where the filter decides, its sign is the exact one, so the answer is the
+exact answer, which GEOS's is too; where it cannot (a point within rounding of an edge's line) the
+pair goes to shapely. Boundary points are outside for ``contains``; touching counts for ``intersects``.
 """
 
 from __future__ import annotations
@@ -22,21 +25,28 @@ import numba
 import numpy as np
 import shapely
 
-_OUT, _IN, _UNSURE = 0, 1, 2
+_OUT, _IN, _UNSURE, _ON = 0, 1, 2, 3  # _ON: on the boundary
 _INDEXES: dict[tuple[int, ...], PolygonIndex] = {}  # by the polygons' identities (each entry holds them)
 _MAX_INDEXES = 16
 
 
 @dataclass(frozen=True)
 class PolygonIndex:
-    """The polygons' closed rings and their edges binned by y, for ``contains``.
+    """The polygons' closed rings and their edges binned by y (by x where ``transposed``: coordinates are then
+    stored as (y, x), and the queries swap theirs; every test below is exact, so it answers alike).
 
-    verts (V, 2); polygon k's edges start at the vertices ``edges[bin_start[b] : bin_start[b + 1]]`` of its
+    verts (V, 2); ring r is verts[starts[r] : starts[r + 1]] (closed), polygon k owns rings
+    rings[k] .. rings[k + 1] (exterior, holes, every part); bounds (L, 4) min x, min y, max x, max y.
+    Polygon k's edges start at the vertices ``edges[bin_start[b] : bin_start[b + 1]]`` of its
     bins b in [bin_offset[k], bin_offset[k + 1]); bin b of polygon k covers y in y0[k] + [b', b' + 1) h[k]
     (b' = b - bin_offset[k]; the first and last bins are open towards their side)."""
 
     polygons: tuple
+    transposed: bool
     verts: np.ndarray
+    starts: np.ndarray
+    rings: np.ndarray
+    bounds: np.ndarray
     y0: np.ndarray
     h: np.ndarray
     bin_offset: np.ndarray
@@ -44,32 +54,61 @@ class PolygonIndex:
     edges: np.ndarray
 
     @staticmethod
-    def build(polygons: Sequence) -> PolygonIndex:
-        verts, starts, owner = [np.zeros((0, 2))], [0], []
-        for k, g in enumerate(polygons):
-            for ring in shapely.get_rings(shapely.get_parts(g)):
-                xy = shapely.get_coordinates(ring)  # closed: the first vertex repeated last
-                verts.append(xy)
-                starts.append(starts[-1] + len(xy))
-                owner.append(k)
-        verts = np.ascontiguousarray(np.concatenate(verts))
-        starts, owner = np.array(starts, np.int64), np.array(owner, np.int64)
-        y0, h, bin_offset, bin_start, edges = _bin_edges(verts, starts, owner, len(polygons))
-        return PolygonIndex(tuple(polygons), verts, y0, h, bin_offset, bin_start, edges)
+    def build(polygons: Sequence, transposed: bool | None = False) -> PolygonIndex:
+        """``transposed`` None: bins along the longer side of the first polygon's bounding box (for a corridor
+        the box tests run along, the edges a box's range spans are then the few near it)."""
+        arr = np.empty(len(polygons), dtype=object)
+        arr[:] = list(polygons)
+        if ((shapely.get_type_id(arr) == 3) & (shapely.get_num_interior_rings(arr) == 0)).all():
+            verts, idx = shapely.get_coordinates(arr, return_index=True)  # one closed ring a polygon (or none)
+            starts = np.zeros(len(arr) + 1, np.int64)
+            starts[1:] = np.cumsum(np.bincount(idx, minlength=len(arr))) if len(arr) > 1 else len(verts)
+            owner = np.arange(len(arr), dtype=np.int64)
+        else:
+            verts, starts, owner = [np.zeros((0, 2))], [0], []
+            for k, g in enumerate(polygons):
+                for ring in shapely.get_rings(shapely.get_parts(g)):  # exterior and holes of every part
+                    xy = shapely.get_coordinates(ring)  # closed: the first vertex repeated last
+                    verts.append(xy)
+                    starts.append(starts[-1] + len(xy))
+                    owner.append(k)
+            verts, starts, owner = np.concatenate(verts), np.array(starts, np.int64), np.array(owner, np.int64)
+        mode = -1 if transposed is None else int(transposed)
+        arrays = _index_arrays(np.ascontiguousarray(verts, dtype=float), starts, owner, len(arr), mode)
+        return PolygonIndex(tuple(polygons), *arrays)
+
+    @property
+    def _bins(self) -> tuple:
+        return self.verts, self.y0, self.h, self.bin_offset, self.bin_start, self.edges
 
     def contains(self, k: np.ndarray, x: np.ndarray, y: np.ndarray) -> np.ndarray:
         """(M,) bool: does polygon k[m] contain point (x[m], y[m]) (its interior; ``shapely.contains_xy``)?"""
-        state = _contains(k, x, y, self.verts, self.y0, self.h, self.bin_offset, self.bin_start, self.edges)
+        k = np.asarray(k, np.int64)
+        x, y = np.ascontiguousarray(x, dtype=float), np.ascontiguousarray(y, dtype=float)
+        state = _contains(k, *((y, x) if self.transposed else (x, y)), *self._bins)
         unsure = np.flatnonzero(state == _UNSURE)
         out = state == _IN
         if len(unsure):  # GEOS's double-double fallback decides these
             out[unsure] = shapely.contains_xy(np.array(self.polygons, dtype=object)[k[unsure]], x[unsure], y[unsure])
         return out
 
+    def intersects_boxes(self, k: int, boxes: np.ndarray, valid: np.ndarray) -> np.ndarray:
+        """(N,) bool: does polygon k intersect (or touch) box n (corners boxes[n] (4, 2), a convex quadrilateral),
+        for the boxes with valid[n] (the others False); ``shapely.intersects`` with ``shapely.polygons(boxes)``."""
+        boxes = np.asarray(boxes, dtype=float)
+        stored = np.ascontiguousarray(boxes[..., ::-1] if self.transposed else boxes)
+        valid = np.ascontiguousarray(valid, dtype=np.bool_)
+        state = _intersects_boxes(k, stored, valid, self.starts, self.rings, self.bounds, *self._bins)
+        unsure = np.flatnonzero(state == _UNSURE)
+        out = state == _IN
+        if len(unsure):  # GEOS's double-double fallback decides these
+            out[unsure] = shapely.intersects(self.polygons[k], shapely.polygons(boxes[unsure]))
+        return out
+
 
 def polygon_index(polygons: Sequence) -> PolygonIndex:
     """The index of these polygon objects, built once: a tick's scoring contexts share the map's polygons
-    (shapely geometries are immutable; building takes ~0.4 ms, a third of what it saves a call)."""
+    (shapely geometries are immutable; building a map's takes ~0.1 ms, a tenth of what it saves a call)."""
     key = tuple(id(g) for g in polygons)
     index = _INDEXES.get(key)
     if index is None:
@@ -88,20 +127,41 @@ def _bin(y, y0, h, nb):
 
 
 @numba.njit(cache=True)
+def _index_arrays(verts, starts, owner, num_polys, mode):
+    """``PolygonIndex``'s arrays after ``polygons``: transposed (mode 1, or -1 and the first polygon wider than
+    tall), verts, rings, bounds and the y-bins (``_bin_edges``)."""
+    transposed = mode == 1
+    if mode == -1 and len(verts):
+        x0, x1, y0, y1 = verts[0, 0], verts[0, 0], verts[0, 1], verts[0, 1]
+        for j in range(starts[0], starts[np.searchsorted(owner, 1)]):  # the first polygon's rings
+            x0, x1, y0, y1 = min(x0, verts[j, 0]), max(x1, verts[j, 0]), min(y0, verts[j, 1]), max(y1, verts[j, 1])
+        transposed = x1 - x0 > y1 - y0
+    stored = np.empty_like(verts)
+    for j in range(len(verts)):
+        stored[j, 0], stored[j, 1] = (verts[j, 1], verts[j, 0]) if transposed else (verts[j, 0], verts[j, 1])
+    rings = np.searchsorted(owner, np.arange(num_polys + 1)).astype(np.int64)  # owner is sorted
+    bounds, y0s, h, bin_offset, bin_start, edges = _bin_edges(stored, starts, owner, num_polys)
+    return transposed, stored, starts, rings, bounds, y0s, h, bin_offset, bin_start, edges
+
+
+@numba.njit(cache=True)
 def _bin_edges(verts, starts, owner, num_polys):
-    """Per polygon as many y-bins as edges, over its y-extent; each edge listed in every bin its y-range meets."""
-    lo, hi = np.full(num_polys, np.inf), np.full(num_polys, -np.inf)
+    """Per polygon its bounds and as many y-bins as edges over its y-extent, each edge listed in every bin its
+    y-range meets (bounds of a polygon without vertices: +inf min, -inf max, so that nothing meets it)."""
+    bounds = np.empty((num_polys, 4))
+    bounds[:, :2], bounds[:, 2:] = np.inf, -np.inf
     count = np.zeros(num_polys, np.int64)
     for r in range(len(owner)):
         k = owner[r]
         for j in range(starts[r], starts[r + 1]):
-            lo[k], hi[k] = min(lo[k], verts[j, 1]), max(hi[k], verts[j, 1])
-        count[k] += starts[r + 1] - starts[r] - 1
+            bounds[k, 0], bounds[k, 1] = min(bounds[k, 0], verts[j, 0]), min(bounds[k, 1], verts[j, 1])
+            bounds[k, 2], bounds[k, 3] = max(bounds[k, 2], verts[j, 0]), max(bounds[k, 3], verts[j, 1])
+        count[k] += max(starts[r + 1] - starts[r] - 1, 0)
     nb = np.maximum(count, 1)
     y0, h = np.zeros(num_polys), np.ones(num_polys)
     for k in range(num_polys):
-        if hi[k] > lo[k]:
-            y0[k], h[k] = lo[k], (hi[k] - lo[k]) / nb[k]
+        if bounds[k, 3] > bounds[k, 1]:
+            y0[k], h[k] = bounds[k, 1], (bounds[k, 3] - bounds[k, 1]) / nb[k]
     bin_offset = np.zeros(num_polys + 1, np.int64)
     bin_offset[1:] = np.cumsum(nb)
     fill = np.zeros(bin_offset[-1], np.int64)
@@ -110,7 +170,7 @@ def _bin_edges(verts, starts, owner, num_polys):
     bin_start[1:] = np.cumsum(fill)
     edges = np.empty(bin_start[-1], np.int64)
     _register(verts, starts, owner, y0, h, nb, bin_offset, bin_start[:-1].copy(), edges, True)  # write them
-    return y0, h, bin_offset, bin_start, edges
+    return bounds, y0, h, bin_offset, bin_start, edges
 
 
 @numba.njit(cache=True)
@@ -158,37 +218,142 @@ def _orientation_filter(pax, pay, pbx, pby, pcx, pcy):
 
 
 @numba.njit(cache=True)
+def _locate(p, px, py, verts, y0, h, bin_offset, bin_start, edges):
+    """_IN / _OUT / _ON / _UNSURE of point (px, py) against polygon p: GEOS's RayCrossingCounter over the
+    edges of the point's bin."""
+    b = bin_offset[p] + _bin(py, y0[p], h[p], bin_offset[p + 1] - bin_offset[p])
+    crossings = 0
+    for e in range(bin_start[b], bin_start[b + 1]):
+        j = edges[e]
+        x1, y1, x2, y2 = verts[j, 0], verts[j, 1], verts[j + 1, 0], verts[j + 1, 1]
+        if x1 < px and x2 < px:  # strictly left of the point
+            continue
+        if px == x2 and py == y2:  # on a vertex (each vertex ends one edge of its ring)
+            return _ON
+        if y1 == py and y2 == py:  # horizontal: on it or not counted
+            if min(x1, x2) <= px <= max(x1, x2):
+                return _ON
+            continue
+        if (y1 > py and y2 <= py) or (y2 > py and y1 <= py):  # upward edges include their start only
+            orient = _orientation_filter(x1, y1, x2, y2, px, py)
+            if orient == 2:
+                return _UNSURE
+            if orient == 0:  # on the edge
+                return _ON
+            if y2 < y1:
+                orient = -orient
+            if orient > 0:
+                crossings += 1
+    return _IN if crossings % 2 == 1 else _OUT
+
+
+@numba.njit(cache=True)
 def _contains(k, x, y, verts, y0, h, bin_offset, bin_start, edges):
-    """Per pair _IN / _OUT (boundary included) / _UNSURE: GEOS's RayCrossingCounter over the bin's edges."""
+    """Per pair _IN / _OUT (the boundary included) / _UNSURE."""
     out = np.empty(len(k), np.int8)
     for m in range(len(k)):
-        p, px, py = k[m], x[m], y[m]
-        b = bin_offset[p] + _bin(py, y0[p], h[p], bin_offset[p + 1] - bin_offset[p])
-        crossings, state = 0, -1
-        for e in range(bin_start[b], bin_start[b + 1]):
+        state = _locate(k[m], x[m], y[m], verts, y0, h, bin_offset, bin_start, edges)
+        out[m] = _OUT if state == _ON else state
+    return out
+
+
+@numba.njit(cache=True)
+def _on_segment(ax, ay, bx, by, px, py):
+    # p collinear with a -> b: on the segment iff within its bounding box (exact comparisons)
+    return min(ax, bx) <= px <= max(ax, bx) and min(ay, by) <= py <= max(ay, by)
+
+
+@numba.njit(cache=True)
+def _segments_meet(ax, ay, bx, by, cx, cy, dx, dy):
+    """1 if segments ab and cd share a point (touching included), 0 if not, 2 where a sign is undecided: the
+    orientation test (crossing, or an end point on the other segment), exact where the filter decides."""
+    d1 = _orientation_filter(cx, cy, dx, dy, ax, ay)
+    d2 = _orientation_filter(cx, cy, dx, dy, bx, by)
+    d3 = _orientation_filter(ax, ay, bx, by, cx, cy)
+    d4 = _orientation_filter(ax, ay, bx, by, dx, dy)
+    if d1 == 2 or d2 == 2 or d3 == 2 or d4 == 2:
+        return 2
+    if d1 * d2 < 0 and d3 * d4 < 0:
+        return 1
+    if (
+        (d1 == 0 and _on_segment(cx, cy, dx, dy, ax, ay))
+        or (d2 == 0 and _on_segment(cx, cy, dx, dy, bx, by))
+        or (d3 == 0 and _on_segment(ax, ay, bx, by, cx, cy))
+        or (d4 == 0 and _on_segment(ax, ay, bx, by, dx, dy))
+    ):
+        return 1
+    return 0
+
+
+@numba.njit(cache=True)
+def _in_quad(q, px, py):
+    """_IN / _OUT / _ON / _UNSURE of a point against a convex quadrilateral q (4, 2) of either orientation."""
+    pos, neg = 0, 0
+    for i in range(4):
+        o = _orientation_filter(q[i, 0], q[i, 1], q[(i + 1) % 4, 0], q[(i + 1) % 4, 1], px, py)
+        if o == 2:
+            return _UNSURE
+        pos += o > 0
+        neg += o < 0
+    if pos == 4 or neg == 4:
+        return _IN
+    return _ON if pos + neg < 4 and (pos == 0 or neg == 0) else _OUT
+
+
+@numba.njit(cache=True)
+def _beyond_a_side(q, turn, x1, y1, x2, y2):
+    """Whether both ends of a segment lie strictly outside one side's line of the convex quadrilateral q whose
+    inner side is orientation ``turn`` (then they cannot meet; 4 sign tests where the full test makes 16)."""
+    for i in range(4):
+        ax, ay, bx, by = q[i, 0], q[i, 1], q[(i + 1) % 4, 0], q[(i + 1) % 4, 1]
+        if (
+            _orientation_filter(ax, ay, bx, by, x1, y1) == -turn
+            and _orientation_filter(ax, ay, bx, by, x2, y2) == -turn
+        ):
+            return True
+    return False
+
+
+@numba.njit(cache=True)
+def _intersects_boxes(k, boxes, valid, starts, rings, bounds, verts, y0, h, bin_offset, bin_start, edges):
+    """Per box _IN (they intersect or touch) / _OUT / _UNSURE: the boundaries meet (an edge pair of the bins
+    the box's y-range spans), or, where they do not, one lies inside the other (a box corner in the polygon,
+    or a ring's first vertex in the box)."""
+    out = np.zeros(len(boxes), np.int8)
+    nb = bin_offset[k + 1] - bin_offset[k]
+    for n in range(len(boxes)):
+        if not valid[n]:
+            continue
+        q = boxes[n]
+        qx0, qy0 = min(q[0, 0], q[1, 0], q[2, 0], q[3, 0]), min(q[0, 1], q[1, 1], q[2, 1], q[3, 1])
+        qx1, qy1 = max(q[0, 0], q[1, 0], q[2, 0], q[3, 0]), max(q[0, 1], q[1, 1], q[2, 1], q[3, 1])
+        if qx1 < bounds[k, 0] or qx0 > bounds[k, 2] or qy1 < bounds[k, 1] or qy0 > bounds[k, 3]:
+            continue
+        state = _OUT
+        turn = _orientation_filter(q[0, 0], q[0, 1], q[1, 0], q[1, 1], q[2, 0], q[2, 1])  # the box's inner side
+        b0 = bin_offset[k] + _bin(qy0, y0[k], h[k], nb)
+        b1 = bin_offset[k] + _bin(qy1, y0[k], h[k], nb)
+        for e in range(bin_start[b0], bin_start[b1 + 1]):  # the bins b0..b1 are contiguous
             j = edges[e]
             x1, y1, x2, y2 = verts[j, 0], verts[j, 1], verts[j + 1, 0], verts[j + 1, 1]
-            if x1 < px and x2 < px:  # strictly left of the point
+            if max(x1, x2) < qx0 or min(x1, x2) > qx1 or max(y1, y2) < qy0 or min(y1, y2) > qy1:
+                continue  # bounding boxes apart: the segments cannot meet
+            if (turn == 1 or turn == -1) and _beyond_a_side(q, turn, x1, y1, x2, y2):
                 continue
-            if px == x2 and py == y2:  # on a vertex (each vertex ends one edge of its ring)
-                state = _OUT
+            for i in range(4):
+                met = _segments_meet(q[i, 0], q[i, 1], q[(i + 1) % 4, 0], q[(i + 1) % 4, 1], x1, y1, x2, y2)
+                if met != 0:
+                    state = _IN if met == 1 else _UNSURE
+                    break
+            if state != _OUT:
                 break
-            if y1 == py and y2 == py:  # horizontal: on it or not counted
-                if min(x1, x2) <= px <= max(x1, x2):
-                    state = _OUT
+        if state == _OUT:  # boundaries apart: inside one another, or disjoint
+            corner = _locate(k, q[0, 0], q[0, 1], verts, y0, h, bin_offset, bin_start, edges)
+            state = _IN if corner == _IN or corner == _ON else (_UNSURE if corner == _UNSURE else _OUT)
+            for r in range(rings[k], rings[k + 1]):
+                if state != _OUT:
                     break
-                continue
-            if (y1 > py and y2 <= py) or (y2 > py and y1 <= py):  # upward edges include their start only
-                orient = _orientation_filter(x1, y1, x2, y2, px, py)
-                if orient == 2:
-                    state = _UNSURE
-                    break
-                if orient == 0:  # on the edge
-                    state = _OUT
-                    break
-                if y2 < y1:
-                    orient = -orient
-                if orient > 0:
-                    crossings += 1
-        out[m] = state if state >= 0 else (_IN if crossings % 2 == 1 else _OUT)
+                first = _in_quad(q, verts[starts[r], 0], verts[starts[r], 1])
+                state = _IN if first == _IN or first == _ON else (_UNSURE if first == _UNSURE else _OUT)
+        out[n] = state
     return out

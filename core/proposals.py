@@ -21,6 +21,7 @@ from .datatypes import DT, EgoSpec, StateIndex
 from .forecast import Forecast
 from .geometry import box_corners
 from .idm import PDM_IDM, IDMConfig, idm_accel, idm_accel_compiled
+from .inside import PolygonIndex
 from .route import Path
 
 
@@ -128,15 +129,17 @@ def idm_unroll(
     obs_in = np.zeros((len(paths), len(obs_geoms)), bool)
     obs_s = np.zeros((len(paths), len(obs_geoms)))
     reach = max(float(np.max(v_target)), 1.0) * cfg.corridor_time
-    a_polys = shapely.polygons(a_corners[:, upd]) if num_a else None  # (A, U)
+    a_boxes, a_seen = a_corners[:, upd].reshape(-1, 4, 2), a_valid[:, upd].reshape(-1)  # (A x U, 4, 2), (A x U,)
     for p, path in enumerate(paths):
         s0 = float(np.min(s[path_index == p])) if (path_index == p).any() else 0.0
         sel = (path.s >= s0) & (path.s <= s0 + reach)
         pts = path.poses[sel, :2] if sel.sum() >= 2 else path.interpolate(np.array([s0, s0 + reach]))[:, :2]
         corridor = shapely.LineString(pts).buffer(spec.width / 2, cap_style="square")
         shapely.prepare(corridor)
-        if num_a:
-            in_corridor[p][:, upd] = shapely.intersects(corridor, a_polys) & a_valid[:, upd]
+        if num_a:  # shapely.intersects(corridor, boxes) & valid, compiled
+            in_corridor[p][:, upd] = (
+                PolygonIndex.build([corridor], None).intersects_boxes(0, a_boxes, a_seen).reshape(num_a, -1)
+            )
             hit_a, hit_t = np.nonzero(in_corridor[p])
             if len(hit_a):
                 s_obj[p, hit_a, hit_t] = path.project(a_poses[hit_a, hit_t, :2])

@@ -1,9 +1,11 @@
-"""The compiled point-in-polygon (core.inside) against shapely.contains_xy: the same answer for every pair.
+"""The compiled polygon predicates (core.inside) against shapely: the same answer for every pair.
 
-Hand-made polygons (a square, an L with horizontal and vertical edges, a polygon with a hole, a multi-
-polygon, a thin lane-like strip, a sliver, a rotated box) and random star polygons, probed at random points,
-at every vertex, on edge midpoints, just off the vertices and within rounding of the edges (where the
-double filter cannot decide and shapely does).
+``contains``: hand-made polygons (a square, an L with horizontal and vertical edges, a polygon with a hole, a
+multi-polygon, a thin lane-like strip, a sliver, a rotated box) and random star polygons, probed at random
+points, at every vertex, on edge midpoints, just off the vertices and within rounding of the edges (where
+the double filter cannot decide and shapely does), with the index binned by y and transposed.
+``intersects_boxes``: random oriented boxes, boxes touching at a vertex, boxes inside, around and in a hole,
+against the same polygons and against buffered corridors like the IDM proposals'.
 """
 
 from __future__ import annotations
@@ -12,6 +14,7 @@ import numpy as np
 import pytest
 import shapely
 
+from core.geometry import box_corners
 from core.inside import _UNSURE, PolygonIndex, _contains, polygon_index
 from core.scenario import load_scene
 
@@ -54,29 +57,95 @@ def _probes(rng, polygon):
     )
 
 
-def _check(polygons, rng):
-    index = PolygonIndex.build(polygons)
+def _check(polygons, rng, transposed=False):
+    index = PolygonIndex.build(polygons, transposed)
     undecided = 0
     for k, polygon in enumerate(polygons):
         pts = _probes(rng, polygon)
         kk = np.full(len(pts), k)
         want = shapely.contains_xy(polygon, pts[:, 0], pts[:, 1])
         np.testing.assert_array_equal(index.contains(kk, pts[:, 0], pts[:, 1]), want)
-        state = _contains(kk, pts[:, 0], pts[:, 1], index.verts, index.y0, index.h, index.bin_offset,
-                          index.bin_start, index.edges)  # fmt: skip
+        x, y = (pts[:, 1], pts[:, 0]) if index.transposed else (pts[:, 0], pts[:, 1])
+        state = _contains(kk, np.ascontiguousarray(x), np.ascontiguousarray(y), index.verts, index.y0, index.h,
+                          index.bin_offset, index.bin_start, index.edges)  # fmt: skip
         undecided += int((state == _UNSURE).sum())
         assert 0 < want.sum() < len(want)
     return undecided
 
 
-def test_hand_made_polygons_answer_as_shapely():
-    assert _check(_hand_made(), np.random.default_rng(0)) > 0  # shapely's fallback was exercised
+@pytest.mark.parametrize("transposed", [False, True])
+def test_hand_made_polygons_answer_as_shapely(transposed):
+    assert _check(_hand_made(), np.random.default_rng(0), transposed) > 0  # shapely's fallback was exercised
 
 
 @pytest.mark.parametrize("seed", range(5))
 def test_random_star_polygons_answer_as_shapely(seed):
     rng = np.random.default_rng(seed)
-    _check([_star(rng, int(rng.integers(3, 200)), rng.uniform(-500, 500, 2)) for _ in range(6)], rng)
+    polygons = [_star(rng, int(rng.integers(3, 200)), rng.uniform(-500, 500, 2)) for _ in range(6)]
+    _check(polygons, rng)
+    _check(polygons, rng, transposed=True)
+
+
+def _boxes(rng, polygon, n=1500):
+    """Random oriented boxes around the polygon, 10 % of them with a corner on one of its vertices."""
+    x0, y0, x1, y1 = polygon.bounds
+    pad = 0.1 * max(x1 - x0, y1 - y0)
+    scale = 0.2 * max(x1 - x0, y1 - y0)
+    centre = rng.uniform([x0 - pad, y0 - pad], [x1 + pad, y1 + pad], (n, 2))
+    heading = rng.uniform(-np.pi, np.pi, n)
+    boxes = box_corners(centre, heading, scale * rng.uniform(0.02, 1.0, n), scale * rng.uniform(0.02, 0.5, n))
+    vertex = shapely.get_coordinates(polygon)[rng.integers(0, shapely.get_num_coordinates(polygon), n // 10)]
+    boxes[: n // 10] += (vertex - boxes[: n // 10, 0])[:, None]  # touching at a vertex (or crossing there)
+    return boxes
+
+
+def _check_boxes(polygon, boxes, rng):
+    valid = rng.uniform(size=len(boxes)) < 0.9
+    want = shapely.intersects(polygon, shapely.polygons(boxes)) & valid
+    for transposed in (False, True, None):
+        got = PolygonIndex.build([polygon], transposed).intersects_boxes(0, boxes, valid)
+        np.testing.assert_array_equal(got, want)
+    assert 0 < want.sum() < valid.sum()
+
+
+def test_boxes_intersect_as_shapely():
+    rng = np.random.default_rng(3)
+    for polygon in _hand_made() + [_star(rng, 150, (40.0, -20.0)) for _ in range(3)]:
+        _check_boxes(polygon, _boxes(rng, polygon), rng)
+
+
+def test_boxes_inside_around_and_in_a_hole():
+    ring = shapely.Polygon([(0, 0), (10, 0), (10, 10), (0, 10)], holes=[[(3, 3), (7, 3), (7, 7), (3, 7)]])
+    boxes = np.array([
+        [[4, 4], [4, 6], [6, 6], [6, 4]],  # in the hole: apart
+        [[-1, -1], [-1, 11], [11, 11], [11, -1]],  # around the polygon
+        [[3, 3], [3, 2], [2, 2], [2, 3]],  # touching at a vertex
+        [[11, 0], [11, 1], [12, 1], [12, 0]],  # apart
+        [[10, 2], [10, 3], [11, 3], [11, 2]],  # an edge on an edge
+        [[1, 1], [1, 2], [2, 2], [2, 1]],  # inside
+        [[2.5, 2.5], [2.5, 7.5], [7.5, 7.5], [7.5, 2.5]],  # around the hole, inside the exterior
+    ], float)  # fmt: skip
+    want = [False, True, True, False, True, True, True]
+    np.testing.assert_array_equal(shapely.intersects(ring, shapely.polygons(boxes)), want)
+    for transposed in (False, True):
+        got = PolygonIndex.build([ring], transposed).intersects_boxes(0, boxes, np.ones(len(boxes), bool))
+        np.testing.assert_array_equal(got, want)
+
+
+@pytest.mark.parametrize("seed", range(3))
+def test_boxes_against_corridors_as_shapely(seed):
+    """Corridors as ``idm_unroll`` builds them: a wiggly path buffered by half the ego's width, square caps."""
+    rng = np.random.default_rng(seed)
+    t = np.linspace(0.0, 1.0, 240)
+    heading = rng.uniform(-np.pi, np.pi)
+    xy = (
+        120.0 * t[:, None] * np.array([np.cos(heading), np.sin(heading)]) + rng.normal(0, 2, 2) * np.sin(6 * t)[:, None]
+    )
+    corridor = shapely.LineString(xy).buffer(1.05, cap_style="square")
+    rng_boxes = np.random.default_rng(seed + 10)
+    centre = xy[rng_boxes.integers(0, len(xy), 3000)] + rng_boxes.normal(0, 2.5, (3000, 2))
+    boxes = box_corners(centre, rng_boxes.uniform(-np.pi, np.pi, 3000), 4.8, 2.0)
+    _check_boxes(corridor, boxes, rng_boxes)
 
 
 def test_mixed_pairs_and_a_scenario_map():
