@@ -32,8 +32,8 @@ _MAX_INDEXES = 16
 
 @dataclass(frozen=True)
 class PolygonIndex:
-    """The polygons' closed rings and their edges binned by y (by x where ``transposed``: coordinates are then
-    stored as (y, x), and the queries swap theirs; every test below is exact, so it answers alike).
+    """The polygons' closed rings and their edges binned by y (by x for the polygons k with ``flip[k]``: their
+    coordinates are stored as (y, x), and the queries swap theirs; every test below is exact, so it answers alike).
 
     verts (V, 2); ring r is verts[starts[r] : starts[r + 1]] (closed), polygon k owns rings
     rings[k] .. rings[k + 1] (exterior, holes, every part); bounds (L, 4) min x, min y, max x, max y.
@@ -42,7 +42,7 @@ class PolygonIndex:
     (b' = b - bin_offset[k]; the first and last bins are open towards their side)."""
 
     polygons: tuple
-    transposed: bool
+    flip: np.ndarray
     verts: np.ndarray
     starts: np.ndarray
     rings: np.ndarray
@@ -54,9 +54,9 @@ class PolygonIndex:
     edges: np.ndarray
 
     @staticmethod
-    def build(polygons: Sequence, transposed: bool | None = False) -> PolygonIndex:
-        """``transposed`` None: bins along the longer side of the first polygon's bounding box (for a corridor
-        the box tests run along, the edges a box's range spans are then the few near it)."""
+    def build(polygons: Sequence, transposed: bool | None = None) -> PolygonIndex:
+        """``transposed`` None: each polygon binned along the longer side of its bounding box (along a lane or a
+        corridor, so that a bin holds the few edges across it, not a whole side); True / False: all by x / y."""
         arr = np.empty(len(polygons), dtype=object)
         arr[:] = list(polygons)
         if ((shapely.get_type_id(arr) == 3) & (shapely.get_num_interior_rings(arr) == 0)).all():
@@ -85,7 +85,7 @@ class PolygonIndex:
         """(M,) bool: does polygon k[m] contain point (x[m], y[m]) (its interior; ``shapely.contains_xy``)?"""
         k = np.asarray(k, np.int64)
         x, y = np.ascontiguousarray(x, dtype=float), np.ascontiguousarray(y, dtype=float)
-        state = _contains(k, *((y, x) if self.transposed else (x, y)), *self._bins)
+        state = _contains(k, x, y, self.flip, *self._bins)
         unsure = np.flatnonzero(state == _UNSURE)
         out = state == _IN
         if len(unsure):  # GEOS's double-double fallback decides these
@@ -96,7 +96,7 @@ class PolygonIndex:
         """(N,) bool: does polygon k intersect (or touch) box n (corners boxes[n] (4, 2), a convex quadrilateral),
         for the boxes with valid[n] (the others False); ``shapely.intersects`` with ``shapely.polygons(boxes)``."""
         boxes = np.asarray(boxes, dtype=float)
-        stored = np.ascontiguousarray(boxes[..., ::-1] if self.transposed else boxes)
+        stored = np.ascontiguousarray(boxes[..., ::-1] if self.flip[k] else boxes)
         valid = np.ascontiguousarray(valid, dtype=np.bool_)
         state = _intersects_boxes(k, stored, valid, self.starts, self.rings, self.bounds, *self._bins)
         unsure = np.flatnonzero(state == _UNSURE)
@@ -128,20 +128,25 @@ def _bin(y, y0, h, nb):
 
 @numba.njit(cache=True)
 def _index_arrays(verts, starts, owner, num_polys, mode):
-    """``PolygonIndex``'s arrays after ``polygons``: transposed (mode 1, or -1 and the first polygon wider than
+    """``PolygonIndex``'s arrays after ``polygons``: flip (mode 1: every polygon, 0: none, -1: those wider than
     tall), verts, rings, bounds and the y-bins (``_bin_edges``)."""
-    transposed = mode == 1
-    if mode == -1 and len(verts):
-        x0, x1, y0, y1 = verts[0, 0], verts[0, 0], verts[0, 1], verts[0, 1]
-        for j in range(starts[0], starts[np.searchsorted(owner, 1)]):  # the first polygon's rings
-            x0, x1, y0, y1 = min(x0, verts[j, 0]), max(x1, verts[j, 0]), min(y0, verts[j, 1]), max(y1, verts[j, 1])
-        transposed = x1 - x0 > y1 - y0
+    lo, hi = np.full((num_polys, 2), np.inf), np.full((num_polys, 2), -np.inf)
+    for r in range(len(owner)):
+        for j in range(starts[r], starts[r + 1]):
+            for d in range(2):
+                lo[owner[r], d], hi[owner[r], d] = min(lo[owner[r], d], verts[j, d]), max(hi[owner[r], d], verts[j, d])
+    flip = np.full(num_polys, mode == 1)
+    if mode == -1:
+        for k in range(num_polys):
+            flip[k] = hi[k, 0] - lo[k, 0] > hi[k, 1] - lo[k, 1]
     stored = np.empty_like(verts)
-    for j in range(len(verts)):
-        stored[j, 0], stored[j, 1] = (verts[j, 1], verts[j, 0]) if transposed else (verts[j, 0], verts[j, 1])
+    for r in range(len(owner)):
+        swap = flip[owner[r]]
+        for j in range(starts[r], starts[r + 1]):
+            stored[j, 0], stored[j, 1] = (verts[j, 1], verts[j, 0]) if swap else (verts[j, 0], verts[j, 1])
     rings = np.searchsorted(owner, np.arange(num_polys + 1)).astype(np.int64)  # owner is sorted
     bounds, y0s, h, bin_offset, bin_start, edges = _bin_edges(stored, starts, owner, num_polys)
-    return transposed, stored, starts, rings, bounds, y0s, h, bin_offset, bin_start, edges
+    return flip, stored, starts, rings, bounds, y0s, h, bin_offset, bin_start, edges
 
 
 @numba.njit(cache=True)
@@ -248,11 +253,12 @@ def _locate(p, px, py, verts, y0, h, bin_offset, bin_start, edges):
 
 
 @numba.njit(cache=True)
-def _contains(k, x, y, verts, y0, h, bin_offset, bin_start, edges):
+def _contains(k, x, y, flip, verts, y0, h, bin_offset, bin_start, edges):
     """Per pair _IN / _OUT (the boundary included) / _UNSURE."""
     out = np.empty(len(k), np.int8)
     for m in range(len(k)):
-        state = _locate(k[m], x[m], y[m], verts, y0, h, bin_offset, bin_start, edges)
+        px, py = (y[m], x[m]) if flip[k[m]] else (x[m], y[m])
+        state = _locate(k[m], px, py, verts, y0, h, bin_offset, bin_start, edges)
         out[m] = _OUT if state == _ON else state
     return out
 

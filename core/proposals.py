@@ -138,7 +138,7 @@ def idm_unroll(
         shapely.prepare(corridor)
         if num_a:  # shapely.intersects(corridor, boxes) & valid, compiled
             in_corridor[p][:, upd] = (
-                PolygonIndex.build([corridor], None).intersects_boxes(0, a_boxes, a_seen).reshape(num_a, -1)
+                PolygonIndex.build([corridor]).intersects_boxes(0, a_boxes, a_seen).reshape(num_a, -1)
             )
             hit_a, hit_t = np.nonzero(in_corridor[p])
             if len(hit_a):

@@ -3,7 +3,7 @@
 ``contains``: hand-made polygons (a square, an L with horizontal and vertical edges, a polygon with a hole, a
 multi-polygon, a thin lane-like strip, a sliver, a rotated box) and random star polygons, probed at random
 points, at every vertex, on edge midpoints, just off the vertices and within rounding of the edges (where
-the double filter cannot decide and shapely does), with the index binned by y and transposed.
+the double filter cannot decide and shapely does), with the index binned by y, by x and per polygon.
 ``intersects_boxes``: random oriented boxes, boxes touching at a vertex, boxes inside, around and in a hole,
 against the same polygons and against buffered corridors like the IDM proposals'.
 """
@@ -65,15 +65,14 @@ def _check(polygons, rng, transposed=False):
         kk = np.full(len(pts), k)
         want = shapely.contains_xy(polygon, pts[:, 0], pts[:, 1])
         np.testing.assert_array_equal(index.contains(kk, pts[:, 0], pts[:, 1]), want)
-        x, y = (pts[:, 1], pts[:, 0]) if index.transposed else (pts[:, 0], pts[:, 1])
-        state = _contains(kk, np.ascontiguousarray(x), np.ascontiguousarray(y), index.verts, index.y0, index.h,
+        state = _contains(kk, pts[:, 0].copy(), pts[:, 1].copy(), index.flip, index.verts, index.y0, index.h,
                           index.bin_offset, index.bin_start, index.edges)  # fmt: skip
         undecided += int((state == _UNSURE).sum())
         assert 0 < want.sum() < len(want)
     return undecided
 
 
-@pytest.mark.parametrize("transposed", [False, True])
+@pytest.mark.parametrize("transposed", [False, True, None])
 def test_hand_made_polygons_answer_as_shapely(transposed):
     assert _check(_hand_made(), np.random.default_rng(0), transposed) > 0  # shapely's fallback was exercised
 
@@ -82,8 +81,8 @@ def test_hand_made_polygons_answer_as_shapely(transposed):
 def test_random_star_polygons_answer_as_shapely(seed):
     rng = np.random.default_rng(seed)
     polygons = [_star(rng, int(rng.integers(3, 200)), rng.uniform(-500, 500, 2)) for _ in range(6)]
-    _check(polygons, rng)
-    _check(polygons, rng, transposed=True)
+    for transposed in (False, True, None):
+        _check(polygons, rng, transposed)
 
 
 def _boxes(rng, polygon, n=1500):
@@ -127,7 +126,7 @@ def test_boxes_inside_around_and_in_a_hole():
     ], float)  # fmt: skip
     want = [False, True, True, False, True, True, True]
     np.testing.assert_array_equal(shapely.intersects(ring, shapely.polygons(boxes)), want)
-    for transposed in (False, True):
+    for transposed in (False, True, None):
         got = PolygonIndex.build([ring], transposed).intersects_boxes(0, boxes, np.ones(len(boxes), bool))
         np.testing.assert_array_equal(got, want)
 
