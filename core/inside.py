@@ -25,7 +25,7 @@ import numba
 import numpy as np
 import shapely
 
-_OUT, _IN, _UNSURE, _ON = 0, 1, 2, 3  # _ON: on the boundary
+OUT, IN, UNSURE, ON = 0, 1, 2, 3  # ``locate``'s answers (ON: on the boundary)
 _INDEXES: dict[tuple[int, ...], PolygonIndex] = {}  # by the polygons' identities (each entry holds them)
 _MAX_INDEXES = 16
 
@@ -81,13 +81,18 @@ class PolygonIndex:
     def _bins(self) -> tuple:
         return self.verts, self.y0, self.h, self.bin_offset, self.bin_start, self.edges
 
+    @property
+    def arrays(self) -> tuple:
+        """(flip, verts, y0, h, bin_offset, bin_start, edges): what compiled callers pass to ``locate``."""
+        return self.flip, *self._bins
+
     def contains(self, k: np.ndarray, x: np.ndarray, y: np.ndarray) -> np.ndarray:
         """(M,) bool: does polygon k[m] contain point (x[m], y[m]) (its interior; ``shapely.contains_xy``)?"""
         k = np.asarray(k, np.int64)
         x, y = np.ascontiguousarray(x, dtype=float), np.ascontiguousarray(y, dtype=float)
         state = _contains(k, x, y, self.flip, *self._bins)
-        unsure = np.flatnonzero(state == _UNSURE)
-        out = state == _IN
+        unsure = np.flatnonzero(state == UNSURE)
+        out = state == IN
         if len(unsure):  # GEOS's double-double fallback decides these
             out[unsure] = shapely.contains_xy(np.array(self.polygons, dtype=object)[k[unsure]], x[unsure], y[unsure])
         return out
@@ -99,8 +104,8 @@ class PolygonIndex:
         stored = np.ascontiguousarray(boxes[..., ::-1] if self.flip[k] else boxes)
         valid = np.ascontiguousarray(valid, dtype=np.bool_)
         state = _intersects_boxes(k, stored, valid, self.starts, self.rings, self.bounds, *self._bins)
-        unsure = np.flatnonzero(state == _UNSURE)
-        out = state == _IN
+        unsure = np.flatnonzero(state == UNSURE)
+        out = state == IN
         if len(unsure):  # GEOS's double-double fallback decides these
             out[unsure] = shapely.intersects(self.polygons[k], shapely.polygons(boxes[unsure]))
         return out
@@ -224,7 +229,7 @@ def _orientation_filter(pax, pay, pbx, pby, pcx, pcy):
 
 @numba.njit(cache=True)
 def _locate(p, px, py, verts, y0, h, bin_offset, bin_start, edges):
-    """_IN / _OUT / _ON / _UNSURE of point (px, py) against polygon p: GEOS's RayCrossingCounter over the
+    """IN / OUT / ON / UNSURE of point (px, py) against polygon p: GEOS's RayCrossingCounter over the
     edges of the point's bin."""
     b = bin_offset[p] + _bin(py, y0[p], h[p], bin_offset[p + 1] - bin_offset[p])
     crossings = 0
@@ -234,32 +239,39 @@ def _locate(p, px, py, verts, y0, h, bin_offset, bin_start, edges):
         if x1 < px and x2 < px:  # strictly left of the point
             continue
         if px == x2 and py == y2:  # on a vertex (each vertex ends one edge of its ring)
-            return _ON
+            return ON
         if y1 == py and y2 == py:  # horizontal: on it or not counted
             if min(x1, x2) <= px <= max(x1, x2):
-                return _ON
+                return ON
             continue
         if (y1 > py and y2 <= py) or (y2 > py and y1 <= py):  # upward edges include their start only
             orient = _orientation_filter(x1, y1, x2, y2, px, py)
             if orient == 2:
-                return _UNSURE
+                return UNSURE
             if orient == 0:  # on the edge
-                return _ON
+                return ON
             if y2 < y1:
                 orient = -orient
             if orient > 0:
                 crossings += 1
-    return _IN if crossings % 2 == 1 else _OUT
+    return IN if crossings % 2 == 1 else OUT
+
+
+@numba.njit(cache=True)
+def locate(p, x, y, flip, verts, y0, h, bin_offset, bin_start, edges):
+    """For compiled callers (``PolygonIndex.arrays``): point (x, y) against polygon p, IN, OUT, ON (its boundary)
+    or UNSURE (the filter could not decide; ``contains`` asks shapely then)."""
+    px, py = (y, x) if flip[p] else (x, y)
+    return _locate(p, px, py, verts, y0, h, bin_offset, bin_start, edges)
 
 
 @numba.njit(cache=True)
 def _contains(k, x, y, flip, verts, y0, h, bin_offset, bin_start, edges):
-    """Per pair _IN / _OUT (the boundary included) / _UNSURE."""
+    """Per pair IN / OUT (the boundary included) / UNSURE."""
     out = np.empty(len(k), np.int8)
     for m in range(len(k)):
-        px, py = (y[m], x[m]) if flip[k[m]] else (x[m], y[m])
-        state = _locate(k[m], px, py, verts, y0, h, bin_offset, bin_start, edges)
-        out[m] = _OUT if state == _ON else state
+        state = locate(k[m], x[m], y[m], flip, verts, y0, h, bin_offset, bin_start, edges)
+        out[m] = OUT if state == ON else state
     return out
 
 
@@ -293,17 +305,17 @@ def _segments_meet(ax, ay, bx, by, cx, cy, dx, dy):
 
 @numba.njit(cache=True)
 def _in_quad(q, px, py):
-    """_IN / _OUT / _ON / _UNSURE of a point against a convex quadrilateral q (4, 2) of either orientation."""
+    """IN / OUT / ON / UNSURE of a point against a convex quadrilateral q (4, 2) of either orientation."""
     pos, neg = 0, 0
     for i in range(4):
         o = _orientation_filter(q[i, 0], q[i, 1], q[(i + 1) % 4, 0], q[(i + 1) % 4, 1], px, py)
         if o == 2:
-            return _UNSURE
+            return UNSURE
         pos += o > 0
         neg += o < 0
     if pos == 4 or neg == 4:
-        return _IN
-    return _ON if pos + neg < 4 and (pos == 0 or neg == 0) else _OUT
+        return IN
+    return ON if pos + neg < 4 and (pos == 0 or neg == 0) else OUT
 
 
 @numba.njit(cache=True)
@@ -322,7 +334,7 @@ def _beyond_a_side(q, turn, x1, y1, x2, y2):
 
 @numba.njit(cache=True)
 def _intersects_boxes(k, boxes, valid, starts, rings, bounds, verts, y0, h, bin_offset, bin_start, edges):
-    """Per box _IN (they intersect or touch) / _OUT / _UNSURE: the boundaries meet (an edge pair of the bins
+    """Per box IN (they intersect or touch) / OUT / UNSURE: the boundaries meet (an edge pair of the bins
     the box's y-range spans), or, where they do not, one lies inside the other (a box corner in the polygon,
     or a ring's first vertex in the box)."""
     out = np.zeros(len(boxes), np.int8)
@@ -335,7 +347,7 @@ def _intersects_boxes(k, boxes, valid, starts, rings, bounds, verts, y0, h, bin_
         qx1, qy1 = max(q[0, 0], q[1, 0], q[2, 0], q[3, 0]), max(q[0, 1], q[1, 1], q[2, 1], q[3, 1])
         if qx1 < bounds[k, 0] or qx0 > bounds[k, 2] or qy1 < bounds[k, 1] or qy0 > bounds[k, 3]:
             continue
-        state = _OUT
+        state = OUT
         turn = _orientation_filter(q[0, 0], q[0, 1], q[1, 0], q[1, 1], q[2, 0], q[2, 1])  # the box's inner side
         b0 = bin_offset[k] + _bin(qy0, y0[k], h[k], nb)
         b1 = bin_offset[k] + _bin(qy1, y0[k], h[k], nb)
@@ -349,17 +361,17 @@ def _intersects_boxes(k, boxes, valid, starts, rings, bounds, verts, y0, h, bin_
             for i in range(4):
                 met = _segments_meet(q[i, 0], q[i, 1], q[(i + 1) % 4, 0], q[(i + 1) % 4, 1], x1, y1, x2, y2)
                 if met != 0:
-                    state = _IN if met == 1 else _UNSURE
+                    state = IN if met == 1 else UNSURE
                     break
-            if state != _OUT:
+            if state != OUT:
                 break
-        if state == _OUT:  # boundaries apart: inside one another, or disjoint
+        if state == OUT:  # boundaries apart: inside one another, or disjoint
             corner = _locate(k, q[0, 0], q[0, 1], verts, y0, h, bin_offset, bin_start, edges)
-            state = _IN if corner == _IN or corner == _ON else (_UNSURE if corner == _UNSURE else _OUT)
+            state = IN if corner == IN or corner == ON else (UNSURE if corner == UNSURE else OUT)
             for r in range(rings[k], rings[k + 1]):
-                if state != _OUT:
+                if state != OUT:
                     break
                 first = _in_quad(q, verts[starts[r], 0], verts[starts[r], 1])
-                state = _IN if first == _IN or first == _ON else (_UNSURE if first == _UNSURE else _OUT)
+                state = IN if first == IN or first == ON else (UNSURE if first == UNSURE else OUT)
         out[n] = state
     return out

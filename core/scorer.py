@@ -37,7 +37,7 @@ from .comfort import PDM_COMFORT, ComfortConfig, comfort_checks, is_comfortable
 from .datatypes import DT, STATE_DIM, EgoSpec, LightState, MapData, Observation, StateIndex
 from .forecast import Forecast
 from .geometry import arc_length, box_corners, project_to_polyline
-from .inside import PolygonIndex, polygon_index
+from .inside import IN, UNSURE, PolygonIndex, locate, polygon_index
 
 NAMES: dict[str, str] = {
     "no_collision": "no at-fault collision: 1, 0.5 (static object), 0 (agent) (multiplier)",
@@ -229,10 +229,54 @@ def area_masks(corners: np.ndarray, centre: np.ndarray, rear: np.ndarray, ctx: S
     """Ego-area masks (C, n) bool (spec §2.1) from corners (C, n, 4, 2), centres and rear axles (C, n, 2)."""
     c, n = corners.shape[:2]
     pts = np.concatenate([corners, centre[..., None, :], rear[..., None, :]], -2).reshape(-1, 2)  # (M, 2)
-    k, idx = _bbox_pairs(pts, ctx.bounds, ctx.on_route, ctx.connector)  # (polygon, point) pairs to test
-    inside = ctx.polygon_index.contains(k, pts[idx, 0], pts[idx, 1])  # shapely.contains_xy's answers, compiled
-    masks = _masks_from_pairs(k, idx, inside, len(ctx.polygons), c * n)  # (4, C x n)
+    index = ctx.polygon_index
+    masks, decided = _masks_one_pass(pts, ctx.bounds, ctx.on_route, ctx.connector, *index.arrays)  # (4, C x n)
+    if not decided:  # a pair the compiled test could not decide: the pair path, where shapely decides it
+        k, idx = _bbox_pairs(pts, ctx.bounds, ctx.on_route, ctx.connector)  # (polygon, point) pairs to test
+        inside = index.contains(k, pts[idx, 0], pts[idx, 1])  # shapely.contains_xy's answers
+        masks = _masks_from_pairs(k, idx, inside, len(ctx.polygons), c * n)
     return dict(zip(("multiple_lanes", "non_drivable", "oncoming", "intersection"), masks.reshape(4, c, n)))
+
+
+@numba.njit(cache=True)
+def _masks_one_pass(pts, bounds, on_route, connector, flip, verts, y0, h, bin_offset, bin_start, edges):
+    """``_masks_from_pairs`` of ``_bbox_pairs``' pairs tested by ``core.inside.locate``, frame by frame without the
+    pair arrays (the pairs' order does not matter: counts and ors); (masks, False) at the first undecided pair."""
+    num_frames, num_polys = len(pts) // 6, len(bounds)
+    out = np.zeros((4, num_frames), np.bool_)
+    held = np.zeros(num_polys, np.int64)  # corners of the frame inside polygon k
+    corner_in = np.zeros(4, np.bool_)
+    for p in range(num_frames):
+        held[:] = 0
+        corner_in[:] = False
+        centre_in, rear_in = False, False
+        for kind in range(6):
+            x, y = pts[6 * p + kind, 0], pts[6 * p + kind, 1]
+            for k in range(num_polys):
+                if (kind == 4 and not on_route[k]) or (kind == 5 and not connector[k]):
+                    continue
+                if not (x >= bounds[k, 0] and x <= bounds[k, 2] and y >= bounds[k, 1] and y <= bounds[k, 3]):
+                    continue
+                state = locate(k, x, y, flip, verts, y0, h, bin_offset, bin_start, edges)
+                if state == UNSURE:
+                    return out, False
+                if state == IN:
+                    if kind < 4:
+                        held[k] += 1
+                        corner_in[kind] = True
+                    elif kind == 4:
+                        centre_in = True
+                    else:
+                        rear_in = True
+        polys, one_holds_all = 0, False
+        for k in range(num_polys):
+            polys += held[k] > 0
+            one_holds_all |= held[k] == 4
+        out[0, p] = polys >= 2 and not one_holds_all
+        out[1, p] = not (corner_in[0] and corner_in[1] and corner_in[2] and corner_in[3])
+        out[2, p] = not centre_in
+        out[3, p] = rear_in
+    return out, True
 
 
 @numba.njit(cache=True)

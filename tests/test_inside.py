@@ -15,7 +15,7 @@ import pytest
 import shapely
 
 from core.geometry import box_corners
-from core.inside import _UNSURE, PolygonIndex, _contains, polygon_index
+from core.inside import UNSURE, PolygonIndex, _contains, polygon_index
 from core.scenario import load_scene
 
 
@@ -67,7 +67,7 @@ def _check(polygons, rng, transposed=False):
         np.testing.assert_array_equal(index.contains(kk, pts[:, 0], pts[:, 1]), want)
         state = _contains(kk, pts[:, 0].copy(), pts[:, 1].copy(), index.flip, index.verts, index.y0, index.h,
                           index.bin_offset, index.bin_start, index.edges)  # fmt: skip
-        undecided += int((state == _UNSURE).sum())
+        undecided += int((state == UNSURE).sum())
         assert 0 < want.sum() < len(want)
     return undecided
 

@@ -28,10 +28,13 @@ from core.collision import (
 from core.datatypes import DT, AgentType, MapData, StateIndex
 from core.forecast import Forecast
 from core.geometry import box_corners
+from core.route import route_path
+from core.scenario import load_scene
 from core.scorer import (
     ScorerConfig,
     ScoringContext,
     _ego,
+    _masks_one_pass,
     area_masks,
     score_against_futures,
     score_candidates,
@@ -287,3 +290,34 @@ def test_compiled_area_masks_equal_the_per_polygon_reference():
     for name in want:
         _assert_same(got[name], want[name], name)
         assert 0 < want[name].sum() < want[name].size, name  # both outcomes occur
+
+
+def test_one_pass_area_masks_and_their_pair_path_on_a_scenario_map():
+    """The one-pass kernel against the per-polygon reference on merge.json's lanes, with ego boxes whose corners
+    sit on the lanes' vertices, on their edges and within rounding of them: some pairs the compiled filter cannot
+    decide, where area_masks takes the pair path (shapely decides those pairs)."""
+    scene = load_scene("scenarios/merge.json")
+    ctx = ScoringContext.build(scene.map, scene.route, scene.ego_spec, route_path(scene.map, scene.route))
+    rng = np.random.default_rng(11)
+    edge = np.concatenate([shapely.get_coordinates(p) for p in ctx.polygons])
+    mid = (edge[:-1] + edge[1:]) / 2
+    rear = np.stack([rng.uniform(edge.min(0), edge.max(0), (400, 2)), mid[rng.integers(0, len(mid), 400)]])
+    heading = rng.uniform(-np.pi, np.pi, (2, 400))
+    centre = rear + 1.4 * np.stack([np.cos(heading), np.sin(heading)], -1)
+    corners = box_corners(centre, heading, 4.8, 2.0)
+    at = rng.integers(0, len(mid), (2, 400))
+    corners[1, :, 0] = mid[at[1]] + rng.normal(0.0, 1e-13, (400, 2))  # within rounding of an edge
+    corners[1, :100, 1] = edge[at[0, :100]]  # on a vertex
+    want = _reference_area_masks(corners, centre, rear, ctx)
+    got = area_masks(corners, centre, rear, ctx)
+    for name in want:
+        _assert_same(got[name], want[name], name)
+    idx = ctx.polygon_index
+    pts = np.concatenate([corners, centre[..., None, :], rear[..., None, :]], -2).reshape(-1, 2)
+    _, decided = _masks_one_pass(pts, ctx.bounds, ctx.on_route, ctx.connector, *idx.arrays)
+    assert not decided  # the pair path ran
+    plain = slice(0, 1)  # the random boxes alone: decided in one pass
+    masks, decided = _masks_one_pass(pts[: 400 * 6], ctx.bounds, ctx.on_route, ctx.connector, *idx.arrays)
+    assert decided
+    for row, name in enumerate(("multiple_lanes", "non_drivable", "oncoming", "intersection")):
+        _assert_same(masks[row], want[name][plain].reshape(-1), name)
