@@ -41,13 +41,16 @@ def frozen(columns) -> tuple:
     return tuple(Column(c.component_descriptor(), c.as_arrow_array()) for c in columns)
 
 
+def described(descriptor, array: pa.Array) -> rr.DescribedComponentBatch:
+    """A built arrow array as the component ``log`` takes."""
+    return rr.DescribedComponentBatch(Column(descriptor, array), descriptor)
+
+
 def batches(*archetypes) -> tuple:
     """The components of archetypes (e.g. a style-only ``LineStrips2D.from_fields`` and an ``AnyValues``) as
     ``log`` takes them, converted once."""
     return tuple(
-        rr.DescribedComponentBatch(Column(b.component_descriptor(), b.as_arrow_array()), b.component_descriptor())
-        for a in archetypes
-        for b in a.as_component_batches()
+        described(b.component_descriptor(), b.as_arrow_array()) for a in archetypes for b in a.as_component_batches()
     )
 
 
@@ -55,27 +58,21 @@ def strips_batch(strips: pa.Array | list) -> rr.DescribedComponentBatch:
     """LineStrips2D's strips component of a ``strips_array`` (or of a list of (n, 2) strips, converted by Rerun)."""
     if not isinstance(strips, pa.Array):
         return rr.LineStrips2D(strips).as_component_batches()[0]
-    return rr.DescribedComponentBatch(Column(STRIPS, strips), STRIPS)
+    return described(STRIPS, strips)
 
 
 def scalar(value: float) -> list:
     """``rr.Scalars(value)``'s one component: a tick logs ~20 series points, and the archetype's converters cost
     more than the log call itself (~70 against ~35 us a point)."""
-    return [rr.DescribedComponentBatch(Column(SCALARS, pa.array([float(value)], pa.float64())), SCALARS)]
+    return [described(SCALARS, pa.array([float(value)], pa.float64()))]
 
 
 def any_values(**fields) -> list:
     """``rr.AnyValues(**fields)``'s components for float values: Rerun parses each through its type registry
     (~20 us a field); float64 is what that registry gives them."""
     return [
-        rr.DescribedComponentBatch(Column(d, pa.array(np.asarray(v, np.float64).reshape(-1))), d)
-        for d, v in ((_any_descriptor(k), v) for k, v in fields.items())
+        described(rr.ComponentDescriptor(k), pa.array(np.asarray(v, np.float64).reshape(-1))) for k, v in fields.items()
     ]
-
-
-@cache
-def _any_descriptor(name: str) -> rr.ComponentDescriptor:
-    return rr.ComponentDescriptor(name)
 
 
 @cache

@@ -54,12 +54,7 @@ def denoise_xy(steps: Sequence[DenoiseStep], which: str, agents, frames) -> np.n
         raise ValueError("denoise_xy: the steps come from different ticks")
     agents, frames = np.asarray(agents, np.int64), np.asarray(frames, np.int64)
     B, A, T = steps[0].samples[0].shape[:3]
-    if (
-        len(agents)
-        and not (0 <= agents.min() and agents.max() < A)
-        or len(frames)
-        and not (0 <= frames.min() and frames.max() < T)
-    ):  # the kernel does not check bounds
+    if not (_within(agents, A) and _within(frames, T)):  # the kernel does not check bounds
         raise IndexError(f"denoise_xy: agents / frames out of range for samples of shape {(A, T)}")
     raw = np.empty((len(parts), len(steps), B, len(agents), len(frames), 2), steps[0].samples[0].dtype)
     for p, k in enumerate(parts):
@@ -67,6 +62,10 @@ def denoise_xy(steps: Sequence[DenoiseStep], which: str, agents, frames) -> np.n
             _gather_xy(st.samples[k], agents, frames, raw[p, s])
     xy = convert(raw, agents=agents, frames=frames, heading=False).astype(np.float32)
     return xy if which == "both" else xy[0]
+
+
+def _within(idx: np.ndarray, n: int) -> bool:
+    return not len(idx) or (idx.min() >= 0 and idx.max() < n)
 
 
 @numba.njit(cache=True)
