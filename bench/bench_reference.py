@@ -1,6 +1,7 @@
 """Speed as same-run ratios to one sample of the public Diffusion Planner's network (``dp_reference.py``).
 
     .venv/bin/python bench/bench_reference.py [--rounds 15] [--ticks 4] [--threads 1,2] [--scenario scenarios/merge.json]
+                                              [--ops]
 
 Machines and their loads differ from day to day and from thread count to thread count, so no figure
 here is scaled to another machine: every contender is timed interleaved with the reference in one
@@ -23,6 +24,11 @@ contenders, on the scenario (merge by default), per thread count:
 Our contenders run torch on one thread whatever the thread count set (``core.generator.one_thread``: a
 tick's tensors are too small for a second thread, whose parallel regions wait on a busy core), and ONNX
 Runtime on the calling thread; so at 2 threads only the reference, the scoring and the tracking use both.
+
+``--ops`` then profiles the round's 22 graph calls with ONNX Runtime's profiler (``graph_ops``): the time per
+operator type; the MatMul nodes' FLOPs, time and rate beside one large MatMul in the same process (this core's
+rate, for comparison), and their time and the other nodes' as ratios to the reference sample. Profiled times
+include the profiler's few microseconds a node.
 
 Targets (issue 38, 1 thread): tick w/o refine <= 0.25, w/ refine <= 0.30, round <= 0.12 of one
 reference sample at full occupancy.
@@ -132,26 +138,27 @@ def measure(scenario: Path, rounds: int, ticks: int, threads: list[int], K: int 
         anchors = sampler.sample_shared(ctx, K, tb, 10, generator=g)
         sampler.sample_full(ctx, anchors, N, tb, 10, generator=g)
 
-    calls = []  # (session, feed) of one round's 22 ONNX Runtime calls, replayed by ``graph_calls``
+    calls = []  # (session, feed, graph bytes) of one round's 22 ONNX Runtime calls, replayed by ``graph_calls``
 
     class Spy:  # a session that records every call's inputs
-        def __init__(self, sess):
-            self.sess = sess
+        def __init__(self, sess, graph):
+            self.sess, self.graph = sess, graph
 
         def run(self, names, feed):
-            calls.append((self.sess, {k: np.array(v) for k, v in feed.items()}))
+            calls.append((self.sess, {k: np.array(v) for k, v in feed.items()}, self.graph))
             return self.sess.run(names, feed)
 
+    models = dict(zip(rt.models, (gen.shared, gen.full)))  # runtime name -> the torch model its graphs come from
     parts = [(m, part) for m in rt.models.values() for part in ("encoder", "net")]
     for m, part in parts:
-        setattr(m, part, Spy(getattr(m, part)))
+        setattr(m, part, Spy(getattr(m, part), gen._graph(models[m.name])._bytes[part]))
     round_()
     for m, part in parts:
         setattr(m, part, getattr(m, part).sess)
     assert len(calls) == 22, len(calls)
 
     def graph_calls():  # the floor: the round's graph calls alone, without anything around them
-        for sess, feed in calls:
+        for sess, feed, _ in calls:
             sess.run(None, feed)
 
     def round_graph():  # the torch Generator's graph path: the same samples, torch around the graphs
@@ -205,7 +212,86 @@ def measure(scenario: Path, rounds: int, ticks: int, threads: list[int], K: int 
                 for name, sim in sims.items():
                     tick(sim, s, name)
     out["occupancy"] = occ
+    out["calls"] = calls
     return out
+
+
+def matmul_rate(n: int = 512, reps: int = 20) -> float:
+    """GFLOP/s of one (n x n) @ (n x n) float32 MatMul on an ONNX Runtime session like the tick's (one thread,
+    prepacked weight): this core's matmul rate now, best of ``reps``."""
+    from onnx import TensorProto, helper, numpy_helper
+
+    from core.runtime import ort_session
+
+    w = numpy_helper.from_array(np.random.default_rng(0).standard_normal((n, n)).astype(np.float32), "w")
+    x = helper.make_tensor_value_info("x", TensorProto.FLOAT, [n, n])
+    y = helper.make_tensor_value_info("y", TensorProto.FLOAT, [n, n])
+    graph = helper.make_graph([helper.make_node("MatMul", ["x", "w"], ["y"])], "mm", [x], [y], [w])
+    sess = ort_session(helper.make_model(graph, opset_imports=[helper.make_opsetid("", 17)]).SerializeToString())
+    feed = {"x": np.ones((n, n), np.float32)}
+    best = min(ms(lambda: sess.run(None, feed)) for _ in range(reps))
+    return 2 * n**3 / (best * 1e6)
+
+
+def graph_ops(calls, reps: int = 10) -> dict:
+    """The round's graph calls under ONNX Runtime's profiler, ``reps`` times: per operator type its time per round
+    [ms] (profiled: each node pays the profiler's few us) and node count per round; the MatMul nodes' FLOPs per
+    round (2 x the input's elements x the output's last dimension)."""
+    import json
+
+    import onnxruntime as ort
+
+    profiled = {}  # graph bytes -> a profiling session like core.runtime.ort_session's
+    ops: dict[str, list[float]] = {}  # op type -> [microseconds, nodes]
+    flops = 0.0
+    for _, _, graph in calls:
+        if graph not in profiled:
+            opts = ort.SessionOptions()
+            opts.intra_op_num_threads = opts.inter_op_num_threads = 1
+            opts.add_session_config_entry("session.intra_op.allow_spinning", "0")
+            opts.enable_profiling, opts.log_severity_level = True, 3
+            opts.profile_file_prefix = str(Path(os.environ.get("TMPDIR", "/tmp")) / f"bench_reference_{os.getpid()}")
+            profiled[graph] = ort.InferenceSession(graph, opts, providers=["CPUExecutionProvider"])
+    for _ in range(reps):
+        for _, feed, graph in calls:
+            profiled[graph].run(None, feed)
+    for sess in profiled.values():
+        file = Path(sess.end_profiling())
+        try:
+            events = json.loads(file.read_text())
+        finally:
+            file.unlink(missing_ok=True)
+        for e in events:
+            if e.get("cat") != "Node" or not e["name"].endswith("_kernel_time"):
+                continue
+            op, args = e["args"]["op_name"], e["args"]
+            acc = ops.setdefault(op, [0.0, 0])
+            acc[0] += e["dur"] / reps
+            acc[1] += 1 / reps
+            if op == "MatMul":
+                (x,) = args["input_type_shape"][0].values()
+                (y,) = args["output_type_shape"][0].values()
+                flops += 2.0 * np.prod(x) * y[-1] / reps
+    return {"ops": {k: (v[0] / 1e3, round(v[1])) for k, v in ops.items()}, "matmul_flops": flops}
+
+
+def print_ops(calls, ref_ms: float, threads: int) -> None:
+    """``--ops``: where the round's graph time goes, and the MatMul floor as a ratio to the reference sample."""
+    prof = graph_ops(calls)
+    rate = matmul_rate()
+    ops = sorted(prof["ops"].items(), key=lambda kv: -kv[1][0])
+    total = sum(t for t, _ in prof["ops"].values())
+    print(f"\nthe round's {len(calls)} graph calls by operator type (ONNX Runtime's profiler, 1 thread):")
+    for op, (t, n) in ops:
+        print(f"  {op:24s} {t:6.2f} ms  {100 * t / total:5.1f} %  {n:4d} nodes")
+    mm = prof["ops"].get("MatMul", (0.0, 0))[0]
+    gflop = prof["matmul_flops"] / 1e9
+    print(f"  {'all nodes':24s} {total:6.2f} ms")
+    print(
+        f"MatMul nodes: {gflop:.3f} GFLOP a round in {mm:.2f} ms, {gflop / max(mm, 1e-9) * 1e3:.1f} GFLOP/s (one 512^3 "
+        f"MatMul in this process: {rate:.1f} GFLOP/s) = {mm / ref_ms:.3f}x the reference sample; the other nodes "
+        f"{total - mm:.2f} ms = {(total - mm) / ref_ms:.3f}x (its median at {threads} thread{'s' if threads > 1 else ''})"
+    )
 
 
 def main() -> None:
@@ -214,6 +300,7 @@ def main() -> None:
     ap.add_argument("--ticks", type=int, default=4, help="consecutive ticks per round and planner (median kept)")
     ap.add_argument("--threads", default="1,2", help="torch thread counts, comma-separated")
     ap.add_argument("--scenario", default=str(ROOT / "scenarios" / "merge.json"))
+    ap.add_argument("--ops", action="store_true", help="then profile the round's graph calls by operator type")
     args = ap.parse_args()
     threads = [int(x) for x in args.threads.split(",")]
     busy = busy_cpus()
@@ -222,7 +309,7 @@ def main() -> None:
         + (" (other work is running: ratios are noisier than on an idle machine)" if busy > 0.2 else "")
     )
     res = measure(Path(args.scenario), args.rounds, args.ticks, threads)
-    occ = res.pop("occupancy")
+    occ, calls = res.pop("occupancy"), res.pop("calls")
     print(
         f"reference: the public Diffusion Planner network (dp_reference.py, 6.04 M parameters, 11 evaluations); "
         f"full occupancy {occ['ref_full']}, scenario occupancy {occ['ref_scene']}"
@@ -254,6 +341,9 @@ def main() -> None:
         for name in ("tick", "tick_refine"):
             print(f"  scoring in the {name.replace('_', ' ')} (pre-filter + Stage 2, K = N = 3): "
                   f"{spread(s.times[name + '_scoring'], '.1f')} ms")  # fmt: skip
+    if args.ops:
+        torch.set_num_threads(1)
+        print_ops(calls, statistics.median(res[min(res)].times["ref_full"]), min(res))
 
 
 if __name__ == "__main__":
