@@ -449,7 +449,7 @@ def cmd_benchmark(args: argparse.Namespace) -> int:
 
 
 def write_reports(results: list[dict], out: Path, labels: list[str], modes: list[str], meta: dict) -> None:
-    ok = [r for r in results if "error" not in r]
+    ok = sorted((r for r in results if "error" not in r), key=lambda r: (r["planner"], r["mode"], r["item"]))
     metric_names = sorted({k for r in ok for k in r["metrics"]})
     cells, pairs = table_stats(ok, labels, modes)  # CLS intervals over scenes, paired differences
     with io.StringIO(newline="") as f:
@@ -459,7 +459,7 @@ def write_reports(results: list[dict], out: Path, labels: list[str], modes: list
             ["planner", "mode", "scenario", "item", "score", *metric_names, *extra, "planner_ms_median", "wall_s"]
             + ["cls_lo", "cls_hi", "weights"]  # the row's cell interval (x1, blank: n too small), generator
         )
-        for r in sorted(ok, key=lambda r: (r["planner"], r["mode"], r["item"])):
+        for r in ok:  # sorted above
             w.writerow(
                 [
                     r["planner"],

@@ -138,11 +138,13 @@ def table_stats(
 ) -> tuple[dict, dict]:
     """Per (label, mode): the Interval of ``key`` over its scenes; per (mode, a, b) for every pair of labels
     in a mode (in ``labels`` order): the Paired difference a - b over the scenes both have. Episodes are
-    benchmark result dicts with "planner", "mode", "item" and ``key``."""
+    benchmark result dicts with "planner", "mode", "item" and ``key``, in any order: every resample is drawn
+    over the scenes sorted by item, so the episodes of one table give the same intervals in any other (a
+    benchmark's rows arrive in its workers' finishing order, a Table II reuses Table I's episodes)."""
     by: dict[tuple[str, str], dict[str, float]] = {}
     for r in episodes:
         by.setdefault((r["planner"], r["mode"]), {})[r["item"]] = float(r[key])
-    cells = {k: interval(np.fromiter(v.values(), float), **kw) for k, v in by.items()}
+    cells = {k: interval(np.array([v[i] for i in sorted(v)], float), **kw) for k, v in by.items()}
     pairs = {}
     for mode in modes:
         present = [lab for lab in labels if (lab, mode) in by]

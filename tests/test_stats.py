@@ -75,6 +75,25 @@ def test_table_stats_pairs_only_common_scenes_and_flags_small_n():
     assert "n too small" in pair_row("nr", "p", "q", p)
 
 
+def test_table_stats_do_not_depend_on_the_episodes_order():
+    # a benchmark's rows come in its workers' finishing order, and a Table II reuses Table I's episodes: the
+    # same episodes in another order must give the same cells (the resamples index the scenes sorted by item)
+    rng = np.random.default_rng(3)
+    eps = [
+        {"planner": planner, "mode": "nr", "item": f"s{i:02d}", "score": float(rng.uniform())}
+        for planner in ("p", "q")
+        for i in range(12)
+    ]
+    cells, pairs = table_stats(eps, ["p", "q"], ["nr"])
+    for seed in range(3):
+        shuffled = [eps[i] for i in np.random.default_rng(seed).permutation(len(eps))]
+        assert table_stats(shuffled, ["p", "q"], ["nr"]) == (cells, pairs)
+    # and the cell is the interval of the scores in item order
+    p_scores = np.array([r["score"] for r in eps if r["planner"] == "p"])
+    assert cells[("p", "nr")] == interval(p_scores)
+    assert cells[("p", "nr")] != interval(p_scores[::-1])  # the order is what the fix pins down
+
+
 def test_reuse_of_another_generator_is_refused_naming_both_digests(tmp_path):
     (tmp_path / "episodes").mkdir()
     ep = {"base_planner": "coplanner", "weights": "aaaaaaaaaaaa"}
