@@ -264,7 +264,7 @@ class DiffusionPlannerLayout(nn.Module):
         """x (B, P, 81 * 4), t (B,) -> x0 estimate (B, P, 81 * 4); the route encoder runs in every call."""
         B, P, _ = x.shape
         half = 128
-        freqs = torch.exp(-math.log(10000.0) * torch.arange(half, dtype=torch.float32) / half)
+        freqs = torch.exp(-math.log(10000.0) * torch.arange(half, dtype=torch.float32, device=x.device) / half)
         args = t[:, None].float() * freqs[None]
         y = self.route_encoding(route) + self.t_mlp(torch.cat([torch.cos(args), torch.sin(args)], -1))
         emb = torch.cat([self.agent_emb[:1], self.agent_emb[1:].expand(P - 1, -1)])  # (P, d)
@@ -294,8 +294,11 @@ def one_sample(model: DiffusionPlannerLayout, inp: dict[str, torch.Tensor], gene
     ctx = model.encode(inp)
     B, P = inp["agents"].shape[0], c.generated
     now = torch.cat([inp["ego"][:, None], inp["agents"][:, : c.predicted, -1, :4]], 1)  # (B, P, 4)
-    pad = torch.cat([torch.zeros(B, 1, dtype=torch.bool), _padding(inp["agents"][:, : c.predicted, -1:, :4])], 1)
-    noise = 0.5 * torch.randn(B, P, c.future, 4, generator=generator)
+    device = inp["ego"].device  # the model's device (bench/bench_gpu.py runs it on a GPU)
+    pad = torch.cat(
+        [torch.zeros(B, 1, dtype=torch.bool, device=device), _padding(inp["agents"][:, : c.predicted, -1:, :4])], 1
+    )
+    noise = 0.5 * torch.randn(B, P, c.future, 4, generator=generator, device=device)
     x = torch.cat([now[:, :, None], noise], 2)  # (B, P, 81, 4)
 
     def correct(xt, alpha, sigma, generator=None):

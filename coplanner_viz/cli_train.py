@@ -37,7 +37,7 @@ from core.train.data import (
     parse_family_weights,
     visible_decision_pairs,
 )
-from core.train.loop import check_precision, keep_freed_memory, train, training_device
+from core.train.loop import TRAIN_DEVICES, check_precision, keep_freed_memory, train, training_device
 
 # ----------------------------------------------------------------------------- CLI
 
@@ -85,6 +85,13 @@ def add_train_args(parser: argparse.ArgumentParser) -> argparse.ArgumentParser:
     parser.add_argument("--seed", type=int, default=t.seed)
     parser.add_argument("--workers", type=int, default=2, help="processes for clip generation")
     parser.add_argument("--threads", type=int, default=1, help="torch threads (default 1; 0 = torch's default)")
+    parser.add_argument(
+        "--device",
+        choices=TRAIN_DEVICES,
+        default="auto",
+        help="where the models train: auto (default) a CUDA GPU where there is one, else the CPU; cuda (refused "
+        "without one); cpu. Clip generation runs on the CPU (--workers) either way",
+    )
     parser.add_argument("--run-dir", type=Path, default=RUNS_DIR / "generator")
     parser.add_argument(
         "--export",
@@ -212,7 +219,7 @@ def run_train(args: argparse.Namespace) -> dict:
     extras = parse_extra_scenes(args.extra_scenes)
     if extras and args.extra_pairs == "visible" and args.outcomes != "both":
         raise ConfigError("--extra-pairs visible: needs --outcomes both (a pair's two futures show its deciding agent)")
-    check_precision(args.precision, training_device())  # before the data
+    check_precision(args.precision, training_device(args.device))  # before the data: a missing GPU, an emulated bf16
     t0 = time.time()
     data = load_or_generate(spec, args.workers)
     extra_meta, extra_blocks = [], []  # the --extra-scenes clips, appended after the main cache's
@@ -278,6 +285,7 @@ def run_train(args: argparse.Namespace) -> dict:
         "git_commit": git_commit(),
         "generator_version": GENERATOR_VERSION,  # the procedural families that made the clips
         "torch": torch.__version__,
+        "device": str(training_device(args.device)),
         "keep_freed_memory": malloc_kept,
     }
     if args.init is not None:  # what the fine-tune started from (its steps and time add to this run's)
@@ -289,7 +297,7 @@ def run_train(args: argparse.Namespace) -> dict:
         }
     summary = train(
         data, val, cfg, Path(args.run_dir), export_dir_of(args), meta,
-        resume=not args.no_resume, init=args.init, model_configs=archs, clip_weights=clip_weights,
+        resume=not args.no_resume, init=args.init, model_configs=archs, clip_weights=clip_weights, device=args.device,
     )  # fmt: skip
     print(json.dumps(summary, indent=2), flush=True)
     return summary

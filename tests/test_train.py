@@ -756,6 +756,31 @@ def test_bf16_is_refused_where_the_device_would_emulate_it(tmp_path, monkeypatch
     core_train.check_precision("fp32", torch.device("cpu"))  # no error
 
 
+def test_train_device_auto_cpu_and_cuda_refused_without_a_gpu(tmp_path, monkeypatch, capsys):
+    """``train --device``: auto takes this rank's GPU where there is one (cuda:LOCAL_RANK), else the CPU; cpu is the
+    CPU even with a GPU; cuda without one is a one-line error (exit 2) before any data is generated."""
+    import coplanner_viz.cli_train
+    import core.train.loop as loop
+    from coplanner_viz.__main__ import main
+
+    monkeypatch.setattr(loop.torch.cuda, "is_available", lambda: False)
+    assert loop.training_device() == loop.training_device("cpu") == torch.device("cpu")
+    with pytest.raises(ConfigError, match="--device cuda: CUDA is not available"):
+        loop.training_device("cuda")
+    with pytest.raises(ConfigError, match="unknown device 'tpu'"):
+        loop.training_device("tpu")
+    monkeypatch.setattr(
+        coplanner_viz.cli_train, "load_or_generate", lambda *a, **k: pytest.fail("data generated before the check")
+    )
+    code = main(["train", "--scenes", "4", "--steps", "1", "--device", "cuda", "--run-dir", str(tmp_path / "c")])
+    err = capsys.readouterr().err.strip()
+    assert code == 2 and err.startswith("error: --device cuda:") and "\n" not in err, err
+    monkeypatch.setattr(loop.torch.cuda, "is_available", lambda: True)
+    monkeypatch.setenv("LOCAL_RANK", "1")
+    assert loop.training_device() == loop.training_device("cuda") == torch.device("cuda:1")
+    assert loop.training_device("cpu") == torch.device("cpu")
+
+
 def test_projected_final_step_is_where_the_budget_or_the_steps_end_the_schedule():
     """50 steps in 60 s (50 steps/min) with 10 of a 30-minute budget used: 20 minutes left -> 1,000 more
     steps, so step 50 + 1,000 of 9,000; a budget that outlasts the steps gives the steps; a spent one, now."""

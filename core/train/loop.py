@@ -90,9 +90,19 @@ def bf16_matmul_is_native(device: torch.device) -> bool:
     return any(bool(getattr(torch.cpu, name, lambda: False)()) for name in probes)
 
 
-def training_device() -> torch.device:
-    """The device ``train`` runs on: this rank's CUDA GPU (``LOCAL_RANK`` under torchrun), else the CPU."""
-    return torch.device(f"cuda:{int(os.environ.get('LOCAL_RANK', '0'))}" if torch.cuda.is_available() else "cpu")
+TRAIN_DEVICES = ("auto", "cpu", "cuda")
+
+
+def training_device(name: str = "auto") -> torch.device:
+    """The device ``train`` runs on (``train --device``): "auto" this rank's CUDA GPU (``LOCAL_RANK`` under
+    torchrun) where there is one, else the CPU; "cuda" that GPU or a one-line ConfigError; "cpu" the CPU."""
+    if name not in TRAIN_DEVICES:
+        raise ConfigError(f"--device: unknown device {name!r} (allowed: {', '.join(TRAIN_DEVICES)})")
+    if name == "cuda" and not torch.cuda.is_available():
+        raise ConfigError(f"--device cuda: CUDA is not available here (torch {torch.__version__})")
+    if name == "cpu" or not torch.cuda.is_available():
+        return torch.device("cpu")
+    return torch.device(f"cuda:{int(os.environ.get('LOCAL_RANK', '0'))}")
 
 
 def check_precision(precision: str, device: torch.device) -> None:
@@ -170,18 +180,19 @@ def train(
     init: Path | None = None,
     model_configs: dict[str, ModelConfig] | None = None,
     clip_weights: np.ndarray | None = None,
+    device: str = "auto",
 ) -> dict:
     """Train the models on clip arrays; returns a summary dict. Checkpoints land in run_dir.
 
     ``init``: an exported checkpoint folder whose weights start both the models and their EMA (a
     fine-tune; ignored when resuming from run_dir's train state). ``model_configs``: per model name, an
     architecture other than ``MODEL_CONFIGS``' (the exported files record the one trained). ``clip_weights``:
-    per stored clip, its sampling weight (``draw_clips``; None = uniform)."""
+    per stored clip, its sampling weight (``draw_clips``; None = uniform). ``device``: ``training_device``'s."""
     ddp = int(os.environ.get("WORLD_SIZE", "1")) > 1
     rank = int(os.environ.get("RANK", "0"))
     if ddp:
         dist.init_process_group("nccl" if torch.cuda.is_available() else "gloo")
-    device = training_device()
+    device = training_device(device)
     check_precision(cfg.precision, device)
     torch.manual_seed(cfg.seed)
     schedule = VPSchedule()
