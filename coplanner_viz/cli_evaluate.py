@@ -20,6 +20,8 @@ from core.generator import Generator
 from core.plausibility import GUIDANCE_MAX, Guidance
 from core.sampler import SAMPLERS
 
+from .cli_knobs import one_blas_thread
+
 TB = KNOBS["tb"]
 
 
@@ -93,6 +95,7 @@ def run_evaluate(args: argparse.Namespace) -> dict:
     if not 0.0 <= args.guidance <= GUIDANCE_MAX:  # before the model loads: bad input fails at once
         raise ConfigError(f"--guidance: {args.guidance:g} is outside its valid range 0..{GUIDANCE_MAX:g} (0 = off)")
     TB.check(args.tb)  # the planners' t_b knob and range
+    one_blas_thread()
     if args.threads:
         torch.set_num_threads(args.threads)
     families = parse_families(args.families)

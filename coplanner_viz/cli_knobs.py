@@ -12,6 +12,8 @@ import argparse
 import os
 import sys
 
+from threadpoolctl import threadpool_limits
+
 from core.coplanner_config import KNOBS
 from core.knobs import Knob
 from core.planners import DEFAULT_PLANNER, PLANNER_NAMES, PLANNERS, planner_spec
@@ -57,13 +59,29 @@ def add_threads_option(p: argparse.ArgumentParser, group=None) -> None:
 
 
 def apply_threads(threads: int) -> None:
-    """The thread policy of every command: ``threads`` torch threads (1 unless --threads says otherwise).
+    """The thread policy of every command: ``threads`` torch threads (1 unless --threads says otherwise), and
+    numpy's and scipy's BLAS on one thread whatever ``threads`` says.
 
     Without importing torch (1.4 s of start-up a command that plans with IDM never needs): torch sizes
-    its thread pool from OMP_NUM_THREADS when it loads, and one already loaded is set directly."""
+    its thread pool from OMP_NUM_THREADS when it loads, and one already loaded is set directly.
+
+    A tick's BLAS products are small (the known-frame embedding, the LQR fits): on an idle machine a second
+    OpenBLAS thread changed no tick (120 interleaved ticks of merge, w/ and w/o refine, within 0.2 %), but beside
+    a busy process (a viewer, a second benchmark worker) its threads stalled a product for ~200 ms: `simulate
+    --planner coplanner-refine` on nuScenes scene-0553 beside one busy core took 146-157 ms a tick (median) with
+    two, 84-88 ms with one (idle: 88 and 87 ms; 2026-12-24). OpenBLAS reads its count when it loads:
+    OPENBLAS_NUM_THREADS for one loaded later (scipy's), threadpoolctl for those loaded already."""
     os.environ["OMP_NUM_THREADS"] = str(int(threads))
+    one_blas_thread()
     if "torch" in sys.modules:
         sys.modules["torch"].set_num_threads(int(threads))
+
+
+def one_blas_thread() -> None:
+    """numpy's and scipy's OpenBLAS on one thread (``apply_threads``), in this process and the workers it forks or
+    spawns later."""
+    os.environ["OPENBLAS_NUM_THREADS"] = "1"
+    threadpool_limits(1, user_api="blas")
 
 
 def knobs_from_args(args: argparse.Namespace, planners: list[str] | tuple[str, ...] | None = None) -> dict:

@@ -39,6 +39,8 @@ from core.train.data import (
 )
 from core.train.loop import TRAIN_DEVICES, check_precision, keep_freed_memory, train, training_device
 
+from .cli_knobs import one_blas_thread
+
 # ----------------------------------------------------------------------------- CLI
 
 
@@ -188,6 +190,7 @@ def export_dir_of(args: argparse.Namespace) -> Path:
 
 
 def run_train(args: argparse.Namespace) -> dict:
+    one_blas_thread()  # the clip workers' simulations too (forked after this)
     if args.threads:
         torch.set_num_threads(args.threads)
     malloc_kept = keep_freed_memory()

@@ -149,3 +149,29 @@ def test_panel_untouched_knobs_keep_the_runs_values(panel):  # runs last: it mov
     assert panel.knobs().cvar_alpha == 0.25 and panel.pending
     panel.gui_strategy.value = "direct assignment"
     assert panel.knobs().strategy == "direct"
+
+
+def test_apply_threads_puts_numpy_and_scipy_blas_on_one_thread():
+    """Every command's thread policy: --threads torch threads, and OpenBLAS on one thread, both numpy's (loaded
+    before the policy runs) and scipy's (loaded after it: OPENBLAS_NUM_THREADS). Beside a busy process a second
+    OpenBLAS thread stalled the tick's small products (cli_knobs.apply_threads). In a fresh process, so that this
+    one's pools stay as they are."""
+    import json
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    code = (
+        "import os, numpy, json\n"
+        "from coplanner_viz.cli_knobs import apply_threads\n"
+        "apply_threads(2)\n"
+        "import scipy.linalg, threadpoolctl\n"
+        "blas = [(i['filepath'], i['num_threads']) for i in threadpoolctl.threadpool_info() if i['user_api'] == 'blas']\n"
+        "print(json.dumps({'omp': os.environ['OMP_NUM_THREADS'], 'blas': blas}))\n"
+    )
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120, check=True)
+    res = json.loads(out.stdout.strip().splitlines()[-1])
+    assert res["omp"] == "2"
+    assert res["blas"] and all(n == 1 for _, n in res["blas"]), res["blas"]
+    folders = {Path(path).parent.name for path, _ in res["blas"]}
+    assert {"numpy.libs", "scipy.libs"} <= folders or len(folders) == 1, folders  # each wheel's own OpenBLAS, if any
