@@ -23,7 +23,8 @@ contenders, on the scenario (merge by default), per thread count:
 
 Our contenders run torch on one thread whatever the thread count set (``core.generator.one_thread``: a
 tick's tensors are too small for a second thread, whose parallel regions wait on a busy core), and ONNX
-Runtime on the calling thread; so at 2 threads only the reference, the scoring and the tracking use both.
+Runtime on the calling thread, and numpy's BLAS on one thread (as every command); so at 2 threads only the
+reference uses both.
 
 ``--ops`` then profiles the round's 22 graph calls with ONNX Runtime's profiler (``graph_ops``): the time per
 operator type; the MatMul nodes' FLOPs, time and rate beside one large MatMul in the same process (this core's
@@ -52,6 +53,7 @@ sys.path[:0] = [str(ROOT), str(ROOT / "bench")]
 
 from dp_reference import Occupancy, build, one_sample  # noqa: E402
 
+from coplanner_viz.cli_knobs import one_blas_thread  # noqa: E402
 from core import graph_denoiser  # noqa: E402
 from core.coplanner import CoPlanner, CoPlannerConfig  # noqa: E402
 from core.generator import Generator  # noqa: E402
@@ -123,6 +125,7 @@ def scene_occupancy(feats, cfg):
 
 def measure(scenario: Path, rounds: int, ticks: int, threads: list[int], K: int = 3, N: int = 3) -> dict[int, Series]:
     """Interleaved timings; returns {threads: Series}."""
+    one_blas_thread()  # numpy's BLAS as every command runs it (coplanner_viz.cli_knobs.apply_threads)
     ref = build()
     gen = Generator.load()
     scene = load_scene(scenario)
