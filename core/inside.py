@@ -124,6 +124,104 @@ def polygon_index(polygons: Sequence) -> PolygonIndex:
     return index
 
 
+@dataclass(frozen=True)
+class BoxGrid:
+    """Axis-aligned boxes (L, 4: min x, min y, max x, max y) on a uniform grid, so that a point's candidate boxes
+    are its cell's, not all L: cell (i, j) lists, ascending, the boxes that overlap it. A point inside box k lies
+    in one of k's cells (``grid_cell`` is monotone in x and y), so scanning the point's cell and testing each
+    box finds exactly the boxes a scan of all L finds, in the same order. A real map has hundreds of drivable
+    polygons (nuScenes scene-0553: 482), and the scorer's area masks tested every point against each one's box.
+
+    Boxes with a NaN or an empty extent (a polygon without vertices) contain no point and are in no cell."""
+
+    x0: float
+    y0: float
+    cell: float
+    nx: int
+    ny: int
+    start: np.ndarray  # (nx * ny + 1,) cell c's boxes are items[start[c] : start[c + 1]]
+    items: np.ndarray
+
+    @staticmethod
+    def build(bounds: np.ndarray, per_cell: float = 1.0, max_cells: int = 1 << 16) -> BoxGrid:
+        """Square cells sized for ~``per_cell`` boxes a cell if they tiled the boxes' extent, at most ``max_cells``."""
+        b = np.asarray(bounds, dtype=float).reshape(-1, 4)
+        ok = np.isfinite(b).all(1) & (b[:, 0] <= b[:, 2]) & (b[:, 1] <= b[:, 3])
+        if not ok.any():
+            return BoxGrid(0.0, 0.0, 1.0, 1, 1, np.zeros(2, np.int64), np.zeros(0, np.int64))
+        x0, y0, x1, y1 = float(b[ok, 0].min()), float(b[ok, 1].min()), float(b[ok, 2].max()), float(b[ok, 3].max())
+        w, h = x1 - x0, y1 - y0
+        cell = max(math.sqrt(max(w * h, 1e-6) * per_cell / ok.sum()), w / 4096, h / 4096, 1e-3)
+        while (math.floor(w / cell) + 1) * (math.floor(h / cell) + 1) > max_cells:
+            cell *= 1.5
+        # the cells of the largest coordinates, computed as grid_cell computes a point's
+        nx, ny = _cell(x1, x0, cell, 1 << 30) + 1, _cell(y1, y0, cell, 1 << 30) + 1
+        start, items = _grid_arrays(b, ok, x0, y0, cell, nx, ny)
+        return BoxGrid(x0, y0, cell, nx, ny, start, items)
+
+    @property
+    def arrays(self) -> tuple:
+        """(x0, y0, cell, nx, ny, start, items): what compiled callers pass to ``grid_cell``."""
+        return self.x0, self.y0, self.cell, self.nx, self.ny, self.start, self.items
+
+
+def box_grid(polygons: Sequence, bounds: np.ndarray) -> BoxGrid:
+    """The grid of these polygons' bounds, built once per polygon set (as ``polygon_index``)."""
+    key = ("grid",) + tuple(id(g) for g in polygons)
+    grid = _INDEXES.get(key)
+    if grid is None:
+        grid = BoxGrid.build(bounds)
+        if len(_INDEXES) >= _MAX_INDEXES:
+            _INDEXES.pop(next(iter(_INDEXES)))
+        _INDEXES[key] = grid
+    return grid
+
+
+@numba.njit(cache=True)
+def _cell(v, v0, cell, n):
+    # monotone in v (subtraction, division by cell > 0 and floor are); clamped to [0, n - 1]
+    return min(max(int(math.floor((v - v0) / cell)), 0), n - 1)
+
+
+@numba.njit(cache=True)
+def grid_cell(x, y, x0, y0, cell, nx, ny):
+    """The cell of point (x, y), or -1 outside the grid (then it is in no box, a NaN coordinate included)."""
+    fx, fy = (x - x0) / cell, (y - y0) / cell
+    if not (fx >= 0.0 and fy >= 0.0 and fx < nx and fy < ny):
+        return -1
+    return _cell(y, y0, cell, ny) * nx + _cell(x, x0, cell, nx)
+
+
+@numba.njit(cache=True)
+def _box_cells(bounds, k, x0, y0, cell, nx, ny):
+    return (_cell(bounds[k, 0], x0, cell, nx), _cell(bounds[k, 2], x0, cell, nx),
+            _cell(bounds[k, 1], y0, cell, ny), _cell(bounds[k, 3], y0, cell, ny))  # fmt: skip
+
+
+@numba.njit(cache=True)
+def _grid_arrays(bounds, ok, x0, y0, cell, nx, ny):
+    """``BoxGrid``'s start and items: every valid box k in the cells from its min corner's to its max corner's,
+    k ascending within a cell."""
+    count = np.zeros(nx * ny, np.int64)
+    for k in range(len(bounds)):
+        if ok[k]:
+            i0, i1, j0, j1 = _box_cells(bounds, k, x0, y0, cell, nx, ny)
+            for j in range(j0, j1 + 1):
+                for i in range(i0, i1 + 1):
+                    count[j * nx + i] += 1
+    start = np.zeros(nx * ny + 1, np.int64)
+    start[1:] = np.cumsum(count)
+    items, cursor = np.empty(start[-1], np.int64), start[:-1].copy()
+    for k in range(len(bounds)):
+        if ok[k]:
+            i0, i1, j0, j1 = _box_cells(bounds, k, x0, y0, cell, nx, ny)
+            for j in range(j0, j1 + 1):
+                for i in range(i0, i1 + 1):
+                    items[cursor[j * nx + i]] = k
+                    cursor[j * nx + i] += 1
+    return start, items
+
+
 @numba.njit(cache=True)
 def _bin(y, y0, h, nb):
     # monotone in y (subtraction, division by h > 0 and floor are), so an edge registered in the bins of its

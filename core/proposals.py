@@ -244,10 +244,20 @@ def _box_polygon_distance(box, verts, starts, r0, r1):
     for i in range(4):
         if _inside_rings(box[i, 0], box[i, 1], verts, starts, r0, r1):
             return 0.0
+    bx0, by0 = min(box[0, 0], box[1, 0], box[2, 0], box[3, 0]), min(box[0, 1], box[1, 1], box[2, 1], box[3, 1])
+    bx1, by1 = max(box[0, 0], box[1, 0], box[2, 0], box[3, 0]), max(box[0, 1], box[1, 1], box[2, 1], box[3, 1])
     best = np.inf
     for r in range(r0, r1):
         for j in range(starts[r], starts[r + 1] - 1):
             x0, y0, x1, y1 = verts[j, 0], verts[j, 1], verts[j + 1, 0], verts[j + 1, 1]
+            # an edge whose bounding box is farther from the box's than the nearest found so far can neither cross
+            # the box nor come nearer (the gap bounds both from below; the margins dwarf the rounding of either
+            # side), so skipping it leaves the answer as it was: a red light's connector has ~100 edges
+            gap = math.hypot(
+                max(min(x0, x1) - bx1, bx0 - max(x0, x1), 0.0), max(min(y0, y1) - by1, by0 - max(y0, y1), 0.0)
+            )
+            if gap > best * (1.0 + 1e-9) + 1e-9:
+                continue
             for i in range(4):
                 ax, ay, bx, by = box[i, 0], box[i, 1], box[(i + 1) % 4, 0], box[(i + 1) % 4, 1]
                 if _segments_cross(ax, ay, bx, by, x0, y0, x1, y1):

@@ -37,7 +37,7 @@ from .comfort import PDM_COMFORT, ComfortConfig, comfort_checks, is_comfortable
 from .datatypes import DT, STATE_DIM, EgoSpec, LightState, MapData, Observation, StateIndex
 from .forecast import Forecast
 from .geometry import arc_length, box_corners, project_to_polyline
-from .inside import IN, UNSURE, PolygonIndex, locate, polygon_index
+from .inside import IN, UNSURE, BoxGrid, PolygonIndex, box_grid, grid_cell, locate, polygon_index
 
 NAMES: dict[str, str] = {
     "no_collision": "no at-fault collision: 1, 0.5 (static object), 0 (agent) (multiplier)",
@@ -145,6 +145,11 @@ class ScoringContext:
         """``polygons`` indexed for the compiled point-in-polygon test (core.inside), shared by contexts on one map."""
         return polygon_index(self.polygons)
 
+    @property
+    def bounds_grid(self) -> BoxGrid:
+        """``bounds`` on a grid (core.inside.BoxGrid): a point's candidate polygons, shared by contexts on one map."""
+        return box_grid(self.polygons, self.bounds)
+
 
 @dataclass(frozen=True)
 class ScoreResult:
@@ -229,8 +234,10 @@ def area_masks(corners: np.ndarray, centre: np.ndarray, rear: np.ndarray, ctx: S
     """Ego-area masks (C, n) bool (spec §2.1) from corners (C, n, 4, 2), centres and rear axles (C, n, 2)."""
     c, n = corners.shape[:2]
     pts = np.concatenate([corners, centre[..., None, :], rear[..., None, :]], -2).reshape(-1, 2)  # (M, 2)
-    index = ctx.polygon_index
-    masks, decided = _masks_one_pass(pts, ctx.bounds, ctx.on_route, ctx.connector, *index.arrays)  # (4, C x n)
+    index, grid = ctx.polygon_index, ctx.bounds_grid
+    masks, decided = _masks_one_pass(
+        pts, ctx.bounds, ctx.on_route, ctx.connector, *grid.arrays, *index.arrays
+    )  # (4, C x n)
     if not decided:  # a pair the compiled test could not decide: the pair path, where shapely decides it
         k, idx = _bbox_pairs(pts, ctx.bounds, ctx.on_route, ctx.connector)  # (polygon, point) pairs to test
         inside = index.contains(k, pts[idx, 0], pts[idx, 1])  # shapely.contains_xy's answers
@@ -239,20 +246,30 @@ def area_masks(corners: np.ndarray, centre: np.ndarray, rear: np.ndarray, ctx: S
 
 
 @numba.njit(cache=True)
-def _masks_one_pass(pts, bounds, on_route, connector, flip, verts, y0, h, bin_offset, bin_start, edges):
+def _masks_one_pass(
+    pts, bounds, on_route, connector, gx0, gy0, gcell, gnx, gny, gstart, gitems, flip, verts, y0, h, bin_offset,
+    bin_start, edges,
+):  # fmt: skip
     """``_masks_from_pairs`` of ``_bbox_pairs``' pairs tested by ``core.inside.locate``, frame by frame without the
-    pair arrays (the pairs' order does not matter: counts and ors); (masks, False) at the first undecided pair."""
+    pair arrays (the pairs' order does not matter: counts and ors); (masks, False) at the first undecided pair.
+    A point's candidate polygons are its cell's in the bounds' grid (g*: ``BoxGrid.arrays``), ascending: the same
+    pairs as a scan of every polygon's bounds."""
     num_frames, num_polys = len(pts) // 6, len(bounds)
     out = np.zeros((4, num_frames), np.bool_)
     held = np.zeros(num_polys, np.int64)  # corners of the frame inside polygon k
+    touched = np.empty(num_polys, np.int64)  # the frame's polygons with held > 0 (a real map has hundreds)
     corner_in = np.zeros(4, np.bool_)
     for p in range(num_frames):
-        held[:] = 0
+        n_touched = 0
         corner_in[:] = False
         centre_in, rear_in = False, False
         for kind in range(6):
             x, y = pts[6 * p + kind, 0], pts[6 * p + kind, 1]
-            for k in range(num_polys):
+            c = grid_cell(x, y, gx0, gy0, gcell, gnx, gny)
+            if c < 0:
+                continue
+            for q in range(gstart[c], gstart[c + 1]):
+                k = gitems[q]
                 if (kind == 4 and not on_route[k]) or (kind == 5 and not connector[k]):
                     continue
                 if not (x >= bounds[k, 0] and x <= bounds[k, 2] and y >= bounds[k, 1] and y <= bounds[k, 3]):
@@ -262,17 +279,20 @@ def _masks_one_pass(pts, bounds, on_route, connector, flip, verts, y0, h, bin_of
                     return out, False
                 if state == IN:
                     if kind < 4:
+                        if held[k] == 0:
+                            touched[n_touched] = k
+                            n_touched += 1
                         held[k] += 1
                         corner_in[kind] = True
                     elif kind == 4:
                         centre_in = True
                     else:
                         rear_in = True
-        polys, one_holds_all = 0, False
-        for k in range(num_polys):
-            polys += held[k] > 0
-            one_holds_all |= held[k] == 4
-        out[0, p] = polys >= 2 and not one_holds_all
+        one_holds_all = False
+        for t in range(n_touched):
+            one_holds_all |= held[touched[t]] == 4
+            held[touched[t]] = 0
+        out[0, p] = n_touched >= 2 and not one_holds_all
         out[1, p] = not (corner_in[0] and corner_in[1] and corner_in[2] and corner_in[3])
         out[2, p] = not centre_in
         out[3, p] = rear_in

@@ -156,3 +156,62 @@ def test_mixed_pairs_and_a_scenario_map():
     want = shapely.contains_xy(np.array(polygons, dtype=object)[k], pts[:, 0], pts[:, 1])
     np.testing.assert_array_equal(polygon_index(polygons).contains(k, pts[:, 0], pts[:, 1]), want)
     assert polygon_index(polygons) is polygon_index(list(polygons))  # built once per polygon objects
+
+
+def test_box_grid_gives_every_box_a_point_lies_in_and_in_order():
+    """BoxGrid: a point's cell lists exactly the boxes a scan of all of them finds (touching an edge included), in
+    ascending order; boxes with a NaN or an empty extent contain nothing; points off the grid or NaN have no cell."""
+    from core.inside import BoxGrid, grid_cell
+
+    rng = np.random.default_rng(7)
+    lo = rng.uniform(-200.0, 200.0, (300, 2))
+    bounds = np.concatenate([lo, lo + rng.uniform(0.0, 40.0, (300, 2))], 1)
+    bounds[5] = np.nan
+    bounds[6] = [np.inf, np.inf, -np.inf, -np.inf]  # a polygon without vertices (PolygonIndex's bounds)
+    bounds[7, 2] = bounds[7, 0]  # zero width: a segment still contains its own points
+    grid = BoxGrid.build(bounds)
+    assert 1 < grid.nx * grid.ny <= 1 << 16
+    pts = np.concatenate([
+        rng.uniform(-260.0, 260.0, (5000, 2)),
+        bounds[rng.integers(0, 300, 500)][:, :2], bounds[rng.integers(0, 300, 500)][:, 2:],  # on corners
+        np.array([[np.nan, 0.0], [0.0, np.nan], [1e9, 0.0]]),
+    ])  # fmt: skip
+    seen = 0
+    for x, y in pts:
+        inside = [k for k in range(300) if bounds[k, 0] <= x <= bounds[k, 2] and bounds[k, 1] <= y <= bounds[k, 3]]
+        c = grid_cell(x, y, *grid.arrays[:5])
+        listed = [] if c < 0 else list(grid.items[grid.start[c] : grid.start[c + 1]])
+        assert listed == sorted(listed)
+        got = [k for k in listed if bounds[k, 0] <= x <= bounds[k, 2] and bounds[k, 1] <= y <= bounds[k, 3]]
+        assert got == inside, (x, y)
+        seen += len(inside)
+    assert seen > 1000  # the points do hit boxes
+    assert 5 not in grid.items and 6 not in grid.items and 7 in grid.items
+
+
+def test_area_masks_on_a_map_of_hundreds_of_polygons_equal_the_reference():
+    """The scorer's one-pass masks through the bounds' grid, on 400 overlapping lane-like strips (a real map's
+    count), against the per-polygon shapely reference of tests/test_scorer_batched.py."""
+    from core.datatypes import EgoSpec
+    from core.scorer import ScoringContext, area_masks
+    from tests.test_scorer_batched import _assert_same, _reference_area_masks
+
+    rng = np.random.default_rng(3)
+    polys = []
+    for _ in range(400):
+        x, y, a = rng.uniform(-150, 150), rng.uniform(-150, 150), rng.uniform(0, np.pi)
+        d = np.array([np.cos(a), np.sin(a)])
+        polys.append(shapely.LineString([(x, y), (x + 40 * d[0], y + 40 * d[1])]).buffer(1.8, cap_style="flat"))
+    ctx = ScoringContext(
+        polygons=tuple(polys), bounds=shapely.bounds(np.array(polys, dtype=object)).reshape(-1, 4),
+        on_route=rng.random(400) < 0.3, connector=rng.random(400) < 0.2,
+        centerline=np.array([[0.0, 0.0], [1.0, 0.0]]), ego_spec=EgoSpec(),
+    )  # fmt: skip
+    rear = rng.uniform(-160, 160, (40, 60, 2))
+    heading = rng.uniform(-np.pi, np.pi, (40, 60))
+    centre = rear + 1.4 * np.stack([np.cos(heading), np.sin(heading)], -1)
+    corners = box_corners(centre, heading, 4.8, 2.0)
+    got, want = area_masks(corners, centre, rear, ctx), _reference_area_masks(corners, centre, rear, ctx)
+    for name in want:
+        _assert_same(got[name], want[name], name)
+        assert 0 < want[name].sum() < want[name].size, name

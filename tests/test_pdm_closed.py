@@ -243,6 +243,52 @@ def test_box_to_polygon_kernel_distance_matches_shapely():
         assert (want == 0).any() and (want > 0).any()
 
 
+def test_box_to_polygon_distance_skips_far_edges_without_changing_a_bit():
+    """The kernel skips a polygon edge whose bounding box is farther than the nearest distance found so far; the
+    answer equals, bit for bit, the unskipped scan (kept here as the reference) on ~100-vertex polygons, for boxes
+    far, near, touching and overlapping."""
+    import numba
+    import shapely
+
+    from core import proposals as P
+
+    @numba.njit
+    def unskipped(box, verts, starts, r0, r1):  # the kernel before the skip
+        for i in range(4):
+            if P._inside_rings(box[i, 0], box[i, 1], verts, starts, r0, r1):
+                return 0.0
+        best = np.inf
+        for r in range(r0, r1):
+            for j in range(starts[r], starts[r + 1] - 1):
+                x0, y0, x1, y1 = verts[j, 0], verts[j, 1], verts[j + 1, 0], verts[j + 1, 1]
+                for i in range(4):
+                    ax, ay, bx, by = box[i, 0], box[i, 1], box[(i + 1) % 4, 0], box[(i + 1) % 4, 1]
+                    if P._segments_cross(ax, ay, bx, by, x0, y0, x1, y1):
+                        return 0.0
+                    best = min(best, P._point_segment(ax, ay, x0, y0, x1, y1), P._point_segment(x0, y0, ax, ay, bx, by))
+        ring4 = P._box_ring(box)
+        for r in range(r0, r1):
+            if P._inside_rings(verts[starts[r], 0], verts[starts[r], 1], ring4, P._RING4, 0, 1):
+                return 0.0
+        return best
+
+    rng = np.random.default_rng(8)
+    polys = []
+    for c in ((0.0, 0.0), (60.0, 5.0), (-40.0, 30.0)):
+        angle = np.sort(rng.uniform(0, 2 * np.pi, 100))
+        r = 15.0 * rng.uniform(0.5, 1.0, 100)
+        polys.append(shapely.Polygon(np.stack([c[0] + r * np.cos(angle), c[1] + r * np.sin(angle)], -1)))
+    verts, starts, rings = P._polygon_rings(polys)
+    centres = np.concatenate([rng.uniform(-80, 100, (600, 2)), verts[rng.integers(0, len(verts), 200)]])
+    boxes = box_corners(centres, rng.uniform(-np.pi, np.pi, len(centres)), 4.8, 2.0)
+    got = np.array(
+        [[P._box_polygon_distance(b, verts, starts, rings[o], rings[o + 1]) for o in range(3)] for b in boxes]
+    )
+    want = np.array([[unskipped(b, verts, starts, rings[o], rings[o + 1]) for o in range(3)] for b in boxes])
+    np.testing.assert_array_equal(got, want)
+    assert (want == 0).sum() > 50 and (want > 10).sum() > 500
+
+
 def test_compiled_idm_unroll_equals_the_reference(monkeypatch):
     """Every IDM unroll PDM-Closed and the refine run in a few closed-loop episodes (leaders, red-light
     obstacles, static objects), compiled kernel vs the numpy + shapely reference."""

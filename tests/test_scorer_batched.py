@@ -314,10 +314,12 @@ def test_one_pass_area_masks_and_their_pair_path_on_a_scenario_map():
         _assert_same(got[name], want[name], name)
     idx = ctx.polygon_index
     pts = np.concatenate([corners, centre[..., None, :], rear[..., None, :]], -2).reshape(-1, 2)
-    _, decided = _masks_one_pass(pts, ctx.bounds, ctx.on_route, ctx.connector, *idx.arrays)
+    _, decided = _masks_one_pass(pts, ctx.bounds, ctx.on_route, ctx.connector, *ctx.bounds_grid.arrays, *idx.arrays)
     assert not decided  # the pair path ran
     plain = slice(0, 1)  # the random boxes alone: decided in one pass
-    masks, decided = _masks_one_pass(pts[: 400 * 6], ctx.bounds, ctx.on_route, ctx.connector, *idx.arrays)
+    masks, decided = _masks_one_pass(
+        pts[: 400 * 6], ctx.bounds, ctx.on_route, ctx.connector, *ctx.bounds_grid.arrays, *idx.arrays
+    )
     assert decided
     for row, name in enumerate(("multiple_lanes", "non_drivable", "oncoming", "intersection")):
         _assert_same(masks[row], want[name][plain].reshape(-1), name)
