@@ -224,6 +224,9 @@ def main() -> None:
     except ConfigError as err:
         sys.exit(f"error: {err}")
     torch.set_num_threads(1)  # the tick's own setting; on a GPU the CPU side is numpy and the launches
+    from coplanner_viz.cli_knobs import one_blas_thread
+
+    one_blas_thread()  # numpy's BLAS as every command runs it (16 OpenBLAS threads on the device machine otherwise)
     t0 = time.perf_counter()
     machine(device)
     ticks(device, args.rounds, args.ticks)
