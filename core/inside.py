@@ -27,6 +27,7 @@ import shapely
 
 OUT, IN, UNSURE, ON = 0, 1, 2, 3  # ``locate``'s answers (ON: on the boundary)
 _INDEXES: dict[tuple[int, ...], PolygonIndex] = {}  # by the polygons' identities (each entry holds them)
+_GRIDS: dict[tuple[int, ...], tuple] = {}  # by the polygons' identities: (the polygons, their BoxGrid)
 _MAX_INDEXES = 16
 
 
@@ -166,15 +167,16 @@ class BoxGrid:
 
 
 def box_grid(polygons: Sequence, bounds: np.ndarray) -> BoxGrid:
-    """The grid of these polygons' bounds, built once per polygon set (as ``polygon_index``)."""
-    key = ("grid",) + tuple(id(g) for g in polygons)
-    grid = _INDEXES.get(key)
-    if grid is None:
-        grid = BoxGrid.build(bounds)
-        if len(_INDEXES) >= _MAX_INDEXES:
-            _INDEXES.pop(next(iter(_INDEXES)))
-        _INDEXES[key] = grid
-    return grid
+    """The grid of these polygons' bounds (``bounds``, theirs), built once per polygon set (as ``polygon_index``;
+    the entry holds the polygons, so that their ids are not reused while it lives)."""
+    key = tuple(id(g) for g in polygons)
+    hit = _GRIDS.get(key)
+    if hit is None:
+        hit = (tuple(polygons), BoxGrid.build(bounds))
+        if len(_GRIDS) >= _MAX_INDEXES:
+            _GRIDS.pop(next(iter(_GRIDS)))  # the oldest
+        _GRIDS[key] = hit
+    return hit[1]
 
 
 @numba.njit(cache=True)

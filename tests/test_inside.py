@@ -215,3 +215,16 @@ def test_area_masks_on_a_map_of_hundreds_of_polygons_equal_the_reference():
     for name in want:
         _assert_same(got[name], want[name], name)
         assert 0 < want[name].sum() < want[name].size, name
+
+
+def test_box_grid_cache_keeps_its_polygons_alive():
+    """The grid cache is keyed by the polygons' ids, so each entry holds the polygons: a freed polygon's id could
+    otherwise be reused by another map's and fetch a stale grid."""
+    from core import inside
+
+    polys = [shapely.box(i, 0.0, i + 1.0, 1.0) for i in range(3)]
+    bounds = shapely.bounds(np.array(polys, dtype=object))
+    grid = inside.box_grid(polys, bounds)
+    assert inside.box_grid(polys, bounds) is grid  # built once
+    held, cached = inside._GRIDS[tuple(id(p) for p in polys)]
+    assert cached is grid and all(a is b for a, b in zip(held, polys))
