@@ -27,7 +27,7 @@ import shapely
 
 OUT, IN, UNSURE, ON = 0, 1, 2, 3  # ``locate``'s answers (ON: on the boundary)
 _INDEXES: dict[tuple[int, ...], PolygonIndex] = {}  # by the polygons' identities (each entry holds them)
-_GRIDS: dict[tuple[int, ...], tuple] = {}  # by the polygons' identities: (the polygons, their BoxGrid)
+_GRIDS: dict[tuple, tuple] = {}  # by the polygons' identities and bounds: (the polygons, their BoxGrid)
 _MAX_INDEXES = 16
 
 
@@ -169,10 +169,11 @@ class BoxGrid:
 def box_grid(polygons: Sequence, bounds: np.ndarray) -> BoxGrid:
     """The grid of these polygons' bounds (``bounds``, theirs), built once per polygon set (as ``polygon_index``;
     the entry holds the polygons, so that their ids are not reused while it lives)."""
-    key = tuple(id(g) for g in polygons)
+    b = np.ascontiguousarray(bounds, dtype=float)
+    key = (*(id(g) for g in polygons), b.tobytes())  # the bounds too: a context may carry others for the same shapes
     hit = _GRIDS.get(key)
     if hit is None:
-        hit = (tuple(polygons), BoxGrid.build(bounds))
+        hit = (tuple(polygons), BoxGrid.build(b))
         if len(_GRIDS) >= _MAX_INDEXES:
             _GRIDS.pop(next(iter(_GRIDS)))  # the oldest
         _GRIDS[key] = hit

@@ -226,5 +226,7 @@ def test_box_grid_cache_keeps_its_polygons_alive():
     bounds = shapely.bounds(np.array(polys, dtype=object))
     grid = inside.box_grid(polys, bounds)
     assert inside.box_grid(polys, bounds) is grid  # built once
-    held, cached = inside._GRIDS[tuple(id(p) for p in polys)]
+    held, cached = inside._GRIDS[(*(id(p) for p in polys), np.ascontiguousarray(bounds, dtype=float).tobytes())]
     assert cached is grid and all(a is b for a, b in zip(held, polys))
+    other = bounds + 100.0  # the same shapes with other bounds: another grid
+    assert inside.box_grid(polys, other) is not grid and inside.box_grid(polys, other).x0 == 100.0
