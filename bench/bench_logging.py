@@ -30,6 +30,7 @@ REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
 from coplanner_viz.app import recording_factory  # noqa: E402
+from coplanner_viz.cli_knobs import one_blas_thread  # noqa: E402
 from coplanner_viz.logging import DEFAULT_DENOISE_EGO_STRIDE, DEFAULT_DENOISE_STRIDE, RerunObserver  # noqa: E402
 from coplanner_viz.viewer import free_port, viewer_binary  # noqa: E402
 from core.planners import make_planner  # noqa: E402
@@ -123,6 +124,7 @@ def main() -> int:
         import torch
 
         torch.set_num_threads(args.threads)
+    one_blas_thread()  # numpy's BLAS as `run` has it (coplanner_viz.cli_knobs.apply_threads)
     os.environ.setdefault("XDG_CONFIG_HOME", tempfile.mkdtemp())
     scene = load_scene(args.scenario)
     base, recorded, logged = [], [], []
