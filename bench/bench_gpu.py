@@ -45,6 +45,8 @@ import torch
 ROOT = Path(__file__).resolve().parents[1]
 sys.path[:0] = [str(ROOT), str(ROOT / "bench")]
 
+from bench_reference import spread  # noqa: E402  (median [min-max])
+
 RECIPE_STEPS = 9000 + 2000  # docs/model.md: the from-scratch run, then the fine-tune
 RECIPE_SCENES = 16000 + 16000  # the train split's scenes, then the fine-tune's extra narrow_passing scenes
 TARGETS = {"tick_ms": 10.0, "recipe_min": 15.0}
@@ -83,10 +85,6 @@ def timed(fn, device: torch.device) -> float:
     fn()
     sync(device)
     return (time.perf_counter() - t0) * 1e3
-
-
-def spread(xs: list[float], fmt: str = ".3f") -> str:
-    return f"{statistics.median(xs):{fmt}} [{min(xs):{fmt}}-{max(xs):{fmt}}]"
 
 
 @part("machine")

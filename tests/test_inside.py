@@ -193,8 +193,8 @@ def test_area_masks_on_a_map_of_hundreds_of_polygons_equal_the_reference():
     """The scorer's one-pass masks through the bounds' grid, on 400 overlapping lane-like strips (a real map's
     count), against the per-polygon shapely reference of tests/test_scorer_batched.py."""
     from core.datatypes import EgoSpec
-    from core.scorer import ScoringContext, area_masks
-    from tests.test_scorer_batched import _assert_same, _reference_area_masks
+    from core.scorer import ScoringContext
+    from tests.test_scorer_batched import assert_masks_match_reference
 
     rng = np.random.default_rng(3)
     polys = []
@@ -207,14 +207,7 @@ def test_area_masks_on_a_map_of_hundreds_of_polygons_equal_the_reference():
         on_route=rng.random(400) < 0.3, connector=rng.random(400) < 0.2,
         centerline=np.array([[0.0, 0.0], [1.0, 0.0]]), ego_spec=EgoSpec(),
     )  # fmt: skip
-    rear = rng.uniform(-160, 160, (40, 60, 2))
-    heading = rng.uniform(-np.pi, np.pi, (40, 60))
-    centre = rear + 1.4 * np.stack([np.cos(heading), np.sin(heading)], -1)
-    corners = box_corners(centre, heading, 4.8, 2.0)
-    got, want = area_masks(corners, centre, rear, ctx), _reference_area_masks(corners, centre, rear, ctx)
-    for name in want:
-        _assert_same(got[name], want[name], name)
-        assert 0 < want[name].sum() < want[name].size, name
+    assert_masks_match_reference(rng.uniform(-160, 160, (40, 60, 2)), rng.uniform(-np.pi, np.pi, (40, 60)), ctx)
 
 
 def test_box_grid_cache_keeps_its_polygons_alive():

@@ -283,7 +283,12 @@ def test_compiled_area_masks_equal_the_per_polygon_reference():
     ctx = ScoringContext.from_observation(obs, centerline())
     rng = np.random.default_rng(5)
     rear = np.stack([rng.uniform(-60, 100, (6, 30)), rng.uniform(-3, 24, (6, 30))], -1)
-    heading = rng.uniform(-np.pi, np.pi, (6, 30))
+    assert_masks_match_reference(rear, rng.uniform(-np.pi, np.pi, (6, 30)), ctx)
+
+
+def assert_masks_match_reference(rear: np.ndarray, heading: np.ndarray, ctx: ScoringContext) -> None:
+    """area_masks of ego boxes at these rear axles and headings equal the per-polygon reference, and every mask
+    has both outcomes."""
     centre = rear + 1.4 * np.stack([np.cos(heading), np.sin(heading)], -1)
     corners = box_corners(centre, heading, 4.8, 2.0)
     got, want = area_masks(corners, centre, rear, ctx), _reference_area_masks(corners, centre, rear, ctx)
